@@ -1,0 +1,78 @@
+"""Control transfer of eq. 3: the expert acts iff b ≥ λ."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+
+def linear_schedule(start: float, end: float, steps: int, t: int) -> float:
+    if steps <= 0 or t >= steps:
+        return end
+    return start + (end - start) * t / steps
+
+
+class ControlTransfer:
+    """Decides, step by step, whether the expert takes over (eq. 3), within an expert-step budget.
+
+    ``fixed``: λ is the configured threshold (the paper). ``adaptive``: λ is the (1 − r_t) quantile of
+    the last ``window`` values of b over all steps (refreshed every 32 steps), with the target
+    intervention rate r_t decaying linearly from ``rate_start`` to ``rate_end`` (ThriftyDAgger-style),
+    because Q-variance grows with |Q| and a fixed λ drifts as learning proceeds. b keeps growing while
+    Q does, so a quantile of past b lags behind; the adaptive mode therefore also holds the expert
+    back while its share of the last ``window`` steps is above r_t. Once ``budget`` expert steps are
+    used, the agent keeps control.
+    """
+
+    REFRESH_EVERY = 32
+
+    def __init__(self, mode: str, threshold: float, rate_start: float, rate_end: float,
+                 rate_decay_steps: int, window: int, budget: int) -> None:
+        if mode not in ("fixed", "adaptive"):
+            raise ValueError(f"unknown control mode {mode!r}")
+        self.mode = mode
+        self.threshold = threshold
+        self.rate_start, self.rate_end, self.rate_decay_steps = rate_start, rate_end, rate_decay_steps
+        self.recent: deque[float] = deque(maxlen=window)
+        self.recent_expert: deque[bool] = deque(maxlen=window)
+        self.recent_expert_count = 0
+        self.budget = budget
+        self.used = 0
+        self._lambda = 0.0
+        self._since_refresh = self.REFRESH_EVERY
+
+    def target_rate(self, t: int) -> float:
+        return linear_schedule(self.rate_start, self.rate_end, self.rate_decay_steps, t)
+
+    def current_lambda(self, t: int) -> float:
+        if self.mode == "fixed":
+            return self.threshold
+        rate = self.target_rate(t)
+        if rate <= 0.0:
+            return float("inf")
+        if len(self.recent) < 10:
+            return 0.0
+        if self._since_refresh >= self.REFRESH_EVERY:
+            self._lambda = float(np.quantile(np.fromiter(self.recent, float), 1.0 - rate))
+            self._since_refresh = 0
+        self._since_refresh += 1
+        return self._lambda
+
+    def expert_acts(self, b: float, t: int) -> bool:
+        """Record b of step t and return True iff the expert should act (b ≥ λ and budget left)."""
+        lam = self.current_lambda(t)
+        self.recent.append(b)
+        if self.used >= self.budget or b < lam:
+            return False
+        if self.mode == "adaptive" and self.recent_expert_count > self.target_rate(t) * len(self.recent_expert):
+            return False
+        return True
+
+    def record_step(self, expert: bool) -> None:
+        """Who acted in the step just decided (an expert that did not answer counts as the agent)."""
+        if len(self.recent_expert) == self.recent_expert.maxlen:
+            self.recent_expert_count -= self.recent_expert[0]
+        self.recent_expert.append(expert)
+        self.recent_expert_count += expert
+        self.used += expert

@@ -1,0 +1,88 @@
+"""The evaluation actor: the greedy agent alone (no expert, no exploration, nothing stored).
+
+Every ``eval.every_steps`` env steps of training it takes the newest weights, plays a short screen
+of ``screen_episodes``; only a screen at or above the solve threshold earns the full
+``eval.episodes`` run that can declare the task solved (an independent sample, so the screen's
+selection does not bias it). On the final weights it always plays the full evaluation, then exits.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import numpy as np
+import zenoh
+
+from protocol.codec import encode
+from protocol.config import Config
+from protocol.keys import Keys
+from protocol.messages import OUTCOMES, EvalResult, PolicyWeights
+
+from actors.episode import outcome
+from actors.node import ActorNode
+from actors.policy import NumpyQNetwork
+from actors.runner import make_env
+
+log = logging.getLogger(__name__)
+
+
+def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int) -> tuple[np.ndarray, dict[str, float]]:
+    """Returns and outcome counts of ``episodes`` greedy episodes, the first reset seeded by ``seed``."""
+    returns = np.zeros(episodes, np.float32)
+    counts = dict.fromkeys(OUTCOMES, 0.0)
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done, total = False, 0.0
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(int(np.argmax(policy.q_values(obs))))
+            total += float(reward)
+            done = terminated or truncated
+        returns[i] = total
+        counts[outcome(terminated, float(reward))] += 1
+    return returns, counts
+
+
+class EvaluationActor:
+    def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, stop: threading.Event) -> None:
+        self.cfg, self.session, self.keys, self.stop = cfg, session, keys, stop
+        self.node = ActorNode(session, keys, None, "evaluator")
+        self.env = make_env(cfg.run.env_id)
+        self.seed = cfg.actor_seed(-1)
+        self.evals = 0
+
+    def _evaluate(self, weights: PolicyWeights, episodes: int) -> EvalResult:
+        policy = NumpyQNetwork(weights.params, weights.dropout)
+        returns, counts = play_greedy(self.env, policy, episodes, self.seed + 10_000 * self.evals)
+        self.evals += 1
+        result = EvalResult(weight_version=weights.version, env_steps=weights.env_steps, returns=returns,
+                            outcomes=counts, final=weights.final)
+        self.session.put(self.keys.eval_results, encode(result),
+                         congestion_control=zenoh.CongestionControl.BLOCK)
+        log.info("eval v%d @%d env steps: %d episodes, mean %.1f ± %.1f%s", weights.version, weights.env_steps,
+                 episodes, returns.mean(), returns.std(), " (final)" if weights.final else "")
+        return result
+
+    def run(self) -> None:
+        if self.node.fetch_latest_weights(timeout=120.0, stop=self.stop) is None:
+            raise RuntimeError("no weights from the learner")
+        e = self.cfg.eval
+        next_at = e.every_steps
+        while not self.stop.is_set():
+            weights = self.node.inbound.take_weights(-1)
+            if weights.final:
+                self._evaluate(weights, e.episodes)
+                return
+            if weights.env_steps < next_at:
+                self.stop.wait(0.1)
+                continue
+            next_at = (weights.env_steps // e.every_steps + 1) * e.every_steps
+            if e.screen_episodes and e.screen_episodes < e.episodes:
+                screen = self._evaluate(weights, e.screen_episodes)
+                if float(screen.returns.mean()) < self.cfg.run.solve_threshold:
+                    continue
+            self._evaluate(weights, e.episodes)
+
+    def close(self) -> None:
+        self.node.close()
+        self.env.close()

@@ -1,0 +1,32 @@
+"""Entry points of the actor processes (``udwer actor`` and ``udwer actor --eval``)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import zenoh
+
+from protocol.config import Config
+from protocol.keys import Keys
+from protocol.transport import session_config
+
+from actors.evaluator import EvaluationActor
+from actors.node import stop_on_signals
+from actors.runner import TrainingActor
+
+log = logging.getLogger(__name__)
+
+
+def main(cfg: Config, run_id: str, connect: list[str], actor_id: int, evaluate: bool = False,
+         zenoh_config: str | None = None) -> int:
+    stop = threading.Event()
+    stop_on_signals(stop)
+    keys = Keys(run_id)
+    with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
+        actor = EvaluationActor(cfg, session, keys, stop) if evaluate else TrainingActor(cfg, session, keys, actor_id, stop)
+        try:
+            actor.run()
+        finally:
+            actor.close()
+    return 0

@@ -1,0 +1,73 @@
+"""The Zenoh side shared by the training and the evaluation actor: subscriptions and weight fetch."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+
+import zenoh
+
+from protocol.codec import ProtocolError, decode
+from protocol.keys import Keys
+from protocol.messages import Control, Credits, PolicyWeights
+from protocol.transport import Inbox, wait_alive
+
+from actors.inbound import Inbound
+
+log = logging.getLogger(__name__)
+
+
+def stop_on_signals(stop: threading.Event) -> None:
+    """SIGINT/SIGTERM set ``stop``; the loop then closes everything and exits."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+
+
+class ActorNode:
+    """Subscribes an actor to weights, control and (for ``actor_id``) credits; counts protocol errors."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, actor_id: int | None, role: str) -> None:
+        self.session = session
+        self.keys = keys
+        self.inbound = Inbound(actor_id)
+        self.inboxes = [
+            Inbox(PolicyWeights, self.inbound.on_weights),
+            Inbox(Control, self.inbound.on_control),
+        ]
+        self.entities = [
+            session.declare_subscriber(keys.weights, self.inboxes[0]),
+            session.declare_subscriber(keys.control, self.inboxes[1]),
+        ]
+        if actor_id is not None:
+            self.inboxes.append(Inbox(Credits, self.inbound.on_credits))
+            self.entities.append(session.declare_subscriber(keys.credits(actor_id), self.inboxes[-1]))
+        self.entities.append(session.liveliness().declare_token(keys.alive(role, "eval" if actor_id is None else actor_id)))
+        self.fetch_errors = 0
+
+    @property
+    def protocol_errors(self) -> int:
+        return self.fetch_errors + sum(i.errors for i in self.inboxes)
+
+    def fetch_latest_weights(self, timeout: float, stop: threading.Event) -> PolicyWeights | None:
+        """Wait for the learner, then ask its ``weights/latest`` queryable (a late joiner's first weights)."""
+        if not wait_alive(self.session, self.keys.alive("learner", 0), timeout=timeout, stop=stop):
+            return None
+        while not stop.is_set() and not self.inbound.stop.is_set():
+            for reply in self.session.get(self.keys.weights_latest, timeout=2.0):
+                if reply.ok is None:
+                    continue
+                try:
+                    self.inbound.on_weights(decode(reply.ok.payload.to_bytes(), PolicyWeights))
+                except ProtocolError as exc:
+                    self.fetch_errors += 1
+                    log.warning("bad weights reply: %s", exc)
+            weights = self.inbound.wait_weights(timeout=0.5)
+            if weights is not None:
+                return weights
+        return None
+
+    def close(self) -> None:
+        for entity in reversed(self.entities):
+            entity.undeclare()
+        self.entities = []

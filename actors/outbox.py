@@ -1,0 +1,81 @@
+"""Batching transitions into numbered chunks, and resending every chunk until the learner acks it.
+
+Zenoh drops a ``put`` silently while the router is away, so delivery is ours: each chunk keeps its
+``seq``; the learner acknowledges with ``Credits.acked_seq`` (all chunks below it are stored) and
+discards duplicates.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from protocol.codec import encode
+from protocol.messages import TransitionChunk
+
+
+class Outbox:
+    def __init__(self, actor_id: int, obs_dim: int, chunk_size: int, send: Callable[[bytes], None],
+                 resend_after_s: float) -> None:
+        self.actor_id = actor_id
+        self.chunk_size = chunk_size
+        self.send = send
+        self.resend_after_s = resend_after_s
+        self.rows: list[tuple] = []
+        self.obs_dim = obs_dim
+        self.next_seq = 0
+        self.unacked: dict[int, tuple[float, bytes]] = {}
+        self.transitions_sent = 0
+        self.resent_chunks = 0
+
+    def add(self, obs, action, reward, next_obs, terminated, truncated, b, human, agent_action,
+            policy_version, episode) -> None:
+        self.rows.append((obs, action, reward, next_obs, terminated, truncated, b, human, agent_action,
+                          policy_version, episode))
+        if len(self.rows) >= self.chunk_size:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.rows:
+            return
+        cols = list(zip(*self.rows))
+        chunk = TransitionChunk(
+            actor_id=self.actor_id,
+            seq=self.next_seq,
+            obs=np.asarray(cols[0], np.float32).reshape(-1, self.obs_dim),
+            action=np.asarray(cols[1], np.int64),
+            reward=np.asarray(cols[2], np.float32),
+            next_obs=np.asarray(cols[3], np.float32).reshape(-1, self.obs_dim),
+            terminated=np.asarray(cols[4], bool),
+            truncated=np.asarray(cols[5], bool),
+            b=np.asarray(cols[6], np.float32),
+            human=np.asarray(cols[7], bool),
+            agent_action=np.asarray(cols[8], np.int64),
+            policy_version=np.asarray(cols[9], np.int64),
+            episode=np.asarray(cols[10], np.int64),
+        )
+        payload = encode(chunk)
+        self.unacked[self.next_seq] = (time.monotonic(), payload)
+        self.send(payload)
+        self.next_seq += 1
+        self.transitions_sent += len(self.rows)
+        self.rows = []
+
+    def ack(self, acked_seq: int) -> None:
+        """Forget every chunk with seq < ``acked_seq``."""
+        for seq in [s for s in self.unacked if s < acked_seq]:
+            del self.unacked[seq]
+
+    def resend_due(self) -> None:
+        now = time.monotonic()
+        for seq, (sent_at, payload) in list(self.unacked.items()):
+            if now - sent_at >= self.resend_after_s:
+                self.unacked[seq] = (now, payload)
+                self.send(payload)
+                self.resent_chunks += 1
+
+    @property
+    def chunks_sent(self) -> int:
+        return self.next_seq

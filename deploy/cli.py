@@ -1,0 +1,117 @@
+"""The ``udwer`` command: ``run`` a whole local job, or start one role for a multi-host run.
+
+Role subcommands import only their own package, so an actor process never loads torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+from protocol.config import ALGOS, EXPERTS, ConfigError, load_config
+from protocol.keys import check_run_id
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def _common(parser: argparse.ArgumentParser, connect: bool = True) -> None:
+    parser.add_argument("--config", help="run config (TOML or JSON); embedded defaults otherwise")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override one config value (repeatable)")
+    parser.add_argument("--run-id", default="default", type=check_run_id, help="key prefix udwer/<run-id>/")
+    if connect:
+        parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                            help=f"Zenoh router endpoint (repeatable; default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (auth, TLS); endpoints still apply")
+    parser.add_argument("--log-level", default="INFO")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="udwer", description="Uncertainty-based dynamic weighted experience "
+                                     "replay for human-in-the-loop DRL, as a distributed actor-learner system.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run a whole job locally: router, learner, actors, evaluator, expert")
+    _common(run, connect=False)
+    run.set_defaults(run_id=None)
+    run.add_argument("--env", help="gymnasium env id with discrete actions (run.env_id)")
+    run.add_argument("--algo", choices=ALGOS, help="run.algo")
+    run.add_argument("--expert", choices=EXPERTS, help="expert.backend")
+    run.add_argument("--actors", type=int, help="run.actors")
+    run.add_argument("--steps", type=int, help="total env steps over all actors (run.steps)")
+    run.add_argument("--seed", type=int, help="run.seed")
+    run.add_argument("--run-dir", help="output directory (default runs/<run-id>)")
+    run.add_argument("--listen", default=DEFAULT_ENDPOINT, help="endpoint of the embedded router")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    router = sub.add_parser("router", help="a Zenoh router (Python session in router mode)")
+    router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    router.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="other routers")
+    router.add_argument("--zenoh-config")
+    router.add_argument("--log-level", default="INFO")
+
+    learner = sub.add_parser("learner", help="the learner role")
+    _common(learner)
+    learner.add_argument("--run-dir", required=True)
+
+    actor = sub.add_parser("actor", help="a training actor, or with --eval the evaluation actor")
+    _common(actor)
+    actor.add_argument("--id", type=int, default=0)
+    actor.add_argument("--eval", action="store_true")
+
+    expert = sub.add_parser("expert", help="the expert service")
+    _common(expert)
+    expert.add_argument("--id", default="0")
+    expert.add_argument("--run-dir", help="where the answers are recorded")
+    return parser
+
+
+def _run_overrides(args: argparse.Namespace) -> list[str]:
+    flags = {"env": "run.env_id", "algo": "run.algo", "expert": "expert.backend", "actors": "run.actors",
+             "steps": "run.steps", "seed": "run.seed"}
+    out = list(args.overrides)
+    for flag, key in flags.items():
+        value = getattr(args, flag)
+        if value is not None:
+            out.append(f'{key}="{value}"' if isinstance(value, str) else f"{key}={value}")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        if args.command == "router":
+            from deploy.router import main as router_main
+
+            return router_main(args.listen or [DEFAULT_ENDPOINT], args.connect, args.zenoh_config)
+        overrides = _run_overrides(args) if args.command == "run" else args.overrides
+        cfg = load_config(args.config, overrides)
+    except ConfigError as exc:
+        print(f"udwer: config error: {exc}", file=sys.stderr)
+        return 2
+    if args.command == "run":
+        from deploy.launcher import run
+
+        run_id = args.run_id or f"{cfg.run.algo}-s{cfg.run.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+        run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / run_id
+        return run(cfg, run_id, run_dir, args.listen, progress=not args.no_progress)
+    connect = args.connect or [DEFAULT_ENDPOINT]
+    if args.command == "learner":
+        from learner.main import main as learner_main
+
+        return learner_main(cfg, args.run_id, connect, args.run_dir, args.zenoh_config)
+    if args.command == "actor":
+        from actors.main import main as actor_main
+
+        return actor_main(cfg, args.run_id, connect, args.id, args.eval, args.zenoh_config)
+    from expert_service.main import main as expert_main
+
+    return expert_main(cfg, args.run_id, connect, args.id, args.run_dir, args.zenoh_config)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,249 @@
+"""``udwer run``: a whole local run as separate OS processes talking only over Zenoh.
+
+Start order: router → learner (its first weights) → expert → evaluation actor → training actors.
+The launcher then supervises: it keeps ``processes.json`` current, draws the progress bar from the
+learner's metrics, restarts a crashed stateless role (expert, evaluator) up to ``MAX_RESTARTS`` times,
+and fails the run if a stateful one (router, learner, actor) crashes. The run ends when the learner
+exits; stragglers get SIGTERM, then SIGKILL. SIGINT/SIGTERM to the launcher stops every child.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+from tqdm import tqdm
+
+from protocol.codec import encode
+from protocol.config import Config, save_config
+from protocol.keys import Keys
+from protocol.messages import Control, Metrics
+from protocol.transport import Inbox, session_config, wait_alive
+
+from deploy.summary import build_summary, format_table
+
+log = logging.getLogger(__name__)
+
+MAX_RESTARTS = 2
+STATELESS = {"expert", "evaluator"}
+
+
+@dataclasses.dataclass
+class Child:
+    role: str
+    ident: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    exit_code: int | None = None
+
+    def start(self) -> None:
+        with self.log_path.open("ab") as out:
+            self.proc = subprocess.Popen(self.argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        self.exit_code = None
+
+    def poll(self) -> int | None:
+        if self.proc is not None and self.exit_code is None:
+            self.exit_code = self.proc.poll()
+        return self.exit_code
+
+    def record(self) -> dict:
+        return {"role": self.role, "id": self.ident, "pid": self.proc.pid if self.proc else None,
+                "exit_code": self.exit_code, "restarts": self.restarts, "log": str(self.log_path)}
+
+
+def tcp_address(endpoint: str) -> tuple[str, int] | None:
+    proto, _, rest = endpoint.partition("/")
+    host, _, port = rest.rpartition(":")
+    return (host.strip("[]"), int(port)) if proto == "tcp" and port.isdigit() else None
+
+
+def endpoint_in_use(endpoint: str) -> bool:
+    address = tcp_address(endpoint)
+    if address is None:
+        return False
+    with socket.socket(socket.AF_INET6 if ":" in address[0] else socket.AF_INET) as sock:
+        sock.settimeout(0.5)
+        return sock.connect_ex(address) == 0
+
+
+def wait_listening(endpoint: str, child: Child, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if child.poll() is not None:
+            raise RuntimeError(f"router exited with code {child.exit_code}; see {child.log_path}")
+        if tcp_address(endpoint) is None or endpoint_in_use(endpoint):
+            return
+        time.sleep(0.05)
+    raise RuntimeError(f"router did not listen on {endpoint} within {timeout:.0f}s")
+
+
+class Launcher:
+    def __init__(self, cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = True) -> None:
+        self.cfg, self.run_id, self.run_dir, self.listen = cfg, run_id, run_dir, listen
+        self.keys = Keys(run_id)
+        self.progress = progress
+        self.children: list[Child] = []
+        self.interrupted = threading.Event()
+        self.latest_metrics: dict[tuple[str, str], dict[str, float]] = {}
+        self.failure: str | None = None
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "logs").mkdir(exist_ok=True)
+        self.config_path = run_dir / "config.json"
+        save_config(cfg, self.config_path)
+
+    def _argv(self, role: str, *extra: str) -> list[str]:
+        return [sys.executable, "-m", "deploy.cli", role, "--config", str(self.config_path),
+                "--run-id", self.run_id, "--connect", self.listen, *extra]
+
+    def _spawn(self, role: str, ident: str, argv: list[str]) -> Child:
+        child = Child(role, ident, argv, self.run_dir / "logs" / f"{role}-{ident}.log")
+        child.start()
+        self.children.append(child)
+        self.write_processes()
+        return child
+
+    def write_processes(self) -> None:
+        tmp = self.run_dir / "processes.json.tmp"
+        tmp.write_text(json.dumps([c.record() for c in self.children], indent=2))
+        tmp.replace(self.run_dir / "processes.json")
+
+    def _on_metrics(self, msg: Metrics) -> None:
+        self.latest_metrics[(msg.role, msg.id)] = msg.values
+
+    def run(self) -> dict:
+        if endpoint_in_use(self.listen):
+            raise RuntimeError(f"{self.listen} is already in use; pass --listen with a free endpoint")
+        start = time.time()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.interrupted.set())
+        router = self._spawn("router", "0", [sys.executable, "-m", "deploy.cli", "router", "--listen", self.listen])
+        try:
+            wait_listening(self.listen, router)
+            with zenoh.open(session_config("client", connect=[self.listen])) as session:
+                inbox = Inbox(Metrics, self._on_metrics)
+                sub = session.declare_subscriber(self.keys.metrics_all, inbox)
+                try:
+                    try:
+                        self._start_roles(session)
+                    except RuntimeError as exc:
+                        self.failure = str(exc)
+                    if not self.interrupted.is_set() and self.failure is None:
+                        self._supervise()
+                    if self.interrupted.is_set() or self.failure is not None:
+                        session.put(self.keys.control, encode(Control(command="stop", reason="interrupted")))
+                finally:
+                    sub.undeclare()
+                launcher_errors = inbox.errors
+        finally:
+            self._stop_all()
+        summary = build_summary(self.run_dir, self.cfg, self.children, self.latest_metrics,
+                                launcher_errors, time.time() - start, self.failure,
+                                self.interrupted.is_set())
+        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        return summary
+
+    def _start_roles(self, session: zenoh.Session) -> None:
+        learner = self._spawn("learner", "0", self._argv("learner", "--run-dir", str(self.run_dir)))
+        self._await_alive(session, self.keys.alive("learner", 0), learner)
+        if self.cfg.uses_expert:
+            expert = self._spawn("expert", "0", self._argv("expert", "--id", "0", "--run-dir", str(self.run_dir)))
+            self._await_alive(session, self.keys.alive("expert", "0"), expert)
+        self._spawn("evaluator", "eval", self._argv("actor", "--eval"))
+        for i in range(self.cfg.run.actors):
+            self._spawn("actor", str(i), self._argv("actor", "--id", str(i)))
+
+    def _await_alive(self, session: zenoh.Session, key: str, child: Child) -> None:
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline and not self.interrupted.is_set():
+            if wait_alive(session, key, timeout=0.5):
+                return
+            if child.poll() is not None:
+                raise RuntimeError(f"{child.role} {child.ident} exited with code {child.exit_code} at start; "
+                                   f"see {child.log_path}")
+        if not self.interrupted.is_set():
+            raise RuntimeError(f"{child.role} {child.ident} did not come up within 120 s; see {child.log_path}")
+
+    def _supervise(self) -> None:
+        bar = tqdm(total=self.cfg.run.steps, unit="step", dynamic_ncols=True, disable=not self.progress or None,
+                   desc=f"udwer {self.cfg.run.algo}")
+        learner = next(c for c in self.children if c.role == "learner")
+        try:
+            while not self.interrupted.is_set():
+                self._update_bar(bar)
+                if learner.poll() is not None:
+                    if learner.exit_code != 0:
+                        self.failure = f"learner exited with code {learner.exit_code}; see {learner.log_path}"
+                    return
+                for child in self.children:
+                    if child.role == "learner" or child.poll() in (None, 0):
+                        continue
+                    if child.role in STATELESS and child.restarts < MAX_RESTARTS:
+                        log.warning("%s %s exited with %s; restarting", child.role, child.ident, child.exit_code)
+                        child.restarts += 1
+                        child.start()
+                        self.write_processes()
+                    elif child.exit_code != 0:
+                        self.failure = f"{child.role} {child.ident} exited with code {child.exit_code}; see {child.log_path}"
+                        return
+                self.interrupted.wait(0.2)
+        finally:
+            self._update_bar(bar)
+            bar.close()
+            self.write_processes()
+
+    def _update_bar(self, bar: tqdm) -> None:
+        m = self.latest_metrics.get(("learner", "0"))
+        if not m:
+            return
+        bar.n = min(int(m["env_steps"]), bar.total)
+        bar.set_postfix(episodes=int(m["episodes"]), ret=f"{m['recent_return']:.0f}",
+                        expert=f"{100 * m['expert_share']:.1f}%", upd_s=f"{m['updates_per_s']:.0f}",
+                        eval=f"{m['last_eval']:.0f}", refresh=False)
+        bar.refresh()
+
+    def _stop_all(self, grace: float = 60.0) -> None:
+        """Wait for the roles to exit on their own (they got ``stop``), then SIGTERM, then SIGKILL."""
+        roles = [c for c in self.children if c.role != "router"]
+        routers = [c for c in self.children if c.role == "router"]
+        for group, wait_first in ((roles, grace if self.failure is None and not self.interrupted.is_set() else 0.0),
+                                  (routers, 0.0)):
+            deadline = time.monotonic() + wait_first
+            while time.monotonic() < deadline and any(c.poll() is None for c in group):
+                time.sleep(0.1)
+            for sig, wait in ((signal.SIGTERM, 20.0), (signal.SIGKILL, 5.0)):
+                alive = [c for c in group if c.poll() is None]
+                for c in alive:
+                    os.kill(c.proc.pid, sig)
+                deadline = time.monotonic() + wait
+                while time.monotonic() < deadline and any(c.poll() is None for c in alive):
+                    time.sleep(0.05)
+        for c in self.children:
+            if c.proc is not None:
+                c.proc.wait()
+                c.poll()
+        self.write_processes()
+
+
+def run(cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = True) -> int:
+    launcher = Launcher(cfg, run_id, run_dir, listen, progress)
+    try:
+        summary = launcher.run()
+    except RuntimeError as exc:
+        log.error("%s", exc)
+        return 1
+    print(format_table(summary))
+    if summary["status"] == "interrupted":
+        return 130
+    return 0 if summary["status"] == "ok" else 1

@@ -1,0 +1,23 @@
+"""``udwer router``: a Zenoh router in a Python session, serving until SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+
+import zenoh
+
+from protocol.transport import session_config
+
+log = logging.getLogger(__name__)
+
+
+def main(listen: list[str], connect: list[str] = (), zenoh_config: str | None = None) -> int:
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with zenoh.open(session_config("router", connect=connect, listen=listen, config_file=zenoh_config)):
+        log.info("zenoh router listening on %s", ", ".join(listen) or "its config's endpoints")
+        stop.wait()
+    return 0

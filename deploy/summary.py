@@ -1,0 +1,66 @@
+"""``summary.json`` of a run, and its human-readable table."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from protocol.config import Config
+
+
+def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, launcher_errors: int,
+                  wall_seconds: float, failure: str | None, interrupted: bool) -> dict:
+    """Merge the learner's stats, every process's record and the roles' last metrics."""
+    stats_path = run_dir / "learner_stats.json"
+    stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
+    processes = [c.record() for c in children]
+    status = "interrupted" if interrupted else "failed" if failure or not stats else "ok"
+    if status == "ok" and any(p["exit_code"] != 0 for p in processes):
+        status, failure = "failed", "a process exited with a non-zero code"
+    role_errors = sum(int(v.get("protocol_errors", 0)) for (role, _), v in metrics.items() if role != "learner")
+    env_steps = stats.get("env_steps", 0)
+    return {
+        "status": status,
+        "failure": failure,
+        "run_dir": str(run_dir),
+        "env_steps": env_steps,
+        "expert_steps": stats.get("expert_steps", 0),
+        "expert_share": stats.get("expert_steps", 0) / env_steps if env_steps else 0.0,
+        "episodes": stats.get("episodes", 0),
+        "outcomes": stats.get("outcomes", {"win": 0, "lose": 0, "overtime": 0}),
+        "transitions": stats.get("transitions", {"sent": 0, "stored": 0, "lost": 0, "duplicated": 0}),
+        "protocol_errors": stats.get("learner_protocol_errors", 0) + role_errors + launcher_errors,
+        "weight_version": stats.get("weight_version", 0),
+        "learner_updates": stats.get("learner_updates", 0),
+        "actor_weight_versions": {k: v["weight_versions"] for k, v in stats.get("actors", {}).items()},
+        "evals": [{k: e[k] for k in ("env_steps", "mean_return", "std_return", "episodes", "weight_version")}
+                  for e in stats.get("evals", [])],
+        "final_eval": stats.get("final_eval"),
+        "solved_at_env_steps": stats.get("solved_at_env_steps"),
+        "wall_seconds": round(wall_seconds, 1),
+        "processes": processes,
+        "config": cfg.to_dict(),
+    }
+
+
+def format_table(summary: dict) -> str:
+    t, o, final = summary["transitions"], summary["outcomes"], summary["final_eval"]
+    rows = [
+        ("status", summary["status"] + (f" ({summary['failure']})" if summary["failure"] else "")),
+        ("algorithm", f"{summary['config']['run']['algo']} on {summary['config']['run']['env_id']}"),
+        ("env steps", f"{summary['env_steps']:,}"),
+        ("expert steps", f"{summary['expert_steps']:,} ({100 * summary['expert_share']:.1f}%)"),
+        ("episodes", f"{summary['episodes']:,}  win {o['win']} / lose {o['lose']} / overtime {o['overtime']}"),
+        ("transitions", f"sent {t['sent']:,}  stored {t['stored']:,}  lost {t['lost']}  duplicated {t['duplicated']}"),
+        ("learner updates", f"{summary['learner_updates']:,}  (weight version {summary['weight_version']})"),
+        ("protocol errors", str(summary["protocol_errors"])),
+        ("final greedy eval", f"{final['mean_return']:.1f} ± {final['std_return']:.1f} over {final['episodes']} episodes"
+         if final else "none"),
+        ("solved at", f"{summary['solved_at_env_steps']:,} env steps" if summary["solved_at_env_steps"] is not None
+         else "not solved"),
+        ("wall time", f"{summary['wall_seconds']:.0f} s"),
+        ("processes", ", ".join(f"{p['role']}:{p['id']}={p['exit_code']}" for p in summary["processes"])),
+        ("run directory", summary["run_dir"]),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

@@ -1,0 +1,76 @@
+"""Expert backends: who decides a_t^H for a state."""
+
+from __future__ import annotations
+
+from collections import deque
+from types import SimpleNamespace
+from typing import Protocol
+
+import numpy as np
+
+from protocol.messages import InterventionRequest
+
+
+class Expert(Protocol):
+    name: str
+
+    def act(self, request: InterventionRequest) -> int:
+        """The expert's action for the request's state."""
+
+
+class HeuristicExpert:
+    """gymnasium's hand-written LunarLander controller (discrete version), a near-optimal pilot."""
+
+    name = "heuristic"
+
+    def __init__(self, env_id: str) -> None:
+        if not env_id.startswith("LunarLander"):
+            raise ValueError(f"the heuristic expert drives LunarLander only, not {env_id}")
+        from gymnasium.envs.box2d.lunar_lander import heuristic
+
+        self._heuristic = heuristic
+        self._env = SimpleNamespace(unwrapped=SimpleNamespace(continuous=False))
+
+    def act(self, request: InterventionRequest) -> int:
+        return int(self._heuristic(self._env, request.obs))
+
+
+class NoisyExpert:
+    """An imperfect human around another expert.
+
+    Reaction delay: the answer is the inner expert's action for the oldest state this expert was
+    shown within the last ``delay_steps`` steps of the same actor's episode (the human is still
+    reacting to what they saw then). Slips: with probability
+    ``wrong_rate`` the answer is a uniformly chosen *different* action.
+    """
+
+    def __init__(self, inner: Expert, delay_steps: int, wrong_rate: float, seed: int) -> None:
+        self.inner = inner
+        self.name = f"noisy({inner.name})"
+        self.delay_steps = delay_steps
+        self.wrong_rate = wrong_rate
+        self.rng = np.random.default_rng(seed)
+        self.history: dict[int, tuple[int, deque]] = {}
+
+    def act(self, request: InterventionRequest) -> int:
+        episode, states = self.history.get(request.actor_id, (None, None))
+        if episode != request.episode:
+            states = deque(maxlen=self.delay_steps + 1)
+            self.history[request.actor_id] = (request.episode, states)
+        while states and states[0][0] < request.step - self.delay_steps:
+            states.popleft()
+        states.append((request.step, request))
+        target = request.step - self.delay_steps
+        delayed = next((r for step, r in states if step >= target), request)
+        action = self.inner.act(delayed)
+        if request.n_actions > 1 and self.rng.random() < self.wrong_rate:
+            action = int((action + self.rng.integers(1, request.n_actions)) % request.n_actions)
+        return action
+
+
+def make_expert(backend: str, env_id: str, delay_steps: int, wrong_rate: float, seed: int) -> Expert:
+    if backend == "heuristic":
+        return HeuristicExpert(env_id)
+    if backend == "noisy":
+        return NoisyExpert(HeuristicExpert(env_id), delay_steps, wrong_rate, seed)
+    raise ValueError(f"unknown expert backend {backend!r}")

@@ -1,0 +1,64 @@
+"""Every answer the expert gives, appended to ``<run_dir>/expert/<expert_id>.msgpack`` and loadable again.
+
+The file is a stream of msgpack records, one per answer, so a crash loses at most the last record.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+import msgpack
+import numpy as np
+
+from protocol.messages import InterventionRequest
+
+
+class ExpertDataset(NamedTuple):
+    actor_id: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+    obs: np.ndarray
+    agent_action: np.ndarray
+    b: np.ndarray
+    action: np.ndarray
+    wall_time: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.action.shape[0])
+
+
+class AnswerRecorder:
+    def __init__(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self._file = path.open("ab")
+        self.count = 0
+
+    def record(self, request: InterventionRequest, action: int, wall_time: float) -> None:
+        self._file.write(msgpack.packb([request.actor_id, request.episode, request.step,
+                                        request.obs.astype(np.float32).tobytes(), request.agent_action,
+                                        request.b, action, wall_time]))
+        self.count += 1
+        if self.count % 256 == 0:
+            self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def load_dataset(path: str | Path) -> ExpertDataset:
+    """Read an answer file (or every ``*.msgpack`` in a directory) into arrays."""
+    path = Path(path)
+    files = sorted(path.glob("*.msgpack")) if path.is_dir() else [path]
+    rows = []
+    for file in files:
+        with file.open("rb") as fh:
+            rows.extend(msgpack.Unpacker(fh, raw=False))
+    cols = list(zip(*rows)) if rows else [()] * 8
+    obs = [np.frombuffer(o, np.float32) for o in cols[3]]
+    return ExpertDataset(
+        actor_id=np.asarray(cols[0], np.int64), episode=np.asarray(cols[1], np.int64),
+        step=np.asarray(cols[2], np.int64), obs=np.stack(obs) if obs else np.zeros((0, 0), np.float32),
+        agent_action=np.asarray(cols[4], np.int64), b=np.asarray(cols[5], np.float32),
+        action=np.asarray(cols[6], np.int64), wall_time=np.asarray(cols[7], np.float64))

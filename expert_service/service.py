@@ -1,0 +1,54 @@
+"""The Zenoh queryable on ``udwer/<run>/expert/act``: decode request → backend → reply → record."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import zenoh
+
+from protocol.codec import ProtocolError, decode, encode
+from protocol.keys import Keys
+from protocol.messages import InterventionReply, InterventionRequest
+
+from expert_service.backends import Expert
+from expert_service.dataset import AnswerRecorder
+
+log = logging.getLogger(__name__)
+
+
+class ExpertService:
+    """Answers every actor's intervention queries; bad requests get a Zenoh error reply and are counted."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, expert: Expert, expert_id: str,
+                 recorder: AnswerRecorder | None) -> None:
+        self.expert, self.expert_id, self.recorder = expert, expert_id, recorder
+        self.answers = 0
+        self.protocol_errors = 0
+        self._lock = threading.Lock()
+        self.queryable = session.declare_queryable(keys.expert_act, self._on_query)
+        self.token = session.liveliness().declare_token(keys.alive("expert", expert_id))
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            request = decode(query.payload.to_bytes() if query.payload is not None else b"", InterventionRequest)
+        except ProtocolError as exc:
+            with self._lock:
+                self.protocol_errors += 1
+            log.warning("bad intervention request: %s", exc)
+            query.reply_err(f"protocol error: {exc}")
+            return
+        with self._lock:
+            action = self.expert.act(request)
+            self.answers += 1
+            if self.recorder is not None:
+                self.recorder.record(request, action, time.time())
+        query.reply(query.key_expr, encode(InterventionReply(action=action, expert_id=self.expert_id,
+                                                             backend=self.expert.name)))
+
+    def close(self) -> None:
+        self.token.undeclare()
+        self.queryable.undeclare()
+        if self.recorder is not None:
+            self.recorder.close()

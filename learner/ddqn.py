@@ -1,0 +1,71 @@
+"""Double DQN with the dynamically weighted loss of eq. 6."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+from torch import nn
+
+from learner.network import QNetwork
+from learner.replay import Batch
+
+
+def double_q_target(online: nn.Module, target: nn.Module, reward: torch.Tensor, next_obs: torch.Tensor,
+                    terminated: torch.Tensor, gamma: float) -> torch.Tensor:
+    """y = r + γ (1 − terminated) Q_target(s', argmax_a Q_online(s', a)), both nets with dropout off."""
+    with torch.no_grad():
+        next_action = online(next_obs).argmax(dim=1, keepdim=True)
+        return reward + gamma * (1.0 - terminated) * target(next_obs).gather(1, next_action).squeeze(1)
+
+
+class DDQN:
+    """Online and target Q-networks; one :meth:`update` is one gradient step on one batch.
+
+    Eq. 6: L = mean_i ω_i·N · ℓ(y_i − Q(s_i, a_i; θ)) with ℓ the squared error (``mse``, the paper) or
+    the Huber loss (``huber``, DQN's usual choice). Q(s_i, a_i) is computed with dropout on (the
+    network is trained as the MC-dropout model it is sampled as); targets with dropout off.
+    """
+
+    def __init__(self, obs_dim: int, n_actions: int, hidden: list[int], dropout: float, lr: float, gamma: float,
+                 loss: str, grad_clip: float, target_update_every: int, seed: int) -> None:
+        torch.manual_seed(seed)
+        self.online = QNetwork(obs_dim, n_actions, hidden, dropout)
+        self.target = copy.deepcopy(self.online).eval()
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=lr)
+        self.gamma = gamma
+        self.loss_fn = nn.functional.smooth_l1_loss if loss == "huber" else nn.functional.mse_loss
+        self.grad_clip = grad_clip
+        self.target_update_every = target_update_every
+        self.updates = 0
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        obs = torch.from_numpy(batch.obs)
+        next_obs = torch.from_numpy(batch.next_obs)
+        reward = torch.from_numpy(batch.reward)
+        terminated = torch.from_numpy(batch.terminated.astype(np.float32))
+        weight = torch.from_numpy(batch.weight)
+        self.online.eval()
+        y = double_q_target(self.online, self.target, reward, next_obs, terminated, self.gamma)
+        self.online.train()
+        q = self.online(obs).gather(1, torch.from_numpy(batch.action)[:, None]).squeeze(1)
+        loss = (weight * self.loss_fn(q, y, reduction="none")).mean()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.online.parameters(), self.grad_clip)
+        self.optimizer.step()
+        self.updates += 1
+        if self.updates % self.target_update_every == 0:
+            self.target.load_state_dict(self.online.state_dict())
+        return {"loss": float(loss.detach()), "q_mean": float(q.detach().mean())}
+
+    def state_dict(self) -> dict:
+        return {"online": self.online.state_dict(), "target": self.target.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "updates": self.updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.online.load_state_dict(state["online"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = int(state["updates"])

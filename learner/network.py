@@ -1,0 +1,34 @@
+"""The dropout Q-network (MC-dropout, eq. 1) and its export to the wire format actors run in numpy."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+
+class QNetwork(nn.Module):
+    """``Linear → ReLU → Dropout(p)`` per hidden layer, then a linear head giving Q(s, ·)."""
+
+    def __init__(self, obs_dim: int, n_actions: int, hidden: list[int], dropout: float) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = obs_dim
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ReLU(), nn.Dropout(dropout)]
+            width = h
+        layers.append(nn.Linear(width, n_actions))
+        self.body = nn.Sequential(*layers)
+        self.dropout = dropout
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.body(obs)
+
+    def export(self) -> list[np.ndarray]:
+        """``[W1, b1, W2, b2, ...]`` as float32 with W shaped (in, out), the layout of PolicyWeights."""
+        out = []
+        for layer in self.body:
+            if isinstance(layer, nn.Linear):
+                out += [layer.weight.detach().T.contiguous().numpy().astype(np.float32),
+                        layer.bias.detach().numpy().astype(np.float32)]
+        return out

@@ -1,0 +1,79 @@
+"""Preallocated replay ring buffer holding eq. 4's tuple plus the human flag and bookkeeping."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from protocol.messages import TransitionChunk
+
+from learner.weighting import Weighting
+
+
+class Batch(NamedTuple):
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    weight: np.ndarray
+    human: np.ndarray
+    index: np.ndarray
+
+
+class ReplayBuffer:
+    """Ring buffer of ``capacity`` transitions; ``weighting`` sees every write and overwrite.
+
+    Truncated transitions are stored as not terminated, so the target bootstraps through a time limit
+    and stops only at a true terminal state.
+    """
+
+    def __init__(self, capacity: int, obs_dim: int, weighting: Weighting) -> None:
+        self.capacity = capacity
+        self.weighting = weighting
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.action = np.zeros(capacity, np.int64)
+        self.reward = np.zeros(capacity, np.float32)
+        self.terminated = np.zeros(capacity, bool)
+        self.b = np.zeros(capacity, np.float32)
+        self.human = np.zeros(capacity, bool)
+        self.agent_action = np.zeros(capacity, np.int64)
+        self.policy_version = np.zeros(capacity, np.int64)
+        self.cursor = 0
+        self.size = 0
+        self.inserted = 0
+
+    def add(self, chunk: TransitionChunk) -> None:
+        n = len(chunk)
+        if n > self.capacity:
+            raise ValueError(f"chunk of {n} rows exceeds buffer capacity {self.capacity}")
+        idx = (self.cursor + np.arange(n)) % self.capacity
+        overwritten = idx[idx < self.size]
+        if overwritten.size:
+            self.weighting.remove(self.b[overwritten], self.human[overwritten])
+        self.obs[idx] = chunk.obs
+        self.next_obs[idx] = chunk.next_obs
+        self.action[idx] = chunk.action
+        self.reward[idx] = chunk.reward
+        self.terminated[idx] = chunk.terminated
+        self.b[idx] = chunk.b
+        self.human[idx] = chunk.human
+        self.agent_action[idx] = chunk.agent_action
+        self.policy_version[idx] = chunk.policy_version
+        self.weighting.insert(chunk.b, chunk.human)
+        self.cursor = int((self.cursor + n) % self.capacity)
+        self.size = min(self.size + n, self.capacity)
+        self.inserted += n
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+        idx = rng.integers(0, self.size, size=batch_size)
+        human = self.human[idx]
+        return Batch(obs=self.obs[idx], action=self.action[idx], reward=self.reward[idx],
+                     next_obs=self.next_obs[idx], terminated=self.terminated[idx],
+                     weight=self.weighting.weights(self.b[idx], human), human=human, index=idx)
+
+    @property
+    def human_fraction(self) -> float:
+        return float(self.human[: self.size].mean()) if self.size else 0.0

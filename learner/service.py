@@ -1,0 +1,290 @@
+"""The learner process: receive → account → replay → update → broadcast, over Zenoh.
+
+One pass of :meth:`Learner.run`'s loop: hand every received message to its handler (chunks go
+through the per-actor ledger into the replay buffer), run the updates the rate limiter allows,
+publish new weights every ``weights_every`` updates, grant credits (which also acknowledge chunks),
+and publish metrics. The run ends when every actor has reported ``done`` (or vanished); then the
+final weights go out, the evaluation actor's final result is awaited, and ``stop`` is broadcast.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+import zenoh
+
+from protocol.codec import Message, encode
+from protocol.config import Config
+from protocol.keys import Keys
+from protocol.messages import (OUTCOMES, ActorStatus, Control, Credits, EpisodeSummary, EvalResult, Metrics,
+                               PolicyWeights, TransitionChunk)
+from protocol.transport import Inbox
+
+from learner.accounting import ActorLedger
+from learner.checkpoint import save_checkpoint
+from learner.ddqn import DDQN
+from learner.rate_limiter import RateLimiter
+from learner.replay import ReplayBuffer
+from learner.weighting import make_weighting
+
+log = logging.getLogger(__name__)
+
+CREDIT_INTERVAL_S = 0.01
+UPDATES_PER_PASS = 16
+
+
+@dataclasses.dataclass
+class Departed:
+    """An actor's liveliness token went away (crash, kill, or its normal exit)."""
+
+    actor_id: int
+
+
+class JsonLines:
+    def __init__(self, path: Path) -> None:
+        self._file = path.open("a")
+
+    def write(self, record: dict) -> None:
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def eval_record(msg: EvalResult) -> dict:
+    return {"weight_version": msg.weight_version, "env_steps": msg.env_steps, "episodes": int(msg.returns.shape[0]),
+            "mean_return": float(msg.returns.mean()), "std_return": float(msg.returns.std()),
+            "outcomes": {k: int(v) for k, v in msg.outcomes.items()}, "final": msg.final}
+
+
+class Learner:
+    def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, run_dir: Path, stop: threading.Event) -> None:
+        self.cfg, self.session, self.keys, self.run_dir, self.stop = cfg, session, keys, run_dir, stop
+        torch.set_num_threads(1)
+        probe = gym.make(cfg.run.env_id)
+        obs_dim, n_actions = int(probe.observation_space.shape[0]), int(probe.action_space.n)
+        probe.close()
+        L = cfg.learner
+        self.ddqn = DDQN(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, L.lr, L.gamma, L.loss,
+                         L.grad_clip, L.target_update_every, cfg.run.seed)
+        self.replay = ReplayBuffer(L.buffer_size, obs_dim,
+                                   make_weighting(cfg.run.algo, L.udwer_alpha, L.udwer_clip, L.udwer_human_share))
+        self.limiter = RateLimiter(L.updates_per_insert, L.learning_starts, L.tolerance)
+        self.rng = np.random.default_rng(cfg.run.seed)
+        self.ledgers = {i: ActorLedger() for i in range(cfg.run.actors)}
+        self.status: dict[int, ActorStatus] = {}
+        self.departed: set[int] = set()
+        self.evals: list[dict] = []
+        self.final_eval: dict | None = None
+        self.solved_at: int | None = None
+        self.episodes = 0
+        self.outcomes = dict.fromkeys(OUTCOMES, 0)
+        self.recent_returns: deque[float] = deque(maxlen=20)
+        self.expert_steps = 0
+        self.version = 0
+        self.weights_payload = b""
+        self.stop_sent = False
+        self.last_loss: dict[str, float] = {}
+
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.episode_log = JsonLines(run_dir / "episodes.jsonl")
+        self.eval_log = JsonLines(run_dir / "evals.jsonl")
+        self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
+
+        self.inbox: queue.SimpleQueue[Message | Departed] = queue.SimpleQueue()
+        root = keys.root
+        self.inboxes = [Inbox(TransitionChunk, self.inbox.put), Inbox(EpisodeSummary, self.inbox.put),
+                        Inbox(ActorStatus, self.inbox.put), Inbox(EvalResult, self.inbox.put)]
+        self.entities = [
+            session.declare_subscriber(f"{root}/actor/*/transitions", self.inboxes[0]),
+            session.declare_subscriber(f"{root}/actor/*/episodes", self.inboxes[1]),
+            session.declare_subscriber(f"{root}/actor/*/status", self.inboxes[2]),
+            session.declare_subscriber(keys.eval_results, self.inboxes[3]),
+            session.liveliness().declare_subscriber(keys.alive_all("actor"), self._on_actor_liveliness),
+            session.declare_queryable(keys.weights_latest, self._on_weights_query),
+        ]
+        self.weights_pub = session.declare_publisher(keys.weights, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.credit_pubs = {i: session.declare_publisher(keys.credits(i)) for i in self.ledgers}
+        self.entities += [self.weights_pub, *self.credit_pubs.values()]
+        self.publish_weights(final=False)
+        self.entities.append(session.liveliness().declare_token(keys.alive("learner", 0)))
+
+    # --- inputs -------------------------------------------------------------------------------
+
+    def _on_actor_liveliness(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            ident = str(sample.key_expr).rsplit("/", 1)[-1]
+            if ident.isdigit():
+                self.inbox.put(Departed(int(ident)))
+
+    def _on_weights_query(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.weights_latest, self.weights_payload)
+
+    def handle(self, msg: Message | Departed) -> None:
+        if isinstance(msg, TransitionChunk):
+            ledger = self.ledgers.get(msg.actor_id)
+            if ledger is None:
+                log.warning("chunk from unknown actor %d dropped", msg.actor_id)
+                return
+            if ledger.accept(msg.seq, len(msg)):
+                self.replay.add(msg)
+                self.expert_steps += int(np.count_nonzero(msg.human))
+        elif isinstance(msg, EpisodeSummary):
+            self.episodes += 1
+            self.outcomes[msg.outcome] += 1
+            self.recent_returns.append(msg.ret)
+            self.episode_log.write({**{k: getattr(msg, k) for k in msg.SCHEMA}, "learner_env_steps": self.replay.inserted,
+                                    "wall_time": time.time()})
+        elif isinstance(msg, ActorStatus):
+            self.status[msg.actor_id] = msg
+        elif isinstance(msg, EvalResult):
+            self._on_eval(msg)
+        elif isinstance(msg, Departed):
+            self.departed.add(msg.actor_id)
+
+    def _on_eval(self, msg: EvalResult) -> None:
+        record = eval_record(msg)
+        self.eval_log.write(record)
+        if msg.final:
+            self.final_eval = record
+        else:
+            self.evals.append(record)
+        solved = record["episodes"] >= self.cfg.eval.episodes and record["mean_return"] >= self.cfg.run.solve_threshold
+        if solved and self.solved_at is None:
+            self.solved_at = record["env_steps"]
+            log.info("solved at %d env steps (mean %.1f over %d episodes)", self.solved_at, record["mean_return"],
+                     record["episodes"])
+            if self.cfg.run.stop_when_solved:
+                self.broadcast_stop("solved")
+
+    # --- outputs ------------------------------------------------------------------------------
+
+    def publish_weights(self, final: bool) -> None:
+        msg = PolicyWeights(version=self.version, env_steps=self.replay.inserted, updates=self.ddqn.updates,
+                            dropout=self.cfg.network.dropout, params=self.ddqn.online.export(), final=final)
+        self.weights_payload = encode(msg)
+        self.weights_pub.put(self.weights_payload)
+
+    def grant_credits(self) -> None:
+        slack = max(0, self.limiter.insert_allowance(self.ddqn.updates) - self.replay.inserted)
+        for actor_id, ledger in self.ledgers.items():
+            self.credit_pubs[actor_id].put(encode(Credits(actor_id=actor_id, allowed_steps=ledger.stored + slack,
+                                                          acked_seq=ledger.contiguous)))
+
+    def broadcast_stop(self, reason: str) -> None:
+        if not self.stop_sent:
+            self.session.put(self.keys.control, encode(Control(command="stop", reason=reason)))
+            self.stop_sent = True
+
+    @property
+    def protocol_errors(self) -> int:
+        return sum(i.errors for i in self.inboxes)
+
+    def metrics(self, updates_per_s: float) -> dict[str, float]:
+        values = {"env_steps": self.replay.inserted, "episodes": self.episodes, "expert_steps": self.expert_steps,
+                  "expert_share": self.expert_steps / max(self.replay.inserted, 1),
+                  "recent_return": float(np.mean(self.recent_returns)) if self.recent_returns else 0.0,
+                  "updates": self.ddqn.updates, "updates_per_s": updates_per_s, "weight_version": self.version,
+                  "replay_human_fraction": self.replay.human_fraction, "protocol_errors": self.protocol_errors,
+                  "last_eval": self.evals[-1]["mean_return"] if self.evals else 0.0, **self.last_loss}
+        return values
+
+    # --- loop ---------------------------------------------------------------------------------
+
+    def _actors_finished(self) -> bool:
+        return all((s := self.status.get(i)) is not None and s.done or i in self.departed for i in self.ledgers)
+
+    def _drain(self, timeout: float) -> None:
+        try:
+            self.handle(self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait())
+            while True:
+                self.handle(self.inbox.get_nowait())
+        except queue.Empty:
+            pass
+
+    def _train(self) -> None:
+        L = self.cfg.learner
+        for _ in range(min(UPDATES_PER_PASS, self.limiter.updates_due(self.replay.inserted, self.ddqn.updates))):
+            self.last_loss = self.ddqn.update(self.replay.sample(L.batch_size, self.rng))
+            if self.ddqn.updates % L.weights_every == 0:
+                self.version += 1
+                self.publish_weights(final=False)
+            if self.ddqn.updates % L.checkpoint_every == 0:
+                save_checkpoint(self.run_dir / "checkpoints" / "latest.pt", self.ddqn.state_dict())
+
+    def run(self) -> None:
+        next_credit = next_metrics = time.monotonic()
+        window_start, window_updates = time.monotonic(), 0
+        while not self.stop.is_set() and not self._actors_finished():
+            due = self.limiter.updates_due(self.replay.inserted, self.ddqn.updates)
+            self._drain(timeout=0 if due else 0.005)
+            self._train()
+            now = time.monotonic()
+            if now >= next_credit:
+                self.grant_credits()
+                next_credit = now + CREDIT_INTERVAL_S
+            if now >= next_metrics:
+                rate = (self.ddqn.updates - window_updates) / max(now - window_start, 1e-6)
+                window_start, window_updates = now, self.ddqn.updates
+                self._publish_metrics(rate)
+                next_metrics = now + self.cfg.transport.metrics_every_s
+        self.finish()
+
+    def _publish_metrics(self, rate: float) -> None:
+        values = self.metrics(rate)
+        self.metrics_log.write({"wall_time": time.time(), **values})
+        self.session.put(self.keys.metrics("learner", 0), encode(Metrics(role="learner", id="0", values=values)))
+
+    def finish(self) -> None:
+        """Final weights → final evaluation → ``stop`` to all → stats and checkpoint on disk."""
+        self.version += 1
+        self.publish_weights(final=True)
+        self.broadcast_stop("finished" if not self.stop_sent else "solved")
+        self.stop_sent = True
+        deadline = time.monotonic() + 900.0
+        evaluator = self.keys.alive("evaluator", "eval")
+        while self.final_eval is None and time.monotonic() < deadline and not self.stop.is_set():
+            self._drain(timeout=0.1)
+            if not any(r.ok is not None for r in self.session.liveliness().get(evaluator, timeout=0.5)):
+                self._drain(timeout=0.2)
+                break
+        self.session.put(self.keys.control, encode(Control(command="stop", reason="finished")))
+        self._publish_metrics(0.0)
+        save_checkpoint(self.run_dir / "checkpoints" / "final.pt", self.ddqn.state_dict())
+        (self.run_dir / "learner_stats.json").write_text(json.dumps(self.stats(), indent=2))
+
+    def stats(self) -> dict:
+        sent = sum(s.transitions_sent for s in self.status.values())
+        stored = sum(ledger.stored for ledger in self.ledgers.values())
+        return {
+            "env_steps": self.replay.inserted, "expert_steps": self.expert_steps, "episodes": self.episodes,
+            "outcomes": self.outcomes,
+            "transitions": {"sent": sent, "stored": stored, "lost": max(sent - stored, 0),
+                            "duplicated": sum(ledger.duplicates for ledger in self.ledgers.values()),
+                            "gaps": sum(ledger.gaps for ledger in self.ledgers.values()),
+                            "resent_chunks": sum(s.resent_chunks for s in self.status.values())},
+            "actors": {str(i): {"done": (s := self.status.get(i)) is not None and s.done,
+                                "departed": i in self.departed,
+                                "weight_versions": s.weight_versions if s else 0,
+                                "expert_timeouts": s.expert_timeouts if s else 0} for i in self.ledgers},
+            "learner_protocol_errors": self.protocol_errors,
+            "weight_version": self.version, "learner_updates": self.ddqn.updates,
+            "evals": self.evals, "final_eval": self.final_eval, "solved_at_env_steps": self.solved_at,
+        }
+
+    def close(self) -> None:
+        for entity in reversed(self.entities):
+            entity.undeclare()
+        for log_file in (self.episode_log, self.eval_log, self.metrics_log):
+            log_file.close()

@@ -1,0 +1,141 @@
+"""Per-sample loss weights over the replay buffer (eq. 5) and the variants compared against it.
+
+Every strategy sees each entry once when it is written and once when it is overwritten, keeping its
+sums incremental (O(1) per insert), and returns for a sampled batch the weights ω_i scaled by
+N = n_m + n_h, so that they average 1 over the whole buffer and the loss of eq. 6 keeps the scale
+of plain DDQN. The machine set D_m is the entries the agent acted in, D_h the expert's (the human
+flag stored with the transition, which is eq. 5's b ≥ λ under a fixed λ).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol
+
+import numpy as np
+
+B_FLOOR = 1e-8
+
+
+class Weighting(Protocol):
+    name: str
+
+    def insert(self, b: np.ndarray, human: np.ndarray) -> None:
+        """Entries (b, human) were written to the buffer."""
+
+    def remove(self, b: np.ndarray, human: np.ndarray) -> None:
+        """Entries (b, human) were overwritten."""
+
+    def weights(self, b: np.ndarray, human: np.ndarray) -> np.ndarray:
+        """N · ω_i for the sampled entries."""
+
+
+class _Counts:
+    def __init__(self) -> None:
+        self.n_m = 0
+        self.n_h = 0
+
+    def _count(self, human: np.ndarray, sign: int) -> None:
+        n_h = int(np.count_nonzero(human))
+        self.n_h += sign * n_h
+        self.n_m += sign * (len(human) - n_h)
+
+
+class UniformWeighting(_Counts):
+    """ω_i = 1/N for every entry: plain experience replay ("equal sampling" HIRL, and DDQN)."""
+
+    name = "uniform"
+
+    def insert(self, b: np.ndarray, human: np.ndarray) -> None:
+        self._count(human, +1)
+
+    def remove(self, b: np.ndarray, human: np.ndarray) -> None:
+        self._count(human, -1)
+
+    def weights(self, b: np.ndarray, human: np.ndarray) -> np.ndarray:
+        return np.ones(len(b), np.float32)
+
+
+class Eq5Weighting(_Counts):
+    """Eq. 5 as its proof reads it::
+
+        ω_i = (b_i⁻¹ / Σ_{j∈D_m} b_j⁻¹) · n_m / (n_m + n_h)    for i ∈ D_m
+        ω_i = 1 / (n_m + n_h)                                for i ∈ D_h
+
+    so Σ ω = 1. Σ_{D_m} b⁻¹ is kept incrementally; b is floored at 1e-8 so b⁻¹ stays finite.
+    """
+
+    name = "eq5"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.inv_sum = 0.0
+
+    def _inv_machine(self, b: np.ndarray, human: np.ndarray) -> float:
+        return float(np.sum(1.0 / np.maximum(b[~human].astype(np.float64), B_FLOOR)))
+
+    def insert(self, b: np.ndarray, human: np.ndarray) -> None:
+        self._count(human, +1)
+        self.inv_sum += self._inv_machine(b, human)
+
+    def remove(self, b: np.ndarray, human: np.ndarray) -> None:
+        self._count(human, -1)
+        self.inv_sum = max(self.inv_sum - self._inv_machine(b, human), 0.0)
+
+    def weights(self, b: np.ndarray, human: np.ndarray) -> np.ndarray:
+        inv = 1.0 / np.maximum(b.astype(np.float64), B_FLOOR)
+        machine = inv / max(self.inv_sum, B_FLOOR) * self.n_m
+        return np.where(human, 1.0, machine).astype(np.float32)
+
+
+class UdwerWeighting(_Counts):
+    """The variant of eq. 5 that keeps its intent without its heavy tail (our default, ``udwer``).
+
+    Eq. 5's b⁻¹ lets a few near-zero-b entries take a whole batch. Here:
+
+    - machine entry i gets r_i = clip((b_i / ḡ)^(−α), 1/c, c), with ḡ the geometric mean of b over
+      D_m (kept incrementally as Σ log b): lower weight for higher uncertainty, as eq. 5 asks, but
+      bounded to a factor c either way of the typical entry;
+    - the human set D_h gets at least a share ``h`` of the total weight (eq. 5 gives it exactly
+      n_h/N, which is tiny when the expert acts rarely): each human entry weighs
+      max(h, n_h/N) · N / n_h, machine entries share the rest in proportion to r_i.
+    """
+
+    name = "udwer"
+
+    def __init__(self, alpha: float, clip: float, human_share: float) -> None:
+        super().__init__()
+        self.alpha, self.clip, self.human_share = alpha, clip, human_share
+        self.log_sum = 0.0
+
+    def _log_machine(self, b: np.ndarray, human: np.ndarray) -> float:
+        return float(np.sum(np.log(np.maximum(b[~human].astype(np.float64), B_FLOOR))))
+
+    def insert(self, b: np.ndarray, human: np.ndarray) -> None:
+        self._count(human, +1)
+        self.log_sum += self._log_machine(b, human)
+
+    def remove(self, b: np.ndarray, human: np.ndarray) -> None:
+        self._count(human, -1)
+        self.log_sum -= self._log_machine(b, human)
+
+    def weights(self, b: np.ndarray, human: np.ndarray) -> np.ndarray:
+        n = self.n_m + self.n_h
+        share = max(self.human_share, self.n_h / n) if self.n_h else 0.0
+        mean_log = self.log_sum / self.n_m if self.n_m else 0.0
+        log_ratio = -self.alpha * (np.log(np.maximum(b.astype(np.float64), B_FLOOR)) - mean_log)
+        bound = math.log(self.clip)
+        r = np.exp(np.clip(log_ratio, -bound, bound))
+        machine = r * (1.0 - share) * n / max(self.n_m, 1)
+        human_w = share * n / max(self.n_h, 1)
+        return np.where(human, human_w, machine).astype(np.float32)
+
+
+def make_weighting(algo: str, alpha: float, clip: float, human_share: float) -> Weighting:
+    if algo == "udwer":
+        return UdwerWeighting(alpha, clip, human_share)
+    if algo == "eq5":
+        return Eq5Weighting()
+    if algo in ("uniform", "ddqn"):
+        return UniformWeighting()
+    raise ValueError(f"no weighting for algorithm {algo!r}")

@@ -1,0 +1,282 @@
+"""Every message that crosses a process boundary, with its schema.
+
+Who sends what (keys in :mod:`protocol.keys`):
+
+- actor → learner: :class:`TransitionChunk`, :class:`EpisodeSummary`, :class:`ActorStatus`
+- learner → actors: :class:`PolicyWeights` (put and ``weights/latest`` queryable), :class:`Credits`,
+  :class:`Control`
+- actor → expert (query) → actor: :class:`InterventionRequest` / :class:`InterventionReply`
+- evaluation actor → learner: :class:`EvalResult`
+- any role → anyone: :class:`Metrics`
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from protocol.codec import Array, ArrayList, Bool, Float, FloatMap, Int, Message, ProtocolError, Str, message
+
+OUTCOMES = ("win", "lose", "overtime")
+MAX_CHUNK = 4096
+
+
+@message
+@dataclasses.dataclass
+class TransitionChunk(Message):
+    """Consecutive transitions of one actor (eq. 4 plus bookkeeping), numbered by ``seq`` from 0.
+
+    Row i is (obs, action, reward, next_obs, terminated, truncated, b, human, agent_action) acted
+    under weights ``policy_version[i]`` in episode ``episode[i]``. ``human`` marks an expert action;
+    ``agent_action`` is what the agent proposed either way.
+    """
+
+    TYPE = "transitions"
+    SCHEMA = {
+        "actor_id": Int(0, 1 << 20),
+        "seq": Int(0),
+        "obs": Array("float32", 2),
+        "action": Array("int64", 1),
+        "reward": Array("float32", 1),
+        "next_obs": Array("float32", 2),
+        "terminated": Array("bool", 1),
+        "truncated": Array("bool", 1),
+        "b": Array("float32", 1),
+        "human": Array("bool", 1),
+        "agent_action": Array("int64", 1),
+        "policy_version": Array("int64", 1),
+        "episode": Array("int64", 1),
+    }
+    actor_id: int
+    seq: int
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    b: np.ndarray
+    human: np.ndarray
+    agent_action: np.ndarray
+    policy_version: np.ndarray
+    episode: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.action.shape[0])
+
+    def validate(self) -> None:
+        n = len(self)
+        if not 0 < n <= MAX_CHUNK:
+            raise ProtocolError(f"transitions: chunk of {n} rows, expected 1..{MAX_CHUNK}")
+        for name in ("reward", "terminated", "truncated", "b", "human", "agent_action", "policy_version", "episode"):
+            if getattr(self, name).shape != (n,):
+                raise ProtocolError(f"transitions: field {name!r} has shape {getattr(self, name).shape}, expected ({n},)")
+        if self.obs.shape[0] != n or self.next_obs.shape != self.obs.shape:
+            raise ProtocolError(f"transitions: obs {self.obs.shape} / next_obs {self.next_obs.shape} do not match {n} rows")
+        if (self.b < 0).any():
+            raise ProtocolError("transitions: negative uncertainty b")
+        if (self.action < 0).any() or (self.agent_action < 0).any():
+            raise ProtocolError("transitions: negative action index")
+
+
+@message
+@dataclasses.dataclass
+class EpisodeSummary(Message):
+    """One finished training episode of an actor."""
+
+    TYPE = "episode"
+    SCHEMA = {
+        "actor_id": Int(0),
+        "episode": Int(0),
+        "ret": Float(),
+        "length": Int(1),
+        "expert_steps": Int(0),
+        "outcome": Str(16, OUTCOMES),
+        "env_steps": Int(0),
+        "policy_version": Int(0),
+    }
+    actor_id: int
+    episode: int
+    ret: float
+    length: int
+    expert_steps: int
+    outcome: str
+    env_steps: int
+    policy_version: int
+
+    def validate(self) -> None:
+        if self.expert_steps > self.length:
+            raise ProtocolError("episode: expert_steps exceeds length")
+
+
+@message
+@dataclasses.dataclass
+class ActorStatus(Message):
+    """An actor's running totals; ``done`` marks its last message, sent after every chunk is acked."""
+
+    TYPE = "actor_status"
+    SCHEMA = {
+        "actor_id": Int(0),
+        "env_steps": Int(0),
+        "episodes": Int(0),
+        "chunks_sent": Int(0),
+        "transitions_sent": Int(0),
+        "resent_chunks": Int(0),
+        "expert_steps": Int(0),
+        "expert_timeouts": Int(0),
+        "weight_versions": Int(0),
+        "done": Bool(),
+    }
+    actor_id: int
+    env_steps: int
+    episodes: int
+    chunks_sent: int
+    transitions_sent: int
+    resent_chunks: int
+    expert_steps: int
+    expert_timeouts: int
+    weight_versions: int
+    done: bool
+
+
+@message
+@dataclasses.dataclass
+class PolicyWeights(Message):
+    """Q-network parameters ``[W1, b1, W2, b2, ...]`` (W as in x @ W), ReLU between layers.
+
+    ``dropout`` is the rate of the dropout after each hidden layer (MC-dropout, eq. 1). ``final``
+    marks the weights at the end of training.
+    """
+
+    TYPE = "weights"
+    SCHEMA = {
+        "version": Int(0),
+        "env_steps": Int(0),
+        "updates": Int(0),
+        "dropout": Float(),
+        "params": ArrayList("float32"),
+        "final": Bool(),
+    }
+    version: int
+    env_steps: int
+    updates: int
+    dropout: float
+    params: list
+    final: bool
+
+    def validate(self) -> None:
+        if not 0.0 <= self.dropout < 1.0:
+            raise ProtocolError(f"weights: dropout {self.dropout} outside [0, 1)")
+        if len(self.params) < 2 or len(self.params) % 2:
+            raise ProtocolError("weights: params must be pairs of (W, b)")
+        width = None
+        for i in range(0, len(self.params), 2):
+            w, bias = self.params[i], self.params[i + 1]
+            if w.ndim != 2 or bias.shape != (w.shape[1],):
+                raise ProtocolError(f"weights: layer {i // 2} has W {w.shape} and b {bias.shape}")
+            if width is not None and w.shape[0] != width:
+                raise ProtocolError(f"weights: layer {i // 2} input {w.shape[0]} != previous width {width}")
+            width = w.shape[1]
+
+
+@message
+@dataclasses.dataclass
+class InterventionRequest(Message):
+    """Sent as a query when b ≥ λ (eq. 3): the expert is asked for a_t^H in state ``obs``."""
+
+    TYPE = "intervention_request"
+    SCHEMA = {
+        "actor_id": Int(0),
+        "episode": Int(0),
+        "step": Int(0),
+        "obs": Array("float32", 1),
+        "agent_action": Int(0),
+        "b": Float(),
+        "n_actions": Int(1, 1 << 16),
+    }
+    actor_id: int
+    episode: int
+    step: int
+    obs: np.ndarray
+    agent_action: int
+    b: float
+    n_actions: int
+
+
+@message
+@dataclasses.dataclass
+class InterventionReply(Message):
+    """The expert's action for one request."""
+
+    TYPE = "intervention_reply"
+    SCHEMA = {"action": Int(0), "expert_id": Str(64), "backend": Str(32)}
+    action: int
+    expert_id: str
+    backend: str
+
+
+@message
+@dataclasses.dataclass
+class Credits(Message):
+    """Learner → one actor: rate-limiter allowance and acknowledgement.
+
+    The actor may have taken at most ``allowed_steps`` env steps in total; every chunk with
+    ``seq < acked_seq`` has been stored and need not be resent. Both only grow, so a lost Credits
+    message is repaired by the next one.
+    """
+
+    TYPE = "credits"
+    SCHEMA = {"actor_id": Int(0), "allowed_steps": Int(0), "acked_seq": Int(0)}
+    actor_id: int
+    allowed_steps: int
+    acked_seq: int
+
+
+@message
+@dataclasses.dataclass
+class Control(Message):
+    """Learner → all roles: ``stop`` ends the run (budget reached or task solved)."""
+
+    TYPE = "control"
+    SCHEMA = {"command": Str(16, ("stop",)), "reason": Str(256)}
+    command: str
+    reason: str
+
+
+@message
+@dataclasses.dataclass
+class EvalResult(Message):
+    """Greedy evaluation of one weight version by the agent alone (no expert, nothing stored)."""
+
+    TYPE = "eval"
+    SCHEMA = {
+        "weight_version": Int(0),
+        "env_steps": Int(0),
+        "returns": Array("float32", 1),
+        "outcomes": FloatMap(8),
+        "final": Bool(),
+    }
+    weight_version: int
+    env_steps: int
+    returns: np.ndarray
+    outcomes: dict
+    final: bool
+
+    def validate(self) -> None:
+        if self.returns.shape[0] == 0:
+            raise ProtocolError("eval: no episodes")
+        if set(self.outcomes) - set(OUTCOMES):
+            raise ProtocolError(f"eval: unknown outcomes {sorted(set(self.outcomes) - set(OUTCOMES))}")
+
+
+@message
+@dataclasses.dataclass
+class Metrics(Message):
+    """Periodic scalar metrics of one process."""
+
+    TYPE = "metrics"
+    SCHEMA = {"role": Str(32), "id": Str(64), "values": FloatMap()}
+    role: str
+    id: str
+    values: dict

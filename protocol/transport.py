@@ -1,0 +1,71 @@
+"""Opening Zenoh sessions the same way in every role, and waiting for peers.
+
+Multicast scouting is always off: peers are found through explicit endpoints only, so two runs
+on one machine (or two test runs) never see each other unless they share a router.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from protocol.codec import Message, ProtocolError, decode
+
+log = logging.getLogger(__name__)
+
+
+def session_config(
+    mode: str = "client",
+    connect: list[str] | tuple[str, ...] = (),
+    listen: list[str] | tuple[str, ...] = (),
+    config_file: str | None = None,
+) -> zenoh.Config:
+    """A Zenoh config: from ``config_file`` if given, then mode/endpoints, multicast scouting off."""
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        conf.insert_json5("connect/timeout_ms", "-1" if mode == "client" else "0")
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return conf
+
+
+def wait_alive(session: zenoh.Session, key: str, count: int = 1, timeout: float = 30.0,
+               stop: threading.Event | None = None) -> bool:
+    """Wait until ``count`` liveliness tokens match ``key``; False on timeout or ``stop``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not (stop and stop.is_set()):
+        replies = session.liveliness().get(key, timeout=1.0)
+        if sum(1 for r in replies if r.ok is not None) >= count:
+            return True
+        time.sleep(0.1)
+    return False
+
+
+class Inbox:
+    """Decodes samples of one message type into a callback, counting protocol errors.
+
+    Used as a Zenoh subscriber callback; the decode happens on Zenoh's thread, so the handler must
+    only hand the message over (e.g. to a queue).
+    """
+
+    def __init__(self, expected: type[Message], handler: Callable[[Message], None]) -> None:
+        self.expected = expected
+        self.handler = handler
+        self.errors = 0
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), self.expected)
+        except ProtocolError as exc:
+            self.errors += 1
+            log.warning("protocol error on %s: %s", sample.key_expr, exc)
+            return
+        self.handler(msg)
