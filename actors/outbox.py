@@ -15,6 +15,8 @@ import numpy as np
 from protocol.codec import encode
 from protocol.messages import TransitionChunk
 
+from actors.nstep import Transition
+
 
 class Outbox:
     def __init__(self, actor_id: int, obs_dim: int, chunk_size: int, send: Callable[[bytes], None],
@@ -23,38 +25,37 @@ class Outbox:
         self.chunk_size = chunk_size
         self.send = send
         self.resend_after_s = resend_after_s
-        self.rows: list[tuple] = []
+        self.rows: list[Transition] = []
         self.obs_dim = obs_dim
         self.next_seq = 0
         self.unacked: dict[int, tuple[float, bytes]] = {}
         self.transitions_sent = 0
         self.resent_chunks = 0
 
-    def add(self, obs, action, reward, next_obs, terminated, truncated, b, human, agent_action,
-            policy_version, episode) -> None:
-        self.rows.append((obs, action, reward, next_obs, terminated, truncated, b, human, agent_action,
-                          policy_version, episode))
+    def add(self, transitions: list[Transition]) -> None:
+        self.rows.extend(transitions)
         if len(self.rows) >= self.chunk_size:
             self.flush()
 
     def flush(self) -> None:
         if not self.rows:
             return
-        cols = list(zip(*self.rows))
+        cols = Transition(*zip(*self.rows))
         chunk = TransitionChunk(
             actor_id=self.actor_id,
             seq=self.next_seq,
-            obs=np.asarray(cols[0], np.float32).reshape(-1, self.obs_dim),
-            action=np.asarray(cols[1], np.int64),
-            reward=np.asarray(cols[2], np.float32),
-            next_obs=np.asarray(cols[3], np.float32).reshape(-1, self.obs_dim),
-            terminated=np.asarray(cols[4], bool),
-            truncated=np.asarray(cols[5], bool),
-            b=np.asarray(cols[6], np.float32),
-            human=np.asarray(cols[7], bool),
-            agent_action=np.asarray(cols[8], np.int64),
-            policy_version=np.asarray(cols[9], np.int64),
-            episode=np.asarray(cols[10], np.int64),
+            obs=np.asarray(cols.obs, np.float32).reshape(-1, self.obs_dim),
+            action=np.asarray(cols.action, np.int64),
+            reward=np.asarray(cols.reward, np.float32),
+            next_obs=np.asarray(cols.next_obs, np.float32).reshape(-1, self.obs_dim),
+            terminated=np.asarray(cols.terminated, bool),
+            truncated=np.asarray(cols.truncated, bool),
+            discount=np.asarray(cols.discount, np.float32),
+            b=np.asarray(cols.b, np.float32),
+            human=np.asarray(cols.human, bool),
+            agent_action=np.asarray(cols.agent_action, np.int64),
+            policy_version=np.asarray(cols.policy_version, np.int64),
+            episode=np.asarray(cols.episode, np.int64),
         )
         payload = encode(chunk)
         self.unacked[self.next_seq] = (time.monotonic(), payload)

@@ -1,8 +1,9 @@
 """The training actor: env loop, MC-dropout uncertainty (eq. 1), control transfer (eq. 3), storage (eq. 4).
 
 One step, in order: apply the newest weights → wait for a rate-limiter credit → M+1 batched forward
-passes → b → expert or agent → ε-exploration on agent steps → ``env.step`` → the transition joins the
-outbox chunk; at episode end an :class:`EpisodeSummary` goes out.
+passes → b → expert or agent → ε-exploration on agent steps → ``env.step`` → the n-step return
+completes the transition of step t − n + 1, which joins the outbox chunk; at episode end an
+:class:`EpisodeSummary` goes out.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from protocol.messages import ActorStatus, EpisodeSummary, Metrics
 from actors.control import ControlTransfer, linear_schedule
 from actors.episode import outcome
 from actors.expert_client import ExpertClient
+from actors.nstep import NStepReturns
 from actors.node import ActorNode
 from actors.outbox import Outbox
 from actors.policy import NumpyQNetwork
@@ -57,6 +59,7 @@ class TrainingActor:
         self.publisher = session.declare_publisher(keys.transitions(actor_id), congestion_control=zenoh.CongestionControl.BLOCK)
         self.outbox = Outbox(actor_id, self.obs_dim, cfg.transport.chunk_size, self.publisher.put,
                              cfg.transport.resend_after_s)
+        self.returns = NStepReturns(cfg.learner.n_step, cfg.learner.gamma)
         self.steps = 0
         self.episodes = 0
         self.expert_steps = 0
@@ -129,8 +132,8 @@ class TrainingActor:
                 break
             action, b, human, agent_action = self._choose(obs, self.episodes, ep_len)
             next_obs, reward, terminated, truncated, _ = self.env.step(action)
-            self.outbox.add(obs, action, reward, next_obs, terminated, truncated, b, human, agent_action,
-                            self.version, self.episodes)
+            self.outbox.add(self.returns.step(obs, action, float(reward), next_obs, terminated, truncated,
+                                              (b, human, agent_action, self.version, self.episodes)))
             self.versions_used.add(self.version)
             self.steps += 1
             ep_return += float(reward)
@@ -155,6 +158,7 @@ class TrainingActor:
                     "env_steps": self.steps, "episodes": self.episodes, "expert_steps": self.expert_steps,
                     "lambda": min(self.control.current_lambda(self.steps * self.cfg.run.actors), 1e30),
                     "weight_version": self.version, "protocol_errors": self.protocol_errors})))
+        self.outbox.add(self.returns.flush(obs))
         self._drain()
         self.session.put(status_key, encode(self.status(done=True)))
         log.info("actor %d done: %d steps, %d episodes, %d expert steps, %d chunks (%d resent)", self.actor_id,

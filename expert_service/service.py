@@ -31,21 +31,26 @@ class ExpertService:
         self.token = session.liveliness().declare_token(keys.alive("expert", expert_id))
 
     def _on_query(self, query: zenoh.Query) -> None:
+        """Reply once, then drop the query at once: Zenoh finalises a query only when it is dropped,
+        and a lingering reference (a logged exception's traceback) would keep the asker waiting."""
         try:
-            request = decode(query.payload.to_bytes() if query.payload is not None else b"", InterventionRequest)
-        except ProtocolError as exc:
+            try:
+                request = decode(query.payload.to_bytes() if query.payload is not None else b"", InterventionRequest)
+            except ProtocolError as exc:
+                with self._lock:
+                    self.protocol_errors += 1
+                log.warning("bad intervention request: %s", str(exc))
+                query.reply_err(f"protocol error: {exc}")
+                return
             with self._lock:
-                self.protocol_errors += 1
-            log.warning("bad intervention request: %s", exc)
-            query.reply_err(f"protocol error: {exc}")
-            return
-        with self._lock:
-            action = self.expert.act(request)
-            self.answers += 1
-            if self.recorder is not None:
-                self.recorder.record(request, action, time.time())
-        query.reply(query.key_expr, encode(InterventionReply(action=action, expert_id=self.expert_id,
-                                                             backend=self.expert.name)))
+                action = self.expert.act(request)
+                self.answers += 1
+                if self.recorder is not None:
+                    self.recorder.record(request, action, time.time())
+            query.reply(query.key_expr, encode(InterventionReply(action=action, expert_id=self.expert_id,
+                                                                 backend=self.expert.name)))
+        finally:
+            query.drop()
 
     def close(self) -> None:
         self.token.undeclare()

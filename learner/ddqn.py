@@ -13,11 +13,14 @@ from learner.replay import Batch
 
 
 def double_q_target(online: nn.Module, target: nn.Module, reward: torch.Tensor, next_obs: torch.Tensor,
-                    terminated: torch.Tensor, gamma: float) -> torch.Tensor:
-    """y = r + γ (1 − terminated) Q_target(s', argmax_a Q_online(s', a)), both nets with dropout off."""
+                    terminated: torch.Tensor, discount: torch.Tensor) -> torch.Tensor:
+    """y = r + γ^k (1 − terminated) Q_target(s', argmax_a Q_online(s', a)), both nets with dropout off.
+
+    With k = 1 this is eq. 6's target with double-Q action selection; the actors send γ^k per row.
+    """
     with torch.no_grad():
         next_action = online(next_obs).argmax(dim=1, keepdim=True)
-        return reward + gamma * (1.0 - terminated) * target(next_obs).gather(1, next_action).squeeze(1)
+        return reward + discount * (1.0 - terminated) * target(next_obs).gather(1, next_action).squeeze(1)
 
 
 class DDQN:
@@ -28,13 +31,12 @@ class DDQN:
     network is trained as the MC-dropout model it is sampled as); targets with dropout off.
     """
 
-    def __init__(self, obs_dim: int, n_actions: int, hidden: list[int], dropout: float, lr: float, gamma: float,
+    def __init__(self, obs_dim: int, n_actions: int, hidden: list[int], dropout: float, lr: float,
                  loss: str, grad_clip: float, target_update_every: int, seed: int) -> None:
         torch.manual_seed(seed)
         self.online = QNetwork(obs_dim, n_actions, hidden, dropout)
         self.target = copy.deepcopy(self.online).eval()
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=lr)
-        self.gamma = gamma
         self.loss_fn = nn.functional.smooth_l1_loss if loss == "huber" else nn.functional.mse_loss
         self.grad_clip = grad_clip
         self.target_update_every = target_update_every
@@ -47,7 +49,7 @@ class DDQN:
         terminated = torch.from_numpy(batch.terminated.astype(np.float32))
         weight = torch.from_numpy(batch.weight)
         self.online.eval()
-        y = double_q_target(self.online, self.target, reward, next_obs, terminated, self.gamma)
+        y = double_q_target(self.online, self.target, reward, next_obs, terminated, torch.from_numpy(batch.discount))
         self.online.train()
         q = self.online(obs).gather(1, torch.from_numpy(batch.action)[:, None]).squeeze(1)
         loss = (weight * self.loss_fn(q, y, reduction="none")).mean()

@@ -17,6 +17,7 @@ class Batch(NamedTuple):
     reward: np.ndarray
     next_obs: np.ndarray
     terminated: np.ndarray
+    discount: np.ndarray
     weight: np.ndarray
     human: np.ndarray
     index: np.ndarray
@@ -37,6 +38,7 @@ class ReplayBuffer:
         self.action = np.zeros(capacity, np.int64)
         self.reward = np.zeros(capacity, np.float32)
         self.terminated = np.zeros(capacity, bool)
+        self.discount = np.zeros(capacity, np.float32)
         self.b = np.zeros(capacity, np.float32)
         self.human = np.zeros(capacity, bool)
         self.agent_action = np.zeros(capacity, np.int64)
@@ -58,6 +60,7 @@ class ReplayBuffer:
         self.action[idx] = chunk.action
         self.reward[idx] = chunk.reward
         self.terminated[idx] = chunk.terminated
+        self.discount[idx] = chunk.discount
         self.b[idx] = chunk.b
         self.human[idx] = chunk.human
         self.agent_action[idx] = chunk.agent_action
@@ -71,7 +74,7 @@ class ReplayBuffer:
         idx = rng.integers(0, self.size, size=batch_size)
         human = self.human[idx]
         return Batch(obs=self.obs[idx], action=self.action[idx], reward=self.reward[idx],
-                     next_obs=self.next_obs[idx], terminated=self.terminated[idx],
+                     next_obs=self.next_obs[idx], terminated=self.terminated[idx], discount=self.discount[idx],
                      weight=self.weighting.weights(self.b[idx], human), human=human, index=idx)
 
     @property

@@ -76,7 +76,7 @@ class Learner:
         obs_dim, n_actions = int(probe.observation_space.shape[0]), int(probe.action_space.n)
         probe.close()
         L = cfg.learner
-        self.ddqn = DDQN(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, L.lr, L.gamma, L.loss,
+        self.ddqn = DDQN(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, L.lr, L.loss,
                          L.grad_clip, L.target_update_every, cfg.run.seed)
         self.replay = ReplayBuffer(L.buffer_size, obs_dim,
                                    make_weighting(cfg.run.algo, L.udwer_alpha, L.udwer_clip, L.udwer_human_share))
@@ -129,7 +129,10 @@ class Learner:
                 self.inbox.put(Departed(int(ident)))
 
     def _on_weights_query(self, query: zenoh.Query) -> None:
-        query.reply(self.keys.weights_latest, self.weights_payload)
+        try:
+            query.reply(self.keys.weights_latest, self.weights_payload)
+        finally:
+            query.drop()
 
     def handle(self, msg: Message | Departed) -> None:
         if isinstance(msg, TransitionChunk):

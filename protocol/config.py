@@ -121,13 +121,16 @@ class ExpertSection:
 
 @dataclasses.dataclass
 class LearnerSection:
-    lr: float = 5e-4
+    """Training settings; ``gamma`` and ``n_step`` are also read by the actors, which form the returns."""
+
+    lr: float = 1e-3
     gamma: float = 0.99
+    n_step: int = 3
     batch_size: int = 128
     buffer_size: int = 200_000
     learning_starts: int = 1_000
     target_update_every: int = 250
-    updates_per_insert: float = 0.5
+    updates_per_insert: float = 1.0
     tolerance: int = 500
     weights_every: int = 50
     loss: str = "huber"
@@ -141,6 +144,7 @@ class LearnerSection:
         return {
             "lr": "" if self.lr > 0 else "must be > 0",
             "gamma": "" if 0 <= self.gamma <= 1 else "must be in [0, 1]",
+            "n_step": "" if 1 <= self.n_step <= 100 else "must be in 1..100",
             "batch_size": "" if self.batch_size >= 1 else "must be >= 1",
             "buffer_size": "" if self.buffer_size >= self.batch_size else "must be >= batch_size",
             "learning_starts": "" if self.learning_starts >= self.batch_size else "must be >= batch_size",

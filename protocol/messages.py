@@ -27,9 +27,11 @@ MAX_CHUNK = 4096
 class TransitionChunk(Message):
     """Consecutive transitions of one actor (eq. 4 plus bookkeeping), numbered by ``seq`` from 0.
 
-    Row i is (obs, action, reward, next_obs, terminated, truncated, b, human, agent_action) acted
-    under weights ``policy_version[i]`` in episode ``episode[i]``. ``human`` marks an expert action;
-    ``agent_action`` is what the agent proposed either way.
+    Row i is (obs, action, reward, next_obs, terminated, truncated, discount, b, human, agent_action)
+    acted under weights ``policy_version[i]`` in episode ``episode[i]``. With n-step returns,
+    ``reward`` is R^(k) = Σ_{j<k} γ^j r_{t+j}, ``next_obs`` is s_{t+k} and ``discount`` is γ^k (k = 1:
+    the plain eq. 4 tuple). ``b``, ``human`` (the expert acted) and ``agent_action`` (what the agent
+    proposed either way) belong to step t.
     """
 
     TYPE = "transitions"
@@ -42,6 +44,7 @@ class TransitionChunk(Message):
         "next_obs": Array("float32", 2),
         "terminated": Array("bool", 1),
         "truncated": Array("bool", 1),
+        "discount": Array("float32", 1),
         "b": Array("float32", 1),
         "human": Array("bool", 1),
         "agent_action": Array("int64", 1),
@@ -56,6 +59,7 @@ class TransitionChunk(Message):
     next_obs: np.ndarray
     terminated: np.ndarray
     truncated: np.ndarray
+    discount: np.ndarray
     b: np.ndarray
     human: np.ndarray
     agent_action: np.ndarray
@@ -69,11 +73,13 @@ class TransitionChunk(Message):
         n = len(self)
         if not 0 < n <= MAX_CHUNK:
             raise ProtocolError(f"transitions: chunk of {n} rows, expected 1..{MAX_CHUNK}")
-        for name in ("reward", "terminated", "truncated", "b", "human", "agent_action", "policy_version", "episode"):
+        for name in ("reward", "terminated", "truncated", "discount", "b", "human", "agent_action", "policy_version", "episode"):
             if getattr(self, name).shape != (n,):
                 raise ProtocolError(f"transitions: field {name!r} has shape {getattr(self, name).shape}, expected ({n},)")
         if self.obs.shape[0] != n or self.next_obs.shape != self.obs.shape:
             raise ProtocolError(f"transitions: obs {self.obs.shape} / next_obs {self.next_obs.shape} do not match {n} rows")
+        if ((self.discount < 0) | (self.discount > 1)).any():
+            raise ProtocolError("transitions: discount outside [0, 1]")
         if (self.b < 0).any():
             raise ProtocolError("transitions: negative uncertainty b")
         if (self.action < 0).any() or (self.agent_action < 0).any():

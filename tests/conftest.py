@@ -1,0 +1,82 @@
+"""Shared fixtures: free loopback endpoints, unique run ids, and launching ``udwer`` as a reaped subprocess."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+
+
+def free_endpoint() -> str:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+
+
+@pytest.fixture
+def endpoint() -> str:
+    return free_endpoint()
+
+
+@pytest.fixture
+def run_id() -> str:
+    return f"test-{uuid.uuid4().hex[:10]}"
+
+
+SMALL_RUN = [
+    "--set", "learner.learning_starts=256", "--set", "learner.batch_size=64",
+    "--set", "learner.weights_every=20", "--set", "eval.episodes=3", "--set", "eval.screen_episodes=0",
+    "--set", "eval.every_steps=1000", "--set", "network.hidden=[64, 64]",
+]
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def leftover_children(run_dir: Path) -> list[dict]:
+    """Children listed in processes.json that are still running."""
+    path = run_dir / "processes.json"
+    records = json.loads(path.read_text()) if path.exists() else []
+    return [r for r in records if r["pid"] and pid_alive(r["pid"])]
+
+
+def reap_group(proc: subprocess.Popen) -> None:
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait()
+
+
+def start_udwer(args: list[str]) -> subprocess.Popen:
+    """``udwer`` in its own process group (so a test can always reap all of it)."""
+    return subprocess.Popen([sys.executable, "-m", "deploy.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+def run_udwer(args: list[str], run_dir: Path, timeout: float) -> tuple[subprocess.CompletedProcess, dict, list]:
+    """Run ``udwer`` to completion; returns (result, summary.json, children still alive after it exited).
+
+    Whatever happens, no process of the run outlives the call.
+    """
+    proc = start_udwer(args)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+        leftover = leftover_children(run_dir)
+    finally:
+        reap_group(proc)
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, ""), summary, leftover

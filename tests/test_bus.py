@@ -1,0 +1,111 @@
+"""In-process Zenoh on loopback: the roles' objects wired over a real router session, one run id per test."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from actors.expert_client import ExpertClient
+from actors.runner import TrainingActor
+from expert_service.backends import HeuristicExpert
+from expert_service.dataset import load_dataset
+from expert_service.service import ExpertService
+from learner.service import Learner
+from protocol.config import load_config
+from protocol.keys import Keys
+from protocol.transport import session_config, wait_alive
+
+OBS = np.array([0.1, 1.2, -0.3, -0.5, 0.05, 0.0, 0.0, 0.0], np.float32)
+
+
+@pytest.fixture
+def bus(endpoint):
+    """A router and a factory of client sessions connected to it; everything closed afterwards."""
+    sessions = [zenoh.open(session_config("router", listen=[endpoint]))]
+
+    def client() -> zenoh.Session:
+        sessions.append(zenoh.open(session_config("client", connect=[endpoint])))
+        return sessions[-1]
+
+    yield client
+    for session in reversed(sessions):
+        session.close()
+
+
+def test_query_without_expert_falls_back_within_timeout(bus, run_id):
+    client = ExpertClient(bus(), Keys(run_id).expert_act, timeout_s=0.3, n_actions=4)
+    start = time.monotonic()
+    assert client.ask(0, 0, 0, OBS, agent_action=2, b=1.0) is None
+    assert time.monotonic() - start < 1.5
+    assert client.timeouts == 1
+    client.close()
+
+
+def test_expert_answers_with_the_heuristic_and_records(bus, run_id, tmp_path):
+    keys = Keys(run_id)
+    expert_session, actor_session = bus(), bus()
+    recorder_path = tmp_path / "expert" / "0.msgpack"
+    from expert_service.dataset import AnswerRecorder
+
+    service = ExpertService(expert_session, keys, HeuristicExpert("LunarLander-v3"), "0", AnswerRecorder(recorder_path))
+    assert wait_alive(actor_session, keys.alive("expert", "0"), timeout=10)
+    client = ExpertClient(actor_session, keys.expert_act, timeout_s=2.0, n_actions=4)
+    from gymnasium.envs.box2d.lunar_lander import heuristic
+    import types
+
+    expected = heuristic(types.SimpleNamespace(unwrapped=types.SimpleNamespace(continuous=False)), OBS)
+    assert client.ask(3, 7, 11, OBS, agent_action=0, b=0.5) == expected
+    client.close()
+    service.close()
+    data = load_dataset(recorder_path)
+    assert len(data) == 1 and data.actor_id[0] == 3 and data.step[0] == 11 and data.action[0] == expected
+    np.testing.assert_array_equal(data.obs[0], OBS)
+
+
+def test_a_bad_request_gets_an_error_reply_not_a_crash(bus, run_id):
+    keys = Keys(run_id)
+    service = ExpertService(bus(), keys, HeuristicExpert("LunarLander-v3"), "0", None)
+    other = bus()
+    assert wait_alive(other, keys.alive("expert", "0"), timeout=10)
+    replies = list(other.get(keys.expert_act, payload=b"\x93garbage", timeout=2.0))
+    assert [r.ok for r in replies] == [None], [(r.ok, r.err and r.err.payload.to_string()) for r in replies]
+    assert "protocol error" in replies[0].err.payload.to_string()
+    assert service.protocol_errors == 1
+    service.close()
+
+
+def test_actor_expert_learner_over_the_bus(bus, run_id, tmp_path):
+    cfg = load_config(None, ["run.steps=800", "learner.learning_starts=200", "learner.batch_size=32",
+                             "learner.weights_every=10", "network.hidden=[32, 32]", "transport.chunk_size=32"])
+    keys = Keys(run_id)
+    stop = threading.Event()
+    learner = Learner(cfg, bus(), keys, tmp_path / "run", stop)
+    expert = ExpertService(bus(), keys, HeuristicExpert(cfg.run.env_id), "0", None)
+    actor_session = bus()
+    actor_session.put(keys.transitions(0), b"not a message")
+    actor = TrainingActor(cfg, actor_session, keys, 0, stop)
+    learner_thread = threading.Thread(target=learner.run)
+    learner_thread.start()
+    try:
+        actor.run()
+        learner_thread.join(timeout=120)
+        assert not learner_thread.is_alive()
+    finally:
+        stop.set()
+        learner_thread.join(timeout=30)
+        actor.close()
+        expert.close()
+        learner.close()
+    stats = learner.stats()
+    assert stats["transitions"] == {"sent": 800, "stored": 800, "lost": 0, "duplicated": 0, "gaps": 0,
+                                    "resent_chunks": 0}
+    assert stats["expert_steps"] == actor.expert_steps > 0
+    assert expert.answers >= actor.expert_steps
+    assert stats["learner_updates"] > 0 and stats["weight_version"] > 1
+    assert stats["learner_protocol_errors"] == 1
+    assert len(actor.versions_used) > 1
+    assert stats["actors"]["0"]["done"]

@@ -1,0 +1,85 @@
+"""``udwer run`` as a subprocess: whole runs of every process over a real Zenoh router on loopback."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+from conftest import SMALL_RUN, leftover_children, reap_group, run_udwer, start_udwer
+
+from expert_service.dataset import load_dataset
+
+
+def test_two_actor_run_loses_nothing_and_uses_new_weights(tmp_path, endpoint, run_id):
+    run_dir = tmp_path / "run"
+    result, summary, leftover = run_udwer(
+        ["run", "--actors", "2", "--steps", "3000", "--seed", "3", "--listen", endpoint, "--run-id", run_id,
+         "--run-dir", str(run_dir), "--no-progress", *SMALL_RUN], run_dir, timeout=400)
+    assert result.returncode == 0, result.stdout
+    assert leftover == []
+    assert summary["status"] == "ok"
+    assert sorted(p["role"] for p in summary["processes"]) == ["actor", "actor", "evaluator", "expert", "learner", "router"]
+    assert all(p["exit_code"] == 0 for p in summary["processes"]), summary["processes"]
+    t = summary["transitions"]
+    assert t["lost"] == 0 and t["duplicated"] == 0
+    assert t["stored"] == t["sent"] == summary["env_steps"] == 3000
+    assert summary["expert_steps"] > 0
+    assert summary["weight_version"] > 1
+    assert summary["learner_updates"] > 0
+    assert set(summary["actor_weight_versions"]) == {"0", "1"}
+    assert all(v > 1 for v in summary["actor_weight_versions"].values())
+    assert summary["protocol_errors"] == 0
+    assert summary["final_eval"]["episodes"] == 3
+    assert summary["config"]["run"]["seed"] == 3
+    episodes = (run_dir / "episodes.jsonl").read_text().splitlines()
+    assert len(episodes) == summary["episodes"] > 0
+    assert sum(summary["outcomes"].values()) == summary["episodes"]
+    answers = load_dataset(run_dir / "expert")
+    assert len(answers) >= summary["expert_steps"]
+    assert answers.obs.shape == (len(answers), 8)
+    assert "transitions" in result.stdout and "lost 0" in result.stdout
+
+
+def test_ddqn_runs_without_an_expert(tmp_path, endpoint, run_id):
+    run_dir = tmp_path / "run"
+    result, summary, leftover = run_udwer(
+        ["run", "--algo", "ddqn", "--steps", "1500", "--listen", endpoint, "--run-id", run_id,
+         "--run-dir", str(run_dir), "--no-progress", *SMALL_RUN], run_dir, timeout=300)
+    assert result.returncode == 0, result.stdout
+    assert leftover == []
+    assert "expert" not in {p["role"] for p in summary["processes"]}
+    assert summary["expert_steps"] == 0
+    assert summary["transitions"]["stored"] == 1500
+
+
+def test_bad_config_value_is_named(tmp_path, endpoint):
+    result, summary, _ = run_udwer(["run", "--set", "learner.lr=-1", "--listen", endpoint,
+                                    "--run-dir", str(tmp_path / "run")], tmp_path / "run", timeout=60)
+    assert result.returncode == 2
+    assert "learner.lr" in result.stdout
+    assert summary == {}
+
+
+def test_sigint_stops_every_process(tmp_path, endpoint, run_id):
+    run_dir = tmp_path / "run"
+    proc = start_udwer(["run", "--steps", "1000000", "--listen", endpoint, "--run-id", run_id,
+                        "--run-dir", str(run_dir), "--no-progress", *SMALL_RUN])
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            metrics = run_dir / "metrics.jsonl"
+            if metrics.exists() and any(json.loads(line)["env_steps"] > 300 for line in metrics.read_text().splitlines()):
+                break
+            time.sleep(0.5)
+        else:
+            raise AssertionError("the run never got going")
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=120)
+        assert proc.returncode == 130, out
+        assert leftover_children(run_dir) == []
+        summary = json.loads((run_dir / "summary.json").read_text())
+        assert summary["status"] == "interrupted"
+        assert summary["env_steps"] > 300
+    finally:
+        reap_group(proc)
