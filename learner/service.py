@@ -40,14 +40,16 @@ from learner.weighting import make_weighting
 log = logging.getLogger(__name__)
 
 CREDIT_INTERVAL_S = 0.01
+DEPARTURE_GRACE_S = 15.0
 UPDATES_PER_PASS = 16
 
 
 @dataclasses.dataclass
-class Departed:
-    """An actor's liveliness token went away (crash, kill, or its normal exit)."""
+class Presence:
+    """An actor's liveliness token appeared or went away (exit, crash, or a router outage)."""
 
     actor_id: int
+    alive: bool
 
 
 class JsonLines:
@@ -84,7 +86,7 @@ class Learner:
         self.rng = np.random.default_rng(cfg.run.seed)
         self.ledgers = {i: ActorLedger() for i in range(cfg.run.actors)}
         self.status: dict[int, ActorStatus] = {}
-        self.departed: set[int] = set()
+        self.departed: dict[int, float] = {}
         self.evals: list[dict] = []
         self.final_eval: dict | None = None
         self.solved_at: int | None = None
@@ -102,7 +104,7 @@ class Learner:
         self.eval_log = JsonLines(run_dir / "evals.jsonl")
         self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
 
-        self.inbox: queue.SimpleQueue[Message | Departed] = queue.SimpleQueue()
+        self.inbox: queue.SimpleQueue[Message | Presence] = queue.SimpleQueue()
         root = keys.root
         self.inboxes = [Inbox(TransitionChunk, self.inbox.put), Inbox(EpisodeSummary, self.inbox.put),
                         Inbox(ActorStatus, self.inbox.put), Inbox(EvalResult, self.inbox.put)]
@@ -123,10 +125,9 @@ class Learner:
     # --- inputs -------------------------------------------------------------------------------
 
     def _on_actor_liveliness(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.DELETE:
-            ident = str(sample.key_expr).rsplit("/", 1)[-1]
-            if ident.isdigit():
-                self.inbox.put(Departed(int(ident)))
+        ident = str(sample.key_expr).rsplit("/", 1)[-1]
+        if ident.isdigit():
+            self.inbox.put(Presence(int(ident), alive=sample.kind == zenoh.SampleKind.PUT))
 
     def _on_weights_query(self, query: zenoh.Query) -> None:
         try:
@@ -134,7 +135,7 @@ class Learner:
         finally:
             query.drop()
 
-    def handle(self, msg: Message | Departed) -> None:
+    def handle(self, msg: Message | Presence) -> None:
         if isinstance(msg, TransitionChunk):
             ledger = self.ledgers.get(msg.actor_id)
             if ledger is None:
@@ -153,8 +154,11 @@ class Learner:
             self.status[msg.actor_id] = msg
         elif isinstance(msg, EvalResult):
             self._on_eval(msg)
-        elif isinstance(msg, Departed):
-            self.departed.add(msg.actor_id)
+        elif isinstance(msg, Presence):
+            if msg.alive:
+                self.departed.pop(msg.actor_id, None)
+            else:
+                self.departed.setdefault(msg.actor_id, time.monotonic())
 
     def _on_eval(self, msg: EvalResult) -> None:
         record = eval_record(msg)
@@ -206,7 +210,10 @@ class Learner:
     # --- loop ---------------------------------------------------------------------------------
 
     def _actors_finished(self) -> bool:
-        return all((s := self.status.get(i)) is not None and s.done or i in self.departed for i in self.ledgers)
+        """Every actor reported done, or has been gone for DEPARTURE_GRACE_S (a router outage is shorter)."""
+        now = time.monotonic()
+        return all((s := self.status.get(i)) is not None and s.done
+                   or now - self.departed.get(i, now) >= DEPARTURE_GRACE_S for i in self.ledgers)
 
     def _drain(self, timeout: float) -> None:
         try:

@@ -163,7 +163,7 @@ class LearnerSection:
 
 @dataclasses.dataclass
 class EvalSection:
-    every_steps: int = 10_000
+    every_steps: int = 5_000
     episodes: int = 100
     screen_episodes: int = 10
 

@@ -109,3 +109,46 @@ def test_actor_expert_learner_over_the_bus(bus, run_id, tmp_path):
     assert stats["learner_protocol_errors"] == 1
     assert len(actor.versions_used) > 1
     assert stats["actors"]["0"]["done"]
+
+
+def test_nothing_lost_across_a_router_restart(endpoint, run_id, tmp_path):
+    """Puts during the outage vanish silently; the actor resends unacked chunks, the learner dedups."""
+    cfg = load_config(None, ["run.steps=3000", "learner.learning_starts=200", "learner.batch_size=32",
+                             "learner.weights_every=10", "network.hidden=[32, 32]", "transport.chunk_size=32",
+                             "transport.resend_after_s=0.5"])
+    keys = Keys(run_id)
+    router = zenoh.open(session_config("router", listen=[endpoint]))
+    clients = [zenoh.open(session_config("client", connect=[endpoint])) for _ in range(3)]
+    stop = threading.Event()
+    learner = Learner(cfg, clients[0], keys, tmp_path / "run", stop)
+    expert = ExpertService(clients[1], keys, HeuristicExpert(cfg.run.env_id), "0", None)
+    actor = TrainingActor(cfg, clients[2], keys, 0, stop)
+    threads = [threading.Thread(target=learner.run), threading.Thread(target=actor.run)]
+    try:
+        for thread in threads:
+            thread.start()
+        deadline = time.monotonic() + 120
+        while learner.replay.inserted < 800 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert learner.replay.inserted >= 800
+        router.close()
+        time.sleep(1.5)
+        router = zenoh.open(session_config("router", listen=[endpoint]))
+        for thread in threads:
+            thread.join(timeout=180)
+        assert not any(thread.is_alive() for thread in threads)
+    finally:
+        stop.set()
+        for thread in threads:
+            thread.join(timeout=30)
+        actor.close()
+        expert.close()
+        learner.close()
+        for session in clients:
+            session.close()
+        router.close()
+    stats = learner.stats()
+    t = stats["transitions"]
+    assert t["sent"] == t["stored"] == 3000
+    assert t["lost"] == 0 and t["gaps"] == 0
+    assert stats["actors"]["0"]["done"]
