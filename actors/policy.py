@@ -40,8 +40,8 @@ class NumpyQNetwork:
         for w, b in self.layers[:-1]:
             x = np.maximum(x @ w + b, 0.0)
             if rng is not None:
-                mask = rng.random(x.shape, dtype=np.float32) < keep
-                mask[0] = True
-                x = np.where(mask, x / keep, 0.0).astype(np.float32)
+                scale = (rng.random(x.shape, dtype=np.float32) < keep) / np.float32(keep)
+                scale[0] = 1.0
+                x = x * scale
         w, b = self.layers[-1]
         return x @ w + b

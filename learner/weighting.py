@@ -98,7 +98,12 @@ class UdwerWeighting(_Counts):
       bounded to a factor c either way of the typical entry;
     - the human set D_h gets at least a share ``h`` of the total weight (eq. 5 gives it exactly
       n_h/N, which is tiny when the expert acts rarely): each human entry weighs
-      max(h, n_h/N) · N / n_h, machine entries share the rest in proportion to r_i.
+      H = max(h, n_h/N) · N / n_h; machine entries share the rest in proportion to r_i.
+
+    Σ r over D_m has no O(1) update once r is clipped, so the r_i of a batch are normalised by
+    their mean over the batch's machine rows: N·ω_i = r_i / mean_batch(r) · (1 − H·n_h/N) · N / n_m.
+    Over a uniformly sampled batch the human rows then carry share max(h, n_h/N) of the weight in
+    expectation, and exactly so when the batch is the whole buffer.
     """
 
     name = "udwer"
@@ -126,6 +131,9 @@ class UdwerWeighting(_Counts):
         log_ratio = -self.alpha * (np.log(np.maximum(b.astype(np.float64), B_FLOOR)) - mean_log)
         bound = math.log(self.clip)
         r = np.exp(np.clip(log_ratio, -bound, bound))
+        machine_rows = ~human
+        if machine_rows.any():
+            r = r / r[machine_rows].mean()
         machine = r * (1.0 - share) * n / max(self.n_m, 1)
         human_w = share * n / max(self.n_h, 1)
         return np.where(human, human_w, machine).astype(np.float32)

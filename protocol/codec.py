@@ -211,7 +211,7 @@ def decode(data: bytes, expected: type[Message] | None = None) -> Message:
         raise ProtocolError(f"not a msgpack message: {exc}") from exc
     if not isinstance(raw, dict) or set(raw) != {"v", "t", "f"}:
         raise ProtocolError("not a udwer message envelope {v, t, f}")
-    if raw["v"] != PROTOCOL_VERSION:
+    if type(raw["v"]) is not int or raw["v"] != PROTOCOL_VERSION:
         raise ProtocolError(f"protocol version {raw['v']!r}, expected {PROTOCOL_VERSION}")
     cls = REGISTRY.get(raw["t"]) if isinstance(raw["t"], str) else None
     if cls is None:

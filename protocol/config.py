@@ -271,7 +271,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
         if not sep or not dot:
             raise ConfigError(f"--set {item!r}: expected section.key=value")
         _apply(cfg, "--set", section, key, _parse_value(text.strip()))
-    source = str(path) if path is not None else "defaults"
+    source = (str(path) if path is not None else "defaults") + (" with --set overrides" if overrides else "")
     for section in dataclasses.fields(Config):
         for key, problem in getattr(cfg, section.name).check().items():
             if problem:

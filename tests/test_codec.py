@@ -1,0 +1,512 @@
+"""Round trips and strict rejection of protocol.codec / protocol.messages."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from protocol import codec
+from protocol.codec import PROTOCOL_VERSION, ProtocolError, decode, encode
+from protocol import messages as m
+
+N_ROWS = 5
+OBS_DIM = 8
+
+
+def make_chunk(n: int = N_ROWS, seq: int = 3, seed: int = 0) -> m.TransitionChunk:
+    """A valid chunk; array fields not named here (the schema grows) get generic valid values."""
+    rng = np.random.default_rng(seed)
+    known = dict(
+        obs=rng.normal(size=(n, OBS_DIM)).astype(np.float32),
+        action=rng.integers(0, 4, n).astype(np.int64),
+        reward=rng.normal(size=n).astype(np.float32),
+        next_obs=rng.normal(size=(n, OBS_DIM)).astype(np.float32),
+        terminated=rng.random(n) < 0.3,
+        truncated=rng.random(n) < 0.3,
+        b=rng.random(n).astype(np.float32),
+        human=rng.random(n) < 0.5,
+        agent_action=rng.integers(0, 4, n).astype(np.int64),
+        policy_version=np.arange(n, dtype=np.int64) + 10,
+        episode=np.full(n, 7, np.int64),
+    )
+    fields = {"actor_id": 2, "seq": seq}
+    for name, spec in m.TransitionChunk.SCHEMA.items():
+        if name in fields:
+            continue
+        if name in known:
+            fields[name] = known[name]
+            continue
+        assert isinstance(spec, codec.Array) and spec.ndim == 1, f"test helper does not know field {name}"
+        kind = np.dtype(spec.dtype).kind
+        if kind == "f":   # e.g. discount: keep it in [0, 1]
+            fields[name] = rng.uniform(0.5, 1.0, n).astype(spec.dtype)
+        elif kind == "b":
+            fields[name] = rng.random(n) < 0.5
+        else:
+            fields[name] = rng.integers(0, 3, n).astype(spec.dtype)
+    return m.TransitionChunk(**fields)
+
+
+ROW_FIELDS = [name for name, spec in m.TransitionChunk.SCHEMA.items()
+              if isinstance(spec, codec.Array) and spec.ndim == 1]
+
+
+def make_weights() -> m.PolicyWeights:
+    rng = np.random.default_rng(1)
+    params = [
+        rng.normal(size=(OBS_DIM, 6)).astype(np.float32), rng.normal(size=6).astype(np.float32),
+        rng.normal(size=(6, 3)).astype(np.float32), rng.normal(size=3).astype(np.float32),
+        rng.normal(size=(3, 4)).astype(np.float32), rng.normal(size=4).astype(np.float32),
+    ]
+    return m.PolicyWeights(version=12, env_steps=3456, updates=789, dropout=0.1, params=params, final=False)
+
+
+SAMPLES = {
+    "TransitionChunk": make_chunk,
+    "EpisodeSummary": lambda: m.EpisodeSummary(actor_id=1, episode=4, ret=-123.25, length=250, expert_steps=17,
+                                               outcome="lose", env_steps=9000, policy_version=33),
+    "ActorStatus": lambda: m.ActorStatus(actor_id=3, env_steps=100, episodes=2, chunks_sent=5, transitions_sent=320,
+                                         resent_chunks=1, expert_steps=9, expert_timeouts=2, weight_versions=4,
+                                         done=True),
+    "PolicyWeights": make_weights,
+    "InterventionRequest": lambda: m.InterventionRequest(
+        actor_id=0, episode=2, step=41, obs=np.linspace(-1, 1, OBS_DIM, dtype=np.float32), agent_action=3,
+        b=0.75, n_actions=4),
+    "InterventionReply": lambda: m.InterventionReply(action=2, expert_id="expert-0", backend="noisy(heuristic)"),
+    "Credits": lambda: m.Credits(actor_id=5, allowed_steps=12345, acked_seq=17),
+    "Control": lambda: m.Control(command="stop", reason="budget reached"),
+    "EvalResult": lambda: m.EvalResult(weight_version=8, env_steps=50000,
+                                       returns=np.array([210.5, -30.0, 250.25], np.float32),
+                                       outcomes={"win": 2.0, "lose": 1.0, "overtime": 0.0}, final=True),
+    "Metrics": lambda: m.Metrics(role="learner", id="learner-0", values={"loss": 0.5, "q_mean": -3.25, "n": 7.0}),
+}
+
+
+def assert_same(a, b) -> None:
+    if isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray)
+        assert b.dtype == a.dtype
+        assert b.shape == a.shape
+        np.testing.assert_array_equal(b, a)
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b)
+        for x, y in zip(a, b):
+            assert_same(x, y)
+    else:
+        assert type(b) is type(a)
+        assert b == a
+
+
+def raw_of(msg) -> dict:
+    """The wire envelope of a valid message as a plain dict, to be corrupted and re-packed by hand."""
+    return msgpack.unpackb(encode(msg), raw=False)
+
+
+def pack(envelope) -> bytes:
+    return msgpack.packb(envelope, use_bin_type=True)
+
+
+def array_record(array: np.ndarray) -> dict:
+    return {"dtype": array.dtype.str, "shape": list(array.shape), "data": array.tobytes()}
+
+
+# ---------------------------------------------------------------- round trips
+
+
+def test_every_registered_message_has_a_sample():
+    assert {cls.__name__ for cls in codec.REGISTRY.values()} == set(SAMPLES)
+
+
+@pytest.mark.parametrize("name", sorted(SAMPLES))
+def test_round_trip(name):
+    msg = SAMPLES[name]()
+    data = encode(msg)
+    assert isinstance(data, bytes)
+    for expected in (type(msg), None):
+        out = decode(data, expected)
+        assert type(out) is type(msg)
+        for field in dataclasses.fields(msg):
+            assert_same(getattr(msg, field.name), getattr(out, field.name))
+
+
+def test_wire_envelope_form():
+    raw = raw_of(SAMPLES["Credits"]())
+    assert raw == {"v": PROTOCOL_VERSION, "t": "credits", "f": {"actor_id": 5, "allowed_steps": 12345, "acked_seq": 17}}
+    raw = raw_of(make_chunk())
+    assert raw["f"]["obs"]["dtype"] == "<f4"
+    assert raw["f"]["obs"]["shape"] == [N_ROWS, OBS_DIM]
+    assert len(raw["f"]["obs"]["data"]) == N_ROWS * OBS_DIM * 4
+
+
+def test_hand_built_valid_message_decodes():
+    fields = {"action": 1, "expert_id": "e", "backend": "heuristic"}
+    out = decode(pack({"v": PROTOCOL_VERSION, "t": "intervention_reply", "f": fields}), m.InterventionReply)
+    assert (out.action, out.expert_id, out.backend) == (1, "e", "heuristic")
+
+
+def test_chunk_len_and_single_row_round_trip():
+    chunk = make_chunk(n=1)
+    assert len(chunk) == 1
+    assert len(decode(encode(chunk), m.TransitionChunk)) == 1
+
+
+# ---------------------------------------------------------------- envelope-level rejection
+
+
+@pytest.mark.parametrize("version", [0, 2, PROTOCOL_VERSION + 1, "1", None])
+def test_wrong_protocol_version(version):
+    raw = raw_of(SAMPLES["Credits"]())
+    raw["v"] = version
+    with pytest.raises(ProtocolError, match="protocol version"):
+        decode(pack(raw))
+
+
+@pytest.mark.parametrize("t", ["bogus", "", 7, None])
+def test_unknown_type(t):
+    raw = raw_of(SAMPLES["Credits"]())
+    raw["t"] = t
+    with pytest.raises(ProtocolError, match="unknown message type"):
+        decode(pack(raw))
+
+
+def test_type_other_than_expected():
+    data = encode(SAMPLES["Credits"]())
+    with pytest.raises(ProtocolError, match="expected 'transitions'"):
+        decode(data, m.TransitionChunk)
+    # and it does decode when nothing or the right class is expected
+    assert isinstance(decode(data, m.Credits), m.Credits)
+
+
+@pytest.mark.parametrize("name", sorted(SAMPLES))
+def test_missing_field(name):
+    raw = raw_of(SAMPLES[name]())
+    victim = sorted(raw["f"])[0]
+    del raw["f"][victim]
+    with pytest.raises(ProtocolError, match="fields"):
+        decode(pack(raw))
+
+
+@pytest.mark.parametrize("name", sorted(SAMPLES))
+def test_extra_field(name):
+    raw = raw_of(SAMPLES[name]())
+    raw["f"]["sneaky"] = 1
+    with pytest.raises(ProtocolError, match="fields"):
+        decode(pack(raw))
+
+
+@pytest.mark.parametrize("envelope", [
+    [1, "credits", {}],
+    {"v": 1, "t": "credits"},
+    {"v": 1, "t": "credits", "f": {"actor_id": 5, "allowed_steps": 1, "acked_seq": 0}, "x": 0},
+    {"v": 1, "t": "credits", "f": [5, 1, 0]},
+    "credits",
+])
+def test_not_an_envelope(envelope):
+    with pytest.raises(ProtocolError):
+        decode(pack(envelope))
+
+
+@pytest.mark.parametrize("garbage", [
+    b"",
+    b"\xc1",                      # a byte msgpack never uses
+    b"\x93\x01",                  # array of 3 announced, 1 given (truncated)
+    b"hello, this is not msgpack \xff\xfe",
+    bytes(range(256)),
+])
+def test_not_msgpack_garbage(garbage):
+    with pytest.raises(ProtocolError):
+        decode(garbage)
+
+
+def test_trailing_bytes_after_valid_message():
+    with pytest.raises(ProtocolError, match="msgpack"):
+        decode(encode(SAMPLES["Credits"]()) + b"\x00")
+
+
+def test_oversized_payload(monkeypatch):
+    data = encode(make_chunk())
+    monkeypatch.setattr(codec, "MAX_MESSAGE_BYTES", len(data))
+    assert isinstance(decode(data, m.TransitionChunk), m.TransitionChunk)  # exactly at the limit is fine
+    monkeypatch.setattr(codec, "MAX_MESSAGE_BYTES", len(data) - 1)
+    with pytest.raises(ProtocolError, match="exceeds"):
+        decode(data, m.TransitionChunk)
+
+
+def test_too_many_array_elements_claimed():
+    raw = raw_of(make_chunk())
+    raw["f"]["obs"]["shape"] = [codec.MAX_ARRAY_ELEMENTS, 2]
+    with pytest.raises(ProtocolError, match="obs"):
+        decode(pack(raw))
+
+
+# ---------------------------------------------------------------- field-level rejection
+
+
+def test_wrong_dtype_float64_obs():
+    raw = raw_of(make_chunk())
+    raw["f"]["obs"] = array_record(make_chunk().obs.astype(np.float64))
+    with pytest.raises(ProtocolError, match="'obs'.*dtype"):
+        decode(pack(raw))
+
+
+@pytest.mark.parametrize("field,bad", [
+    ("action", np.zeros(N_ROWS, np.int32)),
+    ("terminated", np.zeros(N_ROWS, np.uint8)),
+    ("reward", np.zeros(N_ROWS, np.float16)),
+    ("b", np.zeros(N_ROWS, ">f4")),           # right kind, wrong byte order
+])
+def test_wrong_dtype_other_fields(field, bad):
+    raw = raw_of(make_chunk())
+    raw["f"][field] = array_record(bad)
+    with pytest.raises(ProtocolError, match=f"'{field}'.*dtype"):
+        decode(pack(raw))
+
+
+def test_wrong_rank():
+    raw = raw_of(make_chunk())
+    obs = make_chunk().obs
+    raw["f"]["obs"] = array_record(obs.reshape(-1))            # rank 1 instead of 2
+    with pytest.raises(ProtocolError, match="'obs'.*rank-2"):
+        decode(pack(raw))
+    raw = raw_of(make_chunk())
+    raw["f"]["reward"] = array_record(np.zeros((N_ROWS, 1), np.float32))  # rank 2 instead of 1
+    with pytest.raises(ProtocolError, match="'reward'.*rank-1"):
+        decode(pack(raw))
+
+
+@pytest.mark.parametrize("shape", [[N_ROWS, -1], [N_ROWS, 8.0], [N_ROWS, True], "5x8", None])
+def test_malformed_shape(shape):
+    raw = raw_of(make_chunk())
+    raw["f"]["obs"]["shape"] = shape
+    with pytest.raises(ProtocolError, match="'obs'"):
+        decode(pack(raw))
+
+
+@pytest.mark.parametrize("delta", [-4, -1, 1, 4])
+def test_data_length_not_matching_shape(delta):
+    raw = raw_of(make_chunk())
+    data = raw["f"]["obs"]["data"]
+    raw["f"]["obs"]["data"] = data[:delta] if delta < 0 else data + b"\x00" * delta
+    with pytest.raises(ProtocolError, match="'obs'.*data size"):
+        decode(pack(raw))
+
+
+def test_array_record_malformed():
+    raw = raw_of(make_chunk())
+    raw["f"]["reward"] = list(range(N_ROWS))
+    with pytest.raises(ProtocolError, match="'reward'"):
+        decode(pack(raw))
+    raw = raw_of(make_chunk())
+    raw["f"]["reward"]["extra"] = 1
+    with pytest.raises(ProtocolError, match="'reward'"):
+        decode(pack(raw))
+    raw = raw_of(make_chunk())
+    raw["f"]["reward"]["data"] = "not bytes"
+    with pytest.raises(ProtocolError, match="'reward'"):
+        decode(pack(raw))
+
+
+@pytest.mark.parametrize("field,value", [("reward", np.nan), ("obs", np.inf), ("next_obs", -np.inf), ("b", np.nan)])
+def test_non_finite_in_float_array(field, value):
+    raw = raw_of(make_chunk())
+    arr = getattr(make_chunk(), field).copy()
+    arr.reshape(-1)[1] = value
+    raw["f"][field] = array_record(arr)
+    with pytest.raises(ProtocolError, match=f"'{field}'.*non-finite"):
+        decode(pack(raw))
+
+
+def test_non_finite_in_float_array_also_refused_by_encode():
+    chunk = make_chunk()
+    chunk.reward[0] = np.nan
+    with pytest.raises(ProtocolError, match="non-finite"):
+        encode(chunk)
+
+
+@pytest.mark.parametrize("name,field,value", [
+    ("EpisodeSummary", "ret", math.nan),
+    ("EpisodeSummary", "ret", math.inf),
+    ("InterventionRequest", "b", -math.inf),
+    ("PolicyWeights", "dropout", math.nan),
+])
+def test_non_finite_float_scalar(name, field, value):
+    raw = raw_of(SAMPLES[name]())
+    raw["f"][field] = value
+    with pytest.raises(ProtocolError, match=f"'{field}'.*non-finite"):
+        decode(pack(raw))
+
+
+def test_non_finite_scalar_refused_by_encode():
+    with pytest.raises(ProtocolError, match="non-finite"):
+        encode(dataclasses.replace(SAMPLES["EpisodeSummary"](), ret=math.nan))
+
+
+def test_non_finite_in_float_map():
+    raw = raw_of(SAMPLES["Metrics"]())
+    raw["f"]["values"]["loss"] = math.nan
+    with pytest.raises(ProtocolError, match="non-finite"):
+        decode(pack(raw))
+
+
+@pytest.mark.parametrize("name,field", [
+    ("EpisodeSummary", "episode"),
+    ("Credits", "acked_seq"),
+    ("TransitionChunk", "seq"),
+    ("InterventionReply", "action"),
+])
+def test_bool_where_int_expected(name, field):
+    raw = raw_of(SAMPLES[name]())
+    raw["f"][field] = True
+    with pytest.raises(ProtocolError, match=f"'{field}'.*expected int"):
+        decode(pack(raw))
+
+
+@pytest.mark.parametrize("value", [1.0, "3", None])
+def test_other_non_int_where_int_expected(value):
+    raw = raw_of(SAMPLES["Credits"]())
+    raw["f"]["allowed_steps"] = value
+    with pytest.raises(ProtocolError, match="'allowed_steps'.*expected int"):
+        decode(pack(raw))
+
+
+def test_int_where_bool_expected():
+    raw = raw_of(SAMPLES["ActorStatus"]())
+    raw["f"]["done"] = 1
+    with pytest.raises(ProtocolError, match="'done'.*expected bool"):
+        decode(pack(raw))
+
+
+def test_bool_where_float_expected():
+    raw = raw_of(SAMPLES["EpisodeSummary"]())
+    raw["f"]["ret"] = True
+    with pytest.raises(ProtocolError, match="'ret'.*expected float"):
+        decode(pack(raw))
+
+
+def test_int_range_limits():
+    raw = raw_of(SAMPLES["Credits"]())
+    raw["f"]["acked_seq"] = -1
+    with pytest.raises(ProtocolError, match="'acked_seq'.*outside"):
+        decode(pack(raw))
+    raw = raw_of(SAMPLES["InterventionRequest"]())
+    raw["f"]["n_actions"] = 0
+    with pytest.raises(ProtocolError, match="'n_actions'"):
+        decode(pack(raw))
+
+
+def test_string_choices_and_length():
+    raw = raw_of(SAMPLES["Control"]())
+    raw["f"]["command"] = "start"
+    with pytest.raises(ProtocolError, match="'command'"):
+        decode(pack(raw))
+    raw = raw_of(SAMPLES["EpisodeSummary"]())
+    raw["f"]["outcome"] = "draw"
+    with pytest.raises(ProtocolError, match="'outcome'"):
+        decode(pack(raw))
+    raw = raw_of(SAMPLES["InterventionReply"]())
+    raw["f"]["expert_id"] = "x" * 65
+    with pytest.raises(ProtocolError, match="'expert_id'.*longer"):
+        decode(pack(raw))
+
+
+# ---------------------------------------------------------------- cross-field validation
+
+
+@pytest.mark.parametrize("field", [f for f in ROW_FIELDS if f != "action"])
+def test_inconsistent_chunk_row_counts(field):
+    chunk = make_chunk()
+    raw = raw_of(chunk)
+    raw["f"][field] = array_record(getattr(chunk, field)[:-1])
+    with pytest.raises(ProtocolError, match=f"transitions: field '{field}'"):
+        decode(pack(raw))
+
+
+def test_inconsistent_chunk_obs_rows():
+    chunk = make_chunk()
+    raw = raw_of(chunk)
+    raw["f"]["obs"] = array_record(chunk.obs[:-1])
+    with pytest.raises(ProtocolError, match="transitions: obs"):
+        decode(pack(raw))
+    raw = raw_of(chunk)
+    raw["f"]["next_obs"] = array_record(chunk.next_obs[:, :-1])
+    with pytest.raises(ProtocolError, match="transitions: obs"):
+        decode(pack(raw))
+    raw = raw_of(chunk)                      # obs and next_obs agree with each other, not with the rows
+    raw["f"]["obs"] = array_record(chunk.obs[:-1])
+    raw["f"]["next_obs"] = array_record(chunk.next_obs[:-1])
+    with pytest.raises(ProtocolError, match="transitions: obs"):
+        decode(pack(raw))
+
+
+def test_chunk_empty_negative_b_negative_action():
+    empty = make_chunk(n=1)
+    raw = raw_of(empty)
+    for name, spec in m.TransitionChunk.SCHEMA.items():
+        if isinstance(spec, codec.Array):
+            arr = getattr(empty, name)[:0]
+            raw["f"][name] = array_record(arr)
+    with pytest.raises(ProtocolError, match="chunk of 0 rows"):
+        decode(pack(raw))
+    for field, fix in [("b", lambda c: c.b.__setitem__(0, -0.5)), ("action", lambda c: c.action.__setitem__(0, -1)),
+                       ("agent_action", lambda c: c.agent_action.__setitem__(0, -2))]:
+        chunk = make_chunk()
+        fix(chunk)
+        with pytest.raises(ProtocolError, match="negative"):
+            encode(chunk)
+
+
+def test_policy_weights_bias_length_mismatch():
+    w = make_weights()
+    raw = raw_of(w)
+    raw["f"]["params"][1] = array_record(np.zeros(5, np.float32))  # W1 is (8, 6)
+    with pytest.raises(ProtocolError, match="layer 0"):
+        decode(pack(raw))
+
+
+def test_policy_weights_layer_chain_mismatch():
+    w = make_weights()
+    raw = raw_of(w)
+    raw["f"]["params"][2] = array_record(np.zeros((5, 3), np.float32))  # input 5 != previous width 6
+    with pytest.raises(ProtocolError, match="layer 1 input 5 != previous width 6"):
+        decode(pack(raw))
+
+
+def test_policy_weights_other_invalid():
+    w = make_weights()
+    with pytest.raises(ProtocolError, match="pairs"):
+        encode(dataclasses.replace(w, params=w.params[:-1]))
+    with pytest.raises(ProtocolError, match="layer 0"):
+        encode(dataclasses.replace(w, params=[w.params[1], w.params[1]]))   # W given as rank 1
+    with pytest.raises(ProtocolError, match="dropout"):
+        encode(dataclasses.replace(w, dropout=1.0))
+    raw = raw_of(w)
+    raw["f"]["params"][0] = array_record(np.zeros((2, 2, 2), np.float32))
+    with pytest.raises(ProtocolError, match="params"):
+        decode(pack(raw))
+    raw = raw_of(w)
+    raw["f"]["params"][0] = array_record(w.params[0].astype(np.float64))
+    with pytest.raises(ProtocolError, match="dtype"):
+        decode(pack(raw))
+
+
+def test_episode_and_eval_cross_checks():
+    with pytest.raises(ProtocolError, match="expert_steps"):
+        encode(dataclasses.replace(SAMPLES["EpisodeSummary"](), expert_steps=251))
+    ev = SAMPLES["EvalResult"]()
+    with pytest.raises(ProtocolError, match="no episodes"):
+        encode(dataclasses.replace(ev, returns=np.zeros(0, np.float32)))
+    with pytest.raises(ProtocolError, match="unknown outcomes"):
+        encode(dataclasses.replace(ev, outcomes={"win": 1.0, "crash": 1.0}))
+
+
+@pytest.mark.skipif("discount" not in m.TransitionChunk.SCHEMA, reason="chunks carry no discount column")
+@pytest.mark.parametrize("value", [-0.1, 1.5])
+def test_chunk_discount_outside_unit_interval(value):
+    chunk = make_chunk()
+    chunk.discount[2] = value
+    with pytest.raises(ProtocolError, match="discount"):
+        encode(chunk)

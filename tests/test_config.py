@@ -1,0 +1,231 @@
+"""protocol.config: defaults, TOML/JSON files, section.key=value overrides, and precise errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from protocol.config import Config, ConfigError, load_config, save_config
+
+
+def write(tmp_path, text: str, name: str = "run.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+# ---------------------------------------------------------------- loading
+
+
+def test_defaults_load_and_equal_the_dataclass_defaults():
+    cfg = load_config()
+    assert isinstance(cfg, Config)
+    assert cfg == Config()
+    assert cfg.to_dict() == dataclasses.asdict(Config())
+    # the sections a run needs are all there, with the documented default algorithm
+    assert set(cfg.to_dict()) >= {"run", "network", "uncertainty", "control", "learner", "transport"}
+    assert cfg.run.algo == "udwer"
+    assert cfg.uses_expert
+
+
+def test_default_instances_do_not_share_mutable_state():
+    a, b = load_config(), load_config()
+    a.network.hidden.append(7)
+    assert b.network.hidden == Config().network.hidden
+
+
+def test_toml_file_load(tmp_path):
+    path = write(tmp_path, """
+[run]
+algo = "eq5"
+seed = 3
+stop_when_solved = false
+
+[network]
+hidden = [64, 32]
+
+[learner]
+lr = 1       # an int where a float is expected is fine and becomes a float
+batch_size = 32
+learning_starts = 64
+
+[uncertainty]
+scalar = "mean"
+""")
+    cfg = load_config(path)
+    assert cfg.run.algo == "eq5"
+    assert cfg.run.seed == 3
+    assert cfg.run.stop_when_solved is False
+    assert cfg.network.hidden == [64, 32]
+    assert cfg.learner.lr == 1.0 and isinstance(cfg.learner.lr, float)
+    assert cfg.learner.batch_size == 32
+    assert cfg.uncertainty.scalar == "mean"
+    # untouched values keep their defaults
+    assert cfg.learner.gamma == Config().learner.gamma
+    assert cfg.control == Config().control
+
+
+def test_json_file_load_and_save_round_trip(tmp_path):
+    cfg = load_config(overrides=["run.algo=ddqn", "network.hidden=[16]", "control.mode=fixed"])
+    path = tmp_path / "config.json"
+    save_config(cfg, path)
+    assert json.loads(path.read_text())["run"]["algo"] == "ddqn"
+    again = load_config(path)
+    assert again == cfg
+    assert not again.uses_expert
+
+
+def test_overrides_list_form(tmp_path):
+    cfg = load_config(overrides=[
+        "learner.lr=2e-4",
+        "learner.batch_size = 64",
+        "network.hidden=[128, 64, 32]",
+        "run.stop_when_solved=false",
+        "run.env_id=CartPole-v1",          # bare string (not TOML) is taken as a string
+        'run.algo="uniform"',              # quoted TOML string
+        "uncertainty.tau_inv=0",           # int → float
+    ])
+    assert cfg.learner.lr == pytest.approx(2e-4)
+    assert cfg.learner.batch_size == 64
+    assert cfg.network.hidden == [128, 64, 32]
+    assert cfg.run.stop_when_solved is False
+    assert cfg.run.env_id == "CartPole-v1"
+    assert cfg.run.algo == "uniform"
+    assert cfg.uncertainty.tau_inv == 0.0 and isinstance(cfg.uncertainty.tau_inv, float)
+
+
+def test_overrides_win_over_file_and_later_overrides_win(tmp_path):
+    path = write(tmp_path, "[run]\nseed = 5\nsteps = 1000\n")
+    cfg = load_config(path, ["run.seed=9", "run.seed=11"])
+    assert cfg.run.seed == 11
+    assert cfg.run.steps == 1000
+
+
+def test_actor_seeds_differ_and_depend_on_run_seed():
+    cfg = load_config(overrides=["run.seed=1"])
+    seeds = {cfg.actor_seed(i) for i in range(-1, 8)}
+    assert len(seeds) == 9
+    assert cfg.actor_seed(0) != load_config(overrides=["run.seed=2"]).actor_seed(0)
+
+
+# ---------------------------------------------------------------- errors from a file
+
+
+def test_file_unknown_section(tmp_path):
+    path = write(tmp_path, "[bogus]\nx = 1\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(path) in str(err.value)
+    assert "bogus" in str(err.value)
+
+
+def test_file_unknown_key(tmp_path):
+    path = write(tmp_path, "[learner]\nlearning_rate = 0.1\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(path) in str(err.value)
+    assert "learner.learning_rate" in str(err.value)
+
+
+@pytest.mark.parametrize("body,field", [
+    ('[learner]\nlr = "fast"\n', "learner.lr"),
+    ("[learner]\nbatch_size = 32.5\n", "learner.batch_size"),
+    ("[learner]\nbatch_size = true\n", "learner.batch_size"),     # bool is not an int
+    ("[learner]\nlr = true\n", "learner.lr"),                     # bool is not a float
+    ("[run]\nstop_when_solved = 1\n", "run.stop_when_solved"),    # int is not a bool
+    ("[run]\nalgo = 3\n", "run.algo"),
+    ("[network]\nhidden = 64\n", "network.hidden"),
+    ('[network]\nhidden = [64, "x"]\n', "network.hidden[1]"),
+])
+def test_file_wrong_type(tmp_path, body, field):
+    path = write(tmp_path, body)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(path) in str(err.value)
+    assert field in str(err.value)
+
+
+@pytest.mark.parametrize("body,field", [
+    ("[learner]\nlr = -0.001\n", "learner.lr"),
+    ("[learner]\ngamma = 1.5\n", "learner.gamma"),
+    ("[learner]\nlr = nan\n", "learner.lr"),
+    ("[network]\ndropout = 0.0\n", "network.dropout"),
+    ("[network]\nhidden = [0, 64]\n", "network.hidden"),
+    ('[run]\nalgo = "ppo"\n', "run.algo"),
+    ("[run]\nactors = 0\n", "run.actors"),
+    ("[uncertainty]\npasses = 1\n", "uncertainty.passes"),
+    ('[uncertainty]\nscalar = "max"\n', "uncertainty.scalar"),
+    ('[control]\nmode = "magic"\n', "control.mode"),
+    ("[transport]\nchunk_size = 5000\n", "transport.chunk_size"),
+    ("[learner]\nbatch_size = 512\nbuffer_size = 100\n", "learner.buffer_size"),
+])
+def test_file_out_of_range(tmp_path, body, field):
+    path = write(tmp_path, body)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(path) in str(err.value)
+    assert field in str(err.value)
+
+
+def test_file_section_not_a_table(tmp_path):
+    path = write(tmp_path, "learner = 3\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(path) in str(err.value) and "learner" in str(err.value)
+
+
+@pytest.mark.parametrize("name,text", [("bad.toml", "[learner\nlr = "), ("bad.json", "{not json")])
+def test_file_unparsable(tmp_path, name, text):
+    path = write(tmp_path, text, name)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(path) in str(err.value)
+
+
+def test_file_missing(tmp_path):
+    path = tmp_path / "nope.toml"
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(path) in str(err.value)
+
+
+# ---------------------------------------------------------------- errors from overrides
+
+
+@pytest.mark.parametrize("item,needle", [
+    ("bogus.x=1", "bogus"),
+    ("learner.nope=1", "learner.nope"),
+    ("learner.lr=fast", "learner.lr"),
+    ("learner.batch_size=1.5", "learner.batch_size"),
+    ("run.stop_when_solved=1", "run.stop_when_solved"),
+    ("network.hidden=[1, 2.5]", "network.hidden[1]"),
+])
+def test_override_errors_name_the_field(item, needle):
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides=[item])
+    assert needle in str(err.value)
+    assert "--set" in str(err.value)
+
+
+@pytest.mark.parametrize("item", ["learnerlr=1", "learner.lr", "=3", "learner.lr 3"])
+def test_override_malformed(item):
+    with pytest.raises(ConfigError, match="section.key=value"):
+        load_config(overrides=[item])
+
+
+@pytest.mark.parametrize("item,field", [("learner.lr=-1", "learner.lr"), ("control.window=5", "control.window"),
+                                        ("learner.udwer_human_share=1.0", "learner.udwer_human_share")])
+def test_override_out_of_range(item, field):
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides=[item])
+    assert field in str(err.value)
+
+
+def test_override_out_of_range_with_file_names_file_and_field(tmp_path):
+    path = write(tmp_path, "[run]\nseed = 1\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path, ["learner.gamma=2.0"])
+    assert "learner.gamma" in str(err.value)
+    assert str(path) in str(err.value)
