@@ -47,6 +47,22 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--listen", default=DEFAULT_ENDPOINT, help="endpoint of the embedded router")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+    study = sub.add_parser("study", help="every (method, seed) as a full run, resumable; then the report")
+    study.add_argument("--algos", default=",".join(ALGOS), help="comma-separated methods")
+    study.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,5")
+    study.add_argument("--steps", type=int, help="env steps per run (run.steps)")
+    study.add_argument("--episodes", type=int, help="training episodes per run at most (run.max_episodes)")
+    study.add_argument("--expert", choices=EXPERTS, help="expert.backend")
+    study.add_argument("--config", help="base run config (TOML or JSON)")
+    study.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    study.add_argument("--out", required=True, help="study directory (one run directory per method and seed)")
+    study.add_argument("--log-level", default="INFO")
+
+    report = sub.add_parser("report", help="figures 3-5 and report.md from run or study directories")
+    report.add_argument("paths", nargs="+", help="run directories or study directories")
+    report.add_argument("--out", help="output directory (default: the first path)")
+    report.add_argument("--log-level", default="INFO")
+
     router = sub.add_parser("router", help="a Zenoh router (Python session in router mode)")
     router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     router.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="other routers")
@@ -88,6 +104,28 @@ def main(argv: list[str] | None = None) -> int:
             from deploy.router import main as router_main
 
             return router_main(args.listen or [DEFAULT_ENDPOINT], args.connect, args.zenoh_config)
+        if args.command == "report":
+            from deploy.report import write_report
+
+            try:
+                print(write_report([Path(p) for p in args.paths], Path(args.out or args.paths[0])))
+            except FileNotFoundError as exc:
+                print(f"udwer report: {exc}", file=sys.stderr)
+                return 2
+            return 0
+        if args.command == "study":
+            from deploy.study import parse_seeds, run_study
+
+            algos = args.algos.split(",")
+            unknown = sorted(set(algos) - set(ALGOS))
+            if unknown:
+                raise ConfigError(f"--algos: unknown {unknown}, known {list(ALGOS)}")
+            extra = [f"run.steps={args.steps}"] if args.steps else []
+            extra += [f"run.max_episodes={args.episodes}"] if args.episodes else []
+            extra += [f'expert.backend="{args.expert}"'] if args.expert else []
+            load_config(args.config, [*args.overrides, *extra])
+            print(run_study(algos, parse_seeds(args.seeds), Path(args.out), args.config, [*args.overrides, *extra]))
+            return 0
         overrides = _run_overrides(args) if args.command == "run" else args.overrides
         cfg = load_config(args.config, overrides)
     except ConfigError as exc:

@@ -63,6 +63,13 @@ class Child:
                 "exit_code": self.exit_code, "restarts": self.restarts, "log": str(self.log_path)}
 
 
+def free_endpoint() -> str:
+    """A loopback TCP endpoint on a port the OS just reported free."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+
+
 def tcp_address(endpoint: str) -> tuple[str, int] | None:
     proto, _, rest = endpoint.partition("/")
     host, _, port = rest.rpartition(":")

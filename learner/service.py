@@ -150,6 +150,8 @@ class Learner:
             self.recent_returns.append(msg.ret)
             self.episode_log.write({**{k: getattr(msg, k) for k in msg.SCHEMA}, "learner_env_steps": self.replay.inserted,
                                     "wall_time": time.time()})
+            if 0 < self.cfg.run.max_episodes <= self.episodes:
+                self.broadcast_stop("episode budget")
         elif isinstance(msg, ActorStatus):
             self.status[msg.actor_id] = msg
         elif isinstance(msg, EvalResult):

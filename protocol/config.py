@@ -28,6 +28,7 @@ class RunSection:
     algo: str = "udwer"
     seed: int = 0
     steps: int = 150_000
+    max_episodes: int = 0
     actors: int = 1
     stop_when_solved: bool = True
     solve_threshold: float = 200.0
@@ -36,6 +37,7 @@ class RunSection:
         return {
             "algo": "" if self.algo in ALGOS else f"must be one of {ALGOS}",
             "steps": "" if self.steps > 0 else "must be > 0",
+            "max_episodes": "" if self.max_episodes >= 0 else "must be >= 0 (0: no episode budget)",
             "actors": "" if 1 <= self.actors <= 64 else "must be in 1..64",
             "seed": "" if self.seed >= 0 else "must be >= 0",
         }

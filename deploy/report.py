@@ -1,0 +1,218 @@
+"""``udwer report``: the paper's figures 3-5 and Table 1 from run directories' logs alone.
+
+A run directory holds ``summary.json`` (method, seed, evaluations), ``episodes.jsonl`` (every training
+episode in arrival order) and ``evals.jsonl``. Runs are grouped by method; seeds give the confidence
+intervals.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import statistics
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+TABLE1_EPISODES = 4000
+SMOOTH = 20
+RATE_WINDOW = 50
+HUMAN_GUIDED = ("udwer", "eq5", "uniform", "phil")
+
+
+@dataclasses.dataclass
+class Run:
+    path: Path
+    algo: str
+    seed: int
+    summary: dict
+    episodes: list[dict]
+
+    @property
+    def solve_threshold(self) -> float:
+        return self.summary["config"]["run"]["solve_threshold"]
+
+
+def find_runs(paths: list[Path]) -> list[Run]:
+    """Every run directory at or below the given paths (a study directory or single runs)."""
+    runs = []
+    for root in paths:
+        for summary_path in sorted({*root.glob("summary.json"), *root.glob("**/summary.json")}):
+            summary = json.loads(summary_path.read_text())
+            episodes_path = summary_path.parent / "episodes.jsonl"
+            episodes = [json.loads(line) for line in episodes_path.read_text().splitlines()] if episodes_path.exists() else []
+            runs.append(Run(summary_path.parent, summary["config"]["run"]["algo"], summary["config"]["run"]["seed"],
+                            summary, episodes))
+    if not runs:
+        raise FileNotFoundError(f"no summary.json under {', '.join(map(str, paths))}")
+    return runs
+
+
+def by_algo(runs: list[Run]) -> dict[str, list[Run]]:
+    order = ["udwer", "eq5", "uniform", "phil", "ddqn"]
+    groups: dict[str, list[Run]] = {}
+    for run in sorted(runs, key=lambda r: (order.index(r.algo) if r.algo in order else len(order), r.algo, r.seed)):
+        groups.setdefault(run.algo, []).append(run)
+    return groups
+
+
+def moving_average(values: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over up to ``window`` values (shorter at the start)."""
+    csum = np.cumsum(np.insert(values.astype(np.float64), 0, 0.0))
+    idx = np.arange(1, len(values) + 1)
+    lo = np.maximum(idx - window, 0)
+    return (csum[idx] - csum[lo]) / (idx - lo)
+
+
+def mean_ci(curves: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and 95 % normal-approximation interval across seeds, over the episodes all seeds reached."""
+    n = min(len(c) for c in curves)
+    stack = np.stack([c[:n] for c in curves])
+    mean = stack.mean(axis=0)
+    half = 1.96 * stack.std(axis=0, ddof=1) / math.sqrt(len(curves)) if len(curves) > 1 else np.zeros(n)
+    return mean, mean - half, mean + half
+
+
+def outcome_counts(run: Run, limit: int = TABLE1_EPISODES) -> dict[str, int]:
+    counts = {"win": 0, "overtime": 0, "lose": 0}
+    for episode in run.episodes[:limit]:
+        counts[episode["outcome"]] += 1
+    return counts
+
+
+def expert_steps_until(run: Run, env_steps: int | None) -> int | None:
+    """Expert steps in the training episodes the learner had received by ``env_steps``."""
+    if env_steps is None:
+        return None
+    return sum(e["expert_steps"] for e in run.episodes if e["learner_env_steps"] <= env_steps)
+
+
+def fig3_returns(groups: dict[str, list[Run]], out: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for algo, runs in groups.items():
+        curves = [moving_average(np.array([e["ret"] for e in r.episodes]), SMOOTH) for r in runs if r.episodes]
+        if not curves:
+            continue
+        mean, lo, hi = mean_ci(curves)
+        x = np.arange(1, len(mean) + 1)
+        ax.plot(x, mean, label=f"{algo} (n={len(curves)})")
+        ax.fill_between(x, lo, hi, alpha=0.2)
+    ax.axhline(200, color="grey", linestyle=":", linewidth=1, label="solved (200)")
+    ax.set(xlabel="training episode", ylabel=f"episode return (moving average of {SMOOTH})",
+           title="Return during training, mean and 95 % CI across seeds")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    path = out / "fig3_returns.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def fig4_outcomes(groups: dict[str, list[Run]], out: Path) -> Path:
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    for algo, runs in groups.items():
+        for ax, outcome in zip(axes, ("win", "lose")):
+            curves = [moving_average(np.array([e["outcome"] == outcome for e in r.episodes], float), RATE_WINDOW)
+                      for r in runs if r.episodes]
+            if curves:
+                mean, lo, hi = mean_ci(curves)
+                x = np.arange(1, len(mean) + 1)
+                ax.plot(x, 100 * mean, label=algo)
+                ax.fill_between(x, 100 * lo, 100 * hi, alpha=0.15)
+    for ax, name in zip(axes, ("success (landed, +100)", "crash (−100)")):
+        ax.set(xlabel="training episode", title=f"{name} rate, last {RATE_WINDOW} episodes")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    axes[0].set_ylabel("rate (%)")
+    path = out / "fig4_outcomes.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def fig5_guidance(groups: dict[str, list[Run]], out: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for algo, runs in groups.items():
+        if algo not in HUMAN_GUIDED:
+            continue
+        curves = []
+        for r in runs:
+            if not r.episodes:
+                continue
+            expert = np.array([e["expert_steps"] for e in r.episodes], float)
+            length = np.array([e["length"] for e in r.episodes], float)
+            window = RATE_WINDOW
+            curves.append(moving_average(expert, window) / moving_average(length, window))
+        if curves:
+            mean, lo, hi = mean_ci(curves)
+            x = np.arange(1, len(mean) + 1)
+            ax.plot(x, 100 * mean, label=algo)
+            ax.fill_between(x, 100 * lo, 100 * hi, alpha=0.2)
+    ax.set(xlabel="training episode", ylabel=f"expert share of steps (%), last {RATE_WINDOW} episodes",
+           title="Human guidance cost during training")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    path = out / "fig5_guidance.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _median(values: list) -> str:
+    """Median with "not solved" (None) counted as infinitely late."""
+    if not values:
+        return "-"
+    middle = statistics.median([math.inf if v is None else v for v in values])
+    return "not solved" if math.isinf(middle) else f"{middle:,.0f}"
+
+
+def report_markdown(groups: dict[str, list[Run]], figures: list[Path]) -> str:
+    lines = ["# udwer study report", "",
+             f"Runs: {sum(len(r) for r in groups.values())} ({', '.join(f'{a}: {len(r)}' for a, r in groups.items())}).",
+             "", f"## Table 1: training episode outcomes (first {TABLE1_EPISODES} episodes of each run, or all if fewer)", "",
+             "| method | runs | episodes | win | overtime | lose | win % | overtime % | lose % |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for algo, runs in groups.items():
+        counts = {"win": 0, "overtime": 0, "lose": 0}
+        for run in runs:
+            for k, v in outcome_counts(run).items():
+                counts[k] += v
+        total = sum(counts.values())
+        pct = {k: 100 * v / total if total else 0.0 for k, v in counts.items()}
+        lines.append(f"| {algo} | {len(runs)} | {total} | {counts['win']} | {counts['overtime']} | {counts['lose']} | "
+                     f"{pct['win']:.2f} | {pct['overtime']:.2f} | {pct['lose']:.2f} |")
+    lines += ["", "## Solving: greedy agent alone, 100-episode evaluation mean ≥ 200", "",
+              "| method | env steps to solve, per seed | median | expert steps to solve, per seed | median | "
+              "expert share of training | final greedy eval (mean ± std) | wall time (s, mean) |",
+              "|---|---|---|---|---|---|---|---|"]
+    for algo, runs in groups.items():
+        solved = [r.summary["solved_at_env_steps"] for r in runs]
+        expert = [expert_steps_until(r, s) for r, s in zip(runs, solved)]
+        finals = [r.summary["final_eval"] for r in runs if r.summary.get("final_eval")]
+        final_txt = ", ".join(f"{f['mean_return']:.0f} ± {f['std_return']:.0f}" for f in finals) or "-"
+        share = statistics.mean(r.summary["expert_share"] for r in runs)
+        fmt = lambda v: "-" if v is None else f"{v:,}"  # noqa: E731
+        lines.append(f"| {algo} | {', '.join(fmt(s) for s in solved)} | {_median(solved)} | "
+                     f"{', '.join(fmt(e) for e in expert)} | {_median(expert)} | {100 * share:.1f} % | {final_txt} | "
+                     f"{statistics.mean(r.summary['wall_seconds'] for r in runs):.0f} |")
+    lines += ["", "Seeds: " + "; ".join(f"{a}: {', '.join(str(r.seed) for r in runs)}" for a, runs in groups.items()),
+              "", "## Figures", ""]
+    lines += [f"![{p.stem}]({p.name})" for p in figures]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(paths: list[Path], out: Path) -> Path:
+    out.mkdir(parents=True, exist_ok=True)
+    groups = by_algo(find_runs(paths))
+    figures = [fig3_returns(groups, out), fig4_outcomes(groups, out), fig5_guidance(groups, out)]
+    path = out / "report.md"
+    path.write_text(report_markdown(groups, figures))
+    return path

@@ -1,0 +1,63 @@
+"""``udwer study`` and ``udwer report`` on tiny budgets: real runs, figures, and Table 1 from the logs."""
+
+from __future__ import annotations
+
+import json
+import re
+
+from conftest import SMALL_RUN, run_udwer
+
+from deploy.report import find_runs, outcome_counts
+
+
+def table1_rows(report: str) -> dict[str, list[str]]:
+    section = report.split("## Table 1", 1)[1].split("##", 1)[0]
+    rows = [line.strip("|").split("|") for line in section.splitlines() if line.startswith("| ") and "---" not in line]
+    return {cells[0].strip(): [c.strip() for c in cells] for cells in rows[1:]}
+
+
+def test_study_runs_every_method_and_seed_then_reports(tmp_path):
+    out = tmp_path / "study"
+    args = ["study", "--algos", "udwer,ddqn", "--seeds", "0-1", "--steps", "1200", "--out", str(out),
+            *SMALL_RUN]
+    result, _, _ = run_udwer(args, out, timeout=900)
+    assert result.returncode == 0, result.stdout
+    runs = sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert runs == ["ddqn-s0", "ddqn-s1", "udwer-s0", "udwer-s1"]
+    for name in runs:
+        summary = json.loads((out / name / "summary.json").read_text())
+        assert summary["status"] == "ok" and summary["env_steps"] == 1200
+        assert summary["config"]["run"]["stop_when_solved"] is False
+    for figure in ("fig3_returns.png", "fig4_outcomes.png", "fig5_guidance.png"):
+        assert (out / figure).stat().st_size > 10_000
+    report = (out / "report.md").read_text()
+    rows = table1_rows(report)
+    assert set(rows) == {"udwer", "ddqn"}
+    for algo, cells in rows.items():
+        expected = {"win": 0, "overtime": 0, "lose": 0}
+        for name in runs:
+            if name.startswith(algo):
+                for line in (out / name / "episodes.jsonl").read_text().splitlines():
+                    expected[json.loads(line)["outcome"]] += 1
+        runs_n, episodes, win, overtime, lose = (int(c) for c in cells[1:6])
+        assert runs_n == 2
+        assert (win, overtime, lose) == (expected["win"], expected["overtime"], expected["lose"])
+        assert episodes == sum(expected.values()) > 0
+    assert re.search(r"\| udwer \| .* \| \d+\.\d % \|", report)
+
+    mtimes = {name: (out / name / "summary.json").stat().st_mtime for name in runs}
+    again, _, _ = run_udwer(args, out, timeout=300)
+    assert again.returncode == 0, again.stdout
+    assert {name: (out / name / "summary.json").stat().st_mtime for name in runs} == mtimes
+
+
+def test_table1_counts_only_the_first_episodes(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    episodes = [{"outcome": o, "ret": 0.0, "expert_steps": 0, "length": 10, "learner_env_steps": 10 * i}
+                for i, o in enumerate(["win", "lose", "overtime", "win", "win"])]
+    (run / "episodes.jsonl").write_text("".join(json.dumps(e) + "\n" for e in episodes))
+    (run / "summary.json").write_text(json.dumps({"config": {"run": {"algo": "udwer", "seed": 0}}}))
+    (found,) = find_runs([tmp_path])
+    assert outcome_counts(found, limit=3) == {"win": 1, "lose": 1, "overtime": 1}
+    assert outcome_counts(found) == {"win": 3, "lose": 1, "overtime": 1}
