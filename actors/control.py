@@ -69,6 +69,10 @@ class ControlTransfer:
             return False
         return True
 
+    @property
+    def budget_left(self) -> bool:
+        return self.used < self.budget
+
     def record_step(self, expert: bool) -> None:
         """Who acted in the step just decided (an expert that did not answer counts as the agent)."""
         if len(self.recent_expert) == self.recent_expert.maxlen:

@@ -20,11 +20,12 @@ class ExpertClient:
         self.timeouts = 0
         self.protocol_errors = 0
 
-    def ask(self, actor_id: int, episode: int, step: int, obs: np.ndarray, agent_action: int, b: float) -> int | None:
-        """The expert's action, or None if no valid answer came within the timeout."""
+    def ask(self, actor_id: int, episode: int, step: int, obs: np.ndarray, agent_action: int, b: float,
+            kind: str = "takeover") -> InterventionReply | None:
+        """The expert's reply, or None if no valid answer came within the timeout."""
         request = InterventionRequest(actor_id=actor_id, episode=episode, step=step,
                                       obs=np.asarray(obs, np.float32), agent_action=int(agent_action),
-                                      b=float(b), n_actions=self.n_actions)
+                                      b=float(b), n_actions=self.n_actions, kind=kind)
         for reply in self.querier.get(payload=encode(request)):
             if reply.ok is None:
                 continue
@@ -35,7 +36,7 @@ class ExpertClient:
                 log.warning("bad expert reply: %s", exc)
                 continue
             if answer.action < self.n_actions:
-                return answer.action
+                return answer
             self.protocol_errors += 1
             log.warning("expert replied with action %d of %d", answer.action, self.n_actions)
         self.timeouts += 1

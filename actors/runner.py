@@ -91,19 +91,26 @@ class TrainingActor:
         return False
 
     def _choose(self, obs: np.ndarray, episode: int, t: int) -> tuple[int, float, bool, int]:
-        """(action, b, human, agent_action) for one step (eqs. 1-3, then ε on agent steps)."""
+        """(action, b, human, agent_action) for one step (eqs. 1-3, then ε on agent steps).
+
+        ``phil`` asks the expert about every step and lets it decide to take over (PHIL's human
+        supervisor); every other method hands over only at b ≥ λ."""
         u = self.cfg.uncertainty
         q_det, q_mc = self.policy.mc_q_values(obs, u.passes, self.rng)
         agent_action = int(np.argmax(q_det))
         b = decision_uncertainty(q_mc, agent_action, u.scalar, u.tau_inv)
         global_t = self.steps * self.cfg.run.actors
         if self.expert is not None:
-            expert_action = None
-            if self.control.expert_acts(b, global_t):
-                expert_action = self.expert.ask(self.actor_id, episode, t, obs, agent_action, b)
-            self.control.record_step(expert_action is not None)
-            if expert_action is not None:
-                return expert_action, b, True, agent_action
+            reply = None
+            if self.cfg.run.algo == "phil":
+                if self.control.budget_left:
+                    reply = self.expert.ask(self.actor_id, episode, t, obs, agent_action, b, kind="watch")
+            elif self.control.expert_acts(b, global_t):
+                reply = self.expert.ask(self.actor_id, episode, t, obs, agent_action, b)
+            takes_over = reply is not None and reply.intervene
+            self.control.record_step(takes_over)
+            if takes_over:
+                return reply.action, b, True, agent_action
         e = self.cfg.exploration
         if self.rng.random() < linear_schedule(e.eps_start, e.eps_end, e.eps_decay_steps, global_t):
             return int(self.rng.integers(self.n_actions)), b, False, agent_action

@@ -68,6 +68,27 @@ class NoisyExpert:
         return action
 
 
+def lander_in_danger(obs: np.ndarray) -> bool:
+    """The simulated PHIL supervisor's judgement of a LunarLander state as risky.
+
+    Risky: tilted (|angle| > 0.2 rad) or spinning (|angular velocity| > 0.4), drifting off the pad
+    (|x| > 0.5), or close to the ground (y < 0.5) while falling fast (vertical speed < −0.3).
+    """
+    x, y, _, vy, angle, spin = (float(v) for v in obs[:6])
+    return abs(angle) > 0.2 or abs(spin) > 0.4 or abs(x) > 0.5 or (y < 0.5 and vy < -0.3)
+
+
+def takes_over(request: InterventionRequest, expert_action: int) -> bool:
+    """Whether the expert acts for this request.
+
+    A takeover request (b ≥ λ, eq. 3) always gets the expert's action. A watch request (PHIL) gets it
+    only when the expert disagrees with the agent's proposed action in a state it judges risky.
+    """
+    if request.kind == "takeover":
+        return True
+    return expert_action != request.agent_action and lander_in_danger(request.obs)
+
+
 def make_expert(backend: str, env_id: str, delay_steps: int, wrong_rate: float, seed: int) -> Expert:
     if backend == "heuristic":
         return HeuristicExpert(env_id)

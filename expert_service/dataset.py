@@ -22,6 +22,7 @@ class ExpertDataset(NamedTuple):
     agent_action: np.ndarray
     b: np.ndarray
     action: np.ndarray
+    intervene: np.ndarray
     wall_time: np.ndarray
 
     def __len__(self) -> int:
@@ -35,10 +36,10 @@ class AnswerRecorder:
         self._file = path.open("ab")
         self.count = 0
 
-    def record(self, request: InterventionRequest, action: int, wall_time: float) -> None:
+    def record(self, request: InterventionRequest, action: int, intervene: bool, wall_time: float) -> None:
         self._file.write(msgpack.packb([request.actor_id, request.episode, request.step,
                                         request.obs.astype(np.float32).tobytes(), request.agent_action,
-                                        request.b, action, wall_time]))
+                                        request.b, action, intervene, wall_time]))
         self.count += 1
         if self.count % 256 == 0:
             self._file.flush()
@@ -55,10 +56,11 @@ def load_dataset(path: str | Path) -> ExpertDataset:
     for file in files:
         with file.open("rb") as fh:
             rows.extend(msgpack.Unpacker(fh, raw=False))
-    cols = list(zip(*rows)) if rows else [()] * 8
+    cols = list(zip(*rows)) if rows else [()] * 9
     obs = [np.frombuffer(o, np.float32) for o in cols[3]]
     return ExpertDataset(
         actor_id=np.asarray(cols[0], np.int64), episode=np.asarray(cols[1], np.int64),
         step=np.asarray(cols[2], np.int64), obs=np.stack(obs) if obs else np.zeros((0, 0), np.float32),
         agent_action=np.asarray(cols[4], np.int64), b=np.asarray(cols[5], np.float32),
-        action=np.asarray(cols[6], np.int64), wall_time=np.asarray(cols[7], np.float64))
+        action=np.asarray(cols[6], np.int64), intervene=np.asarray(cols[7], bool),
+        wall_time=np.asarray(cols[8], np.float64))

@@ -40,7 +40,8 @@ def main(cfg: Config, run_id: str, connect: list[str], expert_id: str = "0", run
             while not stop.wait(cfg.transport.metrics_every_s):
                 session.put(keys.metrics("expert", expert_id), encode(Metrics(
                     role="expert", id=expert_id,
-                    values={"answers": service.answers, "protocol_errors": service.protocol_errors})))
+                    values={"answers": service.answers, "interventions": service.interventions,
+                            "protocol_errors": service.protocol_errors})))
         finally:
             control.undeclare()
             service.close()

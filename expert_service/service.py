@@ -12,7 +12,7 @@ from protocol.codec import ProtocolError, decode, encode
 from protocol.keys import Keys
 from protocol.messages import InterventionReply, InterventionRequest
 
-from expert_service.backends import Expert
+from expert_service.backends import Expert, takes_over
 from expert_service.dataset import AnswerRecorder
 
 log = logging.getLogger(__name__)
@@ -25,6 +25,7 @@ class ExpertService:
                  recorder: AnswerRecorder | None) -> None:
         self.expert, self.expert_id, self.recorder = expert, expert_id, recorder
         self.answers = 0
+        self.interventions = 0
         self.protocol_errors = 0
         self._lock = threading.Lock()
         self.queryable = session.declare_queryable(keys.expert_act, self._on_query)
@@ -44,11 +45,13 @@ class ExpertService:
                 return
             with self._lock:
                 action = self.expert.act(request)
+                intervene = takes_over(request, action)
                 self.answers += 1
+                self.interventions += intervene
                 if self.recorder is not None:
-                    self.recorder.record(request, action, time.time())
-            query.reply(query.key_expr, encode(InterventionReply(action=action, expert_id=self.expert_id,
-                                                                 backend=self.expert.name)))
+                    self.recorder.record(request, action, intervene, time.time())
+            query.reply(query.key_expr, encode(InterventionReply(action=action, intervene=intervene,
+                                                                 expert_id=self.expert_id, backend=self.expert.name)))
         finally:
             query.drop()
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -23,16 +24,31 @@ def double_q_target(online: nn.Module, target: nn.Module, reward: torch.Tensor, 
         return reward + discount * (1.0 - terminated) * target(next_obs).gather(1, next_action).squeeze(1)
 
 
+def large_margin_loss(q_all: torch.Tensor, expert_action: torch.Tensor, margin: float) -> torch.Tensor:
+    """DQfD's imitation term per sample: max_a [Q(s, a) + l(a_E, a)] − Q(s, a_E), l = margin off a_E."""
+    margins = torch.full_like(q_all, margin).scatter(1, expert_action[:, None], 0.0)
+    return (q_all + margins).max(dim=1).values - q_all.gather(1, expert_action[:, None]).squeeze(1)
+
+
+class UpdateResult(NamedTuple):
+    stats: dict[str, float]
+    td_abs: np.ndarray
+    advantage: np.ndarray
+
+
 class DDQN:
     """Online and target Q-networks; one :meth:`update` is one gradient step on one batch.
 
     Eq. 6: L = mean_i ω_i·N · ℓ(y_i − Q(s_i, a_i; θ)) with ℓ the squared error (``mse``, the paper) or
     the Huber loss (``huber``, DQN's usual choice). Q(s_i, a_i) is computed with dropout on (the
-    network is trained as the MC-dropout model it is sampled as); targets with dropout off.
+    network is trained as the MC-dropout model it is sampled as); targets with dropout off. With
+    ``margin_weight`` > 0 (the PHIL baseline) the expert rows add ``margin_weight`` times the
+    weighted large-margin loss, averaged over the batch.
     """
 
     def __init__(self, obs_dim: int, n_actions: int, hidden: list[int], dropout: float, lr: float,
-                 loss: str, grad_clip: float, target_update_every: int, seed: int) -> None:
+                 loss: str, grad_clip: float, target_update_every: int, seed: int,
+                 margin: float = 0.8, margin_weight: float = 0.0) -> None:
         torch.manual_seed(seed)
         self.online = QNetwork(obs_dim, n_actions, hidden, dropout)
         self.target = copy.deepcopy(self.online).eval()
@@ -40,19 +56,29 @@ class DDQN:
         self.loss_fn = nn.functional.smooth_l1_loss if loss == "huber" else nn.functional.mse_loss
         self.grad_clip = grad_clip
         self.target_update_every = target_update_every
+        self.margin, self.margin_weight = margin, margin_weight
         self.updates = 0
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def update(self, batch: Batch) -> UpdateResult:
+        """One step; returns stats, |δ_i| and Q(s_i, a_i) − Q(s_i, agent_action_i) for priorities."""
         obs = torch.from_numpy(batch.obs)
         next_obs = torch.from_numpy(batch.next_obs)
         reward = torch.from_numpy(batch.reward)
         terminated = torch.from_numpy(batch.terminated.astype(np.float32))
         weight = torch.from_numpy(batch.weight)
+        action = torch.from_numpy(batch.action)
         self.online.eval()
         y = double_q_target(self.online, self.target, reward, next_obs, terminated, torch.from_numpy(batch.discount))
         self.online.train()
-        q = self.online(obs).gather(1, torch.from_numpy(batch.action)[:, None]).squeeze(1)
+        q_all = self.online(obs)
+        q = q_all.gather(1, action[:, None]).squeeze(1)
         loss = (weight * self.loss_fn(q, y, reduction="none")).mean()
+        stats = {}
+        if self.margin_weight > 0 and batch.human.any():
+            human = torch.from_numpy(batch.human)
+            imitation = (weight[human] * large_margin_loss(q_all[human], action[human], self.margin)).sum() / len(q)
+            loss = loss + self.margin_weight * imitation
+            stats["margin_loss"] = float(imitation.detach())
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.online.parameters(), self.grad_clip)
@@ -60,7 +86,11 @@ class DDQN:
         self.updates += 1
         if self.updates % self.target_update_every == 0:
             self.target.load_state_dict(self.online.state_dict())
-        return {"loss": float(loss.detach()), "q_mean": float(q.detach().mean())}
+        with torch.no_grad():
+            td_abs = (y - q).abs().numpy()
+            advantage = (q - q_all.gather(1, torch.from_numpy(batch.agent_action)[:, None]).squeeze(1)).numpy()
+        stats.update(loss=float(loss.detach()), q_mean=float(q.detach().mean()))
+        return UpdateResult(stats, td_abs, advantage)
 
     def state_dict(self) -> dict:
         return {"online": self.online.state_dict(), "target": self.target.state_dict(),

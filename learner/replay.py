@@ -8,6 +8,7 @@ import numpy as np
 
 from protocol.messages import TransitionChunk
 
+from learner.sampling import Sampler, UniformSampler
 from learner.weighting import Weighting
 
 
@@ -20,19 +21,24 @@ class Batch(NamedTuple):
     discount: np.ndarray
     weight: np.ndarray
     human: np.ndarray
+    agent_action: np.ndarray
     index: np.ndarray
 
 
 class ReplayBuffer:
-    """Ring buffer of ``capacity`` transitions; ``weighting`` sees every write and overwrite.
+    """Ring buffer of ``capacity`` transitions; ``weighting`` and ``sampler`` see every write.
+
+    A batch's loss weights are the weighting's N·ω_i (eq. 5 and variants) times the sampler's
+    importance weights (1 for uniform sampling).
 
     Truncated transitions are stored as not terminated, so the target bootstraps through a time limit
     and stops only at a true terminal state.
     """
 
-    def __init__(self, capacity: int, obs_dim: int, weighting: Weighting) -> None:
+    def __init__(self, capacity: int, obs_dim: int, weighting: Weighting, sampler: Sampler | None = None) -> None:
         self.capacity = capacity
         self.weighting = weighting
+        self.sampler = sampler or UniformSampler()
         self.obs = np.zeros((capacity, obs_dim), np.float32)
         self.next_obs = np.zeros((capacity, obs_dim), np.float32)
         self.action = np.zeros(capacity, np.int64)
@@ -66,16 +72,18 @@ class ReplayBuffer:
         self.agent_action[idx] = chunk.agent_action
         self.policy_version[idx] = chunk.policy_version
         self.weighting.insert(chunk.b, chunk.human)
+        self.sampler.on_write(idx)
         self.cursor = int((self.cursor + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
         self.inserted += n
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
-        idx = rng.integers(0, self.size, size=batch_size)
+    def sample(self, batch_size: int, rng: np.random.Generator, step: int = 0) -> Batch:
+        idx, importance = self.sampler.sample(self.size, batch_size, rng, step)
         human = self.human[idx]
+        weight = self.weighting.weights(self.b[idx], human) * importance
         return Batch(obs=self.obs[idx], action=self.action[idx], reward=self.reward[idx],
                      next_obs=self.next_obs[idx], terminated=self.terminated[idx], discount=self.discount[idx],
-                     weight=self.weighting.weights(self.b[idx], human), human=human, index=idx)
+                     weight=weight, human=human, agent_action=self.agent_action[idx], index=idx)
 
     @property
     def human_fraction(self) -> float:

@@ -35,6 +35,7 @@ from learner.checkpoint import save_checkpoint
 from learner.ddqn import DDQN
 from learner.rate_limiter import RateLimiter
 from learner.replay import ReplayBuffer
+from learner.sampling import PrioritizedSampler, phil_priority
 from learner.weighting import make_weighting
 
 log = logging.getLogger(__name__)
@@ -78,10 +79,14 @@ class Learner:
         obs_dim, n_actions = int(probe.observation_space.shape[0]), int(probe.action_space.n)
         probe.close()
         L = cfg.learner
+        phil = cfg.run.algo == "phil"
         self.ddqn = DDQN(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, L.lr, L.loss,
-                         L.grad_clip, L.target_update_every, cfg.run.seed)
+                         L.grad_clip, L.target_update_every, cfg.run.seed, margin=L.phil_margin,
+                         margin_weight=L.phil_margin_weight if phil else 0.0)
+        sampler = PrioritizedSampler(L.buffer_size, L.per_alpha, L.per_beta, L.per_beta_steps, L.per_eps) if phil else None
         self.replay = ReplayBuffer(L.buffer_size, obs_dim,
-                                   make_weighting(cfg.run.algo, L.udwer_alpha, L.udwer_clip, L.udwer_human_share))
+                                   make_weighting(cfg.run.algo, L.udwer_alpha, L.udwer_clip, L.udwer_human_share),
+                                   sampler)
         self.limiter = RateLimiter(L.updates_per_insert, L.learning_starts, L.tolerance)
         self.rng = np.random.default_rng(cfg.run.seed)
         self.ledgers = {i: ActorLedger() for i in range(cfg.run.actors)}
@@ -228,7 +233,12 @@ class Learner:
     def _train(self) -> None:
         L = self.cfg.learner
         for _ in range(min(UPDATES_PER_PASS, self.limiter.updates_due(self.replay.inserted, self.ddqn.updates))):
-            self.last_loss = self.ddqn.update(self.replay.sample(L.batch_size, self.rng))
+            batch = self.replay.sample(L.batch_size, self.rng, self.ddqn.updates)
+            result = self.ddqn.update(batch)
+            if self.replay.sampler.prioritized:
+                self.replay.sampler.update(batch.index, phil_priority(result.td_abs, result.advantage, batch.human,
+                                                                      L.phil_adv_clip))
+            self.last_loss = result.stats
             if self.ddqn.updates % L.weights_every == 0:
                 self.version += 1
                 self.publish_weights(final=False)

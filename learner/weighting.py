@@ -144,6 +144,6 @@ def make_weighting(algo: str, alpha: float, clip: float, human_share: float) -> 
         return UdwerWeighting(alpha, clip, human_share)
     if algo == "eq5":
         return Eq5Weighting()
-    if algo in ("uniform", "ddqn"):
+    if algo in ("uniform", "ddqn", "phil"):
         return UniformWeighting()
     raise ValueError(f"no weighting for algorithm {algo!r}")

@@ -14,7 +14,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-ALGOS = ("udwer", "eq5", "uniform", "ddqn")
+ALGOS = ("udwer", "eq5", "uniform", "phil", "ddqn")
 EXPERTS = ("heuristic", "noisy")
 
 
@@ -123,7 +123,10 @@ class ExpertSection:
 
 @dataclasses.dataclass
 class LearnerSection:
-    """Training settings; ``gamma`` and ``n_step`` are also read by the actors, which form the returns."""
+    """Training settings; ``gamma`` and ``n_step`` are also read by the actors, which form the returns.
+
+    ``per_*`` (prioritised replay) and ``phil_*`` (margin loss, priority bonus clip) apply to ``phil`` only.
+    """
 
     lr: float = 1e-3
     gamma: float = 0.99
@@ -141,9 +144,23 @@ class LearnerSection:
     udwer_clip: float = 2.0
     udwer_human_share: float = 0.3
     checkpoint_every: int = 10_000
+    per_alpha: float = 0.6
+    per_beta: float = 0.4
+    per_beta_steps: int = 100_000
+    per_eps: float = 0.01
+    phil_margin: float = 0.8
+    phil_margin_weight: float = 1.0
+    phil_adv_clip: float = 5.0
 
     def check(self) -> dict[str, str]:
         return {
+            "per_alpha": "" if 0 <= self.per_alpha <= 1 else "must be in [0, 1]",
+            "per_beta": "" if 0 <= self.per_beta <= 1 else "must be in [0, 1]",
+            "per_beta_steps": "" if self.per_beta_steps >= 0 else "must be >= 0",
+            "per_eps": "" if self.per_eps > 0 else "must be > 0",
+            "phil_margin": "" if self.phil_margin >= 0 else "must be >= 0",
+            "phil_margin_weight": "" if self.phil_margin_weight >= 0 else "must be >= 0",
+            "phil_adv_clip": "" if self.phil_adv_clip > 0 else "must be > 0",
             "lr": "" if self.lr > 0 else "must be > 0",
             "gamma": "" if 0 <= self.gamma <= 1 else "must be in [0, 1]",
             "n_step": "" if 1 <= self.n_step <= 100 else "must be in 1..100",

@@ -189,10 +189,16 @@ class PolicyWeights(Message):
 @message
 @dataclasses.dataclass
 class InterventionRequest(Message):
-    """Sent as a query when b ≥ λ (eq. 3): the expert is asked for a_t^H in state ``obs``."""
+    """A query to the expert about state ``obs``.
+
+    ``kind="takeover"``: b ≥ λ (eq. 3), the agent hands control over and the expert must act.
+    ``kind="watch"``: the expert watches every step and itself decides whether to take over (the PHIL
+    baseline); its reply's ``intervene`` says whether it did.
+    """
 
     TYPE = "intervention_request"
     SCHEMA = {
+        "kind": Str(16, ("takeover", "watch")),
         "actor_id": Int(0),
         "episode": Int(0),
         "step": Int(0),
@@ -208,16 +214,18 @@ class InterventionRequest(Message):
     agent_action: int
     b: float
     n_actions: int
+    kind: str = "takeover"
 
 
 @message
 @dataclasses.dataclass
 class InterventionReply(Message):
-    """The expert's action for one request."""
+    """The expert's action for one request; ``intervene`` is False only for a watch it let pass."""
 
     TYPE = "intervention_reply"
-    SCHEMA = {"action": Int(0), "expert_id": Str(64), "backend": Str(32)}
+    SCHEMA = {"action": Int(0), "intervene": Bool(), "expert_id": Str(64), "backend": Str(32)}
     action: int
+    intervene: bool
     expert_id: str
     backend: str
 

@@ -75,8 +75,8 @@ SAMPLES = {
     "PolicyWeights": make_weights,
     "InterventionRequest": lambda: m.InterventionRequest(
         actor_id=0, episode=2, step=41, obs=np.linspace(-1, 1, OBS_DIM, dtype=np.float32), agent_action=3,
-        b=0.75, n_actions=4),
-    "InterventionReply": lambda: m.InterventionReply(action=2, expert_id="expert-0", backend="noisy(heuristic)"),
+        b=0.75, n_actions=4, kind="watch"),
+    "InterventionReply": lambda: m.InterventionReply(action=2, intervene=True, expert_id="expert-0", backend="noisy(heuristic)"),
     "Credits": lambda: m.Credits(actor_id=5, allowed_steps=12345, acked_seq=17),
     "Control": lambda: m.Control(command="stop", reason="budget reached"),
     "EvalResult": lambda: m.EvalResult(weight_version=8, env_steps=50000,
@@ -143,7 +143,7 @@ def test_wire_envelope_form():
 
 
 def test_hand_built_valid_message_decodes():
-    fields = {"action": 1, "expert_id": "e", "backend": "heuristic"}
+    fields = {"action": 1, "intervene": False, "expert_id": "e", "backend": "heuristic"}
     out = decode(pack({"v": PROTOCOL_VERSION, "t": "intervention_reply", "f": fields}), m.InterventionReply)
     assert (out.action, out.expert_id, out.backend) == (1, "e", "heuristic")
 

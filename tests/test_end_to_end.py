@@ -83,3 +83,16 @@ def test_sigint_stops_every_process(tmp_path, endpoint, run_id):
         assert summary["env_steps"] > 300
     finally:
         reap_group(proc)
+
+
+def test_phil_expert_watches_every_step_and_takes_over_sometimes(tmp_path, endpoint, run_id):
+    run_dir = tmp_path / "run"
+    result, summary, leftover = run_udwer(
+        ["run", "--algo", "phil", "--steps", "1500", "--listen", endpoint, "--run-id", run_id,
+         "--run-dir", str(run_dir), "--no-progress", *SMALL_RUN], run_dir, timeout=300)
+    assert result.returncode == 0, result.stdout
+    assert leftover == []
+    assert summary["transitions"]["stored"] == 1500 and summary["transitions"]["lost"] == 0
+    answers = load_dataset(run_dir / "expert")
+    assert len(answers) >= 1400
+    assert 0 < summary["expert_steps"] <= int(answers.intervene.sum()) < len(answers)

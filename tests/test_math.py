@@ -760,9 +760,10 @@ def test_answer_recorder_and_load_dataset_round_trip(tmp_path):
     reqs = [request(step=s, episode=s // 2, actor_id=s % 2, agent_action=s % 4, b=0.25 * s + 0.1) for s in range(5)]
     answers = [3, 1, 0, 2, 2]
     times = [1000.5 + s for s in range(5)]
+    intervened = [True, False, True, True, False]
     rec = AnswerRecorder(tmp_path / "expert" / "e0.msgpack")
-    for r, a, t in zip(reqs, answers, times):
-        rec.record(r, a, t)
+    for r, a, i, t in zip(reqs, answers, intervened, times):
+        rec.record(r, a, i, t)
     rec.close()
     ds = load_dataset(tmp_path / "expert" / "e0.msgpack")
     assert len(ds) == 5
@@ -771,6 +772,7 @@ def test_answer_recorder_and_load_dataset_round_trip(tmp_path):
     np.testing.assert_array_equal(ds.step, [r.step for r in reqs])
     np.testing.assert_array_equal(ds.agent_action, [r.agent_action for r in reqs])
     np.testing.assert_array_equal(ds.action, answers)
+    np.testing.assert_array_equal(ds.intervene, intervened)
     np.testing.assert_array_equal(ds.b, np.array([r.b for r in reqs], np.float32))
     np.testing.assert_array_equal(ds.wall_time, times)
     assert ds.obs.dtype == np.float32 and ds.obs.shape == (5, 8)
@@ -778,10 +780,10 @@ def test_answer_recorder_and_load_dataset_round_trip(tmp_path):
 
     # a directory: every *.msgpack file, appended to across recorder instances
     rec2 = AnswerRecorder(tmp_path / "expert" / "e1.msgpack")
-    rec2.record(reqs[0], 1, 2000.0)
+    rec2.record(reqs[0], 1, True, 2000.0)
     rec2.close()
     rec3 = AnswerRecorder(tmp_path / "expert" / "e1.msgpack")
-    rec3.record(reqs[1], 0, 2001.0)
+    rec3.record(reqs[1], 0, True, 2001.0)
     rec3.close()
     both = load_dataset(tmp_path / "expert")
     assert len(both) == 7

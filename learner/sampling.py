@@ -1,0 +1,119 @@
+"""Which replay entries a batch draws: uniformly, or by priority (the PHIL baseline).
+
+A sampler sees every write (``on_write``), draws batch indices with importance weights
+(``sample``) and, if prioritised, takes new priorities after each update (``update``).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+
+class Sampler(Protocol):
+    prioritized: bool
+
+    def on_write(self, idx: np.ndarray) -> None:
+        """Entries ``idx`` were (over)written."""
+
+    def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """(indices, importance weights) of one batch from the first ``size`` entries."""
+
+    def update(self, idx: np.ndarray, priority: np.ndarray) -> None:
+        """New priorities for sampled entries."""
+
+
+class UniformSampler:
+    prioritized = False
+
+    def on_write(self, idx: np.ndarray) -> None:
+        pass
+
+    def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
+        return rng.integers(0, size, size=batch), np.ones(batch, np.float32)
+
+    def update(self, idx: np.ndarray, priority: np.ndarray) -> None:
+        pass
+
+
+class SumTree:
+    """A binary tree whose leaves hold non-negative masses and whose nodes hold their subtree's sum.
+
+    Updates and prefix-sum lookups are O(log n) and vectorised over a batch.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.leaves = 1 << max(1, (capacity - 1).bit_length())
+        self.nodes = np.zeros(2 * self.leaves, np.float64)
+
+    @property
+    def total(self) -> float:
+        return float(self.nodes[1])
+
+    def get(self, idx: np.ndarray) -> np.ndarray:
+        return self.nodes[idx + self.leaves]
+
+    def set(self, idx: np.ndarray, mass: np.ndarray) -> None:
+        pos = np.asarray(idx, np.int64) + self.leaves
+        self.nodes[pos] = mass
+        pos = np.unique(pos // 2)
+        while True:
+            self.nodes[pos] = self.nodes[2 * pos] + self.nodes[2 * pos + 1]
+            if pos[0] == 1:
+                return
+            pos = np.unique(pos // 2)
+
+    def find(self, mass: np.ndarray) -> np.ndarray:
+        """For each ``mass`` in [0, total), the leaf where the running sum of leaves passes it."""
+        pos = np.ones(len(mass), np.int64)
+        mass = np.asarray(mass, np.float64).copy()
+        while pos[0] < self.leaves:
+            left = 2 * pos
+            left_mass = self.nodes[left]
+            right = mass >= left_mass
+            mass = np.where(right, mass - left_mass, mass)
+            pos = np.where(right, left + 1, left)
+        return pos - self.leaves
+
+
+class PrioritizedSampler:
+    """Prioritised experience replay (Schaul et al. 2016) as PHIL-TD3 uses it.
+
+    P(i) = p_i^α / Σ_j p_j^α, drawn stratified over the batch; importance weights
+    w_i = (N·P(i))^−β / max_batch w, with β annealed linearly to 1 over ``beta_steps`` updates.
+    New entries get the largest priority seen so far, so each is replayed at least once soon.
+    """
+
+    prioritized = True
+
+    def __init__(self, capacity: int, alpha: float, beta: float, beta_steps: int, eps: float) -> None:
+        self.tree = SumTree(capacity)
+        self.alpha, self.beta, self.beta_steps, self.eps = alpha, beta, beta_steps, eps
+        self.max_priority = 1.0
+
+    def on_write(self, idx: np.ndarray) -> None:
+        self.tree.set(idx, np.full(len(idx), self.max_priority**self.alpha))
+
+    def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
+        total = self.tree.total
+        mass = (np.arange(batch) + rng.random(batch)) / batch * total
+        idx = np.minimum(self.tree.find(mass), size - 1)
+        prob = self.tree.get(idx) / total
+        beta = self.beta + (1.0 - self.beta) * min(step / self.beta_steps, 1.0) if self.beta_steps else 1.0
+        weight = (size * np.maximum(prob, 1e-12)) ** -beta
+        return idx, (weight / weight.max()).astype(np.float32)
+
+    def update(self, idx: np.ndarray, priority: np.ndarray) -> None:
+        priority = np.asarray(priority, np.float64) + self.eps
+        self.max_priority = max(self.max_priority, float(priority.max()))
+        self.tree.set(idx, priority**self.alpha)
+
+
+def phil_priority(td_abs: np.ndarray, advantage: np.ndarray, human: np.ndarray, clip: float) -> np.ndarray:
+    """PHIL's priority: |δ_i|, plus exp(Q(s, a_h) − Q(s, a_agent)) on intervened samples.
+
+    The exponent is clipped to ±``clip`` so one large Q gap cannot take the whole tree.
+    """
+    bonus = np.exp(np.clip(advantage, -clip, clip))
+    return td_abs + np.where(human, bonus, 0.0)
