@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import threading
 import time
+import types
 
 import numpy as np
 import pytest
 import zenoh
+from gymnasium.envs.box2d.lunar_lander import heuristic
 
 from actors.expert_client import ExpertClient
 from actors.runner import TrainingActor
 from expert_service.backends import HeuristicExpert
-from expert_service.dataset import load_dataset
+from expert_service.dataset import AnswerRecorder, load_dataset
 from expert_service.service import ExpertService
 from learner.service import Learner
 from protocol.config import load_config
@@ -49,16 +51,12 @@ def test_expert_answers_with_the_heuristic_and_records(bus, run_id, tmp_path):
     keys = Keys(run_id)
     expert_session, actor_session = bus(), bus()
     recorder_path = tmp_path / "expert" / "0.msgpack"
-    from expert_service.dataset import AnswerRecorder
-
     service = ExpertService(expert_session, keys, HeuristicExpert("LunarLander-v3"), "0", AnswerRecorder(recorder_path))
     assert wait_alive(actor_session, keys.alive("expert", "0"), timeout=10)
     client = ExpertClient(actor_session, keys.expert_act, timeout_s=2.0, n_actions=4)
-    from gymnasium.envs.box2d.lunar_lander import heuristic
-    import types
-
     expected = heuristic(types.SimpleNamespace(unwrapped=types.SimpleNamespace(continuous=False)), OBS)
-    assert client.ask(3, 7, 11, OBS, agent_action=0, b=0.5) == expected
+    reply = client.ask(3, 7, 11, OBS, agent_action=0, b=0.5)
+    assert (reply.action, reply.intervene, reply.backend) == (expected, True, "heuristic")
     client.close()
     service.close()
     data = load_dataset(recorder_path)
