@@ -128,7 +128,7 @@ class LearnerSection:
     ``per_*`` (prioritised replay) and ``phil_*`` (margin loss, priority bonus clip) apply to ``phil`` only.
     """
 
-    lr: float = 1e-3
+    lr: float = 5e-4
     gamma: float = 0.99
     n_step: int = 3
     batch_size: int = 128
