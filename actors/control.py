@@ -39,7 +39,7 @@ class ControlTransfer:
         self.recent_expert_count = 0
         self.budget = budget
         self.used = 0
-        self._lambda = 0.0
+        self.last_lambda = 0.0
         self._since_refresh = self.REFRESH_EVERY
 
     def target_rate(self, t: int) -> float:
@@ -47,17 +47,16 @@ class ControlTransfer:
 
     def current_lambda(self, t: int) -> float:
         if self.mode == "fixed":
-            return self.threshold
-        rate = self.target_rate(t)
-        if rate <= 0.0:
-            return float("inf")
-        if len(self.recent) < 10:
-            return 0.0
-        if self._since_refresh >= self.REFRESH_EVERY:
-            self._lambda = float(np.quantile(np.fromiter(self.recent, float), 1.0 - rate))
+            self.last_lambda = self.threshold
+        elif (rate := self.target_rate(t)) <= 0.0:
+            self.last_lambda = float("inf")
+        elif len(self.recent) < 10:
+            self.last_lambda = 0.0
+        elif self._since_refresh >= self.REFRESH_EVERY:
+            self.last_lambda = float(np.quantile(np.fromiter(self.recent, float), 1.0 - rate))
             self._since_refresh = 0
         self._since_refresh += 1
-        return self._lambda
+        return self.last_lambda
 
     def expert_acts(self, b: float, t: int) -> bool:
         """Record b of step t and return True iff the expert should act (b ≥ λ and budget left)."""

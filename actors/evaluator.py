@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -27,11 +28,16 @@ from actors.runner import make_env
 log = logging.getLogger(__name__)
 
 
-def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int) -> tuple[np.ndarray, dict[str, float]]:
-    """Returns and outcome counts of ``episodes`` greedy episodes, the first reset seeded by ``seed``."""
+def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int,
+                abort: Callable[[], bool] = lambda: False) -> tuple[np.ndarray, dict[str, float]]:
+    """Returns and outcome counts of ``episodes`` greedy episodes, the first reset seeded by ``seed``.
+
+    If ``abort()`` turns true between episodes, only the episodes played so far are returned."""
     returns = np.zeros(episodes, np.float32)
     counts = dict.fromkeys(OUTCOMES, 0.0)
     for i in range(episodes):
+        if abort():
+            return returns[:i], counts
         obs, _ = env.reset(seed=seed + i)
         done, total = False, 0.0
         while not done:
@@ -51,10 +57,16 @@ class EvaluationActor:
         self.seed = cfg.actor_seed(-1)
         self.evals = 0
 
-    def _evaluate(self, weights: PolicyWeights, episodes: int) -> EvalResult:
+
+    def _evaluate(self, weights: PolicyWeights, episodes: int) -> EvalResult | None:
+        """Play and publish one evaluation; None if shut down before it was complete."""
         policy = NumpyQNetwork(weights.params, weights.dropout)
-        returns, counts = play_greedy(self.env, policy, episodes, self.seed + 10_000 * self.evals)
+        if (policy.obs_dim, policy.n_actions) != (self.env.observation_space.shape[0], self.env.action_space.n):
+            raise ValueError(f"weights for {policy.obs_dim}→{policy.n_actions} do not fit {self.cfg.run.env_id}")
+        returns, counts = play_greedy(self.env, policy, episodes, self.seed + 10_000 * self.evals, self._halted)
         self.evals += 1
+        if len(returns) < episodes:
+            return None
         result = EvalResult(weight_version=weights.version, env_steps=weights.env_steps, returns=returns,
                             outcomes=counts, final=weights.final)
         self.session.put(self.keys.eval_results, encode(result),
@@ -63,12 +75,15 @@ class EvaluationActor:
                  episodes, returns.mean(), returns.std(), " (final)" if weights.final else "")
         return result
 
+    def _halted(self) -> bool:
+        return self.stop.is_set() or self.node.inbound.shutdown.is_set()
+
     def run(self) -> None:
         if self.node.fetch_latest_weights(timeout=120.0, stop=self.stop) is None:
             raise RuntimeError("no weights from the learner")
         e = self.cfg.eval
         next_at = e.every_steps
-        while not self.stop.is_set():
+        while not self._halted():
             weights = self.node.inbound.take_weights(-1)
             if weights.final:
                 self._evaluate(weights, e.episodes)
@@ -79,7 +94,7 @@ class EvaluationActor:
             next_at = (weights.env_steps // e.every_steps + 1) * e.every_steps
             if e.screen_episodes and e.screen_episodes < e.episodes:
                 screen = self._evaluate(weights, e.screen_episodes)
-                if float(screen.returns.mean()) < self.cfg.run.solve_threshold:
+                if screen is None or float(screen.returns.mean()) < self.cfg.run.solve_threshold:
                     continue
             self._evaluate(weights, e.episodes)
 

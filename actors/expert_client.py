@@ -22,13 +22,16 @@ class ExpertClient:
 
     def ask(self, actor_id: int, episode: int, step: int, obs: np.ndarray, agent_action: int, b: float,
             kind: str = "takeover") -> InterventionReply | None:
-        """The expert's reply, or None if no valid answer came within the timeout."""
+        """The expert's reply, or None if no valid answer came within the timeout (counted as a
+        timeout when nothing came at all, as a protocol error when only bad replies did)."""
         request = InterventionRequest(actor_id=actor_id, episode=episode, step=step,
                                       obs=np.asarray(obs, np.float32), agent_action=int(agent_action),
                                       b=float(b), n_actions=self.n_actions, kind=kind)
+        answered = False
         for reply in self.querier.get(payload=encode(request)):
             if reply.ok is None:
                 continue
+            answered = True
             try:
                 answer = decode(reply.ok.payload.to_bytes(), InterventionReply)
             except ProtocolError as exc:
@@ -39,7 +42,7 @@ class ExpertClient:
                 return answer
             self.protocol_errors += 1
             log.warning("expert replied with action %d of %d", answer.action, self.n_actions)
-        self.timeouts += 1
+        self.timeouts += not answered
         return None
 
     def close(self) -> None:

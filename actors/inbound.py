@@ -18,7 +18,7 @@ class Inbound:
         self.allowed_steps = 0
         self.acked_seq = 0
         self.stop = threading.Event()
-        self.stop_reason = ""
+        self.shutdown = threading.Event()
 
     def on_weights(self, msg: PolicyWeights) -> None:
         with self._cond:
@@ -35,11 +35,12 @@ class Inbound:
             self._cond.notify_all()
 
     def on_control(self, msg: Control) -> None:
-        if msg.command == "stop":
-            self.stop_reason = msg.reason
-            with self._cond:
-                self.stop.set()
-                self._cond.notify_all()
+        """Either command ends a training actor; only ``shutdown`` ends the evaluator."""
+        with self._cond:
+            self.stop.set()
+            if msg.command == "shutdown":
+                self.shutdown.set()
+            self._cond.notify_all()
 
     def take_weights(self, newer_than: int) -> PolicyWeights | None:
         """The newest weights if their version exceeds ``newer_than`` (or they are final)."""

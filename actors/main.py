@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import logging
-import threading
 
 import zenoh
 
 from protocol.config import Config
 from protocol.keys import Keys
-from protocol.transport import session_config
+from protocol.transport import session_config, stop_on_signals
 
 from actors.evaluator import EvaluationActor
-from actors.node import stop_on_signals
 from actors.runner import TrainingActor
 
 log = logging.getLogger(__name__)
@@ -20,8 +18,7 @@ log = logging.getLogger(__name__)
 
 def main(cfg: Config, run_id: str, connect: list[str], actor_id: int, evaluate: bool = False,
          zenoh_config: str | None = None) -> int:
-    stop = threading.Event()
-    stop_on_signals(stop)
+    stop = stop_on_signals()
     keys = Keys(run_id)
     with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
         actor = EvaluationActor(cfg, session, keys, stop) if evaluate else TrainingActor(cfg, session, keys, actor_id, stop)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 
 import zenoh
@@ -16,12 +15,6 @@ from protocol.transport import Inbox, wait_alive
 from actors.inbound import Inbound
 
 log = logging.getLogger(__name__)
-
-
-def stop_on_signals(stop: threading.Event) -> None:
-    """SIGINT/SIGTERM set ``stop``; the loop then closes everything and exits."""
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
 
 
 class ActorNode:

@@ -38,9 +38,13 @@ class Outbox:
             self.flush()
 
     def flush(self) -> None:
-        if not self.rows:
-            return
-        cols = Transition(*zip(*self.rows))
+        """Send every pending row, in chunks of at most ``chunk_size`` (an episode's end can add n − 1)."""
+        while self.rows:
+            self._send_chunk(self.rows[: self.chunk_size])
+            self.rows = self.rows[self.chunk_size:]
+
+    def _send_chunk(self, rows: list[Transition]) -> None:
+        cols = Transition(*zip(*rows))
         chunk = TransitionChunk(
             actor_id=self.actor_id,
             seq=self.next_seq,
@@ -61,8 +65,7 @@ class Outbox:
         self.unacked[self.next_seq] = (time.monotonic(), payload)
         self.send(payload)
         self.next_seq += 1
-        self.transitions_sent += len(self.rows)
-        self.rows = []
+        self.transitions_sent += len(rows)
 
     def ack(self, acked_seq: int) -> None:
         """Forget every chunk with seq < ``acked_seq``."""

@@ -20,6 +20,7 @@ from protocol.codec import encode
 from protocol.config import Config
 from protocol.keys import Keys
 from protocol.messages import ActorStatus, EpisodeSummary, Metrics
+from protocol.transport import wait_alive
 
 from actors.control import ControlTransfer, linear_schedule
 from actors.episode import outcome
@@ -31,6 +32,8 @@ from actors.policy import NumpyQNetwork
 from actors.uncertainty import decision_uncertainty
 
 log = logging.getLogger(__name__)
+
+LEARNER_GONE_S = 60.0
 
 
 def make_env(env_id: str) -> gym.Env:
@@ -77,10 +80,15 @@ class TrainingActor:
                                  f"env {self.cfg.run.env_id} is {self.obs_dim}→{self.n_actions}")
 
     def _wait_credit(self) -> bool:
+        """Block until the rate limiter grants the next step; resend unacked chunks meanwhile.
+
+        Raises if the learner has been gone for LEARNER_GONE_S (a multi-host run whose learner died).
+        """
         inbound = self.node.inbound
         if inbound.allowed_steps > self.steps:
             return True
         self.outbox.flush()
+        last_seen = next_check = time.monotonic()
         while not self.stop.is_set():
             if inbound.wait_credit(self.steps, timeout=0.2):
                 return True
@@ -88,6 +96,13 @@ class TrainingActor:
                 return False
             self.outbox.ack(inbound.acked_seq)
             self.outbox.resend_due()
+            now = time.monotonic()
+            if now >= next_check:
+                next_check = now + 5.0
+                if wait_alive(self.session, self.keys.alive("learner", 0), timeout=1.0):
+                    last_seen = now
+                elif now - last_seen > LEARNER_GONE_S:
+                    raise RuntimeError(f"actor {self.actor_id}: no learner for {LEARNER_GONE_S:.0f} s")
         return False
 
     def _choose(self, obs: np.ndarray, episode: int, t: int) -> tuple[int, float, bool, int]:
@@ -163,7 +178,7 @@ class TrainingActor:
                 self.session.put(status_key, encode(self.status(done=False)))
                 self.session.put(metrics_key, encode(Metrics(role="actor", id=str(self.actor_id), values={
                     "env_steps": self.steps, "episodes": self.episodes, "expert_steps": self.expert_steps,
-                    "lambda": min(self.control.current_lambda(self.steps * self.cfg.run.actors), 1e30),
+                    "lambda": min(self.control.last_lambda, 1e30),
                     "weight_version": self.version, "protocol_errors": self.protocol_errors})))
         self.outbox.add(self.returns.flush(obs))
         self._drain()

@@ -13,6 +13,7 @@ import dataclasses
 import json
 import logging
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -36,6 +37,8 @@ log = logging.getLogger(__name__)
 
 MAX_RESTARTS = 2
 STATELESS = {"expert", "evaluator"}
+RUN_OUTPUTS = ("summary.json", "learner_stats.json", "processes.json", "episodes.jsonl", "evals.jsonl",
+               "metrics.jsonl", "config.json", "expert", "logs", "checkpoints")
 
 
 @dataclasses.dataclass
@@ -106,7 +109,13 @@ class Launcher:
         self.latest_metrics: dict[tuple[str, str], dict[str, float]] = {}
         self.failure: str | None = None
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "logs").mkdir(exist_ok=True)
+        for name in RUN_OUTPUTS:
+            path = run_dir / name
+            if path.is_dir():
+                shutil.rmtree(path)
+            elif path.exists():
+                path.unlink()
+        (run_dir / "logs").mkdir()
         self.config_path = run_dir / "config.json"
         save_config(cfg, self.config_path)
 
@@ -149,7 +158,7 @@ class Launcher:
                     if not self.interrupted.is_set() and self.failure is None:
                         self._supervise()
                     if self.interrupted.is_set() or self.failure is not None:
-                        session.put(self.keys.control, encode(Control(command="stop", reason="interrupted")))
+                        session.put(self.keys.control, encode(Control(command="shutdown", reason="interrupted")))
                 finally:
                     sub.undeclare()
                 launcher_errors = inbox.errors

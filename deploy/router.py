@@ -3,20 +3,16 @@
 from __future__ import annotations
 
 import logging
-import signal
-import threading
 
 import zenoh
 
-from protocol.transport import session_config
+from protocol.transport import session_config, stop_on_signals
 
 log = logging.getLogger(__name__)
 
 
 def main(listen: list[str], connect: list[str] = (), zenoh_config: str | None = None) -> int:
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     with zenoh.open(session_config("router", connect=connect, listen=listen, config_file=zenoh_config)):
         log.info("zenoh router listening on %s", ", ".join(listen) or "its config's endpoints")
         stop.wait()

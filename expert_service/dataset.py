@@ -1,6 +1,7 @@
 """Every answer the expert gives, appended to ``<run_dir>/expert/<expert_id>.msgpack`` and loadable again.
 
-The file is a stream of msgpack records, one per answer, so a crash loses at most the last record.
+The file is a stream of msgpack records, one per answer, flushed every 256 answers and on close, so a
+crash loses at most the unflushed tail.
 """
 
 from __future__ import annotations

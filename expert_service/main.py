@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import logging
-import signal
 import zlib
-import threading
 from pathlib import Path
 
 import zenoh
@@ -14,7 +12,7 @@ from protocol.codec import encode
 from protocol.config import Config
 from protocol.keys import Keys
 from protocol.messages import Control, Metrics
-from protocol.transport import Inbox, session_config
+from protocol.transport import Inbox, session_config, stop_on_signals
 
 from expert_service.backends import make_expert
 from expert_service.dataset import AnswerRecorder
@@ -25,16 +23,15 @@ log = logging.getLogger(__name__)
 
 def main(cfg: Config, run_id: str, connect: list[str], expert_id: str = "0", run_dir: str | None = None,
          zenoh_config: str | None = None) -> int:
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     keys = Keys(run_id)
     e = cfg.expert
     expert = make_expert(e.backend, cfg.run.env_id, e.delay_steps, e.wrong_rate, cfg.actor_seed(1000 + zlib.crc32(expert_id.encode()) % 1000))
     recorder = AnswerRecorder(Path(run_dir) / "expert" / f"{expert_id}.msgpack") if run_dir else None
     with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
         service = ExpertService(session, keys, expert, expert_id, recorder)
-        control = session.declare_subscriber(keys.control, Inbox(Control, lambda _msg: stop.set()))
+        control = session.declare_subscriber(
+            keys.control, Inbox(Control, lambda msg: msg.command == "shutdown" and stop.set()))
         log.info("expert %s (%s) serving %s", expert_id, expert.name, keys.expert_act)
         try:
             while not stop.wait(cfg.transport.metrics_every_s):

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import logging
-import signal
-import threading
 from pathlib import Path
 
 import zenoh
 
 from protocol.config import Config
 from protocol.keys import Keys
-from protocol.transport import session_config
+from protocol.transport import session_config, stop_on_signals
 
 from learner.service import Learner
 
@@ -19,9 +17,7 @@ log = logging.getLogger(__name__)
 
 
 def main(cfg: Config, run_id: str, connect: list[str], run_dir: str, zenoh_config: str | None = None) -> int:
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
         learner = Learner(cfg, session, Keys(run_id), Path(run_dir), stop)
         try:

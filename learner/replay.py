@@ -48,7 +48,6 @@ class ReplayBuffer:
         self.b = np.zeros(capacity, np.float32)
         self.human = np.zeros(capacity, bool)
         self.agent_action = np.zeros(capacity, np.int64)
-        self.policy_version = np.zeros(capacity, np.int64)
         self.cursor = 0
         self.size = 0
         self.inserted = 0
@@ -70,7 +69,6 @@ class ReplayBuffer:
         self.b[idx] = chunk.b
         self.human[idx] = chunk.human
         self.agent_action[idx] = chunk.agent_action
-        self.policy_version[idx] = chunk.policy_version
         self.weighting.insert(chunk.b, chunk.human)
         self.sampler.on_write(idx)
         self.cursor = int((self.cursor + n) % self.capacity)

@@ -78,6 +78,9 @@ class Learner:
         probe = gym.make(cfg.run.env_id)
         obs_dim, n_actions = int(probe.observation_space.shape[0]), int(probe.action_space.n)
         probe.close()
+        self.obs_dim, self.n_actions = obs_dim, n_actions
+        self.content_errors = 0
+        self.policy_lag = 0.0
         L = cfg.learner
         phil = cfg.run.algo == "phil"
         self.ddqn = DDQN(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, L.lr, L.loss,
@@ -111,8 +114,10 @@ class Learner:
 
         self.inbox: queue.SimpleQueue[Message | Presence] = queue.SimpleQueue()
         root = keys.root
-        self.inboxes = [Inbox(TransitionChunk, self.inbox.put), Inbox(EpisodeSummary, self.inbox.put),
-                        Inbox(ActorStatus, self.inbox.put), Inbox(EvalResult, self.inbox.put)]
+        self.inboxes = [Inbox(TransitionChunk, self.inbox.put, lambda m: keys.transitions(m.actor_id)),
+                        Inbox(EpisodeSummary, self.inbox.put, lambda m: keys.episodes(m.actor_id)),
+                        Inbox(ActorStatus, self.inbox.put, lambda m: keys.actor_status(m.actor_id)),
+                        Inbox(EvalResult, self.inbox.put)]
         self.entities = [
             session.declare_subscriber(f"{root}/actor/*/transitions", self.inboxes[0]),
             session.declare_subscriber(f"{root}/actor/*/episodes", self.inboxes[1]),
@@ -140,15 +145,27 @@ class Learner:
         finally:
             query.drop()
 
+    def _chunk_problem(self, msg: TransitionChunk) -> str | None:
+        """What makes a well-formed chunk unusable here (it is then dropped and counted, never acked)."""
+        if msg.actor_id not in self.ledgers:
+            return f"unknown actor {msg.actor_id}"
+        if msg.obs.shape[1] != self.obs_dim:
+            return f"observations of width {msg.obs.shape[1]}, env has {self.obs_dim}"
+        if max(int(msg.action.max()), int(msg.agent_action.max())) >= self.n_actions:
+            return f"action index beyond the env's {self.n_actions} actions"
+        return None
+
     def handle(self, msg: Message | Presence) -> None:
         if isinstance(msg, TransitionChunk):
-            ledger = self.ledgers.get(msg.actor_id)
-            if ledger is None:
-                log.warning("chunk from unknown actor %d dropped", msg.actor_id)
+            problem = self._chunk_problem(msg)
+            if problem is not None:
+                self.content_errors += 1
+                log.warning("chunk %d of actor %d dropped: %s", msg.seq, msg.actor_id, problem)
                 return
-            if ledger.accept(msg.seq, len(msg)):
+            if self.ledgers[msg.actor_id].accept(msg.seq, len(msg)):
                 self.replay.add(msg)
                 self.expert_steps += int(np.count_nonzero(msg.human))
+                self.policy_lag = float(np.mean(self.version - msg.policy_version))
         elif isinstance(msg, EpisodeSummary):
             self.episodes += 1
             self.outcomes[msg.outcome] += 1
@@ -158,7 +175,8 @@ class Learner:
             if 0 < self.cfg.run.max_episodes <= self.episodes:
                 self.broadcast_stop("episode budget")
         elif isinstance(msg, ActorStatus):
-            self.status[msg.actor_id] = msg
+            if msg.actor_id in self.ledgers:
+                self.status[msg.actor_id] = msg
         elif isinstance(msg, EvalResult):
             self._on_eval(msg)
         elif isinstance(msg, Presence):
@@ -191,9 +209,15 @@ class Learner:
         self.weights_pub.put(self.weights_payload)
 
     def grant_credits(self) -> None:
+        """Share the rate limiter's slack among the actors still running; each may also run the n − 1
+        steps whose transitions wait in its n-step window (not stored yet, never flushed while it waits)."""
         slack = max(0, self.limiter.insert_allowance(self.ddqn.updates) - self.replay.inserted)
+        running = [i for i in self.ledgers if not self._done(i)] or list(self.ledgers)
+        share = -(-slack // len(running))
+        window = self.cfg.learner.n_step - 1
         for actor_id, ledger in self.ledgers.items():
-            self.credit_pubs[actor_id].put(encode(Credits(actor_id=actor_id, allowed_steps=ledger.stored + slack,
+            allowed = ledger.stored + share + window
+            self.credit_pubs[actor_id].put(encode(Credits(actor_id=actor_id, allowed_steps=allowed,
                                                           acked_seq=ledger.contiguous)))
 
     def broadcast_stop(self, reason: str) -> None:
@@ -203,7 +227,7 @@ class Learner:
 
     @property
     def protocol_errors(self) -> int:
-        return sum(i.errors for i in self.inboxes)
+        return sum(i.errors for i in self.inboxes) + self.content_errors
 
     def metrics(self, updates_per_s: float) -> dict[str, float]:
         values = {"env_steps": self.replay.inserted, "episodes": self.episodes, "expert_steps": self.expert_steps,
@@ -211,16 +235,20 @@ class Learner:
                   "recent_return": float(np.mean(self.recent_returns)) if self.recent_returns else 0.0,
                   "updates": self.ddqn.updates, "updates_per_s": updates_per_s, "weight_version": self.version,
                   "replay_human_fraction": self.replay.human_fraction, "protocol_errors": self.protocol_errors,
+                  "policy_lag": self.policy_lag,
                   "last_eval": self.evals[-1]["mean_return"] if self.evals else 0.0, **self.last_loss}
         return values
 
     # --- loop ---------------------------------------------------------------------------------
 
-    def _actors_finished(self) -> bool:
-        """Every actor reported done, or has been gone for DEPARTURE_GRACE_S (a router outage is shorter)."""
+    def _done(self, actor_id: int) -> bool:
+        """The actor reported done, or has been gone for DEPARTURE_GRACE_S (a router outage is shorter)."""
+        status = self.status.get(actor_id)
         now = time.monotonic()
-        return all((s := self.status.get(i)) is not None and s.done
-                   or now - self.departed.get(i, now) >= DEPARTURE_GRACE_S for i in self.ledgers)
+        return status is not None and status.done or now - self.departed.get(actor_id, now) >= DEPARTURE_GRACE_S
+
+    def _actors_finished(self) -> bool:
+        return all(self._done(i) for i in self.ledgers)
 
     def _drain(self, timeout: float) -> None:
         try:
@@ -269,30 +297,40 @@ class Learner:
         self.session.put(self.keys.metrics("learner", 0), encode(Metrics(role="learner", id="0", values=values)))
 
     def finish(self) -> None:
-        """Final weights → final evaluation → ``stop`` to all → stats and checkpoint on disk."""
+        """Final weights → final evaluation → ``shutdown`` to all → stats and checkpoint on disk.
+
+        The final weights are published again every few seconds until the evaluator answers (a put
+        can be lost); an evaluator gone for longer than DEPARTURE_GRACE_S is not waited for.
+        """
         self.version += 1
-        self.publish_weights(final=True)
-        self.broadcast_stop("finished" if not self.stop_sent else "solved")
-        self.stop_sent = True
-        deadline = time.monotonic() + 900.0
+        self.broadcast_stop("finished")
         evaluator = self.keys.alive("evaluator", "eval")
+        deadline = time.monotonic() + 900.0
+        last_seen = time.monotonic()
         while self.final_eval is None and time.monotonic() < deadline and not self.stop.is_set():
-            self._drain(timeout=0.1)
-            if not any(r.ok is not None for r in self.session.liveliness().get(evaluator, timeout=0.5)):
-                self._drain(timeout=0.2)
+            self.publish_weights(final=True)
+            for _ in range(5):
+                if any(r.ok is not None for r in self.session.liveliness().get(evaluator, timeout=0.5)):
+                    last_seen = time.monotonic()
+                self._drain(timeout=0.5)
+                if self.final_eval is not None:
+                    break
+            if time.monotonic() - last_seen > DEPARTURE_GRACE_S:
+                log.warning("no evaluator; finishing without a final evaluation")
                 break
-        self.session.put(self.keys.control, encode(Control(command="stop", reason="finished")))
+        self.session.put(self.keys.control, encode(Control(command="shutdown", reason="finished")))
         self._publish_metrics(0.0)
         save_checkpoint(self.run_dir / "checkpoints" / "final.pt", self.ddqn.state_dict())
         (self.run_dir / "learner_stats.json").write_text(json.dumps(self.stats(), indent=2))
 
     def stats(self) -> dict:
-        sent = sum(s.transitions_sent for s in self.status.values())
+        sent = {i: s.transitions_sent for i, s in self.status.items()}
         stored = sum(ledger.stored for ledger in self.ledgers.values())
+        lost = sum(max(n - self.ledgers[i].stored, 0) for i, n in sent.items())
         return {
             "env_steps": self.replay.inserted, "expert_steps": self.expert_steps, "episodes": self.episodes,
             "outcomes": self.outcomes,
-            "transitions": {"sent": sent, "stored": stored, "lost": max(sent - stored, 0),
+            "transitions": {"sent": sum(sent.values()), "stored": stored, "lost": lost,
                             "duplicated": sum(ledger.duplicates for ledger in self.ledgers.values()),
                             "gaps": sum(ledger.gaps for ledger in self.ledgers.values()),
                             "resent_chunks": sum(s.resent_chunks for s in self.status.values())},

@@ -107,7 +107,7 @@ class Array:
         if (
             not isinstance(shape, list)
             or len(shape) != self.ndim
-            or any(isinstance(d, bool) or not isinstance(d, int) or d < 0 for d in shape)
+            or any(isinstance(d, bool) or not isinstance(d, int) or not 0 <= d <= MAX_ARRAY_ELEMENTS for d in shape)
         ):
             raise ProtocolError(f"field {name!r}: shape {shape!r} is not a rank-{self.ndim} shape")
         count = math.prod(shape)
@@ -201,6 +201,15 @@ def encode(msg: Message) -> bytes:
 
 def decode(data: bytes, expected: type[Message] | None = None) -> Message:
     """Parse and validate one message; raise ProtocolError on anything that is not exactly right."""
+    try:
+        return _decode(data, expected)
+    except ProtocolError:
+        raise
+    except (ValueError, TypeError, KeyError, IndexError, OverflowError) as exc:
+        raise ProtocolError(f"malformed message: {type(exc).__name__}: {exc}") from exc
+
+
+def _decode(data: bytes, expected: type[Message] | None) -> Message:
     if len(data) > MAX_MESSAGE_BYTES:
         raise ProtocolError(f"message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
     try:
@@ -220,7 +229,7 @@ def decode(data: bytes, expected: type[Message] | None = None) -> Message:
         raise ProtocolError(f"message type {raw['t']!r}, expected {expected.TYPE!r}")
     fields = raw["f"]
     if not isinstance(fields, dict) or set(fields) != set(cls.SCHEMA):
-        got = sorted(fields) if isinstance(fields, dict) else fields
+        got = sorted(map(repr, fields)) if isinstance(fields, dict) else fields
         raise ProtocolError(f"{cls.TYPE}: fields {got!r}, expected {sorted(cls.SCHEMA)}")
     msg = cls(**{name: spec.check(name, fields[name]) for name, spec in cls.SCHEMA.items()})
     msg.validate()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 import typing
 from pathlib import Path
@@ -169,7 +170,9 @@ class LearnerSection:
             "learning_starts": "" if self.learning_starts >= self.batch_size else "must be >= batch_size",
             "target_update_every": "" if self.target_update_every >= 1 else "must be >= 1",
             "updates_per_insert": "" if self.updates_per_insert > 0 else "must be > 0",
-            "tolerance": "" if self.tolerance >= 1 else "must be >= 1",
+            "tolerance": "" if self.updates_per_insert <= 0
+            or self.tolerance > math.ceil(1 / self.updates_per_insert) + self.n_step
+            else "must exceed ceil(1 / updates_per_insert) + n_step, or actors and learner wait on each other",
             "weights_every": "" if self.weights_every >= 1 else "must be >= 1",
             "loss": "" if self.loss in ("huber", "mse") else "must be 'huber' or 'mse'",
             "grad_clip": "" if self.grad_clip > 0 else "must be > 0",
@@ -295,6 +298,8 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
         for key, problem in getattr(cfg, section.name).check().items():
             if problem:
                 raise ConfigError(f"{source}: {section.name}.{key} = {getattr(getattr(cfg, section.name), key)!r}: {problem}")
+    if cfg.learner.buffer_size < cfg.transport.chunk_size:
+        raise ConfigError(f"{source}: learner.buffer_size = {cfg.learner.buffer_size}: must be >= transport.chunk_size")
     return cfg
 
 

@@ -216,6 +216,10 @@ class InterventionRequest(Message):
     n_actions: int
     kind: str = "takeover"
 
+    def validate(self) -> None:
+        if self.agent_action >= self.n_actions:
+            raise ProtocolError(f"intervention_request: agent_action {self.agent_action} of {self.n_actions} actions")
+
 
 @message
 @dataclasses.dataclass
@@ -250,10 +254,15 @@ class Credits(Message):
 @message
 @dataclasses.dataclass
 class Control(Message):
-    """Learner → all roles: ``stop`` ends the run (budget reached or task solved)."""
+    """Run control for every role.
+
+    ``stop``: training actors finish (task solved, episode budget); the evaluator and expert stay for
+    the final evaluation. ``shutdown``: every role exits now (sent by the learner once it is done, or
+    by the launcher on interruption).
+    """
 
     TYPE = "control"
-    SCHEMA = {"command": Str(16, ("stop",)), "reason": Str(256)}
+    SCHEMA = {"command": Str(16, ("stop", "shutdown")), "reason": Str(256)}
     command: str
     reason: str
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -17,6 +18,14 @@ import zenoh
 from protocol.codec import Message, ProtocolError, decode
 
 log = logging.getLogger(__name__)
+
+
+def stop_on_signals() -> threading.Event:
+    """An event that SIGINT or SIGTERM sets; every role's loop watches it, then closes and exits."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
 
 
 def session_config(
@@ -53,17 +62,22 @@ class Inbox:
     """Decodes samples of one message type into a callback, counting protocol errors.
 
     Used as a Zenoh subscriber callback; the decode happens on Zenoh's thread, so the handler must
-    only hand the message over (e.g. to a queue).
+    only hand the message over (e.g. to a queue). ``key_of`` gives the key a message must have come
+    on (an actor cannot speak for another actor id).
     """
 
-    def __init__(self, expected: type[Message], handler: Callable[[Message], None]) -> None:
+    def __init__(self, expected: type[Message], handler: Callable[[Message], None],
+                 key_of: Callable[[Message], str] | None = None) -> None:
         self.expected = expected
         self.handler = handler
+        self.key_of = key_of
         self.errors = 0
 
     def __call__(self, sample: zenoh.Sample) -> None:
         try:
             msg = decode(sample.payload.to_bytes(), self.expected)
+            if self.key_of is not None and self.key_of(msg) != str(sample.key_expr):
+                raise ProtocolError(f"{msg.TYPE} for {self.key_of(msg)} arrived on {sample.key_expr}")
         except ProtocolError as exc:
             self.errors += 1
             log.warning("protocol error on %s: %s", sample.key_expr, exc)

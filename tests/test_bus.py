@@ -17,11 +17,23 @@ from expert_service.backends import HeuristicExpert
 from expert_service.dataset import AnswerRecorder, load_dataset
 from expert_service.service import ExpertService
 from learner.service import Learner
+from protocol.codec import encode
 from protocol.config import load_config
+from protocol.messages import TransitionChunk
 from protocol.keys import Keys
 from protocol.transport import session_config, wait_alive
 
 OBS = np.array([0.1, 1.2, -0.3, -0.5, 0.05, 0.0, 0.0, 0.0], np.float32)
+
+
+def chunk(actor_id: int, obs_dim: int, rows: int = 4) -> TransitionChunk:
+    """A well-formed chunk with seq 0 (which a real actor 0 would send too)."""
+    zeros = np.zeros(rows, np.float32)
+    return TransitionChunk(actor_id=actor_id, seq=0, obs=np.zeros((rows, obs_dim), np.float32),
+                           action=np.zeros(rows, np.int64), reward=zeros, next_obs=np.zeros((rows, obs_dim), np.float32),
+                           terminated=np.zeros(rows, bool), truncated=np.zeros(rows, bool), discount=zeros + 0.99,
+                           b=zeros, human=np.zeros(rows, bool), agent_action=np.zeros(rows, np.int64),
+                           policy_version=np.zeros(rows, np.int64), episode=np.zeros(rows, np.int64))
 
 
 @pytest.fixture
@@ -85,6 +97,8 @@ def test_actor_expert_learner_over_the_bus(bus, run_id, tmp_path):
     expert = ExpertService(bus(), keys, HeuristicExpert(cfg.run.env_id), "0", None)
     actor_session = bus()
     actor_session.put(keys.transitions(0), b"not a message")
+    actor_session.put(keys.transitions(0), encode(chunk(actor_id=0, obs_dim=5)))
+    actor_session.put(keys.transitions(1), encode(chunk(actor_id=0, obs_dim=8)))
     actor = TrainingActor(cfg, actor_session, keys, 0, stop)
     learner_thread = threading.Thread(target=learner.run)
     learner_thread.start()
@@ -104,7 +118,7 @@ def test_actor_expert_learner_over_the_bus(bus, run_id, tmp_path):
     assert stats["expert_steps"] == actor.expert_steps > 0
     assert expert.answers >= actor.expert_steps
     assert stats["learner_updates"] > 0 and stats["weight_version"] > 1
-    assert stats["learner_protocol_errors"] == 1
+    assert stats["learner_protocol_errors"] == 3
     assert len(actor.versions_used) > 1
     assert stats["actors"]["0"]["done"]
 

@@ -142,6 +142,17 @@ def test_wire_envelope_form():
     assert len(raw["f"]["obs"]["data"]) == N_ROWS * OBS_DIM * 4
 
 
+def test_malformed_shapes_and_keys_are_protocol_errors():
+    zero_then_huge = pack({"v": PROTOCOL_VERSION, "t": "eval", "f": {
+        "weight_version": 0, "env_steps": 0, "outcomes": {}, "final": False,
+        "returns": {"dtype": "<f4", "shape": [2**63], "data": b""}}})
+    with pytest.raises(ProtocolError):
+        decode(zero_then_huge)
+    mixed_keys = msgpack.packb({"v": PROTOCOL_VERSION, "t": "credits", "f": {"actor_id": 1, b"x": 2}}, use_bin_type=True)
+    with pytest.raises(ProtocolError, match="fields"):
+        decode(mixed_keys)
+
+
 def test_hand_built_valid_message_decodes():
     fields = {"action": 1, "intervene": False, "expert_id": "e", "backend": "heuristic"}
     out = decode(pack({"v": PROTOCOL_VERSION, "t": "intervention_reply", "f": fields}), m.InterventionReply)

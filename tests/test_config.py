@@ -229,3 +229,15 @@ def test_override_out_of_range_with_file_names_file_and_field(tmp_path):
         load_config(path, ["learner.gamma=2.0"])
     assert "learner.gamma" in str(err.value)
     assert str(path) in str(err.value)
+
+
+def test_a_tolerance_that_would_deadlock_actor_and_learner_is_rejected():
+    with pytest.raises(ConfigError, match=r"learner\.tolerance"):
+        load_config(None, ["learner.n_step=3", "learner.updates_per_insert=0.25", "learner.tolerance=7"])
+    assert load_config(None, ["learner.n_step=3", "learner.updates_per_insert=0.25", "learner.tolerance=8"])
+
+
+def test_buffer_smaller_than_a_chunk_is_rejected():
+    with pytest.raises(ConfigError, match=r"learner\.buffer_size"):
+        load_config(None, ["learner.buffer_size=200", "learner.batch_size=32", "learner.learning_starts=100",
+                           "transport.chunk_size=256"])

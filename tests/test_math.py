@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 import math
 import time
 
@@ -16,6 +15,7 @@ from protocol.codec import decode
 from protocol.messages import InterventionRequest, TransitionChunk
 
 from actors.control import ControlTransfer
+from actors.nstep import Transition
 from actors.outbox import Outbox
 from actors.policy import NumpyQNetwork
 from actors.uncertainty import decision_uncertainty
@@ -413,17 +413,11 @@ def test_double_q_target_by_hand():
     # (row 2: the target's own max would be 3.2 — double Q must use the online argmax)
     reward = torch.tensor([1.0, -1.0, 0.5, 2.0])
     terminated = torch.tensor([0.0, 1.0, 0.0, 1.0])
-    params = inspect.signature(double_q_target).parameters
-    if "discount" in params:
-        discount = torch.tensor([0.9, 0.9, 0.81, 0.729])
-        y = double_q_target(online, target, reward, next_obs, terminated, discount)
-        expected = [1 + 0.9 * 2.1, -1.0, 0.5 + 0.81 * 2.3, 2.0]
-        # a constant γ still works by broadcasting
-        y_const = double_q_target(online, target, reward, next_obs, terminated, torch.tensor(0.9))
-    else:
-        y = double_q_target(online, target, reward, next_obs, terminated, 0.9)
-        expected = [1 + 0.9 * 2.1, -1.0, 0.5 + 0.9 * 2.3, 2.0]
-        y_const = y
+    discount = torch.tensor([0.9, 0.9, 0.81, 0.729])
+    y = double_q_target(online, target, reward, next_obs, terminated, discount)
+    expected = [1 + 0.9 * 2.1, -1.0, 0.5 + 0.81 * 2.3, 2.0]
+    # a constant γ still works by broadcasting
+    y_const = double_q_target(online, target, reward, next_obs, terminated, torch.tensor(0.9))
     assert not y.requires_grad
     assert y.shape == (4,)
     np.testing.assert_allclose(y.numpy(), expected, rtol=1e-6)
@@ -435,11 +429,9 @@ def test_double_q_target_gamma_zero_and_all_terminal_give_reward():
     target = linear([[4.0, 1.0], [-2.0, 1.0]], [1.0, 2.0])
     next_obs = torch.randn(5, 2)
     reward = torch.randn(5)
-    arg = torch.zeros(5) if "discount" in inspect.signature(double_q_target).parameters else 0.0
-    np.testing.assert_allclose(double_q_target(online, target, reward, next_obs, torch.zeros(5), arg).numpy(),
+    np.testing.assert_allclose(double_q_target(online, target, reward, next_obs, torch.zeros(5), torch.zeros(5)).numpy(),
                                reward.numpy(), rtol=1e-6)
-    arg = torch.ones(5) if "discount" in inspect.signature(double_q_target).parameters else 1.0
-    np.testing.assert_allclose(double_q_target(online, target, reward, next_obs, torch.ones(5), arg).numpy(),
+    np.testing.assert_allclose(double_q_target(online, target, reward, next_obs, torch.ones(5), torch.ones(5)).numpy(),
                                reward.numpy(), rtol=1e-6)
 
 
@@ -622,18 +614,25 @@ def test_control_unknown_mode():
 # =============================================================== (h) outbox
 
 
+def outbox_row(i: int) -> Transition:
+    return Transition(obs=np.full(OBS_DIM, i, np.float32), action=i % 4, reward=float(i),
+                      next_obs=np.full(OBS_DIM, i + 1, np.float32), terminated=False, truncated=i % 5 == 4,
+                      discount=0.99, b=0.1 * i, human=i % 3 == 0, agent_action=(i + 1) % 4,
+                      policy_version=i // 2, episode=i // 5)
+
+
 def outbox_rows(outbox, k):
-    """Feed ``k`` rows numbered i into the outbox through whatever ``add`` takes now."""
-    params = list(inspect.signature(outbox.add).parameters)
+    """Feed ``k`` rows numbered i into the outbox, one step at a time."""
     for i in range(k):
-        row = dict(obs=np.full(OBS_DIM, i, np.float32), action=i % 4, reward=float(i), next_obs=np.full(OBS_DIM, i + 1, np.float32),
-                   terminated=False, truncated=i % 5 == 4, discount=0.99, b=0.1 * i, human=i % 3 == 0,
-                   agent_action=(i + 1) % 4, policy_version=i // 2, episode=i // 5)
-        if params == ["transitions"]:
-            from actors.nstep import Transition
-            outbox.add([Transition(**{f: row[f] for f in Transition._fields})])
-        else:
-            outbox.add(**{p: row[p] for p in params})
+        outbox.add([outbox_row(i)])
+
+
+def test_outbox_splits_an_oversized_batch_into_full_chunks():
+    sent = []
+    ob = Outbox(actor_id=0, obs_dim=OBS_DIM, chunk_size=4, send=sent.append, resend_after_s=60.0)
+    ob.add([outbox_row(i) for i in range(10)])
+    assert [len(decode(p, TransitionChunk)) for p in sent] == [4, 4, 2]
+    assert ob.transitions_sent == 10 and ob.rows == []
 
 
 def test_outbox_chunks_with_increasing_seq_and_content():
