@@ -37,6 +37,7 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
                   for e in stats.get("evals", [])],
         "final_eval": stats.get("final_eval"),
         "solved_at_env_steps": stats.get("solved_at_env_steps"),
+        "solved_checkpoint": stats.get("solved_checkpoint"),
         "wall_seconds": round(wall_seconds, 1),
         "processes": processes,
         "config": cfg.to_dict(),
@@ -56,8 +57,8 @@ def format_table(summary: dict) -> str:
         ("protocol errors", str(summary["protocol_errors"])),
         ("final greedy eval", f"{final['mean_return']:.1f} ± {final['std_return']:.1f} over {final['episodes']} episodes"
          if final else "none"),
-        ("solved at", f"{summary['solved_at_env_steps']:,} env steps" if summary["solved_at_env_steps"] is not None
-         else "not solved"),
+        ("solved at", f"{summary['solved_at_env_steps']:,} env steps (those weights: {summary['solved_checkpoint']})"
+         if summary["solved_at_env_steps"] is not None else "not solved"),
         ("wall time", f"{summary['wall_seconds']:.0f} s"),
         ("processes", ", ".join(f"{p['role']}:{p['id']}={p['exit_code']}" for p in summary["processes"])),
         ("run directory", summary["run_dir"]),

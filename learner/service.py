@@ -15,7 +15,7 @@ import logging
 import queue
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from pathlib import Path
 
 import gymnasium as gym
@@ -41,6 +41,7 @@ from learner.weighting import make_weighting
 log = logging.getLogger(__name__)
 
 CREDIT_INTERVAL_S = 0.01
+RECENT_VERSIONS = 256
 DEPARTURE_GRACE_S = 15.0
 UPDATES_PER_PASS = 16
 
@@ -104,6 +105,8 @@ class Learner:
         self.expert_steps = 0
         self.version = 0
         self.weights_payload = b""
+        self.recent_params: OrderedDict[int, list[np.ndarray]] = OrderedDict()
+        self.solved_checkpoint: Path | None = None
         self.stop_sent = False
         self.last_loss: dict[str, float] = {}
 
@@ -197,14 +200,29 @@ class Learner:
             self.solved_at = record["env_steps"]
             log.info("solved at %d env steps (mean %.1f over %d episodes)", self.solved_at, record["mean_return"],
                      record["episodes"])
+            self._save_solved(msg.weight_version, record)
             if self.cfg.run.stop_when_solved:
                 self.broadcast_stop("solved")
+
+    def _save_solved(self, version: int, record: dict) -> None:
+        """Keep the weights that solved the task: training goes on and DQN's greedy policy swings."""
+        params = self.recent_params.get(version)
+        if params is None:
+            log.warning("weights v%d that solved the task are no longer held; not saved", version)
+            return
+        self.solved_checkpoint = self.run_dir / "checkpoints" / "solved.pt"
+        save_checkpoint(self.solved_checkpoint, {"params": [torch.from_numpy(p) for p in params],
+                                                 "dropout": self.cfg.network.dropout, "eval": record})
 
     # --- outputs ------------------------------------------------------------------------------
 
     def publish_weights(self, final: bool) -> None:
+        params = self.ddqn.online.export()
         msg = PolicyWeights(version=self.version, env_steps=self.replay.inserted, updates=self.ddqn.updates,
-                            dropout=self.cfg.network.dropout, params=self.ddqn.online.export(), final=final)
+                            dropout=self.cfg.network.dropout, params=params, final=final)
+        self.recent_params[self.version] = params
+        while len(self.recent_params) > RECENT_VERSIONS:
+            self.recent_params.popitem(last=False)
         self.weights_payload = encode(msg)
         self.weights_pub.put(self.weights_payload)
 
@@ -341,6 +359,7 @@ class Learner:
             "learner_protocol_errors": self.protocol_errors,
             "weight_version": self.version, "learner_updates": self.ddqn.updates,
             "evals": self.evals, "final_eval": self.final_eval, "solved_at_env_steps": self.solved_at,
+            "solved_checkpoint": str(self.solved_checkpoint) if self.solved_checkpoint else None,
         }
 
     def close(self) -> None:

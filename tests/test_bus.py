@@ -8,6 +8,7 @@ import types
 
 import numpy as np
 import pytest
+import torch
 import zenoh
 from gymnasium.envs.box2d.lunar_lander import heuristic
 
@@ -164,3 +165,34 @@ def test_nothing_lost_across_a_router_restart(endpoint, run_id, tmp_path):
     assert t["sent"] == t["stored"] == 3000
     assert t["lost"] == 0 and t["gaps"] == 0
     assert stats["actors"]["0"]["done"]
+
+
+def test_the_weights_that_solved_are_kept(bus, run_id, tmp_path):
+    """Training goes on after the solving evaluation, so the learner saves that evaluation's weights."""
+    from learner.checkpoint import load_checkpoint
+    from protocol.messages import EvalResult
+
+    cfg = load_config(None, ["network.hidden=[16, 16]", "run.stop_when_solved=false"])
+    learner = Learner(cfg, bus(), Keys(run_id), tmp_path / "run", threading.Event())
+    try:
+        initial = learner.ddqn.online.export()
+        with torch.no_grad():
+            for param in learner.ddqn.online.parameters():
+                param.add_(1.0)
+        learner.version += 1
+        learner.publish_weights(final=False)
+        assert not np.array_equal(learner.ddqn.online.export()[0], initial[0])
+        learner.handle(EvalResult(weight_version=0, env_steps=5000, returns=np.full(10, 250.0, np.float32),
+                                  outcomes={"win": 10.0}, final=False))
+        assert learner.solved_at is None
+        learner.handle(EvalResult(weight_version=0, env_steps=5000, returns=np.full(100, 230.0, np.float32),
+                                  outcomes={"win": 100.0}, final=False))
+        assert learner.solved_at == 5000
+        saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "solved.pt")
+        assert len(saved["params"]) == len(initial)
+        for got, want in zip(saved["params"], initial):
+            np.testing.assert_array_equal(got.numpy(), want)
+        assert saved["eval"]["mean_return"] == 230.0
+        assert learner.stats()["solved_checkpoint"].endswith("solved.pt")
+    finally:
+        learner.close()
