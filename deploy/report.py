@@ -78,6 +78,21 @@ def mean_ci(curves: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return mean, mean - half, mean + half
 
 
+def plot_band(ax, curves: list[np.ndarray], label: str, scale: float = 1.0, alpha: float = 0.2) -> None:
+    """Mean across seeds as a line, its 95 % interval as a band."""
+    mean, lo, hi = mean_ci(curves)
+    x = np.arange(1, len(mean) + 1)
+    ax.plot(x, scale * mean, label=label)
+    ax.fill_between(x, scale * lo, scale * hi, alpha=alpha)
+
+
+def save_figure(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def outcome_counts(run: Run, limit: int = TABLE1_EPISODES) -> dict[str, int]:
     counts = {"win": 0, "overtime": 0, "lose": 0}
     for episode in run.episodes[:limit]:
@@ -98,20 +113,13 @@ def fig3_returns(groups: dict[str, list[Run]], out: Path) -> Path:
         curves = [moving_average(np.array([e["ret"] for e in r.episodes]), SMOOTH) for r in runs if r.episodes]
         if not curves:
             continue
-        mean, lo, hi = mean_ci(curves)
-        x = np.arange(1, len(mean) + 1)
-        ax.plot(x, mean, label=f"{algo} (n={len(curves)})")
-        ax.fill_between(x, lo, hi, alpha=0.2)
+        plot_band(ax, curves, f"{algo} (n={len(curves)})")
     ax.axhline(200, color="grey", linestyle=":", linewidth=1, label="solved (200)")
     ax.set(xlabel="training episode", ylabel=f"episode return (moving average of {SMOOTH})",
            title="Return during training, mean and 95 % CI across seeds")
     ax.legend()
     ax.grid(alpha=0.3)
-    path = out / "fig3_returns.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out / "fig3_returns.png")
 
 
 def fig4_outcomes(groups: dict[str, list[Run]], out: Path) -> Path:
@@ -121,20 +129,13 @@ def fig4_outcomes(groups: dict[str, list[Run]], out: Path) -> Path:
             curves = [moving_average(np.array([e["outcome"] == outcome for e in r.episodes], float), RATE_WINDOW)
                       for r in runs if r.episodes]
             if curves:
-                mean, lo, hi = mean_ci(curves)
-                x = np.arange(1, len(mean) + 1)
-                ax.plot(x, 100 * mean, label=algo)
-                ax.fill_between(x, 100 * lo, 100 * hi, alpha=0.15)
+                plot_band(ax, curves, algo, scale=100, alpha=0.15)
     for ax, name in zip(axes, ("success (landed, +100)", "crash (−100)")):
         ax.set(xlabel="training episode", title=f"{name} rate, last {RATE_WINDOW} episodes")
         ax.grid(alpha=0.3)
         ax.legend()
     axes[0].set_ylabel("rate (%)")
-    path = out / "fig4_outcomes.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out / "fig4_outcomes.png")
 
 
 def fig5_guidance(groups: dict[str, list[Run]], out: Path) -> Path:
@@ -151,19 +152,12 @@ def fig5_guidance(groups: dict[str, list[Run]], out: Path) -> Path:
             window = RATE_WINDOW
             curves.append(moving_average(expert, window) / moving_average(length, window))
         if curves:
-            mean, lo, hi = mean_ci(curves)
-            x = np.arange(1, len(mean) + 1)
-            ax.plot(x, 100 * mean, label=algo)
-            ax.fill_between(x, 100 * lo, 100 * hi, alpha=0.2)
+            plot_band(ax, curves, algo, scale=100)
     ax.set(xlabel="training episode", ylabel=f"expert share of steps (%), last {RATE_WINDOW} episodes",
            title="Human guidance cost during training")
     ax.grid(alpha=0.3)
     ax.legend()
-    path = out / "fig5_guidance.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out / "fig5_guidance.png")
 
 
 def _median(values: list) -> str:
