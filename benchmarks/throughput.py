@@ -10,7 +10,6 @@ over a loopback Zenoh router.
 from __future__ import annotations
 
 import argparse
-import socket
 import time
 
 import numpy as np
@@ -20,6 +19,7 @@ import zenoh
 from actors.expert_client import ExpertClient
 from actors.policy import NumpyQNetwork
 from actors.uncertainty import decision_uncertainty
+from deploy.launcher import free_endpoint
 from expert_service.backends import HeuristicExpert
 from expert_service.service import ExpertService
 from learner.ddqn import DDQN
@@ -78,9 +78,7 @@ def main() -> None:
         ("codec: strict decode weights", per_call(lambda: decode(w_bytes, PolicyWeights), max(n // 10, 10)), ""),
         ("learner: sample + DDQN update (batch 128)", per_call(lambda: ddqn.update(replay.sample(128, rng)), n), ""),
     ]
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+    endpoint = free_endpoint()
     keys = Keys("bench")
     with zenoh.open(session_config("router", listen=[endpoint])), \
             zenoh.open(session_config("client", connect=[endpoint])) as expert_side, \

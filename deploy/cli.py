@@ -124,7 +124,10 @@ def main(argv: list[str] | None = None) -> int:
             extra += [f"run.max_episodes={args.episodes}"] if args.episodes else []
             extra += [f'expert.backend="{args.expert}"'] if args.expert else []
             load_config(args.config, [*args.overrides, *extra])
-            print(run_study(algos, parse_seeds(args.seeds), Path(args.out), args.config, [*args.overrides, *extra]))
+            report = run_study(algos, parse_seeds(args.seeds), Path(args.out), args.config, [*args.overrides, *extra])
+            if report is None:
+                return 130
+            print(report)
             return 0
         overrides = _run_overrides(args) if args.command == "run" else args.overrides
         cfg = load_config(args.config, overrides)

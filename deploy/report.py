@@ -149,8 +149,7 @@ def fig5_guidance(groups: dict[str, list[Run]], out: Path) -> Path:
                 continue
             expert = np.array([e["expert_steps"] for e in r.episodes], float)
             length = np.array([e["length"] for e in r.episodes], float)
-            window = RATE_WINDOW
-            curves.append(moving_average(expert, window) / moving_average(length, window))
+            curves.append(moving_average(expert, RATE_WINDOW) / moving_average(length, RATE_WINDOW))
         if curves:
             plot_band(ax, curves, algo, scale=100)
     ax.set(xlabel="training episode", ylabel=f"expert share of steps (%), last {RATE_WINDOW} episodes",

@@ -30,8 +30,10 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def run_study(algos: list[str], seeds: list[int], out: Path, config: str | None, overrides: list[str]) -> Path:
+def run_study(algos: list[str], seeds: list[int], out: Path, config: str | None, overrides: list[str]) -> Path | None:
     """Run what is not finished yet (a run with an ``ok`` summary is kept), then write the report.
+
+    Returns the report's path, or None if a run was interrupted (SIGINT/SIGTERM): the study stops there.
 
     Every run gets the same budget; ``run.stop_when_solved`` is off unless ``overrides`` turn it on,
     so that the training-episode statistics of all methods cover the same number of steps.
@@ -52,5 +54,8 @@ def run_study(algos: list[str], seeds: list[int], out: Path, config: str | None,
                               progress=False).run()
             log.info("%s: %s, solved at %s, %.0f s", run_dir.name, result["status"], result["solved_at_env_steps"],
                      result["wall_seconds"])
+            if result["status"] == "interrupted":
+                log.warning("study interrupted during %s; run the same command again to resume", run_dir.name)
+                return None
             bar.update()
     return write_report([out], out)

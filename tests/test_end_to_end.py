@@ -41,13 +41,18 @@ def test_two_actor_run_loses_nothing_and_uses_new_weights(tmp_path, endpoint, ru
     assert "transitions" in result.stdout and "lost 0" in result.stdout
 
 
-def test_ddqn_runs_without_an_expert(tmp_path, endpoint, run_id):
-    run_dir = tmp_path / "run"
+def run_small(algo: str, steps: int, run_dir, endpoint: str, run_id: str) -> tuple[dict, object]:
+    """A small ``udwer run`` that must exit 0 and leave no process behind; (summary, stdout)."""
     result, summary, leftover = run_udwer(
-        ["run", "--algo", "ddqn", "--steps", "1500", "--listen", endpoint, "--run-id", run_id,
+        ["run", "--algo", algo, "--steps", str(steps), "--listen", endpoint, "--run-id", run_id,
          "--run-dir", str(run_dir), "--no-progress", *SMALL_RUN], run_dir, timeout=300)
     assert result.returncode == 0, result.stdout
     assert leftover == []
+    return summary, result.stdout
+
+
+def test_ddqn_runs_without_an_expert(tmp_path, endpoint, run_id):
+    summary, _ = run_small("ddqn", 1500, tmp_path / "run", endpoint, run_id)
     assert "expert" not in {p["role"] for p in summary["processes"]}
     assert summary["expert_steps"] == 0
     assert summary["transitions"]["stored"] == 1500
@@ -87,11 +92,7 @@ def test_sigint_stops_every_process(tmp_path, endpoint, run_id):
 
 def test_phil_expert_watches_every_step_and_takes_over_sometimes(tmp_path, endpoint, run_id):
     run_dir = tmp_path / "run"
-    result, summary, leftover = run_udwer(
-        ["run", "--algo", "phil", "--steps", "1500", "--listen", endpoint, "--run-id", run_id,
-         "--run-dir", str(run_dir), "--no-progress", *SMALL_RUN], run_dir, timeout=300)
-    assert result.returncode == 0, result.stdout
-    assert leftover == []
+    summary, _ = run_small("phil", 1500, run_dir, endpoint, run_id)
     assert summary["transitions"]["stored"] == 1500 and summary["transitions"]["lost"] == 0
     answers = load_dataset(run_dir / "expert")
     assert len(answers) >= 1400
