@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 import uuid
 from pathlib import Path
 
@@ -45,6 +46,17 @@ def leftover_children(run_dir: Path) -> list[dict]:
     path = run_dir / "processes.json"
     records = json.loads(path.read_text()) if path.exists() else []
     return [r for r in records if r["pid"] and pid_alive(r["pid"])]
+
+
+def wait_for_env_steps(run_dir: Path, steps: int, timeout: float = 120.0) -> None:
+    """Wait until the learner's metrics.jsonl in ``run_dir`` reports more than ``steps`` env steps."""
+    metrics = run_dir / "metrics.jsonl"
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if metrics.exists() and any(json.loads(line)["env_steps"] > steps for line in metrics.read_text().splitlines()):
+            return
+        time.sleep(0.5)
+    raise AssertionError(f"{run_dir} never passed {steps} env steps")
 
 
 def reap_group(proc: subprocess.Popen) -> None:

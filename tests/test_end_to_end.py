@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import json
 import signal
-import time
 
-from conftest import SMALL_RUN, leftover_children, reap_group, run_udwer, start_udwer
+from conftest import SMALL_RUN, leftover_children, reap_group, run_udwer, start_udwer, wait_for_env_steps
 
 from expert_service.dataset import load_dataset
 
@@ -71,14 +70,7 @@ def test_sigint_stops_every_process(tmp_path, endpoint, run_id):
     proc = start_udwer(["run", "--steps", "1000000", "--listen", endpoint, "--run-id", run_id,
                         "--run-dir", str(run_dir), "--no-progress", *SMALL_RUN])
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            metrics = run_dir / "metrics.jsonl"
-            if metrics.exists() and any(json.loads(line)["env_steps"] > 300 for line in metrics.read_text().splitlines()):
-                break
-            time.sleep(0.5)
-        else:
-            raise AssertionError("the run never got going")
+        wait_for_env_steps(run_dir, 300)
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=120)
         assert proc.returncode == 130, out

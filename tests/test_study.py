@@ -65,22 +65,14 @@ def test_table1_counts_only_the_first_episodes(tmp_path):
 
 def test_an_interrupted_study_stops_instead_of_starting_the_next_run(tmp_path):
     import signal
-    import time
 
-    from conftest import leftover_children, reap_group, start_udwer
+    from conftest import leftover_children, reap_group, start_udwer, wait_for_env_steps
 
     out = tmp_path / "study"
     proc = start_udwer(["study", "--algos", "udwer,ddqn", "--seeds", "0", "--steps", "1000000", "--out", str(out),
                         *SMALL_RUN])
     try:
-        metrics = out / "udwer-s0" / "metrics.jsonl"
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            if metrics.exists() and any(json.loads(line)["env_steps"] > 300 for line in metrics.read_text().splitlines()):
-                break
-            time.sleep(0.5)
-        else:
-            raise AssertionError("the first run never got going")
+        wait_for_env_steps(out / "udwer-s0", 300)
         proc.send_signal(signal.SIGINT)
         out_text, _ = proc.communicate(timeout=120)
         assert proc.returncode == 130, out_text
