@@ -42,8 +42,8 @@ class DDQN:
     Eq. 6: L = mean_i ω_i·N · ℓ(y_i − Q(s_i, a_i; θ)) with ℓ the squared error (``mse``, the paper) or
     the Huber loss (``huber``, DQN's usual choice). Q(s_i, a_i) is computed with dropout on (the
     network is trained as the MC-dropout model it is sampled as); targets with dropout off. With
-    ``margin_weight`` > 0 (the PHIL baseline) the expert rows add ``margin_weight`` times the
-    weighted large-margin loss, averaged over the batch.
+    ``margin_weight`` > 0 the expert rows add ``margin_weight`` times the weighted large-margin
+    loss, averaged over the batch: eq. 6 plus the imitation term of DQfD.
     """
 
     def __init__(self, obs_dim: int, n_actions: int, hidden: list[int], dropout: float, lr: float,
@@ -52,7 +52,7 @@ class DDQN:
         torch.manual_seed(seed)
         self.online = QNetwork(obs_dim, n_actions, hidden, dropout)
         self.target = copy.deepcopy(self.online).eval()
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=lr)
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=lr, fused=True)
         self.loss_fn = nn.functional.smooth_l1_loss if loss == "huber" else nn.functional.mse_loss
         self.grad_clip = grad_clip
         self.target_update_every = target_update_every

@@ -85,8 +85,8 @@ class Learner:
         L = cfg.learner
         phil = cfg.run.algo == "phil"
         self.ddqn = DDQN(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, L.lr, L.loss,
-                         L.grad_clip, L.target_update_every, cfg.run.seed, margin=L.phil_margin,
-                         margin_weight=L.phil_margin_weight if phil else 0.0)
+                         L.grad_clip, L.target_update_every, cfg.run.seed, margin=L.margin,
+                         margin_weight=L.margin_weight)
         sampler = PrioritizedSampler(L.buffer_size, L.per_alpha, L.per_beta, L.per_beta_steps, L.per_eps) if phil else None
         self.replay = ReplayBuffer(L.buffer_size, obs_dim,
                                    make_weighting(cfg.run.algo, L.udwer_alpha, L.udwer_clip, L.udwer_human_share),

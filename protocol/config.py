@@ -126,7 +126,8 @@ class ExpertSection:
 class LearnerSection:
     """Training settings; ``gamma`` and ``n_step`` are also read by the actors, which form the returns.
 
-    ``per_*`` (prioritised replay) and ``phil_*`` (margin loss, priority bonus clip) apply to ``phil`` only.
+    ``margin_weight`` scales the large-margin imitation term on expert rows (every method with an
+    expert; 0 turns it off). ``per_*`` (prioritised replay) and ``phil_adv_clip`` apply to ``phil`` only.
     """
 
     lr: float = 5e-4
@@ -149,8 +150,8 @@ class LearnerSection:
     per_beta: float = 0.4
     per_beta_steps: int = 100_000
     per_eps: float = 0.01
-    phil_margin: float = 0.8
-    phil_margin_weight: float = 1.0
+    margin: float = 0.8
+    margin_weight: float = 1.0
     phil_adv_clip: float = 5.0
 
     def check(self) -> dict[str, str]:
@@ -159,8 +160,8 @@ class LearnerSection:
             "per_beta": "" if 0 <= self.per_beta <= 1 else "must be in [0, 1]",
             "per_beta_steps": "" if self.per_beta_steps >= 0 else "must be >= 0",
             "per_eps": "" if self.per_eps > 0 else "must be > 0",
-            "phil_margin": "" if self.phil_margin >= 0 else "must be >= 0",
-            "phil_margin_weight": "" if self.phil_margin_weight >= 0 else "must be >= 0",
+            "margin": "" if self.margin >= 0 else "must be >= 0",
+            "margin_weight": "" if self.margin_weight >= 0 else "must be >= 0",
             "phil_adv_clip": "" if self.phil_adv_clip > 0 else "must be > 0",
             "lr": "" if self.lr > 0 else "must be > 0",
             "gamma": "" if 0 <= self.gamma <= 1 else "must be in [0, 1]",
@@ -185,7 +186,7 @@ class LearnerSection:
 
 @dataclasses.dataclass
 class EvalSection:
-    every_steps: int = 5_000
+    every_steps: int = 2_500
     episodes: int = 100
     screen_episodes: int = 10
 

@@ -175,6 +175,7 @@ def test_the_weights_that_solved_are_kept(bus, run_id, tmp_path):
     cfg = load_config(None, ["network.hidden=[16, 16]", "run.stop_when_solved=false"])
     learner = Learner(cfg, bus(), Keys(run_id), tmp_path / "run", threading.Event())
     try:
+        assert cfg.run.algo == "udwer" and learner.ddqn.margin_weight == cfg.learner.margin_weight > 0
         initial = learner.ddqn.online.export()
         with torch.no_grad():
             for param in learner.ddqn.online.parameters():

@@ -1,4 +1,5 @@
-"""The PHIL baseline's parts against hand-computed values: priorities, margin loss, sum tree, takeover rule."""
+"""The PHIL baseline's parts against hand-computed values (priorities, margin loss, sum tree, takeover rule),
+and the margin term every method with an expert trains with."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ import pytest
 import torch
 
 from expert_service.backends import lander_in_danger, takes_over
-from learner.ddqn import large_margin_loss
+from learner.ddqn import DDQN, large_margin_loss
+from learner.replay import Batch
 from learner.sampling import PrioritizedSampler, SumTree, phil_priority
 from protocol.messages import InterventionRequest
 
@@ -74,3 +76,27 @@ def test_expert_takes_over_on_watch_only_when_it_disagrees_in_danger():
     assert not takes_over(request(calm, 1, "watch"), expert_action=2)
     assert not takes_over(request(tilted, 2, "watch"), expert_action=2)
     assert takes_over(request(tilted, 1, "watch"), expert_action=2)
+
+
+def _expert_batch(rows: int, expert_action: int, human: bool, rng: np.random.Generator) -> Batch:
+    obs = rng.normal(size=(rows, 8)).astype(np.float32)
+    return Batch(obs=obs, action=np.full(rows, expert_action), reward=np.zeros(rows, np.float32), next_obs=obs,
+                 terminated=np.ones(rows, bool), discount=np.ones(rows, np.float32), weight=np.ones(rows, np.float32),
+                 human=np.full(rows, human), agent_action=np.zeros(rows, np.int64), index=np.arange(rows))
+
+
+@pytest.mark.parametrize("human", [True, False])
+def test_margin_term_makes_the_expert_action_greedy_on_expert_rows_only(human):
+    rng = np.random.default_rng(0)
+    batch = _expert_batch(32, expert_action=2, human=human, rng=rng)
+    ddqn = DDQN(8, 4, [32, 32], 0.0, 1e-2, "huber", 10.0, 1_000, seed=0, margin=0.8, margin_weight=1.0)
+    for _ in range(300):
+        stats = ddqn.update(batch).stats
+    with torch.no_grad():
+        q = ddqn.online(torch.from_numpy(batch.obs))
+    assert ("margin_loss" in stats) is human
+    gap = q[:, 2] - torch.cat([q[:, :2], q[:, 3:]], dim=1).max(dim=1).values
+    if human:
+        assert (gap >= 0.7).all(), "the margin loss lifts the expert action at least ~0.8 above the rest"
+    else:
+        assert (gap < 0.7).any(), "machine rows learn from TD alone; no margin is imposed"
