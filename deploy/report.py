@@ -171,17 +171,21 @@ def report_markdown(groups: dict[str, list[Run]], figures: list[Path]) -> str:
     lines = ["# udwer study report", "",
              f"Runs: {sum(len(r) for r in groups.values())} ({', '.join(f'{a}: {len(r)}' for a, r in groups.items())}).",
              "", f"## Table 1: training episode outcomes (first {TABLE1_EPISODES} episodes of each run, or all if fewer)", "",
-             "| method | runs | episodes | win | overtime | lose | win % | overtime % | lose % |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| method | runs | episodes | win | overtime | lose | win % | overtime % | lose % | win % per seed | median |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for algo, runs in groups.items():
         counts = {"win": 0, "overtime": 0, "lose": 0}
+        per_seed = []
         for run in runs:
-            for k, v in outcome_counts(run).items():
+            run_counts = outcome_counts(run)
+            for k, v in run_counts.items():
                 counts[k] += v
+            per_seed.append(100 * run_counts["win"] / max(sum(run_counts.values()), 1))
         total = sum(counts.values())
         pct = {k: 100 * v / total if total else 0.0 for k, v in counts.items()}
         lines.append(f"| {algo} | {len(runs)} | {total} | {counts['win']} | {counts['overtime']} | {counts['lose']} | "
-                     f"{pct['win']:.2f} | {pct['overtime']:.2f} | {pct['lose']:.2f} |")
+                     f"{pct['win']:.2f} | {pct['overtime']:.2f} | {pct['lose']:.2f} | "
+                     f"{', '.join(f'{w:.1f}' for w in per_seed)} | {statistics.median(per_seed):.1f} |")
     lines += ["", "## Solving: greedy agent alone, 100-episode evaluation mean ≥ 200", "",
               "| method | env steps to solve, per seed | median | expert steps to solve, per seed | median | "
               "expert share of training | final greedy eval (mean ± std) | wall time (s, mean) |",

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import re
 
+import pytest
+
 from conftest import SMALL_RUN, run_udwer
 
 from deploy.report import find_runs, outcome_counts
@@ -35,14 +37,17 @@ def test_study_runs_every_method_and_seed_then_reports(tmp_path):
     assert set(rows) == {"udwer", "ddqn"}
     for algo, cells in rows.items():
         expected = {"win": 0, "overtime": 0, "lose": 0}
-        for name in runs:
-            if name.startswith(algo):
-                for line in (out / name / "episodes.jsonl").read_text().splitlines():
-                    expected[json.loads(line)["outcome"]] += 1
+        seed_win_pct = []
+        for name in sorted(n for n in runs if n.startswith(algo)):
+            outcomes = [json.loads(line)["outcome"] for line in (out / name / "episodes.jsonl").read_text().splitlines()]
+            for outcome in outcomes:
+                expected[outcome] += 1
+            seed_win_pct.append(100 * outcomes.count("win") / len(outcomes))
         runs_n, episodes, win, overtime, lose = (int(c) for c in cells[1:6])
         assert runs_n == 2
         assert (win, overtime, lose) == (expected["win"], expected["overtime"], expected["lose"])
         assert episodes == sum(expected.values()) > 0
+        assert [float(w) for w in cells[9].split(", ")] == pytest.approx(seed_win_pct, abs=0.05)
     assert re.search(r"\| udwer \| .* \| \d+\.\d % \|", report)
 
     mtimes = {name: (out / name / "summary.json").stat().st_mtime for name in runs}
