@@ -168,8 +168,11 @@ def _median(values: list) -> str:
 
 
 def report_markdown(groups: dict[str, list[Run]], figures: list[Path]) -> str:
+    unfinished = [f"{r.path.name} ({r.summary.get('status', 'unknown')})" for runs in groups.values() for r in runs
+                  if r.summary.get("status") != "ok"]
     lines = ["# udwer study report", "",
              f"Runs: {sum(len(r) for r in groups.values())} ({', '.join(f'{a}: {len(r)}' for a, r in groups.items())}).",
+             *([f"Not finished, counted up to where they stopped: {', '.join(unfinished)}."] if unfinished else []),
              "", f"## Table 1: training episode outcomes (first {TABLE1_EPISODES} episodes of each run, or all if fewer)", "",
              "| method | runs | episodes | win | overtime | lose | win % | overtime % | lose % | win % per seed | median |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]

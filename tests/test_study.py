@@ -9,7 +9,7 @@ import pytest
 
 from conftest import SMALL_RUN, run_udwer
 
-from deploy.report import find_runs, outcome_counts
+from deploy.report import by_algo, find_runs, outcome_counts, report_markdown
 
 
 def table1_rows(report: str) -> dict[str, list[str]]:
@@ -56,16 +56,19 @@ def test_study_runs_every_method_and_seed_then_reports(tmp_path):
     assert {name: (out / name / "summary.json").stat().st_mtime for name in runs} == mtimes
 
 
-def test_table1_counts_only_the_first_episodes(tmp_path):
+def test_table1_counts_the_first_episodes_and_names_unfinished_runs(tmp_path):
     run = tmp_path / "run"
     run.mkdir()
     episodes = [{"outcome": o, "ret": 0.0, "expert_steps": 0, "length": 10, "learner_env_steps": 10 * i}
                 for i, o in enumerate(["win", "lose", "overtime", "win", "win"])]
     (run / "episodes.jsonl").write_text("".join(json.dumps(e) + "\n" for e in episodes))
-    (run / "summary.json").write_text(json.dumps({"config": {"run": {"algo": "udwer", "seed": 0}}}))
+    (run / "summary.json").write_text(json.dumps({"status": "interrupted", "config": {"run": {"algo": "udwer", "seed": 0}},
+                                                   "solved_at_env_steps": None, "final_eval": None,
+                                                   "expert_share": 0.0, "wall_seconds": 1.0}))
     (found,) = find_runs([tmp_path])
     assert outcome_counts(found, limit=3) == {"win": 1, "lose": 1, "overtime": 1}
     assert outcome_counts(found) == {"win": 3, "lose": 1, "overtime": 1}
+    assert "Not finished, counted up to where they stopped: run (interrupted)." in report_markdown(by_algo([found]), [])
 
 
 def test_an_interrupted_study_stops_instead_of_starting_the_next_run(tmp_path):
