@@ -43,12 +43,15 @@ class DDQN:
     the Huber loss (``huber``, DQN's usual choice). Q(s_i, a_i) is computed with dropout on (the
     network is trained as the MC-dropout model it is sampled as); targets with dropout off. With
     ``margin_weight`` > 0 the expert rows add ``margin_weight`` times the weighted large-margin
-    loss, averaged over the batch: eq. 6 plus the imitation term of DQfD.
+    loss, averaged over the batch: eq. 6 plus the imitation term of DQfD. The learning rate decays
+    linearly from ``lr`` to ``lr_end`` over ``lr_decay_updates`` updates (0: constant), so the
+    policy stops churning once learnt.
     """
 
     def __init__(self, obs_dim: int, n_actions: int, hidden: list[int], dropout: float, lr: float,
                  loss: str, grad_clip: float, target_update_every: int, seed: int,
-                 margin: float = 0.8, margin_weight: float = 0.0) -> None:
+                 margin: float = 0.8, margin_weight: float = 0.0, lr_end: float | None = None,
+                 lr_decay_updates: int = 0) -> None:
         torch.manual_seed(seed)
         self.online = QNetwork(obs_dim, n_actions, hidden, dropout)
         self.target = copy.deepcopy(self.online).eval()
@@ -57,7 +60,14 @@ class DDQN:
         self.grad_clip = grad_clip
         self.target_update_every = target_update_every
         self.margin, self.margin_weight = margin, margin_weight
+        self.lr, self.lr_end, self.lr_decay_updates = lr, lr if lr_end is None else lr_end, lr_decay_updates
         self.updates = 0
+
+    def learning_rate(self) -> float:
+        """``lr`` falling linearly to ``lr_end`` over the first ``lr_decay_updates`` updates, then flat."""
+        if not self.lr_decay_updates:
+            return self.lr
+        return self.lr + (self.lr_end - self.lr) * min(self.updates / self.lr_decay_updates, 1.0)
 
     def update(self, batch: Batch) -> UpdateResult:
         """One step; returns stats, |δ_i| and Q(s_i, a_i) − Q(s_i, agent_action_i) for priorities."""
@@ -79,6 +89,8 @@ class DDQN:
             imitation = (weight[human] * large_margin_loss(q_all[human], action[human], self.margin)).sum() / len(q)
             loss = loss + self.margin_weight * imitation
             stats["margin_loss"] = float(imitation.detach())
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.learning_rate()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.online.parameters(), self.grad_clip)

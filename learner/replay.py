@@ -70,7 +70,7 @@ class ReplayBuffer:
         self.human[idx] = chunk.human
         self.agent_action[idx] = chunk.agent_action
         self.weighting.insert(chunk.b, chunk.human)
-        self.sampler.on_write(idx)
+        self.sampler.on_write(idx, self.human[idx])
         self.cursor = int((self.cursor + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
         self.inserted += n

@@ -1,7 +1,8 @@
 """Which replay entries a batch draws: uniformly, or by priority (the PHIL baseline).
 
-A sampler sees every write (``on_write``), draws batch indices with importance weights
-(``sample``) and, if prioritised, takes new priorities after each update (``update``).
+A sampler sees every write (``on_write``, with the human flags written), draws batch indices with
+importance weights 1/(N·P(i)) (``sample``) and, if prioritised, takes new priorities after each update
+(``update``).
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ import numpy as np
 class Sampler(Protocol):
     prioritized: bool
 
-    def on_write(self, idx: np.ndarray) -> None:
-        """Entries ``idx`` were (over)written."""
+    def on_write(self, idx: np.ndarray, human: np.ndarray) -> None:
+        """Entries ``idx`` were (over)written, the expert's where ``human``."""
 
     def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
         """(indices, importance weights) of one batch from the first ``size`` entries."""
@@ -27,11 +28,66 @@ class Sampler(Protocol):
 class UniformSampler:
     prioritized = False
 
-    def on_write(self, idx: np.ndarray) -> None:
+    def on_write(self, idx: np.ndarray, human: np.ndarray) -> None:
         pass
 
     def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
         return rng.integers(0, size, size=batch), np.ones(batch, np.float32)
+
+    def update(self, idx: np.ndarray, priority: np.ndarray) -> None:
+        pass
+
+
+class HumanShareSampler:
+    """Uniform within D_h and within D_m, with a share s = max(h, n_h/N) of each batch drawn from D_h.
+
+    UDWER's weighting gives the expert rows at least a share h of the loss (``UdwerWeighting``).
+    Under uniform sampling that share rides on the few expert rows a batch happens to draw, each
+    weighing h·N/n_h: about 40 with 7,500 expert rows among 1M, and a batch that draws none carries
+    no expert signal at all. Drawing s·B rows from D_h (stochastically rounded) with importance
+    weights 1/(N·P(i)) keeps the loss of eq. 6 the same in expectation, while every batch holds
+    about s·B expert rows whose loss weights the importance weights cancel to 1. When n_h/N ≥ h
+    the target is plain uniform sampling, and that is what it draws.
+    """
+
+    prioritized = False
+
+    def __init__(self, capacity: int, human_share: float) -> None:
+        self.human_share = human_share
+        self.slot = np.full(capacity, -1, np.int64)
+        self.members = np.zeros(capacity, np.int64)
+        self.n_h = 0
+
+    def on_write(self, idx: np.ndarray, human: np.ndarray) -> None:
+        human = np.asarray(human, bool)
+        for i in idx[(self.slot[idx] >= 0) & ~human]:
+            self._remove(int(i))
+        for i in idx[(self.slot[idx] < 0) & human]:
+            self.slot[i] = self.n_h
+            self.members[self.n_h] = i
+            self.n_h += 1
+
+    def _remove(self, i: int) -> None:
+        pos, last = self.slot[i], self.members[self.n_h - 1]
+        self.members[pos] = last
+        self.slot[last] = pos
+        self.slot[i] = -1
+        self.n_h -= 1
+
+    def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
+        n_h, share = self.n_h, self.human_share
+        if n_h == 0 or n_h >= share * size:
+            return rng.integers(0, size, size=batch), np.ones(batch, np.float32)
+        k = int(share * batch + rng.random())
+        machine = rng.integers(0, size, size=batch - k)
+        drawn_human = self.slot[machine] >= 0
+        while drawn_human.any():
+            machine[drawn_human] = rng.integers(0, size, size=int(drawn_human.sum()))
+            drawn_human = self.slot[machine] >= 0
+        idx = np.concatenate([self.members[rng.integers(0, n_h, size=k)], machine])
+        importance = np.concatenate([np.full(k, n_h / (share * size)),
+                                     np.full(batch - k, (size - n_h) / ((1.0 - share) * size))])
+        return idx, importance.astype(np.float32)
 
     def update(self, idx: np.ndarray, priority: np.ndarray) -> None:
         pass
@@ -92,7 +148,7 @@ class PrioritizedSampler:
         self.alpha, self.beta, self.beta_steps, self.eps = alpha, beta, beta_steps, eps
         self.max_priority = 1.0
 
-    def on_write(self, idx: np.ndarray) -> None:
+    def on_write(self, idx: np.ndarray, human: np.ndarray) -> None:
         self.tree.set(idx, np.full(len(idx), self.max_priority**self.alpha))
 
     def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:

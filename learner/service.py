@@ -35,7 +35,7 @@ from learner.checkpoint import save_checkpoint
 from learner.ddqn import DDQN
 from learner.rate_limiter import RateLimiter
 from learner.replay import ReplayBuffer
-from learner.sampling import PrioritizedSampler, phil_priority
+from learner.sampling import HumanShareSampler, PrioritizedSampler, Sampler, UniformSampler, phil_priority
 from learner.weighting import make_weighting
 
 log = logging.getLogger(__name__)
@@ -86,8 +86,12 @@ class Learner:
         phil = cfg.run.algo == "phil"
         self.ddqn = DDQN(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, L.lr, L.loss,
                          L.grad_clip, L.target_update_every, cfg.run.seed, margin=L.margin,
-                         margin_weight=L.margin_weight)
-        sampler = PrioritizedSampler(L.buffer_size, L.per_alpha, L.per_beta, L.per_beta_steps, L.per_eps) if phil else None
+                         margin_weight=L.margin_weight, lr_end=L.lr * L.lr_end_ratio, lr_decay_updates=L.lr_decay_updates)
+        sampler: Sampler = UniformSampler()
+        if phil:
+            sampler = PrioritizedSampler(L.buffer_size, L.per_alpha, L.per_beta, L.per_beta_steps, L.per_eps)
+        elif cfg.run.algo == "udwer":
+            sampler = HumanShareSampler(L.buffer_size, L.udwer_human_share)
         self.replay = ReplayBuffer(L.buffer_size, obs_dim,
                                    make_weighting(cfg.run.algo, L.udwer_alpha, L.udwer_clip, L.udwer_human_share),
                                    sampler)

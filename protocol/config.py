@@ -127,14 +127,18 @@ class LearnerSection:
     """Training settings; ``gamma`` and ``n_step`` are also read by the actors, which form the returns.
 
     ``margin_weight`` scales the large-margin imitation term on expert rows (every method with an
-    expert; 0 turns it off). ``per_*`` (prioritised replay) and ``phil_adv_clip`` apply to ``phil`` only.
+    expert; 0 turns it off). The learning rate falls linearly from ``lr`` to ``lr · lr_end_ratio`` over
+    ``lr_decay_updates`` learner updates (0: constant). ``per_*`` (prioritised replay) and
+    ``phil_adv_clip`` apply to ``phil`` only.
     """
 
     lr: float = 5e-4
+    lr_end_ratio: float = 0.2
+    lr_decay_updates: int = 500_000
     gamma: float = 0.99
     n_step: int = 3
     batch_size: int = 128
-    buffer_size: int = 200_000
+    buffer_size: int = 1_000_000
     learning_starts: int = 1_000
     target_update_every: int = 250
     updates_per_insert: float = 1.0
@@ -164,6 +168,8 @@ class LearnerSection:
             "margin_weight": "" if self.margin_weight >= 0 else "must be >= 0",
             "phil_adv_clip": "" if self.phil_adv_clip > 0 else "must be > 0",
             "lr": "" if self.lr > 0 else "must be > 0",
+            "lr_end_ratio": "" if 0 < self.lr_end_ratio <= 1 else "must be in (0, 1]",
+            "lr_decay_updates": "" if self.lr_decay_updates >= 0 else "must be >= 0",
             "gamma": "" if 0 <= self.gamma <= 1 else "must be in [0, 1]",
             "n_step": "" if 1 <= self.n_step <= 100 else "must be in 1..100",
             "batch_size": "" if self.batch_size >= 1 else "must be >= 1",

@@ -22,10 +22,11 @@ from actors.uncertainty import decision_uncertainty
 from expert_service.backends import HeuristicExpert, NoisyExpert
 from expert_service.dataset import AnswerRecorder, load_dataset
 from learner.accounting import ActorLedger
-from learner.ddqn import double_q_target
+from learner.ddqn import DDQN, double_q_target
 from learner.network import QNetwork
 from learner.rate_limiter import RateLimiter
 from learner.replay import ReplayBuffer
+from learner.sampling import HumanShareSampler
 from learner.weighting import Eq5Weighting, UdwerWeighting, UniformWeighting
 
 OBS_DIM = 3
@@ -149,10 +150,10 @@ def brute_udwer(b, human, alpha, clip, h):
     return out
 
 
-def feed(weighting, capacity=50, n_chunks=60, seed=0, check=None, human_p=0.2):
+def feed(weighting, capacity=50, n_chunks=60, seed=0, check=None, human_p=0.2, sampler=None):
     """Feed many chunks into a small ring buffer (overwriting several times); ``check`` after each."""
     rng = np.random.default_rng(seed)
-    buf = ReplayBuffer(capacity, OBS_DIM, weighting)
+    buf = ReplayBuffer(capacity, OBS_DIM, weighting, sampler)
     all_b, all_h = [], []
     for k in range(n_chunks):
         n = int(rng.integers(1, 17))
@@ -260,6 +261,75 @@ def test_udwer_weights_average_one_over_buffer(alpha, clip, share):
     buf, _, _ = feed(w, seed=1)
     b, h = buf.b[: buf.size], buf.human[: buf.size]
     assert w.weights(b, h).astype(np.float64).mean() == pytest.approx(1.0, rel=1e-4)
+
+
+def test_human_share_sampler_tracks_the_expert_rows_of_the_ring():
+    sampler = HumanShareSampler(50, 0.3)
+
+    def check(buf):
+        assert sorted(sampler.members[: sampler.n_h]) == list(np.flatnonzero(buf.human[: buf.size]))
+        assert np.all(sampler.slot[sampler.members[: sampler.n_h]] == np.arange(sampler.n_h))
+        assert np.count_nonzero(sampler.slot >= 0) == sampler.n_h
+
+    feed(UdwerWeighting(0.5, 2.0, 0.3), sampler=sampler, check=check)
+
+
+def batch_human_shares(buf, batches=400, seed=0):
+    rng = np.random.default_rng(seed)
+    shares, means = [], []
+    for _ in range(batches):
+        batch = buf.sample(64, rng)
+        w = batch.weight.astype(np.float64)
+        shares.append(w[batch.human].sum() / w.sum())
+        means.append(np.mean(w * buf.b[batch.index]))
+    return np.array(shares), np.array(means)
+
+
+@pytest.mark.parametrize("share", [0.3, 0.5])
+def test_human_share_sampler_gives_every_batch_the_share_with_the_same_expected_loss(share):
+    """The sampler draws share h of each batch from D_h; the loss weights average as eq. 6's do."""
+    sampled_buf, _, _ = feed(UdwerWeighting(0.5, 2.0, share), capacity=400, n_chunks=200, seed=2, human_p=0.03,
+                             sampler=HumanShareSampler(400, share))
+    uniform_buf, _, _ = feed(UdwerWeighting(0.5, 2.0, share), capacity=400, n_chunks=200, seed=2, human_p=0.03)
+    h = sampled_buf.human[: sampled_buf.size]
+    assert 0 < h.sum() < 0.1 * sampled_buf.size
+    b = sampled_buf.b[: sampled_buf.size].astype(np.float64)
+    exact = np.mean(brute_udwer(b.astype(np.float32), h, 0.5, 2.0, share) * b)
+
+    shares, means = batch_human_shares(sampled_buf)
+    assert np.all(np.abs(shares - share) < 0.05)
+    assert means.mean() == pytest.approx(exact, rel=0.05)
+    batch = sampled_buf.sample(64, np.random.default_rng(9))
+    np.testing.assert_allclose(batch.weight[batch.human], 1.0, rtol=1e-5)
+    assert batch.weight.max() <= 2.0 * 2.0
+
+    uniform_shares, uniform_means = batch_human_shares(uniform_buf)
+    assert uniform_means.mean() == pytest.approx(exact, rel=0.15)
+    assert np.mean(uniform_shares == 0) > 0.05          # uniform batches often hold no expert row
+    assert shares.std() < uniform_shares.std() / 5
+    assert means.std() < uniform_means.std()
+
+
+def test_human_share_sampler_is_uniform_once_the_expert_share_is_large():
+    sampler = HumanShareSampler(50, 0.3)
+    buf, _, _ = feed(UdwerWeighting(0.5, 2.0, 0.3), sampler=sampler, human_p=0.6)
+    assert sampler.n_h >= 0.3 * buf.size
+    idx, importance = sampler.sample(buf.size, 1000, np.random.default_rng(0), 0)
+    np.testing.assert_array_equal(importance, 1.0)
+    assert buf.human[idx].mean() == pytest.approx(buf.human_fraction, abs=0.05)
+
+
+def test_learning_rate_falls_linearly_then_stays():
+    ddqn = DDQN(3, 4, [8], 0.0, 1e-3, "huber", 10.0, 100, seed=0, lr_end=2e-4, lr_decay_updates=10)
+    buf, _, _ = feed(UniformWeighting(), seed=4)
+    rng = np.random.default_rng(0)
+    seen = []
+    for _ in range(14):
+        ddqn.update(buf.sample(16, rng))
+        seen.append(ddqn.optimizer.param_groups[0]["lr"])
+    np.testing.assert_allclose(seen[:11], 1e-3 - 8e-5 * np.arange(11), rtol=1e-9)
+    np.testing.assert_allclose(seen[11:], 2e-4, rtol=1e-9)
+    assert DDQN(3, 4, [8], 0.0, 1e-3, "huber", 10.0, 100, seed=0).learning_rate() == 1e-3
 
 
 def test_udwer_no_humans_no_machines_edge_cases():

@@ -45,7 +45,7 @@ def test_sum_tree_sums_and_finds():
 
 def test_prioritized_sampler_draws_in_proportion_and_weights_by_importance():
     sampler = PrioritizedSampler(4, alpha=1.0, beta=1.0, beta_steps=0, eps=1e-9)
-    sampler.on_write(np.arange(4))
+    sampler.on_write(np.arange(4), np.zeros(4, bool))
     sampler.update(np.arange(4), np.array([1.0, 1.0, 2.0, 4.0]))
     rng = np.random.default_rng(0)
     counts = np.zeros(4)
@@ -57,7 +57,7 @@ def test_prioritized_sampler_draws_in_proportion_and_weights_by_importance():
     # w ∝ (N·P)^-1: the rarest entries get weight 1, the most likely 1/4
     expected = {0: 1.0, 1: 1.0, 2: 0.5, 3: 0.25}
     np.testing.assert_allclose(weight, [expected[i] for i in idx], rtol=1e-6)
-    sampler.on_write(np.array([0]))
+    sampler.on_write(np.array([0]), np.zeros(1, bool))
     assert sampler.tree.get(np.array([0]))[0] == pytest.approx(4.0)   # new entries get the max priority
 
 
