@@ -78,9 +78,12 @@ def mean_ci(curves: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return mean, mean - half, mean + half
 
 
-def plot_band(ax, curves: list[np.ndarray], label: str, scale: float = 1.0, alpha: float = 0.2) -> None:
-    """Mean across seeds as a line, its 95 % interval as a band."""
+def plot_band(ax, curves: list[np.ndarray], label: str, scale: float = 1.0, alpha: float = 0.2,
+              rate: bool = False) -> None:
+    """Mean across seeds as a line, its 95 % interval as a band (kept inside [0, 1] for a ``rate``)."""
     mean, lo, hi = mean_ci(curves)
+    if rate:
+        lo, hi = np.clip(lo, 0.0, 1.0), np.clip(hi, 0.0, 1.0)
     x = np.arange(1, len(mean) + 1)
     ax.plot(x, scale * mean, label=label)
     ax.fill_between(x, scale * lo, scale * hi, alpha=alpha)
@@ -129,7 +132,7 @@ def fig4_outcomes(groups: dict[str, list[Run]], out: Path) -> Path:
             curves = [moving_average(np.array([e["outcome"] == outcome for e in r.episodes], float), RATE_WINDOW)
                       for r in runs if r.episodes]
             if curves:
-                plot_band(ax, curves, algo, scale=100, alpha=0.15)
+                plot_band(ax, curves, algo, scale=100, alpha=0.15, rate=True)
     for ax, name in zip(axes, ("success (landed, +100)", "crash (−100)")):
         ax.set(xlabel="training episode", title=f"{name} rate, last {RATE_WINDOW} episodes")
         ax.grid(alpha=0.3)
@@ -151,7 +154,7 @@ def fig5_guidance(groups: dict[str, list[Run]], out: Path) -> Path:
             length = np.array([e["length"] for e in r.episodes], float)
             curves.append(moving_average(expert, RATE_WINDOW) / moving_average(length, RATE_WINDOW))
         if curves:
-            plot_band(ax, curves, algo, scale=100)
+            plot_band(ax, curves, algo, scale=100, rate=True)
     ax.set(xlabel="training episode", ylabel=f"expert share of steps (%), last {RATE_WINDOW} episodes",
            title="Human guidance cost during training")
     ax.grid(alpha=0.3)

@@ -5,11 +5,13 @@ from __future__ import annotations
 import json
 import re
 
+import numpy as np
 import pytest
+from matplotlib.figure import Figure
 
 from conftest import SMALL_RUN, run_udwer
 
-from deploy.report import by_algo, find_runs, outcome_counts, report_markdown
+from deploy.report import by_algo, find_runs, outcome_counts, plot_band, report_markdown
 
 
 def table1_rows(report: str) -> dict[str, list[str]]:
@@ -89,3 +91,10 @@ def test_an_interrupted_study_stops_instead_of_starting_the_next_run(tmp_path):
         assert leftover_children(out / "udwer-s0") == []
     finally:
         reap_group(proc)
+
+
+def test_a_rate_band_stays_between_0_and_100_percent():
+    ax = Figure().subplots()
+    plot_band(ax, [np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 1.0])], "two seeds", scale=100, rate=True)
+    band = ax.collections[0].get_paths()[0].vertices[:, 1]
+    assert band.min() == 0.0 and band.max() == 100.0
