@@ -11,6 +11,8 @@ from typing import Protocol
 
 import numpy as np
 
+from protocol.config import LearnerSection
+
 
 class Sampler(Protocol):
     prioritized: bool
@@ -173,3 +175,14 @@ def phil_priority(td_abs: np.ndarray, advantage: np.ndarray, human: np.ndarray, 
     """
     bonus = np.exp(np.clip(advantage, -clip, clip))
     return td_abs + np.where(human, bonus, 0.0)
+
+
+def make_sampler(algo: str, learner: LearnerSection) -> Sampler:
+    if algo == "udwer":
+        return HumanShareSampler(learner.buffer_size, learner.udwer_human_share)
+    if algo == "phil":
+        return PrioritizedSampler(learner.buffer_size, learner.per_alpha, learner.per_beta,
+                                  learner.per_beta_steps, learner.per_eps)
+    if algo in ("eq5", "uniform", "ddqn"):
+        return UniformSampler()
+    raise ValueError(f"no sampler for algorithm {algo!r}")

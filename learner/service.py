@@ -35,7 +35,7 @@ from learner.checkpoint import save_checkpoint
 from learner.ddqn import DDQN
 from learner.rate_limiter import RateLimiter
 from learner.replay import ReplayBuffer
-from learner.sampling import HumanShareSampler, PrioritizedSampler, Sampler, UniformSampler, phil_priority
+from learner.sampling import make_sampler, phil_priority
 from learner.weighting import make_weighting
 
 log = logging.getLogger(__name__)
@@ -83,18 +83,12 @@ class Learner:
         self.content_errors = 0
         self.policy_lag = 0.0
         L = cfg.learner
-        phil = cfg.run.algo == "phil"
         self.ddqn = DDQN(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, L.lr, L.loss,
                          L.grad_clip, L.target_update_every, cfg.run.seed, margin=L.margin,
                          margin_weight=L.margin_weight, lr_end=L.lr * L.lr_end_ratio, lr_decay_updates=L.lr_decay_updates)
-        sampler: Sampler = UniformSampler()
-        if phil:
-            sampler = PrioritizedSampler(L.buffer_size, L.per_alpha, L.per_beta, L.per_beta_steps, L.per_eps)
-        elif cfg.run.algo == "udwer":
-            sampler = HumanShareSampler(L.buffer_size, L.udwer_human_share)
         self.replay = ReplayBuffer(L.buffer_size, obs_dim,
                                    make_weighting(cfg.run.algo, L.udwer_alpha, L.udwer_clip, L.udwer_human_share),
-                                   sampler)
+                                   make_sampler(cfg.run.algo, L))
         self.limiter = RateLimiter(L.updates_per_insert, L.learning_starts, L.tolerance)
         self.rng = np.random.default_rng(cfg.run.seed)
         self.ledgers = {i: ActorLedger() for i in range(cfg.run.actors)}

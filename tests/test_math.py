@@ -12,6 +12,7 @@ from torch import nn
 
 from protocol import codec
 from protocol.codec import decode
+from protocol.config import LearnerSection
 from protocol.messages import InterventionRequest, TransitionChunk
 
 from actors.control import ControlTransfer
@@ -26,8 +27,8 @@ from learner.ddqn import DDQN, double_q_target
 from learner.network import QNetwork
 from learner.rate_limiter import RateLimiter
 from learner.replay import ReplayBuffer
-from learner.sampling import HumanShareSampler
-from learner.weighting import Eq5Weighting, UdwerWeighting, UniformWeighting
+from learner.sampling import HumanShareSampler, PrioritizedSampler, UniformSampler, make_sampler
+from learner.weighting import Eq5Weighting, UdwerWeighting, UniformWeighting, make_weighting
 
 OBS_DIM = 3
 
@@ -261,6 +262,23 @@ def test_udwer_weights_average_one_over_buffer(alpha, clip, share):
     buf, _, _ = feed(w, seed=1)
     b, h = buf.b[: buf.size], buf.human[: buf.size]
     assert w.weights(b, h).astype(np.float64).mean() == pytest.approx(1.0, rel=1e-4)
+
+
+@pytest.mark.parametrize("algo,sampler,weighting", [
+    ("udwer", HumanShareSampler, UdwerWeighting), ("eq5", UniformSampler, Eq5Weighting),
+    ("uniform", UniformSampler, UniformWeighting), ("phil", PrioritizedSampler, UniformWeighting),
+    ("ddqn", UniformSampler, UniformWeighting)])
+def test_each_algorithm_gets_the_replay_its_name_promises(algo, sampler, weighting):
+    L = LearnerSection()
+    assert type(make_sampler(algo, L)) is sampler
+    assert type(make_weighting(algo, L.udwer_alpha, L.udwer_clip, L.udwer_human_share)) is weighting
+
+
+def test_an_unknown_algorithm_has_no_replay():
+    with pytest.raises(ValueError, match="no sampler for algorithm 'td3'"):
+        make_sampler("td3", LearnerSection())
+    with pytest.raises(ValueError, match="no weighting for algorithm 'td3'"):
+        make_weighting("td3", 0.5, 2.0, 0.3)
 
 
 def test_human_share_sampler_tracks_the_expert_rows_of_the_ring():
