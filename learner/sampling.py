@@ -1,4 +1,5 @@
-"""Which replay entries a batch draws: uniformly, or by priority (the PHIL baseline).
+"""Which replay entries a batch draws: uniformly, with the expert's share drawn from the expert's rows
+(``udwer``), or by priority (the PHIL baseline).
 
 A sampler sees every write (``on_write``, with the human flags written), draws batch indices with
 importance weights 1/(N·P(i)) (``sample``) and, if prioritised, takes new priorities after each update
