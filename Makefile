@@ -1,10 +1,11 @@
-# Two entry points: `make run` (the default UDWER job) and `make test`. Both create .venv first.
+# Two entry points: `make run` (the default UDWER job) and `make test` (lint, then every test).
+# `make test-fast` runs the unit and in-process tests only (no `system` marker), in under a minute.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 ARGS ?=
 
-.PHONY: setup run test clean
+.PHONY: setup run test test-fast lint clean
 
 $(BIN)/udwer: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -17,8 +18,14 @@ setup: $(BIN)/udwer
 run: setup
 	$(BIN)/udwer run $(ARGS)
 
-test: setup
+lint: setup
+	$(BIN)/ruff check .
+
+test: lint
 	$(BIN)/python -m pytest $(ARGS)
+
+test-fast: setup
+	$(BIN)/python -m pytest -m "not system" $(ARGS)
 
 clean:
 	rm -rf $(VENV) *.egg-info

@@ -6,11 +6,7 @@ from collections import deque
 
 import numpy as np
 
-
-def linear_schedule(start: float, end: float, steps: int, t: int) -> float:
-    if steps <= 0 or t >= steps:
-        return end
-    return start + (end - start) * t / steps
+from protocol.schedule import linear_schedule
 
 
 class ControlTransfer:

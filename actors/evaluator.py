@@ -15,20 +15,19 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from protocol.codec import encode
-from protocol.config import Config
-from protocol.keys import Keys
-from protocol.messages import OUTCOMES, EvalResult, PolicyWeights
-
-from actors.episode import outcome
+from actors.env import make_env
 from actors.node import ActorNode
 from actors.policy import NumpyQNetwork
-from actors.runner import make_env
+from protocol.codec import encode
+from protocol.config import Config
+from protocol.envs import OUTCOMES, outcome_rule, solve_threshold
+from protocol.keys import Keys
+from protocol.messages import EvalResult, PolicyWeights
 
 log = logging.getLogger(__name__)
 
 
-def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int,
+def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: Callable[[bool, bool, float], str],
                 abort: Callable[[], bool] = lambda: False) -> tuple[np.ndarray, dict[str, float]]:
     """Returns and outcome counts of ``episodes`` greedy episodes, the first reset seeded by ``seed``.
 
@@ -45,7 +44,7 @@ def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int,
             total += float(reward)
             done = terminated or truncated
         returns[i] = total
-        counts[outcome(terminated, float(reward))] += 1
+        counts[outcome(terminated, truncated, float(reward))] += 1
     return returns, counts
 
 
@@ -56,14 +55,16 @@ class EvaluationActor:
         self.env = make_env(cfg.run.env_id)
         self.seed = cfg.actor_seed(-1)
         self.evals = 0
-
+        self.outcome = outcome_rule(cfg.run.env_id)
+        self.threshold = solve_threshold(cfg.run.env_id, cfg.run.solve_threshold)
 
     def _evaluate(self, weights: PolicyWeights, episodes: int) -> EvalResult | None:
         """Play and publish one evaluation; None if shut down before it was complete."""
         policy = NumpyQNetwork(weights.params, weights.dropout)
         if (policy.obs_dim, policy.n_actions) != (self.env.observation_space.shape[0], self.env.action_space.n):
             raise ValueError(f"weights for {policy.obs_dim}→{policy.n_actions} do not fit {self.cfg.run.env_id}")
-        returns, counts = play_greedy(self.env, policy, episodes, self.seed + 10_000 * self.evals, self._halted)
+        returns, counts = play_greedy(self.env, policy, episodes, self.seed + 10_000 * self.evals, self.outcome,
+                                      self._halted)
         self.evals += 1
         if len(returns) < episodes:
             return None
@@ -79,7 +80,7 @@ class EvaluationActor:
         return self.stop.is_set() or self.node.inbound.shutdown.is_set()
 
     def run(self) -> None:
-        if self.node.fetch_latest_weights(timeout=120.0, stop=self.stop) is None:
+        if self.node.fetch_latest_weights(timeout=self.cfg.transport.startup_timeout_s, stop=self.stop) is None:
             raise RuntimeError("no weights from the learner")
         e = self.cfg.eval
         next_at = e.every_steps
@@ -94,7 +95,7 @@ class EvaluationActor:
             next_at = (weights.env_steps // e.every_steps + 1) * e.every_steps
             if e.screen_episodes and e.screen_episodes < e.episodes:
                 screen = self._evaluate(weights, e.screen_episodes)
-                if screen is None or float(screen.returns.mean()) < self.cfg.run.solve_threshold:
+                if screen is None or self.threshold is None or float(screen.returns.mean()) < self.threshold:
                     continue
             self._evaluate(weights, e.episodes)
 

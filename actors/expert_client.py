@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 
-import numpy as np
 import zenoh
 
 from protocol.codec import ProtocolError, decode, encode
@@ -20,13 +19,9 @@ class ExpertClient:
         self.timeouts = 0
         self.protocol_errors = 0
 
-    def ask(self, actor_id: int, episode: int, step: int, obs: np.ndarray, agent_action: int, b: float,
-            kind: str = "takeover") -> InterventionReply | None:
+    def ask(self, request: InterventionRequest) -> InterventionReply | None:
         """The expert's reply, or None if no valid answer came within the timeout (counted as a
         timeout when nothing came at all, as a protocol error when only bad replies did)."""
-        request = InterventionRequest(actor_id=actor_id, episode=episode, step=step,
-                                      obs=np.asarray(obs, np.float32), agent_action=int(agent_action),
-                                      b=float(b), n_actions=self.n_actions, kind=kind)
         answered = False
         for reply in self.querier.get(payload=encode(request)):
             if reply.ok is None:

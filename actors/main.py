@@ -6,12 +6,11 @@ import logging
 
 import zenoh
 
+from actors.evaluator import EvaluationActor
+from actors.runner import TrainingActor
 from protocol.config import Config
 from protocol.keys import Keys
 from protocol.transport import session_config, stop_on_signals
-
-from actors.evaluator import EvaluationActor
-from actors.runner import TrainingActor
 
 log = logging.getLogger(__name__)
 

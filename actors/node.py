@@ -7,12 +7,11 @@ import threading
 
 import zenoh
 
+from actors.inbound import Inbound
 from protocol.codec import ProtocolError, decode
 from protocol.keys import Keys
 from protocol.messages import Control, Credits, PolicyWeights
 from protocol.transport import Inbox, wait_alive
-
-from actors.inbound import Inbound
 
 log = logging.getLogger(__name__)
 

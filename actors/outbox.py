@@ -10,12 +10,8 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-import numpy as np
-
 from protocol.codec import encode
-from protocol.messages import TransitionChunk
-
-from actors.nstep import Transition
+from protocol.messages import Transition, chunk_of
 
 
 class Outbox:
@@ -44,23 +40,7 @@ class Outbox:
             self.rows = self.rows[self.chunk_size:]
 
     def _send_chunk(self, rows: list[Transition]) -> None:
-        cols = Transition(*zip(*rows))
-        chunk = TransitionChunk(
-            actor_id=self.actor_id,
-            seq=self.next_seq,
-            obs=np.asarray(cols.obs, np.float32).reshape(-1, self.obs_dim),
-            action=np.asarray(cols.action, np.int64),
-            reward=np.asarray(cols.reward, np.float32),
-            next_obs=np.asarray(cols.next_obs, np.float32).reshape(-1, self.obs_dim),
-            terminated=np.asarray(cols.terminated, bool),
-            truncated=np.asarray(cols.truncated, bool),
-            discount=np.asarray(cols.discount, np.float32),
-            b=np.asarray(cols.b, np.float32),
-            human=np.asarray(cols.human, bool),
-            agent_action=np.asarray(cols.agent_action, np.int64),
-            policy_version=np.asarray(cols.policy_version, np.int64),
-            episode=np.asarray(cols.episode, np.int64),
-        )
+        chunk = chunk_of(self.actor_id, self.next_seq, rows, self.obs_dim)
         payload = encode(chunk)
         self.unacked[self.next_seq] = (time.monotonic(), payload)
         self.send(payload)

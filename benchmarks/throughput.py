@@ -27,7 +27,7 @@ from learner.replay import ReplayBuffer
 from learner.weighting import UdwerWeighting
 from protocol.codec import decode, encode
 from protocol.keys import Keys
-from protocol.messages import PolicyWeights, TransitionChunk
+from protocol.messages import InterventionRequest, PolicyWeights, TransitionChunk
 from protocol.transport import session_config, wait_alive
 
 
@@ -43,7 +43,8 @@ def chunk(rows: int, rng: np.random.Generator) -> TransitionChunk:
     f = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
     return TransitionChunk(actor_id=0, seq=0, obs=f(rows, 8), action=rng.integers(0, 4, rows), reward=f(rows),
                            next_obs=f(rows, 8), terminated=np.zeros(rows, bool), truncated=np.zeros(rows, bool),
-                           discount=np.full(rows, 0.97, np.float32), b=np.abs(f(rows)), human=rng.random(rows) < 0.1,
+                           discount=np.full(rows, 0.97, np.float32), b=np.abs(f(rows)),
+                           source=2 * (rng.random(rows) < 0.1).astype(np.int8),
                            agent_action=rng.integers(0, 4, rows), policy_version=np.zeros(rows, np.int64),
                            episode=np.zeros(rows, np.int64))
 
@@ -86,7 +87,8 @@ def main() -> None:
         service = ExpertService(expert_side, keys, HeuristicExpert("LunarLander-v3"), "0", None)
         wait_alive(actor_side, keys.alive("expert", "0"))
         client = ExpertClient(actor_side, keys.expert_act, 2.0, 4)
-        rows.append(("expert: query round trip via router", per_call(lambda: client.ask(0, 0, 0, obs, 0, 1.0), n), ""))
+        request = InterventionRequest(actor_id=0, episode=0, step=0, obs=obs, agent_action=0, b=1.0, n_actions=4)
+        rows.append(("expert: query round trip via router", per_call(lambda: client.ask(request), n), ""))
         client.close()
         service.close()
     width = max(len(name) for name, _, _ in rows)

@@ -11,13 +11,15 @@ import sys
 import time
 from pathlib import Path
 
-from protocol.config import ALGOS, EXPERTS, ConfigError, load_config
+from protocol.config import ALGOS, EXPERTS, ConfigError, load_config, to_toml
 from protocol.keys import check_run_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
 def _common(parser: argparse.ArgumentParser, connect: bool = True) -> None:
+    """Options every config-reading command takes; roles that join a router also take ``--connect`` and
+    ``--zenoh-config``."""
     parser.add_argument("--config", help="run config (TOML or JSON); embedded defaults otherwise")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="override one config value (repeatable)")
@@ -25,7 +27,7 @@ def _common(parser: argparse.ArgumentParser, connect: bool = True) -> None:
     if connect:
         parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                             help=f"Zenoh router endpoint (repeatable; default {DEFAULT_ENDPOINT})")
-    parser.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (auth, TLS); endpoints still apply")
+        parser.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (auth, TLS); endpoints still apply")
     parser.add_argument("--log-level", default="INFO")
 
 
@@ -46,6 +48,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--run-dir", help="output directory (default runs/<run-id>)")
     run.add_argument("--listen", default=DEFAULT_ENDPOINT, help="endpoint of the embedded router")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument("--overwrite", action="store_true", help="delete an earlier run in --run-dir first")
+    run.add_argument("--print-config", action="store_true", help="print the resolved config as TOML and exit")
+
+    config = sub.add_parser("config", help="print the resolved config as TOML, each field with its meaning")
+    _common(config, connect=False)
+    config.add_argument("--algo", choices=ALGOS, help="run.algo")
+    config.add_argument("--env", help="run.env_id")
 
     study = sub.add_parser("study", help="every (method, seed) as a full run, resumable; then the report")
     study.add_argument("--algos", default=",".join(ALGOS), help="comma-separated methods")
@@ -90,7 +99,7 @@ def _run_overrides(args: argparse.Namespace) -> list[str]:
              "steps": "run.steps", "seed": "run.seed"}
     out = list(args.overrides)
     for flag, key in flags.items():
-        value = getattr(args, flag)
+        value = getattr(args, flag, None)
         if value is not None:
             out.append(f'{key}="{value}"' if isinstance(value, str) else f"{key}={value}")
     return out
@@ -129,17 +138,20 @@ def main(argv: list[str] | None = None) -> int:
                 return 130
             print(report)
             return 0
-        overrides = _run_overrides(args) if args.command == "run" else args.overrides
+        overrides = _run_overrides(args) if args.command in ("run", "config") else args.overrides
         cfg = load_config(args.config, overrides)
     except ConfigError as exc:
         print(f"udwer: config error: {exc}", file=sys.stderr)
         return 2
+    if args.command == "config" or args.command == "run" and args.print_config:
+        print(to_toml(cfg), end="")
+        return 0
     if args.command == "run":
         from deploy.launcher import run
 
         run_id = args.run_id or f"{cfg.run.algo}-s{cfg.run.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
         run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / run_id
-        return run(cfg, run_id, run_dir, args.listen, progress=not args.no_progress)
+        return run(cfg, run_id, run_dir, args.listen, progress=not args.no_progress, overwrite=args.overwrite)
     connect = args.connect or [DEFAULT_ENDPOINT]
     if args.command == "learner":
         from learner.main import main as learner_main

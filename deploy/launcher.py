@@ -25,20 +25,21 @@ from pathlib import Path
 import zenoh
 from tqdm import tqdm
 
+from deploy.summary import build_summary, format_table
 from protocol.codec import encode
 from protocol.config import Config, save_config
 from protocol.keys import Keys
 from protocol.messages import Control, Metrics
 from protocol.transport import Inbox, session_config, wait_alive
 
-from deploy.summary import build_summary, format_table
-
 log = logging.getLogger(__name__)
 
 MAX_RESTARTS = 2
 STATELESS = {"expert", "evaluator"}
-RUN_OUTPUTS = ("summary.json", "learner_stats.json", "processes.json", "episodes.jsonl", "evals.jsonl",
-               "metrics.jsonl", "config.json", "expert", "logs", "checkpoints")
+
+
+class RunDirInUse(RuntimeError):
+    """The run directory holds an earlier run's outputs; they are never overwritten silently."""
 
 
 @dataclasses.dataclass
@@ -100,7 +101,8 @@ def wait_listening(endpoint: str, child: Child, timeout: float = 30.0) -> None:
 
 
 class Launcher:
-    def __init__(self, cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = True) -> None:
+    def __init__(self, cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = True,
+                 overwrite: bool = False) -> None:
         self.cfg, self.run_id, self.run_dir, self.listen = cfg, run_id, run_dir, listen
         self.keys = Keys(run_id)
         self.progress = progress
@@ -108,14 +110,12 @@ class Launcher:
         self.interrupted = threading.Event()
         self.latest_metrics: dict[tuple[str, str], dict[str, float]] = {}
         self.failure: str | None = None
-        run_dir.mkdir(parents=True, exist_ok=True)
-        for name in RUN_OUTPUTS:
-            path = run_dir / name
-            if path.is_dir():
-                shutil.rmtree(path)
-            elif path.exists():
-                path.unlink()
-        (run_dir / "logs").mkdir()
+        if run_dir.exists() and any(run_dir.iterdir()):
+            if not overwrite:
+                raise RunDirInUse(f"{run_dir} holds an earlier run (expert recordings, logs, checkpoints); pick "
+                                  "another --run-dir, or pass --overwrite to delete it first")
+            shutil.rmtree(run_dir)
+        (run_dir / "logs").mkdir(parents=True)
         self.config_path = run_dir / "config.json"
         save_config(cfg, self.config_path)
 
@@ -173,7 +173,7 @@ class Launcher:
     def _start_roles(self, session: zenoh.Session) -> None:
         learner = self._spawn("learner", "0", self._argv("learner", "--run-dir", str(self.run_dir)))
         self._await_alive(session, self.keys.alive("learner", 0), learner)
-        if self.cfg.uses_expert:
+        if self.cfg.method.uses_expert:
             expert = self._spawn("expert", "0", self._argv("expert", "--id", "0", "--run-dir", str(self.run_dir)))
             self._await_alive(session, self.keys.alive("expert", "0"), expert)
         self._spawn("evaluator", "eval", self._argv("actor", "--eval"))
@@ -181,7 +181,8 @@ class Launcher:
             self._spawn("actor", str(i), self._argv("actor", "--id", str(i)))
 
     def _await_alive(self, session: zenoh.Session, key: str, child: Child) -> None:
-        deadline = time.monotonic() + 120.0
+        timeout = self.cfg.transport.startup_timeout_s
+        deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and not self.interrupted.is_set():
             if wait_alive(session, key, timeout=0.5):
                 return
@@ -189,7 +190,7 @@ class Launcher:
                 raise RuntimeError(f"{child.role} {child.ident} exited with code {child.exit_code} at start; "
                                    f"see {child.log_path}")
         if not self.interrupted.is_set():
-            raise RuntimeError(f"{child.role} {child.ident} did not come up within 120 s; see {child.log_path}")
+            raise RuntimeError(f"{child.role} {child.ident} did not come up within {timeout:.0f} s; see {child.log_path}")
 
     def _supervise(self) -> None:
         bar = tqdm(total=self.cfg.run.steps, unit="step", dynamic_ncols=True, disable=not self.progress or None,
@@ -252,8 +253,12 @@ class Launcher:
         self.write_processes()
 
 
-def run(cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = True) -> int:
-    launcher = Launcher(cfg, run_id, run_dir, listen, progress)
+def run(cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = True, overwrite: bool = False) -> int:
+    try:
+        launcher = Launcher(cfg, run_id, run_dir, listen, progress, overwrite)
+    except RunDirInUse as exc:
+        log.error("%s", exc)
+        return 2
     try:
         summary = launcher.run()
     except RuntimeError as exc:

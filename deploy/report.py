@@ -19,10 +19,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from protocol.envs import OUTCOMES  # noqa: E402
+from protocol.methods import METHODS  # noqa: E402
+
 TABLE1_EPISODES = 4000
 SMOOTH = 20
 RATE_WINDOW = 50
-HUMAN_GUIDED = ("udwer", "eq5", "uniform", "phil")
+LEGACY_OUTCOMES = {"win": "success", "lose": "failure", "overtime": "timeout"}
+TABLE1 = ("success", "timeout", "failure")
 
 
 @dataclasses.dataclass
@@ -34,8 +38,8 @@ class Run:
     episodes: list[dict]
 
     @property
-    def solve_threshold(self) -> float:
-        return self.summary["config"]["run"]["solve_threshold"]
+    def solve_threshold(self) -> float | None:
+        return self.summary.get("solve_threshold")
 
 
 def find_runs(paths: list[Path]) -> list[Run]:
@@ -46,6 +50,8 @@ def find_runs(paths: list[Path]) -> list[Run]:
             summary = json.loads(summary_path.read_text())
             episodes_path = summary_path.parent / "episodes.jsonl"
             episodes = [json.loads(line) for line in episodes_path.read_text().splitlines()] if episodes_path.exists() else []
+            for episode in episodes:
+                episode["outcome"] = LEGACY_OUTCOMES.get(episode["outcome"], episode["outcome"])
             runs.append(Run(summary_path.parent, summary["config"]["run"]["algo"], summary["config"]["run"]["seed"],
                             summary, episodes))
     if not runs:
@@ -54,7 +60,7 @@ def find_runs(paths: list[Path]) -> list[Run]:
 
 
 def by_algo(runs: list[Run]) -> dict[str, list[Run]]:
-    order = ["udwer", "eq5", "uniform", "phil", "ddqn"]
+    order = list(METHODS)
     groups: dict[str, list[Run]] = {}
     for run in sorted(runs, key=lambda r: (order.index(r.algo) if r.algo in order else len(order), r.algo, r.seed)):
         groups.setdefault(run.algo, []).append(run)
@@ -97,7 +103,7 @@ def save_figure(fig, path: Path) -> Path:
 
 
 def outcome_counts(run: Run, limit: int = TABLE1_EPISODES) -> dict[str, int]:
-    counts = {"win": 0, "overtime": 0, "lose": 0}
+    counts = dict.fromkeys(OUTCOMES, 0)
     for episode in run.episodes[:limit]:
         counts[episode["outcome"]] += 1
     return counts
@@ -117,7 +123,9 @@ def fig3_returns(groups: dict[str, list[Run]], out: Path) -> Path:
         if not curves:
             continue
         plot_band(ax, curves, f"{algo} (n={len(curves)})")
-    ax.axhline(200, color="grey", linestyle=":", linewidth=1, label="solved (200)")
+    thresholds = {r.solve_threshold for runs in groups.values() for r in runs} - {None}
+    for threshold in thresholds:
+        ax.axhline(threshold, color="grey", linestyle=":", linewidth=1, label=f"solved ({threshold:g})")
     ax.set(xlabel="training episode", ylabel=f"episode return (moving average of {SMOOTH})",
            title="Return during training, mean and 95 % CI across seeds")
     ax.legend()
@@ -128,12 +136,12 @@ def fig3_returns(groups: dict[str, list[Run]], out: Path) -> Path:
 def fig4_outcomes(groups: dict[str, list[Run]], out: Path) -> Path:
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
     for algo, runs in groups.items():
-        for ax, outcome in zip(axes, ("win", "lose")):
+        for ax, outcome in zip(axes, ("success", "failure")):
             curves = [moving_average(np.array([e["outcome"] == outcome for e in r.episodes], float), RATE_WINDOW)
                       for r in runs if r.episodes]
             if curves:
                 plot_band(ax, curves, algo, scale=100, alpha=0.15, rate=True)
-    for ax, name in zip(axes, ("success (landed, +100)", "crash (−100)")):
+    for ax, name in zip(axes, ("success (LunarLander: landed, +100)", "failure (LunarLander: crash, −100)")):
         ax.set(xlabel="training episode", title=f"{name} rate, last {RATE_WINDOW} episodes")
         ax.grid(alpha=0.3)
         ax.legend()
@@ -144,7 +152,7 @@ def fig4_outcomes(groups: dict[str, list[Run]], out: Path) -> Path:
 def fig5_guidance(groups: dict[str, list[Run]], out: Path) -> Path:
     fig, ax = plt.subplots(figsize=(8, 5))
     for algo, runs in groups.items():
-        if algo not in HUMAN_GUIDED:
+        if not METHODS[algo].uses_expert:
             continue
         curves = []
         for r in runs:
@@ -177,22 +185,24 @@ def report_markdown(groups: dict[str, list[Run]], figures: list[Path]) -> str:
              f"Runs: {sum(len(r) for r in groups.values())} ({', '.join(f'{a}: {len(r)}' for a, r in groups.items())}).",
              *([f"Not finished, counted up to where they stopped: {', '.join(unfinished)}."] if unfinished else []),
              "", f"## Table 1: training episode outcomes (first {TABLE1_EPISODES} episodes of each run, or all if fewer)", "",
-             "| method | runs | episodes | win | overtime | lose | win % | overtime % | lose % | win % per seed | median |",
+             "LunarLander: success = win (landed), timeout = overtime, failure = lose (crash).", "",
+             "| method | runs | episodes | success | timeout | failure | success % | timeout % | failure % | "
+             "success % per seed | median |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for algo, runs in groups.items():
-        counts = {"win": 0, "overtime": 0, "lose": 0}
+        counts = dict.fromkeys(OUTCOMES, 0)
         per_seed = []
         for run in runs:
             run_counts = outcome_counts(run)
             for k, v in run_counts.items():
                 counts[k] += v
-            per_seed.append(100 * run_counts["win"] / max(sum(run_counts.values()), 1))
+            per_seed.append(100 * run_counts["success"] / max(sum(run_counts.values()), 1))
         total = sum(counts.values())
         pct = {k: 100 * v / total if total else 0.0 for k, v in counts.items()}
-        lines.append(f"| {algo} | {len(runs)} | {total} | {counts['win']} | {counts['overtime']} | {counts['lose']} | "
-                     f"{pct['win']:.2f} | {pct['overtime']:.2f} | {pct['lose']:.2f} | "
+        lines.append(f"| {algo} | {len(runs)} | {total} | " + " | ".join(str(counts[k]) for k in TABLE1) + " | "
+                     + " | ".join(f"{pct[k]:.2f}" for k in TABLE1) + " | "
                      f"{', '.join(f'{w:.1f}' for w in per_seed)} | {statistics.median(per_seed):.1f} |")
-    lines += ["", "## Solving: greedy agent alone, 100-episode evaluation mean ≥ 200", "",
+    lines += ["", "## Solving: greedy agent alone, full evaluation mean ≥ the env's solve threshold", "",
               "| method | env steps to solve, per seed | median | expert steps to solve, per seed | median | "
               "expert share of training | final greedy eval (mean ± std) | wall time (s, mean) |",
               "|---|---|---|---|---|---|---|---|"]

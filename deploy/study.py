@@ -8,10 +8,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from protocol.config import ConfigError, load_config
-
 from deploy.launcher import Launcher, free_endpoint
 from deploy.report import write_report
+from protocol.config import ConfigError, load_config
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +50,7 @@ def run_study(algos: list[str], seeds: list[int], out: Path, config: str | None,
                                        f'run.algo="{algo}"', f"run.seed={seed}"])
             bar.set_postfix(run=run_dir.name)
             result = Launcher(cfg, f"study-{algo}-s{seed}-{uuid.uuid4().hex[:6]}", run_dir, free_endpoint(),
-                              progress=False).run()
+                              progress=False, overwrite=True).run()
             log.info("%s: %s, solved at %s, %.0f s", run_dir.name, result["status"], result["solved_at_env_steps"],
                      result["wall_seconds"])
             if result["status"] == "interrupted":

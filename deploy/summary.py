@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 from protocol.config import Config
+from protocol.envs import OUTCOMES
 
 
 def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, launcher_errors: int,
@@ -27,7 +28,9 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "expert_steps": stats.get("expert_steps", 0),
         "expert_share": stats.get("expert_steps", 0) / env_steps if env_steps else 0.0,
         "episodes": stats.get("episodes", 0),
-        "outcomes": stats.get("outcomes", {"win": 0, "lose": 0, "overtime": 0}),
+        "outcomes": stats.get("outcomes", dict.fromkeys(OUTCOMES, 0)),
+        "steps_by_source": stats.get("steps_by_source", {}),
+        "solve_threshold": stats.get("solve_threshold"),
         "transitions": stats.get("transitions", {"sent": 0, "stored": 0, "lost": 0, "duplicated": 0}),
         "protocol_errors": stats.get("learner_protocol_errors", 0) + role_errors + launcher_errors,
         "weight_version": stats.get("weight_version", 0),
@@ -51,14 +54,17 @@ def format_table(summary: dict) -> str:
         ("algorithm", f"{summary['config']['run']['algo']} on {summary['config']['run']['env_id']}"),
         ("env steps", f"{summary['env_steps']:,}"),
         ("expert steps", f"{summary['expert_steps']:,} ({100 * summary['expert_share']:.1f}%)"),
-        ("episodes", f"{summary['episodes']:,}  win {o['win']} / lose {o['lose']} / overtime {o['overtime']}"),
+        ("episodes", f"{summary['episodes']:,}  " + " / ".join(f"{k} {v}" for k, v in o.items())),
+        ("steps by source", ", ".join(f"{k} {v:,}" for k, v in summary["steps_by_source"].items()) or "-"),
         ("transitions", f"sent {t['sent']:,}  stored {t['stored']:,}  lost {t['lost']}  duplicated {t['duplicated']}"),
         ("learner updates", f"{summary['learner_updates']:,}  (weight version {summary['weight_version']})"),
         ("protocol errors", str(summary["protocol_errors"])),
         ("final greedy eval", f"{final['mean_return']:.1f} ± {final['std_return']:.1f} over {final['episodes']} episodes"
          if final else "none"),
         ("solved at", f"{summary['solved_at_env_steps']:,} env steps (those weights: {summary['solved_checkpoint']})"
-         if summary["solved_at_env_steps"] is not None else "not solved"),
+         if summary["solved_at_env_steps"] is not None else
+         "not solved" + (f" (threshold {summary['solve_threshold']:g})" if summary["solve_threshold"] is not None
+                         else " (no solve threshold: the env defines none, run.solve_threshold unset)")),
         ("wall time", f"{summary['wall_seconds']:.0f} s"),
         ("processes", ", ".join(f"{p['role']}:{p['id']}={p['exit_code']}" for p in summary["processes"])),
         ("run directory", summary["run_dir"]),

@@ -3,16 +3,17 @@
 from __future__ import annotations
 
 from collections import deque
-from types import SimpleNamespace
 from typing import Protocol
 
 import numpy as np
 
+from protocol import lunar_lander
 from protocol.messages import InterventionRequest
 
 
 class Expert(Protocol):
     name: str
+    """Who this expert is, one of ``protocol.messages.SOURCES``: the provenance of its actions."""
 
     def act(self, request: InterventionRequest) -> int:
         """The expert's action for the request's state."""
@@ -24,15 +25,10 @@ class HeuristicExpert:
     name = "heuristic"
 
     def __init__(self, env_id: str) -> None:
-        if not env_id.startswith("LunarLander"):
-            raise ValueError(f"the heuristic expert drives LunarLander only, not {env_id}")
-        from gymnasium.envs.box2d.lunar_lander import heuristic
-
-        self._heuristic = heuristic
-        self._env = SimpleNamespace(unwrapped=SimpleNamespace(continuous=False))
+        self._pilot = lunar_lander.heuristic_pilot(env_id)
 
     def act(self, request: InterventionRequest) -> int:
-        return int(self._heuristic(self._env, request.obs))
+        return self._pilot(request.obs)
 
 
 class NoisyExpert:
@@ -46,7 +42,7 @@ class NoisyExpert:
 
     def __init__(self, inner: Expert, delay_steps: int, wrong_rate: float, seed: int) -> None:
         self.inner = inner
-        self.name = f"noisy({inner.name})"
+        self.name = "noisy"
         self.delay_steps = delay_steps
         self.wrong_rate = wrong_rate
         self.rng = np.random.default_rng(seed)
@@ -68,16 +64,6 @@ class NoisyExpert:
         return action
 
 
-def lander_in_danger(obs: np.ndarray) -> bool:
-    """The simulated PHIL supervisor's judgement of a LunarLander state as risky.
-
-    Risky: tilted (|angle| > 0.2 rad) or spinning (|angular velocity| > 0.4), drifting off the pad
-    (|x| > 0.5), or close to the ground (y < 0.5) while falling fast (vertical speed < −0.3).
-    """
-    x, y, _, vy, angle, spin = (float(v) for v in obs[:6])
-    return abs(angle) > 0.2 or abs(spin) > 0.4 or abs(x) > 0.5 or (y < 0.5 and vy < -0.3)
-
-
 def takes_over(request: InterventionRequest, expert_action: int) -> bool:
     """Whether the expert acts for this request.
 
@@ -86,7 +72,7 @@ def takes_over(request: InterventionRequest, expert_action: int) -> bool:
     """
     if request.kind == "takeover":
         return True
-    return expert_action != request.agent_action and lander_in_danger(request.obs)
+    return expert_action != request.agent_action and lunar_lander.in_danger(request.obs)
 
 
 def make_expert(backend: str, env_id: str, delay_steps: int, wrong_rate: float, seed: int) -> Expert:

@@ -8,15 +8,14 @@ from pathlib import Path
 
 import zenoh
 
+from expert_service.backends import make_expert
+from expert_service.dataset import AnswerRecorder
+from expert_service.service import ExpertService
 from protocol.codec import encode
 from protocol.config import Config
 from protocol.keys import Keys
 from protocol.messages import Control, Metrics
 from protocol.transport import Inbox, session_config, stop_on_signals
-
-from expert_service.backends import make_expert
-from expert_service.dataset import AnswerRecorder
-from expert_service.service import ExpertService
 
 log = logging.getLogger(__name__)
 
@@ -26,7 +25,8 @@ def main(cfg: Config, run_id: str, connect: list[str], expert_id: str = "0", run
     stop = stop_on_signals()
     keys = Keys(run_id)
     e = cfg.expert
-    expert = make_expert(e.backend, cfg.run.env_id, e.delay_steps, e.wrong_rate, cfg.actor_seed(1000 + zlib.crc32(expert_id.encode()) % 1000))
+    seed = cfg.actor_seed(1000 + zlib.crc32(expert_id.encode()) % 1000)
+    expert = make_expert(e.backend, cfg.run.env_id, e.delay_steps, e.wrong_rate, seed)
     recorder = AnswerRecorder(Path(run_dir) / "expert" / f"{expert_id}.msgpack") if run_dir else None
     with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
         service = ExpertService(session, keys, expert, expert_id, recorder)

@@ -8,12 +8,11 @@ import time
 
 import zenoh
 
+from expert_service.backends import Expert, takes_over
+from expert_service.dataset import AnswerRecorder
 from protocol.codec import ProtocolError, decode, encode
 from protocol.keys import Keys
 from protocol.messages import InterventionReply, InterventionRequest
-
-from expert_service.backends import Expert, takes_over
-from expert_service.dataset import AnswerRecorder
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +50,7 @@ class ExpertService:
                 if self.recorder is not None:
                     self.recorder.record(request, action, intervene, time.time())
             query.reply(query.key_expr, encode(InterventionReply(action=action, intervene=intervene,
-                                                                 expert_id=self.expert_id, backend=self.expert.name)))
+                                                                 expert_id=self.expert_id, source=self.expert.name)))
         finally:
             query.drop()
 

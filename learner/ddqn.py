@@ -11,6 +11,7 @@ from torch import nn
 
 from learner.network import QNetwork
 from learner.replay import Batch
+from protocol.schedule import linear_schedule
 
 
 def double_q_target(online: nn.Module, target: nn.Module, reward: torch.Tensor, next_obs: torch.Tensor,
@@ -65,9 +66,7 @@ class DDQN:
 
     def learning_rate(self) -> float:
         """``lr`` falling linearly to ``lr_end`` over the first ``lr_decay_updates`` updates, then flat."""
-        if not self.lr_decay_updates:
-            return self.lr
-        return self.lr + (self.lr_end - self.lr) * min(self.updates / self.lr_decay_updates, 1.0)
+        return linear_schedule(self.lr, self.lr_end, self.lr_decay_updates, self.updates) if self.lr_decay_updates else self.lr
 
     def update(self, batch: Batch) -> UpdateResult:
         """One step; returns stats, |δ_i| and Q(s_i, a_i) − Q(s_i, agent_action_i) for priorities."""
@@ -84,9 +83,9 @@ class DDQN:
         q = q_all.gather(1, action[:, None]).squeeze(1)
         loss = (weight * self.loss_fn(q, y, reduction="none")).mean()
         stats = {}
-        if self.margin_weight > 0 and batch.human.any():
-            human = torch.from_numpy(batch.human)
-            imitation = (weight[human] * large_margin_loss(q_all[human], action[human], self.margin)).sum() / len(q)
+        if self.margin_weight > 0 and batch.expert.any():
+            expert = torch.from_numpy(batch.expert)
+            imitation = (weight[expert] * large_margin_loss(q_all[expert], action[expert], self.margin)).sum() / len(q)
             loss = loss + self.margin_weight * imitation
             stats["margin_loss"] = float(imitation.detach())
         for group in self.optimizer.param_groups:

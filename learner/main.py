@@ -7,11 +7,10 @@ from pathlib import Path
 
 import zenoh
 
+from learner.service import Learner
 from protocol.config import Config
 from protocol.keys import Keys
 from protocol.transport import session_config, stop_on_signals
-
-from learner.service import Learner
 
 log = logging.getLogger(__name__)
 

@@ -19,7 +19,6 @@ class QNetwork(nn.Module):
             width = h
         layers.append(nn.Linear(width, n_actions))
         self.body = nn.Sequential(*layers)
-        self.dropout = dropout
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.body(obs)

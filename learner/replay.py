@@ -1,4 +1,4 @@
-"""Preallocated replay ring buffer holding eq. 4's tuple plus the human flag and bookkeeping."""
+"""Preallocated replay ring buffer: one column per field of a transition (``TRANSITION_COLUMNS``)."""
 
 from __future__ import annotations
 
@@ -6,48 +6,33 @@ from typing import NamedTuple
 
 import numpy as np
 
-from protocol.messages import TransitionChunk
-
 from learner.sampling import Sampler, UniformSampler
 from learner.weighting import Weighting
+from protocol.messages import SOURCES, TRANSITION_COLUMNS, TransitionChunk
 
+Batch = NamedTuple("Batch", [*((name, np.ndarray) for name in TRANSITION_COLUMNS),
+                             ("expert", np.ndarray), ("weight", np.ndarray), ("index", np.ndarray)])
+Batch.__doc__ = """A sampled batch: every transition column, ``expert`` (source is not the agent), the loss
+weights N·ω_i and the buffer indices."""
 
-class Batch(NamedTuple):
-    obs: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    next_obs: np.ndarray
-    terminated: np.ndarray
-    discount: np.ndarray
-    weight: np.ndarray
-    human: np.ndarray
-    agent_action: np.ndarray
-    index: np.ndarray
+AGENT = SOURCES.index("agent")
 
 
 class ReplayBuffer:
     """Ring buffer of ``capacity`` transitions; ``weighting`` and ``sampler`` see every write.
 
     A batch's loss weights are the weighting's N·ω_i (eq. 5 and variants) times the sampler's
-    importance weights (1 for uniform sampling).
-
-    Truncated transitions are stored as not terminated, so the target bootstraps through a time limit
-    and stops only at a true terminal state.
+    importance weights (1 for uniform sampling). A truncated transition is not terminated, so its
+    target bootstraps through the time limit and stops only at a true terminal state.
     """
 
     def __init__(self, capacity: int, obs_dim: int, weighting: Weighting, sampler: Sampler | None = None) -> None:
         self.capacity = capacity
         self.weighting = weighting
         self.sampler = sampler or UniformSampler()
-        self.obs = np.zeros((capacity, obs_dim), np.float32)
-        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
-        self.action = np.zeros(capacity, np.int64)
-        self.reward = np.zeros(capacity, np.float32)
-        self.terminated = np.zeros(capacity, bool)
-        self.discount = np.zeros(capacity, np.float32)
-        self.b = np.zeros(capacity, np.float32)
-        self.human = np.zeros(capacity, bool)
-        self.agent_action = np.zeros(capacity, np.int64)
+        self.columns = {name: np.zeros((capacity, obs_dim) if spec.ndim == 2 else capacity, spec.dtype)
+                        for name, spec in TRANSITION_COLUMNS.items()}
+        self.expert = np.zeros(capacity, bool)
         self.cursor = 0
         self.size = 0
         self.inserted = 0
@@ -59,30 +44,23 @@ class ReplayBuffer:
         idx = (self.cursor + np.arange(n)) % self.capacity
         overwritten = idx[idx < self.size]
         if overwritten.size:
-            self.weighting.remove(self.b[overwritten], self.human[overwritten])
-        self.obs[idx] = chunk.obs
-        self.next_obs[idx] = chunk.next_obs
-        self.action[idx] = chunk.action
-        self.reward[idx] = chunk.reward
-        self.terminated[idx] = chunk.terminated
-        self.discount[idx] = chunk.discount
-        self.b[idx] = chunk.b
-        self.human[idx] = chunk.human
-        self.agent_action[idx] = chunk.agent_action
-        self.weighting.insert(chunk.b, chunk.human)
-        self.sampler.on_write(idx, self.human[idx])
+            self.weighting.remove(self.columns["b"][overwritten], self.expert[overwritten])
+        for name, column in self.columns.items():
+            column[idx] = getattr(chunk, name)
+        self.expert[idx] = chunk.source != AGENT
+        self.weighting.insert(chunk.b, self.expert[idx])
+        self.sampler.on_write(idx, self.expert[idx])
         self.cursor = int((self.cursor + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
         self.inserted += n
 
     def sample(self, batch_size: int, rng: np.random.Generator, step: int = 0) -> Batch:
         idx, importance = self.sampler.sample(self.size, batch_size, rng, step)
-        human = self.human[idx]
-        weight = self.weighting.weights(self.b[idx], human) * importance
-        return Batch(obs=self.obs[idx], action=self.action[idx], reward=self.reward[idx],
-                     next_obs=self.next_obs[idx], terminated=self.terminated[idx], discount=self.discount[idx],
-                     weight=weight, human=human, agent_action=self.agent_action[idx], index=idx)
+        expert = self.expert[idx]
+        weight = self.weighting.weights(self.columns["b"][idx], expert) * importance
+        return Batch(**{name: column[idx] for name, column in self.columns.items()}, expert=expert, weight=weight,
+                     index=idx)
 
     @property
-    def human_fraction(self) -> float:
-        return float(self.human[: self.size].mean()) if self.size else 0.0
+    def expert_fraction(self) -> float:
+        return float(self.expert[: self.size].mean()) if self.size else 0.0

@@ -1,7 +1,7 @@
 """Which replay entries a batch draws: uniformly, with the expert's share drawn from the expert's rows
 (``udwer``), or by priority (the PHIL baseline).
 
-A sampler sees every write (``on_write``, with the human flags written), draws batch indices with
+A sampler sees every write (``on_write``, with the expert flags written), draws batch indices with
 importance weights 1/(N·P(i)) (``sample``) and, if prioritised, takes new priorities after each update
 (``update``).
 """
@@ -12,14 +12,13 @@ from typing import Protocol
 
 import numpy as np
 
-from protocol.config import LearnerSection
+from protocol.config import Config
+from protocol.schedule import linear_schedule
 
 
 class Sampler(Protocol):
-    prioritized: bool
-
-    def on_write(self, idx: np.ndarray, human: np.ndarray) -> None:
-        """Entries ``idx`` were (over)written, the expert's where ``human``."""
+    def on_write(self, idx: np.ndarray, expert: np.ndarray) -> None:
+        """Entries ``idx`` were (over)written, the expert's where ``expert``."""
 
     def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
         """(indices, importance weights) of one batch from the first ``size`` entries."""
@@ -29,9 +28,7 @@ class Sampler(Protocol):
 
 
 class UniformSampler:
-    prioritized = False
-
-    def on_write(self, idx: np.ndarray, human: np.ndarray) -> None:
+    def on_write(self, idx: np.ndarray, expert: np.ndarray) -> None:
         pass
 
     def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
@@ -41,7 +38,7 @@ class UniformSampler:
         pass
 
 
-class HumanShareSampler:
+class ExpertShareSampler:
     """Uniform within D_h and within D_m, with a share s = max(h, n_h/N) of each batch drawn from D_h.
 
     UDWER's weighting gives the expert rows at least a share h of the loss (``UdwerWeighting``).
@@ -53,19 +50,18 @@ class HumanShareSampler:
     the target is plain uniform sampling, and that is what it draws.
     """
 
-    prioritized = False
 
-    def __init__(self, capacity: int, human_share: float) -> None:
-        self.human_share = human_share
+    def __init__(self, capacity: int, expert_share: float) -> None:
+        self.expert_share = expert_share
         self.slot = np.full(capacity, -1, np.int64)
         self.members = np.zeros(capacity, np.int64)
         self.n_h = 0
 
-    def on_write(self, idx: np.ndarray, human: np.ndarray) -> None:
-        human = np.asarray(human, bool)
-        for i in idx[(self.slot[idx] >= 0) & ~human]:
+    def on_write(self, idx: np.ndarray, expert: np.ndarray) -> None:
+        expert = np.asarray(expert, bool)
+        for i in idx[(self.slot[idx] >= 0) & ~expert]:
             self._remove(int(i))
-        for i in idx[(self.slot[idx] < 0) & human]:
+        for i in idx[(self.slot[idx] < 0) & expert]:
             self.slot[i] = self.n_h
             self.members[self.n_h] = i
             self.n_h += 1
@@ -78,15 +74,15 @@ class HumanShareSampler:
         self.n_h -= 1
 
     def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
-        n_h, share = self.n_h, self.human_share
+        n_h, share = self.n_h, self.expert_share
         if n_h == 0 or n_h >= share * size:
             return rng.integers(0, size, size=batch), np.ones(batch, np.float32)
         k = int(share * batch + rng.random())
         machine = rng.integers(0, size, size=batch - k)
-        drawn_human = self.slot[machine] >= 0
-        while drawn_human.any():
-            machine[drawn_human] = rng.integers(0, size, size=int(drawn_human.sum()))
-            drawn_human = self.slot[machine] >= 0
+        drawn_expert = self.slot[machine] >= 0
+        while drawn_expert.any():
+            machine[drawn_expert] = rng.integers(0, size, size=int(drawn_expert.sum()))
+            drawn_expert = self.slot[machine] >= 0
         idx = np.concatenate([self.members[rng.integers(0, n_h, size=k)], machine])
         importance = np.concatenate([np.full(k, n_h / (share * size)),
                                      np.full(batch - k, (size - n_h) / ((1.0 - share) * size))])
@@ -144,14 +140,13 @@ class PrioritizedSampler:
     New entries get the largest priority seen so far, so each is replayed at least once soon.
     """
 
-    prioritized = True
 
     def __init__(self, capacity: int, alpha: float, beta: float, beta_steps: int, eps: float) -> None:
         self.tree = SumTree(capacity)
         self.alpha, self.beta, self.beta_steps, self.eps = alpha, beta, beta_steps, eps
         self.max_priority = 1.0
 
-    def on_write(self, idx: np.ndarray, human: np.ndarray) -> None:
+    def on_write(self, idx: np.ndarray, expert: np.ndarray) -> None:
         self.tree.set(idx, np.full(len(idx), self.max_priority**self.alpha))
 
     def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
@@ -159,7 +154,7 @@ class PrioritizedSampler:
         mass = (np.arange(batch) + rng.random(batch)) / batch * total
         idx = np.minimum(self.tree.find(mass), size - 1)
         prob = self.tree.get(idx) / total
-        beta = self.beta + (1.0 - self.beta) * min(step / self.beta_steps, 1.0) if self.beta_steps else 1.0
+        beta = linear_schedule(self.beta, 1.0, self.beta_steps, step)
         weight = (size * np.maximum(prob, 1e-12)) ** -beta
         return idx, (weight / weight.max()).astype(np.float32)
 
@@ -169,21 +164,23 @@ class PrioritizedSampler:
         self.tree.set(idx, priority**self.alpha)
 
 
-def phil_priority(td_abs: np.ndarray, advantage: np.ndarray, human: np.ndarray, clip: float) -> np.ndarray:
+def phil_priority(td_abs: np.ndarray, advantage: np.ndarray, expert: np.ndarray, clip: float) -> np.ndarray:
     """PHIL's priority: |δ_i|, plus exp(Q(s, a_h) − Q(s, a_agent)) on intervened samples.
 
     The exponent is clipped to ±``clip`` so one large Q gap cannot take the whole tree.
     """
     bonus = np.exp(np.clip(advantage, -clip, clip))
-    return td_abs + np.where(human, bonus, 0.0)
+    return td_abs + np.where(expert, bonus, 0.0)
 
 
-def make_sampler(algo: str, learner: LearnerSection) -> Sampler:
-    if algo == "udwer":
-        return HumanShareSampler(learner.buffer_size, learner.udwer_human_share)
-    if algo == "phil":
-        return PrioritizedSampler(learner.buffer_size, learner.per_alpha, learner.per_beta,
-                                  learner.per_beta_steps, learner.per_eps)
-    if algo in ("eq5", "uniform", "ddqn"):
-        return UniformSampler()
-    raise ValueError(f"no sampler for algorithm {algo!r}")
+SAMPLERS = {"uniform": lambda cfg: UniformSampler(),
+            "expert_share": lambda cfg: ExpertShareSampler(cfg.learner.buffer_size, cfg.udwer.expert_share),
+            "prioritized": lambda cfg: PrioritizedSampler(cfg.learner.buffer_size, cfg.phil.alpha, cfg.phil.beta,
+                                                          cfg.phil.beta_steps, cfg.phil.eps)}
+
+
+def make_sampler(name: str, cfg: Config) -> Sampler:
+    """The sampler a method names (``protocol.methods``), sized and tuned from ``cfg``."""
+    if name not in SAMPLERS:
+        raise ValueError(f"no sampler {name!r} (known: {', '.join(SAMPLERS)})")
+    return SAMPLERS[name](cfg)

@@ -3,8 +3,8 @@
 Every strategy sees each entry once when it is written and once when it is overwritten, keeping its
 sums incremental (O(1) per insert), and returns for a sampled batch the weights ω_i scaled by
 N = n_m + n_h, so that they average 1 over the whole buffer and the loss of eq. 6 keeps the scale
-of plain DDQN. The machine set D_m is the entries the agent acted in, D_h the expert's (the human
-flag stored with the transition, which is eq. 5's b ≥ λ under a fixed λ).
+of plain DDQN. The machine set D_m is the entries the agent acted in, D_h (the paper's "human" set)
+the expert's: entries whose stored ``source`` is not the agent, which is eq. 5's b ≥ λ under a fixed λ.
 """
 
 from __future__ import annotations
@@ -14,19 +14,19 @@ from typing import Protocol
 
 import numpy as np
 
+from protocol.config import UdwerSection
+
 B_FLOOR = 1e-8
 
 
 class Weighting(Protocol):
-    name: str
+    def insert(self, b: np.ndarray, expert: np.ndarray) -> None:
+        """Entries (b, expert) were written to the buffer."""
 
-    def insert(self, b: np.ndarray, human: np.ndarray) -> None:
-        """Entries (b, human) were written to the buffer."""
+    def remove(self, b: np.ndarray, expert: np.ndarray) -> None:
+        """Entries (b, expert) were overwritten."""
 
-    def remove(self, b: np.ndarray, human: np.ndarray) -> None:
-        """Entries (b, human) were overwritten."""
-
-    def weights(self, b: np.ndarray, human: np.ndarray) -> np.ndarray:
+    def weights(self, b: np.ndarray, expert: np.ndarray) -> np.ndarray:
         """N · ω_i for the sampled entries."""
 
 
@@ -35,24 +35,23 @@ class _Counts:
         self.n_m = 0
         self.n_h = 0
 
-    def _count(self, human: np.ndarray, sign: int) -> None:
-        n_h = int(np.count_nonzero(human))
+    def _count(self, expert: np.ndarray, sign: int) -> None:
+        n_h = int(np.count_nonzero(expert))
         self.n_h += sign * n_h
-        self.n_m += sign * (len(human) - n_h)
+        self.n_m += sign * (len(expert) - n_h)
 
 
 class UniformWeighting(_Counts):
     """ω_i = 1/N for every entry: plain experience replay ("equal sampling" HIRL, and DDQN)."""
 
-    name = "uniform"
 
-    def insert(self, b: np.ndarray, human: np.ndarray) -> None:
-        self._count(human, +1)
+    def insert(self, b: np.ndarray, expert: np.ndarray) -> None:
+        self._count(expert, +1)
 
-    def remove(self, b: np.ndarray, human: np.ndarray) -> None:
-        self._count(human, -1)
+    def remove(self, b: np.ndarray, expert: np.ndarray) -> None:
+        self._count(expert, -1)
 
-    def weights(self, b: np.ndarray, human: np.ndarray) -> np.ndarray:
+    def weights(self, b: np.ndarray, expert: np.ndarray) -> np.ndarray:
         return np.ones(len(b), np.float32)
 
 
@@ -65,27 +64,26 @@ class Eq5Weighting(_Counts):
     so Σ ω = 1. Σ_{D_m} b⁻¹ is kept incrementally; b is floored at 1e-8 so b⁻¹ stays finite.
     """
 
-    name = "eq5"
 
     def __init__(self) -> None:
         super().__init__()
         self.inv_sum = 0.0
 
-    def _inv_machine(self, b: np.ndarray, human: np.ndarray) -> float:
-        return float(np.sum(1.0 / np.maximum(b[~human].astype(np.float64), B_FLOOR)))
+    def _inv_machine(self, b: np.ndarray, expert: np.ndarray) -> float:
+        return float(np.sum(1.0 / np.maximum(b[~expert].astype(np.float64), B_FLOOR)))
 
-    def insert(self, b: np.ndarray, human: np.ndarray) -> None:
-        self._count(human, +1)
-        self.inv_sum += self._inv_machine(b, human)
+    def insert(self, b: np.ndarray, expert: np.ndarray) -> None:
+        self._count(expert, +1)
+        self.inv_sum += self._inv_machine(b, expert)
 
-    def remove(self, b: np.ndarray, human: np.ndarray) -> None:
-        self._count(human, -1)
-        self.inv_sum = max(self.inv_sum - self._inv_machine(b, human), 0.0)
+    def remove(self, b: np.ndarray, expert: np.ndarray) -> None:
+        self._count(expert, -1)
+        self.inv_sum = max(self.inv_sum - self._inv_machine(b, expert), 0.0)
 
-    def weights(self, b: np.ndarray, human: np.ndarray) -> np.ndarray:
+    def weights(self, b: np.ndarray, expert: np.ndarray) -> np.ndarray:
         inv = 1.0 / np.maximum(b.astype(np.float64), B_FLOOR)
         machine = inv / max(self.inv_sum, B_FLOOR) * self.n_m
-        return np.where(human, 1.0, machine).astype(np.float32)
+        return np.where(expert, 1.0, machine).astype(np.float32)
 
 
 class UdwerWeighting(_Counts):
@@ -96,54 +94,54 @@ class UdwerWeighting(_Counts):
     - machine entry i gets r_i = clip((b_i / ḡ)^(−α), 1/c, c), with ḡ the geometric mean of b over
       D_m (kept incrementally as Σ log b): lower weight for higher uncertainty, as eq. 5 asks, but
       bounded to a factor c either way of the typical entry;
-    - the human set D_h gets at least a share ``h`` of the total weight (eq. 5 gives it exactly
-      n_h/N, which is tiny when the expert acts rarely): each human entry weighs
+    - the expert set D_h gets at least a share ``h`` of the total weight (eq. 5 gives it exactly
+      n_h/N, which is tiny when the expert acts rarely): each expert entry weighs
       H = max(h, n_h/N) · N / n_h; machine entries share the rest in proportion to r_i.
 
     Σ r over D_m has no O(1) update once r is clipped, so the r_i of a batch are normalised by
     their mean over the batch's machine rows: N·ω_i = r_i / mean_batch(r) · (1 − H·n_h/N) · N / n_m.
-    Over a uniformly sampled batch the human rows then carry share max(h, n_h/N) of the weight in
+    Over a uniformly sampled batch the expert rows then carry share max(h, n_h/N) of the weight in
     expectation, and exactly so when the batch is the whole buffer.
     """
 
-    name = "udwer"
 
-    def __init__(self, alpha: float, clip: float, human_share: float) -> None:
+    def __init__(self, alpha: float, clip: float, expert_share: float) -> None:
         super().__init__()
-        self.alpha, self.clip, self.human_share = alpha, clip, human_share
+        self.alpha, self.clip, self.expert_share = alpha, clip, expert_share
         self.log_sum = 0.0
 
-    def _log_machine(self, b: np.ndarray, human: np.ndarray) -> float:
-        return float(np.sum(np.log(np.maximum(b[~human].astype(np.float64), B_FLOOR))))
+    def _log_machine(self, b: np.ndarray, expert: np.ndarray) -> float:
+        return float(np.sum(np.log(np.maximum(b[~expert].astype(np.float64), B_FLOOR))))
 
-    def insert(self, b: np.ndarray, human: np.ndarray) -> None:
-        self._count(human, +1)
-        self.log_sum += self._log_machine(b, human)
+    def insert(self, b: np.ndarray, expert: np.ndarray) -> None:
+        self._count(expert, +1)
+        self.log_sum += self._log_machine(b, expert)
 
-    def remove(self, b: np.ndarray, human: np.ndarray) -> None:
-        self._count(human, -1)
-        self.log_sum -= self._log_machine(b, human)
+    def remove(self, b: np.ndarray, expert: np.ndarray) -> None:
+        self._count(expert, -1)
+        self.log_sum -= self._log_machine(b, expert)
 
-    def weights(self, b: np.ndarray, human: np.ndarray) -> np.ndarray:
+    def weights(self, b: np.ndarray, expert: np.ndarray) -> np.ndarray:
         n = self.n_m + self.n_h
-        share = max(self.human_share, self.n_h / n) if self.n_h else 0.0
+        share = max(self.expert_share, self.n_h / n) if self.n_h else 0.0
         mean_log = self.log_sum / self.n_m if self.n_m else 0.0
         log_ratio = -self.alpha * (np.log(np.maximum(b.astype(np.float64), B_FLOOR)) - mean_log)
         bound = math.log(self.clip)
         r = np.exp(np.clip(log_ratio, -bound, bound))
-        machine_rows = ~human
+        machine_rows = ~expert
         if machine_rows.any():
             r = r / r[machine_rows].mean()
         machine = r * (1.0 - share) * n / max(self.n_m, 1)
-        human_w = share * n / max(self.n_h, 1)
-        return np.where(human, human_w, machine).astype(np.float32)
+        expert_w = share * n / max(self.n_h, 1)
+        return np.where(expert, expert_w, machine).astype(np.float32)
 
 
-def make_weighting(algo: str, alpha: float, clip: float, human_share: float) -> Weighting:
-    if algo == "udwer":
-        return UdwerWeighting(alpha, clip, human_share)
-    if algo == "eq5":
-        return Eq5Weighting()
-    if algo in ("uniform", "ddqn", "phil"):
-        return UniformWeighting()
-    raise ValueError(f"no weighting for algorithm {algo!r}")
+WEIGHTINGS = {"uniform": lambda section: UniformWeighting(), "eq5": lambda section: Eq5Weighting(),
+              "udwer": lambda section: UdwerWeighting(section.alpha, section.clip, section.expert_share)}
+
+
+def make_weighting(name: str, udwer: UdwerSection) -> Weighting:
+    """The weighting a method names (``protocol.methods``); ``udwer`` holds the udwer weighting's knobs."""
+    if name not in WEIGHTINGS:
+        raise ValueError(f"no weighting {name!r} (known: {', '.join(WEIGHTINGS)})")
+    return WEIGHTINGS[name](udwer)

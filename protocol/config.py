@@ -11,11 +11,15 @@ import dataclasses
 import json
 import math
 import tomllib
+import types
 import typing
 from pathlib import Path
 from typing import Any
 
-ALGOS = ("udwer", "eq5", "uniform", "phil", "ddqn")
+from protocol import lunar_lander
+from protocol.methods import METHODS, Method, method
+
+ALGOS = tuple(METHODS)
 EXPERTS = ("heuristic", "noisy")
 
 
@@ -23,199 +27,239 @@ class ConfigError(ValueError):
     """A bad configuration value; the message names the source and the field."""
 
 
-@dataclasses.dataclass
-class RunSection:
-    env_id: str = "LunarLander-v3"
-    algo: str = "udwer"
-    seed: int = 0
-    steps: int = 150_000
-    max_episodes: int = 0
-    actors: int = 1
-    stop_when_solved: bool = True
-    solve_threshold: float = 200.0
+def setting(default: Any, doc: str) -> Any:
+    """A config field with its meaning; ``udwer config`` prints ``doc`` beside the value."""
+    if isinstance(default, list):
+        return dataclasses.field(default_factory=lambda: list(default), metadata={"doc": doc})
+    return dataclasses.field(default=default, metadata={"doc": doc})
+
+
+class Section:
+    """A ``[section]`` of the run config. ``check`` maps a field to what is wrong with it ("" if nothing);
+    ``applies`` says whether the section matters for this run (others are not validated)."""
 
     def check(self) -> dict[str, str]:
-        return {
-            "algo": "" if self.algo in ALGOS else f"must be one of {ALGOS}",
-            "steps": "" if self.steps > 0 else "must be > 0",
-            "max_episodes": "" if self.max_episodes >= 0 else "must be >= 0 (0: no episode budget)",
-            "actors": "" if 1 <= self.actors <= 64 else "must be in 1..64",
-            "seed": "" if self.seed >= 0 else "must be >= 0",
-        }
+        return {}
+
+    def applies(self, cfg: Config) -> bool:
+        return True
 
 
-@dataclasses.dataclass
-class NetworkSection:
-    hidden: list[int] = dataclasses.field(default_factory=lambda: [256, 256])
-    dropout: float = 0.1
-
-    def check(self) -> dict[str, str]:
-        return {
-            "hidden": "" if self.hidden and all(1 <= h <= 4096 for h in self.hidden) else "must be 1..4096 per layer",
-            "dropout": "" if 0.0 < self.dropout < 1.0 else "must be in (0, 1) for MC-dropout",
-        }
+def _in(lo: float, hi: float, value: float, open_lo: bool = False, open_hi: bool = False) -> str:
+    ok = (value > lo if open_lo else value >= lo) and (value < hi if open_hi else value <= hi)
+    return "" if ok else f"must be in {'(' if open_lo else '['}{lo}, {hi}{')' if open_hi else ']'}"
 
 
-@dataclasses.dataclass
-class UncertaintySection:
-    passes: int = 10
-    scalar: str = "chosen"
-    tau_inv: float = 0.0
+def _at_least(lo: float, value: float) -> str:
+    return "" if value >= lo else f"must be >= {lo}"
 
-    def check(self) -> dict[str, str]:
-        return {
-            "passes": "" if 2 <= self.passes <= 256 else "must be in 2..256",
-            "scalar": "" if self.scalar in ("chosen", "mean") else "must be 'chosen' or 'mean'",
-            "tau_inv": "" if self.tau_inv >= 0 else "must be >= 0",
-        }
+
+def _positive(value: float) -> str:
+    return "" if value > 0 else "must be > 0"
+
+
+def _one_of(choices: tuple[str, ...], value: str) -> str:
+    return "" if value in choices else f"must be one of {', '.join(choices)}"
 
 
 @dataclasses.dataclass
-class ControlSection:
-    mode: str = "adaptive"
-    threshold: float = 1.0
-    rate_start: float = 0.3
-    rate_end: float = 0.03
-    rate_decay_steps: int = 30_000
-    window: int = 2_000
-    expert_budget: int = 7_500
-    query_timeout_s: float = 0.5
+class RunSection(Section):
+    env_id: str = setting("LunarLander-v3", "gymnasium env id; discrete actions and a flat Box observation")
+    algo: str = setting("udwer", f"training method, one of {', '.join(METHODS)} (protocol/methods.py)")
+    seed: int = setting(0, "run seed; every actor's seed is derived from it and the actor's index")
+    steps: int = setting(150_000, "env steps over all training actors, at most")
+    max_episodes: int = setting(0, "training episodes at most (0: no episode budget)")
+    actors: int = setting(1, "training actor processes")
+    stop_when_solved: bool = setting(True, "stop training once the greedy agent is judged solved")
+    solve_threshold: float | None = setting(
+        None, "mean greedy return over eval.episodes that counts as solved (unset: the env spec's reward_threshold)")
 
     def check(self) -> dict[str, str]:
-        return {
-            "mode": "" if self.mode in ("fixed", "adaptive") else "must be 'fixed' or 'adaptive'",
-            "threshold": "" if self.threshold >= 0 else "must be >= 0",
-            "rate_start": "" if 0 <= self.rate_start <= 1 else "must be in [0, 1]",
-            "rate_end": "" if 0 <= self.rate_end <= 1 else "must be in [0, 1]",
-            "rate_decay_steps": "" if self.rate_decay_steps >= 0 else "must be >= 0",
-            "window": "" if self.window >= 10 else "must be >= 10",
-            "expert_budget": "" if self.expert_budget >= 0 else "must be >= 0",
-            "query_timeout_s": "" if self.query_timeout_s > 0 else "must be > 0",
-        }
+        return {"algo": _one_of(ALGOS, self.algo), "steps": _positive(self.steps),
+                "max_episodes": _at_least(0, self.max_episodes), "actors": _in(1, 64, self.actors),
+                "seed": _at_least(0, self.seed)}
 
 
 @dataclasses.dataclass
-class ExplorationSection:
-    eps_start: float = 0.3
-    eps_end: float = 0.02
-    eps_decay_steps: int = 20_000
+class NetworkSection(Section):
+    hidden: list[int] = setting([256, 256], "widths of the Q-network's hidden layers")
+    dropout: float = setting(0.1, "dropout rate after each hidden layer (trained with it, sampled with it: eq. 1)")
 
     def check(self) -> dict[str, str]:
-        return {
-            "eps_start": "" if 0 <= self.eps_start <= 1 else "must be in [0, 1]",
-            "eps_end": "" if 0 <= self.eps_end <= 1 else "must be in [0, 1]",
-            "eps_decay_steps": "" if self.eps_decay_steps >= 0 else "must be >= 0",
-        }
+        return {"hidden": "" if self.hidden and all(1 <= h <= 4096 for h in self.hidden) else "must be 1..4096 per layer",
+                "dropout": _in(0.0, 1.0, self.dropout, open_lo=True, open_hi=True)}
 
 
 @dataclasses.dataclass
-class ExpertSection:
-    backend: str = "heuristic"
-    delay_steps: int = 5
-    wrong_rate: float = 0.1
+class UncertaintySection(Section):
+    passes: int = setting(10, "M, the MC-dropout forward passes per decision (eq. 1)")
+    scalar: str = setting("chosen", "b from the Q-vectors: 'chosen' (variance of the chosen action's Q) or 'mean' "
+                          "(mean per-action variance)")
+    tau_inv: float = setting(0.0, "the constant tau^-1 added to b (eq. 1b)")
 
     def check(self) -> dict[str, str]:
-        return {
-            "backend": "" if self.backend in EXPERTS else f"must be one of {EXPERTS}",
-            "delay_steps": "" if self.delay_steps >= 0 else "must be >= 0",
-            "wrong_rate": "" if 0 <= self.wrong_rate <= 1 else "must be in [0, 1]",
-        }
+        return {"passes": _in(2, 256, self.passes), "scalar": _one_of(("chosen", "mean"), self.scalar),
+                "tau_inv": _at_least(0, self.tau_inv)}
 
 
 @dataclasses.dataclass
-class LearnerSection:
-    """Training settings; ``gamma`` and ``n_step`` are also read by the actors, which form the returns.
+class ControlSection(Section):
+    mode: str = setting("adaptive", "'fixed': the expert acts iff b >= threshold (eq. 3, the paper); 'adaptive': "
+                        "lambda is a quantile of recent b that holds a decaying target rate of expert steps")
+    threshold: float = setting(1.0, "the fixed lambda (mode = 'fixed')")
+    rate_start: float = setting(0.3, "adaptive: target share of expert steps at the start")
+    rate_end: float = setting(0.03, "adaptive: target share after rate_decay_steps")
+    rate_decay_steps: int = setting(30_000, "adaptive: env steps over which the target share falls linearly")
+    window: int = setting(2_000, "adaptive: recent steps whose b and expert share set lambda")
+    expert_budget: int = setting(7_500, "expert steps over the whole run, shared equally by the actors")
+    query_timeout_s: float = setting(0.5, "an expert silent this long leaves the step to the agent")
 
-    ``margin_weight`` scales the large-margin imitation term on expert rows (every method with an
-    expert; 0 turns it off). The learning rate falls linearly from ``lr`` to ``lr · lr_end_ratio`` over
-    ``lr_decay_updates`` learner updates (0: constant). ``per_*`` (prioritised replay) and
-    ``phil_adv_clip`` apply to ``phil`` only.
-    """
+    def applies(self, cfg: Config) -> bool:
+        return cfg.method.uses_expert
 
-    lr: float = 5e-4
-    lr_end_ratio: float = 0.2
-    lr_decay_updates: int = 500_000
-    gamma: float = 0.99
-    n_step: int = 3
-    batch_size: int = 128
-    buffer_size: int = 1_000_000
-    learning_starts: int = 1_000
-    target_update_every: int = 250
-    updates_per_insert: float = 1.0
-    tolerance: int = 500
-    weights_every: int = 50
-    loss: str = "huber"
-    grad_clip: float = 10.0
-    udwer_alpha: float = 0.5
-    udwer_clip: float = 2.0
-    udwer_human_share: float = 0.3
-    checkpoint_every: int = 10_000
-    per_alpha: float = 0.6
-    per_beta: float = 0.4
-    per_beta_steps: int = 100_000
-    per_eps: float = 0.01
-    margin: float = 0.8
-    margin_weight: float = 1.0
-    phil_adv_clip: float = 5.0
+    def check(self) -> dict[str, str]:
+        return {"mode": _one_of(("fixed", "adaptive"), self.mode), "threshold": _at_least(0, self.threshold),
+                "rate_start": _in(0, 1, self.rate_start), "rate_end": _in(0, 1, self.rate_end),
+                "rate_decay_steps": _at_least(0, self.rate_decay_steps), "window": _at_least(10, self.window),
+                "expert_budget": _at_least(0, self.expert_budget), "query_timeout_s": _positive(self.query_timeout_s)}
+
+
+@dataclasses.dataclass
+class ExplorationSection(Section):
+    eps_start: float = setting(0.3, "epsilon of epsilon-greedy on the agent's steps at the start")
+    eps_end: float = setting(0.02, "epsilon after eps_decay_steps")
+    eps_decay_steps: int = setting(20_000, "env steps over which epsilon falls linearly")
+
+    def check(self) -> dict[str, str]:
+        return {"eps_start": _in(0, 1, self.eps_start), "eps_end": _in(0, 1, self.eps_end),
+                "eps_decay_steps": _at_least(0, self.eps_decay_steps)}
+
+
+@dataclasses.dataclass
+class ExpertSection(Section):
+    backend: str = setting("heuristic", f"who answers intervention requests: {', '.join(EXPERTS)}")
+    delay_steps: int = setting(5, "noisy: reaction delay, in steps of the same episode")
+    wrong_rate: float = setting(0.1, "noisy: probability of a wrong action")
+
+    def applies(self, cfg: Config) -> bool:
+        return cfg.method.uses_expert
+
+    def check(self) -> dict[str, str]:
+        return {"backend": _one_of(EXPERTS, self.backend), "delay_steps": _at_least(0, self.delay_steps),
+                "wrong_rate": _in(0, 1, self.wrong_rate)}
+
+
+@dataclasses.dataclass
+class LearnerSection(Section):
+    """``gamma`` and ``n_step`` are also read by the actors, which form the n-step returns."""
+
+    lr: float = setting(5e-4, "Adam's learning rate at the start")
+    lr_end_ratio: float = setting(0.2, "the learning rate falls linearly to lr * lr_end_ratio ...")
+    lr_decay_updates: int = setting(500_000, "... over this many updates (0: constant)")
+    gamma: float = setting(0.99, "discount factor")
+    n_step: int = setting(3, "n of the n-step returns formed in the actors")
+    batch_size: int = setting(128, "transitions per update")
+    buffer_size: int = setting(1_000_000, "replay capacity in transitions (a ring: the oldest are overwritten)")
+    learning_starts: int = setting(1_000, "transitions stored before the first update")
+    target_update_every: int = setting(250, "updates between copies of the online network into the target")
+    updates_per_insert: float = setting(1.0, "replay ratio: updates per stored transition (the rate limiter)")
+    tolerance: int = setting(500, "transitions the actors may run ahead of the replay ratio")
+    weights_every: int = setting(50, "updates between weight broadcasts")
+    loss: str = setting("huber", "per-sample TD loss of eq. 6: 'huber' or 'mse' (the paper)")
+    grad_clip: float = setting(10.0, "max global gradient norm")
+    checkpoint_every: int = setting(10_000, "updates between checkpoints")
 
     def check(self) -> dict[str, str]:
         return {
-            "per_alpha": "" if 0 <= self.per_alpha <= 1 else "must be in [0, 1]",
-            "per_beta": "" if 0 <= self.per_beta <= 1 else "must be in [0, 1]",
-            "per_beta_steps": "" if self.per_beta_steps >= 0 else "must be >= 0",
-            "per_eps": "" if self.per_eps > 0 else "must be > 0",
-            "margin": "" if self.margin >= 0 else "must be >= 0",
-            "margin_weight": "" if self.margin_weight >= 0 else "must be >= 0",
-            "phil_adv_clip": "" if self.phil_adv_clip > 0 else "must be > 0",
-            "lr": "" if self.lr > 0 else "must be > 0",
-            "lr_end_ratio": "" if 0 < self.lr_end_ratio <= 1 else "must be in (0, 1]",
-            "lr_decay_updates": "" if self.lr_decay_updates >= 0 else "must be >= 0",
-            "gamma": "" if 0 <= self.gamma <= 1 else "must be in [0, 1]",
-            "n_step": "" if 1 <= self.n_step <= 100 else "must be in 1..100",
-            "batch_size": "" if self.batch_size >= 1 else "must be >= 1",
-            "buffer_size": "" if self.buffer_size >= self.batch_size else "must be >= batch_size",
-            "learning_starts": "" if self.learning_starts >= self.batch_size else "must be >= batch_size",
-            "target_update_every": "" if self.target_update_every >= 1 else "must be >= 1",
-            "updates_per_insert": "" if self.updates_per_insert > 0 else "must be > 0",
+            "lr": _positive(self.lr), "lr_end_ratio": _in(0, 1, self.lr_end_ratio, open_lo=True),
+            "lr_decay_updates": _at_least(0, self.lr_decay_updates), "gamma": _in(0, 1, self.gamma),
+            "n_step": _in(1, 100, self.n_step), "batch_size": _at_least(1, self.batch_size),
+            "buffer_size": _at_least(self.batch_size, self.buffer_size),
+            "learning_starts": _at_least(self.batch_size, self.learning_starts),
+            "target_update_every": _at_least(1, self.target_update_every),
+            "updates_per_insert": _positive(self.updates_per_insert),
             "tolerance": "" if self.updates_per_insert <= 0
             or self.tolerance > math.ceil(1 / self.updates_per_insert) + self.n_step
             else "must exceed ceil(1 / updates_per_insert) + n_step, or actors and learner wait on each other",
-            "weights_every": "" if self.weights_every >= 1 else "must be >= 1",
-            "loss": "" if self.loss in ("huber", "mse") else "must be 'huber' or 'mse'",
-            "grad_clip": "" if self.grad_clip > 0 else "must be > 0",
-            "udwer_alpha": "" if 0 <= self.udwer_alpha <= 2 else "must be in [0, 2]",
-            "udwer_clip": "" if self.udwer_clip >= 1 else "must be >= 1",
-            "udwer_human_share": "" if 0 <= self.udwer_human_share < 1 else "must be in [0, 1)",
-            "checkpoint_every": "" if self.checkpoint_every >= 1 else "must be >= 1",
+            "weights_every": _at_least(1, self.weights_every), "loss": _one_of(("huber", "mse"), self.loss),
+            "grad_clip": _positive(self.grad_clip), "checkpoint_every": _at_least(1, self.checkpoint_every),
         }
 
 
 @dataclasses.dataclass
-class EvalSection:
-    every_steps: int = 2_500
-    episodes: int = 100
-    screen_episodes: int = 10
+class ImitationSection(Section):
+    """DQfD's large-margin term on the expert's rows, for every method with an expert."""
+
+    margin: float = setting(0.8, "margin l(a_E, a) for actions other than the expert's")
+    weight: float = setting(1.0, "scale of the imitation term beside the TD loss (0: off)")
+
+    def applies(self, cfg: Config) -> bool:
+        return cfg.method.imitation
 
     def check(self) -> dict[str, str]:
-        return {
-            "every_steps": "" if self.every_steps >= 1 else "must be >= 1",
-            "episodes": "" if self.episodes >= 1 else "must be >= 1",
-            "screen_episodes": "" if 0 <= self.screen_episodes <= self.episodes else "must be in 0..episodes",
-        }
+        return {"margin": _at_least(0, self.margin), "weight": _at_least(0, self.weight)}
 
 
 @dataclasses.dataclass
-class TransportSection:
-    chunk_size: int = 64
-    resend_after_s: float = 5.0
-    metrics_every_s: float = 1.0
+class UdwerSection(Section):
+    """The ``udwer`` weighting and its expert-share sampler (docs/DECISIONS.md)."""
+
+    alpha: float = setting(0.5, "machine rows weigh (b / geometric-mean b)^-alpha")
+    clip: float = setting(2.0, "machine weights are clipped to [1/clip, clip]")
+    expert_share: float = setting(0.3, "at least this share of every batch (and its weight) is expert rows")
+
+    def applies(self, cfg: Config) -> bool:
+        return cfg.method.weighting == "udwer" or cfg.method.sampler == "expert_share"
 
     def check(self) -> dict[str, str]:
-        return {
-            "chunk_size": "" if 1 <= self.chunk_size <= 4096 else "must be in 1..4096",
-            "resend_after_s": "" if self.resend_after_s > 0 else "must be > 0",
-            "metrics_every_s": "" if self.metrics_every_s > 0 else "must be > 0",
-        }
+        return {"alpha": _in(0, 2, self.alpha), "clip": _at_least(1, self.clip),
+                "expert_share": _in(0, 1, self.expert_share, open_hi=True)}
+
+
+@dataclasses.dataclass
+class PhilSection(Section):
+    """The ``phil`` baseline's prioritised replay (priority |delta| + the expert's Q-advantage bonus)."""
+
+    alpha: float = setting(0.6, "priority exponent")
+    beta: float = setting(0.4, "importance-sampling exponent at the start, rising to 1 ...")
+    beta_steps: int = setting(100_000, "... over this many updates")
+    eps: float = setting(0.01, "priority floor")
+    adv_clip: float = setting(5.0, "bound on the expert rows' Q-advantage bonus")
+
+    def applies(self, cfg: Config) -> bool:
+        return cfg.method.sampler == "prioritized"
+
+    def check(self) -> dict[str, str]:
+        return {"alpha": _in(0, 1, self.alpha), "beta": _in(0, 1, self.beta),
+                "beta_steps": _at_least(0, self.beta_steps), "eps": _positive(self.eps),
+                "adv_clip": _positive(self.adv_clip)}
+
+
+@dataclasses.dataclass
+class EvalSection(Section):
+    every_steps: int = setting(2_500, "env steps between greedy evaluations")
+    episodes: int = setting(100, "episodes of a full evaluation (the one that can declare the task solved)")
+    screen_episodes: int = setting(10, "episodes of the screen that must reach the threshold first (0: none)")
+
+    def check(self) -> dict[str, str]:
+        return {"every_steps": _at_least(1, self.every_steps), "episodes": _at_least(1, self.episodes),
+                "screen_episodes": _in(0, self.episodes, self.screen_episodes)}
+
+
+@dataclasses.dataclass
+class TransportSection(Section):
+    chunk_size: int = setting(64, "transitions per chunk sent to the learner")
+    resend_after_s: float = setting(5.0, "a chunk not acknowledged this long is sent again")
+    metrics_every_s: float = setting(1.0, "seconds between metrics messages of each role")
+    startup_timeout_s: float = setting(120.0, "how long a role waits for the learner, or the launcher for a role")
+    learner_gone_s: float = setting(60.0, "an actor without a learner this long fails")
+    drain_timeout_s: float = setting(120.0, "how long a finishing actor resends chunks the learner has not acknowledged")
+    departure_grace_s: float = setting(15.0, "an actor gone this long counts as finished (a router outage is shorter)")
+    final_eval_timeout_s: float = setting(900.0, "how long the learner waits for the final evaluation")
+
+    def check(self) -> dict[str, str]:
+        seconds = {f.name: _positive(getattr(self, f.name)) for f in dataclasses.fields(self) if f.name.endswith("_s")}
+        return {"chunk_size": _in(1, 4096, self.chunk_size), **seconds}
 
 
 @dataclasses.dataclass
@@ -227,13 +271,15 @@ class Config:
     exploration: ExplorationSection = dataclasses.field(default_factory=ExplorationSection)
     expert: ExpertSection = dataclasses.field(default_factory=ExpertSection)
     learner: LearnerSection = dataclasses.field(default_factory=LearnerSection)
+    imitation: ImitationSection = dataclasses.field(default_factory=ImitationSection)
+    udwer: UdwerSection = dataclasses.field(default_factory=UdwerSection)
+    phil: PhilSection = dataclasses.field(default_factory=PhilSection)
     eval: EvalSection = dataclasses.field(default_factory=EvalSection)
     transport: TransportSection = dataclasses.field(default_factory=TransportSection)
 
     @property
-    def uses_expert(self) -> bool:
-        """Every algorithm but plain DDQN hands control to the expert (eq. 3)."""
-        return self.run.algo != "ddqn"
+    def method(self) -> Method:
+        return method(self.run.algo)
 
     def actor_seed(self, actor_id: int) -> int:
         """Seed of actor ``actor_id``, derived from the run seed (evaluation actor: id -1)."""
@@ -245,17 +291,20 @@ class Config:
 
 def _coerce(source: str, field: str, expected: Any, value: Any) -> Any:
     origin = typing.get_origin(expected)
+    if origin in (typing.Union, types.UnionType):
+        (expected,) = [t for t in typing.get_args(expected) if t is not type(None)]
+        origin = typing.get_origin(expected)
+    if origin is list:
+        (item,) = typing.get_args(expected)
+        if not isinstance(value, list):
+            raise ConfigError(f"{source}: {field}: expected a list, got {value!r}")
+        return [_coerce(source, f"{field}[{i}]", item, v) for i, v in enumerate(value)]
     ok = {
         int: isinstance(value, int) and not isinstance(value, bool),
         float: isinstance(value, (int, float)) and not isinstance(value, bool),
         bool: isinstance(value, bool),
         str: isinstance(value, str),
     }
-    if origin is list:
-        (item,) = typing.get_args(expected)
-        if not isinstance(value, list):
-            raise ConfigError(f"{source}: {field}: expected a list, got {value!r}")
-        return [_coerce(source, f"{field}[{i}]", item, v) for i, v in enumerate(value)]
     if not ok[expected]:
         raise ConfigError(f"{source}: {field}: expected {expected.__name__}, got {value!r}")
     return float(value) if expected is float else value
@@ -269,7 +318,10 @@ def _apply(cfg: Config, source: str, section: str, key: str, value: Any) -> None
     hints = typing.get_type_hints(type(target))
     if key not in hints:
         raise ConfigError(f"{source}: unknown key {section}.{key} (known: {', '.join(hints)})")
-    setattr(target, key, _coerce(source, f"{section}.{key}", hints[key], value))
+    optional = type(None) in typing.get_args(hints[key])
+    if value is None and not optional:
+        raise ConfigError(f"{source}: {section}.{key}: expected a value, got null")
+    setattr(target, key, None if value is None else _coerce(source, f"{section}.{key}", hints[key], value))
 
 
 def _parse_value(text: str) -> Any:
@@ -277,6 +329,26 @@ def _parse_value(text: str) -> Any:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text
+
+
+def _validate(cfg: Config, source: str) -> None:
+    """Check the run section first (it names the method), then every section that applies."""
+    sections = [f.name for f in dataclasses.fields(Config)]
+    for name in sections:
+        section = getattr(cfg, name)
+        if name != "run" and not section.applies(cfg):
+            continue
+        for key, problem in section.check().items():
+            if problem:
+                raise ConfigError(f"{source}: {name}.{key} = {getattr(section, key)!r}: {problem}")
+    if cfg.learner.buffer_size < cfg.transport.chunk_size:
+        raise ConfigError(f"{source}: learner.buffer_size = {cfg.learner.buffer_size}: must be >= transport.chunk_size")
+    pilot_needed = cfg.method.uses_expert and cfg.expert.backend in ("heuristic", "noisy")
+    for needed, what in ((pilot_needed, f"expert.backend = {cfg.expert.backend!r} (the heuristic pilot)"),
+                         (cfg.method.query == "watch", f"run.algo = {cfg.run.algo!r} (its danger test)")):
+        if needed and not lunar_lander.is_lunar_lander(cfg.run.env_id):
+            raise ConfigError(f"{source}: run.env_id = {cfg.run.env_id!r}: {what} knows LunarLander only; "
+                              "use run.algo = \"ddqn\" for other envs")
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
@@ -300,15 +372,38 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
         if not sep or not dot:
             raise ConfigError(f"--set {item!r}: expected section.key=value")
         _apply(cfg, "--set", section, key, _parse_value(text.strip()))
-    source = (str(path) if path is not None else "defaults") + (" with --set overrides" if overrides else "")
-    for section in dataclasses.fields(Config):
-        for key, problem in getattr(cfg, section.name).check().items():
-            if problem:
-                raise ConfigError(f"{source}: {section.name}.{key} = {getattr(getattr(cfg, section.name), key)!r}: {problem}")
-    if cfg.learner.buffer_size < cfg.transport.chunk_size:
-        raise ConfigError(f"{source}: learner.buffer_size = {cfg.learner.buffer_size}: must be >= transport.chunk_size")
+    _validate(cfg, (str(path) if path is not None else "defaults") + (" with --set overrides" if overrides else ""))
     return cfg
 
 
 def save_config(cfg: Config, path: str | Path) -> None:
     Path(path).write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True))
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return json.dumps(value) if isinstance(value, str) else repr(value)
+
+
+def to_toml(cfg: Config) -> str:
+    """The resolved config as TOML, each field under a comment with its meaning and default; sections
+    that do not apply to the run's method are marked so. Loading the output gives ``cfg`` again."""
+    default = Config()
+    lines = [f"# udwer run config: method {cfg.run.algo!r} ({cfg.method.summary})"]
+    for section_field in dataclasses.fields(Config):
+        section = getattr(cfg, section_field.name)
+        lines.append("")
+        if section.__doc__ and not section.__doc__.startswith(type(section).__name__ + "("):
+            lines.append(f"# {' '.join(section.__doc__.split())}")
+        if section_field.name != "run" and not section.applies(cfg):
+            lines.append(f"# (not used by method {cfg.run.algo!r})")
+        lines.append(f"[{section_field.name}]")
+        for f in dataclasses.fields(section):
+            value, base = getattr(section, f.name), getattr(getattr(default, section_field.name), f.name)
+            shown = "unset" if base is None else _toml_value(base)
+            lines.append(f"# {f.metadata['doc']} (default: {shown})")
+            lines.append(f"{f.name} = {_toml_value(value)}" if value is not None else f"# {f.name} =")
+    return "\n".join(lines) + "\n"

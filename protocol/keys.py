@@ -15,7 +15,7 @@ def check_run_id(run_id: str) -> str:
 
 
 class Keys:
-    """The key space of run ``run_id`` (see DESIGN.md §1)."""
+    """The key space of run ``run_id``; docs/DESIGN.md §1 says who publishes and who reads each key."""
 
     def __init__(self, run_id: str) -> None:
         self.root = f"udwer/{check_run_id(run_id)}"

@@ -13,58 +13,50 @@ Who sends what (keys in :mod:`protocol.keys`):
 from __future__ import annotations
 
 import dataclasses
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from protocol.codec import Array, ArrayList, Bool, Float, FloatMap, Int, Message, ProtocolError, Str, message
+from protocol.envs import OUTCOMES
 
-OUTCOMES = ("win", "lose", "overtime")
+SOURCES = ("agent", "human", "heuristic", "noisy")
+"""Who acted in a step; a transition's ``source`` is the index. "expert" is anyone but the agent."""
 MAX_CHUNK = 4096
 
+TRANSITION_COLUMNS: dict[str, Array] = {
+    "obs": Array("float32", 2),
+    "action": Array("int64", 1),
+    "reward": Array("float32", 1),
+    "next_obs": Array("float32", 2),
+    "terminated": Array("bool", 1),
+    "truncated": Array("bool", 1),
+    "discount": Array("float32", 1),
+    "b": Array("float32", 1),
+    "source": Array("int8", 1),
+    "agent_action": Array("int64", 1),
+    "policy_version": Array("int64", 1),
+    "episode": Array("int64", 1),
+}
+"""The one definition of a transition: the chunk's columns, the actor's rows, the replay's columns and a
+sampled batch all follow it (eq. 4's tuple plus bookkeeping).
 
-@message
-@dataclasses.dataclass
-class TransitionChunk(Message):
-    """Consecutive transitions of one actor (eq. 4 plus bookkeeping), numbered by ``seq`` from 0.
+Row i is (obs, action, reward, next_obs, terminated, truncated, discount, b, source, agent_action)
+acted under weights ``policy_version`` in episode ``episode``. With n-step returns, ``reward`` is
+R^(k) = Σ_{j<k} γ^j r_{t+j}, ``next_obs`` is s_{t+k} and ``discount`` is γ^k (k = 1: the plain eq. 4
+tuple). ``b``, ``source`` (index into :data:`SOURCES`) and ``agent_action`` (what the agent proposed
+either way) belong to step t. Rank-2 columns hold one observation vector per row.
+"""
 
-    Row i is (obs, action, reward, next_obs, terminated, truncated, discount, b, human, agent_action)
-    acted under weights ``policy_version[i]`` in episode ``episode[i]``. With n-step returns,
-    ``reward`` is R^(k) = Σ_{j<k} γ^j r_{t+j}, ``next_obs`` is s_{t+k} and ``discount`` is γ^k (k = 1:
-    the plain eq. 4 tuple). ``b``, ``human`` (the expert acted) and ``agent_action`` (what the agent
-    proposed either way) belong to step t.
-    """
+Transition = NamedTuple("Transition", [(name, Any) for name in TRANSITION_COLUMNS])
+Transition.__doc__ = "One row of a TransitionChunk, with the fields of :data:`TRANSITION_COLUMNS`."
+
+
+class _Transitions(Message):
+    """Consecutive transitions of one actor, numbered by ``seq`` from 0 (columns: :data:`TRANSITION_COLUMNS`)."""
 
     TYPE = "transitions"
-    SCHEMA = {
-        "actor_id": Int(0, 1 << 20),
-        "seq": Int(0),
-        "obs": Array("float32", 2),
-        "action": Array("int64", 1),
-        "reward": Array("float32", 1),
-        "next_obs": Array("float32", 2),
-        "terminated": Array("bool", 1),
-        "truncated": Array("bool", 1),
-        "discount": Array("float32", 1),
-        "b": Array("float32", 1),
-        "human": Array("bool", 1),
-        "agent_action": Array("int64", 1),
-        "policy_version": Array("int64", 1),
-        "episode": Array("int64", 1),
-    }
-    actor_id: int
-    seq: int
-    obs: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    next_obs: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    discount: np.ndarray
-    b: np.ndarray
-    human: np.ndarray
-    agent_action: np.ndarray
-    policy_version: np.ndarray
-    episode: np.ndarray
+    SCHEMA = {"actor_id": Int(0, 1 << 20), "seq": Int(0), **TRANSITION_COLUMNS}
 
     def __len__(self) -> int:
         return int(self.action.shape[0])
@@ -73,17 +65,35 @@ class TransitionChunk(Message):
         n = len(self)
         if not 0 < n <= MAX_CHUNK:
             raise ProtocolError(f"transitions: chunk of {n} rows, expected 1..{MAX_CHUNK}")
-        for name in ("reward", "terminated", "truncated", "discount", "b", "human", "agent_action", "policy_version", "episode"):
-            if getattr(self, name).shape != (n,):
-                raise ProtocolError(f"transitions: field {name!r} has shape {getattr(self, name).shape}, expected ({n},)")
-        if self.obs.shape[0] != n or self.next_obs.shape != self.obs.shape:
-            raise ProtocolError(f"transitions: obs {self.obs.shape} / next_obs {self.next_obs.shape} do not match {n} rows")
+        for name in TRANSITION_COLUMNS:
+            rows = getattr(self, name).shape[0]
+            if rows != n:
+                raise ProtocolError(f"transitions: field {name!r} has {rows} rows, expected {n}")
+        if self.next_obs.shape != self.obs.shape:
+            raise ProtocolError(f"transitions: obs {self.obs.shape} / next_obs {self.next_obs.shape} do not match")
         if ((self.discount < 0) | (self.discount > 1)).any():
             raise ProtocolError("transitions: discount outside [0, 1]")
         if (self.b < 0).any():
             raise ProtocolError("transitions: negative uncertainty b")
         if (self.action < 0).any() or (self.agent_action < 0).any():
             raise ProtocolError("transitions: negative action index")
+        if ((self.source < 0) | (self.source >= len(SOURCES))).any():
+            raise ProtocolError(f"transitions: source outside 0..{len(SOURCES) - 1}")
+
+
+TransitionChunk = message(dataclasses.make_dataclass(
+    "TransitionChunk", [("actor_id", int), ("seq", int), *((name, np.ndarray) for name in TRANSITION_COLUMNS)],
+    bases=(_Transitions,)))
+
+
+def chunk_of(actor_id: int, seq: int, rows: list[Transition], obs_dim: int) -> TransitionChunk:
+    """The chunk holding ``rows``, each column in its schema dtype."""
+    columns = Transition(*zip(*rows))
+    arrays = {}
+    for name, spec in TRANSITION_COLUMNS.items():
+        array = np.asarray(getattr(columns, name), spec.dtype)
+        arrays[name] = array.reshape(-1, obs_dim) if spec.ndim == 2 else array
+    return TransitionChunk(actor_id=actor_id, seq=seq, **arrays)
 
 
 @message
@@ -224,14 +234,16 @@ class InterventionRequest(Message):
 @message
 @dataclasses.dataclass
 class InterventionReply(Message):
-    """The expert's action for one request; ``intervene`` is False only for a watch it let pass."""
+    """The expert's action for one request; ``intervene`` is False only for a watch it let pass.
+
+    ``source`` is who produced the action (one of :data:`SOURCES` but ``agent``)."""
 
     TYPE = "intervention_reply"
-    SCHEMA = {"action": Int(0), "intervene": Bool(), "expert_id": Str(64), "backend": Str(32)}
+    SCHEMA = {"action": Int(0), "intervene": Bool(), "expert_id": Str(64), "source": Str(16, SOURCES[1:])}
     action: int
     intervene: bool
     expert_id: str
-    backend: str
+    source: str
 
 
 @message

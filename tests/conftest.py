@@ -12,8 +12,18 @@ import uuid
 from pathlib import Path
 
 import pytest
+import torch
 
 from deploy.launcher import free_endpoint
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Train as the learner process does (one torch thread); on a busy machine more threads only contend."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture

@@ -20,8 +20,8 @@ from expert_service.service import ExpertService
 from learner.service import Learner
 from protocol.codec import encode
 from protocol.config import load_config
-from protocol.messages import TransitionChunk
 from protocol.keys import Keys
+from protocol.messages import InterventionRequest, TransitionChunk
 from protocol.transport import session_config, wait_alive
 
 OBS = np.array([0.1, 1.2, -0.3, -0.5, 0.05, 0.0, 0.0, 0.0], np.float32)
@@ -33,7 +33,7 @@ def chunk(actor_id: int, obs_dim: int, rows: int = 4) -> TransitionChunk:
     return TransitionChunk(actor_id=actor_id, seq=0, obs=np.zeros((rows, obs_dim), np.float32),
                            action=np.zeros(rows, np.int64), reward=zeros, next_obs=np.zeros((rows, obs_dim), np.float32),
                            terminated=np.zeros(rows, bool), truncated=np.zeros(rows, bool), discount=zeros + 0.99,
-                           b=zeros, human=np.zeros(rows, bool), agent_action=np.zeros(rows, np.int64),
+                           b=zeros, source=np.zeros(rows, np.int8), agent_action=np.zeros(rows, np.int64),
                            policy_version=np.zeros(rows, np.int64), episode=np.zeros(rows, np.int64))
 
 
@@ -54,7 +54,7 @@ def bus(endpoint):
 def test_query_without_expert_falls_back_within_timeout(bus, run_id):
     client = ExpertClient(bus(), Keys(run_id).expert_act, timeout_s=0.3, n_actions=4)
     start = time.monotonic()
-    assert client.ask(0, 0, 0, OBS, agent_action=2, b=1.0) is None
+    assert client.ask(InterventionRequest(actor_id=0, episode=0, step=0, obs=OBS, agent_action=2, b=1.0, n_actions=4)) is None
     assert time.monotonic() - start < 1.5
     assert client.timeouts == 1
     client.close()
@@ -68,8 +68,8 @@ def test_expert_answers_with_the_heuristic_and_records(bus, run_id, tmp_path):
     assert wait_alive(actor_session, keys.alive("expert", "0"), timeout=10)
     client = ExpertClient(actor_session, keys.expert_act, timeout_s=2.0, n_actions=4)
     expected = heuristic(types.SimpleNamespace(unwrapped=types.SimpleNamespace(continuous=False)), OBS)
-    reply = client.ask(3, 7, 11, OBS, agent_action=0, b=0.5)
-    assert (reply.action, reply.intervene, reply.backend) == (expected, True, "heuristic")
+    reply = client.ask(InterventionRequest(actor_id=3, episode=7, step=11, obs=OBS, agent_action=0, b=0.5, n_actions=4))
+    assert (reply.action, reply.intervene, reply.source) == (expected, True, "heuristic")
     client.close()
     service.close()
     data = load_dataset(recorder_path)
@@ -89,6 +89,7 @@ def test_a_bad_request_gets_an_error_reply_not_a_crash(bus, run_id):
     service.close()
 
 
+@pytest.mark.system
 def test_actor_expert_learner_over_the_bus(bus, run_id, tmp_path):
     cfg = load_config(None, ["run.steps=800", "learner.learning_starts=200", "learner.batch_size=32",
                              "learner.weights_every=10", "network.hidden=[32, 32]", "transport.chunk_size=32"])
@@ -116,14 +117,15 @@ def test_actor_expert_learner_over_the_bus(bus, run_id, tmp_path):
     stats = learner.stats()
     assert stats["transitions"] == {"sent": 800, "stored": 800, "lost": 0, "duplicated": 0, "gaps": 0,
                                     "resent_chunks": 0}
-    assert stats["expert_steps"] == actor.expert_steps > 0
-    assert expert.answers >= actor.expert_steps
+    assert stats["expert_steps"] == actor.core.expert_steps == stats["steps_by_source"]["heuristic"] > 0
+    assert expert.answers >= actor.core.expert_steps
     assert stats["learner_updates"] > 0 and stats["weight_version"] > 1
     assert stats["learner_protocol_errors"] == 3
-    assert len(actor.versions_used) > 1
+    assert len(actor.core.versions_used) > 1
     assert stats["actors"]["0"]["done"]
 
 
+@pytest.mark.system
 def test_nothing_lost_across_a_router_restart(endpoint, run_id, tmp_path):
     """Puts during the outage vanish silently; the actor resends unacked chunks, the learner dedups."""
     cfg = load_config(None, ["run.steps=3000", "learner.learning_starts=200", "learner.batch_size=32",
@@ -141,9 +143,9 @@ def test_nothing_lost_across_a_router_restart(endpoint, run_id, tmp_path):
         for thread in threads:
             thread.start()
         deadline = time.monotonic() + 120
-        while learner.replay.inserted < 800 and time.monotonic() < deadline:
+        while learner.core.replay.inserted < 800 and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert learner.replay.inserted >= 800
+        assert learner.core.replay.inserted >= 800
         router.close()
         time.sleep(1.5)
         router = zenoh.open(session_config("router", listen=[endpoint]))
@@ -175,20 +177,20 @@ def test_the_weights_that_solved_are_kept(bus, run_id, tmp_path):
     cfg = load_config(None, ["network.hidden=[16, 16]", "run.stop_when_solved=false"])
     learner = Learner(cfg, bus(), Keys(run_id), tmp_path / "run", threading.Event())
     try:
-        assert cfg.run.algo == "udwer" and learner.ddqn.margin_weight == cfg.learner.margin_weight > 0
-        initial = learner.ddqn.online.export()
+        assert cfg.run.algo == "udwer" and learner.core.ddqn.margin_weight == cfg.imitation.weight > 0
+        initial = learner.core.ddqn.online.export()
         with torch.no_grad():
-            for param in learner.ddqn.online.parameters():
+            for param in learner.core.ddqn.online.parameters():
                 param.add_(1.0)
-        learner.version += 1
+        learner.core.version += 1
         learner.publish_weights(final=False)
-        assert not np.array_equal(learner.ddqn.online.export()[0], initial[0])
+        assert not np.array_equal(learner.core.ddqn.online.export()[0], initial[0])
         learner.handle(EvalResult(weight_version=0, env_steps=5000, returns=np.full(10, 250.0, np.float32),
-                                  outcomes={"win": 10.0}, final=False))
-        assert learner.solved_at is None
+                                  outcomes={"success": 10.0}, final=False))
+        assert learner.progress.solved_at is None
         learner.handle(EvalResult(weight_version=0, env_steps=5000, returns=np.full(100, 230.0, np.float32),
-                                  outcomes={"win": 100.0}, final=False))
-        assert learner.solved_at == 5000
+                                  outcomes={"success": 100.0}, final=False))
+        assert learner.progress.solved_at == 5000
         saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "solved.pt")
         assert len(saved["params"]) == len(initial)
         for got, want in zip(saved["params"], initial):

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from protocol import codec
-from protocol.codec import PROTOCOL_VERSION, ProtocolError, decode, encode
 from protocol import messages as m
+from protocol.codec import PROTOCOL_VERSION, ProtocolError, decode, encode
 
 N_ROWS = 5
 OBS_DIM = 8
@@ -28,7 +28,7 @@ def make_chunk(n: int = N_ROWS, seq: int = 3, seed: int = 0) -> m.TransitionChun
         terminated=rng.random(n) < 0.3,
         truncated=rng.random(n) < 0.3,
         b=rng.random(n).astype(np.float32),
-        human=rng.random(n) < 0.5,
+        source=rng.integers(0, len(m.SOURCES), n).astype(np.int8),
         agent_action=rng.integers(0, 4, n).astype(np.int64),
         policy_version=np.arange(n, dtype=np.int64) + 10,
         episode=np.full(n, 7, np.int64),
@@ -68,7 +68,7 @@ def make_weights() -> m.PolicyWeights:
 SAMPLES = {
     "TransitionChunk": make_chunk,
     "EpisodeSummary": lambda: m.EpisodeSummary(actor_id=1, episode=4, ret=-123.25, length=250, expert_steps=17,
-                                               outcome="lose", env_steps=9000, policy_version=33),
+                                               outcome="failure", env_steps=9000, policy_version=33),
     "ActorStatus": lambda: m.ActorStatus(actor_id=3, env_steps=100, episodes=2, chunks_sent=5, transitions_sent=320,
                                          resent_chunks=1, expert_steps=9, expert_timeouts=2, weight_versions=4,
                                          done=True),
@@ -76,12 +76,12 @@ SAMPLES = {
     "InterventionRequest": lambda: m.InterventionRequest(
         actor_id=0, episode=2, step=41, obs=np.linspace(-1, 1, OBS_DIM, dtype=np.float32), agent_action=3,
         b=0.75, n_actions=4, kind="watch"),
-    "InterventionReply": lambda: m.InterventionReply(action=2, intervene=True, expert_id="expert-0", backend="noisy(heuristic)"),
+    "InterventionReply": lambda: m.InterventionReply(action=2, intervene=True, expert_id="expert-0", source="noisy"),
     "Credits": lambda: m.Credits(actor_id=5, allowed_steps=12345, acked_seq=17),
     "Control": lambda: m.Control(command="stop", reason="budget reached"),
     "EvalResult": lambda: m.EvalResult(weight_version=8, env_steps=50000,
                                        returns=np.array([210.5, -30.0, 250.25], np.float32),
-                                       outcomes={"win": 2.0, "lose": 1.0, "overtime": 0.0}, final=True),
+                                       outcomes={"success": 2.0, "failure": 1.0, "timeout": 0.0}, final=True),
     "Metrics": lambda: m.Metrics(role="learner", id="learner-0", values={"loss": 0.5, "q_mean": -3.25, "n": 7.0}),
 }
 
@@ -154,9 +154,9 @@ def test_malformed_shapes_and_keys_are_protocol_errors():
 
 
 def test_hand_built_valid_message_decodes():
-    fields = {"action": 1, "intervene": False, "expert_id": "e", "backend": "heuristic"}
+    fields = {"action": 1, "intervene": False, "expert_id": "e", "source": "heuristic"}
     out = decode(pack({"v": PROTOCOL_VERSION, "t": "intervention_reply", "f": fields}), m.InterventionReply)
-    assert (out.action, out.expert_id, out.backend) == (1, "e", "heuristic")
+    assert (out.action, out.expert_id, out.source) == (1, "e", "heuristic")
 
 
 def test_chunk_len_and_single_row_round_trip():
@@ -269,6 +269,7 @@ def test_wrong_dtype_float64_obs():
     ("terminated", np.zeros(N_ROWS, np.uint8)),
     ("reward", np.zeros(N_ROWS, np.float16)),
     ("b", np.zeros(N_ROWS, ">f4")),           # right kind, wrong byte order
+    ("source", np.zeros(N_ROWS, np.int64)),   # an index, but not the schema's int8
 ])
 def test_wrong_dtype_other_fields(field, bad):
     raw = raw_of(make_chunk())
@@ -440,16 +441,17 @@ def test_inconsistent_chunk_obs_rows():
     chunk = make_chunk()
     raw = raw_of(chunk)
     raw["f"]["obs"] = array_record(chunk.obs[:-1])
-    with pytest.raises(ProtocolError, match="transitions: obs"):
+    with pytest.raises(ProtocolError, match=f"transitions: field 'obs' has {N_ROWS - 1} rows, expected {N_ROWS}"):
         decode(pack(raw))
     raw = raw_of(chunk)
     raw["f"]["next_obs"] = array_record(chunk.next_obs[:, :-1])
-    with pytest.raises(ProtocolError, match="transitions: obs"):
+    mismatch = rf"transitions: obs \({N_ROWS}, {OBS_DIM}\) / next_obs \({N_ROWS}, {OBS_DIM - 1}\) do not match"
+    with pytest.raises(ProtocolError, match=mismatch):
         decode(pack(raw))
     raw = raw_of(chunk)                      # obs and next_obs agree with each other, not with the rows
     raw["f"]["obs"] = array_record(chunk.obs[:-1])
     raw["f"]["next_obs"] = array_record(chunk.next_obs[:-1])
-    with pytest.raises(ProtocolError, match="transitions: obs"):
+    with pytest.raises(ProtocolError, match=f"transitions: field 'obs' has {N_ROWS - 1} rows"):
         decode(pack(raw))
 
 
@@ -462,11 +464,11 @@ def test_chunk_empty_negative_b_negative_action():
             raw["f"][name] = array_record(arr)
     with pytest.raises(ProtocolError, match="chunk of 0 rows"):
         decode(pack(raw))
-    for field, fix in [("b", lambda c: c.b.__setitem__(0, -0.5)), ("action", lambda c: c.action.__setitem__(0, -1)),
-                       ("agent_action", lambda c: c.agent_action.__setitem__(0, -2))]:
+    for field, value, message in [("b", -0.5, "negative uncertainty b"), ("action", -1, "negative action index"),
+                                  ("agent_action", -2, "negative action index")]:
         chunk = make_chunk()
-        fix(chunk)
-        with pytest.raises(ProtocolError, match="negative"):
+        getattr(chunk, field)[0] = value
+        with pytest.raises(ProtocolError, match=message):
             encode(chunk)
 
 
@@ -510,14 +512,45 @@ def test_episode_and_eval_cross_checks():
     ev = SAMPLES["EvalResult"]()
     with pytest.raises(ProtocolError, match="no episodes"):
         encode(dataclasses.replace(ev, returns=np.zeros(0, np.float32)))
-    with pytest.raises(ProtocolError, match="unknown outcomes"):
-        encode(dataclasses.replace(ev, outcomes={"win": 1.0, "crash": 1.0}))
+    with pytest.raises(ProtocolError, match=r"unknown outcomes \['crash'\]"):
+        encode(dataclasses.replace(ev, outcomes={"success": 1.0, "crash": 1.0}))
 
 
-@pytest.mark.skipif("discount" not in m.TransitionChunk.SCHEMA, reason="chunks carry no discount column")
 @pytest.mark.parametrize("value", [-0.1, 1.5])
 def test_chunk_discount_outside_unit_interval(value):
     chunk = make_chunk()
     chunk.discount[2] = value
     with pytest.raises(ProtocolError, match="discount"):
         encode(chunk)
+
+
+@pytest.mark.parametrize("code", [-1, len(m.SOURCES)])
+def test_chunk_source_outside_the_known_sources(code):
+    chunk = make_chunk()
+    chunk.source[1] = code
+    with pytest.raises(ProtocolError, match="source outside"):
+        encode(chunk)
+    raw = raw_of(make_chunk())
+    source = make_chunk().source.copy()
+    source[1] = code
+    raw["f"]["source"] = array_record(source)
+    with pytest.raises(ProtocolError, match="source outside"):
+        decode(pack(raw))
+
+
+def test_every_source_code_round_trips():
+    chunk = make_chunk(n=len(m.SOURCES))
+    chunk.source[:] = np.arange(len(m.SOURCES))
+    np.testing.assert_array_equal(decode(encode(chunk), m.TransitionChunk).source, np.arange(len(m.SOURCES)))
+
+
+@pytest.mark.parametrize("source", ["agent", "noisy(heuristic)", ""])
+def test_reply_source_is_an_expert_source(source):
+    """The agent never answers an intervention request; a reply names one of the expert sources."""
+    raw = raw_of(SAMPLES["InterventionReply"]())
+    raw["f"]["source"] = source
+    with pytest.raises(ProtocolError, match="'source'"):
+        decode(pack(raw))
+    for ok in m.SOURCES[1:]:
+        raw["f"]["source"] = ok
+        assert decode(pack(raw), m.InterventionReply).source == ok

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from protocol.config import Config, ConfigError, load_config, save_config
+from protocol.config import Config, ConfigError, load_config, save_config, to_toml
 
 
 def write(tmp_path, text: str, name: str = "run.toml"):
@@ -27,7 +27,7 @@ def test_defaults_load_and_equal_the_dataclass_defaults():
     # the sections a run needs are all there, with the documented default algorithm
     assert set(cfg.to_dict()) >= {"run", "network", "uncertainty", "control", "learner", "transport"}
     assert cfg.run.algo == "udwer"
-    assert cfg.uses_expert
+    assert cfg.method.uses_expert
 
 
 def test_default_instances_do_not_share_mutable_state():
@@ -74,7 +74,7 @@ def test_json_file_load_and_save_round_trip(tmp_path):
     assert json.loads(path.read_text())["run"]["algo"] == "ddqn"
     again = load_config(path)
     assert again == cfg
-    assert not again.uses_expert
+    assert not again.method.uses_expert
 
 
 def test_overrides_list_form(tmp_path):
@@ -84,7 +84,7 @@ def test_overrides_list_form(tmp_path):
         "network.hidden=[128, 64, 32]",
         "run.stop_when_solved=false",
         "run.env_id=CartPole-v1",          # bare string (not TOML) is taken as a string
-        'run.algo="uniform"',              # quoted TOML string
+        'run.algo="ddqn"',                 # quoted TOML string (no expert: any env will do)
         "uncertainty.tau_inv=0",           # int → float
     ])
     assert cfg.learner.lr == pytest.approx(2e-4)
@@ -92,7 +92,7 @@ def test_overrides_list_form(tmp_path):
     assert cfg.network.hidden == [128, 64, 32]
     assert cfg.run.stop_when_solved is False
     assert cfg.run.env_id == "CartPole-v1"
-    assert cfg.run.algo == "uniform"
+    assert cfg.run.algo == "ddqn"
     assert cfg.uncertainty.tau_inv == 0.0 and isinstance(cfg.uncertainty.tau_inv, float)
 
 
@@ -216,7 +216,7 @@ def test_override_malformed(item):
 
 
 @pytest.mark.parametrize("item,field", [("learner.lr=-1", "learner.lr"), ("control.window=5", "control.window"),
-                                        ("learner.udwer_human_share=1.0", "learner.udwer_human_share")])
+                                        ("udwer.expert_share=1.0", "udwer.expert_share")])
 def test_override_out_of_range(item, field):
     with pytest.raises(ConfigError) as err:
         load_config(overrides=[item])
@@ -241,3 +241,97 @@ def test_buffer_smaller_than_a_chunk_is_rejected():
     with pytest.raises(ConfigError, match=r"learner\.buffer_size"):
         load_config(None, ["learner.buffer_size=200", "learner.batch_size=32", "learner.learning_starts=100",
                            "transport.chunk_size=256"])
+
+
+# ---------------------------------------------------------------- documentation, printing, what applies
+
+
+def section_fields():
+    defaults = Config()
+    for section in dataclasses.fields(Config):
+        for field in dataclasses.fields(getattr(defaults, section.name)):
+            yield section.name, field
+
+
+def test_every_field_of_every_section_is_documented():
+    fields = list(section_fields())
+    assert len(fields) > 40
+    for section, field in fields:
+        assert field.metadata.get("doc", "").strip(), f"{section}.{field.name} has no doc"
+
+
+@pytest.mark.parametrize("overrides", [
+    [],
+    ["phil.alpha=0.5"],                                     # stored though udwer does not use [phil]
+    ["run.algo=phil", "phil.alpha=0.5", "phil.beta_steps=7", "imitation.weight=0"],
+    ["run.algo=ddqn", "run.env_id=CartPole-v1", "run.solve_threshold=150", "network.hidden=[32, 16, 8]"],
+    ["run.algo=eq5", "learner.lr=3e-05", "control.mode=fixed", "expert.backend=noisy", "run.stop_when_solved=false"],
+])
+def test_to_toml_loads_back_to_the_same_config(tmp_path, overrides):
+    cfg = load_config(overrides=overrides)
+    text = to_toml(cfg)
+    path = write(tmp_path, text)
+    assert load_config(path) == cfg
+    for _, field in section_fields():
+        assert field.metadata["doc"] in text                # printed beside its value
+    assert (cfg == Config()) == (not overrides)             # the overrides did change something
+
+
+def test_to_toml_marks_the_sections_a_method_does_not_use():
+    ddqn = to_toml(load_config(overrides=["run.algo=ddqn"]))
+    for section in ("control", "expert", "imitation", "udwer", "phil"):
+        assert f"# (not used by method 'ddqn')\n[{section}]" in ddqn
+    assert "(not used by method 'ddqn')\n[learner]" not in ddqn
+    phil = to_toml(load_config(overrides=["run.algo=phil"]))
+    assert "(not used by method 'phil')\n[phil]" not in phil and "(not used by method 'phil')\n[udwer]" in phil
+
+
+def test_solve_threshold_unset_or_a_float():
+    assert Config().run.solve_threshold is None
+    cfg = load_config(overrides=["run.solve_threshold=150"])
+    assert cfg.run.solve_threshold == 150.0 and isinstance(cfg.run.solve_threshold, float)
+
+
+def test_a_section_the_method_does_not_use_is_not_validated(tmp_path):
+    path = write(tmp_path, "[phil]\nalpha = 5.0\n")
+    assert load_config(path).phil.alpha == 5.0              # udwer: [phil] does not apply
+    path = write(tmp_path, '[run]\nalgo = "phil"\n\n[phil]\nalpha = 5.0\n', "phil.toml")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    message = str(err.value)
+    assert str(path) in message and "phil.alpha" in message and "5.0" in message and "[0, 1]" in message
+    assert load_config(overrides=["run.algo=ddqn", "control.window=5", "udwer.expert_share=1.0"])
+    with pytest.raises(ConfigError, match=r"control\.window = 5"):
+        load_config(overrides=["run.algo=eq5", "control.window=5"])
+
+
+@pytest.mark.parametrize("overrides,what", [
+    (["run.env_id=CartPole-v1"], "expert.backend = 'heuristic'"),
+    (["run.env_id=CartPole-v1", "expert.backend=noisy"], "expert.backend = 'noisy'"),
+    (["run.env_id=Acrobot-v1", "run.algo=eq5"], "expert.backend = 'heuristic'"),
+    (["run.env_id=CartPole-v1", "run.algo=phil"], "expert.backend = 'heuristic'"),
+])
+def test_a_lunar_lander_expert_on_another_env_is_refused(overrides, what):
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides=overrides)
+    message = str(err.value)
+    env_id = overrides[0].split("=")[1]
+    assert f"run.env_id = '{env_id}'" in message and what in message and "--set" in message
+
+
+def test_ddqn_runs_on_any_env():
+    assert load_config(overrides=["run.env_id=CartPole-v1", "run.algo=ddqn"]).run.env_id == "CartPole-v1"
+
+
+def test_json_null_unsets_an_optional_field(tmp_path):
+    path = write(tmp_path, '{"run": {"solve_threshold": null}}', "run.json")
+    assert load_config(path).run.solve_threshold is None
+
+
+@pytest.mark.parametrize("body,field", [('{"learner": {"lr": null}}', "learner.lr"),
+                                        ('{"run": {"algo": "ddqn", "env_id": null}}', "run.env_id")])
+def test_json_null_in_a_required_field_is_refused(tmp_path, body, field):
+    path = write(tmp_path, body, "run.json")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(path) in str(err.value) and field in str(err.value)

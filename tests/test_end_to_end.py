@@ -5,9 +5,12 @@ from __future__ import annotations
 import json
 import signal
 
+import pytest
 from conftest import SMALL_RUN, leftover_children, reap_group, run_udwer, start_udwer, wait_for_env_steps
 
 from expert_service.dataset import load_dataset
+
+pytestmark = pytest.mark.system
 
 
 def test_two_actor_run_loses_nothing_and_uses_new_weights(tmp_path, endpoint, run_id):
@@ -40,11 +43,11 @@ def test_two_actor_run_loses_nothing_and_uses_new_weights(tmp_path, endpoint, ru
     assert "transitions" in result.stdout and "lost 0" in result.stdout
 
 
-def run_small(algo: str, steps: int, run_dir, endpoint: str, run_id: str) -> tuple[dict, object]:
+def run_small(algo: str, steps: int, run_dir, endpoint: str, run_id: str, *extra: str) -> tuple[dict, object]:
     """A small ``udwer run`` that must exit 0 and leave no process behind; (summary, stdout)."""
     result, summary, leftover = run_udwer(
         ["run", "--algo", algo, "--steps", str(steps), "--listen", endpoint, "--run-id", run_id,
-         "--run-dir", str(run_dir), "--no-progress", *SMALL_RUN], run_dir, timeout=300)
+         "--run-dir", str(run_dir), "--no-progress", *SMALL_RUN, *extra], run_dir, timeout=300)
     assert result.returncode == 0, result.stdout
     assert leftover == []
     return summary, result.stdout
@@ -55,6 +58,41 @@ def test_ddqn_runs_without_an_expert(tmp_path, endpoint, run_id):
     assert "expert" not in {p["role"] for p in summary["processes"]}
     assert summary["expert_steps"] == 0
     assert summary["transitions"]["stored"] == 1500
+
+
+@pytest.mark.parametrize("env_id,threshold,max_length", [("CartPole-v1", 475.0, 500), ("Acrobot-v1", -100.0, 500)])
+def test_other_envs_are_counted_by_their_own_rules(tmp_path, endpoint, run_id, env_id, threshold, max_length):
+    """CartPole: a fallen pole is a failure, balancing to the limit a success; Acrobot: reaching the goal
+    (terminated) is a success, the limit a timeout. "Solved" is judged against the env's own threshold."""
+    run_dir = tmp_path / "run"
+    summary, stdout = run_small("ddqn", 2000, run_dir, endpoint, run_id, "--env", env_id)
+    assert summary["status"] == "ok" and summary["solve_threshold"] == threshold
+    assert summary["transitions"]["stored"] == summary["env_steps"] == 2000
+    episodes = [json.loads(line) for line in (run_dir / "episodes.jsonl").read_text().splitlines()]
+    assert len(episodes) == summary["episodes"] > 0
+    for e in episodes:
+        at_limit = e["length"] == max_length
+        if env_id == "CartPole-v1":
+            assert e["outcome"] == ("success" if at_limit else "failure"), e
+        else:
+            assert e["outcome"] == ("timeout" if at_limit else "success"), e
+    counted = {k: sum(e["outcome"] == k for e in episodes) for k in summary["outcomes"]}
+    assert counted == summary["outcomes"]
+    if env_id == "CartPole-v1":
+        assert summary["outcomes"]["failure"] > 0
+    assert summary["solved_at_env_steps"] is None or summary["evals"][-1]["mean_return"] >= threshold
+    assert f"threshold {threshold:g}" in stdout or summary["solved_at_env_steps"] is not None
+
+
+def test_a_used_run_directory_is_refused_unless_overwritten(tmp_path, endpoint, run_id):
+    run_dir = tmp_path / "run"
+    (run_dir / "expert").mkdir(parents=True)
+    (run_dir / "expert" / "0.msgpack").write_bytes(b"an hour of a person's guidance")
+    result, _, _ = run_udwer(["run", "--run-dir", str(run_dir), "--listen", endpoint, "--no-progress"], run_dir, 60)
+    assert result.returncode == 2 and "--overwrite" in result.stdout
+    assert (run_dir / "expert" / "0.msgpack").read_bytes() == b"an hour of a person's guidance"
+    summary, _ = run_small("ddqn", 600, run_dir, endpoint, run_id, "--overwrite")
+    assert summary["status"] == "ok" and not (run_dir / "expert").exists()
 
 
 def test_bad_config_value_is_named(tmp_path, endpoint):

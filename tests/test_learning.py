@@ -6,8 +6,10 @@ import json
 
 import gymnasium as gym
 import numpy as np
-
+import pytest
 from conftest import run_udwer
+
+pytestmark = pytest.mark.system
 
 
 def random_policy_return(episodes: int, seed: int) -> float:

@@ -10,13 +10,7 @@ import pytest
 import torch
 from torch import nn
 
-from protocol import codec
-from protocol.codec import decode
-from protocol.config import LearnerSection
-from protocol.messages import InterventionRequest, TransitionChunk
-
 from actors.control import ControlTransfer
-from actors.nstep import Transition
 from actors.outbox import Outbox
 from actors.policy import NumpyQNetwork
 from actors.uncertainty import decision_uncertainty
@@ -27,14 +21,26 @@ from learner.ddqn import DDQN, double_q_target
 from learner.network import QNetwork
 from learner.rate_limiter import RateLimiter
 from learner.replay import ReplayBuffer
-from learner.sampling import HumanShareSampler, PrioritizedSampler, UniformSampler, make_sampler
+from learner.sampling import ExpertShareSampler, PrioritizedSampler, UniformSampler, make_sampler
 from learner.weighting import Eq5Weighting, UdwerWeighting, UniformWeighting, make_weighting
+from protocol.codec import decode
+from protocol.config import Config
+from protocol.messages import SOURCES, InterventionRequest, Transition, TransitionChunk
+from protocol.methods import METHODS
 
 OBS_DIM = 3
 
 
-def make_chunk(b: np.ndarray, human: np.ndarray, seq: int = 0, rng=None) -> TransitionChunk:
-    """A valid chunk with the given b / human columns; other columns get generic valid values."""
+
+def expert_sources(expert: np.ndarray) -> np.ndarray:
+    """The source column for ``expert`` flags: the agent's code where False, the expert sources (human,
+    heuristic, noisy) in turn where True, so every non-agent source counts as the expert's."""
+    expert = np.asarray(expert, bool)
+    return np.where(expert, 1 + np.arange(len(expert)) % (len(SOURCES) - 1), SOURCES.index("agent")).astype(np.int8)
+
+
+def make_chunk(b: np.ndarray, expert: np.ndarray, seq: int = 0, rng=None) -> TransitionChunk:
+    """A valid chunk with the given b / expert rows; other columns get generic valid values."""
     rng = rng or np.random.default_rng(0)
     n = len(b)
     known = dict(
@@ -45,7 +51,7 @@ def make_chunk(b: np.ndarray, human: np.ndarray, seq: int = 0, rng=None) -> Tran
         terminated=np.zeros(n, bool),
         truncated=np.zeros(n, bool),
         b=np.asarray(b, np.float32),
-        human=np.asarray(human, bool),
+        source=expert_sources(expert),
         agent_action=rng.integers(0, 4, n).astype(np.int64),
         policy_version=np.zeros(n, np.int64),
         episode=np.zeros(n, np.int64),
@@ -119,39 +125,39 @@ def test_decision_uncertainty_unknown_scalar():
 # =============================================================== (b) weights over the ring buffer
 
 
-def brute_eq5(b: np.ndarray, human: np.ndarray) -> np.ndarray:
+def brute_eq5(b: np.ndarray, expert: np.ndarray) -> np.ndarray:
     """ω_i of eq. 5 from scratch (they sum to 1)."""
     n = len(b)
-    n_h = int(human.sum())
+    n_h = int(expert.sum())
     n_m = n - n_h
     inv = 1.0 / np.maximum(b.astype(np.float64), 1e-8)
-    inv_sum = inv[~human].sum()
+    inv_sum = inv[~expert].sum()
     out = np.empty(n)
     for i in range(n):
-        out[i] = 1.0 / n if human[i] else inv[i] / inv_sum * n_m / n
+        out[i] = 1.0 / n if expert[i] else inv[i] / inv_sum * n_m / n
     return out
 
 
-def brute_udwer(b, human, alpha, clip, h):
+def brute_udwer(b, expert, alpha, clip, h):
     """N·ω_i of UdwerWeighting as its docstring and code define it, from scratch."""
     n = len(b)
-    n_h = int(human.sum())
+    n_h = int(expert.sum())
     n_m = n - n_h
     logb = np.log(np.maximum(b.astype(np.float64), 1e-8))
-    g = math.exp(logb[~human].mean()) if n_m else 1.0
+    g = math.exp(logb[~expert].mean()) if n_m else 1.0
     share = max(h, n_h / n) if n_h else 0.0
-    r = {i: min(max((float(b[i]) / g) ** (-alpha), 1.0 / clip), clip) for i in range(n) if not human[i]}
+    r = {i: min(max((float(b[i]) / g) ** (-alpha), 1.0 / clip), clip) for i in range(n) if not expert[i]}
     r_mean = sum(r.values()) / len(r) if r else 1.0
     out = np.empty(n)
     for i in range(n):
-        if human[i]:
+        if expert[i]:
             out[i] = share * n / n_h
         else:
             out[i] = r[i] / r_mean * (1.0 - share) * n / n_m
     return out
 
 
-def feed(weighting, capacity=50, n_chunks=60, seed=0, check=None, human_p=0.2, sampler=None):
+def feed(weighting, capacity=50, n_chunks=60, seed=0, check=None, expert_p=0.2, sampler=None):
     """Feed many chunks into a small ring buffer (overwriting several times); ``check`` after each."""
     rng = np.random.default_rng(seed)
     buf = ReplayBuffer(capacity, OBS_DIM, weighting, sampler)
@@ -159,10 +165,10 @@ def feed(weighting, capacity=50, n_chunks=60, seed=0, check=None, human_p=0.2, s
     for k in range(n_chunks):
         n = int(rng.integers(1, 17))
         b = rng.lognormal(-1.0, 1.5, n).astype(np.float32)
-        human = rng.random(n) < human_p
-        buf.add(make_chunk(b, human, seq=k, rng=rng))
+        expert = rng.random(n) < expert_p
+        buf.add(make_chunk(b, expert, seq=k, rng=rng))
         all_b.append(b)
-        all_h.append(human)
+        all_h.append(expert)
         if check is not None:
             check(buf)
     all_b, all_h = np.concatenate(all_b), np.concatenate(all_h)
@@ -176,14 +182,14 @@ def test_ring_buffer_holds_exactly_the_last_capacity_rows():
     cap = buf.capacity
     assert buf.size == cap
     for k in range(len(all_b) - cap, len(all_b)):
-        assert buf.b[k % cap] == all_b[k]
-        assert buf.human[k % cap] == all_h[k]
+        assert buf.columns["b"][k % cap] == all_b[k]
+        assert buf.expert[k % cap] == all_h[k]
     assert buf.cursor == len(all_b) % cap
-    assert buf.human_fraction == pytest.approx(all_h[-cap:].mean())
+    assert buf.expert_fraction == pytest.approx(all_h[-cap:].mean())
 
 
 def counts_match(weighting, buf):
-    h = buf.human[: buf.size]
+    h = buf.expert[: buf.size]
     assert weighting.n_h == int(h.sum())
     assert weighting.n_m == int((~h).sum())
 
@@ -193,7 +199,7 @@ def test_eq5_incremental_equals_brute_force_and_sums_to_one():
 
     def check(buf):
         counts_match(w, buf)
-        b, h = buf.b[: buf.size], buf.human[: buf.size]
+        b, h = buf.columns["b"][: buf.size], buf.expert[: buf.size]
         got = w.weights(b, h).astype(np.float64) / buf.size
         np.testing.assert_allclose(got, brute_eq5(b, h), rtol=1e-5, atol=1e-12)
         assert got.sum() == pytest.approx(1.0, rel=1e-5)
@@ -201,14 +207,14 @@ def test_eq5_incremental_equals_brute_force_and_sums_to_one():
     buf, _, _ = feed(w, check=check)
     # the weights are per entry: a sampled batch gets the same values for the same indices
     batch = buf.sample(32, np.random.default_rng(5))
-    ref = brute_eq5(buf.b[: buf.size], buf.human[: buf.size]) * buf.size
+    ref = brute_eq5(buf.columns["b"][: buf.size], buf.expert[: buf.size]) * buf.size
     np.testing.assert_allclose(batch.weight, ref[batch.index], rtol=1e-5)
 
 
-def test_eq5_lower_uncertainty_gets_more_weight_and_humans_equal():
+def test_eq5_lower_uncertainty_gets_more_weight_and_experts_equal():
     w = Eq5Weighting()
     buf, _, _ = feed(w)
-    b, h = buf.b[: buf.size], buf.human[: buf.size]
+    b, h = buf.columns["b"][: buf.size], buf.expert[: buf.size]
     ws = w.weights(b, h)
     np.testing.assert_allclose(ws[h], 1.0, rtol=1e-6)
     m = ~h
@@ -222,7 +228,7 @@ def test_udwer_incremental_equals_brute_force(alpha, clip, share):
 
     def check(buf):
         counts_match(w, buf)
-        b, h = buf.b[: buf.size], buf.human[: buf.size]
+        b, h = buf.columns["b"][: buf.size], buf.expert[: buf.size]
         np.testing.assert_allclose(w.weights(b, h), brute_udwer(b, h, alpha, clip, share), rtol=1e-4)
 
     feed(w, check=check)
@@ -232,7 +238,7 @@ def test_udwer_incremental_equals_brute_force(alpha, clip, share):
 def test_udwer_machine_weights_bounded_by_clip(alpha, clip, share):
     w = UdwerWeighting(alpha, clip, share)
     buf, _, _ = feed(w, seed=3)
-    b, h = buf.b[: buf.size], buf.human[: buf.size]
+    b, h = buf.columns["b"][: buf.size], buf.expert[: buf.size]
     ws = w.weights(b, h).astype(np.float64)
     machine = ws[~h]
     assert machine.size > 10
@@ -245,11 +251,11 @@ def test_udwer_machine_weights_bounded_by_clip(alpha, clip, share):
 
 
 @pytest.mark.parametrize("alpha,clip,share", [(0.5, 2.0, 0.3), (1.0, 3.0, 0.3), (2.0, 1.5, 0.2)])
-def test_udwer_human_share_at_least_h(alpha, clip, share):
-    """Docstring: "the human set D_h gets at least a share h of the total weight"."""
+def test_udwer_expert_share_at_least_h(alpha, clip, share):
+    """Docstring: "the expert set D_h gets at least a share h of the total weight"."""
     w = UdwerWeighting(alpha, clip, share)
-    buf, _, _ = feed(w, seed=1, human_p=0.05)
-    b, h = buf.b[: buf.size], buf.human[: buf.size]
+    buf, _, _ = feed(w, seed=1, expert_p=0.05)
+    b, h = buf.columns["b"][: buf.size], buf.expert[: buf.size]
     assert 0 < h.sum() < share * buf.size            # rare expert: the share floor must lift D_h
     ws = w.weights(b, h).astype(np.float64)
     assert ws[h].sum() / ws.sum() >= share - 1e-6
@@ -260,81 +266,82 @@ def test_udwer_weights_average_one_over_buffer(alpha, clip, share):
     """Module docstring: the returned N·ω_i "average 1 over the whole buffer" (Σ ω = 1)."""
     w = UdwerWeighting(alpha, clip, share)
     buf, _, _ = feed(w, seed=1)
-    b, h = buf.b[: buf.size], buf.human[: buf.size]
+    b, h = buf.columns["b"][: buf.size], buf.expert[: buf.size]
     assert w.weights(b, h).astype(np.float64).mean() == pytest.approx(1.0, rel=1e-4)
 
 
 @pytest.mark.parametrize("algo,sampler,weighting", [
-    ("udwer", HumanShareSampler, UdwerWeighting), ("eq5", UniformSampler, Eq5Weighting),
+    ("udwer", ExpertShareSampler, UdwerWeighting), ("eq5", UniformSampler, Eq5Weighting),
     ("uniform", UniformSampler, UniformWeighting), ("phil", PrioritizedSampler, UniformWeighting),
     ("ddqn", UniformSampler, UniformWeighting)])
 def test_each_algorithm_gets_the_replay_its_name_promises(algo, sampler, weighting):
-    L = LearnerSection()
-    assert type(make_sampler(algo, L)) is sampler
-    assert type(make_weighting(algo, L.udwer_alpha, L.udwer_clip, L.udwer_human_share)) is weighting
+    cfg = Config()
+    method = METHODS[algo]
+    assert type(make_sampler(method.sampler, cfg)) is sampler
+    assert type(make_weighting(method.weighting, cfg.udwer)) is weighting
 
 
-def test_an_unknown_algorithm_has_no_replay():
-    with pytest.raises(ValueError, match="no sampler for algorithm 'td3'"):
-        make_sampler("td3", LearnerSection())
-    with pytest.raises(ValueError, match="no weighting for algorithm 'td3'"):
-        make_weighting("td3", 0.5, 2.0, 0.3)
+def test_an_unknown_replay_part_is_refused_by_name():
+    with pytest.raises(ValueError, match="no sampler 'td3'"):
+        make_sampler("td3", Config())
+    with pytest.raises(ValueError, match="no weighting 'td3'"):
+        make_weighting("td3", Config().udwer)
 
 
-def test_human_share_sampler_tracks_the_expert_rows_of_the_ring():
-    sampler = HumanShareSampler(50, 0.3)
+def test_expert_share_sampler_tracks_the_expert_rows_of_the_ring():
+    sampler = ExpertShareSampler(50, 0.3)
 
     def check(buf):
-        assert sorted(sampler.members[: sampler.n_h]) == list(np.flatnonzero(buf.human[: buf.size]))
+        assert sorted(sampler.members[: sampler.n_h]) == list(np.flatnonzero(buf.expert[: buf.size]))
         assert np.all(sampler.slot[sampler.members[: sampler.n_h]] == np.arange(sampler.n_h))
         assert np.count_nonzero(sampler.slot >= 0) == sampler.n_h
 
     feed(UdwerWeighting(0.5, 2.0, 0.3), sampler=sampler, check=check)
 
 
-def batch_human_shares(buf, batches=400, seed=0):
+def batch_expert_shares(buf, batches=400, seed=0):
     rng = np.random.default_rng(seed)
     shares, means = [], []
     for _ in range(batches):
         batch = buf.sample(64, rng)
         w = batch.weight.astype(np.float64)
-        shares.append(w[batch.human].sum() / w.sum())
-        means.append(np.mean(w * buf.b[batch.index]))
+        shares.append(w[batch.expert].sum() / w.sum())
+        means.append(np.mean(w * buf.columns["b"][batch.index]))
     return np.array(shares), np.array(means)
 
 
 @pytest.mark.parametrize("share", [0.3, 0.5])
-def test_human_share_sampler_gives_every_batch_the_share_with_the_same_expected_loss(share):
+def test_expert_share_sampler_gives_every_batch_the_share_with_the_same_expected_loss(share):
     """The sampler draws share h of each batch from D_h; the loss weights average as eq. 6's do."""
-    sampled_buf, _, _ = feed(UdwerWeighting(0.5, 2.0, share), capacity=400, n_chunks=200, seed=2, human_p=0.03,
-                             sampler=HumanShareSampler(400, share))
-    uniform_buf, _, _ = feed(UdwerWeighting(0.5, 2.0, share), capacity=400, n_chunks=200, seed=2, human_p=0.03)
-    h = sampled_buf.human[: sampled_buf.size]
+    sampled_buf, _, _ = feed(UdwerWeighting(0.5, 2.0, share), capacity=400, n_chunks=200, seed=2, expert_p=0.03,
+                             sampler=ExpertShareSampler(400, share))
+    uniform_buf, _, _ = feed(UdwerWeighting(0.5, 2.0, share), capacity=400, n_chunks=200, seed=2, expert_p=0.03)
+    h = sampled_buf.expert[: sampled_buf.size]
     assert 0 < h.sum() < 0.1 * sampled_buf.size
-    b = sampled_buf.b[: sampled_buf.size].astype(np.float64)
+    b = sampled_buf.columns["b"][: sampled_buf.size].astype(np.float64)
     exact = np.mean(brute_udwer(b.astype(np.float32), h, 0.5, 2.0, share) * b)
 
-    shares, means = batch_human_shares(sampled_buf)
+    shares, means = batch_expert_shares(sampled_buf)
     assert np.all(np.abs(shares - share) < 0.05)
     assert means.mean() == pytest.approx(exact, rel=0.05)
     batch = sampled_buf.sample(64, np.random.default_rng(9))
-    np.testing.assert_allclose(batch.weight[batch.human], 1.0, rtol=1e-5)
+    np.testing.assert_allclose(batch.weight[batch.expert], 1.0, rtol=1e-5)
     assert batch.weight.max() <= 2.0 * 2.0
 
-    uniform_shares, uniform_means = batch_human_shares(uniform_buf)
+    uniform_shares, uniform_means = batch_expert_shares(uniform_buf)
     assert uniform_means.mean() == pytest.approx(exact, rel=0.15)
     assert np.mean(uniform_shares == 0) > 0.05          # uniform batches often hold no expert row
     assert shares.std() < uniform_shares.std() / 5
     assert means.std() < uniform_means.std()
 
 
-def test_human_share_sampler_is_uniform_once_the_expert_share_is_large():
-    sampler = HumanShareSampler(50, 0.3)
-    buf, _, _ = feed(UdwerWeighting(0.5, 2.0, 0.3), sampler=sampler, human_p=0.6)
+def test_expert_share_sampler_is_uniform_once_the_expert_share_is_large():
+    sampler = ExpertShareSampler(50, 0.3)
+    buf, _, _ = feed(UdwerWeighting(0.5, 2.0, 0.3), sampler=sampler, expert_p=0.6)
     assert sampler.n_h >= 0.3 * buf.size
     idx, importance = sampler.sample(buf.size, 1000, np.random.default_rng(0), 0)
     np.testing.assert_array_equal(importance, 1.0)
-    assert buf.human[idx].mean() == pytest.approx(buf.human_fraction, abs=0.05)
+    assert buf.expert[idx].mean() == pytest.approx(buf.expert_fraction, abs=0.05)
 
 
 def test_learning_rate_falls_linearly_then_stays():
@@ -350,7 +357,7 @@ def test_learning_rate_falls_linearly_then_stays():
     assert DDQN(3, 4, [8], 0.0, 1e-3, "huber", 10.0, 100, seed=0).learning_rate() == 1e-3
 
 
-def test_udwer_no_humans_no_machines_edge_cases():
+def test_udwer_no_experts_no_machines_edge_cases():
     w = UdwerWeighting(0.5, 2.0, 0.3)
     b = np.array([0.1, 1.0, 10.0], np.float32)
     w.insert(b, np.zeros(3, bool))
@@ -367,7 +374,7 @@ def test_uniform_incremental_counts_and_weights():
 
     def check(buf):
         counts_match(w, buf)
-        b, h = buf.b[: buf.size], buf.human[: buf.size]
+        b, h = buf.columns["b"][: buf.size], buf.expert[: buf.size]
         ws = w.weights(b, h)
         assert ws.shape == (buf.size,)
         np.testing.assert_array_equal(ws, 1.0)
@@ -705,7 +712,7 @@ def test_control_unknown_mode():
 def outbox_row(i: int) -> Transition:
     return Transition(obs=np.full(OBS_DIM, i, np.float32), action=i % 4, reward=float(i),
                       next_obs=np.full(OBS_DIM, i + 1, np.float32), terminated=False, truncated=i % 5 == 4,
-                      discount=0.99, b=0.1 * i, human=i % 3 == 0, agent_action=(i + 1) % 4,
+                      discount=0.99, b=0.1 * i, source=i % len(SOURCES), agent_action=(i + 1) % 4,
                       policy_version=i // 2, episode=i // 5)
 
 
@@ -739,7 +746,9 @@ def test_outbox_chunks_with_increasing_seq_and_content():
     np.testing.assert_array_equal(reward, np.arange(10, dtype=np.float32))
     obs = np.concatenate([c.obs for c in chunks])
     np.testing.assert_array_equal(obs[:, 0], np.arange(10))
-    np.testing.assert_array_equal(np.concatenate([c.human for c in chunks]), np.arange(10) % 3 == 0)
+    source = np.concatenate([c.source for c in chunks])
+    assert source.dtype == np.int8
+    np.testing.assert_array_equal(source, np.arange(10) % len(SOURCES))
     assert ob.chunks_sent == 3 and ob.transitions_sent == 10
     assert set(ob.unacked) == {0, 1, 2}
 
@@ -818,8 +827,9 @@ def test_noisy_expert_always_wrong_never_returns_inner_action():
 
 
 def test_noisy_expert_clean_equals_heuristic():
-    from gymnasium.envs.box2d.lunar_lander import heuristic
     from types import SimpleNamespace
+
+    from gymnasium.envs.box2d.lunar_lander import heuristic
 
     env = SimpleNamespace(unwrapped=SimpleNamespace(continuous=False))
     inner = HeuristicExpert("LunarLander-v3")

@@ -6,8 +6,14 @@ import numpy as np
 import pytest
 
 from actors.nstep import NStepReturns
+from protocol.messages import SOURCES, TRANSITION_COLUMNS
 
 GAMMA = 0.9
+
+
+def tags(t: int) -> dict:
+    """Step t's other columns: b, source and episode depend on t, so each must ride with its own step."""
+    return {"b": 0.1 * t, "source": t % len(SOURCES), "agent_action": 3, "policy_version": 7, "episode": t // 2}
 
 
 def feed(returns: NStepReturns, rewards: list[float], end: str | None) -> list:
@@ -15,7 +21,7 @@ def feed(returns: NStepReturns, rewards: list[float], end: str | None) -> list:
     for t, r in enumerate(rewards):
         last = t == len(rewards) - 1
         out += returns.step(np.array([t], np.float32), t % 4, r, np.array([t + 1], np.float32),
-                            last and end == "terminated", last and end == "truncated", (0.1 * t, t % 2 == 0, 3, 7, 0))
+                            last and end == "terminated", last and end == "truncated", tags(t))
     return out
 
 
@@ -26,8 +32,10 @@ def test_three_step_returns_inside_an_episode():
     assert out[2].reward == pytest.approx(3 + 0.9 * 4 + 0.81 * 5)
     assert float(out[0].next_obs[0]) == 3.0 and float(out[2].next_obs[0]) == 5.0
     assert all(t.discount == pytest.approx(GAMMA**3) for t in out)
-    assert out[1].b == pytest.approx(0.1) and out[1].human is False and out[2].human is True
+    assert out[1].b == pytest.approx(0.1) and out[1].source == 1 and out[2].source == 2
     assert out[1].action == 1 and out[1].agent_action == 3 and out[1].policy_version == 7
+    assert [t.episode for t in out] == [0, 0, 1]
+    assert all(t._fields == tuple(TRANSITION_COLUMNS) for t in out)
 
 
 def test_termination_flushes_shorter_returns_without_bootstrap():
@@ -38,6 +46,7 @@ def test_termination_flushes_shorter_returns_without_bootstrap():
     assert [t.discount for t in tail] == pytest.approx([GAMMA**3, GAMMA**2, GAMMA])
     assert all(t.terminated and not t.truncated for t in tail)
     assert all(float(t.next_obs[0]) == 4.0 for t in tail)
+    assert [t.source for t in out] == [0, 1, 2, 3] and [t.b for t in out] == pytest.approx([0.0, 0.1, 0.2, 0.3])
     assert not out[0].terminated and float(out[0].next_obs[0]) == 3.0
 
 

@@ -9,18 +9,19 @@ import numpy as np
 import pytest
 import torch
 
-from expert_service.backends import lander_in_danger, takes_over
+from expert_service.backends import takes_over
 from learner.ddqn import DDQN, large_margin_loss
 from learner.replay import Batch
 from learner.sampling import PrioritizedSampler, SumTree, phil_priority
-from protocol.messages import InterventionRequest
+from protocol.lunar_lander import in_danger
+from protocol.messages import SOURCES, InterventionRequest
 
 
 def test_phil_priority_adds_the_exponentiated_advantage_on_expert_rows():
     td = np.array([0.5, 2.0, 0.0, 1.0])
     adv = np.array([1.0, -0.5, 10.0, 3.0])
-    human = np.array([True, True, True, False])
-    got = phil_priority(td, adv, human, clip=5.0)
+    expert = np.array([True, True, True, False])
+    got = phil_priority(td, adv, expert, clip=5.0)
     np.testing.assert_allclose(got, [0.5 + math.e, 2.0 + math.exp(-0.5), math.exp(5.0), 1.0])
 
 
@@ -70,33 +71,37 @@ def test_expert_takes_over_on_watch_only_when_it_disagrees_in_danger():
     calm = [0.0, 1.0, 0.0, -0.1, 0.0, 0.0, 0.0, 0.0]
     tilted = [0.0, 1.0, 0.0, -0.1, 0.3, 0.0, 0.0, 0.0]
     falling_low = [0.0, 0.3, 0.0, -0.5, 0.0, 0.0, 0.0, 0.0]
-    assert not lander_in_danger(np.array(calm)) and lander_in_danger(np.array(tilted))
-    assert lander_in_danger(np.array(falling_low))
+    assert not in_danger(np.array(calm)) and in_danger(np.array(tilted))
+    assert in_danger(np.array(falling_low))
     assert takes_over(request(calm, 1, "takeover"), expert_action=1)
     assert not takes_over(request(calm, 1, "watch"), expert_action=2)
     assert not takes_over(request(tilted, 2, "watch"), expert_action=2)
     assert takes_over(request(tilted, 1, "watch"), expert_action=2)
 
 
-def _expert_batch(rows: int, expert_action: int, human: bool, rng: np.random.Generator) -> Batch:
+def _expert_batch(rows: int, expert_action: int, expert: bool, rng: np.random.Generator) -> Batch:
     obs = rng.normal(size=(rows, 8)).astype(np.float32)
+    source = SOURCES.index("heuristic" if expert else "agent")
     return Batch(obs=obs, action=np.full(rows, expert_action), reward=np.zeros(rows, np.float32), next_obs=obs,
-                 terminated=np.ones(rows, bool), discount=np.ones(rows, np.float32), weight=np.ones(rows, np.float32),
-                 human=np.full(rows, human), agent_action=np.zeros(rows, np.int64), index=np.arange(rows))
+                 terminated=np.ones(rows, bool), truncated=np.zeros(rows, bool), discount=np.ones(rows, np.float32),
+                 b=np.zeros(rows, np.float32), source=np.full(rows, source, np.int8),
+                 agent_action=np.zeros(rows, np.int64), policy_version=np.zeros(rows, np.int64),
+                 episode=np.zeros(rows, np.int64), expert=np.full(rows, expert), weight=np.ones(rows, np.float32),
+                 index=np.arange(rows))
 
 
-@pytest.mark.parametrize("human", [True, False])
-def test_margin_term_makes_the_expert_action_greedy_on_expert_rows_only(human):
+@pytest.mark.parametrize("expert", [True, False])
+def test_margin_term_makes_the_expert_action_greedy_on_expert_rows_only(expert):
     rng = np.random.default_rng(0)
-    batch = _expert_batch(32, expert_action=2, human=human, rng=rng)
+    batch = _expert_batch(32, expert_action=2, expert=expert, rng=rng)
     ddqn = DDQN(8, 4, [32, 32], 0.0, 1e-2, "huber", 10.0, 1_000, seed=0, margin=0.8, margin_weight=1.0)
     for _ in range(300):
         stats = ddqn.update(batch).stats
     with torch.no_grad():
         q = ddqn.online(torch.from_numpy(batch.obs))
-    assert ("margin_loss" in stats) is human
+    assert ("margin_loss" in stats) is expert
     gap = q[:, 2] - torch.cat([q[:, :2], q[:, 3:]], dim=1).max(dim=1).values
-    if human:
+    if expert:
         assert (gap >= 0.7).all(), "the margin loss lifts the expert action at least ~0.8 above the rest"
     else:
         assert (gap < 0.7).any(), "machine rows learn from TD alone; no margin is imposed"

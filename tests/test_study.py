@@ -7,11 +7,12 @@ import re
 
 import numpy as np
 import pytest
+from conftest import SMALL_RUN, run_udwer
 from matplotlib.figure import Figure
 
-from conftest import SMALL_RUN, run_udwer
-
 from deploy.report import by_algo, find_runs, outcome_counts, plot_band, report_markdown
+
+pytestmark = pytest.mark.system
 
 
 def table1_rows(report: str) -> dict[str, list[str]]:
@@ -38,16 +39,16 @@ def test_study_runs_every_method_and_seed_then_reports(tmp_path):
     rows = table1_rows(report)
     assert set(rows) == {"udwer", "ddqn"}
     for algo, cells in rows.items():
-        expected = {"win": 0, "overtime": 0, "lose": 0}
+        expected = {"success": 0, "timeout": 0, "failure": 0}
         seed_win_pct = []
         for name in sorted(n for n in runs if n.startswith(algo)):
             outcomes = [json.loads(line)["outcome"] for line in (out / name / "episodes.jsonl").read_text().splitlines()]
             for outcome in outcomes:
                 expected[outcome] += 1
-            seed_win_pct.append(100 * outcomes.count("win") / len(outcomes))
-        runs_n, episodes, win, overtime, lose = (int(c) for c in cells[1:6])
+            seed_win_pct.append(100 * outcomes.count("success") / len(outcomes))
+        runs_n, episodes, success, timeout, failure = (int(c) for c in cells[1:6])
         assert runs_n == 2
-        assert (win, overtime, lose) == (expected["win"], expected["overtime"], expected["lose"])
+        assert (success, timeout, failure) == (expected["success"], expected["timeout"], expected["failure"])
         assert episodes == sum(expected.values()) > 0
         assert [float(w) for w in cells[9].split(", ")] == pytest.approx(seed_win_pct, abs=0.05)
     assert re.search(r"\| udwer \| .* \| \d+\.\d % \|", report)
@@ -68,8 +69,8 @@ def test_table1_counts_the_first_episodes_and_names_unfinished_runs(tmp_path):
                                                    "solved_at_env_steps": None, "final_eval": None,
                                                    "expert_share": 0.0, "wall_seconds": 1.0}))
     (found,) = find_runs([tmp_path])
-    assert outcome_counts(found, limit=3) == {"win": 1, "lose": 1, "overtime": 1}
-    assert outcome_counts(found) == {"win": 3, "lose": 1, "overtime": 1}
+    assert outcome_counts(found, limit=3) == {"success": 1, "failure": 1, "terminated": 0, "timeout": 1}
+    assert outcome_counts(found) == {"success": 3, "failure": 1, "terminated": 0, "timeout": 1}
     assert "Not finished, counted up to where they stopped: run (interrupted)." in report_markdown(by_algo([found]), [])
 
 

@@ -1,0 +1,126 @@
+"""The actor without transport: for each observation an action with its uncertainty and its source,
+and from each env step the transitions and, at an episode's end, its summary.
+
+One step: M+1 batched forward passes of the broadcast weights → b (eq. 1) → the expert is asked when
+the method says so (b ≥ λ, eq. 3; or every step for a watching expert) → ε-exploration on the agent's
+steps → the caller runs ``env.step`` → :meth:`ActorCore.observe` completes the n-step return of step
+t − n + 1 (eq. 4's tuple) and counts the episode.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+
+from actors.control import ControlTransfer
+from actors.nstep import NStepReturns
+from actors.policy import NumpyQNetwork
+from actors.uncertainty import decision_uncertainty
+from protocol.config import Config
+from protocol.envs import outcome_rule
+from protocol.messages import SOURCES, EpisodeSummary, InterventionReply, InterventionRequest, PolicyWeights, Transition
+from protocol.schedule import linear_schedule
+
+Ask = Callable[[InterventionRequest], "InterventionReply | None"]
+
+
+class Decision(NamedTuple):
+    """What the actor does in one step: ``action``, taken by ``source`` (one of SOURCES), with the
+    agent's uncertainty ``b`` and the action the agent proposed either way."""
+
+    action: int
+    b: float
+    source: str
+    agent_action: int
+
+    @property
+    def by_expert(self) -> bool:
+        return self.source != "agent"
+
+
+class ActorCore:
+    """One training actor's algorithm: eqs. 1-4, exploration, episode accounting; no env, no bus.
+
+    ``ask`` sends an intervention request to the expert and returns its reply, or None when none came
+    in time (the agent then acts); it is None for a method without an expert.
+    """
+
+    def __init__(self, cfg: Config, actor_id: int, obs_dim: int, n_actions: int, ask: Ask | None) -> None:
+        self.cfg, self.actor_id, self.obs_dim, self.n_actions = cfg, actor_id, obs_dim, n_actions
+        self.query = cfg.method.query
+        self.ask = ask if self.query != "none" else None
+        self.rng = np.random.default_rng(cfg.actor_seed(actor_id))
+        n, c = cfg.run.actors, cfg.control
+        self.control = ControlTransfer(c.mode, c.threshold, c.rate_start, c.rate_end, c.rate_decay_steps,
+                                       c.window, c.expert_budget // n)
+        self.returns = NStepReturns(cfg.learner.n_step, cfg.learner.gamma)
+        self.outcome = outcome_rule(cfg.run.env_id)
+        self.policy: NumpyQNetwork | None = None
+        self.version = -1
+        self.versions_used: set[int] = set()
+        self.steps = self.episodes = self.expert_steps = 0
+        self.ep_return, self.ep_len, self.ep_expert = 0.0, 0, 0
+
+    def set_weights(self, weights: PolicyWeights) -> None:
+        policy = NumpyQNetwork(weights.params, weights.dropout)
+        if (policy.obs_dim, policy.n_actions) != (self.obs_dim, self.n_actions):
+            raise ValueError(f"weights for {policy.obs_dim}→{policy.n_actions}, "
+                             f"env {self.cfg.run.env_id} is {self.obs_dim}→{self.n_actions}")
+        self.policy, self.version = policy, weights.version
+
+    @property
+    def global_step(self) -> int:
+        """The run's env step as this actor estimates it (schedules are over the whole run)."""
+        return self.steps * self.cfg.run.actors
+
+    def select(self, obs: np.ndarray) -> Decision:
+        """The step's decision (eqs. 1-3, then ε on the agent's steps)."""
+        u = self.cfg.uncertainty
+        q_det, q_mc = self.policy.mc_q_values(obs, u.passes, self.rng)
+        agent_action = int(np.argmax(q_det))
+        b = decision_uncertainty(q_mc, agent_action, u.scalar, u.tau_inv)
+        t = self.global_step
+        if self.ask is not None:
+            asks = self.control.budget_left if self.query == "watch" else self.control.expert_acts(b, t)
+            reply = self.ask(self._request(obs, agent_action, b)) if asks else None
+            takes_over = reply is not None and reply.intervene
+            self.control.record_step(takes_over)
+            if takes_over:
+                return Decision(reply.action, b, reply.source, agent_action)
+        e = self.cfg.exploration
+        if self.rng.random() < linear_schedule(e.eps_start, e.eps_end, e.eps_decay_steps, t):
+            return Decision(int(self.rng.integers(self.n_actions)), b, "agent", agent_action)
+        return Decision(agent_action, b, "agent", agent_action)
+
+    def _request(self, obs: np.ndarray, agent_action: int, b: float) -> InterventionRequest:
+        return InterventionRequest(actor_id=self.actor_id, episode=self.episodes, step=self.ep_len,
+                                   obs=np.asarray(obs, np.float32), agent_action=agent_action, b=float(b),
+                                   n_actions=self.n_actions, kind=self.query)
+
+    def observe(self, obs: np.ndarray, decision: Decision, reward: float, next_obs: np.ndarray, terminated: bool,
+                truncated: bool) -> tuple[list[Transition], EpisodeSummary | None]:
+        """The transitions this step completes, and the episode's summary if it ended."""
+        tags = {"b": decision.b, "source": SOURCES.index(decision.source), "agent_action": decision.agent_action,
+                "policy_version": self.version, "episode": self.episodes}
+        rows = self.returns.step(obs, decision.action, reward, next_obs, terminated, truncated, tags)
+        self.versions_used.add(self.version)
+        self.steps += 1
+        self.ep_return += reward
+        self.ep_len += 1
+        self.ep_expert += decision.by_expert
+        self.expert_steps += decision.by_expert
+        if not (terminated or truncated):
+            return rows, None
+        summary = EpisodeSummary(actor_id=self.actor_id, episode=self.episodes, ret=self.ep_return,
+                                 length=self.ep_len, expert_steps=self.ep_expert,
+                                 outcome=self.outcome(terminated, truncated, reward), env_steps=self.steps,
+                                 policy_version=self.version)
+        self.episodes += 1
+        self.ep_return, self.ep_len, self.ep_expert = 0.0, 0, 0
+        return rows, summary
+
+    def flush(self, obs: np.ndarray) -> list[Transition]:
+        """The transitions still waiting in the n-step window (the actor stops mid-episode)."""
+        return self.returns.flush(obs)

@@ -1,0 +1,150 @@
+"""The learner without transport: chunks in, updates, weights and credits out, state to keep.
+
+One transition's way through it: :meth:`LearnerCore.ingest` checks the chunk against the env, lets the
+actor's ledger drop a duplicate, and writes the rows into the replay (eq. 4); :meth:`train` draws
+weighted batches (eq. 5), runs the DDQN update on the loss of eq. 6 and, for a method that updates
+priorities, writes them back; :meth:`weights` exports the parameters the actors run.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections import Counter
+from typing import Any
+
+import numpy as np
+import torch
+
+from learner.accounting import ActorLedger
+from learner.ddqn import DDQN
+from learner.rate_limiter import RateLimiter
+from learner.replay import ReplayBuffer
+from learner.sampling import make_sampler, phil_priority
+from learner.weighting import make_weighting
+from protocol.config import Config
+from protocol.messages import SOURCES, Credits, PolicyWeights, TransitionChunk
+
+
+def object_state(obj: Any) -> dict:
+    """A deep copy of an object's attributes (numpy arrays, numbers, nested plain objects)."""
+    return {k: object_state(v) if hasattr(v, "__dict__") else copy.deepcopy(v) for k, v in vars(obj).items()}
+
+
+def load_object_state(obj: Any, state: dict) -> None:
+    for key, value in state.items():
+        if isinstance(value, dict) and hasattr(getattr(obj, key, None), "__dict__"):
+            load_object_state(getattr(obj, key), value)
+        else:
+            setattr(obj, key, copy.deepcopy(value))
+
+
+class LearnerCore:
+    """DDQN, replay, rate limiter and per-actor ledgers of one run, importable and testable without Zenoh."""
+
+    def __init__(self, cfg: Config, obs_dim: int, n_actions: int) -> None:
+        self.cfg, self.obs_dim, self.n_actions = cfg, obs_dim, n_actions
+        self.method = cfg.method
+        L = cfg.learner
+        self.ddqn = DDQN(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, L.lr, L.loss, L.grad_clip,
+                         L.target_update_every, cfg.run.seed, margin=cfg.imitation.margin,
+                         margin_weight=cfg.imitation.weight if self.method.imitation else 0.0,
+                         lr_end=L.lr * L.lr_end_ratio, lr_decay_updates=L.lr_decay_updates)
+        self.replay = ReplayBuffer(L.buffer_size, obs_dim, make_weighting(self.method.weighting, cfg.udwer),
+                                   make_sampler(self.method.sampler, cfg))
+        self.limiter = RateLimiter(L.updates_per_insert, L.learning_starts, L.tolerance)
+        self.rng = np.random.default_rng(cfg.run.seed)
+        self.ledgers = {i: ActorLedger() for i in range(cfg.run.actors)}
+        self.version = 0
+        self.steps_by_source: Counter[str] = Counter()
+        self.content_errors = 0
+        self.policy_lag = 0.0
+        self.last_stats: dict[str, float] = {}
+
+    # --- in -----------------------------------------------------------------------------------
+
+    def chunk_problem(self, chunk: TransitionChunk) -> str | None:
+        """What makes a well-formed chunk unusable here (it is then dropped and counted, never acked)."""
+        if chunk.actor_id not in self.ledgers:
+            return f"unknown actor {chunk.actor_id}"
+        if chunk.obs.shape[1] != self.obs_dim:
+            return f"observations of width {chunk.obs.shape[1]}, env has {self.obs_dim}"
+        if max(int(chunk.action.max()), int(chunk.agent_action.max())) >= self.n_actions:
+            return f"action index beyond the env's {self.n_actions} actions"
+        return None
+
+    def ingest(self, chunk: TransitionChunk) -> bool:
+        """Store a new chunk; False for a duplicate. Raises ValueError for an unusable one."""
+        problem = self.chunk_problem(chunk)
+        if problem is not None:
+            self.content_errors += 1
+            raise ValueError(f"chunk {chunk.seq} of actor {chunk.actor_id}: {problem}")
+        if not self.ledgers[chunk.actor_id].accept(chunk.seq, len(chunk)):
+            return False
+        self.replay.add(chunk)
+        for code, count in zip(*np.unique(chunk.source, return_counts=True)):
+            self.steps_by_source[SOURCES[code]] += int(count)
+        self.policy_lag = float(np.mean(self.version - chunk.policy_version))
+        return True
+
+    # --- work ---------------------------------------------------------------------------------
+
+    def updates_due(self) -> int:
+        return self.limiter.updates_due(self.replay.inserted, self.ddqn.updates)
+
+    def train(self, updates: int) -> int:
+        """Run up to ``updates`` updates, never beyond what the rate limiter allows; returns how many ran.
+        Every ``learner.weights_every`` updates the weight version goes up: new weights are due."""
+        L = self.cfg.learner
+        ran = min(updates, self.updates_due())
+        for _ in range(ran):
+            batch = self.replay.sample(L.batch_size, self.rng, self.ddqn.updates)
+            result = self.ddqn.update(batch)
+            if self.method.updates_priorities:
+                self.replay.sampler.update(batch.index, phil_priority(result.td_abs, result.advantage, batch.expert,
+                                                                      self.cfg.phil.adv_clip))
+            self.last_stats = result.stats
+            if self.ddqn.updates % L.weights_every == 0:
+                self.version += 1
+        return ran
+
+    # --- out ----------------------------------------------------------------------------------
+
+    def weights(self, final: bool = False) -> PolicyWeights:
+        return PolicyWeights(version=self.version, env_steps=self.replay.inserted, updates=self.ddqn.updates,
+                             dropout=self.cfg.network.dropout, params=self.ddqn.online.export(), final=final)
+
+    def credits(self, running: list[int]) -> list[Credits]:
+        """Share the rate limiter's slack among the ``running`` actors; each may also run the n − 1 steps
+        whose transitions wait in its n-step window (not stored yet, never flushed while it waits)."""
+        slack = max(0, self.limiter.insert_allowance(self.ddqn.updates) - self.replay.inserted)
+        share = -(-slack // max(len(running), 1))
+        window = self.cfg.learner.n_step - 1
+        return [Credits(actor_id=i, allowed_steps=ledger.stored + share + window, acked_seq=ledger.contiguous)
+                for i, ledger in self.ledgers.items()]
+
+    @property
+    def expert_steps(self) -> int:
+        return sum(n for source, n in self.steps_by_source.items() if source != "agent")
+
+    # --- state --------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        """A snapshot of everything a restarted learner needs to continue exactly: networks, optimiser,
+        replay with its weighting sums and sampler state, ledgers, counters, numpy's and torch's RNGs
+        (torch's draws the training dropout masks)."""
+        return {"ddqn": copy.deepcopy(self.ddqn.state_dict()), "torch_rng": torch.get_rng_state(),
+                "replay": object_state(self.replay),
+                "ledgers": {i: object_state(ledger) for i, ledger in self.ledgers.items()},
+                "rng": self.rng.bit_generator.state, "version": self.version,
+                "steps_by_source": dict(self.steps_by_source), "content_errors": self.content_errors}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.ddqn.load_state_dict(state["ddqn"])
+        torch.set_rng_state(state["torch_rng"])
+        load_object_state(self.replay, state["replay"])
+        for i, ledger_state in state["ledgers"].items():
+            load_object_state(self.ledgers[int(i)], ledger_state)
+        self.rng.bit_generator.state = state["rng"]
+        self.version = state["version"]
+        self.steps_by_source = Counter(state["steps_by_source"])
+        self.content_errors = state["content_errors"]

@@ -1,0 +1,57 @@
+"""The run's progress as the learner sees it: episodes, outcomes, evaluations, and when it was solved."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from protocol.envs import OUTCOMES
+from protocol.messages import EpisodeSummary, EvalResult
+
+
+def eval_record(msg: EvalResult) -> dict:
+    return {"weight_version": msg.weight_version, "env_steps": msg.env_steps, "episodes": int(msg.returns.shape[0]),
+            "mean_return": float(msg.returns.mean()), "std_return": float(msg.returns.std()),
+            "outcomes": {k: int(v) for k, v in msg.outcomes.items()}, "final": msg.final}
+
+
+class Progress:
+    """Counts episodes and outcomes and judges evaluations against the solve threshold.
+
+    Solved: a full evaluation (``eval_episodes`` greedy episodes) whose mean return reaches
+    ``threshold``; with no threshold (the env defines none and the config sets none) never.
+    """
+
+    def __init__(self, threshold: float | None, eval_episodes: int, max_episodes: int) -> None:
+        self.threshold, self.eval_episodes, self.max_episodes = threshold, eval_episodes, max_episodes
+        self.episodes = 0
+        self.outcomes = dict.fromkeys(OUTCOMES, 0)
+        self.recent_returns: deque[float] = deque(maxlen=20)
+        self.evals: list[dict] = []
+        self.final_eval: dict | None = None
+        self.solved_at: int | None = None
+
+    def on_episode(self, msg: EpisodeSummary) -> bool:
+        """Count one episode; True once the episode budget is used up."""
+        self.episodes += 1
+        self.outcomes[msg.outcome] += 1
+        self.recent_returns.append(msg.ret)
+        return 0 < self.max_episodes <= self.episodes
+
+    def on_eval(self, record: dict) -> bool:
+        """Record one evaluation; True if it is the first that solves the task."""
+        if record["final"]:
+            self.final_eval = record
+        else:
+            self.evals.append(record)
+        solved = (self.threshold is not None and record["episodes"] >= self.eval_episodes
+                  and record["mean_return"] >= self.threshold)
+        if solved and self.solved_at is None:
+            self.solved_at = record["env_steps"]
+            return True
+        return False
+
+    @property
+    def recent_return(self) -> float:
+        return float(np.mean(self.recent_returns)) if self.recent_returns else 0.0
