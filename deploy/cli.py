@@ -64,7 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--log-level", default="INFO")
 
     router = sub.add_parser("router", help="a Zenoh router (Python session in router mode)")
-    router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                        help=f"repeatable; default: the --zenoh-config file's endpoints, else {DEFAULT_ENDPOINT}")
     router.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="other routers")
     router.add_argument("--zenoh-config")
     router.add_argument("--log-level", default="INFO")
@@ -103,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "router":
             from deploy.router import main as router_main
 
-            return router_main(args.listen or [DEFAULT_ENDPOINT], args.connect, args.zenoh_config)
+            listen = args.listen or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
+            return router_main(listen, args.connect, args.zenoh_config)
         if args.command == "report":
             from deploy.report import write_report
 

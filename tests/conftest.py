@@ -15,6 +15,8 @@ import pytest
 
 from deploy.launcher import free_endpoint
 
+MAKE_CERTS = Path(__file__).resolve().parent.parent / "deploy" / "tls" / "make-certs.sh"
+
 
 @pytest.fixture
 def endpoint() -> str:
@@ -87,3 +89,9 @@ def run_udwer(args: list[str], run_dir: Path, timeout: float) -> tuple[subproces
     summary_path = run_dir / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, ""), summary, leftover
+
+
+def make_tls_material(host: str, ip: str, out: Path) -> Path:
+    """Run ``deploy/tls/make-certs.sh`` into ``out``: certificates, passwords and Zenoh configs."""
+    subprocess.run([str(MAKE_CERTS), host, ip, str(out)], check=True, capture_output=True, text=True)
+    return out

@@ -1,40 +1,96 @@
-"""The secure router config (deploy/configs/secure): usrpwd authentication and per-role ACL, on loopback."""
+"""The router configs of deploy/configs: usrpwd authentication, the per-role ACL and TLS with client
+certificates, each checked on loopback against real Zenoh sessions."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import subprocess
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 import zenoh
+from conftest import make_tls_material, pid_alive
+
+from deploy.launcher import free_endpoint
 
 from protocol.keys import Keys
 from protocol.transport import session_config
 
-SECURE = Path(__file__).resolve().parent.parent / "deploy" / "configs" / "secure"
+CONFIGS = Path(__file__).resolve().parent.parent / "deploy" / "configs"
+SECURE = CONFIGS / "secure"
 
 
-@pytest.fixture
-def secure_router(endpoint):
-    conf = zenoh.Config.from_file(str(SECURE / "router.json5"))
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(SECURE / "credentials.txt")))
-    with zenoh.open(conf) as router:
-        yield router
+@pytest.fixture(scope="session")
+def tls_material(tmp_path_factory) -> Path:
+    return make_tls_material("localhost", "127.0.0.1", tmp_path_factory.mktemp("tls"))
 
 
-def role_session(role: str, endpoint: str) -> zenoh.Session:
-    return zenoh.open(session_config("client", connect=[endpoint], config_file=str(SECURE / f"client-{role}.json5")))
+@pytest.fixture(scope="session")
+def other_ca(tmp_path_factory) -> Path:
+    return make_tls_material("localhost", "127.0.0.1", tmp_path_factory.mktemp("other-ca"))
+
+
+@dataclasses.dataclass
+class Router:
+    endpoint: str
+    clients: Path
+
+    def client(self, role: str) -> str:
+        return str(self.clients / f"client-{role}.json5")
+
+
+def router_config(router_file: Path, listen: list[str]) -> zenoh.Config:
+    conf = zenoh.Config.from_file(str(router_file))
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    return conf
+
+
+@pytest.fixture(params=["secure", "tls"])
+def router(request, endpoint):
+    """The usrpwd + ACL router, and the same ACL over TLS with client certificates."""
+    if request.param == "secure":
+        conf = router_config(SECURE / "router.json5", [endpoint])
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(SECURE / "credentials.txt")))
+        served = Router(endpoint, SECURE)
+    else:
+        material = request.getfixturevalue("tls_material")
+        served = Router(endpoint.replace("tcp/", "tls/"), material)
+        conf = router_config(material / "router.json5", [served.endpoint])
+    with zenoh.open(conf):
+        yield served
+
+
+def role_session(router: Router, role: str) -> zenoh.Session:
+    return zenoh.open(session_config("client", connect=[router.endpoint], config_file=router.client(role)))
+
+
+def open_once(endpoint: str, config_file: str | None, edits: dict) -> zenoh.Session:
+    """A client session that tries its router once, so a refusal raises instead of being retried."""
+    conf = session_config("client", connect=[endpoint], config_file=config_file)
+    conf.insert_json5("connect/timeout_ms", "0")
+    for key, value in edits.items():
+        conf.insert_json5(key, json.dumps(value))
+    return zenoh.open(conf)
 
 
 def collect(session: zenoh.Session, key: str, into: list) -> zenoh.Subscriber:
     return session.declare_subscriber(key, lambda s: into.append((str(s.key_expr), s.payload.to_bytes())))
 
 
-def test_roles_reach_their_keys_and_actors_cannot_forge_weights(secure_router, endpoint, run_id):
+def eventually(condition: Callable[[], bool], timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return condition()
+
+
+def test_roles_reach_their_keys_and_actors_cannot_forge_weights(router, run_id):
     keys = Keys(run_id)
-    learner, actor, expert = (role_session(r, endpoint) for r in ("learner", "actor", "expert"))
+    learner, actor, expert = (role_session(router, r) for r in ("learner", "actor", "expert"))
     try:
         at_learner, at_actor = [], []
         subs = [collect(learner, f"{keys.root}/**", at_learner), collect(actor, keys.weights, at_actor)]
@@ -59,22 +115,130 @@ def test_roles_reach_their_keys_and_actors_cannot_forge_weights(secure_router, e
             session.close()
 
 
-def test_a_wrong_password_is_refused(secure_router, endpoint):
-    conf = zenoh.Config.from_json5(json.dumps({
-        "mode": "client", "connect": {"endpoints": [endpoint]}, "scouting": {"multicast": {"enabled": False}},
-        "transport": {"auth": {"usrpwd": {"user": "actor", "password": "not-the-password"}}}}))
+def test_the_operator_answers_and_watches_but_cannot_publish_weights_or_transitions(router, run_id):
+    keys = Keys(run_id)
+    view, state = f"{keys.root}/actor/0/view", f"{keys.root}/operator/state"
+    learner, actor, operator = (role_session(router, r) for r in ("learner", "actor", "operator"))
+    try:
+        at_learner, at_actor, at_operator = [], [], []
+        entities = [
+            collect(learner, f"{keys.root}/**", at_learner),
+            collect(actor, keys.weights, at_actor), collect(actor, f"{keys.root}/operator/**", at_actor),
+            *(collect(operator, key, at_operator) for key in (
+                f"{keys.root}/actor/*/view", f"{keys.root}/actor/*/episodes", keys.metrics_all, keys.control,
+                keys.weights, f"{keys.root}/actor/*/transitions", f"{keys.root}/actor/*/credits")),
+            operator.declare_queryable(keys.expert_act, lambda q: (q.reply(q.key_expr, b"person's action"), q.drop())),
+            operator.liveliness().declare_token(keys.alive("expert", "person")),
+            operator.liveliness().declare_token(keys.alive("learner", 0)),
+        ]
+        time.sleep(1.0)
+        for key in (keys.weights, keys.transitions(0), keys.credits(0), keys.eval_results):
+            operator.put(key, b"operator forgery")
+        operator.put(state, b"watching actor 0")
+        operator.put(keys.metrics("expert", "person"), b"answers 1")
+        actor.put(view, b"frame")
+        actor.put(keys.episodes(0), b"episode")
+        actor.put(keys.transitions(0), b"chunk")
+        for key in (keys.metrics("learner", 0), keys.control, keys.weights, keys.credits(0)):
+            learner.put(key, b"from the learner")
+        replies = [r.ok.payload.to_bytes() for r in actor.get(keys.expert_act, timeout=3.0) if r.ok is not None]
+        alive = {str(r.ok.key_expr) for r in learner.liveliness().get(f"{keys.root}/alive/**", timeout=2.0)
+                 if r.ok is not None}
+
+        seen = {(view, b"frame"), (keys.episodes(0), b"episode"), (keys.metrics("learner", 0), b"from the learner"),
+                (keys.control, b"from the learner")}
+        assert eventually(lambda: seen <= set(at_operator)), at_operator
+        assert eventually(lambda: {(state, b"watching actor 0"), (keys.metrics("expert", "person"), b"answers 1")}
+                          <= set(at_learner)), at_learner
+        assert eventually(lambda: (state, b"watching actor 0") in at_actor), at_actor
+        time.sleep(0.5)
+        assert replies == [b"person's action"]
+        assert alive == {keys.alive("expert", "person")}
+        assert not [m for m in at_learner + at_actor if m[1] == b"operator forgery"]
+        hidden = {(keys.weights, b"from the learner"), (keys.credits(0), b"from the learner"),
+                  (keys.transitions(0), b"chunk")}
+        assert not hidden & set(at_operator)
+        assert (keys.weights, b"from the learner") in at_actor
+        for entity in entities:
+            entity.undeclare()
+    finally:
+        for session in (learner, actor, operator):
+            session.close()
+
+
+@pytest.mark.parametrize("edits", [
+    pytest.param({"transport/auth/usrpwd/password": "not-the-password"}, id="wrong-password"),
+    pytest.param({"transport/auth/usrpwd/user": None, "transport/auth/usrpwd/password": None}, id="no-credentials"),
+])
+def test_a_client_without_its_password_is_refused(router, edits):
+    with open_once(router.endpoint, router.client("actor"), {}):
+        pass
     with pytest.raises(zenoh.ZError):
-        zenoh.open(conf)
+        open_once(router.endpoint, router.client("actor"), edits)
+
+
+def test_a_client_without_any_config_is_refused(router):
+    with pytest.raises(zenoh.ZError):
+        open_once(router.endpoint, None, {})
+
+
+TLS = "transport/link/tls/"
+
+
+@pytest.mark.parametrize("wrong", [
+    pytest.param(lambda other: {TLS + "connect_certificate": str(other / "client-actor.pem"),
+                                TLS + "connect_private_key": str(other / "client-actor.key")},
+                 id="client-certificate-of-another-ca"),
+    pytest.param(lambda other: {TLS + "root_ca_certificate": str(other / "ca.pem")}, id="trusts-another-ca"),
+    pytest.param(lambda other: {TLS + "enable_mtls": False, TLS + "connect_certificate": None,
+                                TLS + "connect_private_key": None}, id="no-client-certificate"),
+])
+def test_a_wrong_certificate_is_refused(tls_material, other_ca, endpoint, wrong):
+    tls = endpoint.replace("tcp/", "tls/")
+    client = str(tls_material / "client-actor.json5")
+    with zenoh.open(router_config(tls_material / "router.json5", [tls])):
+        with open_once(tls, client, {}):
+            pass
+        with pytest.raises(zenoh.ZError):
+            open_once(tls, client, wrong(other_ca))
+
+
+def test_tls_verifies_the_router_name_against_its_certificate(tls_material, endpoint):
+    port = endpoint.rpartition(":")[2]
+    named, unnamed = (f"tls/{host}:{port}" for host in ("localhost", "127.0.0.2"))
+    client = str(tls_material / "client-actor.json5")
+    with zenoh.open(router_config(tls_material / "router.json5", [f"tls/127.0.0.1:{port}", f"tls/127.0.0.2:{port}"])):
+        with open_once(named, client, {}):
+            pass
+        with pytest.raises(zenoh.ZError):
+            open_once(unnamed, client, {})
+
+
+def test_the_tls_router_does_not_listen_on_plain_tcp(tls_material, endpoint):
+    with pytest.raises(zenoh.ZError, match="Unsupported protocol: tcp"):
+        zenoh.open(router_config(tls_material / "router.json5", [endpoint.replace("tcp/", "tls/"), free_endpoint()]))
+
+
+def test_the_tls_router_has_the_acl_of_the_secure_router(tls_material):
+    secure = zenoh.Config.from_file(str(SECURE / "router.json5"))
+    for tls in (CONFIGS / "tls" / "router.json5", tls_material / "router.json5"):
+        assert zenoh.Config.from_file(str(tls)).get_json("access_control") == secure.get_json("access_control")
+
+
+def test_every_shipped_config_loads_and_tls_material_has_no_placeholders(tls_material):
+    shipped = sorted(CONFIGS.glob("*/*.json5"))
+    assert {p.parent.name for p in shipped} == {"plain", "secure", "tls"}
+    for path in [*shipped, *tls_material.glob("*.json5")]:
+        zenoh.Config.from_file(str(path))
+    written = "".join(p.read_text() for p in tls_material.glob("*.json5")) + (tls_material / "credentials.txt").read_text()
+    assert "change-me" not in written
+    assert {line.split(":")[0] for line in (tls_material / "credentials.txt").read_text().splitlines()} == {
+        "learner", "actor", "expert", "operator", "observer"}
 
 
 def test_a_run_of_separately_started_roles_through_the_secure_router(tmp_path, endpoint, run_id):
     """The multi-host recipe on one machine: router, learner, expert, evaluator and actor each started
     with its own ``udwer <role>`` command and credentials."""
-    import subprocess
-    import sys
-
-    from conftest import pid_alive
-
     config = tmp_path / "run.toml"
     config.write_text("[run]\nsteps = 1200\n[learner]\nlearning_starts = 256\nbatch_size = 64\nweights_every = 20\n"
                       "[network]\nhidden = [32, 32]\n[eval]\nepisodes = 2\nscreen_episodes = 0\nevery_steps = 100000\n")
