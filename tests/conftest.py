@@ -34,6 +34,20 @@ SMALL_RUN = [
     "--set", "eval.every_steps=1000", "--set", "network.hidden=[64, 64]",
 ]
 
+ROLES_RUN_TOML = ("[run]\nsteps = 1200\n[learner]\nlearning_starts = 256\nbatch_size = 64\nweights_every = 20\n"
+                  "[network]\nhidden = [32, 32]\n[eval]\nepisodes = 2\nscreen_episodes = 0\nevery_steps = 100000\n")
+"""A run config for roles started one by one with ``udwer <role>``: 1200 env steps, a 2-episode final eval."""
+
+
+def check_roles_run(run_dir: Path) -> None:
+    """The learner's stats of a finished ``ROLES_RUN_TOML`` run: everything stored, nothing lost, weights moved."""
+    stats = json.loads((run_dir / "learner_stats.json").read_text())
+    t = stats["transitions"]
+    assert t["stored"] == t["sent"] == 1200 and t["lost"] == 0
+    assert stats["expert_steps"] > 0 and stats["weight_version"] > 1
+    assert stats["final_eval"]["episodes"] == 2
+    assert stats["learner_protocol_errors"] == 0
+
 
 def pid_alive(pid: int) -> bool:
     try:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import make_tls_material, pid_alive
+from conftest import ROLES_RUN_TOML, check_roles_run, make_tls_material, pid_alive
 
 from deploy.launcher import free_endpoint
 
@@ -240,8 +240,7 @@ def test_a_run_of_separately_started_roles_through_the_secure_router(tmp_path, e
     """The multi-host recipe on one machine: router, learner, expert, evaluator and actor each started
     with its own ``udwer <role>`` command and credentials."""
     config = tmp_path / "run.toml"
-    config.write_text("[run]\nsteps = 1200\n[learner]\nlearning_starts = 256\nbatch_size = 64\nweights_every = 20\n"
-                      "[network]\nhidden = [32, 32]\n[eval]\nepisodes = 2\nscreen_episodes = 0\nevery_steps = 100000\n")
+    config.write_text(ROLES_RUN_TOML)
     run_dir = tmp_path / "run"
     common = ["--config", str(config), "--run-id", run_id, "--connect", endpoint]
     udwer = [sys.executable, "-m", "deploy.cli"]
@@ -262,11 +261,7 @@ def test_a_run_of_separately_started_roles_through_the_secure_router(tmp_path, e
         procs.append(start("actor", ["actor", "--id", "0", *common, "--zenoh-config", str(SECURE / "client-actor.json5")]))
         for proc in procs[1:]:
             assert proc.wait(timeout=240) == 0, (logs / "learner.log").read_text()[-2000:]
-        stats = json.loads((run_dir / "learner_stats.json").read_text())
-        assert stats["transitions"]["stored"] == stats["transitions"]["sent"] == 1200
-        assert stats["expert_steps"] > 0 and stats["weight_version"] > 1
-        assert stats["final_eval"]["episodes"] == 2
-        assert stats["learner_protocol_errors"] == 0
+        check_roles_run(run_dir)
     finally:
         for proc in reversed(procs):
             if pid_alive(proc.pid) and proc.poll() is None:
