@@ -230,7 +230,7 @@ def test_every_shipped_config_loads_and_tls_material_has_no_placeholders(tls_mat
     assert {p.parent.name for p in shipped} == {"plain", "secure", "tls"}
     for path in [*shipped, *tls_material.glob("*.json5")]:
         zenoh.Config.from_file(str(path))
-    written = "".join(p.read_text() for p in tls_material.glob("*.json5")) + (tls_material / "credentials.txt").read_text()
+    written = "".join(p.read_text() for p in [*tls_material.glob("*.json5"), tls_material / "credentials.txt"])
     assert "change-me" not in written
     assert {line.split(":")[0] for line in (tls_material / "credentials.txt").read_text().splitlines()} == {
         "learner", "actor", "expert", "operator", "observer"}
