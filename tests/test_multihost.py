@@ -6,6 +6,7 @@ Needs root and iproute2 (``ip netns``); skipped with the reason elsewhere.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -45,7 +46,8 @@ def netns_unavailable() -> str | None:
 
 
 class Lan:
-    """Namespaces on one bridge: the router's at ``ROUTER_IP`` and one per host, all removed by ``close``.
+    """Namespaces on one bridge: the router's at ``ROUTER_IP`` and one per host, all removed by ``close``
+    (with every process started in them), even when making them failed half way.
 
     ``/etc/netns/<ns>/hosts`` (bind-mounted by ``ip netns exec``) lets a host resolve the router's name.
     """
@@ -55,6 +57,9 @@ class Lan:
         self.namespaces: list[str] = []
         self.etc_dirs: list[Path] = []
         self.procs: list[subprocess.Popen] = []
+        self.router = ""
+
+    def add_router(self) -> None:
         self.router = self._namespace("router")
         ip("-n", self.router, "link", "add", "br0", "type", "bridge")
         ip("-n", self.router, "addr", "add", f"{ROUTER_IP}/24", "dev", "br0")
@@ -95,7 +100,8 @@ class Lan:
             for sig, wait in ((signal.SIGTERM, 20), (signal.SIGKILL, 5)):
                 if proc.poll() is not None:
                     break
-                os.killpg(proc.pid, sig)
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, sig)
                 try:
                     proc.wait(timeout=wait)
                 except subprocess.TimeoutExpired:
@@ -115,6 +121,7 @@ def lan():
         pytest.skip(reason)
     lan = Lan()
     try:
+        lan.add_router()
         yield lan
     finally:
         lan.close()

@@ -15,7 +15,7 @@ import pytest
 import zenoh
 from conftest import ROLES_RUN_TOML, check_roles_run, make_tls_material, pid_alive
 
-from deploy.launcher import free_endpoint
+from deploy.launcher import endpoint_in_use, free_endpoint
 
 from protocol.keys import Keys
 from protocol.transport import session_config
@@ -217,6 +217,18 @@ def test_tls_verifies_the_router_name_against_its_certificate(tls_material, endp
 def test_the_tls_router_does_not_listen_on_plain_tcp(tls_material, endpoint):
     with pytest.raises(zenoh.ZError, match="Unsupported protocol: tcp"):
         zenoh.open(router_config(tls_material / "router.json5", [endpoint.replace("tcp/", "tls/"), free_endpoint()]))
+
+
+def test_udwer_router_listens_where_its_config_says_unless_told(tmp_path, endpoint):
+    config = tmp_path / "router.json5"
+    config.write_text(json.dumps({"listen": {"endpoints": [endpoint]}}))
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "router", "--zenoh-config", str(config)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        assert eventually(lambda: endpoint_in_use(endpoint), timeout=30.0)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
 
 
 def test_the_tls_router_has_the_acl_of_the_secure_router(tls_material):
