@@ -16,6 +16,8 @@ import torch
 
 from deploy.launcher import free_endpoint
 
+MAKE_CERTS = Path(__file__).resolve().parent.parent / "deploy" / "tls" / "make-certs.sh"
+
 
 @pytest.fixture(autouse=True, scope="module")
 def one_torch_thread():
@@ -41,6 +43,20 @@ SMALL_RUN = [
     "--set", "learner.weights_every=20", "--set", "eval.episodes=3", "--set", "eval.screen_episodes=0",
     "--set", "eval.every_steps=1000", "--set", "network.hidden=[64, 64]",
 ]
+
+ROLES_RUN_TOML = ("[run]\nsteps = 1200\n[learner]\nlearning_starts = 256\nbatch_size = 64\nweights_every = 20\n"
+                  "[network]\nhidden = [32, 32]\n[eval]\nepisodes = 2\nscreen_episodes = 0\nevery_steps = 100000\n")
+"""A run config for roles started one by one with ``udwer <role>``: 1200 env steps, a 2-episode final eval."""
+
+
+def check_roles_run(run_dir: Path) -> None:
+    """The learner's stats of a finished ``ROLES_RUN_TOML`` run: everything stored, nothing lost, weights moved."""
+    stats = json.loads((run_dir / "learner_stats.json").read_text())
+    t = stats["transitions"]
+    assert t["stored"] == t["sent"] == 1200 and t["lost"] == 0
+    assert stats["expert_steps"] > 0 and stats["weight_version"] > 1
+    assert stats["final_eval"]["episodes"] == 2
+    assert stats["learner_protocol_errors"] == 0
 
 
 def pid_alive(pid: int) -> bool:
@@ -97,3 +113,9 @@ def run_udwer(args: list[str], run_dir: Path, timeout: float) -> tuple[subproces
     summary_path = run_dir / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, ""), summary, leftover
+
+
+def make_tls_material(host: str, ip: str, out: Path) -> Path:
+    """Run ``deploy/tls/make-certs.sh`` into ``out``: certificates, passwords and Zenoh configs."""
+    subprocess.run([str(MAKE_CERTS), host, ip, str(out)], check=True, capture_output=True, text=True)
+    return out
