@@ -78,7 +78,7 @@ class InProcessRun:
         self._send(force=True)
 
     def greedy_returns(self, episodes: int, seed: int = 12345) -> np.ndarray:
-        """Mean-free evaluation of the learner's current weights by the greedy agent alone."""
+        """Returns of ``episodes`` greedy episodes of the agent alone, with the learner's current weights."""
         w = self.learner.weights()
         returns, _ = play_greedy(self.env, NumpyQNetwork(w.params, w.dropout), episodes, seed, self.actor.outcome)
         return returns
