@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from learner.fastnet import DropoutMasks, FastQ, FlatAdam, flatten_parameters
 from learner.network import QNetwork
 from learner.replay import Batch
 
@@ -36,27 +37,18 @@ class UpdateResult(NamedTuple):
     advantage: np.ndarray
 
 
-class DDQN:
-    """Online and target Q-networks; one :meth:`update` is one gradient step on one batch.
-
-    Eq. 6: L = mean_i ω_i·N · ℓ(y_i − Q(s_i, a_i; θ)) with ℓ the squared error (``mse``, the paper) or
-    the Huber loss (``huber``, DQN's usual choice). Q(s_i, a_i) is computed with dropout on (the
-    network is trained as the MC-dropout model it is sampled as); targets with dropout off. With
-    ``margin_weight`` > 0 the expert rows add ``margin_weight`` times the weighted large-margin
-    loss, averaged over the batch: eq. 6 plus the imitation term of DQfD. The learning rate decays
-    linearly from ``lr`` to ``lr_end`` over ``lr_decay_updates`` updates (0: constant), so the
-    policy stops churning once learnt.
-    """
+class _DDQNBase:
+    """What both implementations share: the networks' initialisation, the settings, the lr schedule."""
 
     def __init__(self, obs_dim: int, n_actions: int, hidden: list[int], dropout: float, lr: float,
                  loss: str, grad_clip: float, target_update_every: int, seed: int,
                  margin: float = 0.8, margin_weight: float = 0.0, lr_end: float | None = None,
                  lr_decay_updates: int = 0) -> None:
         torch.manual_seed(seed)
+        self.seed = seed
         self.online = QNetwork(obs_dim, n_actions, hidden, dropout)
         self.target = copy.deepcopy(self.online).eval()
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=lr, fused=True)
-        self.loss_fn = nn.functional.smooth_l1_loss if loss == "huber" else nn.functional.mse_loss
+        self.huber = loss == "huber"
         self.grad_clip = grad_clip
         self.target_update_every = target_update_every
         self.margin, self.margin_weight = margin, margin_weight
@@ -69,18 +61,40 @@ class DDQN:
             return self.lr
         return self.lr + (self.lr_end - self.lr) * min(self.updates / self.lr_decay_updates, 1.0)
 
-    def update(self, batch: Batch) -> UpdateResult:
-        """One step; returns stats, |δ_i| and Q(s_i, a_i) − Q(s_i, agent_action_i) for priorities."""
+
+class ReferenceDDQN(_DDQNBase):
+    """The update in plain torch autograd: the readable definition of eq. 6 with the margin term.
+
+    :class:`DDQN` computes the same update by hand and is tested against this one with the same
+    dropout ``masks``; with ``masks=None`` the network's own ``nn.Dropout`` draws them (the learner's
+    update before the hand-written one, which ``udwer bench`` measures as the baseline).
+    """
+
+    def __init__(self, *args, masks: DropoutMasks | None = None, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.masks = masks
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=self.lr, fused=True)
+        self.loss_fn = nn.functional.smooth_l1_loss if self.huber else nn.functional.mse_loss
+
+    def _train_forward(self, obs: torch.Tensor) -> torch.Tensor:
+        self.online.train()
+        if self.masks is None:
+            return self.online(obs)
+        keep = iter(self.masks.draw(len(obs)))
+        x = obs
+        for layer in self.online.body:
+            x = x * next(keep) * self.masks.scale if isinstance(layer, nn.Dropout) else layer(x)
+        return x
+
+    def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float], torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(L, stats, y, Q(s_i, a_i), Q(s_i, ·)) of one batch, L differentiable in the online parameters."""
         obs = torch.from_numpy(batch.obs)
-        next_obs = torch.from_numpy(batch.next_obs)
-        reward = torch.from_numpy(batch.reward)
-        terminated = torch.from_numpy(batch.terminated.astype(np.float32))
         weight = torch.from_numpy(batch.weight)
         action = torch.from_numpy(batch.action)
         self.online.eval()
-        y = double_q_target(self.online, self.target, reward, next_obs, terminated, torch.from_numpy(batch.discount))
-        self.online.train()
-        q_all = self.online(obs)
+        y = double_q_target(self.online, self.target, torch.from_numpy(batch.reward), torch.from_numpy(batch.next_obs),
+                            torch.from_numpy(batch.terminated.astype(np.float32)), torch.from_numpy(batch.discount))
+        q_all = self._train_forward(obs)
         q = q_all.gather(1, action[:, None]).squeeze(1)
         loss = (weight * self.loss_fn(q, y, reduction="none")).mean()
         stats = {}
@@ -89,6 +103,12 @@ class DDQN:
             imitation = (weight[human] * large_margin_loss(q_all[human], action[human], self.margin)).sum() / len(q)
             loss = loss + self.margin_weight * imitation
             stats["margin_loss"] = float(imitation.detach())
+        stats.update(loss=float(loss.detach()), q_mean=float(q.detach().mean()))
+        return loss, stats, y, q, q_all
+
+    def update(self, batch: Batch) -> UpdateResult:
+        """One step; returns stats, |δ_i| and Q(s_i, a_i) − Q(s_i, agent_action_i) for priorities."""
+        loss, stats, y, q, q_all = self.loss(batch)
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate()
         self.optimizer.zero_grad(set_to_none=True)
@@ -101,8 +121,103 @@ class DDQN:
         with torch.no_grad():
             td_abs = (y - q).abs().numpy()
             advantage = (q - q_all.gather(1, torch.from_numpy(batch.agent_action)[:, None]).squeeze(1)).numpy()
-        stats.update(loss=float(loss.detach()), q_mean=float(q.detach().mean()))
         return UpdateResult(stats, td_abs, advantage)
+
+
+class DDQN(_DDQNBase):
+    """Online and target Q-networks; one :meth:`update` is one gradient step on one batch.
+
+    Eq. 6: L = mean_i ω_i·N · ℓ(y_i − Q(s_i, a_i; θ)) with ℓ the squared error (``mse``, the paper) or
+    the Huber loss (``huber``, DQN's usual choice). Q(s_i, a_i) is computed with dropout on (the
+    network is trained as the MC-dropout model it is sampled as); targets with dropout off. With
+    ``margin_weight`` > 0 the expert rows add ``margin_weight`` times the weighted large-margin
+    loss, averaged over the batch: eq. 6 plus the imitation term of DQfD. The learning rate decays
+    linearly from ``lr`` to ``lr_end`` over ``lr_decay_updates`` updates (0: constant), so the
+    policy stops churning once learnt.
+
+    The step is :class:`ReferenceDDQN`'s, written out by hand (``learner/fastnet.py``): ∂L/∂Q in
+    closed form, then the network's backward, clipping and Adam on flat tensors. It also turns on
+    flush-to-zero for the process: dead ReLUs leave Adam's moments denormal, which made Adam 8×
+    slower on this CPU.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        torch.set_flush_denormal(True)
+        hidden = [layer.out_features for layer in self.online.body if isinstance(layer, nn.Linear)][:-1]
+        self.masks = DropoutMasks(self.online.dropout, hidden, self.seed)
+        self.online_flat = flatten_parameters(self.online)
+        self.target_flat = flatten_parameters(self.target)
+        self.optimizer = FlatAdam(self.online_flat, self.grad_clip)
+        self.fast_online = FastQ(self._layers(self.online), self.masks.scale)
+        self.fast_target = FastQ(self._layers(self.target), self.masks.scale)
+        grads = [self.optimizer.grad[a:b].view_as(p) for p, a, b in self._spans(self.online)]
+        self.grads = list(zip(grads[::2], grads[1::2]))
+        self._one_hot: dict[int, torch.Tensor] = {}
+
+    @staticmethod
+    def _spans(net: QNetwork) -> list[tuple[torch.Tensor, int, int]]:
+        params = list(net.parameters())
+        ends = np.cumsum([p.numel() for p in params])
+        return [(p, int(e - p.numel()), int(e)) for p, e in zip(params, ends)]
+
+    @staticmethod
+    def _layers(net: QNetwork) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        return [(m.weight.detach(), m.bias.detach()) for m in net.body if isinstance(m, nn.Linear)]
+
+    def gradient(self, batch: Batch) -> tuple[dict[str, float], torch.Tensor, torch.Tensor, torch.Tensor]:
+        """∂L/∂θ of eq. 6 (plus the margin term) into ``self.optimizer.grad``, before clipping.
+
+        Returns (stats, y, Q(s_i, a_i), Q(s_i, agent_action_i)). With δ = Q(s_i, a_i) − y_i and
+        c_i = ω_i·N / B, ∂L/∂Q(s_i, a_i) = c_i·ℓ'(δ_i) (Huber: clip(δ, −1, 1); mse: 2δ); the margin
+        term adds m·c_i·h_i at argmax_a [Q(s_i, a) + l(a_i, a)] and −m·c_i·h_i at a_i.
+        """
+        rows = len(batch.action)
+        action = torch.from_numpy(batch.action)[:, None]
+        weight = torch.from_numpy(batch.weight / np.float32(rows))
+        next_obs = torch.from_numpy(batch.next_obs)
+        next_action = self.fast_online.q_values(next_obs).argmax(dim=1, keepdim=True)
+        bootstrap = torch.from_numpy(np.where(batch.terminated, np.float32(0.0), batch.discount))
+        y = torch.addcmul(torch.from_numpy(batch.reward), bootstrap,
+                          self.fast_target.q_values(next_obs).gather(1, next_action).squeeze(1))
+        q_all = self.fast_online.train_forward(torch.from_numpy(batch.obs), self.masks.draw(rows))
+        q = q_all.gather(1, action).squeeze(1)
+        delta = q - y
+        if self.huber:
+            slope = delta.clamp(-1.0, 1.0)
+            loss = torch.dot(weight, slope * (delta - 0.5 * slope))
+        else:
+            slope = 2.0 * delta
+            loss = torch.dot(weight, delta * delta)
+        if rows not in self._one_hot:
+            self._one_hot[rows] = torch.empty(rows, q_all.shape[1])
+        one_hot = self._one_hot[rows].zero_().scatter_(1, action, 1.0)
+        coef = weight * slope
+        stats = {}
+        if self.margin_weight > 0 and batch.human.any():
+            human_weight = weight * torch.from_numpy(batch.human)
+            best, best_action = torch.add(q_all, one_hot, alpha=-self.margin).add_(self.margin).max(dim=1)
+            imitation = torch.dot(human_weight, best - q)
+            loss = loss + self.margin_weight * imitation
+            stats["margin_loss"] = float(imitation)
+            human_weight.mul_(self.margin_weight)
+            grad_q = one_hot * (coef - human_weight)[:, None]
+            grad_q.scatter_add_(1, best_action[:, None], human_weight[:, None])
+        else:
+            grad_q = one_hot * coef[:, None]
+        agent_q = q_all.gather(1, torch.from_numpy(batch.agent_action)[:, None]).squeeze(1)
+        self.fast_online.backward(grad_q, self.grads)
+        stats.update(loss=float(loss), q_mean=float(q.mean()))
+        return stats, y, q, agent_q
+
+    def update(self, batch: Batch) -> UpdateResult:
+        """One step; returns stats, |δ_i| and Q(s_i, a_i) − Q(s_i, agent_action_i) for priorities."""
+        stats, y, q, agent_q = self.gradient(batch)
+        self.optimizer.step(self.learning_rate())
+        self.updates += 1
+        if self.updates % self.target_update_every == 0:
+            self.target_flat.copy_(self.online_flat)
+        return UpdateResult(stats, (y - q).abs_().numpy(), (q - agent_q).numpy())
 
     def state_dict(self) -> dict:
         return {"online": self.online.state_dict(), "target": self.target.state_dict(),

@@ -1,0 +1,95 @@
+"""The hand-written update (learner.ddqn.DDQN) computes the autograd reference's update."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from learner.ddqn import DDQN, ReferenceDDQN
+from learner.fastnet import DropoutMasks
+from learner.replay import Batch
+
+OBS, ACTIONS, HIDDEN, DROPOUT = 8, 4, [32, 24], 0.2
+
+
+def make_batch(rng: np.random.Generator, rows: int, human_share: float) -> Batch:
+    def normal(*shape: int) -> np.ndarray:
+        return rng.normal(size=shape).astype(np.float32)
+
+    return Batch(obs=normal(rows, OBS), action=rng.integers(0, ACTIONS, rows), reward=5 * normal(rows),
+                 next_obs=normal(rows, OBS), terminated=rng.random(rows) < 0.2,
+                 discount=np.full(rows, 0.97, np.float32), weight=(0.2 + rng.random(rows)).astype(np.float32),
+                 human=rng.random(rows) < human_share, agent_action=rng.integers(0, ACTIONS, rows),
+                 index=np.arange(rows))
+
+
+def pair(loss: str, grad_clip: float, seed: int = 3) -> tuple[DDQN, ReferenceDDQN]:
+    args = (OBS, ACTIONS, HIDDEN, DROPOUT, 1e-2, loss, grad_clip, 5, seed)
+    kwargs = dict(margin=0.8, margin_weight=0.7, lr_end=2e-3, lr_decay_updates=12)
+    fast = DDQN(*args, **kwargs)
+    reference = ReferenceDDQN(*args, masks=DropoutMasks(DROPOUT, HIDDEN, seed), **kwargs)
+    return fast, reference
+
+
+def flat(values) -> np.ndarray:
+    return np.concatenate([v.detach().reshape(-1).numpy() for v in values])
+
+
+@pytest.mark.parametrize("loss", ["huber", "mse"])
+def test_twenty_updates_equal_the_reference(loss: str) -> None:
+    grad_clip = 0.1
+    fast, reference = pair(loss, grad_clip)
+    rng = np.random.default_rng(11)
+    clipped = 0
+    for step in range(20):
+        batch = make_batch(rng, 64, human_share=0.0 if step % 7 == 3 else 0.3)
+        got, want = fast.update(batch), reference.update(batch)
+        clipped += bool(np.isclose(float(torch.linalg.vector_norm(fast.optimizer.grad)), grad_clip, rtol=1e-4))
+        assert got.stats.keys() == want.stats.keys()
+        assert ("margin_loss" in got.stats) == bool(batch.human.any())
+        for key, value in want.stats.items():
+            assert got.stats[key] == pytest.approx(value, rel=1e-4, abs=1e-5), (step, key)
+        np.testing.assert_allclose(got.td_abs, want.td_abs, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(got.advantage, want.advantage, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(flat(fast.online.parameters()), flat(reference.online.parameters()),
+                                   rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(flat(fast.target.parameters()), flat(reference.target.parameters()),
+                                   rtol=1e-4, atol=1e-6)
+    assert fast.updates == reference.updates == 20
+    assert fast.learning_rate() == reference.learning_rate() == pytest.approx(2e-3)
+    assert clipped >= 10
+    assert not np.allclose(flat(fast.target.parameters()), flat(pair(loss, grad_clip)[0].target.parameters()))
+    for got, want in zip(fast.online.export(), reference.online.export()):
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("loss", ["huber", "mse"])
+def test_hand_written_gradient_equals_autograd(loss: str) -> None:
+    fast, reference = pair(loss, grad_clip=1e6)
+    rng = np.random.default_rng(5)
+    for _ in range(7):
+        batch = make_batch(rng, 48, human_share=0.4)
+        fast.update(batch)
+        reference.update(batch)
+    batch = make_batch(rng, 48, human_share=0.4)
+    stats, _, _, _ = fast.gradient(batch)
+    value, want_stats, _, _, _ = reference.loss(batch)
+    reference.online.zero_grad(set_to_none=True)
+    value.backward()
+    want = flat(p.grad for p in reference.online.parameters())
+    assert stats == pytest.approx(want_stats, rel=1e-5)
+    assert np.abs(want).max() > 1e-2
+    np.testing.assert_allclose(fast.optimizer.grad.numpy(), want, rtol=1e-4, atol=1e-6)
+
+
+def test_masks_keep_units_at_the_dropout_rate_and_average_one() -> None:
+    masks = DropoutMasks(0.1, [256, 128], seed=0)
+    keep_probability = masks.threshold / 2**16
+    assert abs(keep_probability - 0.9) <= 2**-17
+    assert keep_probability * masks.scale == pytest.approx(1.0, rel=1e-15)
+    draws = [np.concatenate([m.numpy().ravel() for m in masks.draw(100)]) for _ in range(20)]
+    kept = np.mean(draws)
+    assert abs(kept - keep_probability) < 4 * np.sqrt(0.09 / (20 * 100 * 384))
+    assert not np.array_equal(draws[0], draws[1])
+    assert [m.shape for m in masks.draw(100)] == [(100, 256), (100, 128)]
