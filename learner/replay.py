@@ -76,12 +76,19 @@ class ReplayBuffer:
         self.inserted += n
 
     def sample(self, batch_size: int, rng: np.random.Generator, step: int = 0) -> Batch:
-        idx, importance = self.sampler.sample(self.size, batch_size, rng, step)
+        return self.sample_many(batch_size, 1, rng, step)[0]
+
+    def sample_many(self, batch_size: int, count: int, rng: np.random.Generator, step: int = 0) -> list[Batch]:
+        """``count`` batches drawn in one call (one gather per field); the buffer must not change while
+        they are used, and a prioritised sampler wants ``count`` = 1 (its priorities change per batch)."""
+        idx, importance = self.sampler.sample_many(self.size, batch_size, count, rng, step)
         human = self.human[idx]
-        weight = self.weighting.weights(self.b[idx], human) * importance
-        return Batch(obs=self.obs[idx], action=self.action[idx], reward=self.reward[idx],
-                     next_obs=self.next_obs[idx], terminated=self.terminated[idx], discount=self.discount[idx],
-                     weight=weight, human=human, agent_action=self.agent_action[idx], index=idx)
+        b = self.b[idx]
+        weight = np.stack([self.weighting.weights(b[j], human[j]) for j in range(count)]) * importance
+        fields = dict(obs=self.obs[idx], action=self.action[idx], reward=self.reward[idx], next_obs=self.next_obs[idx],
+                      terminated=self.terminated[idx], discount=self.discount[idx], weight=weight, human=human,
+                      agent_action=self.agent_action[idx], index=idx)
+        return [Batch(**{name: value[j] for name, value in fields.items()}) for j in range(count)]
 
     @property
     def human_fraction(self) -> float:

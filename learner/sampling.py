@@ -24,24 +24,36 @@ class Sampler(Protocol):
     def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
         """(indices, importance weights) of one batch from the first ``size`` entries."""
 
+    def sample_many(self, size: int, batch: int, count: int, rng: np.random.Generator,
+                    step: int) -> tuple[np.ndarray, np.ndarray]:
+        """``count`` independent batches at once, as (count, batch) arrays: the same draws as ``count``
+        calls of :meth:`sample` while the buffer and the priorities do not change in between."""
+
     def update(self, idx: np.ndarray, priority: np.ndarray) -> None:
         """New priorities for sampled entries."""
 
 
-class UniformSampler:
+class _OneBatch:
+    def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
+        idx, importance = self.sample_many(size, batch, 1, rng, step)
+        return idx[0], importance[0]
+
+
+class UniformSampler(_OneBatch):
     prioritized = False
 
     def on_write(self, idx: np.ndarray, human: np.ndarray) -> None:
         pass
 
-    def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
-        return rng.integers(0, size, size=batch), np.ones(batch, np.float32)
+    def sample_many(self, size: int, batch: int, count: int, rng: np.random.Generator,
+                    step: int) -> tuple[np.ndarray, np.ndarray]:
+        return rng.integers(0, size, size=(count, batch)), np.ones((count, batch), np.float32)
 
     def update(self, idx: np.ndarray, priority: np.ndarray) -> None:
         pass
 
 
-class HumanShareSampler:
+class HumanShareSampler(_OneBatch):
     """Uniform within D_h and within D_m, with a share s = max(h, n_h/N) of each batch drawn from D_h.
 
     UDWER's weighting gives the expert rows at least a share h of the loss (``UdwerWeighting``).
@@ -77,19 +89,23 @@ class HumanShareSampler:
         self.slot[i] = -1
         self.n_h -= 1
 
-    def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
+    def sample_many(self, size: int, batch: int, count: int, rng: np.random.Generator,
+                    step: int) -> tuple[np.ndarray, np.ndarray]:
+        """Batch j holds k_j = ⌊s·B + u_j⌋ rows from D_h first, then B − k_j rows from D_m."""
         n_h, share = self.n_h, self.human_share
         if n_h == 0 or n_h >= share * size:
-            return rng.integers(0, size, size=batch), np.ones(batch, np.float32)
-        k = int(share * batch + rng.random())
-        machine = rng.integers(0, size, size=batch - k)
+            return rng.integers(0, size, size=(count, batch)), np.ones((count, batch), np.float32)
+        k = (share * batch + rng.random(count)).astype(np.int64)
+        from_human = np.arange(batch) < k[:, None]
+        machine = rng.integers(0, size, size=count * batch - int(k.sum()))
         drawn_human = self.slot[machine] >= 0
         while drawn_human.any():
             machine[drawn_human] = rng.integers(0, size, size=int(drawn_human.sum()))
             drawn_human = self.slot[machine] >= 0
-        idx = np.concatenate([self.members[rng.integers(0, n_h, size=k)], machine])
-        importance = np.concatenate([np.full(k, n_h / (share * size)),
-                                     np.full(batch - k, (size - n_h) / ((1.0 - share) * size))])
+        idx = np.empty((count, batch), np.int64)
+        idx[from_human] = self.members[rng.integers(0, n_h, size=int(k.sum()))]
+        idx[~from_human] = machine
+        importance = np.where(from_human, n_h / (share * size), (size - n_h) / ((1.0 - share) * size))
         return idx, importance.astype(np.float32)
 
     def update(self, idx: np.ndarray, priority: np.ndarray) -> None:
@@ -136,7 +152,7 @@ class SumTree:
         return pos - self.leaves
 
 
-class PrioritizedSampler:
+class PrioritizedSampler(_OneBatch):
     """Prioritised experience replay (Schaul et al. 2016) as PHIL-TD3 uses it.
 
     P(i) = p_i^α / Σ_j p_j^α, drawn stratified over the batch; importance weights
@@ -154,14 +170,16 @@ class PrioritizedSampler:
     def on_write(self, idx: np.ndarray, human: np.ndarray) -> None:
         self.tree.set(idx, np.full(len(idx), self.max_priority**self.alpha))
 
-    def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
+    def sample_many(self, size: int, batch: int, count: int, rng: np.random.Generator,
+                    step: int) -> tuple[np.ndarray, np.ndarray]:
+        """Exact only for ``count`` = 1: the learner updates the priorities after every batch."""
         total = self.tree.total
-        mass = (np.arange(batch) + rng.random(batch)) / batch * total
-        idx = np.minimum(self.tree.find(mass), size - 1)
+        mass = (np.arange(batch) + rng.random((count, batch))) / batch * total
+        idx = np.minimum(self.tree.find(mass.ravel()), size - 1).reshape(count, batch)
         prob = self.tree.get(idx) / total
         beta = self.beta + (1.0 - self.beta) * min(step / self.beta_steps, 1.0) if self.beta_steps else 1.0
         weight = (size * np.maximum(prob, 1e-12)) ** -beta
-        return idx, (weight / weight.max()).astype(np.float32)
+        return idx, (weight / weight.max(axis=1, keepdims=True)).astype(np.float32)
 
     def update(self, idx: np.ndarray, priority: np.ndarray) -> None:
         priority = np.asarray(priority, np.float64) + self.eps

@@ -276,8 +276,13 @@ class Learner:
 
     def _train(self) -> None:
         L = self.cfg.learner
-        for _ in range(min(UPDATES_PER_PASS, self.limiter.updates_due(self.replay.inserted, self.ddqn.updates))):
-            batch = self.replay.sample(L.batch_size, self.rng, self.ddqn.updates)
+        due = min(UPDATES_PER_PASS, self.limiter.updates_due(self.replay.inserted, self.ddqn.updates))
+        per_draw = 1 if self.replay.sampler.prioritized else max(due, 1)
+        for start in range(due):
+            if start % per_draw == 0:
+                batches = iter(self.replay.sample_many(L.batch_size, min(per_draw, due - start), self.rng,
+                                                       self.ddqn.updates))
+            batch = next(batches)
             result = self.ddqn.update(batch)
             if self.replay.sampler.prioritized:
                 self.replay.sampler.update(batch.index, phil_priority(result.td_abs, result.advantage, batch.human,

@@ -93,3 +93,4 @@ def test_masks_keep_units_at_the_dropout_rate_and_average_one() -> None:
     assert abs(kept - keep_probability) < 4 * np.sqrt(0.09 / (20 * 100 * 384))
     assert not np.array_equal(draws[0], draws[1])
     assert [m.shape for m in masks.draw(100)] == [(100, 256), (100, 128)]
+

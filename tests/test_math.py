@@ -337,6 +337,33 @@ def test_human_share_sampler_is_uniform_once_the_expert_share_is_large():
     assert buf.human[idx].mean() == pytest.approx(buf.human_fraction, abs=0.05)
 
 
+def test_several_batches_per_call_are_batches_of_the_sampler():
+    capacity, share, rows, count = 5000, 0.3, 50, 400
+    buf = ReplayBuffer(capacity, OBS_DIM, UdwerWeighting(0.5, 2.0, share), HumanShareSampler(capacity, share))
+    rng = np.random.default_rng(2)
+    for seq in range(capacity // 100):
+        buf.add(make_chunk(rng.random(100) + 0.1, rng.random(100) < 0.05, seq, rng))
+    n_h = int(buf.human.sum())
+    batches = buf.sample_many(rows, count, np.random.default_rng(4))
+    assert len(batches) == count
+    human_rows = np.array([batch.human.sum() for batch in batches])
+    assert set(human_rows) <= {int(share * rows), int(share * rows) + 1}
+    assert human_rows.mean() == pytest.approx(share * rows, abs=0.1)
+    for batch in batches:
+        np.testing.assert_array_equal(batch.human, buf.human[batch.index])
+        np.testing.assert_array_equal(batch.obs, buf.obs[batch.index])
+        importance = np.where(batch.human, n_h / (share * capacity), (capacity - n_h) / ((1 - share) * capacity))
+        np.testing.assert_allclose(batch.weight, buf.weighting.weights(buf.b[batch.index], batch.human) * importance,
+                                   rtol=1e-6)
+    drawn = np.concatenate([batch.index for batch in batches])
+    machine = drawn[~buf.human[drawn]]
+    expected_distinct = (capacity - n_h) * (1 - np.exp(-len(machine) / (capacity - n_h)))
+    assert len(np.unique(machine)) == pytest.approx(expected_distinct, rel=0.05)
+    uniform = ReplayBuffer(capacity, OBS_DIM, UniformWeighting())
+    uniform.add(make_chunk(np.ones(100), np.zeros(100, bool)))
+    assert [b.index.shape for b in uniform.sample_many(rows, 3, rng)] == [(rows,)] * 3
+
+
 def test_learning_rate_falls_linearly_then_stays():
     ddqn = DDQN(3, 4, [8], 0.0, 1e-3, "huber", 10.0, 100, seed=0, lr_end=2e-4, lr_decay_updates=10)
     buf, _, _ = feed(UniformWeighting(), seed=4)
