@@ -63,6 +63,11 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--out", help="output directory (default: the first path)")
     report.add_argument("--log-level", default="INFO")
 
+    bench = sub.add_parser("bench", help="every hot path beside its limit (learner, transport, scaling, solve)")
+    bench.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    bench.add_argument("--quick", action="store_true", help="tiny sizes, no default run (CI)")
+    bench.add_argument("--log-level", default="WARNING")
+
     router = sub.add_parser("router", help="a Zenoh router (Python session in router mode)")
     router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     router.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="other routers")
@@ -104,6 +109,10 @@ def main(argv: list[str] | None = None) -> int:
             from deploy.router import main as router_main
 
             return router_main(args.listen or [DEFAULT_ENDPOINT], args.connect, args.zenoh_config)
+        if args.command == "bench":
+            from deploy.bench import main as bench_main
+
+            return bench_main(args.json, args.quick)
         if args.command == "report":
             from deploy.report import write_report
 

@@ -1,0 +1,386 @@
+"""``udwer bench``: every hot path beside its limit, measured in one process run so the ratios hold on a
+noisy machine (timing lives here, never in tests).
+
+- learner: updates/s of the hand-written update at batch 128/256/512 on one core (the real ``udwer``
+  sampler and weighting on a full buffer, batches drawn 16 per call as the learner does), beside the
+  FLOP limit (the same GEMMs run back to back) and beside the autograd update it replaced, measured
+  in alternating rounds; again with 2 intra-op threads where the process may use 2 cores;
+- transport: an intervention round trip through the real ExpertService and ExpertClient over a
+  loopback router, beside the raw Zenoh query round trip; a weights broadcast from put to applied
+  (decoded, policy built) in a subscriber, and its size;
+- the raw env step rate with random actions (the limit an actor's rate will be set beside);
+- scaling: short real runs through ``deploy.launcher`` with 1, 2 and 4 actors;
+- the default job's time to solve (not with ``--quick``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+import zenoh
+
+from actors.expert_client import ExpertClient
+from actors.policy import NumpyQNetwork
+from expert_service.backends import HeuristicExpert
+from expert_service.service import ExpertService
+from learner.ddqn import DDQN, ReferenceDDQN
+from learner.replay import ReplayBuffer
+from learner.sampling import HumanShareSampler
+from learner.weighting import UdwerWeighting
+from protocol.codec import encode
+from protocol.config import Config, load_config
+from protocol.keys import Keys
+from protocol.messages import PolicyWeights, TransitionChunk
+from protocol.transport import Inbox, session_config, wait_alive
+
+from deploy.launcher import Launcher, free_endpoint
+
+log = logging.getLogger(__name__)
+
+BATCHES = (128, 256, 512)
+DRAWS_PER_CALL = 16
+EXPERT_ROWS = 7_500
+ENV_ID = "LunarLander-v3"
+OBS_DIM, N_ACTIONS = 8, 4
+
+
+class Sizes:
+    """How long and how large each measurement is: the full bench, or ``--quick`` (CI-sized)."""
+
+    def __init__(self, quick: bool) -> None:
+        self.quick = quick
+        self.buffer = 20_000 if quick else 1_000_000
+        self.rounds = 1 if quick else 3
+        self.budget_s = 0.15 if quick else 1.0
+        self.round_trips = 50 if quick else 1_000
+        self.env_steps = 500 if quick else 20_000
+        self.draws_per_call = 2 if quick else DRAWS_PER_CALL
+        self.scaling_steps = 600 if quick else 6_000
+        self.learning_starts = 300 if quick else 1_000
+        self.scaling_actors = (1, 2, 4)
+
+
+def rate(step: Callable[[], int], budget_s: float) -> float:
+    """Calls of ``step`` (each returns how many units it did) per second over at least ``budget_s``."""
+    step()
+    done, start = 0, time.perf_counter()
+    while (elapsed := time.perf_counter() - start) < budget_s or not done:
+        done += step()
+    return done / elapsed
+
+
+def percentiles_ms(seconds: list[float]) -> dict[str, float]:
+    ms = np.asarray(seconds) * 1e3
+    return {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99))}
+
+
+# --- learner ------------------------------------------------------------------------------------
+
+def full_replay(size: int, rng: np.random.Generator) -> ReplayBuffer:
+    """A buffer of ``size`` LunarLander-shaped rows, ``EXPERT_ROWS``/1M of them the expert's, with
+    the ``udwer`` weighting and sampler."""
+    replay = ReplayBuffer(size, OBS_DIM, UdwerWeighting(0.5, 2.0, 0.3), HumanShareSampler(size, 0.3))
+    chunk = min(size, 50_000)
+    for seq in range(size // chunk):
+        f = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
+        replay.add(TransitionChunk(
+            actor_id=0, seq=seq, obs=f(chunk, OBS_DIM), action=rng.integers(0, N_ACTIONS, chunk), reward=f(chunk),
+            next_obs=f(chunk, OBS_DIM), terminated=rng.random(chunk) < 0.01, truncated=np.zeros(chunk, bool),
+            discount=np.full(chunk, 0.99**3, np.float32), b=np.abs(f(chunk)) + 1e-3,
+            human=rng.random(chunk) < EXPERT_ROWS / 1_000_000, agent_action=rng.integers(0, N_ACTIONS, chunk),
+            policy_version=np.zeros(chunk, np.int64), episode=np.zeros(chunk, np.int64)))
+    return replay
+
+
+def make_ddqn(cls: type, cfg: Config) -> DDQN | ReferenceDDQN:
+    L = cfg.learner
+    return cls(OBS_DIM, N_ACTIONS, cfg.network.hidden, cfg.network.dropout, L.lr, L.loss, L.grad_clip,
+               L.target_update_every, cfg.run.seed, margin=L.margin, margin_weight=L.margin_weight,
+               lr_end=L.lr * L.lr_end_ratio, lr_decay_updates=L.lr_decay_updates)
+
+
+def flop_per_row(sizes: list[int]) -> int:
+    """Three forwards (online and target on s', online on s) and the backward (weight gradients of
+    every layer, input gradients of all but the first)."""
+    forward = sum(2 * a * b for a, b in zip(sizes, sizes[1:]))
+    backward = 2 * forward - 2 * sizes[0] * sizes[1]
+    return 3 * forward + backward
+
+
+def gemm_flop_rate(sizes: list[int], rows: int, budget_s: float) -> float:
+    """FLOP/s of exactly the GEMMs one update runs, back to back on preallocated tensors."""
+    layers = list(zip(sizes, sizes[1:]))
+    acts = [torch.randn(rows, n) for n in sizes]
+    weights = [torch.randn(n_out, n_in) for n_in, n_out in layers]
+    grads = [torch.empty(n_out, n_in) for n_in, n_out in layers]
+    outs = [torch.empty(rows, n) for n in sizes]
+
+    def gemms() -> int:
+        for _ in range(3):
+            for i, w in enumerate(weights):
+                torch.mm(acts[i], w.T, out=outs[i + 1])
+        for i, w in enumerate(weights):
+            torch.mm(acts[i + 1].T, acts[i], out=grads[i])
+            if i:
+                torch.mm(acts[i + 1], w, out=outs[i])
+        return 1
+
+    return rate(gemms, budget_s) * flop_per_row(sizes) * rows
+
+
+def learner_rates(cfg: Config, replay: ReplayBuffer, batch: int, sz: Sizes) -> dict[str, float]:
+    """Best of alternating rounds: the update (16 batches per sampling call) and the autograd one."""
+    rng = np.random.default_rng(1)
+    fast, old = make_ddqn(DDQN, cfg), make_ddqn(ReferenceDDQN, cfg)
+
+    def fast_pass() -> int:
+        for b in replay.sample_many(batch, sz.draws_per_call, rng, fast.updates):
+            fast.update(b)
+        return sz.draws_per_call
+
+    def old_pass() -> int:
+        old.update(replay.sample(batch, rng, old.updates))
+        return 1
+
+    best = {"new": 0.0, "old": 0.0}
+    for _ in range(sz.rounds):
+        torch.set_flush_denormal(True)
+        best["new"] = max(best["new"], rate(fast_pass, sz.budget_s))
+        torch.set_flush_denormal(False)
+        best["old"] = max(best["old"], rate(old_pass, sz.budget_s))
+    torch.set_flush_denormal(True)
+    return best
+
+
+def usable_cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def bench_learner(sz: Sizes, out: dict) -> None:
+    cfg = load_config()
+    sizes = [OBS_DIM, *cfg.network.hidden, N_ACTIONS]
+    replay = full_replay(sz.buffer, np.random.default_rng(0))
+    out["learner_buffer_rows"] = replay.size
+    out["learner_flop_per_update"] = {str(b): flop_per_row(sizes) * b for b in BATCHES}
+    for threads in (1, 2):
+        if threads > usable_cores():
+            continue
+        torch.set_num_threads(threads)
+        suffix = "" if threads == 1 else "_2threads"
+        for b in BATCHES:
+            rates = learner_rates(cfg, replay, b, sz)
+            gemm = gemm_flop_rate(sizes, b, sz.budget_s)
+            limit = gemm / (flop_per_row(sizes) * b)
+            out.setdefault(f"learner_updates_per_s{suffix}", {})[str(b)] = rates["new"]
+            out.setdefault(f"learner_samples_per_s{suffix}", {})[str(b)] = rates["new"] * b
+            out.setdefault(f"learner_updates_per_s_old{suffix}", {})[str(b)] = rates["old"]
+            out.setdefault(f"learner_flop_limit_updates_per_s{suffix}", {})[str(b)] = limit
+            out.setdefault(f"learner_flop_ratio{suffix}", {})[str(b)] = rates["new"] / limit
+            out.setdefault(f"matmul_gflop_s{suffix}", {})[str(b)] = gemm / 1e9
+    torch.set_num_threads(1)
+
+
+# --- transport ----------------------------------------------------------------------------------
+
+def round_trips(ask: Callable[[], object], n: int) -> list[float]:
+    ask()
+    seconds = []
+    for _ in range(n):
+        start = time.perf_counter()
+        ask()
+        seconds.append(time.perf_counter() - start)
+    return seconds
+
+
+def bench_transport(sz: Sizes, out: dict) -> None:
+    endpoint = free_endpoint()
+    keys = Keys(f"bench-{os.getpid()}")
+    obs = np.zeros(OBS_DIM, np.float32)
+    raw_key = f"{keys.root}/bench/raw"
+    with zenoh.open(session_config("router", listen=[endpoint])), \
+            zenoh.open(session_config("client", connect=[endpoint])) as server, \
+            zenoh.open(session_config("client", connect=[endpoint])) as client_side:
+        service = ExpertService(server, keys, HeuristicExpert(ENV_ID), "0", None)
+        raw = server.declare_queryable(raw_key, lambda q: (q.reply(raw_key, b"x"), q.drop()))
+        raw_token = server.liveliness().declare_token(f"{raw_key}/alive")
+        try:
+            wait_alive(client_side, keys.alive("expert", "0"))
+            wait_alive(client_side, f"{raw_key}/alive")
+            client = ExpertClient(client_side, keys.expert_act, 2.0, N_ACTIONS)
+            raw_querier = client_side.declare_querier(raw_key, timeout=2.0)
+            try:
+                out["intervention_rtt_ms"] = percentiles_ms(
+                    round_trips(lambda: client.ask(0, 0, 0, obs, 0, 1.0), sz.round_trips))
+                out["zenoh_query_rtt_ms"] = percentiles_ms(
+                    round_trips(lambda: list(raw_querier.get(payload=b"x")), sz.round_trips))
+            finally:
+                raw_querier.undeclare()
+                client.close()
+            bench_weights(server, client_side, keys, sz, out)
+        finally:
+            raw_token.undeclare()
+            raw.undeclare()
+            service.close()
+
+
+def bench_weights(publisher_side: zenoh.Session, subscriber_side: zenoh.Session, keys: Keys, sz: Sizes,
+                  out: dict) -> None:
+    """Put → decoded and turned into the actor's numpy policy in a subscriber, one message at a time."""
+    params = make_ddqn(DDQN, load_config()).online.export()
+    applied = threading.Event()
+    arrived: list[float] = []
+
+    def apply(msg: PolicyWeights) -> None:
+        NumpyQNetwork(msg.params, msg.dropout)
+        arrived.append(time.perf_counter())
+        applied.set()
+
+    sub = subscriber_side.declare_subscriber(keys.weights, Inbox(PolicyWeights, apply))
+    pub = publisher_side.declare_publisher(keys.weights, congestion_control=zenoh.CongestionControl.BLOCK)
+    try:
+        payload = encode(PolicyWeights(version=0, env_steps=0, updates=0, dropout=0.1, params=params, final=False))
+        deadline = time.monotonic() + 10.0
+        while not applied.is_set() and time.monotonic() < deadline:
+            pub.put(payload)
+            applied.wait(0.1)
+        seconds, encode_s = [], []
+        for version in range(1, max(sz.round_trips // 5, 10) + 1):
+            msg = PolicyWeights(version=version, env_steps=0, updates=0, dropout=0.1, params=params, final=False)
+            start = time.perf_counter()
+            payload = encode(msg)
+            encoded = time.perf_counter()
+            applied.clear()
+            pub.put(payload)
+            if applied.wait(5.0):
+                seconds.append(arrived[-1] - encoded)
+                encode_s.append(encoded - start)
+        out["weights_broadcast_ms"] = percentiles_ms(seconds)
+        out["weights_encode_ms"] = percentiles_ms(encode_s)
+        out["weights_bytes"] = len(payload)
+    finally:
+        pub.undeclare()
+        sub.undeclare()
+
+
+# --- env and whole runs ---------------------------------------------------------------------------
+
+def raw_env_steps_per_s(env_id: str, steps: int) -> float:
+    """``env.step`` with random actions on one core: the limit an actor's steps/s is compared with."""
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    start = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+    elapsed = time.perf_counter() - start
+    env.close()
+    return steps / elapsed
+
+
+def steady_rates(run_dir: Path, learning_starts: int) -> dict[str, float]:
+    """Env steps/s and learner updates/s from the learner's metrics, from learning start to the last record."""
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    live = [r for r in records if r["env_steps"] >= learning_starts and r["updates_per_s"] > 0]
+    if len(live) < 2:
+        live = records
+    first, last = live[0], live[-1]
+    span = max(last["wall_time"] - first["wall_time"], 1e-6)
+    return {"env_steps_per_s": (last["env_steps"] - first["env_steps"]) / span,
+            "learner_updates_per_s": (last["updates"] - first["updates"]) / span}
+
+
+def launch(cfg: Config, workdir: Path, name: str) -> tuple[dict, Path]:
+    run_dir = workdir / name
+    summary = Launcher(cfg, f"bench-{os.getpid()}-{name}", run_dir, free_endpoint(), progress=False).run()
+    if summary["status"] != "ok":
+        raise RuntimeError(f"bench run {name} ended {summary['status']}: {summary.get('failure')}")
+    return summary, run_dir
+
+
+def bench_scaling(sz: Sizes, workdir: Path, out: dict) -> None:
+    out["scaling"] = {}
+    for actors in sz.scaling_actors:
+        cfg = load_config(overrides=[f"run.actors={actors}", f"run.steps={sz.scaling_steps}",
+                                     "run.stop_when_solved=false", "eval.episodes=1", "eval.screen_episodes=0",
+                                     f"eval.every_steps={10 * sz.scaling_steps}",
+                                     f"learner.learning_starts={sz.learning_starts}"])
+        summary, run_dir = launch(cfg, workdir, f"scaling-{actors}")
+        out["scaling"][str(actors)] = {**steady_rates(run_dir, cfg.learner.learning_starts),
+                                       "wall_s": summary["wall_seconds"]}
+
+
+def bench_solve(workdir: Path, out: dict) -> None:
+    summary, run_dir = launch(load_config(), workdir, "default")
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    out["time_to_solve_s"] = records[-1]["wall_time"] - records[0]["wall_time"]
+    out["default_wall_s"] = summary["wall_seconds"]
+    out["solved_at_env_steps"] = summary["solved_at_env_steps"]
+
+
+# --- report -------------------------------------------------------------------------------------
+
+def run_bench(quick: bool, workdir: Path) -> dict:
+    sz = Sizes(quick)
+    torch.set_num_threads(1)
+    out: dict = {"quick": quick, "cpus": os.cpu_count(), "usable_cores": usable_cores(), "torch": torch.__version__}
+    log.info("learner")
+    bench_learner(sz, out)
+    log.info("transport")
+    bench_transport(sz, out)
+    out["env_steps_per_s_raw"] = raw_env_steps_per_s(ENV_ID, sz.env_steps)
+    log.info("scaling")
+    bench_scaling(sz, workdir, out)
+    out["time_to_solve_s"] = out["default_wall_s"] = out["solved_at_env_steps"] = None
+    if not quick:
+        log.info("default run")
+        bench_solve(workdir, out)
+    return out
+
+
+def format_table(r: dict) -> str:
+    rows = [("hot path", "measured", "limit / baseline", "ratio")]
+    for suffix, label in (("", "1 thread"), ("_2threads", "2 threads")):
+        for b in BATCHES:
+            if f"learner_updates_per_s{suffix}" not in r:
+                continue
+            new, old = r[f"learner_updates_per_s{suffix}"][str(b)], r[f"learner_updates_per_s_old{suffix}"][str(b)]
+            limit = r[f"learner_flop_limit_updates_per_s{suffix}"][str(b)]
+            rows.append((f"learner updates/s, batch {b}, {label}", f"{new:,.0f}", f"FLOP limit {limit:,.0f}",
+                         f"{100 * new / limit:.0f} %"))
+            rows.append((f"  autograd update (baseline)", f"{old:,.0f}", f"new/old", f"{new / old:.2f}x"))
+            rows.append((f"  samples/s", f"{r[f'learner_samples_per_s{suffix}'][str(b)]:,.0f}",
+                         f"matmul {r[f'matmul_gflop_s{suffix}'][str(b)]:.0f} GFLOP/s", ""))
+    rtt, raw = r["intervention_rtt_ms"], r["zenoh_query_rtt_ms"]
+    rows.append(("intervention round trip p50 / p99 ms", f"{rtt['p50']:.3f} / {rtt['p99']:.3f}",
+                 f"zenoh query {raw['p50']:.3f} / {raw['p99']:.3f}", f"{rtt['p50'] / raw['p50']:.2f}x"))
+    w = r["weights_broadcast_ms"]
+    rows.append(("weights put → applied p50 / p99 ms", f"{w['p50']:.3f} / {w['p99']:.3f}",
+                 f"{r['weights_bytes']:,} B, encode {r['weights_encode_ms']['p50']:.3f} ms", ""))
+    rows.append(("raw env.step, random actions", f"{r['env_steps_per_s_raw']:,.0f}/s", "", ""))
+    for actors, s in r["scaling"].items():
+        rows.append((f"run with {actors} actor(s): env steps/s", f"{s['env_steps_per_s']:,.0f}",
+                     f"updates/s {s['learner_updates_per_s']:,.0f}", ""))
+    solve = r["time_to_solve_s"]
+    rows.append(("default job: time to solve", "skipped (--quick)" if solve is None else f"{solve:.1f} s",
+                 "" if solve is None else f"at {r['solved_at_env_steps']} env steps", ""))
+    widths = [max(len(row[i]) for row in rows) for i in range(4)]
+    return "\n".join("  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip() for row in rows)
+
+
+def main(as_json: bool, quick: bool) -> int:
+    with tempfile.TemporaryDirectory(prefix="udwer-bench-") as workdir:
+        result = run_bench(quick, Path(workdir))
+    print(json.dumps(result, indent=2) if as_json else format_table(result))
+    return 0

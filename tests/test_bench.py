@@ -1,0 +1,39 @@
+"""``udwer bench --quick --json`` runs every measurement and reports every key (no timing asserted)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from conftest import reap_group
+
+LEARNER_KEYS = ("learner_updates_per_s", "learner_updates_per_s_old", "learner_samples_per_s",
+                "learner_flop_limit_updates_per_s", "learner_flop_ratio", "matmul_gflop_s")
+
+
+def test_quick_bench_reports_every_hot_path() -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "bench", "--quick", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=300)
+    finally:
+        reap_group(proc)
+    assert proc.returncode == 0, err
+    result = json.loads(out)
+    assert result["quick"] is True
+    for key in LEARNER_KEYS:
+        assert set(result[key]) == {"128", "256", "512"}, key
+        assert all(v > 0 for v in result[key].values()), key
+        if result["usable_cores"] >= 2:
+            assert set(result[f"{key}_2threads"]) == {"128", "256", "512"}, key
+    assert result["learner_flop_per_update"]["128"] == 681_984 * 128
+    assert result["learner_buffer_rows"] > 0
+    for key in ("intervention_rtt_ms", "zenoh_query_rtt_ms", "weights_broadcast_ms", "weights_encode_ms"):
+        assert 0 < result[key]["p50"] <= result[key]["p99"], key
+    assert result["weights_bytes"] > 4 * (8 * 256 + 256 * 256 + 256 * 4)
+    assert result["env_steps_per_s_raw"] > 0
+    assert set(result["scaling"]) == {"1", "2", "4"}
+    for rates in result["scaling"].values():
+        assert rates["env_steps_per_s"] > 0 and rates["learner_updates_per_s"] > 0 and rates["wall_s"] > 0
+    assert result["time_to_solve_s"] is None and result["solved_at_env_steps"] is None
