@@ -33,6 +33,7 @@ from actors.expert_client import ExpertClient
 from actors.policy import NumpyQNetwork
 from expert_service.backends import HeuristicExpert
 from expert_service.service import ExpertService
+from learner.cores import usable_cores
 from learner.ddqn import DDQN, ReferenceDDQN
 from learner.replay import ReplayBuffer
 from learner.sampling import HumanShareSampler
@@ -160,10 +161,6 @@ def learner_rates(cfg: Config, replay: ReplayBuffer, batch: int, sz: Sizes) -> d
         best["old"] = max(best["old"], rate(old_pass, sz.budget_s))
     torch.set_flush_denormal(True)
     return best
-
-
-def usable_cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def bench_learner(sz: Sizes, out: dict) -> None:

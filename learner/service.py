@@ -32,6 +32,7 @@ from protocol.transport import Inbox
 
 from learner.accounting import ActorLedger
 from learner.checkpoint import save_checkpoint
+from learner.cores import learner_threads
 from learner.ddqn import DDQN
 from learner.rate_limiter import RateLimiter
 from learner.replay import ReplayBuffer
@@ -75,7 +76,9 @@ def eval_record(msg: EvalResult) -> dict:
 class Learner:
     def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, run_dir: Path, stop: threading.Event) -> None:
         self.cfg, self.session, self.keys, self.run_dir, self.stop = cfg, session, keys, run_dir, stop
-        torch.set_num_threads(1)
+        threads, why = learner_threads(cfg.learner.threads, cfg.run.actors)
+        torch.set_num_threads(threads)
+        log.info("learner uses %d intra-op thread(s) (%s)", threads, why)
         probe = gym.make(cfg.run.env_id)
         obs_dim, n_actions = int(probe.observation_space.shape[0]), int(probe.action_space.n)
         probe.close()

@@ -129,7 +129,8 @@ class LearnerSection:
     ``margin_weight`` scales the large-margin imitation term on expert rows (every method with an
     expert; 0 turns it off). The learning rate falls linearly from ``lr`` to ``lr · lr_end_ratio`` over
     ``lr_decay_updates`` learner updates (0: constant). ``per_*`` (prioritised replay) and
-    ``phil_adv_clip`` apply to ``phil`` only.
+    ``phil_adv_clip`` apply to ``phil`` only. ``threads`` is the learner's torch intra-op thread count;
+    0 lets the learner decide from the machine: a second thread when the actors leave a core idle.
     """
 
     lr: float = 5e-4
@@ -157,9 +158,11 @@ class LearnerSection:
     margin: float = 0.8
     margin_weight: float = 1.0
     phil_adv_clip: float = 5.0
+    threads: int = 0
 
     def check(self) -> dict[str, str]:
         return {
+            "threads": "" if 0 <= self.threads <= 64 else "must be in 0..64 (0: decided from the machine)",
             "per_alpha": "" if 0 <= self.per_alpha <= 1 else "must be in [0, 1]",
             "per_beta": "" if 0 <= self.per_beta <= 1 else "must be in [0, 1]",
             "per_beta_steps": "" if self.per_beta_steps >= 0 else "must be >= 0",

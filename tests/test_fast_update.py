@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 import torch
 
+from learner.cores import learner_threads
 from learner.ddqn import DDQN, ReferenceDDQN
 from learner.fastnet import DropoutMasks
 from learner.replay import Batch
+from protocol.config import ConfigError, load_config
 
 OBS, ACTIONS, HIDDEN, DROPOUT = 8, 4, [32, 24], 0.2
 
@@ -94,3 +96,17 @@ def test_masks_keep_units_at_the_dropout_rate_and_average_one() -> None:
     assert not np.array_equal(draws[0], draws[1])
     assert [m.shape for m in masks.draw(100)] == [(100, 256), (100, 128)]
 
+
+
+def test_learner_takes_a_second_thread_only_where_the_actors_leave_a_core_idle() -> None:
+    assert learner_threads(0, actors=1, cores=2)[0] == 2
+    assert learner_threads(0, actors=2, cores=2)[0] == 1
+    assert learner_threads(0, actors=1, cores=1)[0] == 1
+    assert learner_threads(0, actors=4, cores=4)[0] == 2
+    assert learner_threads(0, actors=16, cores=4)[0] == 1
+    assert learner_threads(0, actors=1, cores=64)[0] == 2
+    threads, why = learner_threads(3, actors=8, cores=2)
+    assert threads == 3 and "learner.threads = 3" in why
+    assert "2 usable cores" in learner_threads(0, actors=1, cores=2)[1]
+    with pytest.raises(ConfigError, match="learner.threads = -1"):
+        load_config(overrides=["learner.threads=-1"])
