@@ -38,7 +38,7 @@ from learner.ddqn import DDQN, ReferenceDDQN
 from learner.replay import ReplayBuffer
 from learner.sampling import HumanShareSampler
 from learner.weighting import UdwerWeighting
-from protocol.codec import encode
+from protocol.codec import decode, encode
 from protocol.config import Config, load_config
 from protocol.keys import Keys
 from protocol.messages import PolicyWeights, TransitionChunk
@@ -91,16 +91,34 @@ def full_replay(size: int, rng: np.random.Generator) -> ReplayBuffer:
     """A buffer of ``size`` LunarLander-shaped rows, ``EXPERT_ROWS``/1M of them the expert's, with
     the ``udwer`` weighting and sampler."""
     replay = ReplayBuffer(size, OBS_DIM, UdwerWeighting(0.5, 2.0, 0.3), HumanShareSampler(size, 0.3))
-    chunk = min(size, 50_000)
-    for seq in range(size // chunk):
-        f = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
-        replay.add(TransitionChunk(
-            actor_id=0, seq=seq, obs=f(chunk, OBS_DIM), action=rng.integers(0, N_ACTIONS, chunk), reward=f(chunk),
-            next_obs=f(chunk, OBS_DIM), terminated=rng.random(chunk) < 0.01, truncated=np.zeros(chunk, bool),
-            discount=np.full(chunk, 0.99**3, np.float32), b=np.abs(f(chunk)) + 1e-3,
-            human=rng.random(chunk) < EXPERT_ROWS / 1_000_000, agent_action=rng.integers(0, N_ACTIONS, chunk),
-            policy_version=np.zeros(chunk, np.int64), episode=np.zeros(chunk, np.int64)))
+    rows = min(size, 50_000)
+    for seq in range(size // rows):
+        replay.add(transition_chunk(rows, seq, rng))
     return replay
+
+
+def transition_chunk(rows: int, seq: int, rng: np.random.Generator) -> TransitionChunk:
+    def normal(*shape: int) -> np.ndarray:
+        return rng.normal(size=shape).astype(np.float32)
+
+    return TransitionChunk(
+        actor_id=0, seq=seq, obs=normal(rows, OBS_DIM), action=rng.integers(0, N_ACTIONS, rows), reward=normal(rows),
+        next_obs=normal(rows, OBS_DIM), terminated=rng.random(rows) < 0.01, truncated=np.zeros(rows, bool),
+        discount=np.full(rows, 0.99**3, np.float32), b=np.abs(normal(rows)) + 1e-3,
+        human=rng.random(rows) < EXPERT_ROWS / 1_000_000, agent_action=rng.integers(0, N_ACTIONS, rows),
+        policy_version=np.zeros(rows, np.int64), episode=np.zeros(rows, np.int64))
+
+
+def bench_ingest(replay: ReplayBuffer, rows: int, sz: Sizes, out: dict) -> None:
+    """The learner's cost per received chunk: strict decode, then the write into the full buffer."""
+    payload = encode(transition_chunk(rows, 0, np.random.default_rng(3)))
+
+    def ingest() -> int:
+        replay.add(decode(payload, TransitionChunk))
+        return 1
+
+    out["learner_ingest_us_per_chunk"] = 1e6 / rate(ingest, sz.budget_s)
+    out["chunk_rows"], out["chunk_bytes"] = rows, len(payload)
 
 
 def make_ddqn(cls: type, cfg: Config) -> DDQN | ReferenceDDQN:
@@ -169,6 +187,7 @@ def bench_learner(sz: Sizes, out: dict) -> None:
     replay = full_replay(sz.buffer, np.random.default_rng(0))
     out["learner_buffer_rows"] = replay.size
     out["learner_flop_per_update"] = {str(b): flop_per_row(sizes) * b for b in BATCHES}
+    bench_ingest(replay, cfg.transport.chunk_size, sz, out)
     for threads in (1, 2):
         if threads > usable_cores():
             continue
@@ -365,6 +384,8 @@ def format_table(r: dict) -> str:
     w = r["weights_broadcast_ms"]
     rows.append(("weights put → applied p50 / p99 ms", f"{w['p50']:.3f} / {w['p99']:.3f}",
                  f"{r['weights_bytes']:,} B, encode {r['weights_encode_ms']['p50']:.3f} ms", ""))
+    rows.append(("learner ingest per chunk (decode + add)", f"{r['learner_ingest_us_per_chunk']:.0f} µs",
+                 f"{r['chunk_rows']} rows, {r['chunk_bytes']:,} B", ""))
     rows.append(("raw env.step, random actions", f"{r['env_steps_per_s_raw']:,.0f}/s", "", ""))
     for actors, s in r["scaling"].items():
         rows.append((f"run with {actors} actor(s): env steps/s", f"{s['env_steps_per_s']:,.0f}",

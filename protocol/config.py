@@ -130,7 +130,8 @@ class LearnerSection:
     expert; 0 turns it off). The learning rate falls linearly from ``lr`` to ``lr · lr_end_ratio`` over
     ``lr_decay_updates`` learner updates (0: constant). ``per_*`` (prioritised replay) and
     ``phil_adv_clip`` apply to ``phil`` only. ``threads`` is the learner's torch intra-op thread count;
-    0 lets the learner decide from the machine: a second thread when the actors leave a core idle.
+    0 lets the learner decide from the machine: a second thread only when the actors, services and
+    the load already there leave a whole core idle (``learner.cores.learner_threads``).
     """
 
     lr: float = 5e-4

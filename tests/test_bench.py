@@ -33,6 +33,7 @@ def test_quick_bench_reports_every_hot_path() -> None:
         assert 0 < result[key]["p50"] <= result[key]["p99"], key
     assert result["weights_bytes"] > 4 * (8 * 256 + 256 * 256 + 256 * 4)
     assert result["env_steps_per_s_raw"] > 0
+    assert result["learner_ingest_us_per_chunk"] > 0 and result["chunk_bytes"] > 64 * 8 * 4 * 2
     assert set(result["scaling"]) == {"1", "2", "4"}
     for rates in result["scaling"].values():
         assert rates["env_steps_per_s"] > 0 and rates["learner_updates_per_s"] > 0 and rates["wall_s"] > 0

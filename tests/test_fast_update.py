@@ -98,15 +98,16 @@ def test_masks_keep_units_at_the_dropout_rate_and_average_one() -> None:
 
 
 
-def test_learner_takes_a_second_thread_only_where_the_actors_leave_a_core_idle() -> None:
-    assert learner_threads(0, actors=1, cores=2)[0] == 2
-    assert learner_threads(0, actors=2, cores=2)[0] == 1
-    assert learner_threads(0, actors=1, cores=1)[0] == 1
-    assert learner_threads(0, actors=4, cores=4)[0] == 2
-    assert learner_threads(0, actors=16, cores=4)[0] == 1
-    assert learner_threads(0, actors=1, cores=64)[0] == 2
-    threads, why = learner_threads(3, actors=8, cores=2)
+def test_learner_takes_a_second_thread_only_where_a_whole_core_is_idle() -> None:
+    assert learner_threads(0, actors=1, cores=4, busy=0.0)[0] == 2
+    assert learner_threads(0, actors=1, cores=4, busy=2.0)[0] == 1
+    assert learner_threads(0, actors=1, cores=2, busy=0.0)[0] == 1
+    assert learner_threads(0, actors=1, cores=1, busy=0.0)[0] == 1
+    assert learner_threads(0, actors=8, cores=4, busy=0.0)[0] == 1
+    assert learner_threads(0, actors=8, cores=64, busy=3.0)[0] == 2
+    threads, why = learner_threads(3, actors=8, cores=2, busy=5.0)
     assert threads == 3 and "learner.threads = 3" in why
-    assert "2 usable cores" in learner_threads(0, actors=1, cores=2)[1]
+    assert "4 usable cores, load 0.50" in learner_threads(0, actors=1, cores=4, busy=0.5)[1]
+    assert learner_threads(0, actors=1)[0] in (1, 2)
     with pytest.raises(ConfigError, match="learner.threads = -1"):
         load_config(overrides=["learner.threads=-1"])
