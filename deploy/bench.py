@@ -28,6 +28,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 import zenoh
+from torch import nn
 
 from actors.expert_client import ExpertClient
 from actors.policy import NumpyQNetwork
@@ -188,6 +189,7 @@ def bench_learner(sz: Sizes, out: dict) -> None:
     out["learner_buffer_rows"] = replay.size
     out["learner_flop_per_update"] = {str(b): flop_per_row(sizes) * b for b in BATCHES}
     bench_ingest(replay, cfg.transport.chunk_size, sz, out)
+    bench_levers(cfg, replay, sz, out)
     for threads in (1, 2):
         if threads > usable_cores():
             continue
@@ -204,6 +206,33 @@ def bench_learner(sz: Sizes, out: dict) -> None:
             out.setdefault(f"learner_flop_ratio{suffix}", {})[str(b)] = rates["new"] / limit
             out.setdefault(f"matmul_gflop_s{suffix}", {})[str(b)] = gemm / 1e9
     torch.set_num_threads(1)
+
+
+def bench_levers(cfg: Config, replay: ReplayBuffer, sz: Sizes, out: dict) -> None:
+    """µs per batch of 128 of each piece the hand-written update replaced, beside its replacement."""
+    rows = 128
+    fast, old = make_ddqn(DDQN, cfg), make_ddqn(ReferenceDDQN, cfg)
+    hidden = [torch.empty(rows, h) for h in cfg.network.hidden]
+    for p in old.online.parameters():
+        p.grad = torch.randn_like(p)
+    fast.optimizer.grad.normal_()
+    rng = np.random.default_rng(5)
+
+    def per_call_us(fn: Callable[[], object], units: int = 1) -> float:
+        return 1e6 / rate(lambda: (fn(), units)[1], sz.budget_s)
+
+    def old_step() -> None:
+        nn.utils.clip_grad_norm_(old.online.parameters(), cfg.learner.grad_clip)
+        old.optimizer.step()
+
+    out["levers_us"] = {
+        "masks_bernoulli": per_call_us(lambda: [h.bernoulli_(1 - cfg.network.dropout) for h in hidden]),
+        "masks_sfc64_16bit": per_call_us(lambda: fast.masks.draw(rows)),
+        "clip_and_adam_torch": per_call_us(old_step),
+        "clip_and_adam_flat": per_call_us(lambda: fast.optimizer.step(1e-4)),
+        "sample_one_batch": per_call_us(lambda: replay.sample(rows, rng)),
+        "sample_16_per_call": per_call_us(lambda: replay.sample_many(rows, DRAWS_PER_CALL, rng), DRAWS_PER_CALL),
+    }
 
 
 # --- transport ----------------------------------------------------------------------------------
@@ -384,6 +413,12 @@ def format_table(r: dict) -> str:
     w = r["weights_broadcast_ms"]
     rows.append(("weights put → applied p50 / p99 ms", f"{w['p50']:.3f} / {w['p99']:.3f}",
                  f"{r['weights_bytes']:,} B, encode {r['weights_encode_ms']['p50']:.3f} ms", ""))
+    lv = r["levers_us"]
+    for label, before, after in (("dropout masks", "masks_bernoulli", "masks_sfc64_16bit"),
+                                 ("grad clip + Adam", "clip_and_adam_torch", "clip_and_adam_flat"),
+                                 ("sampling per batch", "sample_one_batch", "sample_16_per_call")):
+        rows.append((f"{label}, batch 128", f"{lv[after]:.0f} µs", f"was {lv[before]:.0f} µs",
+                     f"{lv[before] / lv[after]:.1f}x"))
     rows.append(("learner ingest per chunk (decode + add)", f"{r['learner_ingest_us_per_chunk']:.0f} µs",
                  f"{r['chunk_rows']} rows, {r['chunk_bytes']:,} B", ""))
     rows.append(("raw env.step, random actions", f"{r['env_steps_per_s_raw']:,.0f}/s", "", ""))
