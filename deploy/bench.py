@@ -5,6 +5,8 @@ noisy machine (timing lives here, never in tests).
   sampler and weighting on a full buffer, batches drawn 16 per call as the learner does), beside the
   FLOP limit (the same GEMMs run back to back) and beside the autograd update it replaced, measured
   in alternating rounds; again with 2 intra-op threads where the process may use 2 cores;
+- per-message costs: the learner's ingest of one transition chunk (strict decode + write into the full
+  buffer) and one credit message (encode + put); each piece the hand-written update replaced;
 - transport: an intervention round trip through the real ExpertService and ExpertClient over a
   loopback router, beside the raw Zenoh query round trip; a weights broadcast from put to applied
   (decoded, policy built) in a subscriber, and its size;
@@ -42,7 +44,7 @@ from learner.weighting import UdwerWeighting
 from protocol.codec import decode, encode
 from protocol.config import Config, load_config
 from protocol.keys import Keys
-from protocol.messages import PolicyWeights, TransitionChunk
+from protocol.messages import Credits, PolicyWeights, TransitionChunk
 from protocol.transport import Inbox, session_config, wait_alive
 
 from deploy.launcher import Launcher, free_endpoint
@@ -63,7 +65,7 @@ class Sizes:
         self.quick = quick
         self.buffer = 20_000 if quick else 1_000_000
         self.rounds = 1 if quick else 3
-        self.budget_s = 0.15 if quick else 1.0
+        self.budget_s = 0.1 if quick else 1.0
         self.round_trips = 50 if quick else 1_000
         self.env_steps = 500 if quick else 20_000
         self.draws_per_call = 2 if quick else DRAWS_PER_CALL
@@ -159,7 +161,9 @@ def gemm_flop_rate(sizes: list[int], rows: int, budget_s: float) -> float:
 
 
 def learner_rates(cfg: Config, replay: ReplayBuffer, batch: int, sz: Sizes) -> dict[str, float]:
-    """Best of alternating rounds: the update (16 batches per sampling call) and the autograd one."""
+    """Best of alternating rounds: the update (16 batches per sampling call), the autograd one, and the
+    FLOP/s of the update's GEMMs alone."""
+    sizes = [OBS_DIM, *cfg.network.hidden, N_ACTIONS]
     rng = np.random.default_rng(1)
     fast, old = make_ddqn(DDQN, cfg), make_ddqn(ReferenceDDQN, cfg)
 
@@ -172,10 +176,11 @@ def learner_rates(cfg: Config, replay: ReplayBuffer, batch: int, sz: Sizes) -> d
         old.update(replay.sample(batch, rng, old.updates))
         return 1
 
-    best = {"new": 0.0, "old": 0.0}
+    best = {"new": 0.0, "old": 0.0, "gemm": 0.0}
     for _ in range(sz.rounds):
         torch.set_flush_denormal(True)
         best["new"] = max(best["new"], rate(fast_pass, sz.budget_s))
+        best["gemm"] = max(best["gemm"], gemm_flop_rate(sizes, batch, sz.budget_s))
         torch.set_flush_denormal(False)
         best["old"] = max(best["old"], rate(old_pass, sz.budget_s))
     torch.set_flush_denormal(True)
@@ -197,7 +202,7 @@ def bench_learner(sz: Sizes, out: dict) -> None:
         suffix = "" if threads == 1 else "_2threads"
         for b in BATCHES:
             rates = learner_rates(cfg, replay, b, sz)
-            gemm = gemm_flop_rate(sizes, b, sz.budget_s)
+            gemm = rates["gemm"]
             limit = gemm / (flop_per_row(sizes) * b)
             out.setdefault(f"learner_updates_per_s{suffix}", {})[str(b)] = rates["new"]
             out.setdefault(f"learner_samples_per_s{suffix}", {})[str(b)] = rates["new"] * b
@@ -272,6 +277,7 @@ def bench_transport(sz: Sizes, out: dict) -> None:
                 raw_querier.undeclare()
                 client.close()
             bench_weights(server, client_side, keys, sz, out)
+            bench_credit_put(server, client_side, keys, sz, out)
         finally:
             raw_token.undeclare()
             raw.undeclare()
@@ -312,6 +318,28 @@ def bench_weights(publisher_side: zenoh.Session, subscriber_side: zenoh.Session,
         out["weights_broadcast_ms"] = percentiles_ms(seconds)
         out["weights_encode_ms"] = percentiles_ms(encode_s)
         out["weights_bytes"] = len(payload)
+    finally:
+        pub.undeclare()
+        sub.undeclare()
+
+
+def bench_credit_put(learner_side: zenoh.Session, actor_side: zenoh.Session, keys: Keys, sz: Sizes,
+                     out: dict) -> None:
+    """The learner's cost of one credit message (encode + put to a subscribed actor): it sends one per
+    actor every ``CREDIT_INTERVAL_S``."""
+    received = threading.Semaphore(0)
+    sub = actor_side.declare_subscriber(keys.credits(0), lambda _: received.release())
+    pub = learner_side.declare_publisher(keys.credits(0))
+    try:
+        deadline = time.monotonic() + 10.0
+        while not received.acquire(timeout=0.1) and time.monotonic() < deadline:
+            pub.put(b"probe")
+
+        def put() -> int:
+            pub.put(encode(Credits(actor_id=0, allowed_steps=1_000, acked_seq=10)))
+            return 1
+
+        out["credit_put_us"] = 1e6 / rate(put, sz.budget_s)
     finally:
         pub.undeclare()
         sub.undeclare()
@@ -421,6 +449,7 @@ def format_table(r: dict) -> str:
                      f"{lv[before] / lv[after]:.1f}x"))
     rows.append(("learner ingest per chunk (decode + add)", f"{r['learner_ingest_us_per_chunk']:.0f} µs",
                  f"{r['chunk_rows']} rows, {r['chunk_bytes']:,} B", ""))
+    rows.append(("learner: one credit message (encode + put)", f"{r['credit_put_us']:.0f} µs", "", ""))
     rows.append(("raw env.step, random actions", f"{r['env_steps_per_s_raw']:,.0f}/s", "", ""))
     for actors, s in r["scaling"].items():
         rows.append((f"run with {actors} actor(s): env steps/s", f"{s['env_steps_per_s']:,.0f}",

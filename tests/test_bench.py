@@ -33,6 +33,7 @@ def test_quick_bench_reports_every_hot_path() -> None:
         assert 0 < result[key]["p50"] <= result[key]["p99"], key
     assert result["weights_bytes"] > 4 * (8 * 256 + 256 * 256 + 256 * 4)
     assert result["env_steps_per_s_raw"] > 0
+    assert result["credit_put_us"] > 0
     assert set(result["levers_us"]) == {"masks_bernoulli", "masks_sfc64_16bit", "clip_and_adam_torch",
                                         "clip_and_adam_flat", "sample_one_batch", "sample_16_per_call"}
     assert result["learner_ingest_us_per_chunk"] > 0 and result["chunk_bytes"] > 64 * 8 * 4 * 2
