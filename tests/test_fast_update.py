@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from learner.checkpoint import load_checkpoint, save_checkpoint
 from learner.cores import learner_threads
 from learner.ddqn import DDQN, ReferenceDDQN
 from learner.fastnet import DropoutMasks
@@ -111,3 +112,22 @@ def test_learner_takes_a_second_thread_only_where_a_whole_core_is_idle() -> None
     assert learner_threads(0, actors=1)[0] in (1, 2)
     with pytest.raises(ConfigError, match="learner.threads = -1"):
         load_config(overrides=["learner.threads=-1"])
+
+
+def test_a_checkpoint_restores_the_update_state(tmp_path) -> None:
+    fast, _ = pair("huber", grad_clip=1.0)
+    rng = np.random.default_rng(8)
+    for _ in range(6):
+        fast.update(make_batch(rng, 32, human_share=0.3))
+    save_checkpoint(tmp_path / "latest.pt", fast.state_dict())
+    restored, _ = pair("huber", grad_clip=1.0, seed=9)
+    restored.load_state_dict(load_checkpoint(tmp_path / "latest.pt"))
+    assert restored.updates == 6
+    np.testing.assert_array_equal(restored.online_flat.numpy(), fast.online_flat.numpy())
+    np.testing.assert_array_equal(restored.target_flat.numpy(), fast.target_flat.numpy())
+    for key in ("exp_avg", "exp_avg_sq", "step"):
+        np.testing.assert_array_equal(restored.optimizer.state_dict()[key].numpy(),
+                                      fast.optimizer.state_dict()[key].numpy())
+    before = restored.online.export()
+    restored.update(make_batch(rng, 32, human_share=0.3))
+    assert not np.array_equal(before[0], restored.online.export()[0])
