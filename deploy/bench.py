@@ -62,7 +62,6 @@ class Sizes:
     """How long and how large each measurement is: the full bench, or ``--quick`` (CI-sized)."""
 
     def __init__(self, quick: bool) -> None:
-        self.quick = quick
         self.buffer = 20_000 if quick else 1_000_000
         self.rounds = 1 if quick else 3
         self.budget_s = 0.1 if quick else 1.0
