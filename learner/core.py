@@ -45,10 +45,7 @@ class LearnerCore:
         self.cfg, self.obs_dim, self.n_actions = cfg, obs_dim, n_actions
         self.method = cfg.method
         L = cfg.learner
-        self.ddqn = DDQN(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, L.lr, L.loss, L.grad_clip,
-                         L.target_update_every, cfg.run.seed, margin=cfg.imitation.margin,
-                         margin_weight=cfg.imitation.weight if self.method.imitation else 0.0,
-                         lr_end=L.lr * L.lr_end_ratio, lr_decay_updates=L.lr_decay_updates)
+        self.ddqn = DDQN.from_config(cfg, obs_dim, n_actions)
         self.replay = ReplayBuffer(L.buffer_size, obs_dim, make_weighting(self.method.weighting, cfg.udwer),
                                    make_sampler(self.method.sampler, cfg))
         self.limiter = RateLimiter(L.updates_per_insert, L.learning_starts, L.tolerance)
@@ -93,11 +90,18 @@ class LearnerCore:
 
     def train(self, updates: int) -> int:
         """Run up to ``updates`` updates, never beyond what the rate limiter allows; returns how many ran.
-        Every ``learner.weights_every`` updates the weight version goes up: new weights are due."""
+
+        The pass's batches are drawn in one sampling call (exact: the buffer does not change within a
+        pass), one by one where the method updates priorities after each update. Every
+        ``learner.weights_every`` updates the weight version goes up: new weights are due."""
         L = self.cfg.learner
         ran = min(updates, self.updates_due())
-        for _ in range(ran):
-            batch = self.replay.sample(L.batch_size, self.rng, self.ddqn.updates)
+        per_draw = 1 if self.method.updates_priorities else max(ran, 1)
+        for start in range(ran):
+            if start % per_draw == 0:
+                batches = iter(self.replay.sample_many(L.batch_size, min(per_draw, ran - start), self.rng,
+                                                       self.ddqn.updates))
+            batch = next(batches)
             result = self.ddqn.update(batch)
             if self.method.updates_priorities:
                 self.replay.sampler.update(batch.index, phil_priority(result.td_abs, result.advantage, batch.expert,

@@ -55,11 +55,18 @@ class ReplayBuffer:
         self.inserted += n
 
     def sample(self, batch_size: int, rng: np.random.Generator, step: int = 0) -> Batch:
-        idx, importance = self.sampler.sample(self.size, batch_size, rng, step)
+        return self.sample_many(batch_size, 1, rng, step)[0]
+
+    def sample_many(self, batch_size: int, count: int, rng: np.random.Generator, step: int = 0) -> list[Batch]:
+        """``count`` batches drawn in one call (one gather per column); the buffer must not change while
+        they are used, and a prioritised sampler wants ``count`` = 1 (its priorities change per batch)."""
+        idx, importance = self.sampler.sample_many(self.size, batch_size, count, rng, step)
         expert = self.expert[idx]
-        weight = self.weighting.weights(self.columns["b"][idx], expert) * importance
-        return Batch(**{name: column[idx] for name, column in self.columns.items()}, expert=expert, weight=weight,
-                     index=idx)
+        b = self.columns["b"][idx]
+        weight = np.stack([self.weighting.weights(b[j], expert[j]) for j in range(count)]) * importance
+        fields = {name: column[idx] for name, column in self.columns.items()}
+        fields.update(expert=expert, weight=weight, index=idx)
+        return [Batch(**{name: value[j] for name, value in fields.items()}) for j in range(count)]
 
     @property
     def expert_fraction(self) -> float:

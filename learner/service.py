@@ -26,6 +26,7 @@ import zenoh
 from learner.checkpoint import save_checkpoint
 from learner.core import LearnerCore
 from learner.progress import Progress, eval_record
+from learner.threads import learner_threads
 from protocol.codec import Message, encode
 from protocol.config import Config
 from protocol.envs import solve_threshold
@@ -63,7 +64,9 @@ class JsonLines:
 class Learner:
     def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, run_dir: Path, stop: threading.Event) -> None:
         self.cfg, self.session, self.keys, self.run_dir, self.stop = cfg, session, keys, run_dir, stop
-        torch.set_num_threads(1)
+        threads, why = learner_threads(cfg.learner.threads, cfg.run.actors)
+        torch.set_num_threads(threads)
+        log.info("learner uses %d intra-op thread(s) (%s)", threads, why)
         probe = gym.make(cfg.run.env_id)
         obs_dim, n_actions = int(probe.observation_space.shape[0]), int(probe.action_space.n)
         probe.close()

@@ -168,10 +168,13 @@ class LearnerSection(Section):
     loss: str = setting("huber", "per-sample TD loss of eq. 6: 'huber' or 'mse' (the paper)")
     grad_clip: float = setting(10.0, "max global gradient norm")
     checkpoint_every: int = setting(10_000, "updates between checkpoints")
+    threads: int = setting(0, "the learner's torch intra-op threads; 0: decided from the machine (a second "
+                           "thread only when the actors, services and load already there leave a whole core idle)")
 
     def check(self) -> dict[str, str]:
         return {
-            "lr": _positive(self.lr), "lr_end_ratio": _in(0, 1, self.lr_end_ratio, open_lo=True),
+            "threads": _in(0, 64, self.threads), "lr": _positive(self.lr),
+            "lr_end_ratio": _in(0, 1, self.lr_end_ratio, open_lo=True),
             "lr_decay_updates": _at_least(0, self.lr_decay_updates), "gamma": _in(0, 1, self.gamma),
             "n_step": _in(1, 100, self.n_step), "batch_size": _at_least(1, self.batch_size),
             "buffer_size": _at_least(self.batch_size, self.buffer_size),
