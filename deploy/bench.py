@@ -32,7 +32,10 @@ import torch
 import zenoh
 from torch import nn
 
+from actors.core import ActorCore
+from actors.env import make_env
 from actors.expert_client import ExpertClient
+from actors.outbox import Outbox
 from actors.policy import NumpyQNetwork
 from deploy.launcher import Launcher, free_endpoint
 from expert_service.backends import HeuristicExpert
@@ -359,6 +362,36 @@ def raw_env_steps_per_s(env_id: str, steps: int) -> float:
     return steps / elapsed
 
 
+def actor_steps_per_s(env_id: str, steps: int) -> float:
+    """A real training actor's loop without waiting on a learner: ``ActorCore`` (M MC-dropout passes
+    batched, b, ε, n-step rows), the outbox's chunking and encoding, and a Zenoh put per chunk."""
+    cfg = load_config(None, [f'run.env_id="{env_id}"', 'run.algo="ddqn"'])
+    env = make_env(env_id)
+    obs_dim, n_actions = int(env.observation_space.shape[0]), int(env.action_space.n)
+    core = ActorCore(cfg, 0, obs_dim, n_actions, None)
+    online = DDQN.from_config(cfg, obs_dim, n_actions).online
+    core.set_weights(PolicyWeights(version=0, env_steps=0, updates=0, dropout=cfg.network.dropout,
+                                   params=online.export(), final=False))
+    endpoint = free_endpoint()
+    with zenoh.open(session_config("router", listen=[endpoint])), \
+            zenoh.open(session_config("client", connect=[endpoint])) as session:
+        publisher = session.declare_publisher(Keys(f"bench-{os.getpid()}").transitions(0))
+        outbox = Outbox(0, obs_dim, cfg.transport.chunk_size, publisher.put, resend_after_s=1e9)
+        obs, _ = env.reset(seed=0)
+        start = time.perf_counter()
+        for _ in range(steps):
+            decision = core.select(obs)
+            next_obs, reward, terminated, truncated, _ = env.step(decision.action)
+            rows, summary = core.observe(obs, decision, float(reward), next_obs, terminated, truncated)
+            outbox.add(rows)
+            outbox.ack(outbox.chunks_sent)
+            obs = env.reset()[0] if summary is not None else next_obs
+        elapsed = time.perf_counter() - start
+        publisher.undeclare()
+    env.close()
+    return steps / elapsed
+
+
 def steady_rates(run_dir: Path, learning_starts: int) -> dict[str, float]:
     """Env steps/s and learner updates/s from the learner's metrics, from learning start to the last record."""
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
@@ -410,6 +443,8 @@ def run_bench(quick: bool, workdir: Path) -> dict:
     log.info("transport")
     bench_transport(sz, out)
     out["env_steps_per_s_raw"] = raw_env_steps_per_s(ENV_ID, sz.env_steps)
+    out["actor_steps_per_s"] = actor_steps_per_s(ENV_ID, sz.env_steps)
+    out["actor_ratio"] = out["actor_steps_per_s"] / out["env_steps_per_s_raw"]
     log.info("scaling")
     bench_scaling(sz, workdir, out)
     out["time_to_solve_s"] = out["default_wall_s"] = out["solved_at_env_steps"] = None
@@ -447,7 +482,8 @@ def format_table(r: dict) -> str:
     rows.append(("learner ingest per chunk (decode + add)", f"{r['learner_ingest_us_per_chunk']:.0f} µs",
                  f"{r['chunk_rows']} rows, {r['chunk_bytes']:,} B", ""))
     rows.append(("learner: one credit message (encode + put)", f"{r['credit_put_us']:.0f} µs", "", ""))
-    rows.append(("raw env.step, random actions", f"{r['env_steps_per_s_raw']:,.0f}/s", "", ""))
+    rows.append(("actor loop (M=10 MC-dropout, n-step, chunks, put)", f"{r['actor_steps_per_s']:,.0f}/s",
+                 f"raw env.step {r['env_steps_per_s_raw']:,.0f}/s", f"{100 * r['actor_ratio']:.0f} %"))
     for actors, s in r["scaling"].items():
         rows.append((f"run with {actors} actor(s): env steps/s", f"{s['env_steps_per_s']:,.0f}",
                      f"updates/s {s['learner_updates_per_s']:,.0f}", ""))

@@ -6,12 +6,14 @@ import json
 import subprocess
 import sys
 
+import pytest
 from conftest import reap_group
 
 LEARNER_KEYS = ("learner_updates_per_s", "learner_updates_per_s_old", "learner_samples_per_s",
                 "learner_flop_limit_updates_per_s", "learner_flop_ratio", "matmul_gflop_s")
 
 
+@pytest.mark.system
 def test_quick_bench_reports_every_hot_path() -> None:
     proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "bench", "--quick", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -32,7 +34,8 @@ def test_quick_bench_reports_every_hot_path() -> None:
     for key in ("intervention_rtt_ms", "zenoh_query_rtt_ms", "weights_broadcast_ms", "weights_encode_ms"):
         assert 0 < result[key]["p50"] <= result[key]["p99"], key
     assert result["weights_bytes"] > 4 * (8 * 256 + 256 * 256 + 256 * 4)
-    assert result["env_steps_per_s_raw"] > 0
+    assert result["env_steps_per_s_raw"] > 0 and result["actor_steps_per_s"] > 0
+    assert result["actor_ratio"] == pytest.approx(result["actor_steps_per_s"] / result["env_steps_per_s_raw"])
     assert result["credit_put_us"] > 0
     assert set(result["levers_us"]) == {"masks_bernoulli", "masks_sfc64_16bit", "clip_and_adam_torch",
                                         "clip_and_adam_flat", "sample_one_batch", "sample_16_per_call"}
