@@ -8,7 +8,7 @@ import numpy as np
 import zenoh
 
 from protocol.codec import ProtocolError, decode, encode
-from protocol.messages import InterventionReply, InterventionRequest
+from protocol.messages import InterventionReply, InterventionRequest, wire_lambda
 
 log = logging.getLogger(__name__)
 
@@ -21,12 +21,16 @@ class ExpertClient:
         self.protocol_errors = 0
 
     def ask(self, actor_id: int, episode: int, step: int, obs: np.ndarray, agent_action: int, b: float,
-            kind: str = "takeover") -> InterventionReply | None:
+            kind: str = "takeover", lam: float = 0.0, held: bool = False) -> InterventionReply | None:
         """The expert's reply, or None if no valid answer came within the timeout (counted as a
-        timeout when nothing came at all, as a protocol error when only bad replies did)."""
+        timeout when nothing came at all, as a protocol error when only bad replies did).
+
+        ``lam`` is the λ in force (infinite is sent as LAMBDA_NEVER); ``held``: asked because the
+        expert kept control or the operator claimed this actor (see InterventionRequest)."""
         request = InterventionRequest(actor_id=actor_id, episode=episode, step=step,
                                       obs=np.asarray(obs, np.float32), agent_action=int(agent_action),
-                                      b=float(b), n_actions=self.n_actions, kind=kind)
+                                      b=float(b), lam=wire_lambda(lam), held=bool(held),
+                                      n_actions=self.n_actions, kind=kind)
         answered = False
         for reply in self.querier.get(payload=encode(request)):
             if reply.ok is None:

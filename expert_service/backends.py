@@ -4,24 +4,61 @@ from __future__ import annotations
 
 from collections import deque
 from types import SimpleNamespace
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
 from protocol.messages import InterventionRequest
 
 
+class Answer(NamedTuple):
+    """A backend's answer to one request (InterventionReply without the expert id).
+
+    ``latency_s``: from the actor's first ask for this step to this answer (a person's wait)."""
+
+    action: int
+    intervene: bool
+    source: str
+    hold: bool = False
+    pace_hz: float = 0.0
+    wait: bool = False
+    latency_s: float = 0.0
+
+
+class Backend(Protocol):
+    name: str
+
+    def answer(self, request: InterventionRequest) -> Answer:
+        """The answer to one request; called on Zenoh's threads, so it must not block."""
+
+
 class Expert(Protocol):
     name: str
+    source: str
+    """The program's name in protocol.messages.SOURCES, which the replies and transitions carry."""
 
     def act(self, request: InterventionRequest) -> int:
         """The expert's action for the request's state."""
 
 
-class HeuristicExpert:
+class ProgramExpert:
+    """A program that answers at once: its action, taken over as :func:`takes_over` decides."""
+
+    source: str
+
+    def act(self, request: InterventionRequest) -> int:
+        raise NotImplementedError
+
+    def answer(self, request: InterventionRequest) -> Answer:
+        action = self.act(request)
+        return Answer(action=action, intervene=takes_over(request, action), source=self.source)
+
+
+class HeuristicExpert(ProgramExpert):
     """gymnasium's hand-written LunarLander controller (discrete version), a near-optimal pilot."""
 
     name = "heuristic"
+    source = "heuristic"
 
     def __init__(self, env_id: str) -> None:
         if not env_id.startswith("LunarLander"):
@@ -35,7 +72,7 @@ class HeuristicExpert:
         return int(self._heuristic(self._env, request.obs))
 
 
-class NoisyExpert:
+class NoisyExpert(ProgramExpert):
     """An imperfect human around another expert.
 
     Reaction delay: the answer is the inner expert's action for the oldest state this expert was
@@ -47,6 +84,7 @@ class NoisyExpert:
     def __init__(self, inner: Expert, delay_steps: int, wrong_rate: float, seed: int) -> None:
         self.inner = inner
         self.name = f"noisy({inner.name})"
+        self.source = "noisy"
         self.delay_steps = delay_steps
         self.wrong_rate = wrong_rate
         self.rng = np.random.default_rng(seed)

@@ -14,6 +14,8 @@ import numpy as np
 
 from protocol.messages import InterventionRequest
 
+from expert_service.backends import Answer
+
 
 class ExpertDataset(NamedTuple):
     actor_id: np.ndarray
@@ -25,6 +27,8 @@ class ExpertDataset(NamedTuple):
     action: np.ndarray
     intervene: np.ndarray
     wall_time: np.ndarray
+    source: np.ndarray
+    latency_s: np.ndarray
 
     def __len__(self) -> int:
         return int(self.action.shape[0])
@@ -37,10 +41,13 @@ class AnswerRecorder:
         self._file = path.open("ab")
         self.count = 0
 
-    def record(self, request: InterventionRequest, action: int, intervene: bool, wall_time: float) -> None:
+    def record(self, request: InterventionRequest, answer: Answer, wall_time: float) -> None:
+        """One answer: the state, who acted (``answer.source``; a person is "human") and how long the
+        actor waited for it."""
         self._file.write(msgpack.packb([request.actor_id, request.episode, request.step,
                                         request.obs.astype(np.float32).tobytes(), request.agent_action,
-                                        request.b, action, intervene, wall_time]))
+                                        request.b, answer.action, answer.intervene, wall_time,
+                                        answer.source, answer.latency_s]))
         self.count += 1
         if self.count % 256 == 0:
             self._file.flush()
@@ -57,11 +64,12 @@ def load_dataset(path: str | Path) -> ExpertDataset:
     for file in files:
         with file.open("rb") as fh:
             rows.extend(msgpack.Unpacker(fh, raw=False))
-    cols = list(zip(*rows)) if rows else [()] * 9
+    cols = list(zip(*rows)) if rows else [()] * 11
     obs = [np.frombuffer(o, np.float32) for o in cols[3]]
     return ExpertDataset(
         actor_id=np.asarray(cols[0], np.int64), episode=np.asarray(cols[1], np.int64),
         step=np.asarray(cols[2], np.int64), obs=np.stack(obs) if obs else np.zeros((0, 0), np.float32),
         agent_action=np.asarray(cols[4], np.int64), b=np.asarray(cols[5], np.float32),
         action=np.asarray(cols[6], np.int64), intervene=np.asarray(cols[7], bool),
-        wall_time=np.asarray(cols[8], np.float64))
+        wall_time=np.asarray(cols[8], np.float64), source=np.asarray(cols[9], str),
+        latency_s=np.asarray(cols[10], np.float64))

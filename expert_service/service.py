@@ -1,4 +1,6 @@
-"""The Zenoh queryable on ``udwer/<run>/expert/act``: decode request → backend → reply → record."""
+"""The Zenoh queryable on ``udwer/<run>/expert/act``: decode request → backend → reply → record.
+
+A "wait" answer (queued for a person) is not an answer yet: it is neither counted nor recorded."""
 
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ from protocol.codec import ProtocolError, decode, encode
 from protocol.keys import Keys
 from protocol.messages import InterventionReply, InterventionRequest
 
-from expert_service.backends import Expert, takes_over
+from expert_service.backends import Backend
 from expert_service.dataset import AnswerRecorder
 
 log = logging.getLogger(__name__)
@@ -21,9 +23,9 @@ log = logging.getLogger(__name__)
 class ExpertService:
     """Answers every actor's intervention queries; bad requests get a Zenoh error reply and are counted."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, expert: Expert, expert_id: str,
+    def __init__(self, session: zenoh.Session, keys: Keys, backend: Backend, expert_id: str,
                  recorder: AnswerRecorder | None) -> None:
-        self.expert, self.expert_id, self.recorder = expert, expert_id, recorder
+        self.backend, self.expert_id, self.recorder = backend, expert_id, recorder
         self.answers = 0
         self.interventions = 0
         self.protocol_errors = 0
@@ -44,14 +46,15 @@ class ExpertService:
                 query.reply_err(f"protocol error: {exc}")
                 return
             with self._lock:
-                action = self.expert.act(request)
-                intervene = takes_over(request, action)
-                self.answers += 1
-                self.interventions += intervene
-                if self.recorder is not None:
-                    self.recorder.record(request, action, intervene, time.time())
-            query.reply(query.key_expr, encode(InterventionReply(action=action, intervene=intervene,
-                                                                 expert_id=self.expert_id, backend=self.expert.name)))
+                answer = self.backend.answer(request)
+                if not answer.wait:
+                    self.answers += 1
+                    self.interventions += answer.intervene
+                    if self.recorder is not None:
+                        self.recorder.record(request, answer, time.time())
+            query.reply(query.key_expr, encode(InterventionReply(
+                action=answer.action, intervene=answer.intervene, expert_id=self.expert_id, source=answer.source,
+                hold=answer.hold, pace_hz=answer.pace_hz, wait=answer.wait)))
         finally:
             query.drop()
 

@@ -89,6 +89,23 @@ class Str:
 
 
 @dataclasses.dataclass(frozen=True)
+class Bytes:
+    """Opaque bytes of at most ``max_len`` (an encoded image); empty means none."""
+
+    max_len: int
+
+    def check(self, name: str, value: Any) -> bytes:
+        if not isinstance(value, bytes):
+            raise ProtocolError(f"field {name!r}: expected bytes, got {type(value).__name__}")
+        if len(value) > self.max_len:
+            raise ProtocolError(f"field {name!r}: {len(value)} bytes exceed {self.max_len}")
+        return value
+
+    def pack(self, value: Any) -> Any:
+        return bytes(value)
+
+
+@dataclasses.dataclass(frozen=True)
 class Array:
     """An ndarray of a fixed dtype and rank; ``finite`` rejects NaN/inf for float arrays."""
 

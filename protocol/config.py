@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Any
 
 ALGOS = ("udwer", "eq5", "uniform", "phil", "ddqn")
-EXPERTS = ("heuristic", "noisy")
+EXPERTS = ("heuristic", "noisy", "human")
+FALLBACKS = ("agent", "heuristic", "noisy")
 
 
 class ConfigError(ValueError):
@@ -119,6 +120,40 @@ class ExpertSection:
             "backend": "" if self.backend in EXPERTS else f"must be one of {EXPERTS}",
             "delay_steps": "" if self.delay_steps >= 0 else "must be >= 0",
             "wrong_rate": "" if 0 <= self.wrong_rate <= 1 else "must be in [0, 1]",
+        }
+
+
+@dataclasses.dataclass
+class OperatorSection:
+    """The human expert backend (``expert.backend = "human"``): a person at a browser page."""
+
+    http: str = "127.0.0.1:8765"
+    """HOST:PORT the page and its WebSocket are served on; any host but loopback requires the token
+    printed at start in the page's URL."""
+    offer_timeout_s: float = 3.0
+    """How long a request waits for the person to take it before the fallback answers it."""
+    fallback: str = "agent"
+    """Who answers a request the person does not take: "agent" (the agent's own action) or a program
+    ("heuristic", "noisy", as in [expert])."""
+    lease_ms: float = 150.0
+    """The page's heartbeat lease: no input for this long and the person's control ends at once."""
+    min_hold_s: float = 1.0
+    """A person who took a request keeps control at least this long before b < λ hands it back."""
+    pace_hz: float = 0.0
+    """Steps per second of an actor a person flies; 0: the env's render_fps (50 for LunarLander)."""
+    state_every_s: float = 0.5
+    """How often the operator state is re-published to the actors (also on every change)."""
+
+    def check(self) -> dict[str, str]:
+        host, sep, port = self.http.rpartition(":")
+        return {
+            "http": "" if sep and host and port.isdigit() and 0 <= int(port) < 65536 else "must be HOST:PORT",
+            "offer_timeout_s": "" if self.offer_timeout_s > 0 else "must be > 0",
+            "fallback": "" if self.fallback in FALLBACKS else f"must be one of {FALLBACKS}",
+            "lease_ms": "" if 20 <= self.lease_ms <= 10_000 else "must be in 20..10000",
+            "min_hold_s": "" if self.min_hold_s >= 0 else "must be >= 0",
+            "pace_hz": "" if 0 <= self.pace_hz <= 1000 else "must be in 0..1000 (0: the env's render_fps)",
+            "state_every_s": "" if 0 < self.state_every_s <= 5 else "must be in (0, 5]",
         }
 
 
@@ -229,6 +264,7 @@ class Config:
     learner: LearnerSection = dataclasses.field(default_factory=LearnerSection)
     eval: EvalSection = dataclasses.field(default_factory=EvalSection)
     transport: TransportSection = dataclasses.field(default_factory=TransportSection)
+    operator: OperatorSection = dataclasses.field(default_factory=OperatorSection)
 
     @property
     def uses_expert(self) -> bool:

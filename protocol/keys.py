@@ -32,6 +32,21 @@ class Keys:
     def credits(self, actor_id: int | str) -> str:
         return f"{self.root}/actor/{actor_id}/credits"
 
+    def view(self, actor_id: int | str) -> str:
+        return f"{self.root}/actor/{actor_id}/view"
+
+    @property
+    def views_all(self) -> str:
+        return f"{self.root}/actor/*/view"
+
+    @property
+    def episodes_all(self) -> str:
+        return f"{self.root}/actor/*/episodes"
+
+    @property
+    def operator_state(self) -> str:
+        return f"{self.root}/operator/state"
+
     @property
     def weights(self) -> str:
         return f"{self.root}/weights"

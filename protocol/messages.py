@@ -6,6 +6,7 @@ Who sends what (keys in :mod:`protocol.keys`):
 - learner → actors: :class:`PolicyWeights` (put and ``weights/latest`` queryable), :class:`Credits`,
   :class:`Control`
 - actor → expert (query) → actor: :class:`InterventionRequest` / :class:`InterventionReply`
+- actor ↔ a person's operator page: :class:`protocol.operator.ActorView` / :class:`protocol.operator.OperatorState`
 - evaluation actor → learner: :class:`EvalResult`
 - any role → anyone: :class:`Metrics`
 """
@@ -19,6 +20,18 @@ import numpy as np
 from protocol.codec import Array, ArrayList, Bool, Float, FloatMap, Int, Message, ProtocolError, Str, message
 
 OUTCOMES = ("win", "lose", "overtime")
+SOURCES = ("agent", "human", "heuristic", "noisy")
+"""Who chose a step's action; the index is the int8 code a transition carries. "human" is a person only;
+"heuristic" and "noisy" are programs (also a human backend's fallback)."""
+EXPERT_SOURCES = SOURCES[1:]
+LAMBDA_NEVER = 1e30
+"""λ on the wire when it is infinite (no takeover at any b): the codec carries finite floats only."""
+
+
+def wire_lambda(lam: float) -> float:
+    """λ as an :class:`InterventionRequest` carries it: infinite becomes :data:`LAMBDA_NEVER`."""
+    return min(float(lam), LAMBDA_NEVER)
+
 MAX_CHUNK = 4096
 
 
@@ -193,7 +206,9 @@ class InterventionRequest(Message):
 
     ``kind="takeover"``: b ≥ λ (eq. 3), the agent hands control over and the expert must act.
     ``kind="watch"``: the expert watches every step and itself decides whether to take over (the PHIL
-    baseline); its reply's ``intervene`` says whether it did.
+    baseline); its reply's ``intervene`` says whether it did. ``lam`` is the λ in force
+    (:func:`wire_lambda`). ``held``: the actor asks because the expert kept control at its previous step
+    (the reply said ``hold``) or because the operator claimed this actor, not because b ≥ λ.
     """
 
     TYPE = "intervention_request"
@@ -205,6 +220,8 @@ class InterventionRequest(Message):
         "obs": Array("float32", 1),
         "agent_action": Int(0),
         "b": Float(),
+        "lam": Float(),
+        "held": Bool(),
         "n_actions": Int(1, 1 << 16),
     }
     actor_id: int
@@ -213,6 +230,8 @@ class InterventionRequest(Message):
     obs: np.ndarray
     agent_action: int
     b: float
+    lam: float
+    held: bool
     n_actions: int
     kind: str = "takeover"
 
@@ -224,14 +243,38 @@ class InterventionRequest(Message):
 @message
 @dataclasses.dataclass
 class InterventionReply(Message):
-    """The expert's action for one request; ``intervene`` is False only for a watch it let pass."""
+    """The expert's answer to one request.
+
+    ``intervene`` is False when no expert acts this step (a watch let pass, a person's control ended,
+    or a human backend whose fallback is the agent); then the actor's agent acts. ``source`` names who
+    produced ``action`` (one of :data:`EXPERT_SOURCES`: a human backend's fallback says "heuristic" or
+    "noisy"). ``hold``: the expert keeps control, so the actor asks again at its next step with
+    ``held=True`` even if b < λ. ``pace_hz`` (0: none): while held, the actor steps no faster than this.
+    ``wait``: the request is queued for a person; the actor must not step and asks again after ~20 ms
+    (the backend ends the wait with a fallback answer after its offer timeout).
+    """
 
     TYPE = "intervention_reply"
-    SCHEMA = {"action": Int(0), "intervene": Bool(), "expert_id": Str(64), "backend": Str(32)}
+    SCHEMA = {
+        "action": Int(0),
+        "intervene": Bool(),
+        "expert_id": Str(64),
+        "source": Str(16, EXPERT_SOURCES),
+        "hold": Bool(),
+        "pace_hz": Float(),
+        "wait": Bool(),
+    }
     action: int
     intervene: bool
     expert_id: str
-    backend: str
+    source: str
+    hold: bool = False
+    pace_hz: float = 0.0
+    wait: bool = False
+
+    def validate(self) -> None:
+        if self.pace_hz < 0:
+            raise ProtocolError(f"intervention_reply: pace_hz {self.pace_hz} < 0")
 
 
 @message

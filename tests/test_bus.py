@@ -69,7 +69,7 @@ def test_expert_answers_with_the_heuristic_and_records(bus, run_id, tmp_path):
     client = ExpertClient(actor_session, keys.expert_act, timeout_s=2.0, n_actions=4)
     expected = heuristic(types.SimpleNamespace(unwrapped=types.SimpleNamespace(continuous=False)), OBS)
     reply = client.ask(3, 7, 11, OBS, agent_action=0, b=0.5)
-    assert (reply.action, reply.intervene, reply.backend) == (expected, True, "heuristic")
+    assert (reply.action, reply.intervene, reply.source, reply.hold, reply.wait) == (expected, True, "heuristic", False, False)
     client.close()
     service.close()
     data = load_dataset(recorder_path)

@@ -12,6 +12,7 @@ import pytest
 from protocol import codec
 from protocol.codec import PROTOCOL_VERSION, ProtocolError, decode, encode
 from protocol import messages as m
+from protocol import operator as op
 
 N_ROWS = 5
 OBS_DIM = 8
@@ -75,8 +76,13 @@ SAMPLES = {
     "PolicyWeights": make_weights,
     "InterventionRequest": lambda: m.InterventionRequest(
         actor_id=0, episode=2, step=41, obs=np.linspace(-1, 1, OBS_DIM, dtype=np.float32), agent_action=3,
-        b=0.75, n_actions=4, kind="watch"),
-    "InterventionReply": lambda: m.InterventionReply(action=2, intervene=True, expert_id="expert-0", backend="noisy(heuristic)"),
+        b=0.75, lam=m.LAMBDA_NEVER, held=True, n_actions=4, kind="watch"),
+    "InterventionReply": lambda: m.InterventionReply(action=2, intervene=True, expert_id="expert-0", source="human",
+                                                     hold=True, pace_hz=50.0, wait=False),
+    "ActorView": lambda: op.ActorView(actor_id=2, episode=3, step=17, obs=np.linspace(-1, 1, OBS_DIM, dtype=np.float32),
+                                      b=0.5, lam=0.25, source="human", action=2, reward=-1.5, ret=-20.25, n_actions=4,
+                                      frame=b"\xff\xd8jpeg", scene={"helipad_x1": 8.0, "helipad_x2": 12.0}),
+    "OperatorState": lambda: op.OperatorState(operator_id="0", watch=2, claim=-1, present=True),
     "Credits": lambda: m.Credits(actor_id=5, allowed_steps=12345, acked_seq=17),
     "Control": lambda: m.Control(command="stop", reason="budget reached"),
     "EvalResult": lambda: m.EvalResult(weight_version=8, env_steps=50000,
@@ -154,9 +160,34 @@ def test_malformed_shapes_and_keys_are_protocol_errors():
 
 
 def test_hand_built_valid_message_decodes():
-    fields = {"action": 1, "intervene": False, "expert_id": "e", "backend": "heuristic"}
+    fields = {"action": 1, "intervene": False, "expert_id": "e", "source": "heuristic", "hold": False,
+              "pace_hz": 0.0, "wait": True}
     out = decode(pack({"v": PROTOCOL_VERSION, "t": "intervention_reply", "f": fields}), m.InterventionReply)
-    assert (out.action, out.expert_id, out.backend) == (1, "e", "heuristic")
+    assert (out.action, out.expert_id, out.source, out.wait) == (1, "e", "heuristic", True)
+
+
+def test_operator_fields_are_checked():
+    raw = raw_of(SAMPLES["InterventionReply"]())
+    raw["f"]["source"] = "agent"
+    with pytest.raises(ProtocolError, match="'source'"):
+        decode(pack(raw))
+    with pytest.raises(ProtocolError, match="pace_hz"):
+        encode(dataclasses.replace(SAMPLES["InterventionReply"](), pace_hz=-1.0))
+    with pytest.raises(ProtocolError, match="'lam'.*non-finite"):
+        encode(dataclasses.replace(SAMPLES["InterventionRequest"](), lam=math.inf))
+    assert m.wire_lambda(math.inf) == m.LAMBDA_NEVER and m.wire_lambda(0.5) == 0.5
+    with pytest.raises(ProtocolError, match="not a JPEG"):
+        encode(dataclasses.replace(SAMPLES["ActorView"](), frame=b"\x89PNG"))
+    with pytest.raises(ProtocolError, match="'frame'.*exceed"):
+        encode(dataclasses.replace(SAMPLES["ActorView"](), frame=b"\xff\xd8" + bytes(op.MAX_FRAME_BYTES)))
+    raw = raw_of(SAMPLES["ActorView"]())
+    raw["f"]["frame"] = "text"
+    with pytest.raises(ProtocolError, match="'frame'.*expected bytes"):
+        decode(pack(raw))
+    raw = raw_of(SAMPLES["OperatorState"]())
+    raw["f"]["claim"] = -2
+    with pytest.raises(ProtocolError, match="'claim'"):
+        decode(pack(raw))
 
 
 def test_chunk_len_and_single_row_round_trip():

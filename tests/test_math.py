@@ -20,7 +20,7 @@ from actors.nstep import Transition
 from actors.outbox import Outbox
 from actors.policy import NumpyQNetwork
 from actors.uncertainty import decision_uncertainty
-from expert_service.backends import HeuristicExpert, NoisyExpert
+from expert_service.backends import Answer, HeuristicExpert, NoisyExpert
 from expert_service.dataset import AnswerRecorder, load_dataset
 from learner.accounting import ActorLedger
 from learner.ddqn import DDQN, double_q_target
@@ -800,7 +800,7 @@ def request(step=0, episode=0, actor_id=0, n_actions=4, seed=None, agent_action=
     rng = np.random.default_rng(step if seed is None else seed)
     return InterventionRequest(actor_id=actor_id, episode=episode, step=step,
                                obs=rng.uniform(-1, 1, 8).astype(np.float32), agent_action=agent_action, b=b,
-                               n_actions=n_actions)
+                               lam=0.25, held=False, n_actions=n_actions)
 
 
 def test_noisy_expert_always_wrong_never_returns_inner_action():
@@ -848,9 +848,10 @@ def test_answer_recorder_and_load_dataset_round_trip(tmp_path):
     answers = [3, 1, 0, 2, 2]
     times = [1000.5 + s for s in range(5)]
     intervened = [True, False, True, True, False]
+    sources = ["human", "human", "heuristic", "noisy", "human"]
     rec = AnswerRecorder(tmp_path / "expert" / "e0.msgpack")
-    for r, a, i, t in zip(reqs, answers, intervened, times):
-        rec.record(r, a, i, t)
+    for r, a, i, t, src in zip(reqs, answers, intervened, times, sources):
+        rec.record(r, Answer(a, i, src, latency_s=t - 1000), t)
     rec.close()
     ds = load_dataset(tmp_path / "expert" / "e0.msgpack")
     assert len(ds) == 5
@@ -862,15 +863,17 @@ def test_answer_recorder_and_load_dataset_round_trip(tmp_path):
     np.testing.assert_array_equal(ds.intervene, intervened)
     np.testing.assert_array_equal(ds.b, np.array([r.b for r in reqs], np.float32))
     np.testing.assert_array_equal(ds.wall_time, times)
+    np.testing.assert_array_equal(ds.source, sources)
+    np.testing.assert_array_equal(ds.latency_s, [t - 1000 for t in times])
     assert ds.obs.dtype == np.float32 and ds.obs.shape == (5, 8)
     np.testing.assert_array_equal(ds.obs, np.stack([r.obs for r in reqs]))
 
     # a directory: every *.msgpack file, appended to across recorder instances
     rec2 = AnswerRecorder(tmp_path / "expert" / "e1.msgpack")
-    rec2.record(reqs[0], 1, True, 2000.0)
+    rec2.record(reqs[0], Answer(1, True, "heuristic"), 2000.0)
     rec2.close()
     rec3 = AnswerRecorder(tmp_path / "expert" / "e1.msgpack")
-    rec3.record(reqs[1], 0, True, 2001.0)
+    rec3.record(reqs[1], Answer(0, True, "heuristic"), 2001.0)
     rec3.close()
     both = load_dataset(tmp_path / "expert")
     assert len(both) == 7

@@ -63,7 +63,7 @@ def test_prioritized_sampler_draws_in_proportion_and_weights_by_importance():
 
 def request(obs, agent_action, kind):
     return InterventionRequest(actor_id=0, episode=0, step=0, obs=np.asarray(obs, np.float32),
-                               agent_action=agent_action, b=0.0, n_actions=4, kind=kind)
+                               agent_action=agent_action, b=0.0, lam=1.0, held=False, n_actions=4, kind=kind)
 
 
 def test_expert_takes_over_on_watch_only_when_it_disagrees_in_danger():
