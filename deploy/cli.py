@@ -82,18 +82,23 @@ def build_parser() -> argparse.ArgumentParser:
     _common(expert)
     expert.add_argument("--id", default="0")
     expert.add_argument("--run-dir", help="where the answers are recorded")
+    expert.add_argument("--backend", choices=EXPERTS, help="expert.backend (human: a person at the operator page)")
+    expert.add_argument("--http", metavar="HOST:PORT", help="operator.http: where the human backend serves its page")
     return parser
 
 
-def _run_overrides(args: argparse.Namespace) -> list[str]:
-    flags = {"env": "run.env_id", "algo": "run.algo", "expert": "expert.backend", "actors": "run.actors",
-             "steps": "run.steps", "seed": "run.seed"}
+def _flag_overrides(args: argparse.Namespace, flags: dict[str, str]) -> list[str]:
     out = list(args.overrides)
     for flag, key in flags.items():
         value = getattr(args, flag)
         if value is not None:
             out.append(f'{key}="{value}"' if isinstance(value, str) else f"{key}={value}")
     return out
+
+
+RUN_FLAGS = {"env": "run.env_id", "algo": "run.algo", "expert": "expert.backend", "actors": "run.actors",
+             "steps": "run.steps", "seed": "run.seed"}
+EXPERT_FLAGS = {"backend": "expert.backend", "http": "operator.http"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -129,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
                 return 130
             print(report)
             return 0
-        overrides = _run_overrides(args) if args.command == "run" else args.overrides
+        flags = {"run": RUN_FLAGS, "expert": EXPERT_FLAGS}.get(args.command, {})
+        overrides = _flag_overrides(args, flags)
         cfg = load_config(args.config, overrides)
     except ConfigError as exc:
         print(f"udwer: config error: {exc}", file=sys.stderr)

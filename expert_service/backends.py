@@ -31,6 +31,11 @@ class Backend(Protocol):
     def answer(self, request: InterventionRequest) -> Answer:
         """The answer to one request; called on Zenoh's threads, so it must not block."""
 
+    def metrics(self) -> dict[str, float]:
+        """The backend's own counters for the expert's Metrics."""
+
+    def close(self) -> None: ...
+
 
 class Expert(Protocol):
     name: str
@@ -52,6 +57,12 @@ class ProgramExpert:
     def answer(self, request: InterventionRequest) -> Answer:
         action = self.act(request)
         return Answer(action=action, intervene=takes_over(request, action), source=self.source)
+
+    def metrics(self) -> dict[str, float]:
+        return {}
+
+    def close(self) -> None:
+        """Nothing to release."""
 
 
 class HeuristicExpert(ProgramExpert):

@@ -26,22 +26,29 @@ def main(cfg: Config, run_id: str, connect: list[str], expert_id: str = "0", run
     stop = stop_on_signals()
     keys = Keys(run_id)
     e = cfg.expert
-    expert = make_expert(e.backend, cfg.run.env_id, e.delay_steps, e.wrong_rate, cfg.actor_seed(1000 + zlib.crc32(expert_id.encode()) % 1000))
+    seed = cfg.actor_seed(1000 + zlib.crc32(expert_id.encode()) % 1000)
     recorder = AnswerRecorder(Path(run_dir) / "expert" / f"{expert_id}.msgpack") if run_dir else None
     with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
-        service = ExpertService(session, keys, expert, expert_id, recorder)
+        if e.backend == "human":
+            from expert_service.human import HumanBackend
+
+            backend = HumanBackend(cfg, session, keys, expert_id, seed)
+            log.info("operator page for run %s: %s", run_id, backend.start())
+        else:
+            backend = make_expert(e.backend, cfg.run.env_id, e.delay_steps, e.wrong_rate, seed)
+        service = ExpertService(session, keys, backend, expert_id, recorder)
         control = session.declare_subscriber(
             keys.control, Inbox(Control, lambda msg: msg.command == "shutdown" and stop.set()))
-        log.info("expert %s (%s) serving %s", expert_id, expert.name, keys.expert_act)
+        log.info("expert %s (%s) serving %s", expert_id, backend.name, keys.expert_act)
         try:
             while not stop.wait(cfg.transport.metrics_every_s):
                 session.put(keys.metrics("expert", expert_id), encode(Metrics(
                     role="expert", id=expert_id,
                     values={"answers": service.answers, "interventions": service.interventions,
-                            "protocol_errors": service.protocol_errors})))
+                            "protocol_errors": service.protocol_errors, **backend.metrics()})))
         finally:
             control.undeclare()
             service.close()
+            backend.close()
     log.info("expert %s answered %d requests", expert_id, service.answers)
     return 0
-

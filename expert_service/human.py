@@ -1,0 +1,185 @@
+"""The "human" expert backend: a person at the operator page answers the intervention requests.
+
+Wires an :class:`~expert_service.operator.Operator` to the bus and to the page: it publishes the
+OperatorState, reads the actors' views, episode summaries and metrics, and serves the page.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+import gymnasium as gym
+import zenoh
+
+from protocol.codec import encode
+from protocol.config import Config
+from protocol.keys import Keys
+from protocol.messages import EpisodeSummary, InterventionRequest, Metrics
+from protocol.operator import ActorView, OperatorState
+from protocol.transport import Inbox
+
+from expert_service.backends import Answer, make_expert
+from expert_service.keymaps import keymap_for
+from expert_service.operator import Operator
+from expert_service.panel import Panel
+from expert_service.web import OperatorPage
+
+log = logging.getLogger(__name__)
+
+STATE_POLL_S = 0.02
+
+
+def env_facts(env_id: str) -> tuple[int, float]:
+    """(number of actions, render_fps) of a gymnasium env."""
+    env = gym.make(env_id)
+    try:
+        return int(env.action_space.n), float(env.metadata.get("render_fps") or 50.0)
+    finally:
+        env.close()
+
+
+class HumanBackend:
+    """Answers requests with what the person does; see :mod:`expert_service.operator` for the rules."""
+
+    name = "human"
+
+    def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, operator_id: str, seed: int,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        o = cfg.operator
+        self.env_id, self.operator_id, self.state_every_s = cfg.run.env_id, operator_id, o.state_every_s
+        self.n_actions, fps = env_facts(cfg.run.env_id)
+        self.keymap = keymap_for(cfg.run.env_id, self.n_actions)
+        fallback = None if o.fallback == "agent" else make_expert(
+            o.fallback, cfg.run.env_id, cfg.expert.delay_steps, cfg.expert.wrong_rate, seed).answer
+        self.operator = Operator(self.keymap, fallback, o.offer_timeout_s, o.lease_ms / 1000.0, o.min_hold_s,
+                                 o.pace_hz or fps, clock)
+        self.live = Panel()
+        self._lock = threading.Lock()
+        self.views: dict[int, dict] = {}
+        self.frames: dict[int, bytes] = {}
+        self.scenes: dict[int, tuple[int, dict]] = {}
+        self.version = 0
+        self._versions: dict[int, int] = {}
+        self.session, self.keys = session, keys
+        self.state_publisher = session.declare_publisher(keys.operator_state)
+        self.inboxes = [Inbox(ActorView, self._on_view, key_of=lambda v: keys.view(v.actor_id)),
+                        Inbox(EpisodeSummary, self.live.on_episode, key_of=lambda e: keys.episodes(e.actor_id)),
+                        Inbox(Metrics, self.live.on_metrics)]
+        self.subscribers = [session.declare_subscriber(key, inbox) for key, inbox in
+                            zip((keys.views_all, keys.episodes_all, keys.metrics_all), self.inboxes)]
+        host, _, port = o.http.rpartition(":")
+        self.page = OperatorPage(host.strip("[]"), int(port), self)
+        self._stop = threading.Event()
+        self._publisher_thread = threading.Thread(target=self._publish_state, name="operator-state", daemon=True)
+
+    def start(self) -> str:
+        url = self.page.start()
+        self._publisher_thread.start()
+        return url
+
+    # ------------------------------------------------------------------ the actors
+    def answer(self, request: InterventionRequest) -> Answer:
+        answer = self.operator.answer(request)
+        self._show(request.actor_id, request.episode, request.step,
+                   {"obs": request.obs.tolist(), "b": request.b, "lam": request.lam})
+        return answer
+
+    def _on_view(self, view: ActorView) -> None:
+        if view.scene:
+            self.scenes[view.actor_id] = (view.episode, view.scene)
+        self.frames[view.actor_id] = view.frame
+        self._show(view.actor_id, view.episode, view.step, {
+            "obs": view.obs.tolist(), "b": view.b, "lam": view.lam, "source": view.source, "action": view.action,
+            "reward": view.reward, "ret": view.ret, "frame": bool(view.frame)})
+
+    def _show(self, actor: int, episode: int, step: int, fields: dict) -> None:
+        """Merge what a request or a view says about an actor, if not older than what the page has."""
+        with self._lock:
+            current = self.views.get(actor)
+            if current is not None and (current["episode"], current["step"]) > (episode, step):
+                return
+            if current is None or current["episode"] != episode:
+                current = {"actor": actor, "source": "agent", "action": -1, "reward": 0.0, "ret": 0.0, "frame": False}
+            self.views[actor] = {**current, **fields, "episode": episode, "step": step}
+            self.version += 1
+            self._versions[actor] = self.version
+        if actor == self.operator.state()[0]:
+            self.page.notify()
+
+    # ------------------------------------------------------------------ the page (web.Hub)
+    def hello(self) -> dict:
+        return {"env_id": self.env_id, "n_actions": self.n_actions, "keymap": self.keymap.describe(),
+                "operator_id": self.operator_id, "lease_ms": self.operator.lease_s * 1000.0,
+                "min_hold_s": self.operator.min_hold_s, "pace_hz": self.operator.pace_hz}
+
+    def status(self) -> dict:
+        with self._lock:
+            actors = sorted(self.views)
+        return {**self.operator.snapshot(), "actors": actors}
+
+    def panel(self) -> dict:
+        return {**self.live.snapshot(), **self.operator.stats()}
+
+    def view(self, after: int, scene_sent: tuple[int, int]) -> tuple[int, dict, bytes] | None:
+        watch = self.operator.state()[0]
+        with self._lock:
+            version = self._versions.get(watch, -1)
+            if watch < 0 or version <= after:
+                return None
+            view = dict(self.views[watch])
+            frame = self.frames.get(watch, b"") if view["frame"] else b""
+            episode, scene = self.scenes.get(watch, (-1, {}))
+        if episode == view["episode"] and (watch, episode) != scene_sent:
+            view["scene"] = scene
+        return version, view, frame
+
+    def page_message(self, message: dict, transit_s: float) -> None:
+        if message.get("type") == "keys" and isinstance(message.get("keys"), list):
+            self.operator.page_input([k for k in message["keys"][:16] if isinstance(k, str) and len(k) <= 32],
+                                     transit_s)
+        elif message.get("type") == "watch" and isinstance(message.get("actor"), int):
+            self.operator.page_watch(message["actor"])
+        self.page.notify()
+
+    def page_gone(self) -> None:
+        self.operator.page_gone()
+
+    # ------------------------------------------------------------------ the bus
+    def _publish_state(self) -> None:
+        """OperatorState on every change (checked every 20 ms) and every ``state_every_s``."""
+        last, due = None, 0.0
+        while not self._stop.wait(STATE_POLL_S):
+            state = self.operator.state()
+            now = time.monotonic()
+            if state != last or now >= due:
+                watch, claim, present = state
+                self.state_publisher.put(encode(OperatorState(operator_id=self.operator_id, watch=watch,
+                                                              claim=claim, present=present)))
+                if state != last:
+                    self.page.notify()
+                last, due = state, now + self.state_every_s
+
+    def metrics(self) -> dict[str, float]:
+        stats = self.operator.stats()
+        values = {"human_answers": stats["human_answers"], "takeovers": stats["takeovers"],
+                  "page_refused": self.page.refused}
+        values.update({f"fallback_{k}": v for k, v in stats["fallbacks"].items()})
+        for name in ("wait", "key_to_env"):
+            values.update({f"{name}_{k}": v for k, v in stats[name].items()})
+        return values
+
+    @property
+    def protocol_errors(self) -> int:
+        return sum(i.errors for i in self.inboxes)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._publisher_thread.is_alive():
+            self._publisher_thread.join(2.0)
+        self.page.close()
+        for subscriber in self.subscribers:
+            subscriber.undeclare()
+        self.state_publisher.undeclare()

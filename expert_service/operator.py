@@ -1,0 +1,231 @@
+"""A person as the expert: which actor they fly, when control moves, and what their keys mean.
+
+Transport-free (times come from ``clock``); :mod:`expert_service.human` wires it to Zenoh and the page.
+
+- A takeover request (b ≥ λ, eq. 3) is queued as an *offer*, most uncertain first (b − λ), while the
+  actor waits (``wait`` replies). The person takes the head offer by pressing a mapped key; an offer not
+  taken within ``offer_timeout_s`` goes to the fallback (the agent, or a program), and nothing waits on
+  a person who is not there: with no fresh page heartbeat every request goes to the fallback at once.
+- One actor is flown at a time. Its every request gets the action of the keys held now (no key: the
+  env's no-op, recorded as the person's) with ``hold``; a person already holding a mapped key when an
+  offer arrives takes it at once, so the actor keeps asking and steps at
+  ``pace_hz``. Control returns when b < λ once ``min_hold_s`` has passed, when the person presses
+  Space, or at once when the page's heartbeat is older than the lease (never a stuck key).
+- Space on the watched actor claims it at will (a claim ends only by Space or the lease). An actor the
+  person released is not offered again for ``min_hold_s``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+from collections import Counter, deque
+from collections.abc import Callable, Iterable
+
+import numpy as np
+
+from protocol.messages import InterventionRequest
+
+from expert_service.backends import Answer
+from expert_service.keymaps import KeyMap, canonical
+
+log = logging.getLogger(__name__)
+
+STALE_OFFER_S = 0.5
+"""An offer whose actor has not asked again for this long is gone (the actor moved on or died)."""
+
+
+@dataclasses.dataclass
+class Offer:
+    request: InterventionRequest
+    first: float
+    last: float
+
+    @property
+    def priority(self) -> float:
+        return self.request.b - self.request.lam
+
+
+def percentiles_ms(samples: Iterable[float]) -> dict[str, float]:
+    values = np.fromiter(samples, float)
+    if values.size == 0:
+        return {}
+    p50, p99 = np.percentile(values, [50, 99]) * 1e3
+    return {"p50_ms": float(p50), "p99_ms": float(p99), "n": float(values.size)}
+
+
+class Operator:
+    """The person's side of the expert service; every method is thread-safe."""
+
+    def __init__(self, keymap: KeyMap, fallback: Callable[[InterventionRequest], Answer] | None,
+                 offer_timeout_s: float, lease_s: float, min_hold_s: float, pace_hz: float,
+                 clock: Callable[[], float]) -> None:
+        self.keymap, self.fallback = keymap, fallback
+        self.offer_timeout_s, self.lease_s, self.min_hold_s, self.pace_hz = offer_timeout_s, lease_s, min_hold_s, pace_hz
+        self.clock = clock
+        self._lock = threading.RLock()
+        self.held: frozenset[str] = frozenset()
+        self.beat: float | None = None
+        self.offers: dict[int, Offer] = {}
+        self.flying = -1
+        self.claimed = False
+        self.flying_since = 0.0
+        self.released: dict[int, float] = {}
+        self.watch_choice = -1
+        self.key_changed: float | None = None
+        self.transit_s = 0.0
+        self.human_answers = 0
+        self.takeovers = 0
+        self.fallbacks: Counter[str] = Counter()
+        self.ends: Counter[str] = Counter()
+        self.wait_latency: deque[float] = deque(maxlen=10_000)
+        self.key_latency: deque[float] = deque(maxlen=10_000)
+
+    # ------------------------------------------------------------------ the page
+    def page_input(self, keys: Iterable[str], transit_s: float = 0.0) -> None:
+        """The set of keys held now (also the heartbeat). ``transit_s``: the page → here delay, added
+        to the key → env latency."""
+        with self._lock:
+            now = self.clock()
+            self._expire(now)
+            held = frozenset(canonical(k) for k in keys)
+            pressed = held - self.held
+            if self.keymap.action(held) != self.keymap.action(self.held):
+                self.key_changed, self.transit_s = now, transit_s
+            self.held, self.beat = held, now
+            if " " in pressed:
+                self._space(now)
+            elif pressed & self.keymap.keys and self.flying < 0:
+                self._take_head(now)
+
+    def page_watch(self, actor_id: int) -> None:
+        with self._lock:
+            self.watch_choice = actor_id
+
+    def page_gone(self) -> None:
+        with self._lock:
+            self.beat = None
+            self._expire(self.clock())
+
+    def present(self, now: float) -> bool:
+        return self.beat is not None and now - self.beat <= self.lease_s
+
+    def _expire(self, now: float) -> None:
+        if not self.present(now):
+            self.held = frozenset()
+            if self.flying >= 0:
+                self._land("lease")
+        for actor, offer in list(self.offers.items()):
+            if now - offer.last > STALE_OFFER_S:
+                del self.offers[actor]
+
+    def _space(self, now: float) -> None:
+        if self.flying >= 0:
+            self.released[self.flying] = now + self.min_hold_s
+            self._land("released")
+            return
+        target = self._watch()
+        if target >= 0:
+            self._fly(target, now, claimed=True)
+
+    def _head(self) -> Offer | None:
+        return max(self.offers.values(), key=lambda o: (o.priority, -o.first), default=None)
+
+    def _take_head(self, now: float) -> None:
+        head = self._head()
+        if head is not None:
+            self._fly(head.request.actor_id, now, claimed=False)
+
+    def _fly(self, actor: int, now: float, claimed: bool) -> None:
+        self.flying, self.claimed, self.flying_since = actor, claimed, now
+        self.takeovers += 1
+        log.info("the person %s actor %d", "claims" if claimed else "takes", actor)
+
+    def _land(self, reason: str) -> None:
+        log.info("actor %d back from the person (%s)", self.flying, reason)
+        self.ends[reason] += 1
+        self.flying, self.claimed = -1, False
+
+    def _watch(self) -> int:
+        if self.flying >= 0:
+            return self.flying
+        head = self._head()
+        return head.request.actor_id if head is not None else self.watch_choice
+
+    def state(self) -> tuple[int, int, bool]:
+        """(watch, claim, present) as the actors are told them."""
+        with self._lock:
+            now = self.clock()
+            self._expire(now)
+            return self._watch(), self.flying if self.claimed else -1, self.present(now)
+
+    # ------------------------------------------------------------------ the actors
+    def answer(self, request: InterventionRequest) -> Answer:
+        """The answer to one request; never blocks (a queued request gets ``wait``)."""
+        with self._lock:
+            now = self.clock()
+            self._expire(now)
+            actor = request.actor_id
+            if actor == self.flying:
+                return self._fly_step(request, now)
+            if request.kind == "watch" or (request.held and request.b < request.lam):
+                return Answer(request.agent_action, False, "human")
+            if not self.present(now) or self.released.get(actor, -np.inf) > now:
+                return self._fall_back(request, 0.0)
+            offer = self.offers.get(actor)
+            if offer is None or (offer.request.episode, offer.request.step) != (request.episode, request.step):
+                offer = self.offers[actor] = Offer(request, now, now)
+            offer.request, offer.last = request, now
+            if now - offer.first >= self.offer_timeout_s:
+                del self.offers[actor]
+                return self._fall_back(request, now - offer.first)
+            if self.flying < 0 and self.held & self.keymap.keys:
+                self._take_head(now)
+                if actor == self.flying:
+                    return self._fly_step(request, now)
+            return Answer(request.agent_action, False, "human", wait=True)
+
+    def _fly_step(self, request: InterventionRequest, now: float) -> Answer:
+        offer = self.offers.pop(request.actor_id, None)
+        if not self.claimed and request.b < request.lam and now - self.flying_since >= self.min_hold_s:
+            self._land("b < lambda")
+            return Answer(request.agent_action, False, "human")
+        latency = now - offer.first if offer is not None else 0.0
+        if offer is not None:
+            self.wait_latency.append(latency)
+        if self.key_changed is not None:
+            self.key_latency.append(now - self.key_changed + self.transit_s)
+            self.key_changed = None
+        self.human_answers += 1
+        return Answer(self.keymap.action(self.held), True, "human", hold=True, pace_hz=self.pace_hz,
+                      latency_s=latency)
+
+    def _fall_back(self, request: InterventionRequest, waited: float) -> Answer:
+        if self.fallback is None:
+            self.fallbacks["agent"] += 1
+            return Answer(request.agent_action, False, "human", latency_s=waited)
+        answer = self.fallback(request)
+        self.fallbacks[answer.source] += 1
+        return answer._replace(latency_s=waited)
+
+    # ------------------------------------------------------------------ what the page shows
+    def snapshot(self) -> dict:
+        with self._lock:
+            now = self.clock()
+            self._expire(now)
+            offers = sorted(self.offers.values(), key=lambda o: (-o.priority, o.first))
+            return {
+                "present": self.present(now), "watch": self._watch(), "flying": self.flying,
+                "claimed": self.claimed, "action": self.keymap.action(self.held),
+                "held_s": now - self.flying_since if self.flying >= 0 else 0.0,
+                "queue": [{"actor": o.request.actor_id, "b": o.request.b, "lam": o.request.lam,
+                           "waited_s": now - o.first, "timeout_s": self.offer_timeout_s} for o in offers],
+                "stats": self.stats(),
+            }
+
+    def stats(self) -> dict:
+        with self._lock:
+            return {"human_answers": self.human_answers, "takeovers": self.takeovers,
+                    "fallbacks": dict(self.fallbacks), "ends": dict(self.ends),
+                    "wait": percentiles_ms(self.wait_latency), "key_to_env": percentiles_ms(self.key_latency)}

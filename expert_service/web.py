@@ -1,0 +1,205 @@
+"""The operator page over HTTP and its WebSocket, on one port (``websockets``' process_request hook).
+
+Browsers cannot speak Zenoh, so the page talks JSON over a WebSocket to this server, which runs an
+asyncio loop on its own thread. Bound to anything but loopback, the page and the WebSocket require
+the random token printed at start (``?token=...``); the WebSocket also requires an Origin of this
+very server, so another site open in the same browser cannot connect. One page is live at a time: a
+new connection replaces the previous one.
+
+Server → page: ``hello`` once, ``status`` ~10 times a second and after every input, ``panel`` every
+second, ``view`` whenever the watched actor moved (followed by a binary JPEG when ``frame`` is true).
+Page → server: ``{"type": "keys", "keys": [...]}`` on every key change and every 50 ms (the
+heartbeat), ``{"type": "watch", "actor": n}``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import http
+import ipaddress
+import json
+import logging
+import secrets
+import threading
+from pathlib import Path
+from typing import Protocol
+from urllib.parse import parse_qs
+
+from websockets.asyncio.server import ServerConnection, serve
+from websockets.datastructures import Headers
+from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request, Response
+
+log = logging.getLogger(__name__)
+
+STATIC = Path(__file__).parent / "static"
+CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
+                 ".css": "text/css; charset=utf-8"}
+STATUS_EVERY_S = 0.1
+PANEL_EVERY_S = 1.0
+MAX_PAGE_MESSAGE = 16 * 1024
+
+
+class Hub(Protocol):
+    """What the page server shows and where the page's input goes (the human backend)."""
+
+    def hello(self) -> dict: ...
+
+    def status(self) -> dict: ...
+
+    def panel(self) -> dict: ...
+
+    def view(self, after: int, scene_sent: tuple[int, int]) -> tuple[int, dict, bytes] | None:
+        """The watched actor's view if newer than version ``after``: (version, json, jpeg or b"");
+        the json carries the scene only if it is not ``scene_sent`` (actor, episode)."""
+
+    def page_message(self, message: dict, transit_s: float) -> None: ...
+
+    def page_gone(self) -> None: ...
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _response(status: http.HTTPStatus, body: bytes, content_type: str) -> Response:
+    headers = Headers([("Content-Type", content_type), ("Content-Length", str(len(body))),
+                       ("Cache-Control", "no-store"), ("Connection", "close")])
+    return Response(status.value, status.phrase, headers, body)
+
+
+class OperatorPage:
+    """Serves ``static/`` and the WebSocket at ``/ws`` on ``host:port`` (port 0: any free port)."""
+
+    def __init__(self, host: str, port: int, hub: Hub) -> None:
+        self.host, self.port, self.hub = host, port, hub
+        self.token = None if is_loopback(host) else secrets.token_urlsafe(18)
+        self.refused = 0
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._wake: asyncio.Event | None = None
+        self._live: ServerConnection | None = None
+        self._input = False
+        self._thread = threading.Thread(target=self._run, name="operator-page", daemon=True)
+
+    @property
+    def url(self) -> str:
+        shown = "127.0.0.1" if self.host in ("0.0.0.0", "::") else self.host
+        return f"http://{shown}:{self.port}/" + (f"?token={self.token}" if self.token else "")
+
+    def start(self) -> str:
+        self._thread.start()
+        self._ready.wait(10.0)
+        if self._error is not None or not self._ready.is_set():
+            raise RuntimeError(f"operator page cannot serve on {self.host}:{self.port}: {self._error}")
+        return self.url
+
+    def notify(self) -> None:
+        """Something new to show (any thread): wake the page's sender."""
+        if self._loop is not None and self._wake is not None:
+            self._loop.call_soon_threadsafe(self._wake.set)
+
+    def close(self) -> None:
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(5.0)
+
+    def _run(self) -> None:
+        try:
+            asyncio.run(self._main())
+        except BaseException as exc:  # reported to start(), which raises it in the caller's thread
+            self._error = exc
+            self._ready.set()
+
+    async def _main(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._stop, self._wake = asyncio.Event(), asyncio.Event()
+        async with serve(self._handler, self.host, self.port, process_request=self._process_request,
+                         max_size=MAX_PAGE_MESSAGE, ping_interval=1.0, ping_timeout=10.0) as server:
+            self.port = server.sockets[0].getsockname()[1]
+            self._ready.set()
+            await self._stop.wait()
+
+    def _token_ok(self, query: str) -> bool:
+        given = parse_qs(query).get("token", [""])[0]
+        return self.token is None or secrets.compare_digest(given, self.token)
+
+    def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
+        path, _, query = request.path.partition("?")
+        if path == "/ws":
+            origin, host = request.headers.get("Origin"), request.headers.get("Host")
+            if not self._token_ok(query) or origin != f"http://{host}":
+                self.refused += 1
+                log.warning("operator page: WebSocket refused (bad token or origin %r)", origin)
+                return _response(http.HTTPStatus.FORBIDDEN, b"forbidden\n", "text/plain")
+            return None
+        name = "index.html" if path == "/" else path.lstrip("/")
+        file = STATIC / name
+        if name == "index.html" and not self._token_ok(query):
+            self.refused += 1
+            return _response(http.HTTPStatus.FORBIDDEN, b"this page needs the token printed at start\n", "text/plain")
+        if "/" in name or file.suffix not in CONTENT_TYPES or not file.is_file():
+            return _response(http.HTTPStatus.NOT_FOUND, b"not found\n", "text/plain")
+        return _response(http.HTTPStatus.OK, file.read_bytes(), CONTENT_TYPES[file.suffix])
+
+    async def _handler(self, ws: ServerConnection) -> None:
+        if self._live is not None:
+            await self._live.close(1000, "another page took over")
+        self._live = ws
+        log.info("operator page connected from %s", ws.remote_address)
+        sender = asyncio.create_task(self._send(ws))
+        try:
+            async for raw in ws:
+                try:
+                    message = json.loads(raw)
+                except ValueError:
+                    continue
+                if isinstance(message, dict):
+                    self.hub.page_message(message, ws.latency / 2)
+                    self._input = True
+                    self._wake.set()
+        except ConnectionClosed:
+            pass
+        finally:
+            sender.cancel()
+            if self._live is ws:
+                self._live = None
+                self.hub.page_gone()
+                log.info("operator page disconnected")
+
+    async def _send(self, ws: ServerConnection) -> None:
+        loop = asyncio.get_running_loop()
+        version, scene = -1, (-1, -1)
+        next_status = next_panel = 0.0
+        try:
+            await ws.send(json.dumps({"type": "hello", **self.hub.hello()}))
+            while True:
+                try:
+                    await asyncio.wait_for(self._wake.wait(), STATUS_EVERY_S)
+                except TimeoutError:
+                    pass
+                self._wake.clear()
+                update = self.hub.view(version, scene)
+                if update is not None:
+                    version, view, frame = update
+                    if "scene" in view:
+                        scene = (view["actor"], view["episode"])
+                    await ws.send(json.dumps({"type": "view", **view}))
+                    if frame:
+                        await ws.send(frame)
+                now = loop.time()
+                if self._input or now >= next_status:
+                    self._input, next_status = False, now + STATUS_EVERY_S
+                    await ws.send(json.dumps({"type": "status", **self.hub.status()}))
+                if now >= next_panel:
+                    next_panel = now + PANEL_EVERY_S
+                    await ws.send(json.dumps({"type": "panel", **self.hub.panel()}))
+        except ConnectionClosed:
+            pass

@@ -1,0 +1,183 @@
+"""The operator's rules without a browser or a bus: queue, lease, hold, claims, keys; and the actor's Guidance
+talking to the real Operator through a plain function call, on a manual clock."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from actors.guidance import WAIT_POLL_S, Guidance
+from expert_service.backends import HeuristicExpert
+from expert_service.keymaps import keymap_for
+from expert_service.operator import Operator
+from protocol.messages import InterventionReply, InterventionRequest
+from protocol.operator import OperatorState
+
+OBS = np.array([0.1, 1.2, -0.3, -0.5, 0.05, 0.0, 0.0, 0.0], np.float32)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+        self.on_sleep = []
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, dt: float) -> None:
+        self.t += dt
+        for hook in self.on_sleep:
+            hook(self.t)
+
+
+def beat(op, clock, seconds, keys=()):
+    """The page's heartbeat every 0.1 s for ``seconds``."""
+    for _ in range(round(seconds / 0.1)):
+        clock.t += 0.1
+        op.page_input(keys)
+
+
+def request(actor=0, b=1.0, lam=0.5, step=0, held=False, episode=0, agent_action=1):
+    return InterventionRequest(actor_id=actor, episode=episode, step=step, obs=OBS, agent_action=agent_action,
+                               b=b, lam=lam, held=held, n_actions=4)
+
+
+def operator(clock, fallback=None, **kw):
+    args = dict(offer_timeout_s=1.0, lease_s=0.15, min_hold_s=1.0, pace_hz=50.0) | kw
+    return Operator(keymap_for("LunarLander-v3", 4), fallback, clock=clock, **args)
+
+
+def test_keymap_follows_the_set_of_held_keys():
+    lander = keymap_for("LunarLander-v3", 4)
+    assert lander.action([]) == 0 and lander.action(["ArrowUp"]) == 2 and lander.action(["w"]) == 2
+    assert lander.action(["ArrowUp", "ArrowLeft"]) == 1 and lander.action(["d", "ArrowUp"]) == 3
+    assert lander.action(["ArrowUp", "ArrowLeft", "d"]) == 0  # a set not in the map is the no-op
+    assert lander.action(["ArrowUp", "x"]) == 2               # unmapped keys do not count
+    cart = keymap_for("CartPole-v1", 2)
+    assert (cart.action(["a"]), cart.action(["ArrowRight"])) == (0, 1)
+    acro = keymap_for("Acrobot-v1", 3)
+    assert (acro.action([]), acro.action(["ArrowLeft"]), acro.action(["ArrowRight"])) == (1, 0, 2)
+    other = keymap_for("Taxi-v3", 6)
+    assert other.action(["5"]) == 5 and other.action(["7"]) == 0 and other.action(["5", "3"]) == 0
+
+
+def test_requests_queue_most_uncertain_first_and_one_actor_is_flown():
+    clock = Clock()
+    op = operator(clock)
+    op.page_input([])
+    assert op.answer(request(actor=0, b=0.7, lam=0.5)).wait
+    assert op.answer(request(actor=1, b=1.5, lam=0.5)).wait
+    assert [q["actor"] for q in op.snapshot()["queue"]] == [1, 0]
+    assert op.state() == (1, -1, True)                        # the head is the watched actor
+    clock.t += 0.1
+    op.page_input(["ArrowUp"])
+    flown = op.answer(request(actor=1, b=1.5, lam=0.5))
+    assert (flown.action, flown.intervene, flown.source, flown.hold, flown.pace_hz) == (2, True, "human", True, 50.0)
+    assert flown.latency_s == pytest.approx(0.1)
+    for _ in range(10):                                        # the other keeps asking and waiting ...
+        assert op.answer(request(actor=0, b=0.7, lam=0.5)).wait
+        clock.t += 0.1
+        op.page_input(["ArrowUp"])
+    late = op.answer(request(actor=0, b=0.7, lam=0.5))        # ... until its offer times out: the agent acts
+    assert (late.intervene, late.wait, late.latency_s) == (False, False, pytest.approx(1.1))
+    assert op.stats()["fallbacks"] == {"agent": 1} and op.stats()["human_answers"] == 1
+
+
+def test_no_key_while_flying_is_the_persons_no_op_and_control_returns_after_the_minimum_hold():
+    clock = Clock()
+    op = operator(clock)
+    op.page_input(["w"])
+    assert op.answer(request(step=0)).intervene               # holding a mapped key takes the offer at once
+    op.page_input([])
+    for step in range(1, 10):
+        clock.t += 0.1
+        op.page_input([])
+        answer = op.answer(request(step=step, b=0.1, lam=0.5, held=True))
+        assert (answer.action, answer.intervene, answer.source) == (0, True, "human")
+    clock.t += 0.11
+    op.page_input([])
+    back = op.answer(request(step=10, b=0.1, lam=0.5, held=True))
+    assert (back.intervene, back.hold, back.action) == (False, False, 1)
+    assert op.flying == -1 and op.ends["b < lambda"] == 1
+
+
+def test_a_stale_heartbeat_hands_control_back_at_once_and_drops_the_keys():
+    clock = Clock()
+    op = operator(clock, fallback=HeuristicExpert("LunarLander-v3").answer)
+    op.page_input(["ArrowUp"])
+    assert op.answer(request()).source == "human"
+    clock.t += 0.2                                             # > lease, no heartbeat
+    answer = op.answer(request(step=1, held=True))
+    assert (answer.source, answer.intervene) == ("heuristic", True)
+    assert op.held == frozenset() and op.ends["lease"] == 1 and op.state() == (-1, -1, False)
+
+
+def test_without_a_page_nothing_waits():
+    op = operator(Clock(), fallback=HeuristicExpert("LunarLander-v3").answer)
+    answer = op.answer(request())
+    assert (answer.wait, answer.source) == (False, "heuristic") and op.stats()["fallbacks"] == {"heuristic": 1}
+
+
+def test_space_claims_the_watched_actor_and_releases_it():
+    clock = Clock()
+    op = operator(clock)
+    op.page_watch(3)
+    op.page_input([" "])
+    assert op.state() == (3, 3, True)
+    held = op.answer(request(actor=3, b=0.0, lam=0.5, held=True))
+    assert (held.source, held.hold) == ("human", True)        # a claim ignores b < λ
+    beat(op, clock, 5.0)
+    assert op.answer(request(actor=3, step=1, b=0.0, lam=0.5, held=True)).intervene
+    op.page_input([" "])
+    assert op.state() == (3, -1, True) and op.ends["released"] == 1
+    assert not op.answer(request(actor=3, step=2, b=0.9, lam=0.5)).wait   # not offered again right away
+
+
+def answer_as_reply(answer) -> InterventionReply:
+    return InterventionReply(action=answer.action, intervene=answer.intervene, expert_id="0", source=answer.source,
+                             hold=answer.hold, pace_hz=answer.pace_hz, wait=answer.wait)
+
+
+def guided(clock, op, actor_id=0):
+    def ask(**fields):
+        return answer_as_reply(op.answer(InterventionRequest(actor_id=actor_id, n_actions=4, **fields)))
+
+    return Guidance(ask, clock, clock.sleep, 4, actor_id=actor_id)
+
+
+def test_guidance_waits_while_queued_then_follows_the_person_at_the_pace():
+    clock = Clock()
+    op = operator(clock)
+    guidance = guided(clock, op)
+    op.page_input([])
+    clock.on_sleep.append(lambda t: op.page_input(["ArrowUp"] if t >= 100.1 else []))
+    first = guidance.decide(OBS, 1.0, 0.5, True, 1, 0, 0)
+    assert first == (2, "human", False)
+    assert guidance.waits == pytest.approx(0.1 / WAIT_POLL_S, abs=1)
+    times = []
+    for step in range(1, 6):
+        decision = guidance.decide(OBS, 0.1, 0.5, False, 1, 0, step)   # b < λ: asked only because held
+        times.append(clock.t)
+        assert decision == (2, "human", True)
+    assert np.diff(times) == pytest.approx(1 / 50)
+    clock.on_sleep.clear()
+    clock.t += 1.0
+    op.page_input([])
+    assert guidance.decide(OBS, 0.1, 0.5, False, 1, 0, 6) == (1, "agent", True)   # min hold over: back
+    assert guidance.decide(OBS, 0.1, 0.5, False, 1, 0, 7) == (1, "agent", False)  # and no more asking
+
+
+def test_guidance_gives_up_a_wait_when_the_offer_times_out_and_asks_on_a_claim():
+    clock = Clock()
+    op = operator(clock, offer_timeout_s=0.5)
+    guidance = guided(clock, op, actor_id=2)
+    clock.on_sleep.append(lambda t: op.page_input([]))
+    op.page_input([])
+    assert guidance.decide(OBS, 1.0, 0.5, True, 1, 0, 0) == (1, "agent", False)
+    assert guidance.waits == pytest.approx(0.5 / WAIT_POLL_S, abs=1)
+    op.page_watch(2)
+    op.page_input([" "])
+    guidance.on_operator_state(OperatorState(operator_id="0", watch=2, claim=2, present=True))
+    assert guidance.decide(OBS, 0.0, 0.5, False, 1, 0, 1) == (0, "human", True)
+    guidance.on_operator_state(OperatorState(operator_id="0", watch=2, claim=1, present=True))
+    assert guidance.claimed is False
