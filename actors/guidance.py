@@ -68,11 +68,12 @@ class Guidance:
             delay = self.last_held_step + 1.0 / self.pace_hz - self.clock()
             if delay > 0:
                 self.sleep(delay)
+        asked = self.clock()
         reply = self._ask(obs, b, lam, agent_action, episode, step, held)
         self.held = reply is not None and reply.intervene and reply.hold
         if self.held:
             self.pace_hz = reply.pace_hz
-            self.last_held_step = self.clock()
+            self.last_held_step = asked if held else self.clock()
         if reply is None or not reply.intervene:
             return Decision(agent_action, "agent", held)
         return Decision(reply.action, reply.source, held)

@@ -167,7 +167,7 @@ class HumanBackend:
         values = {"human_answers": stats["human_answers"], "takeovers": stats["takeovers"],
                   "page_refused": self.page.refused}
         values.update({f"fallback_{k}": v for k, v in stats["fallbacks"].items()})
-        for name in ("wait", "key_to_env"):
+        for name in ("wait", "key_to_env", "heartbeat_gap"):
             values.update({f"{name}_{k}": v for k, v in stats[name].items()})
         return values
 

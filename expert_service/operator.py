@@ -5,14 +5,16 @@ Transport-free (times come from ``clock``); :mod:`expert_service.human` wires it
 - A takeover request (b ≥ λ, eq. 3) is queued as an *offer*, most uncertain first (b − λ), while the
   actor waits (``wait`` replies). The person takes the head offer by pressing a mapped key; an offer not
   taken within ``offer_timeout_s`` goes to the fallback (the agent, or a program), and nothing waits on
-  a person who is not there: with no fresh page heartbeat every request goes to the fallback at once.
+  a person who is not there: with no page heartbeat for PAGE_GONE_S every request goes to the
+  fallback at once.
 - One actor is flown at a time. Its every request gets the action of the keys held now (no key: the
   env's no-op, recorded as the person's) with ``hold``; a person already holding a mapped key when an
   offer arrives takes it at once, so the actor keeps asking and steps at
   ``pace_hz``. Control returns when b < λ once ``min_hold_s`` has passed, when the person presses
   Space, or at once when the page's heartbeat is older than the lease (never a stuck key).
 - Space on the watched actor claims it at will (a claim ends only by Space or the lease). An actor the
-  person released is not offered again for ``min_hold_s``.
+  person released, or lost by the lease, goes to the fallback for ``min_hold_s`` before it is offered
+  again.
 """
 
 from __future__ import annotations
@@ -34,6 +36,9 @@ log = logging.getLogger(__name__)
 
 STALE_OFFER_S = 0.5
 """An offer whose actor has not asked again for this long is gone (the actor moved on or died)."""
+PAGE_GONE_S = 1.0
+"""A page silent for this long is not there: requests go to the fallback at once. (Control needs the
+much shorter lease; a browser's timers can slip past the lease while the page is still there.)"""
 
 
 @dataclasses.dataclass
@@ -81,6 +86,7 @@ class Operator:
         self.ends: Counter[str] = Counter()
         self.wait_latency: deque[float] = deque(maxlen=10_000)
         self.key_latency: deque[float] = deque(maxlen=10_000)
+        self.beat_gaps: deque[float] = deque(maxlen=10_000)
 
     # ------------------------------------------------------------------ the page
     def page_input(self, keys: Iterable[str], transit_s: float = 0.0) -> None:
@@ -93,6 +99,8 @@ class Operator:
             pressed = held - self.held
             if self.keymap.action(held) != self.keymap.action(self.held):
                 self.key_changed, self.transit_s = now, transit_s
+            if self.beat is not None:
+                self.beat_gaps.append(now - self.beat)
             self.held, self.beat = held, now
             if " " in pressed:
                 self._space(now)
@@ -109,12 +117,17 @@ class Operator:
             self._expire(self.clock())
 
     def present(self, now: float) -> bool:
+        """A page is there and its heartbeat is within the lease: a person can hold control."""
         return self.beat is not None and now - self.beat <= self.lease_s
+
+    def page_there(self, now: float) -> bool:
+        return self.beat is not None and now - self.beat <= max(self.lease_s, PAGE_GONE_S)
 
     def _expire(self, now: float) -> None:
         if not self.present(now):
             self.held = frozenset()
             if self.flying >= 0:
+                self.released[self.flying] = now + self.min_hold_s
                 self._land("lease")
         for actor, offer in list(self.offers.items()):
             if now - offer.last > STALE_OFFER_S:
@@ -158,7 +171,7 @@ class Operator:
         with self._lock:
             now = self.clock()
             self._expire(now)
-            return self._watch(), self.flying if self.claimed else -1, self.present(now)
+            return self._watch(), self.flying if self.claimed else -1, self.page_there(now)
 
     # ------------------------------------------------------------------ the actors
     def answer(self, request: InterventionRequest) -> Answer:
@@ -171,7 +184,7 @@ class Operator:
                 return self._fly_step(request, now)
             if request.kind == "watch" or (request.held and request.b < request.lam):
                 return Answer(request.agent_action, False, "human")
-            if not self.present(now) or self.released.get(actor, -np.inf) > now:
+            if not self.page_there(now) or self.released.get(actor, -np.inf) > now:
                 return self._fall_back(request, 0.0)
             offer = self.offers.get(actor)
             if offer is None or (offer.request.episode, offer.request.step) != (request.episode, request.step):
@@ -216,7 +229,7 @@ class Operator:
             self._expire(now)
             offers = sorted(self.offers.values(), key=lambda o: (-o.priority, o.first))
             return {
-                "present": self.present(now), "watch": self._watch(), "flying": self.flying,
+                "present": self.page_there(now), "watch": self._watch(), "flying": self.flying,
                 "claimed": self.claimed, "action": self.keymap.action(self.held),
                 "held_s": now - self.flying_since if self.flying >= 0 else 0.0,
                 "queue": [{"actor": o.request.actor_id, "b": o.request.b, "lam": o.request.lam,
@@ -228,4 +241,5 @@ class Operator:
         with self._lock:
             return {"human_answers": self.human_answers, "takeovers": self.takeovers,
                     "fallbacks": dict(self.fallbacks), "ends": dict(self.ends),
-                    "wait": percentiles_ms(self.wait_latency), "key_to_env": percentiles_ms(self.key_latency)}
+                    "wait": percentiles_ms(self.wait_latency), "key_to_env": percentiles_ms(self.key_latency),
+                    "heartbeat_gap": percentiles_ms(self.beat_gaps)}

@@ -109,7 +109,9 @@ def test_a_stale_heartbeat_hands_control_back_at_once_and_drops_the_keys():
     clock.t += 0.2                                             # > lease, no heartbeat
     answer = op.answer(request(step=1, held=True))
     assert (answer.source, answer.intervene) == ("heuristic", True)
-    assert op.held == frozenset() and op.ends["lease"] == 1 and op.state() == (-1, -1, False)
+    assert op.held == frozenset() and op.ends["lease"] == 1 and op.state() == (-1, -1, True)
+    clock.t += 1.0                                             # silent for PAGE_GONE_S: no page any more
+    assert op.state() == (-1, -1, False)
 
 
 def test_without_a_page_nothing_waits():

@@ -1,0 +1,58 @@
+"""The operator page in headless Chromium flying one LunarLander actor: latencies, and docs/operator.png.
+
+Not a test: prints the request → answer wait and key → env latency (p50/p99) of a 2 s flight with
+ArrowUp held for the first second, and saves a screenshot taken mid-flight.
+Run: .venv/bin/python benchmarks/operator_page.py
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+
+from deploy.launcher import free_endpoint  # noqa: E402
+from operator_rig import chromium, operator_rig  # noqa: E402
+
+log = logging.getLogger("operator_page")
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.WARNING)
+    log.setLevel(logging.INFO)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        # a screenshot stalls the page's timers, so the lease is long enough to survive it
+        overrides = ["operator.lease_ms=3000", "operator.min_hold_s=2.0", "operator.offer_timeout_s=30"]
+        with operator_rig(free_endpoint(), f"bench-{uuid.uuid4().hex[:8]}", tmp, overrides) as rig, \
+                chromium(tmp / "profile") as browser:
+            page = browser.new_page()
+            page.goto(rig.url)
+            page.wait_for_selector("#conn:text('connected')")
+            actor = rig.actor(0, lambda step: (0.9, 0.35) if step == 0 else (0.1, 0.35), steps=1_000)
+            actor.start()
+            page.wait_for_selector("#alert.on")
+            time.sleep(0.5)
+            page.keyboard.down("ArrowUp")
+            time.sleep(0.8)
+            page.screenshot(path=str(ROOT / "docs" / "operator.png"))
+            time.sleep(0.2)
+            page.keyboard.up("ArrowUp")
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and rig.backend.operator.flying >= 0:
+                time.sleep(0.05)
+            stats = rig.backend.operator.stats()
+        log.info("human steps %d, takeovers %d", stats["human_answers"], stats["takeovers"])
+        for name in ("wait", "key_to_env", "heartbeat_gap"):
+            log.info("%s: %s", name, {k: round(v, 2) for k, v in stats[name].items()})
+        log.info("screenshot: %s", ROOT / "docs" / "operator.png")
+
+
+if __name__ == "__main__":
+    main()

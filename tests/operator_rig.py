@@ -1,0 +1,145 @@
+"""A real operator setup on loopback for tests and the benchmark: router, human backend, page, Chromium.
+
+The actor side is a real LunarLander env stepped through Guidance, a real ExpertClient and a real
+OperatorLink; only b and λ are scripted (the Q-network's uncertainty), so a test decides when the
+agent asks for help.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import gymnasium as gym
+import zenoh
+
+from actors.expert_client import ExpertClient
+from actors.guidance import Decision, Guidance
+from actors.operator_link import OperatorLink
+from expert_service.dataset import AnswerRecorder
+from expert_service.human import HumanBackend
+from expert_service.service import ExpertService
+from protocol.config import load_config
+from protocol.keys import Keys
+from protocol.transport import session_config, wait_alive
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+AGENT_ACTION = 1
+TEST_LEASE_MS = 500
+"""The page's lease in these tests: on a shared 2-core machine Chromium's 50 ms heartbeat timer slipped
+past 150 ms mid-flight; the lease rule itself is unit-tested on a manual clock (test_operator.py)."""
+
+
+class Rig:
+    def __init__(self, endpoint: str, run_id: str, run_dir: Path, overrides: list[str]) -> None:
+        self.endpoint, self.keys, self.run_dir = endpoint, Keys(run_id), run_dir
+        self.cfg = load_config(None, ['operator.http="127.0.0.1:0"', f"operator.lease_ms={TEST_LEASE_MS}", *overrides])
+        self.sessions: list[zenoh.Session] = []
+        self.router = self.client(mode="router")
+        self.backend = HumanBackend(self.cfg, self.client(), self.keys, "0", seed=0)
+        self.recorder_path = run_dir / "expert" / "0.msgpack"
+        self.service = ExpertService(self.sessions[-1], self.keys, self.backend, "0", AnswerRecorder(self.recorder_path))
+        self.url = self.backend.start()
+        self.actors: list[ScriptedActor] = []
+
+    def client(self, mode: str = "client") -> zenoh.Session:
+        conf = session_config(mode, listen=[self.endpoint]) if mode == "router" else session_config(
+            mode, connect=[self.endpoint])
+        self.sessions.append(zenoh.open(conf))
+        return self.sessions[-1]
+
+    def actor(self, actor_id: int, script: Callable[[int], tuple[float, float]], steps: int) -> "ScriptedActor":
+        session = self.client()
+        assert wait_alive(session, self.keys.alive("expert", "0"), timeout=10)
+        actor = ScriptedActor(session, self.keys, actor_id, script, steps)
+        self.actors.append(actor)
+        return actor
+
+    def close(self) -> None:
+        for actor in self.actors:
+            actor.stop.set()
+        for actor in self.actors:
+            actor.join(10)
+            actor.close()
+        self.service.close()
+        self.backend.close()
+        for session in reversed(self.sessions):
+            session.close()
+
+
+class ScriptedActor(threading.Thread):
+    """Steps LunarLander as an actor would: ``script(step) -> (b, λ)``; the agent's action is always 1."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, actor_id: int,
+                 script: Callable[[int], tuple[float, float]], steps: int) -> None:
+        super().__init__(daemon=True)
+        self.actor_id, self.script, self.steps = actor_id, script, steps
+        self.env = gym.make("LunarLander-v3")
+        self.client = ExpertClient(session, keys.expert_act, timeout_s=1.0, n_actions=4)
+        self.guidance = Guidance(functools.partial(self.client.ask, actor_id), time.monotonic, time.sleep, 4,
+                                 actor_id=actor_id)
+        self.link = OperatorLink(session, keys, actor_id, self.env, "LunarLander-v3", time.monotonic,
+                                 [self.guidance.on_operator_state])
+        self.decisions: list[tuple[float, Decision]] = []
+        self.stop = threading.Event()
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            obs, _ = self.env.reset(seed=self.actor_id)
+            episode, t, ret = 0, 0, 0.0
+            for step in range(self.steps):
+                if self.stop.is_set():
+                    return
+                b, lam = self.script(step)
+                decision = self.guidance.decide(obs, b, lam, b >= lam, AGENT_ACTION, episode, t)
+                self.decisions.append((time.monotonic(), decision))
+                obs, reward, terminated, truncated, _ = self.env.step(decision.action)
+                ret += float(reward)
+                t += 1
+                self.link.publish(episode, t, obs, b, lam, decision.source, decision.action, float(reward), ret)
+                if terminated or truncated:
+                    obs, _ = self.env.reset()
+                    episode, t, ret = episode + 1, 0, 0.0
+                if decision.source == "agent":
+                    time.sleep(0.005)
+        except BaseException as exc:  # surfaced by the test that joins this thread
+            self.error = exc
+
+    def sources(self) -> list[str]:
+        return [d.source for _, d in self.decisions]
+
+    def close(self) -> None:
+        self.link.close()
+        self.client.close()
+        self.env.close()
+
+
+@contextlib.contextmanager
+def operator_rig(endpoint: str, run_id: str, run_dir: Path, overrides: list[str] = ()) -> Iterator[Rig]:
+    rig = Rig(endpoint, run_id, run_dir, list(overrides))
+    try:
+        yield rig
+    finally:
+        rig.close()
+
+
+@contextlib.contextmanager
+def chromium(user_data_dir: Path) -> Iterator:
+    """A fresh headless Chromium context (the system's browser; Playwright never downloads one)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        context = p.chromium.launch_persistent_context(
+            str(user_data_dir), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS,
+            viewport={"width": 1320, "height": 900})
+        try:
+            yield context
+        finally:
+            context.close()
