@@ -17,8 +17,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
-from deploy.launcher import free_endpoint  # noqa: E402
 from operator_rig import chromium, operator_rig  # noqa: E402
+
+from deploy.launcher import free_endpoint  # noqa: E402
 
 log = logging.getLogger("operator_page")
 

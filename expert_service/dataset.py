@@ -12,9 +12,8 @@ from typing import NamedTuple
 import msgpack
 import numpy as np
 
-from protocol.messages import InterventionRequest
-
 from expert_service.backends import Answer
+from protocol.messages import InterventionRequest
 
 
 class ExpertDataset(NamedTuple):

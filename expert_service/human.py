@@ -14,18 +14,17 @@ from collections.abc import Callable
 import gymnasium as gym
 import zenoh
 
+from expert_service.backends import Answer, make_expert
+from expert_service.keymaps import keymap_for
+from expert_service.operator import Operator
+from expert_service.panel import Panel
+from expert_service.web import OperatorPage
 from protocol.codec import encode
 from protocol.config import Config
 from protocol.keys import Keys
 from protocol.messages import EpisodeSummary, InterventionRequest, Metrics
 from protocol.operator import ActorView, OperatorState
 from protocol.transport import Inbox
-
-from expert_service.backends import Answer, make_expert
-from expert_service.keymaps import keymap_for
-from expert_service.operator import Operator
-from expert_service.panel import Panel
-from expert_service.web import OperatorPage
 
 log = logging.getLogger(__name__)
 

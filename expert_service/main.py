@@ -8,15 +8,14 @@ from pathlib import Path
 
 import zenoh
 
+from expert_service.backends import make_expert
+from expert_service.dataset import AnswerRecorder
+from expert_service.service import ExpertService
 from protocol.codec import encode
 from protocol.config import Config
 from protocol.keys import Keys
 from protocol.messages import Control, Metrics
 from protocol.transport import Inbox, session_config, stop_on_signals
-
-from expert_service.backends import make_expert
-from expert_service.dataset import AnswerRecorder
-from expert_service.service import ExpertService
 
 log = logging.getLogger(__name__)
 

@@ -27,10 +27,9 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
-from protocol.messages import InterventionRequest
-
 from expert_service.backends import Answer
 from expert_service.keymaps import KeyMap, canonical
+from protocol.messages import InterventionRequest
 
 log = logging.getLogger(__name__)
 

@@ -9,7 +9,8 @@ from protocol.messages import EpisodeSummary, Metrics
 
 PLOTTED_EPISODES = 2_000
 RECENT_EPISODES = 50
-LEARNER_VALUES = ("env_steps", "updates", "updates_per_s", "weight_version", "recent_return", "last_eval", "replay_human_fraction")
+LEARNER_VALUES = ("env_steps", "updates", "updates_per_s", "weight_version", "recent_return", "last_eval",
+                  "replay_expert_fraction")
 
 
 class Panel:
@@ -31,7 +32,7 @@ class Panel:
             self.episodes += 1
             self.steps += summary.length
             self.expert_steps += summary.expert_steps
-            self.wins += summary.outcome == "win"
+            self.wins += summary.outcome == "success"
             self.env_steps[summary.actor_id] = summary.env_steps
             self.returns.append((sum(self.env_steps.values()), summary.ret))
             self.recent.append((summary.expert_steps, summary.length))

@@ -10,12 +10,11 @@ import time
 
 import zenoh
 
+from expert_service.backends import Backend
+from expert_service.dataset import AnswerRecorder
 from protocol.codec import ProtocolError, decode, encode
 from protocol.keys import Keys
 from protocol.messages import InterventionReply, InterventionRequest
-
-from expert_service.backends import Backend
-from expert_service.dataset import AnswerRecorder
 
 log = logging.getLogger(__name__)
 

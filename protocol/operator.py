@@ -23,12 +23,12 @@ MAX_FRAME_BYTES = 1 << 20
 class ActorView(Message):
     """What one actor shows the operator: its state at ``step`` of ``episode``.
 
-    ``source`` says who chose the last step's ``action`` (one of :data:`protocol.messages.SOURCES`;
-    ``action`` is -1 before an episode's first step), ``reward`` is that step's reward and ``ret`` the episode's return so far. ``frame`` is a JPEG of
-    the env's ``rgb_array`` rendering for envs the page cannot draw (empty otherwise). ``scene`` is
-    env-specific static drawing data, sent on an episode's first view and whenever watching starts
-    (empty otherwise); LunarLander's names the world size, the helipad and the terrain polyline
-    (``world_w``, ``world_h``, ``helipad_x1``, ``helipad_x2``, ``helipad_y``, ``ground_x<i>``,
+    ``source`` says who chose the last step's ``action`` (one of :data:`protocol.messages.SOURCES`; ``action``
+    is -1 before an episode's first step), ``reward`` is that step's reward and ``ret`` the episode's return
+    so far. ``frame`` is a JPEG of the env's ``rgb_array`` rendering for envs the page cannot draw (empty
+    otherwise). ``scene`` is env-specific static drawing data, sent on an episode's first view and whenever
+    watching starts (empty otherwise); LunarLander's names the world size, the helipad and the terrain
+    polyline (``world_w``, ``world_h``, ``helipad_x1``, ``helipad_x2``, ``helipad_y``, ``ground_x<i>``,
     ``ground_y<i>``).
     """
 

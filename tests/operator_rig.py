@@ -8,7 +8,6 @@ agent asks for help.
 from __future__ import annotations
 
 import contextlib
-import functools
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -25,6 +24,7 @@ from expert_service.human import HumanBackend
 from expert_service.service import ExpertService
 from protocol.config import load_config
 from protocol.keys import Keys
+from protocol.messages import InterventionRequest
 from protocol.transport import session_config, wait_alive
 
 CHROMIUM = "/usr/bin/chromium"
@@ -54,7 +54,7 @@ class Rig:
         self.sessions.append(zenoh.open(conf))
         return self.sessions[-1]
 
-    def actor(self, actor_id: int, script: Callable[[int], tuple[float, float]], steps: int) -> "ScriptedActor":
+    def actor(self, actor_id: int, script: Callable[[int], tuple[float, float]], steps: int) -> ScriptedActor:
         session = self.client()
         assert wait_alive(session, self.keys.alive("expert", "0"), timeout=10)
         actor = ScriptedActor(session, self.keys, actor_id, script, steps)
@@ -82,8 +82,8 @@ class ScriptedActor(threading.Thread):
         self.actor_id, self.script, self.steps = actor_id, script, steps
         self.env = gym.make("LunarLander-v3")
         self.client = ExpertClient(session, keys.expert_act, timeout_s=1.0, n_actions=4)
-        self.guidance = Guidance(functools.partial(self.client.ask, actor_id), time.monotonic, time.sleep, 4,
-                                 actor_id=actor_id)
+        ask = lambda **fields: self.client.ask(InterventionRequest(actor_id=actor_id, n_actions=4, **fields))
+        self.guidance = Guidance(ask, time.monotonic, time.sleep, 4, actor_id=actor_id)
         self.link = OperatorLink(session, keys, actor_id, self.env, "LunarLander-v3", time.monotonic,
                                  [self.guidance.on_operator_state])
         self.decisions: list[tuple[float, Decision]] = []

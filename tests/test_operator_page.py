@@ -10,10 +10,10 @@ import time
 
 import pytest
 import websockets.sync.client
+from operator_rig import chromium, operator_rig
 from websockets.exceptions import InvalidStatus
 
 from expert_service.dataset import load_dataset
-from operator_rig import chromium, operator_rig
 
 pytestmark = pytest.mark.system
 
