@@ -2,19 +2,22 @@
 and from each env step the transitions and, at an episode's end, its summary.
 
 One step: M+1 batched forward passes of the broadcast weights → b (eq. 1) → the expert is asked when
-the method says so (b ≥ λ, eq. 3; or every step for a watching expert) → ε-exploration on the agent's
+the method says so (b ≥ λ, eq. 3; every step for a watching expert, or while a person holds
+control: actors/guidance.py) → ε-exploration on the agent's
 steps → the caller runs ``env.step`` → :meth:`ActorCore.observe` completes the n-step return of step
 t − n + 1 (eq. 4's tuple) and counts the episode.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
 
 from actors.control import ControlTransfer
+from actors.guidance import Ask, Guidance
 from actors.nstep import NStepReturns
 from actors.policy import NumpyQNetwork
 from actors.uncertainty import decision_uncertainty
@@ -23,15 +26,12 @@ from protocol.envs import outcome_rule
 from protocol.messages import (
     SOURCES,
     EpisodeSummary,
-    InterventionReply,
     InterventionRequest,
     PolicyWeights,
     Transition,
     wire_lambda,
 )
 from protocol.schedule import linear_schedule
-
-Ask = Callable[[InterventionRequest], "InterventionReply | None"]
 
 
 class Decision(NamedTuple):
@@ -52,13 +52,16 @@ class ActorCore:
     """One training actor's algorithm: eqs. 1-4, exploration, episode accounting; no env, no bus.
 
     ``ask`` sends an intervention request to the expert and returns its reply, or None when none came
-    in time (the agent then acts); it is None for a method without an expert.
+    in time (the agent then acts); it is None for a method without an expert. The expert's steps go
+    through :class:`~actors.guidance.Guidance` (a person may hold control, make the actor wait for them,
+    and pace it), which sleeps with ``sleep`` on ``clock``.
     """
 
-    def __init__(self, cfg: Config, actor_id: int, obs_dim: int, n_actions: int, ask: Ask | None) -> None:
+    def __init__(self, cfg: Config, actor_id: int, obs_dim: int, n_actions: int, ask: Ask | None,
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
         self.cfg, self.actor_id, self.obs_dim, self.n_actions = cfg, actor_id, obs_dim, n_actions
         self.query = cfg.method.query
-        self.ask = ask if self.query != "none" else None
+        self.guidance = Guidance(ask, clock, sleep, actor_id) if ask is not None and self.query != "none" else None
         self.rng = np.random.default_rng(cfg.actor_seed(actor_id))
         n, c = cfg.run.actors, cfg.control
         self.control = ControlTransfer(c.mode, c.threshold, c.rate_start, c.rate_end, c.rate_decay_steps,
@@ -90,22 +93,26 @@ class ActorCore:
         agent_action = int(np.argmax(q_det))
         b = decision_uncertainty(q_mc, agent_action, u.scalar, u.tau_inv)
         t = self.global_step
-        if self.ask is not None:
+        if self.guidance is not None:
             asks = self.control.budget_left if self.query == "watch" else self.control.expert_acts(b, t)
-            reply = self.ask(self._request(obs, agent_action, b)) if asks else None
-            takes_over = reply is not None and reply.intervene
-            self.control.record_step(takes_over)
-            if takes_over:
+            reply = self.guidance.decide(self._request(obs, agent_action, b), asks)
+            self.control.record_step(reply is not None)
+            if reply is not None:
                 return Decision(reply.action, b, reply.source, agent_action)
         e = self.cfg.exploration
         if self.rng.random() < linear_schedule(e.eps_start, e.eps_end, e.eps_decay_steps, t):
             return Decision(int(self.rng.integers(self.n_actions)), b, "agent", agent_action)
         return Decision(agent_action, b, "agent", agent_action)
 
+    @property
+    def lam(self) -> float:
+        """The λ of the last decision (eq. 3)."""
+        return self.control.last_lambda
+
     def _request(self, obs: np.ndarray, agent_action: int, b: float) -> InterventionRequest:
         return InterventionRequest(actor_id=self.actor_id, episode=self.episodes, step=self.ep_len,
                                    obs=np.asarray(obs, np.float32), agent_action=agent_action, b=float(b),
-                                   lam=wire_lambda(self.control.last_lambda), held=False, n_actions=self.n_actions,
+                                   lam=wire_lambda(self.lam), held=False, n_actions=self.n_actions,
                                    kind=self.query)
 
     def observe(self, obs: np.ndarray, decision: Decision, reward: float, next_obs: np.ndarray, terminated: bool,

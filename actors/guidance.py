@@ -6,13 +6,13 @@ and ``sleep`` are time.monotonic and time.sleep in an actor, and fakes in tests.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
-from typing import NamedTuple
 
 import numpy as np
 
-from protocol.messages import InterventionReply
+from protocol.messages import InterventionReply, InterventionRequest
 from protocol.operator import OperatorState
 
 log = logging.getLogger(__name__)
@@ -23,17 +23,7 @@ MAX_WAIT_S = 60.0
 """The actor's own limit on a queued request, in case a backend never ends its wait (it should, with a
 fallback answer after its offer timeout)."""
 
-Ask = Callable[..., InterventionReply | None]
-"""``ask(episode=, step=, obs=, agent_action=, b=, lam=, held=)``: ExpertClient.ask with the actor id bound."""
-
-
-class Decision(NamedTuple):
-    """The step's action; ``source`` is who chose it (protocol.messages.SOURCES); ``held``: the actor asked
-    because the expert kept control or the operator claimed it, not because of eq. 3."""
-
-    action: int
-    source: str
-    held: bool
+Ask = Callable[[InterventionRequest], "InterventionReply | None"]
 
 
 class Guidance:
@@ -42,12 +32,11 @@ class Guidance:
 
     A reply with ``hold`` makes the next step ask with ``held=True`` whatever b is; ``pace_hz`` spaces
     consecutive held steps at least 1/pace_hz apart (the actor never waits on the browser, only on its
-    own clock). A missing or invalid reply, or ``intervene=False``, leaves the agent's action.
+    own clock). A missing reply, or ``intervene=False``, leaves the step to the agent.
     """
 
-    def __init__(self, ask: Ask, clock: Callable[[], float], sleep: Callable[[float], None], n_actions: int,
-                 *, actor_id: int) -> None:
-        self.ask, self.clock, self.sleep, self.n_actions, self.actor_id = ask, clock, sleep, n_actions, actor_id
+    def __init__(self, ask: Ask, clock: Callable[[], float], sleep: Callable[[float], None], actor_id: int) -> None:
+        self.ask, self.clock, self.sleep, self.actor_id = ask, clock, sleep, actor_id
         self.held = False
         self.claimed = False
         self.pace_hz = 0.0
@@ -58,39 +47,37 @@ class Guidance:
         """Called on every OperatorState (any thread): a claim on this actor makes it ask every step."""
         self.claimed = state.claim == self.actor_id
 
-    def decide(self, obs: np.ndarray, b: float, lam: float, wants_expert: bool, agent_action: int,
-               episode: int, step: int) -> Decision:
-        """The action of one step. ``wants_expert`` is eq. 3's verdict (b ≥ λ and budget left)."""
-        held = self.held or self.claimed
+    @property
+    def holding(self) -> bool:
+        """The expert keeps control (or the operator claims this actor): the next step asks whatever b is."""
+        return self.held or self.claimed
+
+    def decide(self, request: InterventionRequest, wants_expert: bool) -> InterventionReply | None:
+        """The reply whose expert acts this step, or None when the agent does. ``wants_expert`` is eq. 3's
+        verdict (b ≥ λ and budget left, or a watching expert); ``request`` says ``held=False``."""
+        held = self.holding
         if not (wants_expert or held):
-            return Decision(agent_action, "agent", False)
+            return None
         if held and self.pace_hz > 0:
             delay = self.last_held_step + 1.0 / self.pace_hz - self.clock()
             if delay > 0:
                 self.sleep(delay)
         asked = self.clock()
-        reply = self._ask(obs, b, lam, agent_action, episode, step, held)
+        reply = self._ask(dataclasses.replace(request, held=held))
         self.held = reply is not None and reply.intervene and reply.hold
         if self.held:
             self.pace_hz = reply.pace_hz
             self.last_held_step = asked if held else self.clock()
-        if reply is None or not reply.intervene:
-            return Decision(agent_action, "agent", held)
-        return Decision(reply.action, reply.source, held)
+        return reply if reply is not None and reply.intervene else None
 
-    def _ask(self, obs: np.ndarray, b: float, lam: float, agent_action: int, episode: int, step: int,
-             held: bool) -> InterventionReply | None:
+    def _ask(self, request: InterventionRequest) -> InterventionReply | None:
         deadline = self.clock() + MAX_WAIT_S
         while True:
-            reply = self.ask(episode=episode, step=step, obs=obs, agent_action=agent_action, b=b, lam=lam, held=held)
+            reply = self.ask(request)
             if reply is None or not reply.wait:
-                break
+                return reply
             if self.clock() >= deadline:
                 log.warning("actor %d: request still queued after %.0f s; the agent acts", self.actor_id, MAX_WAIT_S)
                 return None
             self.waits += 1
             self.sleep(WAIT_POLL_S)
-        if reply is not None and reply.action >= self.n_actions:
-            log.warning("actor %d: expert action %d of %d actions", self.actor_id, reply.action, self.n_actions)
-            return None
-        return reply

@@ -2,7 +2,8 @@
 
 One pass: apply the newest weights → wait for a rate-limiter credit → ``core.select`` → ``env.step`` →
 ``core.observe`` → its transitions join the outbox (chunked, resent until acknowledged) and a finished
-episode's summary goes out.
+episode's summary goes out. With a person as the expert (``expert.backend = "human"``) the actor also
+owns an :class:`OperatorLink`: it learns the operator's state and shows its steps while watched.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from actors.core import ActorCore
 from actors.env import make_env
 from actors.expert_client import ExpertClient
 from actors.node import ActorNode
+from actors.operator_link import OperatorLink, operator_render_mode
 from actors.outbox import Outbox
 from protocol.codec import encode
 from protocol.config import Config
@@ -31,11 +33,14 @@ class TrainingActor:
     def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, actor_id: int, stop: threading.Event) -> None:
         self.cfg, self.session, self.keys, self.actor_id, self.stop = cfg, session, keys, actor_id, stop
         self.node = ActorNode(session, keys, actor_id, "actor")
-        self.env = make_env(cfg.run.env_id)
+        human = cfg.method.uses_expert and cfg.expert.backend == "human"
+        self.env = make_env(cfg.run.env_id, render_mode=operator_render_mode(cfg.run.env_id, human))
         obs_dim, n_actions = int(self.env.observation_space.shape[0]), int(self.env.action_space.n)
         self.expert = (ExpertClient(session, keys.expert_act, cfg.control.query_timeout_s, n_actions)
                        if cfg.method.uses_expert else None)
         self.core = ActorCore(cfg, actor_id, obs_dim, n_actions, self.expert.ask if self.expert else None)
+        self.link = (OperatorLink(session, keys, actor_id, self.env, cfg.run.env_id, time.monotonic,
+                                  [self.core.guidance.on_operator_state]) if human else None)
         n = cfg.run.actors
         self.budget_steps = cfg.run.steps // n + (1 if actor_id < cfg.run.steps % n else 0)
         self.publisher = session.declare_publisher(keys.transitions(actor_id), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -107,10 +112,14 @@ class TrainingActor:
             self._apply_weights()
             if not self._wait_credit():
                 break
+            episode, t = core.episodes, core.ep_len
             decision = core.select(obs)
             next_obs, reward, terminated, truncated, _ = self.env.step(decision.action)
             rows, summary = core.observe(obs, decision, float(reward), next_obs, terminated, truncated)
             self.outbox.add(rows)
+            if self.link is not None:
+                self.link.publish(episode, t + 1, next_obs, decision.b, core.lam, decision.source, decision.action,
+                                  float(reward), summary.ret if summary is not None else core.ep_return)
             obs = next_obs
             if summary is not None:
                 self.session.put(episode_key, encode(summary))
@@ -126,7 +135,8 @@ class TrainingActor:
 
     @property
     def protocol_errors(self) -> int:
-        return self.node.protocol_errors + (self.expert.protocol_errors if self.expert else 0)
+        return (self.node.protocol_errors + (self.expert.protocol_errors if self.expert else 0)
+                + (self.link.protocol_errors if self.link else 0))
 
     def _drain(self) -> None:
         """Flush the last chunk and resend until the learner has acknowledged every chunk."""
@@ -141,6 +151,8 @@ class TrainingActor:
         log.warning("actor %d: %d chunks never acknowledged", self.actor_id, len(self.outbox.unacked))
 
     def close(self) -> None:
+        if self.link is not None:
+            self.link.close()
         if self.expert is not None:
             self.expert.close()
         self.publisher.undeclare()

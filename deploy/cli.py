@@ -6,6 +6,7 @@ Role subcommands import only their own package, so an actor process never loads 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 import time
@@ -41,7 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(run_id=None)
     run.add_argument("--env", help="gymnasium env id with discrete actions (run.env_id)")
     run.add_argument("--algo", choices=ALGOS, help="run.algo")
-    run.add_argument("--expert", choices=EXPERTS, help="expert.backend")
+    run.add_argument("--expert", choices=EXPERTS, help="expert.backend (human: a person at the operator page)")
+    run.add_argument("--http", metavar="HOST:PORT", help="operator.http: where the human backend serves its page")
+    run.add_argument("--guidance", nargs="+", metavar="FILE", type=lambda p: str(Path(p).resolve()),
+                     help="run.guidance: guidance datasets of earlier runs to preload as expert rows")
     run.add_argument("--actors", type=int, help="run.actors")
     run.add_argument("--steps", type=int, help="total env steps over all actors (run.steps)")
     run.add_argument("--seed", type=int, help="run.seed")
@@ -102,12 +106,12 @@ def _flag_overrides(args: argparse.Namespace, flags: dict[str, str]) -> list[str
     for flag, key in flags.items():
         value = getattr(args, flag, None)
         if value is not None:
-            out.append(f'{key}="{value}"' if isinstance(value, str) else f"{key}={value}")
+            out.append(f"{key}={json.dumps(value)}" if isinstance(value, (str, list)) else f"{key}={value}")
     return out
 
 
 RUN_FLAGS = {"env": "run.env_id", "algo": "run.algo", "expert": "expert.backend", "actors": "run.actors",
-             "steps": "run.steps", "seed": "run.seed"}
+             "steps": "run.steps", "seed": "run.seed", "http": "operator.http", "guidance": "run.guidance"}
 EXPERT_FLAGS = {"backend": "expert.backend", "http": "operator.http"}
 
 

@@ -176,6 +176,9 @@ class Launcher:
         if self.cfg.method.uses_expert:
             expert = self._spawn("expert", "0", self._argv("expert", "--id", "0", "--run-dir", str(self.run_dir)))
             self._await_alive(session, self.keys.alive("expert", "0"), expert)
+            if self.cfg.expert.backend == "human":
+                url = (self.run_dir / "expert" / "0.url").read_text().strip()
+                log.info("operator page: %s  (open it in a browser to fly the actors that ask for help)", url)
         self._spawn("evaluator", "eval", self._argv("actor", "--eval"))
         for i in range(self.cfg.run.actors):
             self._spawn("actor", str(i), self._argv("actor", "--id", str(i)))

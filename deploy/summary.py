@@ -9,6 +9,25 @@ from protocol.config import Config
 from protocol.envs import OUTCOMES
 
 
+def expert_summary(run_dir: Path) -> dict:
+    """What the expert services say about themselves at exit (``expert/<id>.stats.json``): answers, a
+    person's answers, fallbacks by source, the response latency (request → answer, a person's wait)
+    and the key → env latency, p50/p99 in ms (latencies of expert "0", the one a local run starts)."""
+    experts = {p.name.removesuffix(".stats.json"): json.loads(p.read_text())
+               for p in sorted((run_dir / "expert").glob("*.stats.json"))}
+    fallbacks: dict[str, int] = {}
+    for values in experts.values():
+        for key, n in values.items():
+            if key.startswith("fallback_"):
+                fallbacks[key.removeprefix("fallback_")] = fallbacks.get(key.removeprefix("fallback_"), 0) + int(n)
+    first = experts.get("0", {})
+    latency = {name: {q: first[f"{name}_{q}_ms"] for q in ("p50", "p99") if f"{name}_{q}_ms" in first}
+               for name in ("wait", "key_to_env")}
+    return {"answers": sum(int(v.get("answers", 0)) for v in experts.values()),
+            "human_answers": sum(int(v.get("human_answers", 0)) for v in experts.values()),
+            "fallbacks": fallbacks, "response_latency_ms": latency["wait"], "key_to_env_ms": latency["key_to_env"]}
+
+
 def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, launcher_errors: int,
                   wall_seconds: float, failure: str | None, interrupted: bool) -> dict:
     """Merge the learner's stats, every process's record and the roles' last metrics."""
@@ -30,6 +49,9 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "episodes": stats.get("episodes", 0),
         "outcomes": stats.get("outcomes", dict.fromkeys(OUTCOMES, 0)),
         "steps_by_source": stats.get("steps_by_source", {}),
+        "expert": expert_summary(run_dir),
+        "preloaded_expert_rows": stats.get("preloaded_expert_rows", 0),
+        "guidance": stats.get("guidance"),
         "solve_threshold": stats.get("solve_threshold"),
         "transitions": stats.get("transitions", {"sent": 0, "stored": 0, "lost": 0, "duplicated": 0}),
         "protocol_errors": stats.get("learner_protocol_errors", 0) + role_errors + launcher_errors,
@@ -47,6 +69,26 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
     }
 
 
+def _percentiles(latency: dict) -> str:
+    return f"p50 {latency['p50']:.0f} ms, p99 {latency['p99']:.0f} ms" if latency else "-"
+
+
+def operator_rows(summary: dict) -> list[tuple[str, str]]:
+    """The table's rows about a person as the expert and the guidance datasets (none if not used)."""
+    rows = []
+    if summary["config"]["expert"]["backend"] == "human":
+        e = summary["expert"]
+        rows += [("human answers", f"{e['human_answers']:,}"),
+                 ("fallbacks", ", ".join(f"{k} {v:,}" for k, v in e["fallbacks"].items()) or "none"),
+                 ("response latency", _percentiles(e["response_latency_ms"])),
+                 ("key to env", _percentiles(e["key_to_env_ms"]))]
+    if summary.get("preloaded_expert_rows"):
+        rows.append(("preloaded expert rows", f"{summary['preloaded_expert_rows']:,}"))
+    if summary.get("guidance"):
+        rows.append(("guidance dataset", f"{summary['guidance']['rows']:,} rows in {summary['guidance']['path']}"))
+    return rows
+
+
 def format_table(summary: dict) -> str:
     t, o, final = summary["transitions"], summary["outcomes"], summary["final_eval"]
     rows = [
@@ -56,6 +98,7 @@ def format_table(summary: dict) -> str:
         ("expert steps", f"{summary['expert_steps']:,} ({100 * summary['expert_share']:.1f}%)"),
         ("episodes", f"{summary['episodes']:,}  " + " / ".join(f"{k} {v}" for k, v in o.items())),
         ("steps by source", ", ".join(f"{k} {v:,}" for k, v in summary["steps_by_source"].items()) or "-"),
+        *operator_rows(summary),
         ("transitions", f"sent {t['sent']:,}  stored {t['stored']:,}  lost {t['lost']}  duplicated {t['duplicated']}"),
         ("learner updates", f"{summary['learner_updates']:,}  (weight version {summary['weight_version']})"),
         ("protocol errors", str(summary["protocol_errors"])),

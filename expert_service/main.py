@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import zlib
 from pathlib import Path
@@ -32,22 +33,27 @@ def main(cfg: Config, run_id: str, connect: list[str], expert_id: str = "0", run
             from expert_service.human import HumanBackend
 
             backend = HumanBackend(cfg, session, keys, expert_id, seed)
-            log.info("operator page for run %s: %s", run_id, backend.start())
+            url = backend.start()
+            log.info("operator page for run %s: %s", run_id, url)
+            if run_dir:
+                (Path(run_dir) / "expert" / f"{expert_id}.url").write_text(url + "\n")
         else:
             backend = make_expert(e.backend, cfg.run.env_id, e.delay_steps, e.wrong_rate, seed)
         service = ExpertService(session, keys, backend, expert_id, recorder)
         control = session.declare_subscriber(
             keys.control, Inbox(Control, lambda msg: msg.command == "shutdown" and stop.set()))
         log.info("expert %s (%s) serving %s", expert_id, backend.name, keys.expert_act)
+        values = lambda: {"answers": service.answers, "interventions": service.interventions,
+                          "protocol_errors": service.protocol_errors, **backend.metrics()}
         try:
             while not stop.wait(cfg.transport.metrics_every_s):
-                session.put(keys.metrics("expert", expert_id), encode(Metrics(
-                    role="expert", id=expert_id,
-                    values={"answers": service.answers, "interventions": service.interventions,
-                            "protocol_errors": service.protocol_errors, **backend.metrics()})))
+                session.put(keys.metrics("expert", expert_id), encode(Metrics(role="expert", id=expert_id,
+                                                                              values=values())))
         finally:
             control.undeclare()
             service.close()
             backend.close()
+            if run_dir:
+                (Path(run_dir) / "expert" / f"{expert_id}.stats.json").write_text(json.dumps(values(), indent=2))
     log.info("expert %s answered %d requests", expert_id, service.answers)
     return 0

@@ -18,7 +18,7 @@ import torch
 from learner.accounting import ActorLedger
 from learner.ddqn import DDQN
 from learner.rate_limiter import RateLimiter
-from learner.replay import ReplayBuffer
+from learner.replay import AGENT, ReplayBuffer
 from learner.sampling import make_sampler, phil_priority
 from learner.weighting import make_weighting
 from protocol.config import Config
@@ -56,6 +56,7 @@ class LearnerCore:
         self.ledgers = {i: ActorLedger() for i in range(cfg.run.actors)}
         self.version = 0
         self.steps_by_source: Counter[str] = Counter()
+        self.preloaded_expert_rows = 0
         self.content_errors = 0
         self.policy_lag = 0.0
         self.last_stats: dict[str, float] = {}
@@ -66,6 +67,9 @@ class LearnerCore:
         """What makes a well-formed chunk unusable here (it is then dropped and counted, never acked)."""
         if chunk.actor_id not in self.ledgers:
             return f"unknown actor {chunk.actor_id}"
+        return self._env_problem(chunk)
+
+    def _env_problem(self, chunk: TransitionChunk) -> str | None:
         if chunk.obs.shape[1] != self.obs_dim:
             return f"observations of width {chunk.obs.shape[1]}, env has {self.obs_dim}"
         if max(int(chunk.action.max()), int(chunk.agent_action.max())) >= self.n_actions:
@@ -85,6 +89,16 @@ class LearnerCore:
             self.steps_by_source[SOURCES[code]] += int(count)
         self.policy_lag = float(np.mean(self.version - chunk.policy_version))
         return True
+
+    def preload(self, chunk: TransitionChunk) -> None:
+        """Store the expert rows of an earlier run (a guidance dataset) before any actor's; they count
+        as ``preloaded_expert_rows``, not as env steps or steps by source. Raises ValueError for rows
+        this env cannot use or rows of the agent."""
+        problem = self._env_problem(chunk) or ("rows of the agent" if np.any(chunk.source == AGENT) else None)
+        if problem is not None:
+            raise ValueError(f"guidance chunk {chunk.seq} of actor {chunk.actor_id}: {problem}")
+        self.replay.add(chunk, preloaded=True)
+        self.preloaded_expert_rows += len(chunk)
 
     # --- work ---------------------------------------------------------------------------------
 
@@ -136,7 +150,8 @@ class LearnerCore:
                 "replay": object_state(self.replay),
                 "ledgers": {i: object_state(ledger) for i, ledger in self.ledgers.items()},
                 "rng": self.rng.bit_generator.state, "version": self.version,
-                "steps_by_source": dict(self.steps_by_source), "content_errors": self.content_errors}
+                "steps_by_source": dict(self.steps_by_source), "content_errors": self.content_errors,
+                "preloaded_expert_rows": self.preloaded_expert_rows}
 
     def load_state_dict(self, state: dict) -> None:
         self.ddqn.load_state_dict(state["ddqn"])
@@ -148,3 +163,4 @@ class LearnerCore:
         self.version = state["version"]
         self.steps_by_source = Counter(state["steps_by_source"])
         self.content_errors = state["content_errors"]
+        self.preloaded_expert_rows = state["preloaded_expert_rows"]

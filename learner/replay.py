@@ -37,7 +37,9 @@ class ReplayBuffer:
         self.size = 0
         self.inserted = 0
 
-    def add(self, chunk: TransitionChunk) -> None:
+    def add(self, chunk: TransitionChunk, preloaded: bool = False) -> None:
+        """Write a chunk's rows; ``preloaded`` rows (a guidance dataset) are not env steps of this run, so
+        they do not count in ``inserted`` (which paces the rate limiter and reports env steps)."""
         n = len(chunk)
         if n > self.capacity:
             raise ValueError(f"chunk of {n} rows exceeds buffer capacity {self.capacity}")
@@ -52,7 +54,7 @@ class ReplayBuffer:
         self.sampler.on_write(idx, self.expert[idx])
         self.cursor = int((self.cursor + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
-        self.inserted += n
+        self.inserted += 0 if preloaded else n
 
     def sample(self, batch_size: int, rng: np.random.Generator, step: int = 0) -> Batch:
         idx, importance = self.sampler.sample(self.size, batch_size, rng, step)

@@ -25,6 +25,7 @@ import zenoh
 
 from learner.checkpoint import save_checkpoint
 from learner.core import LearnerCore
+from learner.guidance_data import GuidanceWriter, read_guidance
 from learner.progress import Progress, eval_record
 from protocol.codec import Message, encode
 from protocol.config import Config
@@ -68,6 +69,10 @@ class Learner:
         obs_dim, n_actions = int(probe.observation_space.shape[0]), int(probe.action_space.n)
         probe.close()
         self.core = LearnerCore(cfg, obs_dim, n_actions)
+        for chunk in read_guidance(cfg.run.guidance):
+            self.core.preload(chunk)
+        if cfg.run.guidance:
+            log.info("preloaded %d expert rows from %s", self.core.preloaded_expert_rows, ", ".join(cfg.run.guidance))
         threshold = solve_threshold(cfg.run.env_id, cfg.run.solve_threshold)
         if threshold is None:
             log.warning("%s defines no reward_threshold and run.solve_threshold is unset: never judged solved",
@@ -84,6 +89,7 @@ class Learner:
         self.episode_log = JsonLines(run_dir / "episodes.jsonl")
         self.eval_log = JsonLines(run_dir / "evals.jsonl")
         self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
+        self.guidance = GuidanceWriter(run_dir / "guidance.msgpack") if cfg.method.uses_expert else None
 
         self.inbox: queue.SimpleQueue[Message | Presence] = queue.SimpleQueue()
         self.inboxes = [Inbox(TransitionChunk, self.inbox.put, lambda m: keys.transitions(m.actor_id)),
@@ -120,9 +126,12 @@ class Learner:
     def handle(self, msg: Message | Presence) -> None:
         if isinstance(msg, TransitionChunk):
             try:
-                self.core.ingest(msg)
+                stored = self.core.ingest(msg)
             except ValueError as exc:
                 log.warning("dropped: %s", exc)
+            else:
+                if stored and self.guidance is not None:
+                    self.guidance.write(msg)
         elif isinstance(msg, EpisodeSummary):
             self.episode_log.write({**{k: getattr(msg, k) for k in msg.SCHEMA},
                                     "learner_env_steps": self.core.replay.inserted, "wall_time": time.time()})
@@ -283,6 +292,8 @@ class Learner:
         return {
             "env_steps": self.core.replay.inserted, "expert_steps": self.core.expert_steps,
             "steps_by_source": dict(self.core.steps_by_source), "episodes": progress.episodes,
+            "preloaded_expert_rows": self.core.preloaded_expert_rows,
+            "guidance": {"path": str(self.guidance.path), "rows": self.guidance.rows} if self.guidance else None,
             "outcomes": progress.outcomes,
             "transitions": {"sent": sum(sent.values()), "stored": sum(ledger.stored for ledger in ledgers.values()),
                             "lost": lost, "duplicated": sum(ledger.duplicates for ledger in ledgers.values()),
@@ -302,5 +313,5 @@ class Learner:
     def close(self) -> None:
         for entity in reversed(self.entities):
             entity.undeclare()
-        for log_file in (self.episode_log, self.eval_log, self.metrics_log):
+        for log_file in (self.episode_log, self.eval_log, self.metrics_log, *([self.guidance] if self.guidance else [])):
             log_file.close()

@@ -74,11 +74,14 @@ class RunSection(Section):
     stop_when_solved: bool = setting(True, "stop training once the greedy agent is judged solved")
     solve_threshold: float | None = setting(
         None, "mean greedy return over eval.episodes that counts as solved (unset: the env spec's reward_threshold)")
+    guidance: list[str] = setting([], "guidance datasets of earlier runs (their runs/<id>/guidance.msgpack) whose "
+                                  "expert rows are preloaded into the replay")
 
     def check(self) -> dict[str, str]:
+        missing = [p for p in self.guidance if not Path(p).is_file()]
         return {"algo": _one_of(ALGOS, self.algo), "steps": _positive(self.steps),
                 "max_episodes": _at_least(0, self.max_episodes), "actors": _in(1, 64, self.actors),
-                "seed": _at_least(0, self.seed)}
+                "seed": _at_least(0, self.seed), "guidance": f"no such file: {', '.join(missing)}" if missing else ""}
 
 
 @dataclasses.dataclass
@@ -374,8 +377,10 @@ def _validate(cfg: Config, source: str) -> None:
                 raise ConfigError(f"{source}: {name}.{key} = {getattr(section, key)!r}: {problem}")
     if cfg.learner.buffer_size < cfg.transport.chunk_size:
         raise ConfigError(f"{source}: learner.buffer_size = {cfg.learner.buffer_size}: must be >= transport.chunk_size")
-    pilot_needed = cfg.method.uses_expert and cfg.expert.backend in ("heuristic", "noisy")
-    for needed, what in ((pilot_needed, f"expert.backend = {cfg.expert.backend!r} (the heuristic pilot)"),
+    program = ("operator.fallback", cfg.operator.fallback) if cfg.expert.backend == "human" else (
+        "expert.backend", cfg.expert.backend)
+    pilot_needed = cfg.method.uses_expert and program[1] in ("heuristic", "noisy")
+    for needed, what in ((pilot_needed, f"{program[0]} = {program[1]!r} (the heuristic pilot)"),
                          (cfg.method.query == "watch", f"run.algo = {cfg.run.algo!r} (its danger test)")):
         if needed and not lunar_lander.is_lunar_lander(cfg.run.env_id):
             raise ConfigError(f"{source}: run.env_id = {cfg.run.env_id!r}: {what} knows LunarLander only; "

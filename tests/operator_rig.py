@@ -12,12 +12,13 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import NamedTuple
 
 import gymnasium as gym
 import zenoh
 
 from actors.expert_client import ExpertClient
-from actors.guidance import Decision, Guidance
+from actors.guidance import Guidance
 from actors.operator_link import OperatorLink
 from expert_service.dataset import AnswerRecorder
 from expert_service.human import HumanBackend
@@ -73,6 +74,11 @@ class Rig:
             session.close()
 
 
+class Step(NamedTuple):
+    action: int
+    source: str
+
+
 class ScriptedActor(threading.Thread):
     """Steps LunarLander as an actor would: ``script(step) -> (b, λ)``; the agent's action is always 1."""
 
@@ -82,11 +88,10 @@ class ScriptedActor(threading.Thread):
         self.actor_id, self.script, self.steps = actor_id, script, steps
         self.env = gym.make("LunarLander-v3")
         self.client = ExpertClient(session, keys.expert_act, timeout_s=1.0, n_actions=4)
-        ask = lambda **fields: self.client.ask(InterventionRequest(actor_id=actor_id, n_actions=4, **fields))
-        self.guidance = Guidance(ask, time.monotonic, time.sleep, 4, actor_id=actor_id)
+        self.guidance = Guidance(self.client.ask, time.monotonic, time.sleep, actor_id=actor_id)
         self.link = OperatorLink(session, keys, actor_id, self.env, "LunarLander-v3", time.monotonic,
                                  [self.guidance.on_operator_state])
-        self.decisions: list[tuple[float, Decision]] = []
+        self.decisions: list[tuple[float, Step]] = []
         self.stop = threading.Event()
         self.error: BaseException | None = None
 
@@ -98,7 +103,10 @@ class ScriptedActor(threading.Thread):
                 if self.stop.is_set():
                     return
                 b, lam = self.script(step)
-                decision = self.guidance.decide(obs, b, lam, b >= lam, AGENT_ACTION, episode, t)
+                reply = self.guidance.decide(InterventionRequest(
+                    actor_id=self.actor_id, episode=episode, step=t, obs=obs, agent_action=AGENT_ACTION, b=b, lam=lam,
+                    held=False, n_actions=4), b >= lam)
+                decision = Step(reply.action, reply.source) if reply is not None else Step(AGENT_ACTION, "agent")
                 self.decisions.append((time.monotonic(), decision))
                 obs, reward, terminated, truncated, _ = self.env.step(decision.action)
                 ret += float(reward)

@@ -310,6 +310,7 @@ def test_a_section_the_method_does_not_use_is_not_validated(tmp_path):
     (["run.env_id=CartPole-v1", "expert.backend=noisy"], "expert.backend = 'noisy'"),
     (["run.env_id=Acrobot-v1", "run.algo=eq5"], "expert.backend = 'heuristic'"),
     (["run.env_id=CartPole-v1", "run.algo=phil"], "expert.backend = 'heuristic'"),
+    (["run.env_id=CartPole-v1", "expert.backend=human", "operator.fallback=noisy"], "operator.fallback = 'noisy'"),
 ])
 def test_a_lunar_lander_expert_on_another_env_is_refused(overrides, what):
     with pytest.raises(ConfigError) as err:
@@ -317,6 +318,18 @@ def test_a_lunar_lander_expert_on_another_env_is_refused(overrides, what):
     message = str(err.value)
     env_id = overrides[0].split("=")[1]
     assert f"run.env_id = '{env_id}'" in message and what in message and "--set" in message
+
+
+def test_a_person_with_the_agent_as_fallback_guides_any_env_and_guidance_files_must_exist(tmp_path):
+    cfg = load_config(overrides=["run.env_id=CartPole-v1", "expert.backend=human"])
+    assert (cfg.expert.backend, cfg.operator.fallback) == ("human", "agent")
+    with pytest.raises(ConfigError, match=r"operator\.http = '8765': must be HOST:PORT"):
+        load_config(overrides=["expert.backend=human", "operator.http='8765'"])
+    assert load_config(overrides=["operator.http='8765'"])          # [operator] applies to the human backend only
+    (tmp_path / "g.msgpack").write_bytes(b"")
+    assert load_config(overrides=[f"run.guidance=['{tmp_path / 'g.msgpack'}']"]).run.guidance == [str(tmp_path / "g.msgpack")]
+    with pytest.raises(ConfigError, match=r"run\.guidance = .*no such file: .*missing\.msgpack"):
+        load_config(overrides=[f"run.guidance=['{tmp_path / 'missing.msgpack'}']"])
 
 
 def test_ddqn_runs_on_any_env():

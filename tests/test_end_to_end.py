@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 
+import numpy as np
 import pytest
 from conftest import SMALL_RUN, leftover_children, reap_group, run_udwer, start_udwer, wait_for_env_steps
 
+from deploy.launcher import free_endpoint
 from expert_service.dataset import load_dataset
+from learner.guidance_data import read_guidance
+from protocol.messages import SOURCES
 
 pytestmark = pytest.mark.system
 
@@ -127,3 +132,20 @@ def test_phil_expert_watches_every_step_and_takes_over_sometimes(tmp_path, endpo
     answers = load_dataset(run_dir / "expert")
     assert len(answers) >= 1400
     assert 0 < summary["expert_steps"] <= int(answers.intervene.sum()) < len(answers)
+
+
+def test_a_runs_expert_rows_become_a_guidance_dataset_that_a_new_run_preloads(tmp_path, endpoint, run_id):
+    first, stdout = run_small("udwer", 1500, tmp_path / "first", endpoint, run_id)
+    path = tmp_path / "first" / "guidance.msgpack"
+    chunks = read_guidance([path])
+    rows = sum(len(c) for c in chunks)
+    expert_by_source = {k: v for k, v in first["steps_by_source"].items() if k != "agent"}
+    assert rows == first["guidance"]["rows"] == sum(expert_by_source.values()) == first["expert_steps"] > 0
+    codes = np.concatenate([c.source for c in chunks])
+    assert {SOURCES[c]: int(n) for c, n in zip(*np.unique(codes, return_counts=True))} == expert_by_source
+    assert f"{rows:,} rows in {path}" in stdout
+    second, stdout = run_small("udwer", 1200, tmp_path / "second", free_endpoint(), run_id + "-2", "--guidance", str(path))
+    assert second["preloaded_expert_rows"] == rows
+    assert second["env_steps"] == second["transitions"]["stored"] == 1200    # preloaded rows are not env steps
+    assert sum(second["steps_by_source"].values()) == 1200
+    assert re.search(rf"preloaded expert rows\s+{rows:,}\n", stdout)

@@ -6,11 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from actors.core import ActorCore
 from actors.guidance import WAIT_POLL_S, Guidance
 from expert_service.backends import HeuristicExpert
 from expert_service.keymaps import keymap_for
 from expert_service.operator import Operator
-from protocol.messages import InterventionReply, InterventionRequest
+from learner.network import QNetwork
+from protocol.config import load_config
+from protocol.messages import SOURCES, InterventionReply, InterventionRequest, PolicyWeights
 from protocol.operator import OperatorState
 
 OBS = np.array([0.1, 1.2, -0.3, -0.5, 0.05, 0.0, 0.0, 0.0], np.float32)
@@ -141,10 +144,14 @@ def answer_as_reply(answer) -> InterventionReply:
 
 
 def guided(clock, op, actor_id=0):
-    def ask(**fields):
-        return answer_as_reply(op.answer(InterventionRequest(actor_id=actor_id, n_actions=4, **fields)))
+    return Guidance(lambda request: answer_as_reply(op.answer(request)), clock, clock.sleep, actor_id=actor_id)
 
-    return Guidance(ask, clock, clock.sleep, 4, actor_id=actor_id)
+
+def decide(guidance, b, wants_expert, step, lam=0.5):
+    """(action, source, held) of one step as ActorCore takes it: the expert's reply, or the agent's 1."""
+    held = guidance.holding
+    reply = guidance.decide(request(actor=guidance.actor_id, b=b, lam=lam, step=step), wants_expert)
+    return (reply.action, reply.source, held) if reply is not None else (1, "agent", held)
 
 
 def test_guidance_waits_while_queued_then_follows_the_person_at_the_pace():
@@ -153,20 +160,19 @@ def test_guidance_waits_while_queued_then_follows_the_person_at_the_pace():
     guidance = guided(clock, op)
     op.page_input([])
     clock.on_sleep.append(lambda t: op.page_input(["ArrowUp"] if t >= 100.1 else []))
-    first = guidance.decide(OBS, 1.0, 0.5, True, 1, 0, 0)
-    assert first == (2, "human", False)
+    assert decide(guidance, 1.0, True, 0) == (2, "human", False)
     assert guidance.waits == pytest.approx(0.1 / WAIT_POLL_S, abs=1)
     times = []
     for step in range(1, 6):
-        decision = guidance.decide(OBS, 0.1, 0.5, False, 1, 0, step)   # b < λ: asked only because held
+        decision = decide(guidance, 0.1, False, step)   # b < λ: asked only because held
         times.append(clock.t)
         assert decision == (2, "human", True)
     assert np.diff(times) == pytest.approx(1 / 50)
     clock.on_sleep.clear()
     clock.t += 1.0
     op.page_input([])
-    assert guidance.decide(OBS, 0.1, 0.5, False, 1, 0, 6) == (1, "agent", True)   # min hold over: back
-    assert guidance.decide(OBS, 0.1, 0.5, False, 1, 0, 7) == (1, "agent", False)  # and no more asking
+    assert decide(guidance, 0.1, False, 6) == (1, "agent", True)   # min hold over: back
+    assert decide(guidance, 0.1, False, 7) == (1, "agent", False)  # and no more asking
 
 
 def test_guidance_gives_up_a_wait_when_the_offer_times_out_and_asks_on_a_claim():
@@ -175,11 +181,46 @@ def test_guidance_gives_up_a_wait_when_the_offer_times_out_and_asks_on_a_claim()
     guidance = guided(clock, op, actor_id=2)
     clock.on_sleep.append(lambda t: op.page_input([]))
     op.page_input([])
-    assert guidance.decide(OBS, 1.0, 0.5, True, 1, 0, 0) == (1, "agent", False)
+    assert decide(guidance, 1.0, True, 0) == (1, "agent", False)
     assert guidance.waits == pytest.approx(0.5 / WAIT_POLL_S, abs=1)
     op.page_watch(2)
     op.page_input([" "])
     guidance.on_operator_state(OperatorState(operator_id="0", watch=2, claim=2, present=True))
-    assert guidance.decide(OBS, 0.0, 0.5, False, 1, 0, 1) == (0, "human", True)
+    assert decide(guidance, 0.0, False, 1) == (0, "human", True)
     guidance.on_operator_state(OperatorState(operator_id="0", watch=2, claim=1, present=True))
     assert guidance.claimed is False
+
+
+def test_actor_core_asks_a_person_through_guidance_and_their_no_ops_are_theirs():
+    """ActorCore's expert step with the real Operator as ``ask``: λ is sent for real, a held key is the
+    person's action and no key their no-op (never ε-explored), held steps are paced, b < λ ends it."""
+    clock = Clock()
+    op = operator(clock)
+    cfg = load_config(overrides=["network.hidden=[16]", "control.mode=fixed", "control.threshold=0.5",
+                                 "uncertainty.tau_inv=0.5", "exploration.eps_start=1", "exploration.eps_end=1"])
+    requests = []
+
+    def ask(req):
+        requests.append(req)
+        return answer_as_reply(op.answer(req))
+
+    core = ActorCore(cfg, 0, 8, 4, ask, clock=clock, sleep=clock.sleep)
+    params = [np.zeros_like(p) for p in QNetwork(8, 4, [16], 0.1).export()]   # b is exactly tau^-1 = 0.5
+    core.set_weights(PolicyWeights(version=1, env_steps=0, updates=0, dropout=0.1, params=params, final=False))
+    op.page_input(["ArrowUp"])
+    decisions, times = [core.select(OBS)], [clock.t]
+    for _ in range(5):
+        op.page_input([])
+        decisions.append(core.select(OBS))
+        times.append(clock.t)
+    assert [(d.action, d.source) for d in decisions] == [(2, "human")] + [(0, "human")] * 5
+    assert [(r.lam, r.held) for r in requests] == [(0.5, False)] + [(0.5, True)] * 5
+    assert np.diff(times) == pytest.approx(1 / 50)
+    rows, _ = core.observe(OBS, decisions[1], 0.0, OBS, True, False)
+    assert {row.source for row in rows} == {SOURCES.index("human")} and {row.action for row in rows} == {0}
+    core.control.threshold = 1.0                                # b < λ from now on
+    clock.t += 1.0
+    op.page_input([])
+    back = core.select(OBS)
+    assert back.source == "agent" and (requests[-1].held, requests[-1].lam) == (True, 1.0)
+    assert core.select(OBS).source == "agent" and len(requests) == 7   # no longer asked
