@@ -29,6 +29,8 @@ from protocol.transport import Inbox
 log = logging.getLogger(__name__)
 
 STATE_POLL_S = 0.02
+END_NAMES = {"b < lambda": "b_below_lambda", "released": "released", "lease": "lease"}
+"""Why a person's control ended, as a metric's name: ``ended_<name>``."""
 
 
 def env_facts(env_id: str) -> tuple[int, float]:
@@ -166,6 +168,7 @@ class HumanBackend:
         values = {"human_answers": stats["human_answers"], "takeovers": stats["takeovers"],
                   "page_refused": self.page.refused}
         values.update({f"fallback_{k}": v for k, v in stats["fallbacks"].items()})
+        values.update({f"ended_{END_NAMES[k]}": v for k, v in stats["ends"].items()})
         for name in ("wait", "key_to_env", "heartbeat_gap"):
             values.update({f"{name}_{k}": v for k, v in stats[name].items()})
         return values

@@ -30,7 +30,11 @@ from protocol.transport import session_config, wait_alive
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
+                 "--disable-backgrounding-occluded-windows"]
+"""Headless Chromium as a person's foreground tab: a page not in front has its timers (the heartbeat)
+throttled to once a second."""
 AGENT_ACTION = 1
 TEST_LEASE_MS = 500
 """The page's lease in these tests: on a shared 2-core machine Chromium's 50 ms heartbeat timer slipped

@@ -107,7 +107,8 @@ function onStatus(msg) {
   alert.dataset.actor = offered ? head.actor : "";
   $("queue-count").textContent = msg.queue.length ? `(${msg.queue.length})` : "";
   $("queue").innerHTML = msg.queue.map((q) =>
-    `<li>actor ${q.actor} · b−λ ${fmt(q.b - Math.min(q.lam, 1e6), 3)} · waited ${fmt(q.waited_s, 1)} s</li>`).join("")
+    `<li data-actor="${q.actor}" data-priority="${q.b - q.lam}">actor ${q.actor} · b−λ ${fmt(q.b - Math.min(q.lam, 1e6), 3)} · ` +
+    `waited ${fmt(q.waited_s, 1)} s</li>`).join("")
     || '<li class="muted">none</li>';
   $("actors").innerHTML = msg.actors.map((a) =>
     `<button data-actor="${a}" class="${a === msg.watch ? "watched" : ""}">actor ${a}</button>`).join("");

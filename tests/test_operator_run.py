@@ -1,0 +1,104 @@
+"""A real ``udwer run --expert human`` with a person's page in headless Chromium: the person flies, control
+goes back, the fallback answers an idle page, two waiting actors queue most uncertain first (at the start,
+while λ is still 0, both ask at every step), and closing
+the page mid-flight ends the person's control; then the replay, the guidance dataset, the expert's
+recording and the summary all agree on what the person did."""
+
+from __future__ import annotations
+
+import json
+import re
+import socket
+import time
+
+import numpy as np
+import pytest
+from conftest import SMALL_RUN, leftover_children, reap_group, start_udwer
+from operator_rig import TEST_LEASE_MS, chromium
+
+from expert_service.dataset import load_dataset
+from learner.guidance_data import read_guidance
+from protocol.messages import SOURCES
+
+pytestmark = pytest.mark.system
+
+HUMAN = SOURCES.index("human")
+OPERATOR = ['operator.fallback="heuristic"', "operator.offer_timeout_s=1.0", f"operator.lease_ms={2 * TEST_LEASE_MS}",
+            "operator.min_hold_s=0.5", "control.query_timeout_s=2.0"]
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def wait_for_file(path, proc, timeout=120.0) -> str:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and path.read_text().strip():
+            return path.read_text().strip()
+        assert proc.poll() is None, proc.stdout.read()
+        time.sleep(0.1)
+    raise AssertionError(f"no {path}")
+
+
+def fly(page, seconds: float) -> None:
+    """Wait for the alert, then hold ArrowUp (the main engine) for ``seconds``."""
+    page.wait_for_selector("#alert.on", timeout=60_000)
+    page.keyboard.down("ArrowUp")
+    page.wait_for_function("document.body.dataset.flying !== '-1'", timeout=10_000)
+    time.sleep(seconds)
+
+
+def test_a_person_at_the_page_guides_a_real_run(tmp_path, endpoint, run_id):
+    run_dir = tmp_path / "run"
+    overrides = [arg for item in OPERATOR for arg in ("--set", item)]
+    proc = start_udwer(["run", "--expert", "human", "--http", f"127.0.0.1:{free_port()}", "--actors", "2",
+                        "--steps", "4000", "--listen", endpoint, "--run-id", run_id, "--run-dir", str(run_dir),
+                        "--no-progress", *SMALL_RUN, *overrides])
+    try:
+        url = wait_for_file(run_dir / "expert" / "0.url", proc)
+        with chromium(tmp_path / "profile") as browser:
+            page = browser.new_page()
+            page.goto(url)
+            page.wait_for_selector("#conn:text('connected')")
+            queue = page.wait_for_function("""() => {
+                const items = [...document.querySelectorAll('#queue li[data-actor]')];
+                return items.length === 2 && {alert: document.getElementById('alert').dataset.actor,
+                    queue: items.map((e) => [Number(e.dataset.actor), Number(e.dataset.priority)])};
+            }""", timeout=60_000).json_value()
+            (head, head_priority), (_, tail_priority) = queue["queue"]
+            assert head_priority >= tail_priority and queue["alert"] == str(head)   # most uncertain first
+            fly(page, 0.6)
+            page.keyboard.up("ArrowUp")                                  # now no key: the person's no-op ...
+            page.wait_for_function("document.body.dataset.flying === '-1'", timeout=60_000)  # ... until b < λ
+            fly(page, 0.4)
+            closed = time.monotonic()
+            page.close()                                                  # mid-flight, ArrowUp still down
+        out, _ = proc.communicate(timeout=600)
+        assert proc.returncode == 0, out
+        assert leftover_children(run_dir) == []
+    finally:
+        reap_group(proc)
+    print(f"the run ended {time.monotonic() - closed:.0f} s after the page closed")
+
+    answers = load_dataset(run_dir / "expert")
+    flown = (answers.source == "human") & answers.intervene
+    guidance = read_guidance([run_dir / "guidance.msgpack"])
+    human_rows = [(c.obs[i].tobytes(), int(c.action[i])) for c in guidance for i in np.flatnonzero(c.source == HUMAN)]
+    assert sorted(human_rows) == sorted((o.tobytes(), int(a)) for o, a in zip(answers.obs[flown], answers.action[flown]))
+
+    actions = "".join(str(a) for a in answers.action[flown][np.argsort(answers.wall_time[flown], kind="stable")])
+    # ArrowUp held, no key until b < λ; ArrowUp again (the closing page may release it before its socket goes)
+    assert re.fullmatch(r"2{5,}0*2+0*", actions), actions
+
+    stats = json.loads((run_dir / "expert" / "0.stats.json").read_text())
+    assert stats["takeovers"] == 2 and stats["ended_b_below_lambda"] == 1 and stats["ended_lease"] == 1
+
+    summary = json.loads((run_dir / "summary.json").read_text())
+    e = summary["expert"]
+    assert summary["steps_by_source"]["human"] == e["human_answers"] == int(flown.sum()) == len(human_rows)
+    assert e["fallbacks"]["heuristic"] >= 1 and summary["steps_by_source"]["heuristic"] == e["fallbacks"]["heuristic"]
+    assert summary["guidance"]["rows"] == summary["expert_steps"] and e["response_latency_ms"]["p99"] > 0
+    assert "human answers" in out and "fallbacks" in out
