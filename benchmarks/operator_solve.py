@@ -1,0 +1,128 @@
+"""A whole ``udwer run --expert human`` whose only expert is the operator page in headless Chromium.
+
+Not a test. A script plays the person: it reads the observation the page draws (the watched actor's,
+``state.view.obs`` in the page), asks gymnasium's heuristic pilot what to do, and holds the keys of that
+action (ArrowUp main engine, ArrowLeft / ArrowRight side engines, nothing for the no-op), as a person at
+the keyboard would. An offer is taken by pressing the pilot's key; while the pilot says "no-op" the
+offer waits. The run stops when the greedy agent solves LunarLander (or at the step budget); the
+benchmark prints env steps, human steps, the key → env latency p50/p99 and the fallbacks from the
+run's summary, and saves docs/operator.png taken mid-flight.
+
+Run: .venv/bin/python benchmarks/operator_solve.py [--actors N] [--steps N] [--set section.key=value ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+
+from operator_rig import chromium  # noqa: E402
+
+from deploy.launcher import free_endpoint  # noqa: E402
+from protocol.lunar_lander import heuristic_pilot  # noqa: E402
+
+log = logging.getLogger("operator_solve")
+
+KEYS = {0: set(), 1: {"ArrowLeft"}, 2: {"ArrowUp"}, 3: {"ArrowRight"}}
+"""The keys a person holds for each LunarLander action (the page's key map)."""
+SCREENSHOT_AFTER_S = 20.0
+FRAME_S = 0.02
+SEEN = """() => ({obs: state.view ? state.view.obs : null, flying: document.body.dataset.flying !== '-1',
+                 offered: document.getElementById('alert').classList.contains('on')})"""
+"""What the script reads off the page: the observation it draws, whether the person flies or is asked."""
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def wait_for_url(path: Path, proc: subprocess.Popen, timeout: float = 180.0) -> str:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        if path.exists() and path.read_text().strip():
+            return path.read_text().strip()
+        time.sleep(0.2)
+    raise RuntimeError(f"no operator page URL in {path}")
+
+
+def play(page, proc: subprocess.Popen, screenshot: Path) -> int:
+    """Fly whatever the page offers until the run ends; returns how many key changes were made."""
+    pilot = heuristic_pilot("LunarLander-v3")
+    held: set[str] = set()
+    changes, shot, started = 0, False, time.monotonic()
+    while proc.poll() is None:
+        seen = page.evaluate(SEEN)
+        want = KEYS[pilot(np.asarray(seen["obs"], np.float32))] if seen["obs"] and (seen["flying"] or seen["offered"]) else set()
+        for key in held - want:
+            page.keyboard.up(key)
+        for key in want - held:
+            page.keyboard.down(key)
+        changes += want != held
+        held = want
+        if seen["flying"] and not shot and time.monotonic() - started > SCREENSHOT_AFTER_S:
+            page.screenshot(path=str(screenshot))
+            shot = True
+        time.sleep(FRAME_S)
+    return changes
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--actors", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=150_000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", dest="overrides", action="append", default=[])
+    parser.add_argument("--screenshot", default=str(ROOT / "docs" / "operator.png"))
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    with tempfile.TemporaryDirectory() as tmp:
+        run_dir = Path(tmp) / "run"
+        sets = ["operator.lease_ms=500", *args.overrides]
+        argv = [sys.executable, "-m", "deploy.cli", "run", "--expert", "human", "--http", f"127.0.0.1:{free_port()}",
+                "--actors", str(args.actors), "--steps", str(args.steps), "--seed", str(args.seed),
+                "--listen", free_endpoint(), "--run-id", f"solve-{uuid.uuid4().hex[:8]}", "--run-dir", str(run_dir),
+                "--no-progress", *[a for s in sets for a in ("--set", s)]]
+        log.info("%s", " ".join(argv[3:]))
+        start = time.monotonic()
+        with (Path(tmp) / "run.log").open("w") as out:
+            proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            url = wait_for_url(run_dir / "expert" / "0.url", proc)
+            with chromium(Path(tmp) / "profile") as browser:
+                page = browser.pages[0] if browser.pages else browser.new_page()
+                page.goto(url)
+                page.wait_for_selector("#conn:text('connected')")
+                changes = play(page, proc, Path(args.screenshot))
+        finally:
+            if proc.poll() is None:
+                proc.terminate()
+            proc.wait()
+        summary = json.loads((run_dir / "summary.json").read_text())
+        text = (Path(tmp) / "run.log").read_text()
+        print(text[text.rfind("\nstatus "):])
+    e = summary["expert"]
+    result = {"status": summary["status"], "solved_at_env_steps": summary["solved_at_env_steps"],
+              "env_steps": summary["env_steps"], "steps_by_source": summary["steps_by_source"],
+              "human_answers": e["human_answers"], "fallbacks": e["fallbacks"], "key_changes": changes,
+              "key_to_env_ms": e["key_to_env_ms"], "response_latency_ms": e["response_latency_ms"],
+              "final_eval": summary["final_eval"], "wall_seconds": round(time.monotonic() - start, 1)}
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
