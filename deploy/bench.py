@@ -265,8 +265,8 @@ def bench_transport(sz: Sizes, out: dict) -> None:
             wait_alive(client_side, keys.alive("expert", "0"))
             wait_alive(client_side, f"{raw_key}/alive")
             client = ExpertClient(client_side, keys.expert_act, 2.0, N_ACTIONS)
-            request = InterventionRequest(actor_id=0, episode=0, step=0, obs=obs, agent_action=0, b=1.0,
-                                          n_actions=N_ACTIONS)
+            request = InterventionRequest(actor_id=0, episode=0, step=0, obs=obs, agent_action=0, b=1.0, lam=0.5,
+                                          held=False, n_actions=N_ACTIONS)
             raw_querier = client_side.declare_querier(raw_key, timeout=2.0)
             try:
                 out["intervention_rtt_ms"] = percentiles_ms(

@@ -15,7 +15,7 @@ from actors.core import ActorCore
 from actors.env import make_env
 from actors.evaluator import play_greedy
 from actors.policy import NumpyQNetwork
-from expert_service.backends import make_expert, takes_over
+from expert_service.backends import make_expert
 from learner.core import LearnerCore
 from protocol.config import Config
 from protocol.messages import InterventionReply, InterventionRequest, chunk_of
@@ -27,9 +27,9 @@ def local_expert(cfg: Config):
     expert = make_expert(e.backend, cfg.run.env_id, e.delay_steps, e.wrong_rate, cfg.actor_seed(1000))
 
     def ask(request: InterventionRequest) -> InterventionReply:
-        action = expert.act(request)
-        return InterventionReply(action=action, intervene=takes_over(request, action), expert_id="local",
-                                 source=expert.name)
+        answer = expert.answer(request)
+        return InterventionReply(action=answer.action, intervene=answer.intervene, expert_id="local",
+                                 source=answer.source)
 
     return ask
 

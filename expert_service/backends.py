@@ -3,12 +3,38 @@
 from __future__ import annotations
 
 from collections import deque
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
 from protocol import lunar_lander
 from protocol.messages import InterventionRequest
+
+
+class Answer(NamedTuple):
+    """A backend's answer to one request (InterventionReply without the expert id).
+
+    ``latency_s``: from the actor's first ask for this step to this answer (a person's wait)."""
+
+    action: int
+    intervene: bool
+    source: str
+    hold: bool = False
+    pace_hz: float = 0.0
+    wait: bool = False
+    latency_s: float = 0.0
+
+
+class Backend(Protocol):
+    name: str
+
+    def answer(self, request: InterventionRequest) -> Answer:
+        """The answer to one request; called on Zenoh's threads, so it must not block."""
+
+    def metrics(self) -> dict[str, float]:
+        """The backend's own counters for the expert's Metrics."""
+
+    def close(self) -> None: ...
 
 
 class Expert(Protocol):
@@ -19,7 +45,26 @@ class Expert(Protocol):
         """The expert's action for the request's state."""
 
 
-class HeuristicExpert:
+class ProgramExpert:
+    """A program that answers at once: its action, taken over as :func:`takes_over` decides."""
+
+    name: str
+
+    def act(self, request: InterventionRequest) -> int:
+        raise NotImplementedError
+
+    def answer(self, request: InterventionRequest) -> Answer:
+        action = self.act(request)
+        return Answer(action=action, intervene=takes_over(request, action), source=self.name)
+
+    def metrics(self) -> dict[str, float]:
+        return {}
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+class HeuristicExpert(ProgramExpert):
     """gymnasium's hand-written LunarLander controller (discrete version), a near-optimal pilot."""
 
     name = "heuristic"
@@ -31,7 +76,7 @@ class HeuristicExpert:
         return self._pilot(request.obs)
 
 
-class NoisyExpert:
+class NoisyExpert(ProgramExpert):
     """An imperfect human around another expert.
 
     Reaction delay: the answer is the inner expert's action for the oldest state this expert was

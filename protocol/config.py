@@ -20,7 +20,8 @@ from protocol import lunar_lander
 from protocol.methods import METHODS, Method, method
 
 ALGOS = tuple(METHODS)
-EXPERTS = ("heuristic", "noisy")
+EXPERTS = ("heuristic", "noisy", "human")
+FALLBACKS = ("agent", "heuristic", "noisy")
 
 
 class ConfigError(ValueError):
@@ -73,11 +74,14 @@ class RunSection(Section):
     stop_when_solved: bool = setting(True, "stop training once the greedy agent is judged solved")
     solve_threshold: float | None = setting(
         None, "mean greedy return over eval.episodes that counts as solved (unset: the env spec's reward_threshold)")
+    guidance: list[str] = setting([], "guidance datasets of earlier runs (their runs/<id>/guidance.msgpack) whose "
+                                  "expert rows are preloaded into the replay")
 
     def check(self) -> dict[str, str]:
+        missing = [p for p in self.guidance if not Path(p).is_file()]
         return {"algo": _one_of(ALGOS, self.algo), "steps": _positive(self.steps),
                 "max_episodes": _at_least(0, self.max_episodes), "actors": _in(1, 64, self.actors),
-                "seed": _at_least(0, self.seed)}
+                "seed": _at_least(0, self.seed), "guidance": f"no such file: {', '.join(missing)}" if missing else ""}
 
 
 @dataclasses.dataclass
@@ -137,7 +141,8 @@ class ExplorationSection(Section):
 
 @dataclasses.dataclass
 class ExpertSection(Section):
-    backend: str = setting("heuristic", f"who answers intervention requests: {', '.join(EXPERTS)}")
+    backend: str = setting("heuristic", f"who answers intervention requests: {', '.join(EXPERTS)} (a person at "
+                           "the page of [operator])")
     delay_steps: int = setting(5, "noisy: reaction delay, in steps of the same episode")
     wrong_rate: float = setting(0.1, "noisy: probability of a wrong action")
 
@@ -147,6 +152,34 @@ class ExpertSection(Section):
     def check(self) -> dict[str, str]:
         return {"backend": _one_of(EXPERTS, self.backend), "delay_steps": _at_least(0, self.delay_steps),
                 "wrong_rate": _in(0, 1, self.wrong_rate)}
+
+
+@dataclasses.dataclass
+class OperatorSection(Section):
+    """The human expert backend (expert.backend = "human"): a person at a browser page."""
+
+    http: str = setting("127.0.0.1:8765", "HOST:PORT of the page and its WebSocket; any host but loopback requires "
+                        "the token printed at start in the page's URL")
+    offer_timeout_s: float = setting(3.0, "how long a request waits for the person before the fallback answers it")
+    fallback: str = setting("agent", f"who answers a request the person does not take: {', '.join(FALLBACKS)} "
+                            "(the agent's own action, or a program configured as in [expert])")
+    lease_ms: float = setting(150.0, "the page's heartbeat lease: no input this long and the person's control ends")
+    min_hold_s: float = setting(1.0, "a person who took a request keeps control at least this long before b < lambda "
+                                "hands it back")
+    pace_hz: float = setting(0.0, "steps per second of an actor a person flies (0: the env's render_fps)")
+    state_every_s: float = setting(0.5, "how often the operator state is re-published to the actors (and on change)")
+
+    def applies(self, cfg: Config) -> bool:
+        return cfg.method.uses_expert and cfg.expert.backend == "human"
+
+    def check(self) -> dict[str, str]:
+        host, sep, port = self.http.rpartition(":")
+        return {
+            "http": "" if sep and host and port.isdigit() and 0 <= int(port) < 65536 else "must be HOST:PORT",
+            "offer_timeout_s": _positive(self.offer_timeout_s), "fallback": _one_of(FALLBACKS, self.fallback),
+            "lease_ms": _in(20, 10_000, self.lease_ms), "min_hold_s": _at_least(0, self.min_hold_s),
+            "pace_hz": _in(0, 1000, self.pace_hz), "state_every_s": _in(0, 5, self.state_every_s, open_lo=True),
+        }
 
 
 @dataclasses.dataclass
@@ -279,6 +312,7 @@ class Config:
     phil: PhilSection = dataclasses.field(default_factory=PhilSection)
     eval: EvalSection = dataclasses.field(default_factory=EvalSection)
     transport: TransportSection = dataclasses.field(default_factory=TransportSection)
+    operator: OperatorSection = dataclasses.field(default_factory=OperatorSection)
 
     @property
     def method(self) -> Method:
@@ -346,8 +380,10 @@ def _validate(cfg: Config, source: str) -> None:
                 raise ConfigError(f"{source}: {name}.{key} = {getattr(section, key)!r}: {problem}")
     if cfg.learner.buffer_size < cfg.transport.chunk_size:
         raise ConfigError(f"{source}: learner.buffer_size = {cfg.learner.buffer_size}: must be >= transport.chunk_size")
-    pilot_needed = cfg.method.uses_expert and cfg.expert.backend in ("heuristic", "noisy")
-    for needed, what in ((pilot_needed, f"expert.backend = {cfg.expert.backend!r} (the heuristic pilot)"),
+    program = ("operator.fallback", cfg.operator.fallback) if cfg.expert.backend == "human" else (
+        "expert.backend", cfg.expert.backend)
+    pilot_needed = cfg.method.uses_expert and program[1] in ("heuristic", "noisy")
+    for needed, what in ((pilot_needed, f"{program[0]} = {program[1]!r} (the heuristic pilot)"),
                          (cfg.method.query == "watch", f"run.algo = {cfg.run.algo!r} (its danger test)")):
         if needed and not lunar_lander.is_lunar_lander(cfg.run.env_id):
             raise ConfigError(f"{source}: run.env_id = {cfg.run.env_id!r}: {what} knows LunarLander only; "

@@ -54,7 +54,8 @@ def bus(endpoint):
 def test_query_without_expert_falls_back_within_timeout(bus, run_id):
     client = ExpertClient(bus(), Keys(run_id).expert_act, timeout_s=0.3, n_actions=4)
     start = time.monotonic()
-    assert client.ask(InterventionRequest(actor_id=0, episode=0, step=0, obs=OBS, agent_action=2, b=1.0, n_actions=4)) is None
+    assert client.ask(InterventionRequest(actor_id=0, episode=0, step=0, obs=OBS, agent_action=2, b=1.0, lam=0.5,
+                                           held=False, n_actions=4)) is None
     assert time.monotonic() - start < 1.5
     assert client.timeouts == 1
     client.close()
@@ -68,8 +69,9 @@ def test_expert_answers_with_the_heuristic_and_records(bus, run_id, tmp_path):
     assert wait_alive(actor_session, keys.alive("expert", "0"), timeout=10)
     client = ExpertClient(actor_session, keys.expert_act, timeout_s=2.0, n_actions=4)
     expected = heuristic(types.SimpleNamespace(unwrapped=types.SimpleNamespace(continuous=False)), OBS)
-    reply = client.ask(InterventionRequest(actor_id=3, episode=7, step=11, obs=OBS, agent_action=0, b=0.5, n_actions=4))
-    assert (reply.action, reply.intervene, reply.source) == (expected, True, "heuristic")
+    reply = client.ask(InterventionRequest(actor_id=3, episode=7, step=11, obs=OBS, agent_action=0, b=0.5, lam=0.25,
+                                           held=False, n_actions=4))
+    assert (reply.action, reply.intervene, reply.source, reply.hold, reply.wait) == (expected, True, "heuristic", False, False)
     client.close()
     service.close()
     data = load_dataset(recorder_path)
