@@ -2,9 +2,9 @@
 
 Not a test. A script plays the person: it reads the observation the page draws (the watched actor's,
 ``state.view.obs`` in the page), asks gymnasium's heuristic pilot what to do, and holds the keys of that
-action (ArrowUp main engine, ArrowLeft / ArrowRight side engines, nothing for the no-op), as a person at
-the keyboard would. An offer is taken by pressing the pilot's key; while the pilot says "no-op" the
-offer waits. The run stops when the greedy agent solves LunarLander (or at the step budget); the
+action (ArrowUp main engine, ArrowLeft / ArrowRight side engines, ArrowDown for engines off), as a
+person at the keyboard would. An offer is taken by pressing the pilot's key, ArrowDown when it says
+"no-op". The run stops when the greedy agent solves LunarLander (or at the step budget); the
 benchmark prints env steps, human steps, the key → env latency p50/p99 and the fallbacks from the
 run's summary, and saves docs/operator.png taken mid-flight.
 
@@ -36,8 +36,9 @@ from protocol.lunar_lander import heuristic_pilot  # noqa: E402
 
 log = logging.getLogger("operator_solve")
 
-KEYS = {0: set(), 1: {"ArrowLeft"}, 2: {"ArrowUp"}, 3: {"ArrowRight"}}
-"""The keys a person holds for each LunarLander action (the page's key map)."""
+KEYS = {0: {"ArrowDown"}, 1: {"ArrowLeft"}, 2: {"ArrowUp"}, 3: {"ArrowRight"}}
+"""The keys a person holds for each LunarLander action (the page's key map; ArrowDown takes an offer or
+holds control with the engines off)."""
 SCREENSHOT_AFTER_S = 20.0
 FRAME_S = 0.02
 SEEN = """() => ({obs: state.view ? state.view.obs : null, flying: document.body.dataset.flying !== '-1',

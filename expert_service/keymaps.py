@@ -55,7 +55,7 @@ def keymap_for(env_id: str, n_actions: int) -> KeyMap:
     """The key map of ``env_id``: LunarLander, CartPole, Acrobot and MountainCar are known; any other
     env maps the digits 0-9 to its first ten actions."""
     if lunar_lander.is_lunar_lander(env_id):
-        return _map({("up",): 2, ("left",): 1, ("right",): 3, ("up", "left"): 1, ("up", "right"): 3}, 0,
+        return _map({("down",): 0, ("up",): 2, ("left",): 1, ("right",): 3, ("up", "left"): 1, ("up", "right"): 3}, 0,
                     {0: "engines off", 1: "left engine: push left", 2: "main engine", 3: "right engine: push right"})
     if env_id.startswith("CartPole"):
         return _map({("left",): 0, ("right",): 1}, 0, {0: "push left", 1: "push right"})
