@@ -1,0 +1,254 @@
+"""The learner's durable state: checkpoints of the whole core, and a log of every chunk since the last one.
+
+Files in ``<run_dir>/checkpoints/``, numbered by generation g:
+
+- ``state-<g>.ckpt``: the learner's state when log segment g began (it holds every chunk of the
+  segments before g). The payload is a ``torch.save`` of tensors and plain data only — numpy arrays
+  become ``{"__numpy__": tensor}`` — so it loads with ``torch.load(weights_only=True)``, no pickle; a
+  footer ``MAGIC, u64 payload length, sha256(payload)`` catches a truncated or corrupt file. Written
+  atomically (temp file, fsync, rename, fsync of the directory); the newest two are kept.
+- ``chunks-<g>.log``: records (``protocol.records``) of the chunks ingested after ``state-<g>``, in
+  ingest order (``CHUNK``: the encoded chunk as it arrived), and of the update count and weight
+  version at each weights broadcast (``PROGRESS``) and at each recovery (``REDONE``).
+
+A chunk is acknowledged (``Credits.acked_seq``) only after its record is synced, so recovery — the
+newest good checkpoint, then every segment from its generation on replayed through ``ingest`` —
+rebuilds exactly the replay that was acknowledged. A bad checkpoint is reported and the previous one
+used: the segments from its generation are kept, so the same replay comes back, with more updates to
+redo.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import logging
+import re
+import struct
+import time
+from pathlib import Path
+from typing import Any, BinaryIO, NamedTuple
+
+import numpy as np
+import torch
+
+from protocol.codec import decode
+from protocol.messages import TransitionChunk
+from protocol.records import RecordWriter, read_records, replace_atomically
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"UDWERCK1"
+FOOTER = struct.Struct("<8sQ32s")
+CHUNK, PROGRESS, REDONE = 1, 2, 3
+COUNTS = struct.Struct("<QQ")
+KEEP = 2
+_NAME = re.compile(r"^(state|chunks)-(\d{6})\.(ckpt|log)$")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file that is truncated, corrupt or not a udwer checkpoint."""
+
+
+def to_storable(obj: Any) -> Any:
+    """``obj`` with every numpy array as ``{"__numpy__": tensor}`` and numpy scalars as Python numbers."""
+    if isinstance(obj, np.ndarray):
+        return {"__numpy__": torch.from_numpy(np.ascontiguousarray(obj))}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):
+        return {k: to_storable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, set)):
+        return type(obj)(to_storable(v) for v in obj)
+    return obj
+
+
+def from_storable(obj: Any) -> Any:
+    """The inverse of :func:`to_storable`."""
+    if isinstance(obj, dict):
+        if set(obj) == {"__numpy__"}:
+            return obj["__numpy__"].numpy()
+        return {k: from_storable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, set)):
+        return type(obj)(from_storable(v) for v in obj)
+    return obj
+
+
+class _Hashing:
+    """A write-only file that hashes what passes through it."""
+
+    def __init__(self, out: BinaryIO) -> None:
+        self.out, self.digest, self.size = out, hashlib.sha256(), 0
+
+    def write(self, data) -> int:
+        self.digest.update(data)
+        self.size += len(data)
+        return self.out.write(data)
+
+    def flush(self) -> None:
+        self.out.flush()
+
+
+def write_checkpoint(path: Path, state: dict) -> int:
+    """Write ``state`` to ``path`` atomically, with its checksum; returns the file's size in bytes."""
+    storable = to_storable(state)
+    sizes = []
+
+    def fill(out: BinaryIO) -> None:
+        hashing = _Hashing(out)
+        torch.save(storable, hashing)
+        out.write(FOOTER.pack(MAGIC, hashing.size, hashing.digest.digest()))
+        sizes.append(hashing.size + FOOTER.size)
+
+    replace_atomically(path, fill)
+    return sizes[0]
+
+
+def read_checkpoint(path: Path) -> dict:
+    """The state in ``path``; raises :class:`CheckpointError` naming the file and what is wrong."""
+    data = path.read_bytes()
+    if len(data) < FOOTER.size:
+        raise CheckpointError(f"{path}: truncated ({len(data)} bytes, no footer)")
+    magic, length, digest = FOOTER.unpack_from(data, len(data) - FOOTER.size)
+    if magic != MAGIC:
+        raise CheckpointError(f"{path}: no udwer checkpoint footer (truncated, or not a checkpoint)")
+    payload = memoryview(data)[: len(data) - FOOTER.size]
+    if length != len(payload):
+        raise CheckpointError(f"{path}: payload of {len(payload)} bytes, the footer says {length}")
+    if hashlib.sha256(payload).digest() != digest:
+        raise CheckpointError(f"{path}: checksum mismatch (the file is corrupt)")
+    try:
+        return from_storable(torch.load(io.BytesIO(payload), weights_only=True))
+    except Exception as exc:  # torch raises several types for a payload it cannot read
+        raise CheckpointError(f"{path}: checksum good but torch.load failed: {exc}") from exc
+
+
+class Recovery(NamedTuple):
+    """What :meth:`DurableStore.recover` found: the checkpoint's state (None: start fresh), the chunks
+    logged after it, the highest update count and weight version logged, the updates already redone
+    by earlier recoveries since that checkpoint, and every problem met (each a readable sentence)."""
+
+    state: dict | None
+    chunks: list[bytes]
+    logged_updates: int
+    logged_version: int
+    redone_logged: int
+    problems: list[str]
+
+
+class DurableStore:
+    """Checkpoints and the chunk log of one learner in ``directory`` (see the module docstring)."""
+
+    def __init__(self, directory: Path, sync: str = "fsync") -> None:
+        self.dir, self.sync_mode = directory, sync
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.log: RecordWriter | None = None
+        self.generation = 0
+        self.checkpoint_bytes = 0
+        self.checkpoint_seconds = 0.0
+        self.checkpoints_written = 0
+
+    def _generations(self, kind: str) -> list[int]:
+        found = (_NAME.match(p.name) for p in self.dir.iterdir())
+        return sorted(int(m.group(2)) for m in found if m and m.group(1) == kind)
+
+    def _state_path(self, gen: int) -> Path:
+        return self.dir / f"state-{gen:06d}.ckpt"
+
+    def _log_path(self, gen: int) -> Path:
+        return self.dir / f"chunks-{gen:06d}.log"
+
+    def recover(self) -> Recovery:
+        """Read the newest good checkpoint and the log after it; then open a new log segment."""
+        problems: list[str] = []
+        state, base = None, 0
+        for gen in reversed(self._generations("state")):
+            try:
+                state, base = read_checkpoint(self._state_path(gen)), gen
+                break
+            except CheckpointError as exc:
+                problems.append(f"{exc}; falling back to the previous checkpoint")
+                log.error("%s; falling back to the previous checkpoint", exc)
+        chunks, updates, version, redone = [], 0, 0, 0
+        for gen in self._generations("chunks"):
+            if gen < base:
+                continue
+            contents = read_records(self._log_path(gen))
+            if contents.problem is not None:
+                problems.append(contents.problem)
+                log.warning("%s (a torn last record was never acknowledged)", contents.problem)
+            for record in contents.records:
+                if record.kind == CHUNK:
+                    chunks.append(record.payload)
+                elif record.kind == PROGRESS:
+                    u, v = COUNTS.unpack(record.payload)
+                    updates, version = max(updates, u), max(version, v)
+                elif record.kind == REDONE:
+                    redone += COUNTS.unpack(record.payload)[0]
+        existing = self._generations("state") + self._generations("chunks")
+        self.generation = max(existing, default=-1) + 1
+        self.log = RecordWriter(self._log_path(self.generation), self.sync_mode)
+        return Recovery(state, chunks, updates, version, redone, problems)
+
+    def log_chunk(self, payload: bytes) -> None:
+        self.log.append(CHUNK, payload)
+
+    def log_progress(self, updates: int, version: int) -> None:
+        """Record the update count and the version about to be broadcast, written to the OS at once: a
+        restarted learner then never publishes a version an actor has already seen."""
+        self.log.append(PROGRESS, COUNTS.pack(updates, version))
+        self.log.sync(durable=False)
+
+    def log_redone(self, updates: int) -> None:
+        self.log.append(REDONE, COUNTS.pack(updates, 0))
+        self.log.sync()
+
+    def sync(self) -> bool:
+        """Make every logged record durable (before the Credits that acknowledge its chunks go out)."""
+        return self.log.sync()
+
+    def checkpoint(self, state: dict) -> None:
+        """Write ``state`` as the next generation's checkpoint and start that generation's log; keep the
+        newest two checkpoints and the log segments the older of them needs."""
+        start = time.perf_counter()
+        self.log.close()
+        gen = self.generation + 1
+        self.checkpoint_bytes = write_checkpoint(self._state_path(gen), state)
+        self.generation = gen
+        self.log = RecordWriter(self._log_path(gen), self.sync_mode)
+        kept = self._generations("state")[-KEEP:]
+        for old in self._generations("state"):
+            if old not in kept:
+                self._state_path(old).unlink()
+        for old in self._generations("chunks"):
+            if old < kept[0]:
+                self._log_path(old).unlink()
+        self.checkpoint_seconds = time.perf_counter() - start
+        self.checkpoints_written += 1
+        log.info("checkpoint %d: %.1f MB in %.2f s", gen, self.checkpoint_bytes / 1e6, self.checkpoint_seconds)
+
+    def close(self) -> None:
+        if self.log is not None:
+            self.log.close()
+            self.log = None
+
+
+def learner_state(core, redone_updates: int) -> dict:
+    """What a checkpoint holds: the core's whole state, and the updates redone by recoveries so far."""
+    return {"core": core.state_dict(), "redone_updates": redone_updates}
+
+
+def rebuild(core, recovery: Recovery) -> tuple[int, int]:
+    """Bring ``core`` (freshly built from the run's config) to the acknowledged state: the checkpoint,
+    then every logged chunk through ``ingest``, in the order they were first ingested. The weight
+    version goes past any version logged. Returns (updates this recovery must redo, redone in all)."""
+    base, before = 0, 0
+    if recovery.state is not None:
+        core.load_state_dict(recovery.state["core"])
+        base, before = core.ddqn.updates, int(recovery.state["redone_updates"])
+    for payload in recovery.chunks:
+        core.ingest(decode(payload, TransitionChunk))
+    redo = max(0, recovery.logged_updates - base)
+    if recovery.state is not None or recovery.chunks or recovery.logged_version:
+        core.version = max(core.version, recovery.logged_version) + 1
+    return redo, before + recovery.redone_logged + redo

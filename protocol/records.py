@@ -1,0 +1,129 @@
+"""Append-only files of checksummed records: the learner's chunk log and each actor's journal.
+
+A record on disk is ``[u32 length][u32 crc32][u8 kind][payload]``, length counting kind and payload,
+the CRC over them. A process killed mid-write leaves a torn last record: :func:`read_records` stops at
+the first record that is short or fails its checksum and says so, and :class:`RecordWriter` cuts such a
+tail off before appending (whatever it held was never acknowledged to anyone).
+
+Durability: ``sync="fsync"`` makes :meth:`RecordWriter.sync` call ``os.fsync`` (survives a power cut);
+``"flush"`` only hands the bytes to the OS with ``os.write`` (survives any crash of the process, the
+kill -9 of a whole process group included, but not of the machine).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import struct
+import zlib
+from collections.abc import Callable
+from pathlib import Path
+from typing import BinaryIO, NamedTuple
+
+log = logging.getLogger(__name__)
+
+HEADER = struct.Struct("<II")
+SYNC_MODES = ("fsync", "flush")
+
+
+class Record(NamedTuple):
+    kind: int
+    payload: bytes
+
+
+class Contents(NamedTuple):
+    """The good records of a file, where they end, and what was wrong after them (None: nothing)."""
+
+    records: list[Record]
+    good_bytes: int
+    problem: str | None
+
+
+def frame(kind: int, payload: bytes) -> bytes:
+    body = bytes([kind]) + payload
+    return HEADER.pack(len(body), zlib.crc32(body)) + body
+
+
+def read_records(path: Path) -> Contents:
+    """Every whole record of ``path`` up to the first torn or corrupt one (an absent file has none)."""
+    if not path.exists():
+        return Contents([], 0, None)
+    data = path.read_bytes()
+    records, pos = [], 0
+    while pos < len(data):
+        if len(data) - pos < HEADER.size:
+            return Contents(records, pos, f"{path}: torn record header at byte {pos} ({len(data) - pos} bytes)")
+        length, crc = HEADER.unpack_from(data, pos)
+        body = data[pos + HEADER.size: pos + HEADER.size + length]
+        if length == 0 or len(body) < length:
+            return Contents(records, pos, f"{path}: torn record at byte {pos} ({len(body)} of {length} bytes)")
+        if zlib.crc32(body) != crc:
+            return Contents(records, pos, f"{path}: checksum mismatch in the record at byte {pos}; "
+                                          f"{len(data) - pos} bytes from there are dropped")
+        records.append(Record(body[0], bytes(body[1:])))
+        pos += HEADER.size + length
+    return Contents(records, pos, None)
+
+
+class RecordWriter:
+    """Appends records to ``path``; :meth:`sync` makes every record appended so far durable."""
+
+    def __init__(self, path: Path, sync: str = "fsync") -> None:
+        if sync not in SYNC_MODES:
+            raise ValueError(f"sync mode {sync!r}, expected one of {SYNC_MODES}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        contents = read_records(path)
+        if contents.problem is not None:
+            log.warning("%s; cutting the file to its %d good bytes", contents.problem, contents.good_bytes)
+        self.path, self.mode = path, sync
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
+        os.ftruncate(self._fd, contents.good_bytes)
+        os.lseek(self._fd, 0, os.SEEK_END)
+        self.size = contents.good_bytes
+        self._pending: list[bytes] = []
+        self.syncs = 0
+        self._unsynced = False
+
+    def append(self, kind: int, payload: bytes) -> None:
+        """Queue one record; it reaches the file at the next :meth:`sync`."""
+        self._pending.append(frame(kind, payload))
+
+    def sync(self, durable: bool = True) -> bool:
+        """Write the queued records in one ``os.write``, then, if ``durable`` and the mode is fsync,
+        fsync everything written since the last fsync; False if there was nothing to do."""
+        if self._pending:
+            data = b"".join(self._pending)
+            self._pending.clear()
+            view = memoryview(data)
+            while view:
+                view = view[os.write(self._fd, view):]
+            self.size += len(data)
+            self._unsynced = True
+        elif not (durable and self._unsynced):
+            return False
+        if durable and self._unsynced:
+            if self.mode == "fsync":
+                os.fsync(self._fd)
+                self.syncs += 1
+            self._unsynced = False
+        return True
+
+    def close(self) -> None:
+        self.sync()
+        os.close(self._fd)
+
+
+def replace_atomically(path: Path, fill: Callable[[BinaryIO], None]) -> None:
+    """Write ``path`` whole or not at all: ``fill`` writes a temp file beside it, then fsync, rename
+    and fsync of the directory, so a crash at any point leaves either the old file or the new one."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as out:
+        fill(out)
+        out.flush()
+        os.fsync(out.fileno())
+    os.replace(tmp, path)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)

@@ -1,0 +1,176 @@
+"""The learner's durable state without a bus: checkpoint format, the chunk log, recovery after a crash."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+import torch
+from test_cores import chunk, counters, learner
+
+from learner.durable import (
+    FOOTER,
+    CheckpointError,
+    DurableStore,
+    learner_state,
+    read_checkpoint,
+    rebuild,
+    write_checkpoint,
+)
+from protocol.codec import encode
+from protocol.records import RecordWriter, frame, read_records
+
+
+def replay_columns(core) -> dict[str, np.ndarray]:
+    return {name: column[: core.replay.size].copy() for name, column in core.replay.columns.items()}
+
+
+def acknowledged(core) -> dict:
+    """Per actor: chunks stored contiguously, rows stored, chunks received beyond (dropped resends aside)."""
+    return {i: (ledger.contiguous, ledger.stored, sorted(ledger.received)) for i, ledger in core.ledgers.items()}
+
+
+def assert_same_replay(a, b) -> None:
+    assert counters(a)["replay"] == counters(b)["replay"] and acknowledged(a) == acknowledged(b)
+    for name, column in replay_columns(a).items():
+        np.testing.assert_array_equal(column, replay_columns(b)[name], err_msg=name)
+
+
+@pytest.mark.parametrize("algo", ["udwer", "phil"])
+def test_a_checkpoint_holds_tensors_and_plain_data_only(tmp_path, algo):
+    core = learner(algo)
+    for seq in range(3):
+        core.ingest(chunk(seq))
+    core.train(10)
+    path = tmp_path / "state.ckpt"
+    size = write_checkpoint(path, learner_state(core, 7))
+    data = path.read_bytes()
+    assert size == len(data)
+    payload = torch.load(io.BytesIO(data[: -FOOTER.size]), weights_only=True)
+    assert payload["redone_updates"] == 7
+    replay = payload["core"]["replay"]
+    assert isinstance(replay["columns"]["obs"]["__numpy__"], torch.Tensor)
+    restored = learner(algo)
+    restored.load_state_dict(read_checkpoint(path)["core"])
+    assert counters(restored) == counters(core)
+    assert_same_replay(restored, core)
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+@pytest.mark.parametrize("damage,message", [(lambda d: d[: len(d) // 2], "no udwer checkpoint footer"),
+                                            (lambda d: d[:100] + bytes([d[100] ^ 1]) + d[101:], "checksum mismatch"),
+                                            (lambda d: d[:10], "truncated")])
+def test_a_damaged_checkpoint_is_named_with_what_is_wrong(tmp_path, damage, message):
+    path = tmp_path / "state.ckpt"
+    write_checkpoint(path, learner_state(learner(), 0))
+    path.write_bytes(damage(path.read_bytes()))
+    with pytest.raises(CheckpointError, match=message) as err:
+        read_checkpoint(path)
+    assert str(path) in str(err.value)
+
+
+def test_a_torn_last_record_is_dropped_and_cut_before_appending(tmp_path):
+    path = tmp_path / "log"
+    writer = RecordWriter(path, "flush")
+    for i in range(3):
+        writer.append(1, bytes([i]) * 100)
+    writer.close()
+    whole = path.read_bytes()
+    path.write_bytes(whole + frame(1, b"x" * 50)[:30])
+    contents = read_records(path)
+    assert [r.payload[0] for r in contents.records] == [0, 1, 2]
+    assert "torn record" in contents.problem and contents.good_bytes == len(whole)
+    writer = RecordWriter(path, "flush")
+    writer.append(2, b"after")
+    writer.close()
+    contents = read_records(path)
+    assert contents.problem is None
+    assert [r.kind for r in contents.records] == [1, 1, 1, 2] and contents.records[-1].payload == b"after"
+
+
+def test_a_corrupt_record_stops_the_log_there(tmp_path):
+    path = tmp_path / "log"
+    path.write_bytes(frame(1, b"a" * 10) + frame(1, b"b" * 10)[:-1] + b"B" + frame(1, b"c" * 10))
+    contents = read_records(path)
+    assert [r.payload for r in contents.records] == [b"a" * 10]
+    assert "checksum mismatch" in contents.problem
+
+
+def feed(core, store, seqs) -> None:
+    """What the learner's shell does: ingest, log what was new, sync before acknowledging."""
+    for seq in seqs:
+        c = chunk(seq)
+        if core.ingest(c):
+            store.log_chunk(encode(c))
+    store.sync()
+
+
+def test_recovery_rebuilds_exactly_the_acknowledged_replay(tmp_path):
+    store = DurableStore(tmp_path, "fsync")
+    assert store.recover().state is None
+    original = learner()
+    feed(original, store, range(3))
+    original.train(40)
+    at_checkpoint = original.ddqn.updates
+    store.log_progress(original.ddqn.updates, original.version)
+    store.checkpoint(learner_state(original, 0))
+    feed(original, store, [4, 3, 5, 3])
+    original.train(30)
+    store.log_progress(original.ddqn.updates, original.version)
+    store.log_chunk(encode(chunk(99)))      # ingested but never synced, so never acknowledged: lost with the crash
+
+    again = DurableStore(tmp_path, "fsync")
+    recovery = again.recover()
+    assert recovery.problems == [] and len(recovery.chunks) == 3
+    restored = learner()
+    redo, redone = rebuild(restored, recovery)
+    assert restored.ddqn.updates == at_checkpoint and redo == redone == original.ddqn.updates - at_checkpoint > 0
+    assert_same_replay(restored, original)
+    assert restored.version > original.version
+    assert restored.credits([0])[0].acked_seq == original.credits([0])[0].acked_seq == 6
+
+
+def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous_with_the_same_replay(tmp_path):
+    store = DurableStore(tmp_path, "flush")
+    store.recover()
+    original = learner()
+    for part in ([0, 1], [2, 3], [4, 5]):
+        feed(original, store, part)
+        original.train(20)
+        store.log_progress(original.ddqn.updates, original.version)
+        store.checkpoint(learner_state(original, 0))
+    feed(original, store, [6])
+    assert sorted(p.name for p in tmp_path.glob("state-*")) == ["state-000002.ckpt", "state-000003.ckpt"]
+    newest = tmp_path / "state-000003.ckpt"
+    newest.write_bytes(newest.read_bytes()[:-5])
+
+    recovery = DurableStore(tmp_path, "flush").recover()
+    assert len(recovery.problems) == 1 and "state-000003.ckpt" in recovery.problems[0]
+    assert "falling back" in recovery.problems[0]
+    restored = learner()
+    redo, _ = rebuild(restored, recovery)
+    assert_same_replay(restored, original)
+    assert redo == original.ddqn.updates - restored.ddqn.updates > 0
+
+
+def test_updates_redone_by_earlier_recoveries_are_counted_once_each(tmp_path):
+    store = DurableStore(tmp_path, "flush")
+    store.recover()
+    core = learner()
+    feed(core, store, range(4))
+    core.train(10)
+    store.checkpoint(learner_state(core, 0))
+    core.train(15)
+    store.log_progress(core.ddqn.updates, core.version)       # crash at 25 updates, checkpoint at 10
+
+    first = DurableStore(tmp_path, "flush")
+    second_core = learner()
+    redo, total = rebuild(second_core, first.recover())
+    assert (redo, total) == (15, 15)
+    first.log_redone(redo)
+    second_core.train(20)
+    first.log_progress(second_core.ddqn.updates, second_core.version)   # crash again at 30 updates
+
+    redo, total = rebuild(learner(), DurableStore(tmp_path, "flush").recover())
+    assert (redo, total) == (20, 35)
