@@ -121,6 +121,11 @@ class ActorCore:
         self.ep_return, self.ep_len, self.ep_expert = 0.0, 0, 0
         return rows, summary
 
+    def resume(self, steps: int, episodes: int, expert_steps: int, expert_budget_used: int) -> None:
+        """Continue the counters of an earlier incarnation of this actor (schedules, budget, numbering)."""
+        self.steps, self.episodes, self.expert_steps = steps, episodes, expert_steps
+        self.control.used = expert_budget_used
+
     def flush(self, obs: np.ndarray) -> list[Transition]:
         """The transitions still waiting in the n-step window (the actor stops mid-episode)."""
         return self.returns.flush(obs)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import zenoh
 
@@ -16,11 +17,12 @@ log = logging.getLogger(__name__)
 
 
 def main(cfg: Config, run_id: str, connect: list[str], actor_id: int, evaluate: bool = False,
-         zenoh_config: str | None = None) -> int:
+         zenoh_config: str | None = None, journal: str | None = None) -> int:
     stop = stop_on_signals()
     keys = Keys(run_id)
     with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
-        actor = EvaluationActor(cfg, session, keys, stop) if evaluate else TrainingActor(cfg, session, keys, actor_id, stop)
+        actor = (EvaluationActor(cfg, session, keys, stop) if evaluate else
+                 TrainingActor(cfg, session, keys, actor_id, stop, Path(journal) if journal else None))
         try:
             actor.run()
         finally:

@@ -2,7 +2,9 @@
 
 One pass: apply the newest weights → wait for a rate-limiter credit → ``core.select`` → ``env.step`` →
 ``core.observe`` → its transitions join the outbox (chunked, resent until acknowledged) and a finished
-episode's summary goes out.
+episode's summary goes out. With a journal directory, an actor restarted after a crash continues the
+dead incarnation's counters, chunk numbering and unacknowledged chunks (``actors/journal.py``); the
+episode it was in is counted as aborted.
 """
 
 from __future__ import annotations
@@ -10,12 +12,14 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from pathlib import Path
 
 import zenoh
 
 from actors.core import ActorCore
 from actors.env import make_env
 from actors.expert_client import ExpertClient
+from actors.journal import ActorProgress, Journal
 from actors.node import ActorNode
 from actors.outbox import Outbox
 from protocol.codec import encode
@@ -28,7 +32,8 @@ log = logging.getLogger(__name__)
 
 
 class TrainingActor:
-    def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, actor_id: int, stop: threading.Event) -> None:
+    def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, actor_id: int, stop: threading.Event,
+                 journal_dir: Path | None = None) -> None:
         self.cfg, self.session, self.keys, self.actor_id, self.stop = cfg, session, keys, actor_id, stop
         self.node = ActorNode(session, keys, actor_id, "actor")
         self.env = make_env(cfg.run.env_id)
@@ -39,8 +44,27 @@ class TrainingActor:
         n = cfg.run.actors
         self.budget_steps = cfg.run.steps // n + (1 if actor_id < cfg.run.steps % n else 0)
         self.publisher = session.declare_publisher(keys.transitions(actor_id), congestion_control=zenoh.CongestionControl.BLOCK)
+        journal = Journal(journal_dir / f"actor-{actor_id}.journal", obs_dim) if journal_dir else None
         self.outbox = Outbox(actor_id, obs_dim, cfg.transport.chunk_size, self.publisher.put,
-                             cfg.transport.resend_after_s)
+                             cfg.transport.resend_after_s, journal)
+        self.aborted = 0
+
+    def _resume(self) -> None:
+        """Take up an earlier incarnation's counters; the episode it was in when it died is aborted."""
+        progress = self.outbox.restore()
+        if progress is None:
+            return
+        cut = progress.episode_length > 0
+        self.core.resume(progress.steps, progress.episodes + cut, progress.expert_steps, progress.expert_budget_used)
+        self.aborted = progress.aborted + cut
+        log.info("actor %d resumes at %d env steps, chunk %d (%d unacknowledged, %d rows to chunk)%s",
+                 self.actor_id, progress.steps, self.outbox.next_seq, len(self.outbox.unacked),
+                 len(self.outbox.rows), "; its episode in progress is aborted" if cut else "")
+
+    def _progress(self, episode_over: bool = False) -> ActorProgress:
+        core = self.core
+        return ActorProgress(core.steps, core.episodes, core.expert_steps, core.control.used,
+                             0 if episode_over else core.ep_len, self.aborted)
 
     def _apply_weights(self) -> None:
         weights = self.node.inbound.take_weights(self.core.version)
@@ -83,7 +107,7 @@ class TrainingActor:
                            chunks_sent=self.outbox.chunks_sent, transitions_sent=self.outbox.transitions_sent,
                            resent_chunks=self.outbox.resent_chunks, expert_steps=core.expert_steps,
                            expert_timeouts=self.expert.timeouts if self.expert else 0,
-                           weight_versions=len(core.versions_used), done=done)
+                           weight_versions=len(core.versions_used), aborted=self.aborted, done=done)
 
     def _report(self) -> None:
         core = self.core
@@ -99,6 +123,7 @@ class TrainingActor:
         if self.node.fetch_latest_weights(timeout=self.cfg.transport.startup_timeout_s, stop=self.stop) is None:
             raise RuntimeError("no weights from the learner")
         self._apply_weights()
+        self._resume()
         episode_key = self.keys.episodes(self.actor_id)
         core = self.core
         obs, _ = self.env.reset(seed=int(core.rng.integers(2**31)))
@@ -110,7 +135,7 @@ class TrainingActor:
             decision = core.select(obs)
             next_obs, reward, terminated, truncated, _ = self.env.step(decision.action)
             rows, summary = core.observe(obs, decision, float(reward), next_obs, terminated, truncated)
-            self.outbox.add(rows)
+            self.outbox.add(rows, self._progress())
             obs = next_obs
             if summary is not None:
                 self.session.put(episode_key, encode(summary))
@@ -118,9 +143,10 @@ class TrainingActor:
             if time.monotonic() >= next_report:
                 next_report = time.monotonic() + self.cfg.transport.metrics_every_s
                 self._report()
-        self.outbox.add(core.flush(obs))
+        interrupted = self.stop.is_set()
+        self.outbox.add(core.flush(obs), self._progress(episode_over=not interrupted))
         self._drain()
-        self.session.put(self.keys.actor_status(self.actor_id), encode(self.status(done=True)))
+        self.session.put(self.keys.actor_status(self.actor_id), encode(self.status(done=not interrupted)))
         log.info("actor %d done: %d steps, %d episodes, %d expert steps, %d chunks (%d resent)", self.actor_id,
                  core.steps, core.episodes, core.expert_steps, self.outbox.chunks_sent, self.outbox.resent_chunks)
 
@@ -144,5 +170,6 @@ class TrainingActor:
         if self.expert is not None:
             self.expert.close()
         self.publisher.undeclare()
+        self.outbox.close()
         self.node.close()
         self.env.close()

@@ -87,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     _common(actor)
     actor.add_argument("--id", type=int, default=0)
     actor.add_argument("--eval", action="store_true")
+    actor.add_argument("--journal", metavar="DIR", help="keep this actor's journal in DIR, so a restarted actor "
+                       "continues where it stopped (udwer run passes <run_dir>/journal)")
 
     expert = sub.add_parser("expert", help="the expert service")
     _common(expert)
@@ -162,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "actor":
         from actors.main import main as actor_main
 
-        return actor_main(cfg, args.run_id, connect, args.id, args.eval, args.zenoh_config)
+        return actor_main(cfg, args.run_id, connect, args.id, args.eval, args.zenoh_config, args.journal)
     from expert_service.main import main as expert_main
 
     return expert_main(cfg, args.run_id, connect, args.id, args.run_dir, args.zenoh_config)

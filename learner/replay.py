@@ -64,3 +64,13 @@ class ReplayBuffer:
     @property
     def expert_fraction(self) -> float:
         return float(self.expert[: self.size].mean()) if self.size else 0.0
+
+    def repeated_rows(self) -> int:
+        """Rows of the buffer equal in every column to another row: a transition stored twice."""
+        if not self.size:
+            return 0
+        parts = [np.ascontiguousarray(column[: self.size]).reshape(self.size, -1).view(np.uint8)
+                 for column in self.columns.values()]
+        rows = np.ascontiguousarray(np.concatenate(parts, axis=1))
+        keys = rows.view(np.dtype((np.void, rows.shape[1]))).ravel()
+        return int(self.size - np.unique(keys).size)

@@ -1,10 +1,14 @@
 """The learner process's Zenoh shell: it only moves messages between the bus and the learner core.
 
 One pass of :meth:`Learner.run`'s loop: hand every received message to its handler (chunks go to
-:class:`LearnerCore`, episodes and evaluations to :class:`Progress`), run the updates the rate limiter
-allows, publish new weights when the core says they are due, grant credits (which also acknowledge
-chunks), and publish metrics. The run ends when every actor has reported ``done`` (or vanished); then
-the final weights go out, the evaluation actor's final result is awaited, and ``shutdown`` is broadcast.
+:class:`LearnerCore` and, when new, to the durable log; episodes and evaluations to :class:`Progress`),
+run the updates the rate limiter allows, publish new weights when the core says they are due, sync the
+log and then grant credits (which acknowledge only what is durable), checkpoint every
+``learner.checkpoint_every`` updates, and publish metrics. The run ends when every actor has reported
+``done`` (or vanished); then the final weights go out, the evaluation actor's final result is awaited,
+and ``shutdown`` is broadcast. On SIGINT/SIGTERM the learner checkpoints and exits without finishing, so
+``udwer run --resume`` continues; a learner started on a run directory with a checkpoint or a log
+rebuilds the acknowledged state from them first (:mod:`learner.durable`).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import logging
 import queue
 import threading
 import time
+import types
 from collections import OrderedDict
 from pathlib import Path
 
@@ -25,6 +30,7 @@ import zenoh
 
 from learner.checkpoint import save_checkpoint
 from learner.core import LearnerCore
+from learner.durable import DurableStore, learner_state, rebuild
 from learner.progress import Progress, eval_record
 from protocol.codec import Message, encode
 from protocol.config import Config
@@ -49,7 +55,13 @@ class Presence:
 
 
 class JsonLines:
+    """An append-only JSON-lines file; a torn last line (a crash mid-write) is cut off when reopened."""
+
     def __init__(self, path: Path) -> None:
+        self.records, good = read_json_lines(path)
+        if path.exists():
+            with path.open("r+b") as fh:
+                fh.truncate(good)
         self._file = path.open("a")
 
     def write(self, record: dict) -> None:
@@ -58,6 +70,19 @@ class JsonLines:
 
     def close(self) -> None:
         self._file.close()
+
+
+def read_json_lines(path: Path) -> tuple[list[dict], int]:
+    """The whole lines of a JSON-lines file as records, and the bytes they take (a file may be absent)."""
+    records, good = [], 0
+    data = path.read_bytes() if path.exists() else b""
+    for line in data.split(b"\n")[:-1]:
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+        good += len(line) + 1
+    return records, good
 
 
 class Learner:
@@ -81,12 +106,16 @@ class Learner:
         self.stop_sent = False
 
         run_dir.mkdir(parents=True, exist_ok=True)
+        self.durable = DurableStore(run_dir / "checkpoints", cfg.learner.log_sync)
+        self._recover()
         self.episode_log = JsonLines(run_dir / "episodes.jsonl")
         self.eval_log = JsonLines(run_dir / "evals.jsonl")
         self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
+        self._replay_progress()
 
-        self.inbox: queue.SimpleQueue[Message | Presence] = queue.SimpleQueue()
-        self.inboxes = [Inbox(TransitionChunk, self.inbox.put, lambda m: keys.transitions(m.actor_id)),
+        self.inbox: queue.Queue[Message | Presence] = queue.Queue(maxsize=cfg.transport.inbox_size)
+        self.dropped_chunks = 0
+        self.inboxes = [Inbox(TransitionChunk, self._offer, lambda m: keys.transitions(m.actor_id)),
                         Inbox(EpisodeSummary, self.inbox.put, lambda m: keys.episodes(m.actor_id)),
                         Inbox(ActorStatus, self.inbox.put, lambda m: keys.actor_status(m.actor_id)),
                         Inbox(EvalResult, self.inbox.put)]
@@ -104,7 +133,43 @@ class Learner:
         self.publish_weights(final=False)
         self.entities.append(session.liveliness().declare_token(keys.alive("learner", 0)))
 
+    # --- durability ---------------------------------------------------------------------------
+
+    def _recover(self) -> None:
+        """Rebuild the core from the newest good checkpoint and the log after it (nothing on a fresh run)."""
+        recovery = self.durable.recover()
+        self.recovery_problems = recovery.problems
+        self.recovered = recovery.state is not None or bool(recovery.chunks)
+        redo, self.redone_updates = rebuild(self.core, recovery)
+        if self.recovered:
+            log.info("recovered: %d updates from the checkpoint, %d chunks from the log, %d env steps stored; "
+                     "%d updates to redo", self.core.ddqn.updates, len(recovery.chunks), self.core.replay.inserted,
+                     redo)
+        if redo:
+            self.durable.log_redone(redo)
+
+    def _replay_progress(self) -> None:
+        """Episodes and evaluations logged before a restart count again; the solving weights stay known."""
+        for record in self.episode_log.records:
+            self.progress.on_episode(types.SimpleNamespace(**record))
+        for record in self.eval_log.records:
+            self.progress.on_eval(record)
+        solved = self.run_dir / "checkpoints" / "solved.pt"
+        if self.progress.solved_at is not None and solved.exists():
+            self.solved_checkpoint = solved
+
+    def checkpoint(self) -> None:
+        self.durable.sync()
+        self.durable.checkpoint(learner_state(self.core, self.redone_updates))
+
     # --- inputs -------------------------------------------------------------------------------
+
+    def _offer(self, chunk: TransitionChunk) -> None:
+        """A chunk for the loop; at a full inbox it is dropped and counted (its actor resends it)."""
+        try:
+            self.inbox.put_nowait(chunk)
+        except queue.Full:
+            self.dropped_chunks += 1
 
     def _on_actor_liveliness(self, sample: zenoh.Sample) -> None:
         ident = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -120,7 +185,8 @@ class Learner:
     def handle(self, msg: Message | Presence) -> None:
         if isinstance(msg, TransitionChunk):
             try:
-                self.core.ingest(msg)
+                if self.core.ingest(msg):
+                    self.durable.log_chunk(encode(msg))
             except ValueError as exc:
                 log.warning("dropped: %s", exc)
         elif isinstance(msg, EpisodeSummary):
@@ -163,6 +229,7 @@ class Learner:
 
     def publish_weights(self, final: bool) -> None:
         msg = self.core.weights(final)
+        self.durable.log_progress(msg.updates, msg.version)
         self.recent_params[msg.version] = msg.params
         while len(self.recent_params) > RECENT_VERSIONS:
             self.recent_params.popitem(last=False)
@@ -170,6 +237,8 @@ class Learner:
         self.weights_pub.put(self.weights_payload)
 
     def grant_credits(self) -> None:
+        """Sync the log first: a chunk is acknowledged only once it is durable."""
+        self.durable.sync()
         running = [i for i in self.core.ledgers if not self._done(i)] or list(self.core.ledgers)
         for credits in self.core.credits(running):
             self.credit_pubs[credits.actor_id].put(encode(credits))
@@ -221,7 +290,7 @@ class Learner:
         if self.core.version != version:
             self.publish_weights(final=False)
         if self.core.ddqn.updates // every > before // every:
-            save_checkpoint(self.run_dir / "checkpoints" / "latest.pt", self.core.ddqn.state_dict())
+            self.checkpoint()
         return ran == UPDATES_PER_PASS
 
     def run(self) -> None:
@@ -240,7 +309,16 @@ class Learner:
                 window_start, window_updates = now, self.core.ddqn.updates
                 self._publish_metrics(rate)
                 next_metrics = now + self.cfg.transport.metrics_every_s
-        self.finish()
+        if self.stop.is_set():
+            self.suspend()
+        else:
+            self.finish()
+
+    def suspend(self) -> None:
+        """Interrupted (SIGINT/SIGTERM): checkpoint and write the stats so far; the run can be resumed."""
+        self.checkpoint()
+        self._publish_metrics(0.0)
+        (self.run_dir / "learner_stats.json").write_text(json.dumps(self.stats(), indent=2))
 
     def _publish_metrics(self, rate: float) -> None:
         values = self.metrics(rate)
@@ -273,21 +351,34 @@ class Learner:
         self.session.put(self.keys.control, encode(Control(command="shutdown", reason="finished")))
         self._publish_metrics(0.0)
         save_checkpoint(self.run_dir / "checkpoints" / "final.pt", self.core.ddqn.state_dict())
-        (self.run_dir / "learner_stats.json").write_text(json.dumps(self.stats(), indent=2))
+        self.checkpoint()
+        (self.run_dir / "learner_stats.json").write_text(json.dumps(self.stats(final=True), indent=2))
 
-    def stats(self) -> dict:
+    def stats(self, final: bool = False) -> dict:
+        """The run's figures. ``lost``: env steps an actor took whose transitions were never stored (a
+        crashed actor's n-step window; anything unacknowledged at the end). ``duplicated``: rows stored
+        twice, counted in the replay itself at the end (``final``); ``resends_dropped``: chunks that
+        arrived again and were dropped as duplicates."""
         ledgers = self.core.ledgers
         sent = {i: s.transitions_sent for i, s in self.status.items()}
-        lost = sum(max(n - ledgers[i].stored, 0) for i, n in sent.items())
+        lost = sum(max(s.env_steps - ledgers[i].stored, 0) for i, s in self.status.items())
         progress = self.progress
+        durable = self.durable
         return {
             "env_steps": self.core.replay.inserted, "expert_steps": self.core.expert_steps,
             "steps_by_source": dict(self.core.steps_by_source), "episodes": progress.episodes,
             "outcomes": progress.outcomes,
             "transitions": {"sent": sum(sent.values()), "stored": sum(ledger.stored for ledger in ledgers.values()),
-                            "lost": lost, "duplicated": sum(ledger.duplicates for ledger in ledgers.values()),
+                            "lost": lost, "duplicated": self.core.replay.repeated_rows() if final else 0,
+                            "resends_dropped": sum(ledger.duplicates for ledger in ledgers.values()),
                             "gaps": sum(ledger.gaps for ledger in ledgers.values()),
-                            "resent_chunks": sum(s.resent_chunks for s in self.status.values())},
+                            "resent_chunks": sum(s.resent_chunks for s in self.status.values()),
+                            "inbox_dropped_chunks": self.dropped_chunks},
+            "actor_env_steps": sum(s.env_steps for s in self.status.values()),
+            "aborted": sum(s.aborted for s in self.status.values()),
+            "redone_updates": self.redone_updates, "recovery_problems": self.recovery_problems,
+            "checkpoint": {"written": durable.checkpoints_written, "last_bytes": durable.checkpoint_bytes,
+                           "last_seconds": round(durable.checkpoint_seconds, 3)},
             "actors": {str(i): {"done": (s := self.status.get(i)) is not None and s.done,
                                 "departed": i in self.departed,
                                 "weight_versions": s.weight_versions if s else 0,
@@ -304,3 +395,4 @@ class Learner:
             entity.undeclare()
         for log_file in (self.episode_log, self.eval_log, self.metrics_log):
             log_file.close()
+        self.durable.close()

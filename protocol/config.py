@@ -18,6 +18,7 @@ from typing import Any
 
 from protocol import lunar_lander
 from protocol.methods import METHODS, Method, method
+from protocol.records import SYNC_MODES
 
 ALGOS = tuple(METHODS)
 EXPERTS = ("heuristic", "noisy")
@@ -167,7 +168,10 @@ class LearnerSection(Section):
     weights_every: int = setting(50, "updates between weight broadcasts")
     loss: str = setting("huber", "per-sample TD loss of eq. 6: 'huber' or 'mse' (the paper)")
     grad_clip: float = setting(10.0, "max global gradient norm")
-    checkpoint_every: int = setting(10_000, "updates between checkpoints")
+    checkpoint_every: int = setting(10_000, "updates between checkpoints of the whole learner (replay included)")
+    log_sync: str = setting("fsync", "how the log of chunks since the last checkpoint is made durable before they "
+                            "are acknowledged: 'fsync' (survives a power cut) or 'flush' (to the OS: survives "
+                            "any crash of the process)")
 
     def check(self) -> dict[str, str]:
         return {
@@ -183,6 +187,7 @@ class LearnerSection(Section):
             else "must exceed ceil(1 / updates_per_insert) + n_step, or actors and learner wait on each other",
             "weights_every": _at_least(1, self.weights_every), "loss": _one_of(("huber", "mse"), self.loss),
             "grad_clip": _positive(self.grad_clip), "checkpoint_every": _at_least(1, self.checkpoint_every),
+            "log_sync": _one_of(SYNC_MODES, self.log_sync),
         }
 
 
@@ -256,10 +261,13 @@ class TransportSection(Section):
     drain_timeout_s: float = setting(120.0, "how long a finishing actor resends chunks the learner has not acknowledged")
     departure_grace_s: float = setting(15.0, "an actor gone this long counts as finished (a router outage is shorter)")
     final_eval_timeout_s: float = setting(900.0, "how long the learner waits for the final evaluation")
+    inbox_size: int = setting(1024, "messages the learner holds between its Zenoh callbacks and its loop; a chunk "
+                              "arriving at a full inbox is dropped, counted, and resent by its actor")
 
     def check(self) -> dict[str, str]:
         seconds = {f.name: _positive(getattr(self, f.name)) for f in dataclasses.fields(self) if f.name.endswith("_s")}
-        return {"chunk_size": _in(1, 4096, self.chunk_size), **seconds}
+        return {"chunk_size": _in(1, 4096, self.chunk_size), "inbox_size": _in(16, 1 << 20, self.inbox_size),
+                **seconds}
 
 
 @dataclasses.dataclass

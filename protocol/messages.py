@@ -129,7 +129,9 @@ class EpisodeSummary(Message):
 @message
 @dataclasses.dataclass
 class ActorStatus(Message):
-    """An actor's running totals; ``done`` marks its last message, sent after every chunk is acked."""
+    """An actor's running totals over all its incarnations; ``done`` marks its last message, sent after
+    every chunk is acked. ``aborted`` counts episodes cut short by a crash of the actor (they have no
+    outcome and no summary)."""
 
     TYPE = "actor_status"
     SCHEMA = {
@@ -142,6 +144,7 @@ class ActorStatus(Message):
         "expert_steps": Int(0),
         "expert_timeouts": Int(0),
         "weight_versions": Int(0),
+        "aborted": Int(0),
         "done": Bool(),
     }
     actor_id: int
@@ -153,6 +156,7 @@ class ActorStatus(Message):
     expert_steps: int
     expert_timeouts: int
     weight_versions: int
+    aborted: int
     done: bool
 
 

@@ -114,9 +114,9 @@ def test_actor_expert_learner_over_the_bus(bus, run_id, tmp_path):
         actor.close()
         expert.close()
         learner.close()
-    stats = learner.stats()
+    stats = learner.stats(final=True)
     assert stats["transitions"] == {"sent": 800, "stored": 800, "lost": 0, "duplicated": 0, "gaps": 0,
-                                    "resent_chunks": 0}
+                                    "resent_chunks": 0, "resends_dropped": 0, "inbox_dropped_chunks": 0}
     assert stats["expert_steps"] == actor.core.expert_steps == stats["steps_by_source"]["heuristic"] > 0
     assert expert.answers >= actor.core.expert_steps
     assert stats["learner_updates"] > 0 and stats["weight_version"] > 1

@@ -70,7 +70,7 @@ SAMPLES = {
     "EpisodeSummary": lambda: m.EpisodeSummary(actor_id=1, episode=4, ret=-123.25, length=250, expert_steps=17,
                                                outcome="failure", env_steps=9000, policy_version=33),
     "ActorStatus": lambda: m.ActorStatus(actor_id=3, env_steps=100, episodes=2, chunks_sent=5, transitions_sent=320,
-                                         resent_chunks=1, expert_steps=9, expert_timeouts=2, weight_versions=4,
+                                         resent_chunks=1, expert_steps=9, expert_timeouts=2, weight_versions=4, aborted=1,
                                          done=True),
     "PolicyWeights": make_weights,
     "InterventionRequest": lambda: m.InterventionRequest(

@@ -1,0 +1,150 @@
+"""An actor's journal on disk: what a restarted incarnation needs to continue where the dead one stopped.
+
+Why a journal rather than a handshake with the learner: the learner only knows the chunks it stored, not
+the ones in flight or the rows not yet chunked, so after a handshake those would be gone. The journal
+holds every transition the actor has formed and every chunk it has sent but not had acknowledged; the new
+incarnation continues the chunk numbering, resends the unacknowledged chunks (the learner drops what it
+already stored, so nothing is stored twice) and chunks the formed rows. Only the steps still in the
+n-step window when the process died never became transitions: they are lost, and counted (the learner
+reports env steps taken minus transitions stored).
+
+Records (``protocol.records``) in ``<dir>/actor-<id>.journal``:
+
+- ``ROWS``: the transitions formed in one step, as raw rows of :func:`row_dtype`;
+- ``STATE``: the actor's counters after that step (:class:`Counters`);
+- ``CHUNK``: seq, the number of formed rows it took (from the front), and its encoded payload; synced
+  (fsync) before the chunk is sent, so no seq is ever reused;
+- ``ACK``: every chunk below this seq is stored by the learner.
+
+Step records are written to the OS at once (a kill -9 keeps them). When the file passes
+``COMPACT_BYTES`` it is rewritten atomically with only what is still needed.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from protocol.messages import TRANSITION_COLUMNS, Transition
+from protocol.records import RecordWriter, frame, read_records, replace_atomically
+
+log = logging.getLogger(__name__)
+
+ROWS, STATE, CHUNK, ACK = 1, 2, 3, 4
+CHUNK_HEAD = struct.Struct("<QI")
+ACK_RECORD = struct.Struct("<Q")
+COMPACT_BYTES = 16 << 20
+
+
+class ActorProgress(NamedTuple):
+    """An actor's own counters over all its incarnations, after its latest step."""
+
+    steps: int
+    episodes: int
+    expert_steps: int
+    expert_budget_used: int
+    episode_length: int
+    aborted: int
+
+
+class Delivery(NamedTuple):
+    """The outbox's counters: the next chunk's seq, transitions chunked, chunks resent."""
+
+    next_seq: int
+    transitions_sent: int
+    resent_chunks: int
+
+
+STATE_RECORD = struct.Struct(f"<{len(ActorProgress._fields) + len(Delivery._fields)}Q")
+
+
+class Restored(NamedTuple):
+    """A journal read back: the last counters, formed rows not yet chunked, unacknowledged chunks."""
+
+    progress: ActorProgress
+    delivery: Delivery
+    rows: list[Transition]
+    unacked: dict[int, bytes]
+
+
+def row_dtype(obs_dim: int) -> np.dtype:
+    """One transition as a fixed-size record, the fields of ``TRANSITION_COLUMNS``."""
+    return np.dtype([(name, spec.dtype, (obs_dim,)) if spec.ndim == 2 else (name, spec.dtype)
+                     for name, spec in TRANSITION_COLUMNS.items()])
+
+
+class Journal:
+    """Writes one actor's journal and, at start, reads back what an earlier incarnation left
+    (``restored``; None for a fresh actor)."""
+
+    def __init__(self, path: Path, obs_dim: int) -> None:
+        self.path, self.dtype = path, row_dtype(obs_dim)
+        self.restored = self._read()
+        self.writer = RecordWriter(path, "fsync")
+        self.progress = self.restored.progress if self.restored else None
+
+    def _rows(self, rows: list[Transition]) -> bytes:
+        return np.array([tuple(r) for r in rows], self.dtype).tobytes()
+
+    def _read(self) -> Restored | None:
+        contents = read_records(self.path)
+        if contents.problem is not None:
+            log.warning("%s (the torn tail was never sent)", contents.problem)
+        progress, delivery, rows, unacked = None, Delivery(0, 0, 0), [], {}
+        for kind, payload in contents.records:
+            if kind == ROWS:
+                rows.extend(Transition(*record) for record in np.frombuffer(payload, self.dtype))
+            elif kind == STATE:
+                values = STATE_RECORD.unpack(payload)
+                progress, delivery = ActorProgress(*values[:6]), Delivery(*values[6:])
+            elif kind == CHUNK:
+                seq, taken = CHUNK_HEAD.unpack_from(payload)
+                del rows[:taken]
+                unacked[seq] = payload[CHUNK_HEAD.size:]
+                delivery = delivery._replace(next_seq=max(delivery.next_seq, seq + 1),
+                                             transitions_sent=delivery.transitions_sent + taken)
+            elif kind == ACK:
+                acked = ACK_RECORD.unpack(payload)[0]
+                unacked = {seq: p for seq, p in unacked.items() if seq >= acked}
+        return None if progress is None else Restored(progress, delivery, rows, unacked)
+
+    def rows(self, rows: list[Transition]) -> None:
+        """Rows just formed (not chunked yet)."""
+        if rows:
+            self.writer.append(ROWS, self._rows(rows))
+
+    def chunk(self, seq: int, taken: int, payload: bytes) -> None:
+        """Chunk ``seq`` holds the first ``taken`` formed rows; durable before it is sent."""
+        self.writer.append(CHUNK, CHUNK_HEAD.pack(seq, taken) + payload)
+        self.writer.sync()
+
+    def step(self, progress: ActorProgress, delivery: Delivery) -> None:
+        """The counters after a step; with the rows before them, handed to the OS before the next step."""
+        self.progress = progress
+        self.writer.append(STATE, STATE_RECORD.pack(*progress, *delivery))
+        self.writer.sync(durable=False)
+
+    def ack(self, acked_seq: int) -> None:
+        self.writer.append(ACK, ACK_RECORD.pack(acked_seq))
+        self.writer.sync(durable=False)
+
+    @property
+    def needs_compaction(self) -> bool:
+        return self.writer.size > COMPACT_BYTES
+
+    def compact(self, unacked: dict[int, bytes], rows: list[Transition], delivery: Delivery) -> None:
+        """Rewrite the journal as the unacknowledged chunks, the counters now and the rows not yet chunked."""
+        self.writer.close()
+        pieces = [frame(CHUNK, CHUNK_HEAD.pack(seq, 0) + payload) for seq, payload in sorted(unacked.items())]
+        pieces.append(frame(STATE, STATE_RECORD.pack(*self.progress, *delivery)))
+        if rows:
+            pieces.append(frame(ROWS, self._rows(rows)))
+        replace_atomically(self.path, lambda out: out.writelines(pieces))
+        self.writer = RecordWriter(self.path, "fsync")
+
+    def close(self) -> None:
+        self.writer.close()
