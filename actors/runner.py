@@ -143,7 +143,7 @@ class TrainingActor:
             if time.monotonic() >= next_report:
                 next_report = time.monotonic() + self.cfg.transport.metrics_every_s
                 self._report()
-        interrupted = self.stop.is_set()
+        interrupted = self.stop.is_set() or self.node.inbound.shutdown.is_set()
         self.outbox.add(core.flush(obs), self._progress(episode_over=not interrupted))
         self._drain()
         self.session.put(self.keys.actor_status(self.actor_id), encode(self.status(done=not interrupted)))

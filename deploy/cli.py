@@ -49,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--listen", default=DEFAULT_ENDPOINT, help="endpoint of the embedded router")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--overwrite", action="store_true", help="delete an earlier run in --run-dir first")
+    run.add_argument("--resume", metavar="RUN_DIR", help="continue the interrupted run in RUN_DIR with its own config "
+                     "and run id, from its last checkpoint (no other config options)")
     run.add_argument("--print-config", action="store_true", help="print the resolved config as TOML and exit")
 
     config = sub.add_parser("config", help="print the resolved config as TOML, each field with its meaning")
@@ -108,6 +110,23 @@ def _run_overrides(args: argparse.Namespace) -> list[str]:
     return out
 
 
+def _resume(args: argparse.Namespace) -> int:
+    from deploy.launcher import run
+    from deploy.supervise import read_launch
+
+    run_dir = Path(args.resume)
+    try:
+        launch = read_launch(run_dir)
+    except FileNotFoundError as exc:
+        print(f"udwer: {exc}", file=sys.stderr)
+        return 2
+    if launch["parts"] and launch["parts"][-1]["status"] == "ended":
+        print(f"udwer: the run in {run_dir} has ended; nothing to resume", file=sys.stderr)
+        return 2
+    cfg = load_config(str(run_dir / "config.json"))
+    return run(cfg, launch["run_id"], run_dir, args.listen, progress=not args.no_progress, resume=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -143,6 +162,11 @@ def main(argv: list[str] | None = None) -> int:
             print(report)
             return 0
         overrides = _run_overrides(args) if args.command in ("run", "config") else args.overrides
+        if args.command == "run" and args.resume:
+            if overrides or args.config or args.run_dir or args.run_id or args.overwrite:
+                raise ConfigError("--resume continues a run with its own config, run id and directory: "
+                                  "pass none of --config, --set, --run-dir, --run-id, --overwrite or a run flag")
+            return _resume(args)
         cfg = load_config(args.config, overrides)
     except ConfigError as exc:
         print(f"udwer: config error: {exc}", file=sys.stderr)

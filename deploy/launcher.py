@@ -2,9 +2,10 @@
 
 Start order: router → learner (its first weights) → expert → evaluation actor → training actors.
 The launcher then supervises: it keeps ``processes.json`` current, draws the progress bar from the
-learner's metrics, restarts a crashed stateless role (expert, evaluator) up to ``MAX_RESTARTS`` times,
-and fails the run if a stateful one (router, learner, actor) crashes. The run ends when the learner
-exits; stragglers get SIGTERM, then SIGKILL. SIGINT/SIGTERM to the launcher stops every child.
+learner's metrics, and restarts a crashed role with a backoff and a limit (``deploy/supervise.py``); a
+crashed router fails the run. The run ends when the learner exits; stragglers get SIGTERM, then SIGKILL.
+SIGINT/SIGTERM to the launcher ends every child within 5 s (the learner checkpoints first), and
+``udwer run --resume RUN_DIR`` continues such a run.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import zenoh
 from tqdm import tqdm
 
 from deploy.summary import build_summary, format_table
+from deploy.supervise import backoff, part_record, read_launch, restart_decision, write_launch
 from protocol.codec import encode
 from protocol.config import Config, save_config
 from protocol.keys import Keys
@@ -34,8 +36,7 @@ from protocol.transport import Inbox, session_config, wait_alive
 
 log = logging.getLogger(__name__)
 
-MAX_RESTARTS = 2
-STATELESS = {"expert", "evaluator"}
+INTERRUPT_GRACE_S = 4.0
 
 
 class RunDirInUse(RuntimeError):
@@ -51,6 +52,8 @@ class Child:
     proc: subprocess.Popen | None = None
     restarts: int = 0
     exit_code: int | None = None
+    crashes: list[dict] = dataclasses.field(default_factory=list)
+    restart_at: float | None = None
 
     def start(self) -> None:
         with self.log_path.open("ab") as out:
@@ -64,7 +67,8 @@ class Child:
 
     def record(self) -> dict:
         return {"role": self.role, "id": self.ident, "pid": self.proc.pid if self.proc else None,
-                "exit_code": self.exit_code, "restarts": self.restarts, "log": str(self.log_path)}
+                "exit_code": self.exit_code, "restarts": self.restarts, "crashes": self.crashes,
+                "log": str(self.log_path)}
 
 
 def free_endpoint() -> str:
@@ -102,7 +106,7 @@ def wait_listening(endpoint: str, child: Child, timeout: float = 30.0) -> None:
 
 class Launcher:
     def __init__(self, cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = True,
-                 overwrite: bool = False) -> None:
+                 overwrite: bool = False, resume: bool = False) -> None:
         self.cfg, self.run_id, self.run_dir, self.listen = cfg, run_id, run_dir, listen
         self.keys = Keys(run_id)
         self.progress = progress
@@ -110,14 +114,19 @@ class Launcher:
         self.interrupted = threading.Event()
         self.latest_metrics: dict[tuple[str, str], dict[str, float]] = {}
         self.failure: str | None = None
+        self.config_path = run_dir / "config.json"
+        self.journal_dir = run_dir / "journal"
+        self.parts: list[dict] = read_launch(run_dir)["parts"] if resume else []
+        if resume:
+            return
         if run_dir.exists() and any(run_dir.iterdir()):
             if not overwrite:
                 raise RunDirInUse(f"{run_dir} holds an earlier run (expert recordings, logs, checkpoints); pick "
-                                  "another --run-dir, or pass --overwrite to delete it first")
+                                  "another --run-dir, pass --resume to continue it, or --overwrite to delete it first")
             shutil.rmtree(run_dir)
         (run_dir / "logs").mkdir(parents=True)
-        self.config_path = run_dir / "config.json"
         save_config(cfg, self.config_path)
+        write_launch(run_dir, run_id, [])
 
     def _argv(self, role: str, *extra: str) -> list[str]:
         return [sys.executable, "-m", "deploy.cli", role, "--config", str(self.config_path),
@@ -164,9 +173,12 @@ class Launcher:
                 launcher_errors = inbox.errors
         finally:
             self._stop_all()
+        status = "interrupted" if self.interrupted.is_set() else "failed" if self.failure else "ended"
+        parts = [*self.parts, part_record(start, status, [c.record() for c in self.children])]
+        write_launch(self.run_dir, self.run_id, parts)
         summary = build_summary(self.run_dir, self.cfg, self.children, self.latest_metrics,
                                 launcher_errors, time.time() - start, self.failure,
-                                self.interrupted.is_set())
+                                self.interrupted.is_set(), parts)
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
 
@@ -178,7 +190,7 @@ class Launcher:
             self._await_alive(session, self.keys.alive("expert", "0"), expert)
         self._spawn("evaluator", "eval", self._argv("actor", "--eval"))
         for i in range(self.cfg.run.actors):
-            self._spawn("actor", str(i), self._argv("actor", "--id", str(i)))
+            self._spawn("actor", str(i), self._argv("actor", "--id", str(i), "--journal", str(self.journal_dir)))
 
     def _await_alive(self, session: zenoh.Session, key: str, child: Child) -> None:
         timeout = self.cfg.transport.startup_timeout_s
@@ -199,20 +211,11 @@ class Launcher:
         try:
             while not self.interrupted.is_set():
                 self._update_bar(bar)
-                if learner.poll() is not None:
-                    if learner.exit_code != 0:
-                        self.failure = f"learner exited with code {learner.exit_code}; see {learner.log_path}"
+                if learner.poll() == 0:
                     return
                 for child in self.children:
-                    if child.role == "learner" or child.poll() in (None, 0):
-                        continue
-                    if child.role in STATELESS and child.restarts < MAX_RESTARTS:
-                        log.warning("%s %s exited with %s; restarting", child.role, child.ident, child.exit_code)
-                        child.restarts += 1
-                        child.start()
-                        self.write_processes()
-                    elif child.exit_code != 0:
-                        self.failure = f"{child.role} {child.ident} exited with code {child.exit_code}; see {child.log_path}"
+                    self.failure = self._watch(child)
+                    if self.failure is not None:
                         return
                 self.interrupted.wait(0.2)
         finally:
@@ -220,6 +223,27 @@ class Launcher:
             bar.close()
             self.write_processes()
 
+    def _watch(self, child: Child) -> str | None:
+        """Restart a crashed child once its backoff has passed; why the run fails, if it must."""
+        now = time.monotonic()
+        if child.restart_at is not None:
+            if now >= child.restart_at:
+                child.restart_at = None
+                child.restarts += 1
+                child.start()
+                self.write_processes()
+            return None
+        if child.poll() in (None, 0):
+            return None
+        reason = restart_decision(child.role, child.restarts)
+        if reason is not None:
+            return f"{child.role} {child.ident} exited with code {child.exit_code} ({reason}); see {child.log_path}"
+        delay = backoff(child.restarts)
+        log.warning("%s %s exited with %s; restarting in %.0f s", child.role, child.ident, child.exit_code, delay)
+        child.crashes.append({"exit_code": child.exit_code, "wall_time": time.time()})
+        child.restart_at = now + delay
+        self.write_processes()
+        return None
     def _update_bar(self, bar: tqdm) -> None:
         m = self.latest_metrics.get(("learner", "0"))
         if not m:
@@ -231,15 +255,20 @@ class Launcher:
         bar.refresh()
 
     def _stop_all(self, grace: float = 60.0) -> None:
-        """Wait for the roles to exit on their own (they got ``stop``), then SIGTERM, then SIGKILL."""
+        """Wait for the roles to exit on their own (they got ``stop``), then SIGTERM, then SIGKILL.
+
+        Interrupted, the roles get SIGTERM at once (the learner checkpoints on it) and SIGKILL after
+        ``INTERRUPT_GRACE_S``, so every process is gone within 5 s."""
         roles = [c for c in self.children if c.role != "router"]
         routers = [c for c in self.children if c.role == "router"]
-        for group, wait_first in ((roles, grace if self.failure is None and not self.interrupted.is_set() else 0.0),
+        interrupted = self.interrupted.is_set()
+        term_wait = INTERRUPT_GRACE_S if interrupted else 20.0
+        for group, wait_first in ((roles, grace if self.failure is None and not interrupted else 0.0),
                                   (routers, 0.0)):
             deadline = time.monotonic() + wait_first
             while time.monotonic() < deadline and any(c.poll() is None for c in group):
                 time.sleep(0.1)
-            for sig, wait in ((signal.SIGTERM, 20.0), (signal.SIGKILL, 5.0)):
+            for sig, wait in ((signal.SIGTERM, term_wait if group is roles else 0.5), (signal.SIGKILL, 5.0)):
                 alive = [c for c in group if c.poll() is None]
                 for c in alive:
                     os.kill(c.proc.pid, sig)
@@ -253,10 +282,11 @@ class Launcher:
         self.write_processes()
 
 
-def run(cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = True, overwrite: bool = False) -> int:
+def run(cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = True, overwrite: bool = False,
+        resume: bool = False) -> int:
     try:
-        launcher = Launcher(cfg, run_id, run_dir, listen, progress, overwrite)
-    except RunDirInUse as exc:
+        launcher = Launcher(cfg, run_id, run_dir, listen, progress, overwrite, resume)
+    except (RunDirInUse, FileNotFoundError) as exc:
         log.error("%s", exc)
         return 2
     try:

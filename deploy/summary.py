@@ -10,8 +10,10 @@ from protocol.envs import OUTCOMES
 
 
 def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, launcher_errors: int,
-                  wall_seconds: float, failure: str | None, interrupted: bool) -> dict:
-    """Merge the learner's stats, every process's record and the roles' last metrics."""
+                  wall_seconds: float, failure: str | None, interrupted: bool, parts: list[dict]) -> dict:
+    """Merge the learner's stats, every process's record and the roles' last metrics. The learner's
+    stats cover the whole run; ``parts`` are the launches it took (one per ``--resume``), each with its
+    processes; ``restarts`` counts the crashed processes restarted over all parts."""
     stats_path = run_dir / "learner_stats.json"
     stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
     processes = [c.record() for c in children]
@@ -32,17 +34,24 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "steps_by_source": stats.get("steps_by_source", {}),
         "solve_threshold": stats.get("solve_threshold"),
         "transitions": stats.get("transitions", {"sent": 0, "stored": 0, "lost": 0, "duplicated": 0}),
+        "actor_env_steps": stats.get("actor_env_steps", 0),
+        "aborted": stats.get("aborted", 0),
+        "redone_updates": stats.get("redone_updates", 0),
+        "restarts": sum(p["restarts"] for part in parts for p in part["processes"]),
+        "recovery_problems": stats.get("recovery_problems", []),
         "protocol_errors": stats.get("learner_protocol_errors", 0) + role_errors + launcher_errors,
         "weight_version": stats.get("weight_version", 0),
         "learner_updates": stats.get("learner_updates", 0),
         "actor_weight_versions": {k: v["weight_versions"] for k, v in stats.get("actors", {}).items()},
+        "expert_timeouts": sum(v["expert_timeouts"] for v in stats.get("actors", {}).values()),
         "evals": [{k: e[k] for k in ("env_steps", "mean_return", "std_return", "episodes", "weight_version")}
                   for e in stats.get("evals", [])],
         "final_eval": stats.get("final_eval"),
         "solved_at_env_steps": stats.get("solved_at_env_steps"),
         "solved_checkpoint": stats.get("solved_checkpoint"),
-        "wall_seconds": round(wall_seconds, 1),
+        "wall_seconds": round(sum(part["wall_seconds"] for part in parts[:-1]) + wall_seconds, 1),
         "processes": processes,
+        "parts": [{k: part[k] for k in ("started", "wall_seconds", "status")} for part in parts],
         "config": cfg.to_dict(),
     }
 
@@ -57,6 +66,8 @@ def format_table(summary: dict) -> str:
         ("episodes", f"{summary['episodes']:,}  " + " / ".join(f"{k} {v}" for k, v in o.items())),
         ("steps by source", ", ".join(f"{k} {v:,}" for k, v in summary["steps_by_source"].items()) or "-"),
         ("transitions", f"sent {t['sent']:,}  stored {t['stored']:,}  lost {t['lost']}  duplicated {t['duplicated']}"),
+        ("faults", f"restarts {summary['restarts']}  aborted episodes {summary['aborted']}  "
+                   f"redone updates {summary['redone_updates']:,}  parts {len(summary['parts'])}"),
         ("learner updates", f"{summary['learner_updates']:,}  (weight version {summary['weight_version']})"),
         ("protocol errors", str(summary["protocol_errors"])),
         ("final greedy eval", f"{final['mean_return']:.1f} ± {final['std_return']:.1f} over {final['episodes']} episodes"

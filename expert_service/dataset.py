@@ -1,7 +1,8 @@
 """Every answer the expert gives, appended to ``<run_dir>/expert/<expert_id>.msgpack`` and loadable again.
 
-The file is a stream of msgpack records, one per answer, flushed every 256 answers and on close, so a
-crash loses at most the unflushed tail.
+The file is a stream of msgpack records, one per answer, each handed to the OS as it is written, so a
+crash of the process loses none; a restarted expert (or a resumed run) appends to it, after cutting off
+a record torn by a crash mid-write.
 """
 
 from __future__ import annotations
@@ -30,10 +31,26 @@ class ExpertDataset(NamedTuple):
         return int(self.action.shape[0])
 
 
+def whole_records_bytes(path: Path) -> int:
+    """How many leading bytes of an answer file are whole records."""
+    unpacker = msgpack.Unpacker(raw=False)
+    unpacker.feed(path.read_bytes())
+    good = 0
+    try:
+        for _ in unpacker:
+            good = unpacker.tell()
+    except msgpack.UnpackException:
+        pass
+    return good
+
+
 class AnswerRecorder:
     def __init__(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
+        if path.exists():
+            with path.open("r+b") as fh:
+                fh.truncate(whole_records_bytes(path))
         self._file = path.open("ab")
         self.count = 0
 
@@ -42,8 +59,7 @@ class AnswerRecorder:
                                         request.obs.astype(np.float32).tobytes(), request.agent_action,
                                         request.b, action, intervene, wall_time]))
         self.count += 1
-        if self.count % 256 == 0:
-            self._file.flush()
+        self._file.flush()
 
     def close(self) -> None:
         self._file.close()

@@ -25,6 +25,7 @@ import io
 import logging
 import re
 import struct
+import threading
 import time
 from pathlib import Path
 from typing import Any, BinaryIO, NamedTuple
@@ -147,6 +148,7 @@ class DurableStore:
         self.checkpoint_bytes = 0
         self.checkpoint_seconds = 0.0
         self.checkpoints_written = 0
+        self._writer: threading.Thread | None = None
 
     def _generations(self, kind: str) -> list[int]:
         found = (_NAME.match(p.name) for p in self.dir.iterdir())
@@ -207,27 +209,47 @@ class DurableStore:
         """Make every logged record durable (before the Credits that acknowledge its chunks go out)."""
         return self.log.sync()
 
-    def checkpoint(self, state: dict) -> None:
+    def checkpoint(self, state: dict, background: bool = False) -> None:
         """Write ``state`` as the next generation's checkpoint and start that generation's log; keep the
-        newest two checkpoints and the log segments the older of them needs."""
-        start = time.perf_counter()
+        newest two checkpoints and the log segments the older of them needs (all of them while there is
+        only one checkpoint, so a bad one still leaves the whole log to rebuild from).
+
+        ``background``: the new log segment starts now and the file is written by a thread, so the
+        learner's loop goes on; ``state`` must then be a snapshot nothing else changes. Until the file
+        is whole, recovery uses the previous checkpoint and replays the older segments too."""
+        self.wait()
         self.log.close()
-        gen = self.generation + 1
+        self.generation += 1
+        self.log = RecordWriter(self._log_path(self.generation), self.sync_mode)
+        if background:
+            self._writer = threading.Thread(target=self._write, args=(self.generation, state), daemon=True)
+            self._writer.start()
+        else:
+            self._write(self.generation, state)
+
+    def _write(self, gen: int, state: dict) -> None:
+        start = time.perf_counter()
         self.checkpoint_bytes = write_checkpoint(self._state_path(gen), state)
-        self.generation = gen
-        self.log = RecordWriter(self._log_path(gen), self.sync_mode)
         kept = self._generations("state")[-KEEP:]
         for old in self._generations("state"):
             if old not in kept:
                 self._state_path(old).unlink()
+        oldest_needed = kept[0] if len(kept) == KEEP else 0
         for old in self._generations("chunks"):
-            if old < kept[0]:
+            if old < oldest_needed:
                 self._log_path(old).unlink()
         self.checkpoint_seconds = time.perf_counter() - start
         self.checkpoints_written += 1
         log.info("checkpoint %d: %.1f MB in %.2f s", gen, self.checkpoint_bytes / 1e6, self.checkpoint_seconds)
 
+    def wait(self) -> None:
+        """Until the checkpoint being written in the background (if any) is on disk."""
+        if self._writer is not None:
+            self._writer.join()
+            self._writer = None
+
     def close(self) -> None:
+        self.wait()
         if self.log is not None:
             self.log.close()
             self.log = None

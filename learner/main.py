@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import zenoh
@@ -16,6 +17,9 @@ log = logging.getLogger(__name__)
 
 
 def main(cfg: Config, run_id: str, connect: list[str], run_dir: str, zenoh_config: str | None = None) -> int:
+    """Run the learner; once it has checkpointed and closed its session, the process ends at once: the
+    interpreter's teardown of torch takes seconds on a loaded machine, and an interrupted run must be
+    gone within 5 s."""
     stop = stop_on_signals()
     with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
         learner = Learner(cfg, session, Keys(run_id), Path(run_dir), stop)
@@ -23,4 +27,5 @@ def main(cfg: Config, run_id: str, connect: list[str], run_dir: str, zenoh_confi
             learner.run()
         finally:
             learner.close()
-    return 0
+    logging.shutdown()
+    os._exit(0)

@@ -158,9 +158,10 @@ class Learner:
         if self.progress.solved_at is not None and solved.exists():
             self.solved_checkpoint = solved
 
-    def checkpoint(self) -> None:
+    def checkpoint(self, background: bool = False) -> None:
+        """A checkpoint of the whole core; ``background`` while training (the loop goes on meanwhile)."""
         self.durable.sync()
-        self.durable.checkpoint(learner_state(self.core, self.redone_updates))
+        self.durable.checkpoint(learner_state(self.core, self.redone_updates), background)
 
     # --- inputs -------------------------------------------------------------------------------
 
@@ -290,7 +291,7 @@ class Learner:
         if self.core.version != version:
             self.publish_weights(final=False)
         if self.core.ddqn.updates // every > before // every:
-            self.checkpoint()
+            self.checkpoint(background=True)
         return ran == UPDATES_PER_PASS
 
     def run(self) -> None:

@@ -139,8 +139,9 @@ def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous_with_the_same_re
         feed(original, store, part)
         original.train(20)
         store.log_progress(original.ddqn.updates, original.version)
-        store.checkpoint(learner_state(original, 0))
+        store.checkpoint(learner_state(original, 0), background=True)
     feed(original, store, [6])
+    store.wait()
     assert sorted(p.name for p in tmp_path.glob("state-*")) == ["state-000002.ckpt", "state-000003.ckpt"]
     newest = tmp_path / "state-000003.ckpt"
     newest.write_bytes(newest.read_bytes()[:-5])

@@ -89,7 +89,7 @@ def test_a_used_run_directory_is_refused_unless_overwritten(tmp_path, endpoint, 
     (run_dir / "expert").mkdir(parents=True)
     (run_dir / "expert" / "0.msgpack").write_bytes(b"an hour of a person's guidance")
     result, _, _ = run_udwer(["run", "--run-dir", str(run_dir), "--listen", endpoint, "--no-progress"], run_dir, 60)
-    assert result.returncode == 2 and "--overwrite" in result.stdout
+    assert result.returncode == 2 and "--overwrite" in result.stdout and "--resume" in result.stdout
     assert (run_dir / "expert" / "0.msgpack").read_bytes() == b"an hour of a person's guidance"
     summary, _ = run_small("ddqn", 600, run_dir, endpoint, run_id, "--overwrite")
     assert summary["status"] == "ok" and not (run_dir / "expert").exists()

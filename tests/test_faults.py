@@ -1,0 +1,161 @@
+"""Faults injected into whole ``udwer run`` jobs: a process killed with SIGKILL mid-run, an interrupted run
+resumed, a corrupt checkpoint. Each is a real multi-process run on loopback; every process is reaped."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import time
+
+import pytest
+from conftest import SMALL_RUN, leftover_children, reap_group, start_udwer, wait_for_env_steps
+
+from expert_service.dataset import load_dataset
+from learner.durable import read_checkpoint
+
+pytestmark = pytest.mark.system
+
+FAULT_RUN = [*SMALL_RUN, "--set", "learner.buffer_size=20000", "--set", "learner.checkpoint_every=200"]
+
+
+def records(run_dir) -> list[dict]:
+    return json.loads((run_dir / "processes.json").read_text())
+
+
+def pid_of(run_dir, role: str, ident: str = "0") -> int:
+    (record,) = [r for r in records(run_dir) if r["role"] == role and r["id"] == ident]
+    return record["pid"]
+
+
+def record_of(summary: dict, role: str, ident: str = "0") -> dict:
+    (record,) = [p for p in summary["processes"] if p["role"] == role and p["id"] == ident]
+    return record
+
+
+def launch(run_dir, endpoint: str, run_id: str, steps: int, actors: int = 1, *extra: str):
+    return start_udwer(["run", "--actors", str(actors), "--steps", str(steps), "--listen", endpoint,
+                        "--run-id", run_id, "--run-dir", str(run_dir), "--no-progress", *FAULT_RUN, *extra])
+
+
+def finish(proc, run_dir, timeout: float = 400) -> tuple[int, str, dict]:
+    out, _ = proc.communicate(timeout=timeout)
+    assert leftover_children(run_dir) == []
+    return proc.returncode, out, json.loads((run_dir / "summary.json").read_text())
+
+
+def kill_mid_run(tmp_path, endpoint, run_id, role: str, at_steps: int, steps: int, actors: int = 1):
+    """Run a job, SIGKILL ``role`` 0 once the learner has stored ``at_steps``; (exit code, stdout, summary)."""
+    run_dir = tmp_path / "run"
+    proc = launch(run_dir, endpoint, run_id, steps, actors)
+    try:
+        wait_for_env_steps(run_dir, at_steps)
+        os.kill(pid_of(run_dir, role, "eval" if role == "evaluator" else "0"), signal.SIGKILL)
+        return (*finish(proc, run_dir), run_dir)
+    finally:
+        reap_group(proc)
+
+
+def test_a_killed_actor_is_restarted_and_what_it_lost_is_counted(tmp_path, endpoint, run_id):
+    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "actor", 1200, 4000, actors=2)
+    assert code == 0, out
+    assert summary["status"] == "ok"
+    actor = record_of(summary, "actor")
+    assert actor["restarts"] == 1 and [c["exit_code"] for c in actor["crashes"]] == [-signal.SIGKILL]
+    assert summary["restarts"] == 1
+    t = summary["transitions"]
+    assert summary["actor_env_steps"] == 4000 == t["stored"] + t["lost"]
+    assert t["sent"] == t["stored"] and t["duplicated"] == 0 and t["gaps"] == 0
+    assert summary["aborted"] in (0, 1) and t["lost"] <= 2 * summary["aborted"]
+    assert "resumes at" in (run_dir / "logs" / "actor-0.log").read_text()
+    assert f"lost {t['lost']}" in out and "restarts 1" in out
+
+
+def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost(tmp_path, endpoint, run_id):
+    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "learner", 1500, 3000)
+    assert code == 0, out
+    assert summary["status"] == "ok" and record_of(summary, "learner")["restarts"] == 1
+    t = summary["transitions"]
+    assert t["stored"] == t["sent"] == summary["env_steps"] == summary["actor_env_steps"] == 3000
+    assert t["lost"] == 0 and t["duplicated"] == 0 and t["gaps"] == 0
+    recovered = re.search(r"recovered: (\d+) updates from the checkpoint, (\d+) chunks from the log, (\d+) env steps "
+                          r"stored; (\d+) updates to redo", (run_dir / "logs" / "learner-0.log").read_text())
+    assert recovered and int(recovered.group(3)) >= 1500 - 500
+    assert summary["redone_updates"] == int(recovered.group(4))
+    assert summary["recovery_problems"] == [] and summary["protocol_errors"] == 0
+    assert summary["final_eval"]["episodes"] == 3
+
+
+def test_a_killed_expert_is_restarted_and_asked_again(tmp_path, endpoint, run_id):
+    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "expert", 300, 2500)
+    assert code == 0, out
+    expert = record_of(summary, "expert")
+    assert expert["restarts"] == 1
+    crashed_at = expert["crashes"][0]["wall_time"]
+    answers = load_dataset(run_dir / "expert")
+    assert (answers.wall_time < crashed_at).any() and (answers.wall_time > crashed_at).any()
+    assert summary["expert_timeouts"] > 0
+    assert summary["transitions"]["lost"] == 0 and summary["transitions"]["stored"] == 2500
+
+
+@pytest.mark.parametrize("corrupt", [False, True], ids=["resume", "resume-past-a-corrupt-checkpoint"])
+def test_an_interrupted_run_resumes_and_the_summary_covers_both_parts(tmp_path, endpoint, run_id, corrupt):
+    run_dir = tmp_path / "run"
+    proc = launch(run_dir, endpoint, run_id, 3000)
+    try:
+        wait_for_env_steps(run_dir, 1200)
+        proc.send_signal(signal.SIGINT)
+        code, out, first = finish(proc, run_dir, timeout=60)
+    finally:
+        reap_group(proc)
+    assert code == 130, out
+    assert first["status"] == "interrupted" and 1200 < first["env_steps"] < 3000
+    answers_before = len(load_dataset(run_dir / "expert"))
+    if corrupt:
+        newest = sorted((run_dir / "checkpoints").glob("state-*.ckpt"))[-1]
+        data = bytearray(newest.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        newest.write_bytes(bytes(data))
+
+    proc = start_udwer(["run", "--resume", str(run_dir), "--listen", endpoint, "--no-progress"])
+    try:
+        code, out, summary = finish(proc, run_dir)
+    finally:
+        reap_group(proc)
+    assert code == 0, out
+    assert summary["status"] == "ok"
+    assert [p["status"] for p in summary["parts"]] == ["interrupted", "ended"]
+    t = summary["transitions"]
+    assert t["stored"] == t["sent"] == summary["env_steps"] == summary["actor_env_steps"] == 3000
+    assert t["lost"] == 0 and t["duplicated"] == 0
+    assert summary["episodes"] >= first["episodes"] and summary["aborted"] <= 1
+    assert summary["evals"][: len(first["evals"])] == first["evals"]
+    assert len(load_dataset(run_dir / "expert")) > answers_before
+    assert summary["wall_seconds"] > first["wall_seconds"]
+    learner_log = (run_dir / "logs" / "learner-0.log").read_text()
+    if corrupt:
+        (problem,) = summary["recovery_problems"]
+        assert newest.name in problem and "checksum mismatch" in problem and "falling back" in problem
+        assert "ERROR" in learner_log and "checksum mismatch" in learner_log
+    else:
+        assert summary["recovery_problems"] == []
+    assert summary["learner_updates"] >= first["learner_updates"]
+
+
+def test_sigint_ends_every_process_soon_after_a_final_checkpoint(tmp_path, endpoint, run_id):
+    """The time is printed, not asserted: the launcher's own grace bounds it (INTERRUPT_GRACE_S)."""
+    run_dir = tmp_path / "run"
+    proc = launch(run_dir, endpoint, run_id, 1_000_000)
+    try:
+        wait_for_env_steps(run_dir, 600)
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        code, out, summary = finish(proc, run_dir, timeout=60)
+        print(f"SIGINT to exit: {time.monotonic() - sent:.1f} s")
+    finally:
+        reap_group(proc)
+    assert code == 130
+    assert record_of(summary, "learner")["exit_code"] == 0
+    newest = sorted((run_dir / "checkpoints").glob("state-*.ckpt"))[-1]
+    assert read_checkpoint(newest)["core"]["replay"]["inserted"] == summary["env_steps"] > 600
