@@ -235,12 +235,13 @@ class Launcher:
             return None
         if child.poll() in (None, 0):
             return None
-        reason = restart_decision(child.role, child.restarts)
+        child.crashes.append({"exit_code": child.exit_code, "wall_time": time.time()})
+        crash_times = [c["wall_time"] for c in child.crashes]
+        reason = restart_decision(child.role, crash_times, time.time())
         if reason is not None:
             return f"{child.role} {child.ident} exited with code {child.exit_code} ({reason}); see {child.log_path}"
-        delay = backoff(child.restarts)
+        delay = backoff(crash_times, time.time())
         log.warning("%s %s exited with %s; restarting in %.0f s", child.role, child.ident, child.exit_code, delay)
-        child.crashes.append({"exit_code": child.exit_code, "wall_time": time.time()})
         child.restart_at = now + delay
         self.write_processes()
         return None

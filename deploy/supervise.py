@@ -2,9 +2,10 @@
 
 Every role but the router is restarted when it exits with a non-zero code (a crash, kill -9): the
 learner from its checkpoint and log, a training actor from its journal, the expert and the evaluator
-as they are. Each process gets ``MAX_RESTARTS`` restarts, the k-th after ``BACKOFF_S · 2^(k−1)``
-seconds (at most ``MAX_BACKOFF_S``), which stays below ``transport.departure_grace_s`` so the learner
-does not take a restarting actor for a finished one.
+as they are. A process that crashed more than ``MAX_RESTARTS`` times within ``RESTART_WINDOW_S`` is not
+restarted again (it fails the run); the k-th crash within the window is restarted after
+``BACKOFF_S · 2^(k−1)`` seconds (at most ``MAX_BACKOFF_S``, below ``transport.departure_grace_s`` so
+the learner does not take a restarting actor for a finished one).
 """
 
 from __future__ import annotations
@@ -14,22 +15,29 @@ import time
 from pathlib import Path
 
 MAX_RESTARTS = 3
+RESTART_WINDOW_S = 600.0
 BACKOFF_S = 1.0
 MAX_BACKOFF_S = 8.0
 RESTARTED = {"learner", "actor", "expert", "evaluator"}
 LAUNCH_FILE = "launch.json"
 
 
-def backoff(restarts_so_far: int) -> float:
-    return min(BACKOFF_S * 2**restarts_so_far, MAX_BACKOFF_S)
+def recent_crashes(crash_times: list[float], now: float) -> int:
+    return sum(1 for t in crash_times if now - t < RESTART_WINDOW_S)
 
 
-def restart_decision(role: str, restarts_so_far: int) -> str | None:
-    """None if a process of ``role`` that crashed is restarted, else why not."""
+def backoff(crash_times: list[float], now: float) -> float:
+    """The wait before restarting a process whose crashes (the latest included) were at ``crash_times``."""
+    return min(BACKOFF_S * 2 ** (recent_crashes(crash_times, now) - 1), MAX_BACKOFF_S)
+
+
+def restart_decision(role: str, crash_times: list[float], now: float) -> str | None:
+    """None if a process of ``role`` that just crashed (its crashes at ``crash_times``) is restarted,
+    else why not."""
     if role not in RESTARTED:
         return f"the {role} is not restarted"
-    if restarts_so_far >= MAX_RESTARTS:
-        return f"{MAX_RESTARTS} restarts used"
+    if recent_crashes(crash_times, now) > MAX_RESTARTS:
+        return f"more than {MAX_RESTARTS} crashes within {RESTART_WINDOW_S:.0f} s"
     return None
 
 

@@ -3,6 +3,7 @@ resumed, a corrupt checkpoint. Each is a real multi-process run on loopback; eve
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import re
@@ -32,6 +33,28 @@ def pid_of(run_dir, role: str, ident: str = "0") -> int:
 def record_of(summary: dict, role: str, ident: str = "0") -> dict:
     (record,) = [p for p in summary["processes"] if p["role"] == role and p["id"] == ident]
     return record
+
+
+READY = {"actor": "resumes at", "learner": "learner.service INFO recovered", "expert": "serving"}
+
+
+def report(name: str, summary: dict, run_dir, role: str | None = None) -> None:
+    """Print the figures docs/RELIABILITY.md quotes; recovery: the crash to the restarted process's
+    first sign of having taken up its state (from the launcher's record and the role's log)."""
+    t = summary["transitions"]
+    recovery = ""
+    if role is not None:
+        crashed = record_of(summary, role)["crashes"][0]["wall_time"]
+        for line in (run_dir / "logs" / f"{role}-0.log").read_text().splitlines():
+            if READY[role] in line:
+                at = datetime.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
+                if at > crashed:
+                    recovery = f" recovery {at - crashed:.1f} s"
+                    break
+    print(f"\nFIGURES {name}: lost {t['lost']} duplicated {t['duplicated']} resends_dropped {t['resends_dropped']} "
+          f"protocol_errors {summary['protocol_errors']} restarts {summary['restarts']} aborted {summary['aborted']} "
+          f"redone_updates {summary['redone_updates']} expert_timeouts {summary['expert_timeouts']} "
+          f"stored {t['stored']}{recovery}")
 
 
 def launch(run_dir, endpoint: str, run_id: str, steps: int, actors: int = 1, *extra: str):
@@ -70,6 +93,7 @@ def test_a_killed_actor_is_restarted_and_what_it_lost_is_counted(tmp_path, endpo
     assert summary["aborted"] in (0, 1) and t["lost"] <= 2 * summary["aborted"]
     assert "resumes at" in (run_dir / "logs" / "actor-0.log").read_text()
     assert f"lost {t['lost']}" in out and "restarts 1" in out
+    report("kill -9 actor", summary, run_dir, "actor")
 
 
 def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost(tmp_path, endpoint, run_id):
@@ -85,6 +109,7 @@ def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost
     assert summary["redone_updates"] == int(recovered.group(4))
     assert summary["recovery_problems"] == [] and summary["protocol_errors"] == 0
     assert summary["final_eval"]["episodes"] == 3
+    report("kill -9 learner", summary, run_dir, "learner")
 
 
 def test_a_killed_expert_is_restarted_and_asked_again(tmp_path, endpoint, run_id):
@@ -97,6 +122,7 @@ def test_a_killed_expert_is_restarted_and_asked_again(tmp_path, endpoint, run_id
     assert (answers.wall_time < crashed_at).any() and (answers.wall_time > crashed_at).any()
     assert summary["expert_timeouts"] > 0
     assert summary["transitions"]["lost"] == 0 and summary["transitions"]["stored"] == 2500
+    report("kill -9 expert", summary, run_dir, "expert")
 
 
 @pytest.mark.parametrize("corrupt", [False, True], ids=["resume", "resume-past-a-corrupt-checkpoint"])
@@ -141,6 +167,7 @@ def test_an_interrupted_run_resumes_and_the_summary_covers_both_parts(tmp_path, 
     else:
         assert summary["recovery_problems"] == []
     assert summary["learner_updates"] >= first["learner_updates"]
+    report("SIGINT + resume" + (" past a corrupt checkpoint" if corrupt else ""), summary, run_dir)
 
 
 def test_sigint_ends_every_process_soon_after_a_final_checkpoint(tmp_path, endpoint, run_id):
