@@ -53,6 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--listen", default=DEFAULT_ENDPOINT, help="endpoint of the embedded router")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--overwrite", action="store_true", help="delete an earlier run in --run-dir first")
+    run.add_argument("--resume", metavar="RUN_DIR", help="continue the interrupted run in RUN_DIR with its own config "
+                     "and run id, from its last checkpoint (no other config options)")
     run.add_argument("--print-config", action="store_true", help="print the resolved config as TOML and exit")
 
     config = sub.add_parser("config", help="print the resolved config as TOML, each field with its meaning")
@@ -96,6 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
     _common(actor)
     actor.add_argument("--id", type=int, default=0)
     actor.add_argument("--eval", action="store_true")
+    actor.add_argument("--journal", metavar="DIR", help="keep this actor's journal in DIR, so a restarted actor "
+                       "continues where it stopped (udwer run passes <run_dir>/journal)")
 
     expert = sub.add_parser("expert", help="the expert service")
     _common(expert)
@@ -118,6 +122,23 @@ def _flag_overrides(args: argparse.Namespace, flags: dict[str, str]) -> list[str
 RUN_FLAGS = {"env": "run.env_id", "algo": "run.algo", "expert": "expert.backend", "actors": "run.actors",
              "steps": "run.steps", "seed": "run.seed", "http": "operator.http", "guidance": "run.guidance"}
 EXPERT_FLAGS = {"backend": "expert.backend", "http": "operator.http"}
+
+
+def _resume(args: argparse.Namespace) -> int:
+    from deploy.launcher import run
+    from deploy.supervise import read_launch
+
+    run_dir = Path(args.resume)
+    try:
+        launch = read_launch(run_dir)
+    except FileNotFoundError as exc:
+        print(f"udwer: {exc}", file=sys.stderr)
+        return 2
+    if launch["parts"] and launch["parts"][-1]["status"] == "ended":
+        print(f"udwer: the run in {run_dir} has ended; nothing to resume", file=sys.stderr)
+        return 2
+    cfg = load_config(str(run_dir / "config.json"))
+    return run(cfg, launch["run_id"], run_dir, args.listen, progress=not args.no_progress, resume=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -160,6 +181,11 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         flags = {"run": RUN_FLAGS, "config": RUN_FLAGS, "expert": EXPERT_FLAGS}.get(args.command, {})
         overrides = _flag_overrides(args, flags)
+        if args.command == "run" and args.resume:
+            if overrides or args.config or args.run_dir or args.run_id or args.overwrite:
+                raise ConfigError("--resume continues a run with its own config, run id and directory: "
+                                  "pass none of --config, --set, --run-dir, --run-id, --overwrite or a run flag")
+            return _resume(args)
         cfg = load_config(args.config, overrides)
     except ConfigError as exc:
         print(f"udwer: config error: {exc}", file=sys.stderr)
@@ -181,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "actor":
         from actors.main import main as actor_main
 
-        return actor_main(cfg, args.run_id, connect, args.id, args.eval, args.zenoh_config)
+        return actor_main(cfg, args.run_id, connect, args.id, args.eval, args.zenoh_config, args.journal)
     from expert_service.main import main as expert_main
 
     return expert_main(cfg, args.run_id, connect, args.id, args.run_dir, args.zenoh_config)

@@ -1,0 +1,60 @@
+"""When the launcher restarts a crashed process, and what a resumed run remembers of its earlier parts.
+
+Every role but the router is restarted when it exits with a non-zero code (a crash, kill -9): the
+learner from its checkpoint and log, a training actor from its journal, the expert and the evaluator
+as they are. A process that crashed more than ``MAX_RESTARTS`` times within ``RESTART_WINDOW_S`` is not
+restarted again (it fails the run); the k-th crash within the window is restarted after
+``BACKOFF_S · 2^(k−1)`` seconds (at most ``MAX_BACKOFF_S``, below ``transport.departure_grace_s`` so
+the learner does not take a restarting actor for a finished one).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+MAX_RESTARTS = 3
+RESTART_WINDOW_S = 600.0
+BACKOFF_S = 1.0
+MAX_BACKOFF_S = 8.0
+RESTARTED = {"learner", "actor", "expert", "evaluator"}
+LAUNCH_FILE = "launch.json"
+
+
+def recent_crashes(crash_times: list[float], now: float) -> int:
+    return sum(1 for t in crash_times if now - t < RESTART_WINDOW_S)
+
+
+def backoff(crash_times: list[float], now: float) -> float:
+    """The wait before restarting a process whose crashes (the latest included) were at ``crash_times``."""
+    return min(BACKOFF_S * 2 ** (recent_crashes(crash_times, now) - 1), MAX_BACKOFF_S)
+
+
+def restart_decision(role: str, crash_times: list[float], now: float) -> str | None:
+    """None if a process of ``role`` that just crashed (its crashes at ``crash_times``) is restarted,
+    else why not."""
+    if role not in RESTARTED:
+        return f"the {role} is not restarted"
+    if recent_crashes(crash_times, now) > MAX_RESTARTS:
+        return f"more than {MAX_RESTARTS} crashes within {RESTART_WINDOW_S:.0f} s"
+    return None
+
+
+def write_launch(run_dir: Path, run_id: str, parts: list[dict]) -> None:
+    """``launch.json``: the run id (``--resume`` reuses it) and one entry per part of the run so far."""
+    tmp = run_dir / (LAUNCH_FILE + ".tmp")
+    tmp.write_text(json.dumps({"run_id": run_id, "parts": parts}, indent=2))
+    tmp.replace(run_dir / LAUNCH_FILE)
+
+
+def read_launch(run_dir: Path) -> dict:
+    path = run_dir / LAUNCH_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{run_dir} holds no udwer run to resume (no {LAUNCH_FILE})")
+    return json.loads(path.read_text())
+
+
+def part_record(started: float, status: str, processes: list[dict]) -> dict:
+    return {"started": started, "wall_seconds": round(time.time() - started, 1), "status": status,
+            "processes": processes}
