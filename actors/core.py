@@ -95,7 +95,8 @@ class ActorCore:
         t = self.global_step
         if self.guidance is not None:
             asks = self.control.budget_left if self.query == "watch" else self.control.expert_acts(b, t)
-            reply = self.guidance.decide(self._request(obs, agent_action, b), asks)
+            asking = asks or self.guidance.holding
+            reply = self.guidance.decide(self._request(obs, agent_action, b), asks) if asking else None
             self.control.record_step(reply is not None)
             if reply is not None:
                 return Decision(reply.action, b, reply.source, agent_action)

@@ -49,6 +49,7 @@ from protocol.codec import decode, encode
 from protocol.config import Config, load_config
 from protocol.keys import Keys
 from protocol.messages import Credits, InterventionRequest, PolicyWeights, TransitionChunk
+from protocol.records import read_json_lines
 from protocol.transport import Inbox, session_config, wait_alive
 
 log = logging.getLogger(__name__)
@@ -394,7 +395,7 @@ def actor_steps_per_s(env_id: str, steps: int) -> float:
 
 def steady_rates(run_dir: Path, learning_starts: int) -> dict[str, float]:
     """Env steps/s and learner updates/s from the learner's metrics, from learning start to the last record."""
-    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    records = read_json_lines(run_dir / "metrics.jsonl")[0]
     live = [r for r in records if r["env_steps"] >= learning_starts and r["updates_per_s"] > 0]
     if len(live) < 2:
         live = records
@@ -426,7 +427,7 @@ def bench_scaling(sz: Sizes, workdir: Path, out: dict) -> None:
 
 def bench_solve(workdir: Path, out: dict) -> None:
     summary, run_dir = launch(load_config(), workdir, "default")
-    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    records = read_json_lines(run_dir / "metrics.jsonl")[0]
     out["time_to_solve_s"] = records[-1]["wall_time"] - records[0]["wall_time"]
     out["default_wall_s"] = summary["wall_seconds"]
     out["solved_at_env_steps"] = summary["solved_at_env_steps"]

@@ -27,9 +27,7 @@ def local_expert(cfg: Config):
     expert = make_expert(e.backend, cfg.run.env_id, e.delay_steps, e.wrong_rate, cfg.actor_seed(1000))
 
     def ask(request: InterventionRequest) -> InterventionReply:
-        answer = expert.answer(request)
-        return InterventionReply(action=answer.action, intervene=answer.intervene, expert_id="local",
-                                 source=answer.source)
+        return expert.answer(request).reply("local")
 
     return ask
 

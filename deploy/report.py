@@ -21,6 +21,7 @@ import numpy as np  # noqa: E402
 
 from protocol.envs import OUTCOMES  # noqa: E402
 from protocol.methods import METHODS  # noqa: E402
+from protocol.records import read_json_lines  # noqa: E402
 
 TABLE1_EPISODES = 4000
 SMOOTH = 20
@@ -49,7 +50,7 @@ def find_runs(paths: list[Path]) -> list[Run]:
         for summary_path in sorted({*root.glob("summary.json"), *root.glob("**/summary.json")}):
             summary = json.loads(summary_path.read_text())
             episodes_path = summary_path.parent / "episodes.jsonl"
-            episodes = [json.loads(line) for line in episodes_path.read_text().splitlines()] if episodes_path.exists() else []
+            episodes = read_json_lines(episodes_path)[0]
             for episode in episodes:
                 episode["outcome"] = LEGACY_OUTCOMES.get(episode["outcome"], episode["outcome"])
             runs.append(Run(summary_path.parent, summary["config"]["run"]["algo"], summary["config"]["run"]["seed"],
@@ -152,7 +153,7 @@ def fig4_outcomes(groups: dict[str, list[Run]], out: Path) -> Path:
 def fig5_guidance(groups: dict[str, list[Run]], out: Path) -> Path:
     fig, ax = plt.subplots(figsize=(8, 5))
     for algo, runs in groups.items():
-        if not METHODS[algo].uses_expert:
+        if algo not in METHODS or not METHODS[algo].uses_expert:
             continue
         curves = []
         for r in runs:

@@ -8,7 +8,7 @@ from typing import NamedTuple, Protocol
 import numpy as np
 
 from protocol import lunar_lander
-from protocol.messages import InterventionRequest
+from protocol.messages import InterventionReply, InterventionRequest
 
 
 class Answer(NamedTuple):
@@ -24,6 +24,11 @@ class Answer(NamedTuple):
     wait: bool = False
     latency_s: float = 0.0
 
+    def reply(self, expert_id: str) -> InterventionReply:
+        """The wire reply that carries this answer."""
+        return InterventionReply(action=self.action, intervene=self.intervene, expert_id=expert_id,
+                                 source=self.source, hold=self.hold, pace_hz=self.pace_hz, wait=self.wait)
+
 
 class Backend(Protocol):
     name: str
@@ -33,6 +38,10 @@ class Backend(Protocol):
 
     def metrics(self) -> dict[str, float]:
         """The backend's own counters for the expert's Metrics."""
+
+    @property
+    def protocol_errors(self) -> int:
+        """Bad messages the backend itself received (a program receives none)."""
 
     def close(self) -> None: ...
 
@@ -59,6 +68,10 @@ class ProgramExpert:
 
     def metrics(self) -> dict[str, float]:
         return {}
+
+    @property
+    def protocol_errors(self) -> int:
+        return 0
 
     def close(self) -> None:
         """Nothing to release."""

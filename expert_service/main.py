@@ -40,11 +40,12 @@ def main(cfg: Config, run_id: str, connect: list[str], expert_id: str = "0", run
         else:
             backend = make_expert(e.backend, cfg.run.env_id, e.delay_steps, e.wrong_rate, seed)
         service = ExpertService(session, keys, backend, expert_id, recorder)
-        control = session.declare_subscriber(
-            keys.control, Inbox(Control, lambda msg: msg.command == "shutdown" and stop.set()))
+        control_inbox = Inbox(Control, lambda msg: msg.command == "shutdown" and stop.set())
+        control = session.declare_subscriber(keys.control, control_inbox)
         log.info("expert %s (%s) serving %s", expert_id, backend.name, keys.expert_act)
         values = lambda: {"answers": service.answers, "interventions": service.interventions,
-                          "protocol_errors": service.protocol_errors, **backend.metrics()}
+                          "protocol_errors": service.protocol_errors + backend.protocol_errors + control_inbox.errors,
+                          **backend.metrics()}
         try:
             while not stop.wait(cfg.transport.metrics_every_s):
                 session.put(keys.metrics("expert", expert_id), encode(Metrics(role="expert", id=expert_id,

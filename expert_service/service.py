@@ -14,7 +14,7 @@ from expert_service.backends import Backend
 from expert_service.dataset import AnswerRecorder
 from protocol.codec import ProtocolError, decode, encode
 from protocol.keys import Keys
-from protocol.messages import InterventionReply, InterventionRequest
+from protocol.messages import InterventionRequest
 
 log = logging.getLogger(__name__)
 
@@ -51,9 +51,7 @@ class ExpertService:
                     self.interventions += answer.intervene
                     if self.recorder is not None:
                         self.recorder.record(request, answer, time.time())
-            query.reply(query.key_expr, encode(InterventionReply(
-                action=answer.action, intervene=answer.intervene, expert_id=self.expert_id, source=answer.source,
-                hold=answer.hold, pace_hz=answer.pace_hz, wait=answer.wait)))
+            query.reply(query.key_expr, encode(answer.reply(self.expert_id)))
         finally:
             query.drop()
 

@@ -148,8 +148,8 @@ class LearnerCore:
 
     def state_dict(self) -> dict:
         """A snapshot of everything a restarted learner needs to continue exactly: networks, optimiser,
-        replay with its weighting sums and sampler state, ledgers, counters, numpy's and torch's RNGs
-        (torch's draws the training dropout masks)."""
+        replay with its weighting sums and sampler state, ledgers, counters, numpy's and torch's RNGs (the
+        dropout masks' generator is part of the DDQN's own state)."""
         return {"ddqn": copy.deepcopy(self.ddqn.state_dict()), "torch_rng": torch.get_rng_state(),
                 "replay": object_state(self.replay),
                 "ledgers": {i: object_state(ledger) for i, ledger in self.ledgers.items()},

@@ -161,16 +161,23 @@ class DurableStore:
         return self.dir / f"chunks-{gen:06d}.log"
 
     def recover(self) -> Recovery:
-        """Read the newest good checkpoint and the log after it; then open a new log segment."""
+        """Read the newest good checkpoint and the log after it; then open a new log segment.
+
+        A bad checkpoint is renamed ``*.bad`` (kept for inspection, never again counted among the ones
+        to keep), and the temp file of a write that was cut off is deleted."""
+        for tmp in self.dir.glob("*.tmp"):
+            tmp.unlink()
         problems: list[str] = []
         state, base = None, 0
         for gen in reversed(self._generations("state")):
+            path = self._state_path(gen)
             try:
-                state, base = read_checkpoint(self._state_path(gen)), gen
+                state, base = read_checkpoint(path), gen
                 break
             except CheckpointError as exc:
                 problems.append(f"{exc}; falling back to the previous checkpoint")
-                log.error("%s; falling back to the previous checkpoint", exc)
+                log.error("%s; falling back to the previous checkpoint (kept as %s.bad)", exc, path.name)
+                path.replace(path.with_name(path.name + ".bad"))
         chunks, updates, version, redone = [], 0, 0, 0
         for gen in self._generations("chunks"):
             if gen < base:

@@ -1,10 +1,11 @@
 """Guidance datasets: every expert transition of a run, kept so that human time is never wasted.
 
-The file (``<run_dir>/guidance.msgpack``) is a stream of msgpack ``bin`` objects, each one
+The file (``<run_dir>/guidance.msgpack``) holds checksummed records (``protocol.records``), each one
 :class:`~protocol.messages.TransitionChunk` encoded by the codec: the rows of one stored chunk whose
 ``source`` is not the agent, with every column of ``TRANSITION_COLUMNS`` (so each row keeps the
-n-step return R^(k) and discount γ^k it was stored with). Reading decodes every chunk strictly; a
-truncated last object (a learner killed mid-write) is dropped with a warning.
+n-step return R^(k) and discount γ^k it was stored with). Reading decodes every chunk strictly; a torn
+last record (a learner killed mid-write) is dropped with a warning, and a restarted learner cuts it off
+before it appends.
 """
 
 from __future__ import annotations
@@ -13,11 +14,12 @@ import logging
 from collections.abc import Iterable
 from pathlib import Path
 
-import msgpack
-
 from learner.replay import AGENT
-from protocol.codec import MAX_MESSAGE_BYTES, decode, encode
+from protocol.codec import ProtocolError, decode, encode
 from protocol.messages import TRANSITION_COLUMNS, TransitionChunk
+from protocol.records import RecordWriter, read_records
+
+GUIDANCE = 1
 
 log = logging.getLogger(__name__)
 
@@ -32,33 +34,45 @@ def expert_rows(chunk: TransitionChunk) -> TransitionChunk | None:
 
 
 class GuidanceWriter:
-    """Appends the expert rows of every stored chunk to a guidance dataset."""
+    """Appends the expert rows of stored chunks to a guidance dataset, one checksummed record per chunk.
+
+    Rows are handed over with :meth:`add` and written by :meth:`write_durable` once the learner's log
+    holds their chunks, so a chunk lost in a crash and resent by its actor is never written twice.
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self._file = path.open("ab")
+        self._writer = RecordWriter(path, "flush")
+        self._pending: list[TransitionChunk] = []
         self.rows = 0
 
-    def write(self, chunk: TransitionChunk) -> None:
+    def add(self, chunk: TransitionChunk) -> None:
         rows = expert_rows(chunk)
-        if rows is None:
-            return
-        self._file.write(msgpack.packb(encode(rows), use_bin_type=True))
-        self.rows += len(rows)
+        if rows is not None:
+            self._pending.append(rows)
+
+    def write_durable(self) -> None:
+        for rows in self._pending:
+            self._writer.append(GUIDANCE, encode(rows))
+            self.rows += len(rows)
+        self._pending.clear()
+        self._writer.sync()
 
     def close(self) -> None:
-        self._file.close()
+        """Write what is pending (the learner closes after its final sync) and close the file."""
+        self.write_durable()
+        self._writer.close()
 
 
 def read_guidance(paths: Iterable[str | Path]) -> list[TransitionChunk]:
-    """Every chunk of the given guidance datasets, in file order. Raises ProtocolError on a bad chunk."""
+    """Every chunk of the given guidance datasets, in file order. Raises ProtocolError on a bad chunk;
+    a torn or corrupt tail (a learner killed mid-write) is dropped with a warning."""
     chunks = []
     for path in paths:
-        path = Path(path)
-        with path.open("rb") as fh:
-            unpacker = msgpack.Unpacker(fh, raw=False, max_buffer_size=MAX_MESSAGE_BYTES + 16)
-            chunks += [decode(data, TransitionChunk) for data in unpacker]
-            if unpacker.tell() != path.stat().st_size:
-                log.warning("%s: truncated last chunk dropped (%d bytes)", path, path.stat().st_size - unpacker.tell())
+        contents = read_records(Path(path))
+        if contents.problem is not None and not contents.records:
+            raise ProtocolError(f"not a guidance dataset: {contents.problem}")
+        if contents.problem is not None:
+            log.warning("%s", contents.problem)
+        chunks += [decode(record.payload, TransitionChunk) for record in contents.records if record.kind == GUIDANCE]
     return chunks
-

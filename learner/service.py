@@ -39,6 +39,7 @@ from protocol.config import Config
 from protocol.envs import solve_threshold
 from protocol.keys import Keys
 from protocol.messages import ActorStatus, Control, EpisodeSummary, EvalResult, Metrics, TransitionChunk
+from protocol.records import JsonLines
 from protocol.transport import Inbox
 
 log = logging.getLogger(__name__)
@@ -54,37 +55,6 @@ class Presence:
 
     actor_id: int
     alive: bool
-
-
-class JsonLines:
-    """An append-only JSON-lines file; a torn last line (a crash mid-write) is cut off when reopened."""
-
-    def __init__(self, path: Path) -> None:
-        self.records, good = read_json_lines(path)
-        if path.exists():
-            with path.open("r+b") as fh:
-                fh.truncate(good)
-        self._file = path.open("a")
-
-    def write(self, record: dict) -> None:
-        self._file.write(json.dumps(record) + "\n")
-        self._file.flush()
-
-    def close(self) -> None:
-        self._file.close()
-
-
-def read_json_lines(path: Path) -> tuple[list[dict], int]:
-    """The whole lines of a JSON-lines file as records, and the bytes they take (a file may be absent)."""
-    records, good = [], 0
-    data = path.read_bytes() if path.exists() else b""
-    for line in data.split(b"\n")[:-1]:
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            break
-        good += len(line) + 1
-    return records, good
 
 
 class Learner:
@@ -122,7 +92,11 @@ class Learner:
         self.guidance = GuidanceWriter(run_dir / "guidance.msgpack") if cfg.method.uses_expert else None
         self._replay_progress()
 
-        self.inbox: queue.Queue[Message | Presence] = queue.Queue(maxsize=cfg.transport.inbox_size)
+        if self.recovered:
+            now = time.monotonic()
+            self.departed = {i: now for i in self.core.ledgers}
+        self.inbox: queue.SimpleQueue[Message | Presence] = queue.SimpleQueue()
+        self.chunk_slots = threading.BoundedSemaphore(cfg.transport.inbox_size)
         self.dropped_chunks = 0
         self.inboxes = [Inbox(TransitionChunk, self._offer, lambda m: keys.transitions(m.actor_id)),
                         Inbox(EpisodeSummary, self.inbox.put, lambda m: keys.episodes(m.actor_id)),
@@ -133,7 +107,7 @@ class Learner:
             session.declare_subscriber(keys.episodes("*"), self.inboxes[1]),
             session.declare_subscriber(keys.actor_status("*"), self.inboxes[2]),
             session.declare_subscriber(keys.eval_results, self.inboxes[3]),
-            session.liveliness().declare_subscriber(keys.alive_all("actor"), self._on_actor_liveliness),
+            session.liveliness().declare_subscriber(keys.alive_all("actor"), self._on_actor_liveliness, history=True),
             session.declare_queryable(keys.weights_latest, self._on_weights_query),
         ]
         self.weights_pub = session.declare_publisher(keys.weights, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -175,11 +149,13 @@ class Learner:
     # --- inputs -------------------------------------------------------------------------------
 
     def _offer(self, chunk: TransitionChunk) -> None:
-        """A chunk for the loop; at a full inbox it is dropped and counted (its actor resends it)."""
-        try:
-            self.inbox.put_nowait(chunk)
-        except queue.Full:
+        """A chunk for the loop; with ``transport.inbox_size`` chunks already waiting it is dropped and
+        counted (its actor resends it). Other messages, a few per second, are never held up: a Zenoh
+        callback thread must not block."""
+        if not self.chunk_slots.acquire(blocking=False):
             self.dropped_chunks += 1
+            return
+        self.inbox.put(chunk)
 
     def _on_actor_liveliness(self, sample: zenoh.Sample) -> None:
         ident = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -194,6 +170,7 @@ class Learner:
 
     def handle(self, msg: Message | Presence) -> None:
         if isinstance(msg, TransitionChunk):
+            self.chunk_slots.release()
             try:
                 stored = self.core.ingest(msg)
                 if stored:
@@ -202,7 +179,7 @@ class Learner:
                 log.warning("dropped: %s", exc)
             else:
                 if stored and self.guidance is not None:
-                    self.guidance.write(msg)
+                    self.guidance.add(msg)
         elif isinstance(msg, EpisodeSummary):
             self.episode_log.write({**{k: getattr(msg, k) for k in msg.SCHEMA},
                                     "learner_env_steps": self.core.replay.inserted, "wall_time": time.time()})
@@ -251,8 +228,11 @@ class Learner:
         self.weights_pub.put(self.weights_payload)
 
     def grant_credits(self) -> None:
-        """Sync the log first: a chunk is acknowledged only once it is durable."""
+        """Sync the log first: a chunk is acknowledged (and its expert rows join the guidance dataset)
+        only once it is durable."""
         self.durable.sync()
+        if self.guidance is not None:
+            self.guidance.write_durable()
         running = [i for i in self.core.ledgers if not self._done(i)] or list(self.core.ledgers)
         for credits in self.core.credits(running):
             self.credit_pubs[credits.actor_id].put(encode(credits))

@@ -1,4 +1,5 @@
-"""Append-only files of checksummed records: the learner's chunk log and each actor's journal.
+"""Append-only files: checksummed records (the learner's chunk log, each actor's journal, guidance
+datasets) and JSON lines (the learner's episode, evaluation and metrics logs).
 
 A record on disk is ``[u32 length][u32 crc32][u8 kind][payload]``, length counting kind and payload,
 the CRC over them. A process killed mid-write leaves a torn last record: :func:`read_records` stops at
@@ -12,6 +13,7 @@ kill -9 of a whole process group included, but not of the machine).
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import struct
@@ -127,3 +129,34 @@ def replace_atomically(path: Path, fill: Callable[[BinaryIO], None]) -> None:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
+
+
+class JsonLines:
+    """An append-only JSON-lines file; a torn last line (a crash mid-write) is cut off when reopened."""
+
+    def __init__(self, path: Path) -> None:
+        self.records, good = read_json_lines(path)
+        if path.exists():
+            with path.open("r+b") as fh:
+                fh.truncate(good)
+        self._file = path.open("a")
+
+    def write(self, record: dict) -> None:
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def read_json_lines(path: Path) -> tuple[list[dict], int]:
+    """The whole lines of a JSON-lines file as records, and the bytes they take (a file may be absent)."""
+    records, good = [], 0
+    data = path.read_bytes() if path.exists() else b""
+    for line in data.split(b"\n")[:-1]:
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+        good += len(line) + 1
+    return records, good

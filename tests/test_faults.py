@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import logging
 import os
 import re
 import signal
@@ -19,6 +20,8 @@ from learner.durable import read_checkpoint
 pytestmark = pytest.mark.system
 
 FAULT_RUN = [*SMALL_RUN, "--set", "learner.buffer_size=20000", "--set", "learner.checkpoint_every=200"]
+
+log = logging.getLogger(__name__)
 
 
 def records(run_dir) -> list[dict]:
@@ -51,7 +54,7 @@ def report(name: str, summary: dict, run_dir, role: str | None = None) -> None:
                 if at > crashed:
                     recovery = f" recovery {at - crashed:.1f} s"
                     break
-    print(f"\nFIGURES {name}: lost {t['lost']} duplicated {t['duplicated']} resends_dropped {t['resends_dropped']} "
+    log.info(f"figures {name}: lost {t['lost']} duplicated {t['duplicated']} resends_dropped {t['resends_dropped']} "
           f"protocol_errors {summary['protocol_errors']} restarts {summary['restarts']} aborted {summary['aborted']} "
           f"redone_updates {summary['redone_updates']} expert_timeouts {summary['expert_timeouts']} "
           f"stored {t['stored']}{recovery}")
@@ -179,7 +182,7 @@ def test_sigint_ends_every_process_soon_after_a_final_checkpoint(tmp_path, endpo
         sent = time.monotonic()
         proc.send_signal(signal.SIGINT)
         code, out, summary = finish(proc, run_dir, timeout=60)
-        print(f"SIGINT to exit: {time.monotonic() - sent:.1f} s")
+        log.info(f"SIGINT to exit: {time.monotonic() - sent:.1f} s")
     finally:
         reap_group(proc)
     assert code == 130

@@ -32,7 +32,10 @@ def test_only_expert_rows_are_written_and_read_back_with_every_column(tmp_path):
               chunk(2, ["noisy", "human"], actor_id=3)]
     writer = GuidanceWriter(tmp_path / "g.msgpack")
     for c in chunks:
-        writer.write(c)
+        writer.add(c)
+    assert writer.rows == 0
+    writer.write_durable()
+    assert writer.rows == 4
     writer.close()
     assert writer.rows == 4
     back = read_guidance([tmp_path / "g.msgpack"])
@@ -47,13 +50,17 @@ def test_only_expert_rows_are_written_and_read_back_with_every_column(tmp_path):
 def test_a_truncated_dataset_keeps_its_whole_chunks_and_garbage_is_refused(tmp_path, caplog):
     path = tmp_path / "g.msgpack"
     writer = GuidanceWriter(path)
-    writer.write(chunk(0, ["human"] * 5))
-    writer.write(chunk(1, ["human"] * 5))
+    writer.add(chunk(0, ["human"] * 5))
+    writer.add(chunk(1, ["human"] * 5))
     writer.close()
     path.write_bytes(path.read_bytes()[:-7])
     with caplog.at_level(logging.WARNING):
         assert [len(c) for c in read_guidance([path])] == [5]
-    assert "truncated" in caplog.text
+    assert "torn record" in caplog.text
+    again = GuidanceWriter(path)
+    again.add(chunk(2, ["noisy"] * 3))
+    again.close()
+    assert [len(c) for c in read_guidance([path])] == [5, 3]
     (tmp_path / "bad.msgpack").write_bytes(b"\xc4\x03abc")
     with pytest.raises(ProtocolError):
         read_guidance([tmp_path / "bad.msgpack"])

@@ -6,6 +6,7 @@ A missing /usr/bin/chromium fails these tests: CI installs it (.ci/run).
 from __future__ import annotations
 
 import json
+import logging
 import time
 
 import pytest
@@ -18,6 +19,8 @@ from expert_service.dataset import load_dataset
 pytestmark = pytest.mark.system
 
 ASKS_ONCE = lambda step: (1.0, 0.5) if step == 0 else (0.1, 0.5)  # noqa: E731  b ≥ λ at step 0 only
+
+log = logging.getLogger(__name__)
 
 
 def wait_until(predicate, timeout=20.0, what="condition"):
@@ -49,7 +52,6 @@ def test_the_person_flies_with_arrow_up_then_no_key_is_their_no_op_and_control_r
         page.keyboard.up("ArrowUp")
         wait_until(lambda: actor.sources()[-1:] == ["agent"] and "human" in actor.sources(), what="control back")
         assert page.evaluate("document.body.dataset.beeps") == "1"
-        print("operator stats:", rig.backend.operator.stats())
         assert rig.backend.operator.ends == {"b < lambda": 1}
         actor.stop.set()
         actor.join(10)
@@ -119,7 +121,7 @@ def test_closing_the_page_mid_flight_hands_control_back(endpoint, run_id, tmp_pa
         page.close()
         wait_until(lambda: actor.sources()[-1:] == ["agent"], what="control back to the agent")
         back = next(t for t, d in reversed(actor.decisions) if d.source == "human")
-        print(f"last human step {1000 * (back - closed):.0f} ms after the page closed")
+        log.info(f"last human step {1000 * (back - closed):.0f} ms after the page closed")
         assert rig.backend.operator.ends["lease"] == 1 and rig.backend.operator.flying == -1
         assert all(d.source == "agent" for t, d in actor.decisions if t > back)
 

@@ -7,6 +7,7 @@ recording and the summary all agree on what the person did."""
 from __future__ import annotations
 
 import json
+import logging
 import re
 import socket
 import time
@@ -25,6 +26,8 @@ pytestmark = pytest.mark.system
 HUMAN = SOURCES.index("human")
 OPERATOR = ['operator.fallback="heuristic"', "operator.offer_timeout_s=1.0", f"operator.lease_ms={2 * TEST_LEASE_MS}",
             "operator.min_hold_s=0.5", "control.query_timeout_s=2.0"]
+
+log = logging.getLogger(__name__)
 
 
 def free_port() -> int:
@@ -81,7 +84,7 @@ def test_a_person_at_the_page_guides_a_real_run(tmp_path, endpoint, run_id):
         assert leftover_children(run_dir) == []
     finally:
         reap_group(proc)
-    print(f"the run ended {time.monotonic() - closed:.0f} s after the page closed")
+    log.info(f"the run ended {time.monotonic() - closed:.0f} s after the page closed")
 
     answers = load_dataset(run_dir / "expert")
     flown = (answers.source == "human") & answers.intervene
