@@ -71,7 +71,7 @@ class ActorCore:
         self.policy: NumpyQNetwork | None = None
         self.version = -1
         self.versions_used: set[int] = set()
-        self.steps = self.episodes = self.expert_steps = 0
+        self.steps = self.episodes = self.finished = self.expert_steps = 0
         self.ep_return, self.ep_len, self.ep_expert = 0.0, 0, 0
 
     def set_weights(self, weights: PolicyWeights) -> None:
@@ -129,17 +129,19 @@ class ActorCore:
         self.expert_steps += decision.by_expert
         if not (terminated or truncated):
             return rows, None
-        summary = EpisodeSummary(actor_id=self.actor_id, episode=self.episodes, ret=self.ep_return,
+        summary = EpisodeSummary(actor_id=self.actor_id, seq=self.finished, episode=self.episodes, ret=self.ep_return,
                                  length=self.ep_len, expert_steps=self.ep_expert,
                                  outcome=self.outcome(terminated, truncated, reward), env_steps=self.steps,
                                  policy_version=self.version)
         self.episodes += 1
+        self.finished += 1
         self.ep_return, self.ep_len, self.ep_expert = 0.0, 0, 0
         return rows, summary
 
-    def resume(self, steps: int, episodes: int, expert_steps: int, expert_budget_used: int) -> None:
-        """Continue the counters of an earlier incarnation of this actor (schedules, budget, numbering)."""
-        self.steps, self.episodes, self.expert_steps = steps, episodes, expert_steps
+    def resume(self, steps: int, episodes: int, finished: int, expert_steps: int, expert_budget_used: int) -> None:
+        """Continue the counters of an earlier incarnation of this actor (schedules, budget, numbering);
+        ``finished``: its episodes that ended (the others were aborted), which numbers its summaries."""
+        self.steps, self.episodes, self.finished, self.expert_steps = steps, episodes, finished, expert_steps
         self.control.used = expert_budget_used
 
     def flush(self, obs: np.ndarray) -> list[Transition]:

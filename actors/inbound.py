@@ -17,6 +17,7 @@ class Inbound:
         self._weights: PolicyWeights | None = None
         self.allowed_steps = 0
         self.acked_seq = 0
+        self.acked_episodes = 0
         self.stop = threading.Event()
         self.shutdown = threading.Event()
 
@@ -32,6 +33,7 @@ class Inbound:
         with self._cond:
             self.allowed_steps = max(self.allowed_steps, msg.allowed_steps)
             self.acked_seq = max(self.acked_seq, msg.acked_seq)
+            self.acked_episodes = max(self.acked_episodes, msg.acked_episodes)
             self._cond.notify_all()
 
     def on_control(self, msg: Control) -> None:
@@ -61,6 +63,8 @@ class Inbound:
             return self._cond.wait_for(lambda: self.allowed_steps > steps or self.stop.is_set(), timeout) \
                 and not self.stop.is_set()
 
-    def wait_acked(self, chunks: int, timeout: float) -> bool:
+    def wait_acked(self, chunks: int, summaries: int, timeout: float) -> bool:
+        """Wait until the first ``chunks`` chunks and ``summaries`` episode summaries are acknowledged."""
         with self._cond:
-            return self._cond.wait_for(lambda: self.acked_seq >= chunks, timeout)
+            return self._cond.wait_for(lambda: self.acked_seq >= chunks and self.acked_episodes >= summaries,
+                                       timeout)

@@ -2,9 +2,10 @@
 
 Why a journal rather than a handshake with the learner: the learner only knows the chunks it stored, not
 the ones in flight or the rows not yet chunked, so after a handshake those would be gone. The journal
-holds every transition the actor has formed and every chunk it has sent but not had acknowledged; the new
-incarnation continues the chunk numbering, resends the unacknowledged chunks (the learner drops what it
-already stored, so nothing is stored twice) and chunks the formed rows. Only the steps still in the
+holds every transition the actor has formed and every chunk and episode summary it has sent but not had
+acknowledged; the new incarnation continues the chunk numbering, resends the unacknowledged chunks and
+summaries (the learner drops what it already has, so nothing is stored or logged twice) and chunks the
+formed rows. Only the steps still in the
 n-step window when the process died never became transitions: they are lost, and counted (the learner
 reports env steps taken minus transitions stored).
 
@@ -14,7 +15,8 @@ Records (``protocol.records``) in ``<dir>/actor-<id>.journal``:
 - ``STATE``: the actor's counters after that step (:class:`Counters`);
 - ``CHUNK``: seq, the number of formed rows it took (from the front), and its encoded payload; synced
   (fsync) before the chunk is sent, so no seq is ever reused;
-- ``ACK``: every chunk below this seq is stored by the learner.
+- ``SUMMARY``: an episode summary's seq and its encoded payload; synced (fsync) before it is sent;
+- ``ACK``: every chunk below the first seq is stored by the learner, every summary below the second logged.
 
 Step records are written to the OS at once (a kill -9 keeps them). When the file passes
 ``COMPACT_BYTES`` it is rewritten atomically with only what is still needed.
@@ -34,9 +36,10 @@ from protocol.records import RecordWriter, frame, read_records, replace_atomical
 
 log = logging.getLogger(__name__)
 
-ROWS, STATE, CHUNK, ACK = 1, 2, 3, 4
+ROWS, STATE, CHUNK, ACK, SUMMARY = 1, 2, 3, 4, 5
 CHUNK_HEAD = struct.Struct("<QI")
-ACK_RECORD = struct.Struct("<Q")
+SUMMARY_HEAD = struct.Struct("<Q")
+ACK_RECORD = struct.Struct("<QQ")
 COMPACT_BYTES = 16 << 20
 
 
@@ -63,12 +66,14 @@ STATE_RECORD = struct.Struct(f"<{len(ActorProgress._fields) + len(Delivery._fiel
 
 
 class Restored(NamedTuple):
-    """A journal read back: the last counters, formed rows not yet chunked, unacknowledged chunks."""
+    """A journal read back: the last counters, formed rows not yet chunked, unacknowledged chunks and
+    summaries (seq → payload)."""
 
     progress: ActorProgress
     delivery: Delivery
     rows: list[Transition]
     unacked: dict[int, bytes]
+    summaries: dict[int, bytes]
 
 
 def row_dtype(obs_dim: int) -> np.dtype:
@@ -94,7 +99,7 @@ class Journal:
         contents = read_records(self.path)
         if contents.problem is not None:
             log.warning("%s (the torn tail was never sent)", contents.problem)
-        progress, delivery, rows, unacked = None, Delivery(0, 0, 0), [], {}
+        progress, delivery, rows, unacked, summaries = None, Delivery(0, 0, 0), [], {}, {}
         for kind, payload in contents.records:
             if kind == ROWS:
                 rows.extend(Transition(*record) for record in np.frombuffer(payload, self.dtype))
@@ -107,10 +112,13 @@ class Journal:
                 unacked[seq] = payload[CHUNK_HEAD.size:]
                 delivery = delivery._replace(next_seq=max(delivery.next_seq, seq + 1),
                                              transitions_sent=delivery.transitions_sent + taken)
+            elif kind == SUMMARY:
+                summaries[SUMMARY_HEAD.unpack_from(payload)[0]] = payload[SUMMARY_HEAD.size:]
             elif kind == ACK:
-                acked = ACK_RECORD.unpack(payload)[0]
+                acked, acked_episodes = ACK_RECORD.unpack(payload)
                 unacked = {seq: p for seq, p in unacked.items() if seq >= acked}
-        return None if progress is None else Restored(progress, delivery, rows, unacked)
+                summaries = {seq: p for seq, p in summaries.items() if seq >= acked_episodes}
+        return None if progress is None else Restored(progress, delivery, rows, unacked, summaries)
 
     def rows(self, rows: list[Transition]) -> None:
         """Rows just formed (not chunked yet)."""
@@ -122,24 +130,32 @@ class Journal:
         self.writer.append(CHUNK, CHUNK_HEAD.pack(seq, taken) + payload)
         self.writer.sync()
 
+    def summary(self, seq: int, payload: bytes) -> None:
+        """Episode summary ``seq``; durable before it is sent."""
+        self.writer.append(SUMMARY, SUMMARY_HEAD.pack(seq) + payload)
+        self.writer.sync()
+
     def step(self, progress: ActorProgress, delivery: Delivery) -> None:
         """The counters after a step; with the rows before them, handed to the OS before the next step."""
         self.progress = progress
         self.writer.append(STATE, STATE_RECORD.pack(*progress, *delivery))
         self.writer.sync(durable=False)
 
-    def ack(self, acked_seq: int) -> None:
-        self.writer.append(ACK, ACK_RECORD.pack(acked_seq))
+    def ack(self, acked_seq: int, acked_episodes: int) -> None:
+        self.writer.append(ACK, ACK_RECORD.pack(acked_seq, acked_episodes))
         self.writer.sync(durable=False)
 
     @property
     def needs_compaction(self) -> bool:
         return self.writer.size > COMPACT_BYTES
 
-    def compact(self, unacked: dict[int, bytes], rows: list[Transition], delivery: Delivery) -> None:
-        """Rewrite the journal as the unacknowledged chunks, the counters now and the rows not yet chunked."""
+    def compact(self, unacked: dict[int, bytes], summaries: dict[int, bytes], rows: list[Transition],
+                delivery: Delivery) -> None:
+        """Rewrite the journal as the unacknowledged chunks and summaries, the counters now and the rows
+        not yet chunked."""
         self.writer.close()
         pieces = [frame(CHUNK, CHUNK_HEAD.pack(seq, 0) + payload) for seq, payload in sorted(unacked.items())]
+        pieces += [frame(SUMMARY, SUMMARY_HEAD.pack(seq) + payload) for seq, payload in sorted(summaries.items())]
         pieces.append(frame(STATE, STATE_RECORD.pack(*self.progress, *delivery)))
         if rows:
             pieces.append(frame(ROWS, self._rows(rows)))

@@ -1,9 +1,12 @@
-"""Batching transitions into numbered chunks, and resending every chunk until the learner acks it.
+"""Batching transitions into numbered chunks, and resending every chunk and every episode summary until
+the learner acknowledges it.
 
-Zenoh drops a ``put`` silently while the router is away, so delivery is ours: each chunk keeps its
-``seq``; the learner acknowledges with ``Credits.acked_seq`` (all chunks below it are stored) and
-discards duplicates. With a :class:`~actors.journal.Journal` every formed row and every chunk is on
-disk before it could be lost, and :meth:`Outbox.restore` takes up what a dead incarnation left.
+Zenoh drops a ``put`` silently while the router is away (or the learner is down), so delivery is ours:
+each chunk keeps its ``seq`` and each summary its own ``seq``; the learner acknowledges both with
+cumulative counts in ``Credits`` (``acked_seq``: all chunks below it are stored; ``acked_episodes``: all
+summaries below it are logged) and discards duplicates. With a :class:`~actors.journal.Journal` every
+formed row, chunk and summary is on disk before it could be lost, and :meth:`Outbox.restore` takes up
+what a dead incarnation left.
 """
 
 from __future__ import annotations
@@ -13,34 +16,79 @@ from collections.abc import Callable
 
 from actors.journal import ActorProgress, Delivery, Journal
 from protocol.codec import encode
-from protocol.messages import Transition, chunk_of
+from protocol.messages import EpisodeSummary, Transition, chunk_of
+
+
+class Unacked:
+    """Payloads numbered by seq, each sent again every ``resend_after_s`` until an ack covers it."""
+
+    def __init__(self, send: Callable[[bytes], None], resend_after_s: float) -> None:
+        self.send, self.resend_after_s = send, resend_after_s
+        self.pending: dict[int, tuple[float, bytes]] = {}
+
+    def restore(self, payloads: dict[int, bytes]) -> None:
+        """Take up payloads an earlier incarnation sent; they are due for resending at once."""
+        self.pending = {seq: (float("-inf"), payload) for seq, payload in payloads.items()}
+
+    def put(self, seq: int, payload: bytes) -> None:
+        self.pending[seq] = (time.monotonic(), payload)
+        self.send(payload)
+
+    def ack(self, acked: int) -> bool:
+        """Forget every payload with seq < ``acked``; True if there were any."""
+        done = [seq for seq in self.pending if seq < acked]
+        for seq in done:
+            del self.pending[seq]
+        return bool(done)
+
+    def resend_due(self) -> int:
+        """Send again every payload unacknowledged for ``resend_after_s``; returns how many."""
+        now, resent = time.monotonic(), 0
+        for seq, (sent_at, payload) in list(self.pending.items()):
+            if now - sent_at >= self.resend_after_s:
+                self.put(seq, payload)
+                resent += 1
+        return resent
+
+    @property
+    def payloads(self) -> dict[int, bytes]:
+        return {seq: payload for seq, (_, payload) in self.pending.items()}
 
 
 class Outbox:
     def __init__(self, actor_id: int, obs_dim: int, chunk_size: int, send: Callable[[bytes], None],
-                 resend_after_s: float, journal: Journal | None = None) -> None:
+                 resend_after_s: float, journal: Journal | None = None,
+                 send_summary: Callable[[bytes], None] | None = None) -> None:
+        """``send`` puts a chunk on the bus, ``send_summary`` an episode summary (an actor that sends
+        none passes no ``send_summary``)."""
         self.actor_id = actor_id
         self.chunk_size = chunk_size
-        self.send = send
-        self.resend_after_s = resend_after_s
         self.journal = journal
         self.rows: list[Transition] = []
         self.obs_dim = obs_dim
         self.next_seq = 0
-        self.unacked: dict[int, tuple[float, bytes]] = {}
+        self.chunks = Unacked(send, resend_after_s)
+        self.summaries = Unacked(send_summary, resend_after_s)
         self.transitions_sent = 0
         self.resent_chunks = 0
 
     def restore(self) -> ActorProgress | None:
         """Continue an earlier incarnation from the journal: its numbering, its formed rows, and its
-        unacknowledged chunks (due for resending at once). Returns its counters, or None if there was none."""
+        unacknowledged chunks and summaries (due for resending at once). Returns its counters, or None
+        if there was none."""
         restored = self.journal.restored if self.journal is not None else None
         if restored is None:
             return None
         self.next_seq, self.transitions_sent, self.resent_chunks = restored.delivery
         self.rows = list(restored.rows)
-        self.unacked = {seq: (float("-inf"), payload) for seq, payload in restored.unacked.items()}
+        self.chunks.restore(restored.unacked)
+        self.summaries.restore(restored.summaries)
         return restored.progress
+
+    @property
+    def unacked(self) -> dict[int, tuple[float, bytes]]:
+        """The chunks sent and not yet acknowledged: seq → (when last sent, payload)."""
+        return self.chunks.pending
 
     @property
     def delivery(self) -> Delivery:
@@ -57,6 +105,13 @@ class Outbox:
         if self.journal is not None and progress is not None:
             self.journal.step(progress, self.delivery)
 
+    def add_summary(self, summary: EpisodeSummary) -> None:
+        """Send a finished episode's summary; it is kept (in the journal too) until acknowledged."""
+        payload = encode(summary)
+        if self.journal is not None:
+            self.journal.summary(summary.seq, payload)
+        self.summaries.put(summary.seq, payload)
+
     def flush(self) -> None:
         """Send every pending row, in chunks of at most ``chunk_size`` (an episode's end can add n − 1)."""
         while self.rows:
@@ -68,29 +123,22 @@ class Outbox:
         payload = encode(chunk)
         if self.journal is not None:
             self.journal.chunk(self.next_seq, len(rows), payload)
-        self.unacked[self.next_seq] = (time.monotonic(), payload)
-        self.send(payload)
+        self.chunks.put(self.next_seq, payload)
         self.next_seq += 1
         self.transitions_sent += len(rows)
 
-    def ack(self, acked_seq: int) -> None:
-        """Forget every chunk with seq < ``acked_seq``."""
-        done = [s for s in self.unacked if s < acked_seq]
-        for seq in done:
-            del self.unacked[seq]
-        if self.journal is not None and done:
-            self.journal.ack(acked_seq)
+    def ack(self, acked_seq: int, acked_episodes: int = 0) -> None:
+        """Forget every chunk with seq < ``acked_seq`` and every summary with seq < ``acked_episodes``."""
+        chunks_done = self.chunks.ack(acked_seq)
+        summaries_done = self.summaries.ack(acked_episodes)
+        if self.journal is not None and (chunks_done or summaries_done):
+            self.journal.ack(acked_seq, acked_episodes)
             if self.journal.needs_compaction:
-                self.journal.compact({seq: p for seq, (_, p) in self.unacked.items()}, self.rows,
-                                     self.delivery)
+                self.journal.compact(self.chunks.payloads, self.summaries.payloads, self.rows, self.delivery)
 
     def resend_due(self) -> None:
-        now = time.monotonic()
-        for seq, (sent_at, payload) in list(self.unacked.items()):
-            if now - sent_at >= self.resend_after_s:
-                self.unacked[seq] = (now, payload)
-                self.send(payload)
-                self.resent_chunks += 1
+        self.resent_chunks += self.chunks.resend_due()
+        self.summaries.resend_due()
 
     @property
     def chunks_sent(self) -> int:

@@ -1,11 +1,11 @@
 """The training actor's Zenoh shell: the env loop around :class:`ActorCore`, and the bus.
 
 One pass: apply the newest weights → wait for a rate-limiter credit → ``core.select`` → ``env.step`` →
-``core.observe`` → its transitions join the outbox (chunked, resent until acknowledged) and a finished
-episode's summary goes out. With a person as the expert (``expert.backend = "human"``) the actor also
+``core.observe`` → its transitions join the outbox (chunked, resent until acknowledged), and so does a
+finished episode's summary. With a person as the expert (``expert.backend = "human"``) the actor also
 owns an :class:`OperatorLink`: it learns the operator's state and shows its steps while watched. With
 a journal directory, an actor restarted after a crash continues the dead incarnation's counters, chunk
-numbering and unacknowledged chunks (``actors/journal.py``); the episode it was in is counted as aborted.
+numbering and unacknowledged chunks and summaries (``actors/journal.py``); the episode it was in is counted as aborted.
 """
 
 from __future__ import annotations
@@ -50,8 +50,9 @@ class TrainingActor:
         self.budget_steps = cfg.run.steps // n + (1 if actor_id < cfg.run.steps % n else 0)
         self.publisher = session.declare_publisher(keys.transitions(actor_id), congestion_control=zenoh.CongestionControl.BLOCK)
         journal = Journal(journal_dir / f"actor-{actor_id}.journal", obs_dim) if journal_dir else None
+        episode_key = keys.episodes(actor_id)
         self.outbox = Outbox(actor_id, obs_dim, cfg.transport.chunk_size, self.publisher.put,
-                             cfg.transport.resend_after_s, journal)
+                             cfg.transport.resend_after_s, journal, lambda payload: session.put(episode_key, payload))
         self.aborted = 0
 
     def _resume(self) -> None:
@@ -60,11 +61,13 @@ class TrainingActor:
         if progress is None:
             return
         cut = progress.episode_length > 0
-        self.core.resume(progress.steps, progress.episodes + cut, progress.expert_steps, progress.expert_budget_used)
+        self.core.resume(progress.steps, progress.episodes + cut, progress.episodes - progress.aborted,
+                         progress.expert_steps, progress.expert_budget_used)
         self.aborted = progress.aborted + cut
-        log.info("actor %d resumes at %d env steps, chunk %d (%d unacknowledged, %d rows to chunk)%s",
-                 self.actor_id, progress.steps, self.outbox.next_seq, len(self.outbox.unacked),
-                 len(self.outbox.rows), "; its episode in progress is aborted" if cut else "")
+        log.info("actor %d resumes at %d env steps, chunk %d (%d unacknowledged, %d rows to chunk, "
+                 "%d episode summaries unacknowledged)%s", self.actor_id, progress.steps, self.outbox.next_seq,
+                 len(self.outbox.unacked), len(self.outbox.rows), len(self.outbox.summaries.pending),
+                 "; its episode in progress is aborted" if cut else "")
 
     def _progress(self, episode_over: bool = False) -> ActorProgress:
         core = self.core
@@ -103,7 +106,8 @@ class TrainingActor:
         return False
 
     def _acknowledge(self) -> None:
-        self.outbox.ack(self.node.inbound.acked_seq)
+        inbound = self.node.inbound
+        self.outbox.ack(inbound.acked_seq, inbound.acked_episodes)
         self.outbox.resend_due()
 
     def status(self, done: bool) -> ActorStatus:
@@ -129,7 +133,6 @@ class TrainingActor:
             raise RuntimeError("no weights from the learner")
         self._apply_weights()
         self._resume()
-        episode_key = self.keys.episodes(self.actor_id)
         core = self.core
         obs, _ = self.env.reset(seed=int(core.rng.integers(2**31)))
         next_report = time.monotonic()
@@ -147,7 +150,7 @@ class TrainingActor:
                                   float(reward), summary.ret if summary is not None else core.ep_return)
             obs = next_obs
             if summary is not None:
-                self.session.put(episode_key, encode(summary))
+                self.outbox.add_summary(summary)
                 obs, _ = self.env.reset()
             if time.monotonic() >= next_report:
                 next_report = time.monotonic() + self.cfg.transport.metrics_every_s
@@ -165,16 +168,17 @@ class TrainingActor:
                 + (self.link.protocol_errors if self.link else 0))
 
     def _drain(self) -> None:
-        """Flush the last chunk and resend until the learner has acknowledged every chunk."""
+        """Flush the last chunk and resend until the learner has acknowledged every chunk and summary."""
         self.outbox.flush()
         deadline = time.monotonic() + self.cfg.transport.drain_timeout_s
         inbound = self.node.inbound
         while time.monotonic() < deadline and not self.stop.is_set():
-            if inbound.wait_acked(self.outbox.chunks_sent, timeout=0.2):
-                self.outbox.ack(inbound.acked_seq)
+            if inbound.wait_acked(self.outbox.chunks_sent, self.core.finished, timeout=0.2):
+                self.outbox.ack(inbound.acked_seq, inbound.acked_episodes)
                 return
             self._acknowledge()
-        log.warning("actor %d: %d chunks never acknowledged", self.actor_id, len(self.outbox.unacked))
+        log.warning("actor %d: %d chunks and %d episode summaries never acknowledged", self.actor_id,
+                    len(self.outbox.unacked), len(self.outbox.summaries.pending))
 
     def close(self) -> None:
         if self.link is not None:

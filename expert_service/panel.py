@@ -14,7 +14,8 @@ LEARNER_VALUES = ("env_steps", "updates", "updates_per_s", "weight_version", "re
 
 
 class Panel:
-    """Episodes, training return over env steps, the expert's share of steps, the learner's progress."""
+    """Episodes, training return over env steps, the expert's share of steps, the learner's progress.
+    An actor resends a summary until the learner acknowledges it; each is counted once."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -26,9 +27,13 @@ class Panel:
         self.recent: deque[tuple[int, int]] = deque(maxlen=RECENT_EPISODES)
         self.learner: dict[str, float] = {}
         self.env_steps: dict[int, int] = {}
+        self.seen: set[tuple[int, int]] = set()
 
     def on_episode(self, summary: EpisodeSummary) -> None:
         with self._lock:
+            if (summary.actor_id, summary.seq) in self.seen:
+                return
+            self.seen.add((summary.actor_id, summary.seq))
             self.episodes += 1
             self.steps += summary.length
             self.expert_steps += summary.expert_steps

@@ -131,13 +131,15 @@ class LearnerCore:
         return PolicyWeights(version=self.version, env_steps=self.replay.inserted, updates=self.ddqn.updates,
                              dropout=self.cfg.network.dropout, params=self.ddqn.online.export(), final=final)
 
-    def credits(self, running: list[int]) -> list[Credits]:
+    def credits(self, running: list[int], episodes_logged: dict[int, int]) -> list[Credits]:
         """Share the rate limiter's slack among the ``running`` actors; each may also run the n − 1 steps
-        whose transitions wait in its n-step window (not stored yet, never flushed while it waits)."""
+        whose transitions wait in its n-step window (not stored yet, never flushed while it waits).
+        ``episodes_logged``: per actor, how many of its episode summaries are logged, contiguous."""
         slack = max(0, self.limiter.insert_allowance(self.ddqn.updates) - self.replay.inserted)
         share = -(-slack // max(len(running), 1))
         window = self.cfg.learner.n_step - 1
-        return [Credits(actor_id=i, allowed_steps=ledger.stored + share + window, acked_seq=ledger.contiguous)
+        return [Credits(actor_id=i, allowed_steps=ledger.stored + share + window, acked_seq=ledger.contiguous,
+                        acked_episodes=episodes_logged.get(i, 0))
                 for i, ledger in self.ledgers.items()]
 
     @property

@@ -1,9 +1,10 @@
 """The learner process's Zenoh shell: it only moves messages between the bus and the learner core.
 
 One pass of :meth:`Learner.run`'s loop: hand every received message to its handler (chunks go to
-:class:`LearnerCore` and, when new, to the durable log; episodes and evaluations to :class:`Progress`),
-run the updates the rate limiter allows, publish new weights when the core says they are due, sync the
-log and then grant credits (which acknowledge only what is durable), checkpoint every
+:class:`LearnerCore` and, when new, to the durable log; episode summaries, when new, to ``episodes.jsonl``
+and :class:`Progress`; evaluations to :class:`Progress`), run the updates the rate limiter allows,
+publish new weights when the core says they are due, sync the log and ``episodes.jsonl`` and then grant
+credits (which acknowledge only what is durable: chunks and episode summaries), checkpoint every
 ``learner.checkpoint_every`` updates, and publish metrics. The run ends when every actor has reported
 ``done`` (or vanished); then the final weights go out, the evaluation actor's final result is awaited,
 and ``shutdown`` is broadcast. On SIGINT/SIGTERM the learner checkpoints and exits without finishing, so
@@ -16,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import queue
 import threading
 import time
@@ -28,6 +30,7 @@ import numpy as np
 import torch
 import zenoh
 
+from learner.accounting import EpisodeLedgers
 from learner.checkpoint import save_checkpoint
 from learner.core import LearnerCore
 from learner.durable import DurableStore, learner_state, rebuild
@@ -57,18 +60,26 @@ class Presence:
 
 
 class JsonLines:
-    """An append-only JSON-lines file; a torn last line (a crash mid-write) is cut off when reopened."""
+    """An append-only JSON-lines file; a torn last line (a crash mid-write) is cut off when reopened.
+    Each line is written to the OS at once; :meth:`sync` with ``sync="fsync"`` makes them durable."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, sync: str = "flush") -> None:
         self.records, good = read_json_lines(path)
         if path.exists():
             with path.open("r+b") as fh:
                 fh.truncate(good)
         self._file = path.open("a")
+        self.sync_mode, self._unsynced = sync, False
 
     def write(self, record: dict) -> None:
         self._file.write(json.dumps(record) + "\n")
         self._file.flush()
+        self._unsynced = True
+
+    def sync(self) -> None:
+        if self._unsynced and self.sync_mode == "fsync":
+            os.fsync(self._file.fileno())
+        self._unsynced = False
 
     def close(self) -> None:
         self._file.close()
@@ -116,7 +127,8 @@ class Learner:
         run_dir.mkdir(parents=True, exist_ok=True)
         self.durable = DurableStore(run_dir / "checkpoints", cfg.learner.log_sync)
         self._recover()
-        self.episode_log = JsonLines(run_dir / "episodes.jsonl")
+        self.episode_log = JsonLines(run_dir / "episodes.jsonl", cfg.learner.log_sync)
+        self.episode_ledgers = EpisodeLedgers(self.core.ledgers, self.episode_log.records)
         self.eval_log = JsonLines(run_dir / "evals.jsonl")
         self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
         self.guidance = GuidanceWriter(run_dir / "guidance.msgpack") if cfg.method.uses_expert else None
@@ -158,7 +170,8 @@ class Learner:
             self.durable.log_redone(redo)
 
     def _replay_progress(self) -> None:
-        """Episodes and evaluations logged before a restart count again; the solving weights stay known."""
+        """Episodes and evaluations logged before a restart count again (and a resent summary of one of
+        them is a duplicate); the solving weights stay known."""
         for record in self.episode_log.records:
             self.progress.on_episode(types.SimpleNamespace(**record))
         for record in self.eval_log.records:
@@ -204,10 +217,7 @@ class Learner:
                 if stored and self.guidance is not None:
                     self.guidance.write(msg)
         elif isinstance(msg, EpisodeSummary):
-            self.episode_log.write({**{k: getattr(msg, k) for k in msg.SCHEMA},
-                                    "learner_env_steps": self.core.replay.inserted, "wall_time": time.time()})
-            if self.progress.on_episode(msg):
-                self.broadcast_stop("episode budget")
+            self._on_episode(msg)
         elif isinstance(msg, ActorStatus):
             if msg.actor_id in self.core.ledgers:
                 self.status[msg.actor_id] = msg
@@ -218,6 +228,20 @@ class Learner:
                 self.departed.pop(msg.actor_id, None)
             else:
                 self.departed.setdefault(msg.actor_id, time.monotonic())
+
+    def _on_episode(self, msg: EpisodeSummary) -> None:
+        """Log a new summary and count it; a resent one already logged is dropped (``resends_dropped``)."""
+        try:
+            if not self.episode_ledgers.accept(msg.actor_id, msg.seq):
+                return
+        except ValueError as exc:
+            self.core.content_errors += 1
+            log.warning("dropped: %s", exc)
+            return
+        self.episode_log.write({**{k: getattr(msg, k) for k in msg.SCHEMA},
+                                "learner_env_steps": self.core.replay.inserted, "wall_time": time.time()})
+        if self.progress.on_episode(msg):
+            self.broadcast_stop("episode budget")
 
     def _on_eval(self, msg: EvalResult) -> None:
         record = eval_record(msg)
@@ -251,10 +275,12 @@ class Learner:
         self.weights_pub.put(self.weights_payload)
 
     def grant_credits(self) -> None:
-        """Sync the log first: a chunk is acknowledged only once it is durable."""
+        """Sync the log and ``episodes.jsonl`` first: a chunk or a summary is acknowledged only once it is
+        durable."""
         self.durable.sync()
+        self.episode_log.sync()
         running = [i for i in self.core.ledgers if not self._done(i)] or list(self.core.ledgers)
-        for credits in self.core.credits(running):
+        for credits in self.core.credits(running, self.episode_ledgers.acked()):
             self.credit_pubs[credits.actor_id].put(encode(credits))
 
     def broadcast_stop(self, reason: str) -> None:
@@ -372,7 +398,8 @@ class Learner:
         """The run's figures. ``lost``: env steps an actor took whose transitions were never stored (a
         crashed actor's n-step window; anything unacknowledged at the end). ``duplicated``: rows stored
         twice, counted in the replay itself at the end (``final``); ``resends_dropped``: chunks that
-        arrived again and were dropped as duplicates."""
+        arrived again and were dropped as duplicates. ``episode_summaries``: the episodes the actors
+        finished (not aborted), those logged, and resent summaries dropped as already logged."""
         ledgers = self.core.ledgers
         sent = {i: s.transitions_sent for i, s in self.status.items()}
         lost = sum(max(s.env_steps - ledgers[i].stored, 0) for i, s in self.status.items())
@@ -390,6 +417,9 @@ class Learner:
                             "gaps": sum(ledger.gaps for ledger in ledgers.values()),
                             "resent_chunks": sum(s.resent_chunks for s in self.status.values()),
                             "inbox_dropped_chunks": self.dropped_chunks},
+            "episode_summaries": {"finished": sum(s.episodes - s.aborted for s in self.status.values()),
+                                  "logged": progress.episodes,
+                                  "resends_dropped": self.episode_ledgers.duplicates},
             "actor_env_steps": sum(s.env_steps for s in self.status.values()),
             "aborted": sum(s.aborted for s in self.status.values()),
             "redone_updates": self.redone_updates, "recovery_problems": self.recovery_problems,

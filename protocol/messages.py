@@ -111,11 +111,15 @@ def chunk_of(actor_id: int, seq: int, rows: list[Transition], obs_dim: int) -> T
 @message
 @dataclasses.dataclass
 class EpisodeSummary(Message):
-    """One finished training episode of an actor."""
+    """One finished training episode of an actor, resent until acknowledged (``Credits.acked_episodes``).
+
+    ``seq`` numbers the actor's summaries without gaps (its episodes minus those aborted before this one),
+    so the learner can acknowledge them by one count and drop a resent one as a duplicate."""
 
     TYPE = "episode"
     SCHEMA = {
         "actor_id": Int(0),
+        "seq": Int(0),
         "episode": Int(0),
         "ret": Float(),
         "length": Int(1),
@@ -125,6 +129,7 @@ class EpisodeSummary(Message):
         "policy_version": Int(0),
     }
     actor_id: int
+    seq: int
     episode: int
     ret: float
     length: int
@@ -296,15 +301,17 @@ class Credits(Message):
     """Learner → one actor: rate-limiter allowance and acknowledgement.
 
     The actor may have taken at most ``allowed_steps`` env steps in total; every chunk with
-    ``seq < acked_seq`` has been stored and need not be resent. Both only grow, so a lost Credits
-    message is repaired by the next one.
+    ``seq < acked_seq`` has been stored and need not be resent, and every episode summary with
+    ``seq < acked_episodes`` has been logged. All only grow, so a lost Credits message is repaired by
+    the next one.
     """
 
     TYPE = "credits"
-    SCHEMA = {"actor_id": Int(0), "allowed_steps": Int(0), "acked_seq": Int(0)}
+    SCHEMA = {"actor_id": Int(0), "allowed_steps": Int(0), "acked_seq": Int(0), "acked_episodes": Int(0)}
     actor_id: int
     allowed_steps: int
     acked_seq: int
+    acked_episodes: int
 
 
 @message

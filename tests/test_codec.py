@@ -68,7 +68,7 @@ def make_weights() -> m.PolicyWeights:
 
 SAMPLES = {
     "TransitionChunk": make_chunk,
-    "EpisodeSummary": lambda: m.EpisodeSummary(actor_id=1, episode=4, ret=-123.25, length=250, expert_steps=17,
+    "EpisodeSummary": lambda: m.EpisodeSummary(actor_id=1, seq=3, episode=4, ret=-123.25, length=250, expert_steps=17,
                                                outcome="failure", env_steps=9000, policy_version=33),
     "ActorStatus": lambda: m.ActorStatus(actor_id=3, env_steps=100, episodes=2, chunks_sent=5, transitions_sent=320,
                                          resent_chunks=1, expert_steps=9, expert_timeouts=2, weight_versions=4, aborted=1,
@@ -83,7 +83,7 @@ SAMPLES = {
                                       b=0.5, lam=0.25, source="human", action=2, reward=-1.5, ret=-20.25, n_actions=4,
                                       frame=b"\xff\xd8jpeg", scene={"helipad_x1": 8.0, "helipad_x2": 12.0}),
     "OperatorState": lambda: op.OperatorState(operator_id="0", watch=2, claim=-1, present=True),
-    "Credits": lambda: m.Credits(actor_id=5, allowed_steps=12345, acked_seq=17),
+    "Credits": lambda: m.Credits(actor_id=5, allowed_steps=12345, acked_seq=17, acked_episodes=2),
     "Control": lambda: m.Control(command="stop", reason="budget reached"),
     "EvalResult": lambda: m.EvalResult(weight_version=8, env_steps=50000,
                                        returns=np.array([210.5, -30.0, 250.25], np.float32),
@@ -141,7 +141,8 @@ def test_round_trip(name):
 
 def test_wire_envelope_form():
     raw = raw_of(SAMPLES["Credits"]())
-    assert raw == {"v": PROTOCOL_VERSION, "t": "credits", "f": {"actor_id": 5, "allowed_steps": 12345, "acked_seq": 17}}
+    assert raw == {"v": PROTOCOL_VERSION, "t": "credits", "f": {"actor_id": 5, "allowed_steps": 12345, "acked_seq": 17,
+                                                                 "acked_episodes": 2}}
     raw = raw_of(make_chunk())
     assert raw["f"]["obs"]["dtype"] == "<f4"
     assert raw["f"]["obs"]["shape"] == [N_ROWS, OBS_DIM]
@@ -243,7 +244,7 @@ def test_extra_field(name):
 @pytest.mark.parametrize("envelope", [
     [1, "credits", {}],
     {"v": 1, "t": "credits"},
-    {"v": 1, "t": "credits", "f": {"actor_id": 5, "allowed_steps": 1, "acked_seq": 0}, "x": 0},
+    {"v": 1, "t": "credits", "f": {"actor_id": 5, "allowed_steps": 1, "acked_seq": 0, "acked_episodes": 0}, "x": 0},
     {"v": 1, "t": "credits", "f": [5, 1, 0]},
     "credits",
 ])

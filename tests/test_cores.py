@@ -100,7 +100,7 @@ def counters(core: LearnerCore) -> dict:
             "ledgers": {i: (ledger.contiguous, ledger.stored, ledger.duplicates, ledger.gaps, sorted(ledger.received))
                         for i, ledger in core.ledgers.items()},
             "sources": dict(core.steps_by_source), "version": core.version, "updates": core.ddqn.updates,
-            "errors": core.content_errors, "credits": core.credits([0])}
+            "errors": core.content_errors, "credits": core.credits([0], {})}
 
 
 def params(core: LearnerCore) -> list[np.ndarray]:

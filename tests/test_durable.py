@@ -9,6 +9,7 @@ import pytest
 import torch
 from test_cores import chunk, counters, learner
 
+from learner.accounting import EpisodeLedgers
 from learner.durable import (
     FOOTER,
     CheckpointError,
@@ -128,7 +129,7 @@ def test_recovery_rebuilds_exactly_the_acknowledged_replay(tmp_path):
     assert restored.ddqn.updates == at_checkpoint and redo == redone == original.ddqn.updates - at_checkpoint > 0
     assert_same_replay(restored, original)
     assert restored.version > original.version
-    assert restored.credits([0])[0].acked_seq == original.credits([0])[0].acked_seq == 6
+    assert restored.credits([0], {})[0].acked_seq == original.credits([0], {})[0].acked_seq == 6
 
 
 def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous_with_the_same_replay(tmp_path):
@@ -175,3 +176,16 @@ def test_updates_redone_by_earlier_recoveries_are_counted_once_each(tmp_path):
 
     redo, total = rebuild(learner(), DurableStore(tmp_path, "flush").recover())
     assert (redo, total) == (20, 35)
+
+
+def test_episode_summaries_are_logged_once_and_acknowledged_contiguously_across_a_restart():
+    ledgers = EpisodeLedgers([0, 1])
+    assert [ledgers.accept(0, seq) for seq in (0, 2, 1, 2, 0)] == [True, True, True, False, False]
+    assert ledgers.accept(1, 1) and ledgers.acked() == {0: 3, 1: 0} and ledgers.duplicates == 2
+    with pytest.raises(ValueError, match="unknown actor 7"):
+        ledgers.accept(7, 0)
+    logged = [{"actor_id": 0, "seq": s} for s in (0, 1, 2)] + [{"actor_id": 1, "seq": 1}]
+    restarted = EpisodeLedgers([0, 1], logged)
+    assert restarted.acked() == {0: 3, 1: 0}
+    assert not restarted.accept(0, 1) and restarted.accept(1, 0) and not restarted.accept(1, 1)
+    assert restarted.acked() == {0: 3, 1: 2}

@@ -54,7 +54,17 @@ def report(name: str, summary: dict, run_dir, role: str | None = None) -> None:
     print(f"\nFIGURES {name}: lost {t['lost']} duplicated {t['duplicated']} resends_dropped {t['resends_dropped']} "
           f"protocol_errors {summary['protocol_errors']} restarts {summary['restarts']} aborted {summary['aborted']} "
           f"redone_updates {summary['redone_updates']} expert_timeouts {summary['expert_timeouts']} "
-          f"stored {t['stored']}{recovery}")
+          f"stored {t['stored']} episodes {summary['episodes']} "
+          f"episode_resends_dropped {summary['episode_summaries']['resends_dropped']}{recovery}")
+
+
+def assert_each_finished_episode_logged_once(run_dir, summary: dict) -> None:
+    """episodes.jsonl holds one line for every episode the actors finished, none twice; the summary agrees."""
+    logged = [json.loads(line) for line in (run_dir / "episodes.jsonl").read_text().splitlines()]
+    ids = [(e["actor_id"], e["seq"]) for e in logged]
+    assert len(set(ids)) == len(ids) == len({(e["actor_id"], e["episode"]) for e in logged})
+    book = summary["episode_summaries"]
+    assert len(ids) == book["finished"] == book["logged"] == summary["episodes"] > 0
 
 
 def launch(run_dir, endpoint: str, run_id: str, steps: int, actors: int = 1, *extra: str):
@@ -93,6 +103,7 @@ def test_a_killed_actor_is_restarted_and_what_it_lost_is_counted(tmp_path, endpo
     assert summary["aborted"] in (0, 1) and t["lost"] <= 2 * summary["aborted"]
     assert "resumes at" in (run_dir / "logs" / "actor-0.log").read_text()
     assert f"lost {t['lost']}" in out and "restarts 1" in out
+    assert_each_finished_episode_logged_once(run_dir, summary)
     report("kill -9 actor", summary, run_dir, "actor")
 
 
@@ -109,6 +120,7 @@ def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost
     assert summary["redone_updates"] == int(recovered.group(4))
     assert summary["recovery_problems"] == [] and summary["protocol_errors"] == 0
     assert summary["final_eval"]["episodes"] == 3
+    assert_each_finished_episode_logged_once(run_dir, summary)
     report("kill -9 learner", summary, run_dir, "learner")
 
 
@@ -167,6 +179,7 @@ def test_an_interrupted_run_resumes_and_the_summary_covers_both_parts(tmp_path, 
     else:
         assert summary["recovery_problems"] == []
     assert summary["learner_updates"] >= first["learner_updates"]
+    assert_each_finished_episode_logged_once(run_dir, summary)
     report("SIGINT + resume" + (" past a corrupt checkpoint" if corrupt else ""), summary, run_dir)
 
 

@@ -1,5 +1,6 @@
-"""An actor's journal: a restarted outbox continues the numbering, resends what was not acknowledged, and
-chunks the rows the dead one had formed; compaction and a torn tail change none of that."""
+"""An actor's journal: a restarted outbox continues the numbering, resends what was not acknowledged (chunks
+and episode summaries), and chunks the rows the dead one had formed; compaction and a torn tail change
+none of that."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from actors import journal as journal_module
 from actors.journal import ActorProgress, Journal
 from actors.outbox import Outbox
 from protocol.codec import decode
-from protocol.messages import TRANSITION_COLUMNS, TransitionChunk
+from protocol.messages import TRANSITION_COLUMNS, EpisodeSummary, TransitionChunk
 
 
 def outbox(path, sent: list[bytes]) -> Outbox:
@@ -73,3 +74,36 @@ def test_a_torn_journal_tail_is_dropped(tmp_path):
     run_steps(second, rows(4, seed=6), 12)
     second.journal.close()
     assert Journal(path, OBS_DIM).restored.progress.steps == 16
+
+
+def summary(seq: int) -> EpisodeSummary:
+    return EpisodeSummary(actor_id=0, seq=seq, episode=seq + 1, ret=-1.5 * seq, length=10, expert_steps=2,
+                          outcome="timeout", env_steps=10 * (seq + 1), policy_version=3)
+
+
+@pytest.mark.parametrize("compact_bytes", [16 << 20, 600])
+def test_episode_summaries_are_kept_until_acknowledged_and_resent_by_a_restarted_actor(tmp_path, monkeypatch,
+                                                                                       compact_bytes):
+    monkeypatch.setattr(journal_module, "COMPACT_BYTES", compact_bytes)
+    path, chunks, summaries = tmp_path / "actor-0.journal", [], []
+    first = Outbox(0, OBS_DIM, 8, chunks.append, 60.0, Journal(path, OBS_DIM), summaries.append)
+    assert first.restore() is None
+    run_steps(first, rows(20, seed=4), 0)
+    for seq in range(4):
+        first.add_summary(summary(seq))
+    assert [decode(p, EpisodeSummary) for p in summaries] == [summary(s) for s in range(4)]
+    first.ack(1, 2)
+    assert sorted(first.summaries.pending) == [2, 3] and sorted(first.unacked) == [1]
+    first.resend_due()
+    assert len(summaries) == 4
+    run_steps(first, rows(30, seed=5), 20)        # dies here: summaries 2 and 3 not acknowledged
+
+    again: list[bytes] = []
+    second = Outbox(0, OBS_DIM, 8, [].append, 60.0, Journal(path, OBS_DIM), again.append)
+    second.restore()
+    second.resend_due()
+    assert again == summaries[2:4]
+    second.ack(second.next_seq, 4)
+    assert second.summaries.pending == {}
+    second.journal.close()
+    assert Journal(path, OBS_DIM).restored.summaries == {}
