@@ -71,6 +71,7 @@ class Outbox:
         self.summaries = Unacked(send_summary, resend_after_s)
         self.transitions_sent = 0
         self.resent_chunks = 0
+        self.resent_summaries = 0
 
     def restore(self) -> ActorProgress | None:
         """Continue an earlier incarnation from the journal: its numbering, its formed rows, and its
@@ -138,7 +139,7 @@ class Outbox:
 
     def resend_due(self) -> None:
         self.resent_chunks += self.chunks.resend_due()
-        self.summaries.resend_due()
+        self.resent_summaries += self.summaries.resend_due()
 
     @property
     def chunks_sent(self) -> int:

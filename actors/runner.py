@@ -159,8 +159,9 @@ class TrainingActor:
         self.outbox.add(core.flush(obs), self._progress(episode_over=not interrupted))
         self._drain()
         self.session.put(self.keys.actor_status(self.actor_id), encode(self.status(done=not interrupted)))
-        log.info("actor %d done: %d steps, %d episodes, %d expert steps, %d chunks (%d resent)", self.actor_id,
-                 core.steps, core.episodes, core.expert_steps, self.outbox.chunks_sent, self.outbox.resent_chunks)
+        log.info("actor %d done: %d steps, %d episodes, %d expert steps, %d chunks (%d resent), "
+                 "%d episode summaries resent by this incarnation", self.actor_id, core.steps, core.episodes,
+                 core.expert_steps, self.outbox.chunks_sent, self.outbox.resent_chunks, self.outbox.resent_summaries)
 
     @property
     def protocol_errors(self) -> int:

@@ -78,10 +78,10 @@ def finish(proc, run_dir, timeout: float = 400) -> tuple[int, str, dict]:
     return proc.returncode, out, json.loads((run_dir / "summary.json").read_text())
 
 
-def kill_mid_run(tmp_path, endpoint, run_id, role: str, at_steps: int, steps: int, actors: int = 1):
+def kill_mid_run(tmp_path, endpoint, run_id, role: str, at_steps: int, steps: int, actors: int = 1, *extra: str):
     """Run a job, SIGKILL ``role`` 0 once the learner has stored ``at_steps``; (exit code, stdout, summary)."""
     run_dir = tmp_path / "run"
-    proc = launch(run_dir, endpoint, run_id, steps, actors)
+    proc = launch(run_dir, endpoint, run_id, steps, actors, *extra)
     try:
         wait_for_env_steps(run_dir, at_steps)
         os.kill(pid_of(run_dir, role, "eval" if role == "evaluator" else "0"), signal.SIGKILL)
@@ -107,8 +107,12 @@ def test_a_killed_actor_is_restarted_and_what_it_lost_is_counted(tmp_path, endpo
     report("kill -9 actor", summary, run_dir, "actor")
 
 
-def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost(tmp_path, endpoint, run_id):
-    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "learner", 1500, 3000)
+@pytest.mark.parametrize("ahead", [None, 1500], ids=["default", "actor-runs-on-while-the-learner-is-down"])
+def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost(tmp_path, endpoint, run_id, ahead):
+    """With ``ahead``, the actor may run that far ahead of the updates, so it goes on while the learner is
+    down and episodes end then: their summaries go nowhere and must be resent."""
+    extra = ["--set", f"learner.tolerance={ahead}"] if ahead else []
+    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "learner", 1500, 3000, 1, *extra)
     assert code == 0, out
     assert summary["status"] == "ok" and record_of(summary, "learner")["restarts"] == 1
     t = summary["transitions"]
@@ -121,7 +125,11 @@ def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost
     assert summary["recovery_problems"] == [] and summary["protocol_errors"] == 0
     assert summary["final_eval"]["episodes"] == 3
     assert_each_finished_episode_logged_once(run_dir, summary)
-    report("kill -9 learner", summary, run_dir, "learner")
+    resent = re.search(r"(\d+) episode summaries resent", (run_dir / "logs" / "actor-0.log").read_text())
+    if ahead:
+        assert int(resent.group(1)) > 0
+    report(f"kill -9 learner ({'actor ahead' if ahead else 'default'}; summaries resent {resent.group(1)})", summary,
+           run_dir, "learner")
 
 
 def test_a_killed_expert_is_restarted_and_asked_again(tmp_path, endpoint, run_id):

@@ -3,6 +3,8 @@ talking to the real Operator through a plain function call, on a manual clock.""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -11,9 +13,10 @@ from actors.guidance import WAIT_POLL_S, Guidance
 from expert_service.backends import HeuristicExpert
 from expert_service.keymaps import keymap_for
 from expert_service.operator import Operator
+from expert_service.panel import Panel
 from learner.network import QNetwork
 from protocol.config import load_config
-from protocol.messages import SOURCES, InterventionReply, InterventionRequest, PolicyWeights
+from protocol.messages import SOURCES, EpisodeSummary, InterventionReply, InterventionRequest, PolicyWeights
 from protocol.operator import OperatorState
 
 OBS = np.array([0.1, 1.2, -0.3, -0.5, 0.05, 0.0, 0.0, 0.0], np.float32)
@@ -224,3 +227,13 @@ def test_actor_core_asks_a_person_through_guidance_and_their_no_ops_are_theirs()
     back = core.select(OBS)
     assert back.source == "agent" and (requests[-1].held, requests[-1].lam) == (True, 1.0)
     assert core.select(OBS).source == "agent" and len(requests) == 7   # no longer asked
+
+
+def test_the_panel_counts_a_resent_episode_summary_once():
+    panel = Panel()
+    first = EpisodeSummary(actor_id=0, seq=0, episode=0, ret=120.0, length=200, expert_steps=50, outcome="success",
+                           env_steps=200, policy_version=1)
+    for summary in (first, first, dataclasses.replace(first, actor_id=1), dataclasses.replace(first, seq=1, episode=2)):
+        panel.on_episode(summary)
+    assert panel.snapshot()["episodes"] == 3 and panel.snapshot()["wins"] == 3
+    assert panel.snapshot()["expert_share"] == 0.25
