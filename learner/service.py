@@ -1,9 +1,10 @@
 """The learner process's Zenoh shell: it only moves messages between the bus and the learner core.
 
 One pass of :meth:`Learner.run`'s loop: hand every received message to its handler (chunks go to
-:class:`LearnerCore` and, when new, to the durable log; episodes and evaluations to :class:`Progress`),
-run the updates the rate limiter allows, publish new weights when the core says they are due, sync the
-log and then grant credits (which acknowledge only what is durable), checkpoint every
+:class:`LearnerCore` and, when new, to the durable log; episode summaries, when new, to ``episodes.jsonl``
+and :class:`Progress`; evaluations to :class:`Progress`), run the updates the rate limiter allows,
+publish new weights when the core says they are due, sync the log and ``episodes.jsonl`` and then grant
+credits (which acknowledge only what is durable: chunks and episode summaries), checkpoint every
 ``learner.checkpoint_every`` updates, and publish metrics. The run ends when every actor has reported
 ``done`` (or vanished); then the final weights go out, the evaluation actor's final result is awaited,
 and ``shutdown`` is broadcast. On SIGINT/SIGTERM the learner checkpoints and exits without finishing, so
@@ -28,6 +29,7 @@ import numpy as np
 import torch
 import zenoh
 
+from learner.accounting import EpisodeLedgers
 from learner.checkpoint import save_checkpoint
 from learner.core import LearnerCore
 from learner.durable import DurableStore, learner_state, rebuild
@@ -86,7 +88,8 @@ class Learner:
         run_dir.mkdir(parents=True, exist_ok=True)
         self.durable = DurableStore(run_dir / "checkpoints", cfg.learner.log_sync)
         self._recover()
-        self.episode_log = JsonLines(run_dir / "episodes.jsonl")
+        self.episode_log = JsonLines(run_dir / "episodes.jsonl", cfg.learner.log_sync)
+        self.episode_ledgers = EpisodeLedgers(self.core.ledgers, self.episode_log.records)
         self.eval_log = JsonLines(run_dir / "evals.jsonl")
         self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
         self.guidance = GuidanceWriter(run_dir / "guidance.msgpack") if cfg.method.uses_expert else None
@@ -132,7 +135,8 @@ class Learner:
             self.durable.log_redone(redo)
 
     def _replay_progress(self) -> None:
-        """Episodes and evaluations logged before a restart count again; the solving weights stay known."""
+        """Episodes and evaluations logged before a restart count again (and a resent summary of one of
+        them is a duplicate); the solving weights stay known."""
         for record in self.episode_log.records:
             self.progress.on_episode(types.SimpleNamespace(**record))
         for record in self.eval_log.records:
@@ -181,10 +185,7 @@ class Learner:
                 if stored and self.guidance is not None:
                     self.guidance.add(msg)
         elif isinstance(msg, EpisodeSummary):
-            self.episode_log.write({**{k: getattr(msg, k) for k in msg.SCHEMA},
-                                    "learner_env_steps": self.core.replay.inserted, "wall_time": time.time()})
-            if self.progress.on_episode(msg):
-                self.broadcast_stop("episode budget")
+            self._on_episode(msg)
         elif isinstance(msg, ActorStatus):
             if msg.actor_id in self.core.ledgers:
                 self.status[msg.actor_id] = msg
@@ -195,6 +196,20 @@ class Learner:
                 self.departed.pop(msg.actor_id, None)
             else:
                 self.departed.setdefault(msg.actor_id, time.monotonic())
+
+    def _on_episode(self, msg: EpisodeSummary) -> None:
+        """Log a new summary and count it; a resent one already logged is dropped (``resends_dropped``)."""
+        try:
+            if not self.episode_ledgers.accept(msg.actor_id, msg.seq):
+                return
+        except ValueError as exc:
+            self.core.content_errors += 1
+            log.warning("dropped: %s", exc)
+            return
+        self.episode_log.write({**{k: getattr(msg, k) for k in msg.SCHEMA},
+                                "learner_env_steps": self.core.replay.inserted, "wall_time": time.time()})
+        if self.progress.on_episode(msg):
+            self.broadcast_stop("episode budget")
 
     def _on_eval(self, msg: EvalResult) -> None:
         record = eval_record(msg)
@@ -228,13 +243,14 @@ class Learner:
         self.weights_pub.put(self.weights_payload)
 
     def grant_credits(self) -> None:
-        """Sync the log first: a chunk is acknowledged (and its expert rows join the guidance dataset)
-        only once it is durable."""
+        """Sync the log and ``episodes.jsonl`` first: a chunk or a summary is acknowledged (and a chunk's
+        expert rows join the guidance dataset) only once it is durable."""
         self.durable.sync()
+        self.episode_log.sync()
         if self.guidance is not None:
             self.guidance.write_durable()
         running = [i for i in self.core.ledgers if not self._done(i)] or list(self.core.ledgers)
-        for credits in self.core.credits(running):
+        for credits in self.core.credits(running, self.episode_ledgers.acked()):
             self.credit_pubs[credits.actor_id].put(encode(credits))
 
     def broadcast_stop(self, reason: str) -> None:
@@ -352,7 +368,8 @@ class Learner:
         """The run's figures. ``lost``: env steps an actor took whose transitions were never stored (a
         crashed actor's n-step window; anything unacknowledged at the end). ``duplicated``: rows stored
         twice, counted in the replay itself at the end (``final``); ``resends_dropped``: chunks that
-        arrived again and were dropped as duplicates."""
+        arrived again and were dropped as duplicates. ``episode_summaries``: the episodes the actors
+        finished (not aborted), those logged, and resent summaries dropped as already logged."""
         ledgers = self.core.ledgers
         sent = {i: s.transitions_sent for i, s in self.status.items()}
         lost = sum(max(s.env_steps - ledgers[i].stored, 0) for i, s in self.status.items())
@@ -370,6 +387,9 @@ class Learner:
                             "gaps": sum(ledger.gaps for ledger in ledgers.values()),
                             "resent_chunks": sum(s.resent_chunks for s in self.status.values()),
                             "inbox_dropped_chunks": self.dropped_chunks},
+            "episode_summaries": {"finished": sum(s.episodes - s.aborted for s in self.status.values()),
+                                  "logged": progress.episodes,
+                                  "resends_dropped": self.episode_ledgers.duplicates},
             "actor_env_steps": sum(s.env_steps for s in self.status.values()),
             "aborted": sum(s.aborted for s in self.status.values()),
             "redone_updates": self.redone_updates, "recovery_problems": self.recovery_problems,

@@ -132,18 +132,26 @@ def replace_atomically(path: Path, fill: Callable[[BinaryIO], None]) -> None:
 
 
 class JsonLines:
-    """An append-only JSON-lines file; a torn last line (a crash mid-write) is cut off when reopened."""
+    """An append-only JSON-lines file; a torn last line (a crash mid-write) is cut off when reopened.
+    Each line is written to the OS at once; :meth:`sync` with ``sync="fsync"`` makes them durable."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, sync: str = "flush") -> None:
         self.records, good = read_json_lines(path)
         if path.exists():
             with path.open("r+b") as fh:
                 fh.truncate(good)
         self._file = path.open("a")
+        self.sync_mode, self._unsynced = sync, False
 
     def write(self, record: dict) -> None:
         self._file.write(json.dumps(record) + "\n")
         self._file.flush()
+        self._unsynced = True
+
+    def sync(self) -> None:
+        if self._unsynced and self.sync_mode == "fsync":
+            os.fsync(self._file.fileno())
+        self._unsynced = False
 
     def close(self) -> None:
         self._file.close()

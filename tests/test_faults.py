@@ -57,7 +57,17 @@ def report(name: str, summary: dict, run_dir, role: str | None = None) -> None:
     log.info(f"figures {name}: lost {t['lost']} duplicated {t['duplicated']} resends_dropped {t['resends_dropped']} "
           f"protocol_errors {summary['protocol_errors']} restarts {summary['restarts']} aborted {summary['aborted']} "
           f"redone_updates {summary['redone_updates']} expert_timeouts {summary['expert_timeouts']} "
-          f"stored {t['stored']}{recovery}")
+          f"stored {t['stored']} episodes {summary['episodes']} "
+          f"episode_resends_dropped {summary['episode_summaries']['resends_dropped']}{recovery}")
+
+
+def assert_each_finished_episode_logged_once(run_dir, summary: dict) -> None:
+    """episodes.jsonl holds one line for every episode the actors finished, none twice; the summary agrees."""
+    logged = [json.loads(line) for line in (run_dir / "episodes.jsonl").read_text().splitlines()]
+    ids = [(e["actor_id"], e["seq"]) for e in logged]
+    assert len(set(ids)) == len(ids) == len({(e["actor_id"], e["episode"]) for e in logged})
+    book = summary["episode_summaries"]
+    assert len(ids) == book["finished"] == book["logged"] == summary["episodes"] > 0
 
 
 def launch(run_dir, endpoint: str, run_id: str, steps: int, actors: int = 1, *extra: str):
@@ -71,10 +81,10 @@ def finish(proc, run_dir, timeout: float = 400) -> tuple[int, str, dict]:
     return proc.returncode, out, json.loads((run_dir / "summary.json").read_text())
 
 
-def kill_mid_run(tmp_path, endpoint, run_id, role: str, at_steps: int, steps: int, actors: int = 1):
+def kill_mid_run(tmp_path, endpoint, run_id, role: str, at_steps: int, steps: int, actors: int = 1, *extra: str):
     """Run a job, SIGKILL ``role`` 0 once the learner has stored ``at_steps``; (exit code, stdout, summary)."""
     run_dir = tmp_path / "run"
-    proc = launch(run_dir, endpoint, run_id, steps, actors)
+    proc = launch(run_dir, endpoint, run_id, steps, actors, *extra)
     try:
         wait_for_env_steps(run_dir, at_steps)
         os.kill(pid_of(run_dir, role, "eval" if role == "evaluator" else "0"), signal.SIGKILL)
@@ -96,11 +106,16 @@ def test_a_killed_actor_is_restarted_and_what_it_lost_is_counted(tmp_path, endpo
     assert summary["aborted"] in (0, 1) and t["lost"] <= 2 * summary["aborted"]
     assert "resumes at" in (run_dir / "logs" / "actor-0.log").read_text()
     assert f"lost {t['lost']}" in out and "restarts 1" in out
+    assert_each_finished_episode_logged_once(run_dir, summary)
     report("kill -9 actor", summary, run_dir, "actor")
 
 
-def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost(tmp_path, endpoint, run_id):
-    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "learner", 1500, 3000)
+@pytest.mark.parametrize("ahead", [None, 1500], ids=["default", "actor-runs-on-while-the-learner-is-down"])
+def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost(tmp_path, endpoint, run_id, ahead):
+    """With ``ahead``, the actor may run that far ahead of the updates, so it goes on while the learner is
+    down and episodes end then: their summaries go nowhere and must be resent."""
+    extra = ["--set", f"learner.tolerance={ahead}"] if ahead else []
+    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "learner", 1500, 3000, 1, *extra)
     assert code == 0, out
     assert summary["status"] == "ok" and record_of(summary, "learner")["restarts"] == 1
     t = summary["transitions"]
@@ -112,7 +127,12 @@ def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost
     assert summary["redone_updates"] == int(recovered.group(4))
     assert summary["recovery_problems"] == [] and summary["protocol_errors"] == 0
     assert summary["final_eval"]["episodes"] == 3
-    report("kill -9 learner", summary, run_dir, "learner")
+    assert_each_finished_episode_logged_once(run_dir, summary)
+    resent = re.search(r"(\d+) episode summaries resent", (run_dir / "logs" / "actor-0.log").read_text())
+    if ahead:
+        assert int(resent.group(1)) > 0
+    report(f"kill -9 learner ({'actor ahead' if ahead else 'default'}; summaries resent {resent.group(1)})", summary,
+           run_dir, "learner")
 
 
 def test_a_killed_expert_is_restarted_and_asked_again(tmp_path, endpoint, run_id):
@@ -170,6 +190,7 @@ def test_an_interrupted_run_resumes_and_the_summary_covers_both_parts(tmp_path, 
     else:
         assert summary["recovery_problems"] == []
     assert summary["learner_updates"] >= first["learner_updates"]
+    assert_each_finished_episode_logged_once(run_dir, summary)
     report("SIGINT + resume" + (" past a corrupt checkpoint" if corrupt else ""), summary, run_dir)
 
 
