@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 from collections import Counter
-from typing import Any
 
 import numpy as np
 import torch
@@ -20,22 +19,10 @@ from learner.ddqn import DDQN
 from learner.rate_limiter import RateLimiter
 from learner.replay import AGENT, ReplayBuffer
 from learner.sampling import make_sampler, phil_priority
+from learner.state import load_object_state, object_state
 from learner.weighting import make_weighting
 from protocol.config import Config
 from protocol.messages import SOURCES, Credits, PolicyWeights, TransitionChunk
-
-
-def object_state(obj: Any) -> dict:
-    """A deep copy of an object's attributes (numpy arrays, numbers, nested plain objects)."""
-    return {k: object_state(v) if hasattr(v, "__dict__") else copy.deepcopy(v) for k, v in vars(obj).items()}
-
-
-def load_object_state(obj: Any, state: dict) -> None:
-    for key, value in state.items():
-        if isinstance(value, dict) and hasattr(getattr(obj, key, None), "__dict__"):
-            load_object_state(getattr(obj, key), value)
-        else:
-            setattr(obj, key, copy.deepcopy(value))
 
 
 class LearnerCore:
@@ -153,7 +140,7 @@ class LearnerCore:
         replay with its weighting sums and sampler state, ledgers, counters, numpy's and torch's RNGs (the
         dropout masks' generator is part of the DDQN's own state)."""
         return {"ddqn": copy.deepcopy(self.ddqn.state_dict()), "torch_rng": torch.get_rng_state(),
-                "replay": object_state(self.replay),
+                "replay": self.replay.state_dict(),
                 "ledgers": {i: object_state(ledger) for i, ledger in self.ledgers.items()},
                 "rng": self.rng.bit_generator.state, "version": self.version,
                 "steps_by_source": dict(self.steps_by_source), "content_errors": self.content_errors,
@@ -162,7 +149,7 @@ class LearnerCore:
     def load_state_dict(self, state: dict) -> None:
         self.ddqn.load_state_dict(state["ddqn"])
         torch.set_rng_state(state["torch_rng"])
-        load_object_state(self.replay, state["replay"])
+        self.replay.load_state_dict(state["replay"])
         for i, ledger_state in state["ledgers"].items():
             load_object_state(self.ledgers[int(i)], ledger_state)
         self.rng.bit_generator.state = state["rng"]

@@ -7,6 +7,7 @@ from typing import NamedTuple
 import numpy as np
 
 from learner.sampling import Sampler, UniformSampler
+from learner.state import load_object_state, object_state
 from learner.weighting import Weighting
 from protocol.messages import SOURCES, TRANSITION_COLUMNS, TransitionChunk
 
@@ -69,6 +70,23 @@ class ReplayBuffer:
         fields = {name: column[idx] for name, column in self.columns.items()}
         fields.update(expert=expert, weight=weight, index=idx)
         return [Batch(**{name: value[j] for name, value in fields.items()}) for j in range(count)]
+
+    def state_dict(self) -> dict:
+        """The rows held (not the empty rest of the capacity), the ring's position, the weighting's sums
+        and the sampler's state."""
+        held = slice(0, self.size)
+        return {"columns": {name: column[held].copy() for name, column in self.columns.items()},
+                "expert": self.expert[held].copy(), "cursor": self.cursor, "size": self.size, "inserted": self.inserted,
+                "weighting": object_state(self.weighting), "sampler": object_state(self.sampler)}
+
+    def load_state_dict(self, state: dict) -> None:
+        size = int(state["size"])
+        for name, column in self.columns.items():
+            column[:size] = state["columns"][name]
+        self.expert[:size] = state["expert"]
+        self.cursor, self.size, self.inserted = int(state["cursor"]), size, int(state["inserted"])
+        load_object_state(self.weighting, state["weighting"])
+        load_object_state(self.sampler, state["sampler"])
 
     @property
     def expert_fraction(self) -> float:

@@ -325,10 +325,13 @@ class Learner:
             self.finish()
 
     def suspend(self) -> None:
-        """Interrupted (SIGINT/SIGTERM): checkpoint and write the stats so far; the run can be resumed."""
-        self.checkpoint()
+        """Interrupted (SIGINT/SIGTERM): write the stats so far, then checkpoint; the run can be resumed.
+
+        The stats go first: they are small, and the launcher kills a role still running 4 s after its
+        SIGTERM; a checkpoint cut off there leaves the previous one and the log whole."""
         self._publish_metrics(0.0)
         (self.run_dir / "learner_stats.json").write_text(json.dumps(self.stats(), indent=2))
+        self.checkpoint()
 
     def _publish_metrics(self, rate: float) -> None:
         values = self.metrics(rate)
