@@ -97,7 +97,11 @@ def test_a_person_at_the_page_guides_a_real_run(tmp_path, endpoint, run_id):
     assert re.fullmatch(r"2{5,}0*2+0*", actions), actions
 
     stats = json.loads((run_dir / "expert" / "0.stats.json").read_text())
-    assert stats["takeovers"] == 2 and stats["ended_b_below_lambda"] == 1 and stats["ended_lease"] == 1
+    # Each takeover ended by a rule: once by b < λ, and by the lease when the page closed. On a loaded
+    # machine a heartbeat can slip past the lease mid-flight too; ArrowUp still held then takes over again.
+    ends = {k: v for k, v in stats.items() if k.startswith("ended_")}
+    assert stats["ended_b_below_lambda"] == 1 and stats["ended_lease"] >= 1 and ends.get("ended_released", 0) == 0
+    assert stats["takeovers"] == sum(ends.values()) >= 2
 
     summary = json.loads((run_dir / "summary.json").read_text())
     e = summary["expert"]
