@@ -200,7 +200,7 @@ def test_chunk_len_and_single_row_round_trip():
 # ---------------------------------------------------------------- envelope-level rejection
 
 
-@pytest.mark.parametrize("version", [0, 2, PROTOCOL_VERSION + 1, "1", None])
+@pytest.mark.parametrize("version", [0, 1, PROTOCOL_VERSION + 1, "2", None])
 def test_wrong_protocol_version(version):
     raw = raw_of(SAMPLES["Credits"]())
     raw["v"] = version
@@ -243,9 +243,10 @@ def test_extra_field(name):
 
 @pytest.mark.parametrize("envelope", [
     [1, "credits", {}],
-    {"v": 1, "t": "credits"},
-    {"v": 1, "t": "credits", "f": {"actor_id": 5, "allowed_steps": 1, "acked_seq": 0, "acked_episodes": 0}, "x": 0},
-    {"v": 1, "t": "credits", "f": [5, 1, 0]},
+    {"v": PROTOCOL_VERSION, "t": "credits"},
+    {"v": PROTOCOL_VERSION, "t": "credits",
+     "f": {"actor_id": 5, "allowed_steps": 1, "acked_seq": 0, "acked_episodes": 0}, "x": 0},
+    {"v": PROTOCOL_VERSION, "t": "credits", "f": [5, 1, 0]},
     "credits",
 ])
 def test_not_an_envelope(envelope):
