@@ -41,8 +41,10 @@ def run_id() -> str:
 SMALL_RUN = [
     "--set", "learner.learning_starts=256", "--set", "learner.batch_size=64",
     "--set", "learner.weights_every=20", "--set", "eval.episodes=3", "--set", "eval.screen_episodes=0",
-    "--set", "eval.every_steps=1000", "--set", "network.hidden=[64, 64]",
+    "--set", "eval.every_steps=1000", "--set", "network.hidden=[64, 64]", "--set", "run.stop_when_solved=false",
 ]
+"""A small run that goes its whole length: a 3-episode evaluation can judge it solved early (one did at
+2,038 steps), and the tests count its steps exactly."""
 
 ROLES_RUN_TOML = ("[run]\nsteps = 1200\n[learner]\nlearning_starts = 256\nbatch_size = 64\nweights_every = 20\n"
                   "[network]\nhidden = [32, 32]\n[eval]\nepisodes = 2\nscreen_episodes = 0\nevery_steps = 100000\n")

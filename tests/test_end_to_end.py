@@ -85,7 +85,8 @@ def test_other_envs_are_counted_by_their_own_rules(tmp_path, endpoint, run_id, e
     assert counted == summary["outcomes"]
     if env_id == "CartPole-v1":
         assert summary["outcomes"]["failure"] > 0
-    assert summary["solved_at_env_steps"] is None or summary["evals"][-1]["mean_return"] >= threshold
+    solved = summary["solved_at_env_steps"]
+    assert solved is None or any(e["env_steps"] == solved and e["mean_return"] >= threshold for e in summary["evals"])
     assert f"threshold {threshold:g}" in stdout or summary["solved_at_env_steps"] is not None
 
 

@@ -19,10 +19,7 @@ from learner.durable import read_checkpoint
 
 pytestmark = pytest.mark.system
 
-FAULT_RUN = [*SMALL_RUN, "--set", "learner.buffer_size=20000", "--set", "learner.checkpoint_every=200",
-             "--set", "run.stop_when_solved=false"]
-"""Fault runs go their whole length (a 3-episode evaluation can judge a small run solved early), so every
-count they check is exact."""
+FAULT_RUN = [*SMALL_RUN, "--set", "learner.buffer_size=20000", "--set", "learner.checkpoint_every=200"]
 
 log = logging.getLogger(__name__)
 
