@@ -15,12 +15,11 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from actors.env import make_env
 from actors.node import ActorNode
 from actors.policy import NumpyQNetwork
 from protocol.codec import encode
 from protocol.config import Config
-from protocol.envs import OUTCOMES, outcome_rule, solve_threshold
+from protocol.envs import OUTCOMES, make_env, outcome_rule, solve_threshold
 from protocol.keys import Keys
 from protocol.messages import EvalResult, PolicyWeights
 

@@ -19,6 +19,7 @@ import zenoh
 
 from protocol import lunar_lander
 from protocol.codec import encode
+from protocol.envs import facts
 from protocol.keys import Keys
 from protocol.messages import wire_lambda
 from protocol.operator import ActorView, OperatorState
@@ -38,10 +39,6 @@ def operator_render_mode(env_id: str, human_expert: bool) -> str | None:
     """The ``render_mode`` to create the actor's env with: "rgb_array" only when a person may watch an
     env the page cannot draw."""
     return "rgb_array" if human_expert and not drawn_by_page(env_id) else None
-
-
-def render_fps(env: gym.Env, default: float = 50.0) -> float:
-    return float(env.metadata.get("render_fps") or default)
 
 
 def lunar_lander_scene(env: gym.Env) -> dict[str, float]:
@@ -74,7 +71,7 @@ class OperatorLink:
         self.session, self.actor_id, self.env, self.clock = session, actor_id, env, clock
         self.listeners = list(listeners)
         self.drawn = drawn_by_page(env_id)
-        self.min_gap = 1.0 / render_fps(env)
+        self.min_gap = 1.0 / facts(env).render_fps
         self.watched = False
         self.scene_episode = -1
         self.last_sent = -np.inf

@@ -18,7 +18,6 @@ from pathlib import Path
 import zenoh
 
 from actors.core import ActorCore
-from actors.env import make_env
 from actors.expert_client import ExpertClient
 from actors.journal import ActorProgress, Journal
 from actors.node import ActorNode
@@ -26,6 +25,7 @@ from actors.operator_link import OperatorLink, operator_render_mode
 from actors.outbox import Outbox
 from protocol.codec import encode
 from protocol.config import Config
+from protocol.envs import make_env
 from protocol.keys import Keys
 from protocol.messages import ActorStatus, Metrics
 from protocol.transport import wait_alive

@@ -32,6 +32,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 from operator_rig import chromium  # noqa: E402
 
 from deploy.launcher import free_endpoint  # noqa: E402
+from expert_service.dataset import load_dataset  # noqa: E402
 from protocol.lunar_lander import heuristic_pilot  # noqa: E402
 
 log = logging.getLogger("operator_solve")
@@ -40,10 +41,20 @@ KEYS = {0: {"ArrowDown"}, 1: {"ArrowLeft"}, 2: {"ArrowUp"}, 3: {"ArrowRight"}}
 """The keys a person holds for each LunarLander action (the page's key map; ArrowDown takes an offer or
 holds control with the engines off)."""
 SCREENSHOT_AFTER_S = 20.0
-FRAME_S = 0.02
-SEEN = """() => ({obs: state.view ? state.view.obs : null, flying: document.body.dataset.flying !== '-1',
-                 offered: document.getElementById('alert').classList.contains('on')})"""
-"""What the script reads off the page: the observation it draws, whether the person flies or is asked."""
+NEXT_VIEW = """([episode, step]) => new Promise((resolve) => {
+  const started = performance.now();
+  const look = () => {
+    const v = state.view;
+    if ((v && (v.episode !== episode || v.step !== step)) || performance.now() - started > 100) {
+      resolve({obs: v ? v.obs : null, episode: v ? v.episode : -1, step: v ? v.step : -1,
+               flying: document.body.dataset.flying !== '-1',
+               offered: document.getElementById('alert').classList.contains('on')});
+    } else setTimeout(look, 1);
+  };
+  look();
+})"""
+"""What the script reads off the page, as soon as the watched actor has moved (or after 100 ms): the
+observation it draws, which step that is, whether the person flies or is asked."""
 
 
 def free_port() -> int:
@@ -62,12 +73,17 @@ def wait_for_url(path: Path, proc: subprocess.Popen, timeout: float = 180.0) -> 
 
 
 def play(page, proc: subprocess.Popen, screenshot: Path) -> int:
-    """Fly whatever the page offers until the run ends; returns how many key changes were made."""
+    """Fly whatever the page offers until the run ends; returns how many key changes were made.
+
+    Paced by the page: each look waits for the watched actor's next step, so a decision is made once per
+    step shown, as soon as it is shown."""
     pilot = heuristic_pilot("LunarLander-v3")
     held: set[str] = set()
     changes, shot, started = 0, False, time.monotonic()
+    last = [-1, -1]
     while proc.poll() is None:
-        seen = page.evaluate(SEEN)
+        seen = page.evaluate(NEXT_VIEW, last)
+        last = [seen["episode"], seen["step"]]
         want = KEYS[pilot(np.asarray(seen["obs"], np.float32))] if seen["obs"] and (seen["flying"] or seen["offered"]) else set()
         for key in held - want:
             page.keyboard.up(key)
@@ -78,8 +94,26 @@ def play(page, proc: subprocess.Popen, screenshot: Path) -> int:
         if seen["flying"] and not shot and time.monotonic() - started > SCREENSHOT_AFTER_S:
             page.screenshot(path=str(screenshot))
             shot = True
-        time.sleep(FRAME_S)
     return changes
+
+
+def decision_lag(recording: Path, max_lag: int = 20) -> dict:
+    """How stale the script's decisions were: for each lag k, the share of the person's steps whose action
+    equals the pilot's on the observation k steps earlier (same episode); the best k is the lag."""
+    d = load_dataset(recording)
+    pilot = heuristic_pilot("LunarLander-v3")
+    wanted = np.array([pilot(o) for o in d.obs], np.int64)
+    human = np.flatnonzero(d.source == "human")
+    agreement = {}
+    for k in range(max_lag + 1):
+        j = human - k
+        ok = j >= 0
+        j, i = j[ok], human[ok]
+        same = (d.actor_id[j] == d.actor_id[i]) & (d.episode[j] == d.episode[i]) & (d.step[j] == d.step[i] - k)
+        if same.any():
+            agreement[k] = round(float((wanted[j[same]] == d.action[i[same]]).mean()), 3)
+    best = max(agreement, key=agreement.get) if agreement else None
+    return {"lag_steps": best, "agreement_at_lag": agreement.get(best), "agreement_at_0": agreement.get(0)}
 
 
 def main() -> None:
@@ -114,6 +148,7 @@ def main() -> None:
                 proc.terminate()
             proc.wait()
         summary = json.loads((run_dir / "summary.json").read_text())
+        lag = decision_lag(run_dir / "expert")
         text = (Path(tmp) / "run.log").read_text()
         print(text[text.rfind("\nstatus "):])
     e = summary["expert"]
@@ -121,7 +156,8 @@ def main() -> None:
               "env_steps": summary["env_steps"], "steps_by_source": summary["steps_by_source"],
               "human_answers": e["human_answers"], "fallbacks": e["fallbacks"], "key_changes": changes,
               "key_to_env_ms": e["key_to_env_ms"], "response_latency_ms": e["response_latency_ms"],
-              "final_eval": summary["final_eval"], "wall_seconds": round(time.monotonic() - start, 1)}
+              "final_eval": summary["final_eval"], "wall_seconds": round(time.monotonic() - start, 1),
+              "decision_lag": lag}
     print(json.dumps(result, indent=2))
 
 

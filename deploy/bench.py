@@ -33,7 +33,6 @@ import zenoh
 from torch import nn
 
 from actors.core import ActorCore
-from actors.env import make_env
 from actors.expert_client import ExpertClient
 from actors.outbox import Outbox
 from actors.policy import NumpyQNetwork
@@ -47,6 +46,7 @@ from learner.threads import usable_cores
 from learner.weighting import UdwerWeighting
 from protocol.codec import decode, encode
 from protocol.config import Config, load_config
+from protocol.envs import make_env
 from protocol.keys import Keys
 from protocol.messages import Credits, InterventionRequest, PolicyWeights, TransitionChunk
 from protocol.records import read_json_lines

@@ -12,12 +12,12 @@ import numpy as np
 import torch
 
 from actors.core import ActorCore
-from actors.env import make_env
 from actors.evaluator import play_greedy
 from actors.policy import NumpyQNetwork
 from expert_service.backends import make_expert
 from learner.core import LearnerCore
 from protocol.config import Config
+from protocol.envs import make_env
 from protocol.messages import InterventionReply, InterventionRequest, chunk_of
 
 
@@ -69,7 +69,7 @@ class InProcessRun:
                 obs, _ = self.env.reset()
             self._send()
             version = self.learner.version
-            self.learner.train(self.learner.updates_due())
+            self.learner.train()
             if self.learner.version != version:
                 self.actor.set_weights(self.learner.weights())
         self.rows += self.actor.flush(obs)

@@ -11,7 +11,6 @@ import threading
 import time
 from collections.abc import Callable
 
-import gymnasium as gym
 import zenoh
 
 from expert_service.backends import Answer, make_expert
@@ -21,6 +20,7 @@ from expert_service.panel import Panel
 from expert_service.web import OperatorPage
 from protocol.codec import encode
 from protocol.config import Config
+from protocol.envs import env_facts
 from protocol.keys import Keys
 from protocol.messages import EpisodeSummary, InterventionRequest, Metrics
 from protocol.operator import ActorView, OperatorState
@@ -33,15 +33,6 @@ END_NAMES = {"b < lambda": "b_below_lambda", "released": "released", "lease": "l
 """Why a person's control ended, as a metric's name: ``ended_<name>``."""
 
 
-def env_facts(env_id: str) -> tuple[int, float]:
-    """(number of actions, render_fps) of a gymnasium env."""
-    env = gym.make(env_id)
-    try:
-        return int(env.action_space.n), float(env.metadata.get("render_fps") or 50.0)
-    finally:
-        env.close()
-
-
 class HumanBackend:
     """Answers requests with what the person does; see :mod:`expert_service.operator` for the rules."""
 
@@ -51,7 +42,8 @@ class HumanBackend:
                  clock: Callable[[], float] = time.monotonic) -> None:
         o = cfg.operator
         self.env_id, self.operator_id, self.state_every_s = cfg.run.env_id, operator_id, o.state_every_s
-        self.n_actions, fps = env_facts(cfg.run.env_id)
+        env = env_facts(cfg.run.env_id)
+        self.n_actions, fps = env.n_actions, env.render_fps
         self.keymap = keymap_for(cfg.run.env_id, self.n_actions)
         fallback = None if o.fallback == "agent" else make_expert(
             o.fallback, cfg.run.env_id, cfg.expert.delay_steps, cfg.expert.wrong_rate, seed).answer
@@ -89,9 +81,10 @@ class HumanBackend:
         return answer
 
     def _on_view(self, view: ActorView) -> None:
-        if view.scene:
-            self.scenes[view.actor_id] = (view.episode, view.scene)
-        self.frames[view.actor_id] = view.frame
+        with self._lock:
+            if view.scene:
+                self.scenes[view.actor_id] = (view.episode, view.scene)
+            self.frames[view.actor_id] = view.frame
         self._show(view.actor_id, view.episode, view.step, {
             "obs": view.obs.tolist(), "b": view.b, "lam": view.lam, "source": view.source, "action": view.action,
             "reward": view.reward, "ret": view.ret, "frame": bool(view.frame)})

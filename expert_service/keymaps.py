@@ -10,6 +10,7 @@ import dataclasses
 from collections.abc import Iterable
 
 from protocol import lunar_lander
+from protocol.envs import family
 
 DIRECTIONS = {"arrowup": "up", "w": "up", "arrowdown": "down", "s": "down",
               "arrowleft": "left", "a": "left", "arrowright": "right", "d": "right"}
@@ -57,8 +58,8 @@ def keymap_for(env_id: str, n_actions: int) -> KeyMap:
     if lunar_lander.is_lunar_lander(env_id):
         return _map({("down",): 0, ("up",): 2, ("left",): 1, ("right",): 3, ("up", "left"): 1, ("up", "right"): 3}, 0,
                     {0: "engines off", 1: "left engine: push left", 2: "main engine", 3: "right engine: push right"})
-    if env_id.startswith("CartPole"):
+    if family(env_id) == "CartPole":
         return _map({("left",): 0, ("right",): 1}, 0, {0: "push left", 1: "push right"})
-    if env_id.startswith(("Acrobot", "MountainCar-v")):
+    if family(env_id) in ("Acrobot", "MountainCar"):
         return _map({("left",): 0, ("right",): 2}, 1, {0: "left", 1: "none", 2: "right"})
     return _map({(str(a),): a for a in range(min(n_actions, 10))}, 0, {})

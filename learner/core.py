@@ -89,14 +89,16 @@ class LearnerCore:
     def updates_due(self) -> int:
         return self.limiter.updates_due(self.replay.inserted, self.ddqn.updates)
 
-    def train(self, updates: int) -> int:
-        """Run up to ``updates`` updates, never beyond what the rate limiter allows; returns how many ran.
+    def train(self, updates: int | None = None) -> int:
+        """Run up to ``updates`` updates (None: all that are due), never beyond what the rate limiter
+        allows; returns how many ran.
 
         The pass's batches are drawn in one sampling call (exact: the buffer does not change within a
         pass), one by one where the method updates priorities after each update. Every
         ``learner.weights_every`` updates the weight version goes up: new weights are due."""
         L = self.cfg.learner
-        ran = min(updates, self.updates_due())
+        due = self.updates_due()
+        ran = due if updates is None else min(updates, due)
         per_draw = 1 if self.method.updates_priorities else max(ran, 1)
         for start in range(ran):
             if start % per_draw == 0:

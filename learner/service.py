@@ -23,22 +23,21 @@ import time
 import types
 from collections import OrderedDict
 from pathlib import Path
+from typing import NamedTuple
 
-import gymnasium as gym
 import numpy as np
 import torch
 import zenoh
 
 from learner.accounting import EpisodeLedgers
-from learner.checkpoint import save_checkpoint
 from learner.core import LearnerCore
-from learner.durable import DurableStore, learner_state, rebuild
+from learner.durable import DurableStore, learner_state, rebuild, write_checkpoint
 from learner.guidance_data import GuidanceWriter, read_guidance
 from learner.progress import Progress, eval_record
 from learner.threads import learner_threads
 from protocol.codec import Message, encode
 from protocol.config import Config
-from protocol.envs import solve_threshold
+from protocol.envs import env_facts, solve_threshold
 from protocol.keys import Keys
 from protocol.messages import ActorStatus, Control, EpisodeSummary, EvalResult, Metrics, TransitionChunk
 from protocol.records import JsonLines
@@ -49,6 +48,13 @@ log = logging.getLogger(__name__)
 CREDIT_INTERVAL_S = 0.01
 RECENT_VERSIONS = 256
 UPDATES_PER_PASS = 16
+
+
+class Arrival(NamedTuple):
+    """A chunk as decoded and the bytes it came in (the durable log keeps those)."""
+
+    chunk: TransitionChunk
+    payload: bytes
 
 
 @dataclasses.dataclass
@@ -65,10 +71,8 @@ class Learner:
         threads, why = learner_threads(cfg.learner.threads, cfg.run.actors)
         torch.set_num_threads(threads)
         log.info("learner uses %d intra-op thread(s) (%s)", threads, why)
-        probe = gym.make(cfg.run.env_id)
-        obs_dim, n_actions = int(probe.observation_space.shape[0]), int(probe.action_space.n)
-        probe.close()
-        self.core = LearnerCore(cfg, obs_dim, n_actions)
+        env = env_facts(cfg.run.env_id)
+        self.core = LearnerCore(cfg, env.obs_dim, env.n_actions)
         for chunk in read_guidance(cfg.run.guidance):
             self.core.preload(chunk)
         if cfg.run.guidance:
@@ -98,10 +102,10 @@ class Learner:
         if self.recovered:
             now = time.monotonic()
             self.departed = {i: now for i in self.core.ledgers}
-        self.inbox: queue.SimpleQueue[Message | Presence] = queue.SimpleQueue()
+        self.inbox: queue.SimpleQueue[Arrival | Message | Presence] = queue.SimpleQueue()
         self.chunk_slots = threading.BoundedSemaphore(cfg.transport.inbox_size)
         self.dropped_chunks = 0
-        self.inboxes = [Inbox(TransitionChunk, self._offer, lambda m: keys.transitions(m.actor_id)),
+        self.inboxes = [Inbox(TransitionChunk, self._offer, lambda m: keys.transitions(m.actor_id), raw=True),
                         Inbox(EpisodeSummary, self.inbox.put, lambda m: keys.episodes(m.actor_id)),
                         Inbox(ActorStatus, self.inbox.put, lambda m: keys.actor_status(m.actor_id)),
                         Inbox(EvalResult, self.inbox.put)]
@@ -141,7 +145,7 @@ class Learner:
             self.progress.on_episode(types.SimpleNamespace(**record))
         for record in self.eval_log.records:
             self.progress.on_eval(record)
-        solved = self.run_dir / "checkpoints" / "solved.pt"
+        solved = self.run_dir / "checkpoints" / "solved.ckpt"
         if self.progress.solved_at is not None and solved.exists():
             self.solved_checkpoint = solved
 
@@ -152,14 +156,14 @@ class Learner:
 
     # --- inputs -------------------------------------------------------------------------------
 
-    def _offer(self, chunk: TransitionChunk) -> None:
+    def _offer(self, chunk: TransitionChunk, payload: bytes) -> None:
         """A chunk for the loop; with ``transport.inbox_size`` chunks already waiting it is dropped and
         counted (its actor resends it). Other messages, a few per second, are never held up: a Zenoh
         callback thread must not block."""
         if not self.chunk_slots.acquire(blocking=False):
             self.dropped_chunks += 1
             return
-        self.inbox.put(chunk)
+        self.inbox.put(Arrival(chunk, payload))
 
     def _on_actor_liveliness(self, sample: zenoh.Sample) -> None:
         ident = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -172,18 +176,18 @@ class Learner:
         finally:
             query.drop()
 
-    def handle(self, msg: Message | Presence) -> None:
-        if isinstance(msg, TransitionChunk):
+    def handle(self, msg: Arrival | Message | Presence) -> None:
+        if isinstance(msg, Arrival):
             self.chunk_slots.release()
             try:
-                stored = self.core.ingest(msg)
+                stored = self.core.ingest(msg.chunk)
                 if stored:
-                    self.durable.log_chunk(encode(msg))
+                    self.durable.log_chunk(msg.payload)
             except ValueError as exc:
                 log.warning("dropped: %s", exc)
             else:
                 if stored and self.guidance is not None:
-                    self.guidance.add(msg)
+                    self.guidance.add(msg.chunk)
         elif isinstance(msg, EpisodeSummary):
             self._on_episode(msg)
         elif isinstance(msg, ActorStatus):
@@ -227,9 +231,8 @@ class Learner:
         if params is None:
             log.warning("weights v%d that solved the task are no longer held; not saved", version)
             return
-        self.solved_checkpoint = self.run_dir / "checkpoints" / "solved.pt"
-        save_checkpoint(self.solved_checkpoint, {"params": [torch.from_numpy(p) for p in params],
-                                                 "dropout": self.cfg.network.dropout, "eval": record})
+        self.solved_checkpoint = self.run_dir / "checkpoints" / "solved.ckpt"
+        write_checkpoint(self.solved_checkpoint, {"params": params, "dropout": self.cfg.network.dropout, "eval": record})
 
     # --- outputs ------------------------------------------------------------------------------
 
@@ -363,7 +366,7 @@ class Learner:
                 break
         self.session.put(self.keys.control, encode(Control(command="shutdown", reason="finished")))
         self._publish_metrics(0.0)
-        save_checkpoint(self.run_dir / "checkpoints" / "final.pt", self.core.ddqn.state_dict())
+        write_checkpoint(self.run_dir / "checkpoints" / "final.ckpt", self.core.ddqn.state_dict())
         self.checkpoint()
         (self.run_dir / "learner_stats.json").write_text(json.dumps(self.stats(final=True), indent=2))
 

@@ -1,4 +1,5 @@
-"""What udwer knows about an environment: how its episodes end and what "solved" means.
+"""What udwer knows about an environment: making it (checked), its shape and rate, how its episodes end
+and what "solved" means.
 
 Outcomes are generic: ``success``, ``failure``, ``terminated`` (the env ended the episode and no rule
 says whether that was good) and ``timeout`` (truncated by the time limit). A per-env rule refines them
@@ -9,8 +10,13 @@ by the actor that played it, the learner that logs it and the report.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
+
+import gymnasium as gym
 
 from protocol import lunar_lander
+
+DEFAULT_RENDER_FPS = 50.0
 
 OUTCOMES = ("success", "failure", "terminated", "timeout")
 
@@ -49,12 +55,49 @@ def outcome_rule(env_id: str) -> OutcomeRule:
     return RULES.get(family(env_id), _generic)
 
 
+class EnvFacts(NamedTuple):
+    """What every role needs to know of an env: observation size, number of actions, frames per second."""
+
+    obs_dim: int
+    n_actions: int
+    render_fps: float
+
+
+def facts(env: gym.Env) -> EnvFacts:
+    """The facts of ``env``; ValueError unless udwer can drive it (discrete actions, flat Box observation)."""
+    name = env.spec.id if env.spec else type(env).__name__
+    if not isinstance(env.action_space, gym.spaces.Discrete):
+        raise ValueError(f"{name}: udwer needs a discrete action space, got {env.action_space}")
+    if not isinstance(env.observation_space, gym.spaces.Box) or len(env.observation_space.shape) != 1:
+        raise ValueError(f"{name}: udwer needs a flat Box observation space, got {env.observation_space}")
+    return EnvFacts(int(env.observation_space.shape[0]), int(env.action_space.n),
+                    float(env.metadata.get("render_fps") or DEFAULT_RENDER_FPS))
+
+
+def make_env(env_id: str, **kwargs) -> gym.Env:
+    """``gym.make(env_id, **kwargs)``, refused (ValueError) unless udwer can drive it."""
+    env = gym.make(env_id, **kwargs)
+    try:
+        facts(env)
+    except ValueError:
+        env.close()
+        raise
+    return env
+
+
+def env_facts(env_id: str) -> EnvFacts:
+    """The facts of ``env_id``, from an env made and closed for the purpose."""
+    env = make_env(env_id)
+    try:
+        return facts(env)
+    finally:
+        env.close()
+
+
 def solve_threshold(env_id: str, configured: float | None) -> float | None:
     """The mean greedy return that counts as solved: ``configured`` if set, else the env spec's
     ``reward_threshold`` (LunarLander 200, CartPole-v1 475, Acrobot-v1 −100); None if neither says."""
     if configured is not None:
         return configured
-    import gymnasium
-
-    threshold = gymnasium.spec(env_id).reward_threshold
+    threshold = gym.spec(env_id).reward_threshold
     return None if threshold is None else float(threshold)

@@ -63,23 +63,29 @@ class Inbox:
 
     Used as a Zenoh subscriber callback; the decode happens on Zenoh's thread, so the handler must
     only hand the message over (e.g. to a queue). ``key_of`` gives the key a message must have come
-    on (an actor cannot speak for another actor id).
+    on (an actor cannot speak for another actor id). With ``raw`` the handler also gets the payload's
+    bytes (to store them as they came).
     """
 
-    def __init__(self, expected: type[Message], handler: Callable[[Message], None],
-                 key_of: Callable[[Message], str] | None = None) -> None:
+    def __init__(self, expected: type[Message], handler: Callable[..., None],
+                 key_of: Callable[[Message], str] | None = None, raw: bool = False) -> None:
         self.expected = expected
         self.handler = handler
         self.key_of = key_of
+        self.raw = raw
         self.errors = 0
 
     def __call__(self, sample: zenoh.Sample) -> None:
         try:
-            msg = decode(sample.payload.to_bytes(), self.expected)
+            payload = sample.payload.to_bytes()
+            msg = decode(payload, self.expected)
             if self.key_of is not None and self.key_of(msg) != str(sample.key_expr):
                 raise ProtocolError(f"{msg.TYPE} for {self.key_of(msg)} arrived on {sample.key_expr}")
         except ProtocolError as exc:
             self.errors += 1
             log.warning("protocol error on %s: %s", sample.key_expr, exc)
             return
-        self.handler(msg)
+        if self.raw:
+            self.handler(msg, payload)
+        else:
+            self.handler(msg)

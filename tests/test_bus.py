@@ -173,7 +173,7 @@ def test_nothing_lost_across_a_router_restart(endpoint, run_id, tmp_path):
 
 def test_the_weights_that_solved_are_kept(bus, run_id, tmp_path):
     """Training goes on after the solving evaluation, so the learner saves that evaluation's weights."""
-    from learner.checkpoint import load_checkpoint
+    from learner.durable import read_checkpoint
     from protocol.messages import EvalResult
 
     cfg = load_config(None, ["network.hidden=[16, 16]", "run.stop_when_solved=false"])
@@ -193,11 +193,11 @@ def test_the_weights_that_solved_are_kept(bus, run_id, tmp_path):
         learner.handle(EvalResult(weight_version=0, env_steps=5000, returns=np.full(100, 230.0, np.float32),
                                   outcomes={"success": 100.0}, final=False))
         assert learner.progress.solved_at == 5000
-        saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "solved.pt")
+        saved = read_checkpoint(tmp_path / "run" / "checkpoints" / "solved.ckpt")
         assert len(saved["params"]) == len(initial)
         for got, want in zip(saved["params"], initial):
-            np.testing.assert_array_equal(got.numpy(), want)
+            np.testing.assert_array_equal(got, want)
         assert saved["eval"]["mean_return"] == 230.0
-        assert learner.stats()["solved_checkpoint"].endswith("solved.pt")
+        assert learner.stats()["solved_checkpoint"].endswith("solved.ckpt")
     finally:
         learner.close()

@@ -11,7 +11,6 @@ import pytest
 import torch
 
 from actors.core import ActorCore, Decision
-from actors.env import make_env
 from learner.core import LearnerCore
 from learner.network import QNetwork
 from learner.replay import Batch, ReplayBuffer
@@ -19,7 +18,7 @@ from learner.weighting import UniformWeighting
 from protocol import lunar_lander
 from protocol.codec import decode, encode
 from protocol.config import load_config
-from protocol.envs import outcome_rule
+from protocol.envs import make_env, outcome_rule
 from protocol.messages import (
     SOURCES,
     TRANSITION_COLUMNS,

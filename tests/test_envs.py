@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from actors.env import make_env
 from protocol import lunar_lander
-from protocol.envs import OUTCOMES, family, outcome_rule, solve_threshold
+from protocol.envs import OUTCOMES, family, make_env, outcome_rule, solve_threshold
 
 # (env_id, terminated, truncated, last reward) → outcome
 CASES = [

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from learner.checkpoint import load_checkpoint, save_checkpoint
 from learner.ddqn import DDQN, ReferenceDDQN
+from learner.durable import read_checkpoint, write_checkpoint
 from learner.fastnet import DropoutMasks
 from learner.replay import Batch
 from learner.threads import learner_threads
@@ -121,9 +121,9 @@ def test_a_checkpoint_restores_the_update_state(tmp_path) -> None:
     rng = np.random.default_rng(8)
     for _ in range(6):
         fast.update(make_batch(rng, 32, expert_share=0.3))
-    save_checkpoint(tmp_path / "latest.pt", fast.state_dict())
+    write_checkpoint(tmp_path / "latest.ckpt", fast.state_dict())
     restored, _ = pair("huber", grad_clip=1.0, seed=9)
-    restored.load_state_dict(load_checkpoint(tmp_path / "latest.pt"))
+    restored.load_state_dict(read_checkpoint(tmp_path / "latest.ckpt"))
     assert restored.updates == 6
     np.testing.assert_array_equal(restored.online_flat.numpy(), fast.online_flat.numpy())
     np.testing.assert_array_equal(restored.target_flat.numpy(), fast.target_flat.numpy())
