@@ -41,6 +41,11 @@ KEYS = {0: {"ArrowDown"}, 1: {"ArrowLeft"}, 2: {"ArrowUp"}, 3: {"ArrowRight"}}
 """The keys a person holds for each LunarLander action (the page's key map; ArrowDown takes an offer or
 holds control with the engines off)."""
 SCREENSHOT_AFTER_S = 20.0
+PACE_HZ = 20.0
+"""The flown actor's pace. A look at the page and a key change through Playwright take 30-250 ms here when
+the learner and the page share two cores, 2-12 steps at LunarLander's 50 Hz; the heuristic pilot acting that
+late loses most landings (mean return 264 acting on the current observation, 179 three steps late, 40 five
+steps late), so the script flies at 20 Hz, as a person would choose a slower pace (``operator.pace_hz``)."""
 NEXT_VIEW = """([episode, step]) => new Promise((resolve) => {
   const started = performance.now();
   const look = () => {
@@ -81,9 +86,16 @@ def play(page, proc: subprocess.Popen, screenshot: Path) -> int:
     held: set[str] = set()
     changes, shot, started = 0, False, time.monotonic()
     last = [-1, -1]
+    looks, flown, next_log = 0, 0, started + 10.0
     while proc.poll() is None:
         seen = page.evaluate(NEXT_VIEW, last)
         last = [seen["episode"], seen["step"]]
+        looks += 1
+        flown += seen["flying"]
+        if time.monotonic() >= next_log:
+            log.info("%d looks, %d while flying, %d key changes; at episode %d step %d", looks, flown, changes,
+                     *last)
+            next_log += 10.0
         want = KEYS[pilot(np.asarray(seen["obs"], np.float32))] if seen["obs"] and (seen["flying"] or seen["offered"]) else set()
         for key in held - want:
             page.keyboard.up(key)
@@ -127,7 +139,7 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "run"
-        sets = ["operator.lease_ms=500", *args.overrides]
+        sets = ["operator.lease_ms=500", f"operator.pace_hz={PACE_HZ}", *args.overrides]
         argv = [sys.executable, "-m", "deploy.cli", "run", "--expert", "human", "--http", f"127.0.0.1:{free_port()}",
                 "--actors", str(args.actors), "--steps", str(args.steps), "--seed", str(args.seed),
                 "--listen", free_endpoint(), "--run-id", f"solve-{uuid.uuid4().hex[:8]}", "--run-dir", str(run_dir),

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/soak.py --minutes 60 --fault-every 180 --out /tmp/soak
 
 Faults cycle through: a training actor, the learner, the expert, the evaluator. Every 10 s the resident
-memory of each process is sampled (``soak.jsonl``). At the end the run is interrupted (SIGINT) and the
+memory of each process is sampled (``soak.jsonl``, plotted in ``soak.png``). At the end the run is interrupted (SIGINT) and the
 books are closed independently of the learner's own counters:
 
 - duplicated: rows of the learner's last checkpoint (written on SIGINT) equal to another row;
@@ -26,7 +26,11 @@ import time
 import uuid
 from pathlib import Path
 
+import matplotlib
 import numpy as np
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -97,6 +101,25 @@ def books(run_dir: Path, summary: dict, obs_dim: int) -> dict:
             "protocol_errors": summary.get("protocol_errors"), "redone_updates": summary.get("redone_updates")}
 
 
+def plot_memory(samples: list[dict], faults: list[dict], path: Path) -> None:
+    """Resident memory of every process over the soak, with a line at each injected fault."""
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    names = sorted({name for s in samples for name in s["rss_mb"]})
+    for name in names:
+        points = [(s["t"] / 60, s["rss_mb"].get(name)) for s in samples]
+        ax.plot([t for t, v in points if v], [v for t, v in points if v], label=name)
+    for fault in faults:
+        ax.axvline(fault["t"] / 60, color="grey", lw=0.6, ls=":")
+        ax.text(fault["t"] / 60, ax.get_ylim()[1], fault["killed"].split("-")[0], rotation=90, va="top", ha="right",
+                fontsize=7, color="grey")
+    ax.set_xlabel("minutes (dotted: a process killed with SIGKILL)")
+    ax.set_ylabel("resident memory, MB")
+    ax.legend(loc="upper left", fontsize=8, ncol=3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=60.0)
@@ -151,6 +174,7 @@ def main() -> int:
                                     for name in samples[-1]["rss_mb"]} if len(samples) > 1 else {},
               "rss_mb_max": {name: max(s["rss_mb"].get(name) or 0 for s in samples) for name in samples[-1]["rss_mb"]}}
     (args.out / "result.json").write_text(json.dumps(result, indent=2))
+    plot_memory(samples, faults, args.out / "soak.png")
     print(json.dumps(result, indent=2))
     return 0
 
