@@ -4,6 +4,7 @@ Every ``eval.every_steps`` env steps of training it takes the newest weights, pl
 of ``screen_episodes``; only a screen at or above the solve threshold earns the full
 ``eval.episodes`` run that can declare the task solved (an independent sample, so the screen's
 selection does not bias it). On the final weights it always plays the full evaluation, then exits.
+Each result is delivered until the learner acknowledges it (:mod:`actors.eval_delivery`).
 """
 
 from __future__ import annotations
@@ -11,14 +12,15 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
 from actors.env import make_env
+from actors.eval_delivery import ResultSender
 from actors.node import ActorNode
 from actors.policy import NumpyQNetwork
-from protocol.codec import encode
 from protocol.config import Config
 from protocol.envs import OUTCOMES, outcome_rule, solve_threshold
 from protocol.keys import Keys
@@ -49,9 +51,14 @@ def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: C
 
 
 class EvaluationActor:
-    def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, stop: threading.Event) -> None:
+    def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, stop: threading.Event,
+                 journal: Path | None = None) -> None:
+        """With ``journal`` (a directory) the result awaiting its acknowledgement is kept in
+        ``evaluator.pending`` there, and a restarted evaluator delivers it first."""
         self.cfg, self.session, self.keys, self.stop = cfg, session, keys, stop
         self.node = ActorNode(session, keys, None, "evaluator")
+        self.sender = ResultSender(session, keys, cfg.transport.resend_after_s,
+                                   journal / "evaluator.pending" if journal is not None else None, stop, self._halted)
         self.env = make_env(cfg.run.env_id)
         self.seed = cfg.actor_seed(-1)
         self.evals = 0
@@ -59,7 +66,7 @@ class EvaluationActor:
         self.threshold = solve_threshold(cfg.run.env_id, cfg.run.solve_threshold)
 
     def _evaluate(self, weights: PolicyWeights, episodes: int) -> EvalResult | None:
-        """Play and publish one evaluation; None if shut down before it was complete."""
+        """Play one evaluation and deliver it; None if shut down before it was complete."""
         policy = NumpyQNetwork(weights.params, weights.dropout)
         if (policy.obs_dim, policy.n_actions) != (self.env.observation_space.shape[0], self.env.action_space.n):
             raise ValueError(f"weights for {policy.obs_dim}→{policy.n_actions} do not fit {self.cfg.run.env_id}")
@@ -70,10 +77,9 @@ class EvaluationActor:
             return None
         result = EvalResult(weight_version=weights.version, env_steps=weights.env_steps, returns=returns,
                             outcomes=counts, final=weights.final)
-        self.session.put(self.keys.eval_results, encode(result),
-                         congestion_control=zenoh.CongestionControl.BLOCK)
-        log.info("eval v%d @%d env steps: %d episodes, mean %.1f ± %.1f%s", weights.version, weights.env_steps,
-                 episodes, returns.mean(), returns.std(), " (final)" if weights.final else "")
+        log.info("eval v%d @%d env steps: %d episodes, mean %.1f ± %.1f%s; sending", weights.version,
+                 weights.env_steps, episodes, returns.mean(), returns.std(), " (final)" if weights.final else "")
+        self.sender.send(result)
         return result
 
     def _halted(self) -> bool:
@@ -82,6 +88,7 @@ class EvaluationActor:
     def run(self) -> None:
         if self.node.fetch_latest_weights(timeout=self.cfg.transport.startup_timeout_s, stop=self.stop) is None:
             raise RuntimeError("no weights from the learner")
+        self.sender.send_pending()
         e = self.cfg.eval
         next_at = e.every_steps
         while not self._halted():

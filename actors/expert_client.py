@@ -6,8 +6,9 @@ import logging
 
 import zenoh
 
-from protocol.codec import ProtocolError, decode, encode
+from protocol.codec import ProtocolError, encode
 from protocol.messages import InterventionReply, InterventionRequest
+from protocol.transport import decoded_replies
 
 log = logging.getLogger(__name__)
 
@@ -23,15 +24,11 @@ class ExpertClient:
         """The expert's reply, or None if no valid answer came within the timeout (counted as a
         timeout when nothing came at all, as a protocol error when only bad replies did)."""
         answered = False
-        for reply in self.querier.get(payload=encode(request)):
-            if reply.ok is None:
-                continue
+        for answer in decoded_replies(self.querier.get(payload=encode(request)), InterventionReply):
             answered = True
-            try:
-                answer = decode(reply.ok.payload.to_bytes(), InterventionReply)
-            except ProtocolError as exc:
+            if isinstance(answer, ProtocolError):
                 self.protocol_errors += 1
-                log.warning("bad expert reply: %s", exc)
+                log.warning("bad expert reply: %s", answer)
                 continue
             if answer.action < self.n_actions:
                 return answer

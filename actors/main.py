@@ -21,8 +21,9 @@ def main(cfg: Config, run_id: str, connect: list[str], actor_id: int, evaluate: 
     stop = stop_on_signals()
     keys = Keys(run_id)
     with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
-        actor = (EvaluationActor(cfg, session, keys, stop) if evaluate else
-                 TrainingActor(cfg, session, keys, actor_id, stop, Path(journal) if journal else None))
+        journal_dir = Path(journal) if journal else None
+        actor = (EvaluationActor(cfg, session, keys, stop, journal_dir) if evaluate else
+                 TrainingActor(cfg, session, keys, actor_id, stop, journal_dir))
         try:
             actor.run()
         finally:

@@ -8,10 +8,10 @@ import threading
 import zenoh
 
 from actors.inbound import Inbound
-from protocol.codec import ProtocolError, decode
+from protocol.codec import ProtocolError
 from protocol.keys import Keys
 from protocol.messages import Control, Credits, PolicyWeights
-from protocol.transport import Inbox, wait_alive
+from protocol.transport import Inbox, decoded_replies, wait_alive
 
 log = logging.getLogger(__name__)
 
@@ -46,14 +46,12 @@ class ActorNode:
         if not wait_alive(self.session, self.keys.alive("learner", 0), timeout=timeout, stop=stop):
             return None
         while not stop.is_set() and not self.inbound.stop.is_set():
-            for reply in self.session.get(self.keys.weights_latest, timeout=2.0):
-                if reply.ok is None:
-                    continue
-                try:
-                    self.inbound.on_weights(decode(reply.ok.payload.to_bytes(), PolicyWeights))
-                except ProtocolError as exc:
+            for weights in decoded_replies(self.session.get(self.keys.weights_latest, timeout=2.0), PolicyWeights):
+                if isinstance(weights, ProtocolError):
                     self.fetch_errors += 1
-                    log.warning("bad weights reply: %s", exc)
+                    log.warning("bad weights reply: %s", weights)
+                else:
+                    self.inbound.on_weights(weights)
             weights = self.inbound.wait_weights(timeout=0.5)
             if weights is not None:
                 return weights

@@ -99,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     actor.add_argument("--id", type=int, default=0)
     actor.add_argument("--eval", action="store_true")
     actor.add_argument("--journal", metavar="DIR", help="keep this actor's journal in DIR, so a restarted actor "
-                       "continues where it stopped (udwer run passes <run_dir>/journal)")
+                       "continues where it stopped; the evaluator keeps there the result the learner has not acknowledged "
+                       "(udwer run passes <run_dir>/journal)")
 
     expert = sub.add_parser("expert", help="the expert service")
     _common(expert)

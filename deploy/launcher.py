@@ -191,7 +191,7 @@ class Launcher:
             if self.cfg.expert.backend == "human":
                 url = (self.run_dir / "expert" / "0.url").read_text().strip()
                 log.info("operator page: %s  (open it in a browser to fly the actors that ask for help)", url)
-        self._spawn("evaluator", "eval", self._argv("actor", "--eval"))
+        self._spawn("evaluator", "eval", self._argv("actor", "--eval", "--journal", str(self.journal_dir)))
         for i in range(self.cfg.run.actors):
             self._spawn("actor", str(i), self._argv("actor", "--id", str(i), "--journal", str(self.journal_dir)))
 

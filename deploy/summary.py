@@ -58,6 +58,7 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "transitions": stats.get("transitions", {"sent": 0, "stored": 0, "lost": 0, "duplicated": 0}),
         "actor_env_steps": stats.get("actor_env_steps", 0),
         "episode_summaries": stats.get("episode_summaries", {"finished": 0, "logged": 0, "resends_dropped": 0}),
+        "eval_results": stats.get("eval_results", {"logged": 0, "resends_dropped": 0}),
         "aborted": stats.get("aborted", 0),
         "redone_updates": stats.get("redone_updates", 0),
         "restarts": sum(p["restarts"] for part in parts for p in part["processes"]),

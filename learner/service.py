@@ -2,7 +2,8 @@
 
 One pass of :meth:`Learner.run`'s loop: hand every received message to its handler (chunks go to
 :class:`LearnerCore` and, when new, to the durable log; episode summaries, when new, to ``episodes.jsonl``
-and :class:`Progress`; evaluations to :class:`Progress`), run the updates the rate limiter allows,
+and :class:`Progress`; evaluations, when new, to ``evals.jsonl`` and :class:`Progress`, each acknowledged
+by the reply to the evaluator's query once the file is synced), run the updates the rate limiter allows,
 publish new weights when the core says they are due, sync the log and ``episodes.jsonl`` and then grant
 credits (which acknowledge only what is durable: chunks and episode summaries), checkpoint every
 ``learner.checkpoint_every`` updates, and publish metrics. The run ends when every actor has reported
@@ -40,7 +41,7 @@ from protocol.codec import Message, encode
 from protocol.config import Config
 from protocol.envs import solve_threshold
 from protocol.keys import Keys
-from protocol.messages import ActorStatus, Control, EpisodeSummary, EvalResult, Metrics, TransitionChunk
+from protocol.messages import ActorStatus, Control, EpisodeSummary, EvalAck, EvalResult, Metrics, TransitionChunk
 from protocol.records import JsonLines
 from protocol.transport import Inbox
 
@@ -57,6 +58,14 @@ class Presence:
 
     actor_id: int
     alive: bool
+
+
+@dataclasses.dataclass
+class EvalDelivery:
+    """An evaluation the evaluator asked the learner to log; the reply to ``query`` is its acknowledgement."""
+
+    result: EvalResult
+    query: zenoh.Query
 
 
 class Learner:
@@ -90,7 +99,9 @@ class Learner:
         self._recover()
         self.episode_log = JsonLines(run_dir / "episodes.jsonl", cfg.learner.log_sync)
         self.episode_ledgers = EpisodeLedgers(self.core.ledgers, self.episode_log.records)
-        self.eval_log = JsonLines(run_dir / "evals.jsonl")
+        self.eval_log = JsonLines(run_dir / "evals.jsonl", cfg.learner.log_sync)
+        self.evals_logged = {(r["weight_version"], r["episodes"], r["final"]) for r in self.eval_log.records}
+        self.eval_resends_dropped = 0
         self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
         self.guidance = GuidanceWriter(run_dir / "guidance.msgpack") if cfg.method.uses_expert else None
         self._replay_progress()
@@ -109,7 +120,7 @@ class Learner:
             session.declare_subscriber(keys.transitions("*"), self.inboxes[0]),
             session.declare_subscriber(keys.episodes("*"), self.inboxes[1]),
             session.declare_subscriber(keys.actor_status("*"), self.inboxes[2]),
-            session.declare_subscriber(keys.eval_results, self.inboxes[3]),
+            session.declare_queryable(keys.eval_results, self._on_eval_query),
             session.liveliness().declare_subscriber(keys.alive_all("actor"), self._on_actor_liveliness, history=True),
             session.declare_queryable(keys.weights_latest, self._on_weights_query),
         ]
@@ -166,6 +177,14 @@ class Learner:
         if ident.isdigit():
             self.inbox.put(Presence(int(ident), alive=sample.kind == zenoh.SampleKind.PUT))
 
+    def _on_eval_query(self, query: zenoh.Query) -> None:
+        """An evaluation for the loop, which replies once it is logged; a bad one gets no reply."""
+        result = self.inboxes[3].decode(query)
+        if result is None:
+            query.drop()
+            return
+        self.inbox.put(EvalDelivery(result, query))
+
     def _on_weights_query(self, query: zenoh.Query) -> None:
         try:
             query.reply(self.keys.weights_latest, self.weights_payload)
@@ -189,8 +208,12 @@ class Learner:
         elif isinstance(msg, ActorStatus):
             if msg.actor_id in self.core.ledgers:
                 self.status[msg.actor_id] = msg
-        elif isinstance(msg, EvalResult):
-            self._on_eval(msg)
+        elif isinstance(msg, EvalDelivery):
+            try:
+                logged = self._on_eval(msg.result)
+                msg.query.reply(self.keys.eval_results, encode(EvalAck(*msg.result.identity, duplicate=not logged)))
+            finally:
+                msg.query.drop()
         elif isinstance(msg, Presence):
             if msg.alive:
                 self.departed.pop(msg.actor_id, None)
@@ -211,15 +234,23 @@ class Learner:
         if self.progress.on_episode(msg):
             self.broadcast_stop("episode budget")
 
-    def _on_eval(self, msg: EvalResult) -> None:
+    def _on_eval(self, msg: EvalResult) -> bool:
+        """Log a new evaluation, synced before it is acknowledged, and judge it; False for a resent one
+        already logged (dropped, ``resends_dropped``)."""
+        if msg.identity in self.evals_logged:
+            self.eval_resends_dropped += 1
+            return False
         record = eval_record(msg)
         self.eval_log.write(record)
+        self.eval_log.sync()
+        self.evals_logged.add(msg.identity)
         if self.progress.on_eval(record):
             log.info("solved at %d env steps (mean %.1f over %d episodes)", self.progress.solved_at,
                      record["mean_return"], record["episodes"])
             self._save_solved(msg.weight_version, record)
             if self.cfg.run.stop_when_solved:
                 self.broadcast_stop("solved")
+        return True
 
     def _save_solved(self, version: int, record: dict) -> None:
         """Keep the weights that solved the task: training goes on and DQN's greedy policy swings."""
@@ -372,7 +403,8 @@ class Learner:
         crashed actor's n-step window; anything unacknowledged at the end). ``duplicated``: rows stored
         twice, counted in the replay itself at the end (``final``); ``resends_dropped``: chunks that
         arrived again and were dropped as duplicates. ``episode_summaries``: the episodes the actors
-        finished (not aborted), those logged, and resent summaries dropped as already logged."""
+        finished (not aborted), those logged, and resent summaries dropped as already logged;
+        ``eval_results`` likewise for the evaluations in ``evals.jsonl``."""
         ledgers = self.core.ledgers
         sent = {i: s.transitions_sent for i, s in self.status.items()}
         lost = sum(max(s.env_steps - ledgers[i].stored, 0) for i, s in self.status.items())
@@ -404,6 +436,7 @@ class Learner:
                                 "expert_timeouts": s.expert_timeouts if s else 0} for i in ledgers},
             "learner_protocol_errors": self.protocol_errors,
             "weight_version": self.core.version, "learner_updates": self.core.ddqn.updates,
+            "eval_results": {"logged": len(self.evals_logged), "resends_dropped": self.eval_resends_dropped},
             "evals": progress.evals, "final_eval": progress.final_eval, "solved_at_env_steps": progress.solved_at,
             "solve_threshold": progress.threshold,
             "solved_checkpoint": str(self.solved_checkpoint) if self.solved_checkpoint else None,

@@ -7,7 +7,8 @@ Who sends what (keys in :mod:`protocol.keys`):
   :class:`Control`
 - actor → expert (query) → actor: :class:`InterventionRequest` / :class:`InterventionReply`
 - actor ↔ a person's operator page: :class:`protocol.operator.ActorView` / :class:`protocol.operator.OperatorState`
-- evaluation actor → learner: :class:`EvalResult`
+- evaluation actor → learner (query on ``eval/results``) → evaluation actor: :class:`EvalResult` /
+  :class:`EvalAck`
 - any role → anyone: :class:`Metrics`
 """
 
@@ -354,6 +355,30 @@ class EvalResult(Message):
             raise ProtocolError("eval: no episodes")
         if set(self.outcomes) - set(OUTCOMES):
             raise ProtocolError(f"eval: unknown outcomes {sorted(set(self.outcomes) - set(OUTCOMES))}")
+
+    @property
+    def identity(self) -> tuple[int, int, bool]:
+        """What tells evaluations apart: the weights, how many episodes (a screen or a full evaluation of
+        the same weights) and whether they were the final ones. A learner never reuses a weight version."""
+        return self.weight_version, int(self.returns.shape[0]), self.final
+
+
+@message
+@dataclasses.dataclass
+class EvalAck(Message):
+    """The learner's reply to an :class:`EvalResult` query: the evaluation with this identity is in
+    ``evals.jsonl`` and durable (``duplicate``: it was there already, from an earlier delivery)."""
+
+    TYPE = "eval_ack"
+    SCHEMA = {"weight_version": Int(0), "episodes": Int(1), "final": Bool(), "duplicate": Bool()}
+    weight_version: int
+    episodes: int
+    final: bool
+    duplicate: bool
+
+    @property
+    def identity(self) -> tuple[int, int, bool]:
+        return self.weight_version, self.episodes, self.final
 
 
 @message

@@ -11,7 +11,7 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 
 import zenoh
 
@@ -58,12 +58,24 @@ def wait_alive(session: zenoh.Session, key: str, count: int = 1, timeout: float 
     return False
 
 
+def decoded_replies(replies: Iterable[zenoh.Reply], expected: type[Message]) -> Iterator[Message | ProtocolError]:
+    """Each ok reply of a query decoded as ``expected``, or the :class:`ProtocolError` saying why it is
+    not one; error replies are skipped."""
+    for reply in replies:
+        if reply.ok is None:
+            continue
+        try:
+            yield decode(reply.ok.payload.to_bytes(), expected)
+        except ProtocolError as exc:
+            yield exc
+
+
 class Inbox:
     """Decodes samples of one message type into a callback, counting protocol errors.
 
-    Used as a Zenoh subscriber callback; the decode happens on Zenoh's thread, so the handler must
-    only hand the message over (e.g. to a queue). ``key_of`` gives the key a message must have come
-    on (an actor cannot speak for another actor id).
+    Used as a Zenoh subscriber callback (a queryable's callback calls :meth:`decode` itself); the decode
+    happens on Zenoh's thread, so the handler must only hand the message over (e.g. to a queue).
+    ``key_of`` gives the key a message must have come on (an actor cannot speak for another actor id).
     """
 
     def __init__(self, expected: type[Message], handler: Callable[[Message], None],
@@ -74,12 +86,18 @@ class Inbox:
         self.errors = 0
 
     def __call__(self, sample: zenoh.Sample) -> None:
+        msg = self.decode(sample)
+        if msg is not None:
+            self.handler(msg)
+
+    def decode(self, sample: zenoh.Sample | zenoh.Query) -> Message | None:
+        """The message a sample (or a query's payload) carries; None, logged and counted, if it is bad."""
         try:
-            msg = decode(sample.payload.to_bytes(), self.expected)
+            msg = decode(sample.payload.to_bytes() if sample.payload is not None else b"", self.expected)
             if self.key_of is not None and self.key_of(msg) != str(sample.key_expr):
                 raise ProtocolError(f"{msg.TYPE} for {self.key_of(msg)} arrived on {sample.key_expr}")
         except ProtocolError as exc:
             self.errors += 1
             log.warning("protocol error on %s: %s", sample.key_expr, exc)
-            return
-        self.handler(msg)
+            return None
+        return msg

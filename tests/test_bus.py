@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import json
+import queue
 import threading
 import time
 import types
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -12,6 +15,7 @@ import torch
 import zenoh
 from gymnasium.envs.box2d.lunar_lander import heuristic
 
+from actors.eval_delivery import ResultSender
 from actors.expert_client import ExpertClient
 from actors.runner import TrainingActor
 from expert_service.backends import HeuristicExpert
@@ -21,7 +25,7 @@ from learner.service import Learner
 from protocol.codec import encode
 from protocol.config import load_config
 from protocol.keys import Keys
-from protocol.messages import InterventionRequest, TransitionChunk
+from protocol.messages import EvalAck, EvalResult, InterventionRequest, TransitionChunk
 from protocol.transport import session_config, wait_alive
 
 OBS = np.array([0.1, 1.2, -0.3, -0.5, 0.05, 0.0, 0.0, 0.0], np.float32)
@@ -171,13 +175,43 @@ def test_nothing_lost_across_a_router_restart(endpoint, run_id, tmp_path):
     assert stats["actors"]["0"]["done"]
 
 
+def delivered(learner: Learner, send: Callable[[], EvalAck | None]) -> EvalAck | None:
+    """Run the evaluator's ``send`` while the learner's loop handles what arrives, as the processes do."""
+    acks = []
+    sender = threading.Thread(target=lambda: acks.append(send()))
+    sender.start()
+    serve_while(learner, sender)
+    sender.join()
+    return acks[0]
+
+
+def serve_while(learner: Learner, sender: threading.Thread) -> None:
+    """Hand the learner what it receives while ``sender`` runs."""
+    while sender.is_alive():
+        try:
+            learner.handle(learner.inbox.get(timeout=0.05))
+        except queue.Empty:
+            pass
+
+
+def evaluation(version: int, returns: float, episodes: int, final: bool = False) -> EvalResult:
+    return EvalResult(weight_version=version, env_steps=5000, returns=np.full(episodes, returns, np.float32),
+                      outcomes={"success": float(episodes)}, final=final)
+
+
+def logged_evals(run_dir) -> list[tuple]:
+    lines = (run_dir / "evals.jsonl").read_text().splitlines()
+    return [(r["weight_version"], r["episodes"], r["final"]) for r in map(json.loads, lines)]
+
+
 def test_the_weights_that_solved_are_kept(bus, run_id, tmp_path):
     """Training goes on after the solving evaluation, so the learner saves that evaluation's weights."""
     from learner.checkpoint import load_checkpoint
-    from protocol.messages import EvalResult
 
     cfg = load_config(None, ["network.hidden=[16, 16]", "run.stop_when_solved=false"])
-    learner = Learner(cfg, bus(), Keys(run_id), tmp_path / "run", threading.Event())
+    keys, stop = Keys(run_id), threading.Event()
+    learner = Learner(cfg, bus(), keys, tmp_path / "run", stop)
+    sender = ResultSender(bus(), keys, 5.0, None, stop, stop.is_set)
     try:
         assert cfg.run.algo == "udwer" and learner.core.ddqn.margin_weight == cfg.imitation.weight > 0
         initial = learner.core.ddqn.online.export()
@@ -187,11 +221,9 @@ def test_the_weights_that_solved_are_kept(bus, run_id, tmp_path):
         learner.core.version += 1
         learner.publish_weights(final=False)
         assert not np.array_equal(learner.core.ddqn.online.export()[0], initial[0])
-        learner.handle(EvalResult(weight_version=0, env_steps=5000, returns=np.full(10, 250.0, np.float32),
-                                  outcomes={"success": 10.0}, final=False))
+        delivered(learner, lambda: sender.send(evaluation(0, 250.0, 10)))
         assert learner.progress.solved_at is None
-        learner.handle(EvalResult(weight_version=0, env_steps=5000, returns=np.full(100, 230.0, np.float32),
-                                  outcomes={"success": 100.0}, final=False))
+        delivered(learner, lambda: sender.send(evaluation(0, 230.0, 100)))
         assert learner.progress.solved_at == 5000
         saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "solved.pt")
         assert len(saved["params"]) == len(initial)
@@ -201,3 +233,63 @@ def test_the_weights_that_solved_are_kept(bus, run_id, tmp_path):
         assert learner.stats()["solved_checkpoint"].endswith("solved.pt")
     finally:
         learner.close()
+
+
+def test_an_evaluation_is_acknowledged_once_logged_and_logged_once(bus, run_id, tmp_path):
+    """Acknowledged only when in evals.jsonl; a resend, also to a restarted learner, is acknowledged but not
+    logged again; a result a dead evaluator left pending is delivered by the next one."""
+    cfg = load_config(None, ["network.hidden=[16, 16]"])
+    keys, stop, run_dir = Keys(run_id), threading.Event(), tmp_path / "run"
+    pending = tmp_path / "journal" / "evaluator.pending"
+    screen = evaluation(3, -80.0, 10)
+    dead = ResultSender(bus(), keys, 5.0, pending, stop, lambda: True)
+    assert dead.send(screen) is None and pending.exists()
+
+    learner = Learner(cfg, bus(), keys, run_dir, stop)
+    sender = ResultSender(bus(), keys, 5.0, pending, stop, stop.is_set)
+    try:
+        ack = delivered(learner, sender.send_pending)
+        assert (ack.identity, ack.duplicate) == (screen.identity, False) and not pending.exists()
+        assert logged_evals(run_dir) == [screen.identity]
+        again = delivered(learner, lambda: sender.send(screen))
+        assert again.duplicate and not pending.exists()
+        full = delivered(learner, lambda: sender.send(evaluation(3, -75.0, 100)))
+        assert not full.duplicate
+        assert learner.stats()["eval_results"] == {"logged": 2, "resends_dropped": 1}
+    finally:
+        learner.close()
+    assert logged_evals(run_dir) == [screen.identity, (3, 100, False)]
+
+    restarted = Learner(cfg, bus(), keys, run_dir, stop)
+    try:
+        assert delivered(restarted, lambda: sender.send(screen)).duplicate
+        final = delivered(restarted, lambda: sender.send(evaluation(restarted.core.version, -70.0, 100, final=True)))
+        assert not final.duplicate and restarted.progress.final_eval["mean_return"] == -70.0
+        assert [e["episodes"] for e in restarted.progress.evals] == [10, 100]
+    finally:
+        restarted.close()
+    assert logged_evals(run_dir) == [screen.identity, (3, 100, False), (restarted.core.version, 100, True)]
+
+
+def test_an_evaluation_is_asked_again_until_a_learner_answers(bus, run_id, tmp_path):
+    """No learner yet: the result waits (on disk); once one is up, the same call delivers it."""
+    cfg = load_config(None, ["network.hidden=[16, 16]"])
+    keys, stop = Keys(run_id), threading.Event()
+    pending = tmp_path / "journal" / "evaluator.pending"
+    sender = ResultSender(bus(), keys, 1.0, pending, stop, stop.is_set)
+    acks = []
+    thread = threading.Thread(target=lambda: acks.append(sender.send(evaluation(1, -100.0, 10))))
+    thread.start()
+    try:
+        time.sleep(1.5)
+        assert pending.exists() and thread.is_alive()
+        learner = Learner(cfg, bus(), keys, tmp_path / "run", stop)
+        try:
+            serve_while(learner, thread)
+        finally:
+            learner.close()
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+    assert acks[0] is not None and not acks[0].duplicate and not pending.exists()
+    assert logged_evals(tmp_path / "run") == [(1, 10, False)]
