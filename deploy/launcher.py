@@ -2,8 +2,9 @@
 
 Start order: router → learner (its first weights) → expert → evaluation actor → training actors.
 The launcher then supervises: it keeps ``processes.json`` current, draws the progress bar from the
-learner's metrics, and restarts a crashed role with a backoff and a limit (``deploy/supervise.py``); a
-crashed router fails the run. The run ends when the learner exits; stragglers get SIGTERM, then SIGKILL.
+learner's metrics, and restarts a crashed process with a backoff and a limit (``deploy/supervise.py``),
+the router too, on the same endpoint with the same arguments (every role reconnects to it and resends
+what went unacknowledged meanwhile). The run ends when the learner exits; stragglers get SIGTERM, then SIGKILL.
 SIGINT/SIGTERM to the launcher ends every child within 5 s (the learner checkpoints first), and
 ``udwer run --resume RUN_DIR`` continues such a run.
 """
@@ -240,10 +241,10 @@ class Launcher:
             return None
         child.crashes.append({"exit_code": child.exit_code, "wall_time": time.time()})
         crash_times = [c["wall_time"] for c in child.crashes]
-        reason = restart_decision(child.role, crash_times, time.time())
+        reason = restart_decision(crash_times, time.time())
         if reason is not None:
             return f"{child.role} {child.ident} exited with code {child.exit_code} ({reason}); see {child.log_path}"
-        delay = backoff(crash_times, time.time())
+        delay = backoff(crash_times, time.time(), self.cfg.transport.departure_grace_s)
         log.warning("%s %s exited with %s; restarting in %.0f s", child.role, child.ident, child.exit_code, delay)
         child.restart_at = now + delay
         self.write_processes()

@@ -1,11 +1,14 @@
 """When the launcher restarts a crashed process, and what a resumed run remembers of its earlier parts.
 
-Every role but the router is restarted when it exits with a non-zero code (a crash, kill -9): the
-learner from its checkpoint and log, a training actor from its journal, the expert and the evaluator
-as they are. A process that crashed more than ``MAX_RESTARTS`` times within ``RESTART_WINDOW_S`` is not
-restarted again (it fails the run); the k-th crash within the window is restarted after
-``BACKOFF_S · 2^(k−1)`` seconds (at most ``MAX_BACKOFF_S``, below ``transport.departure_grace_s`` so
-the learner does not take a restarting actor for a finished one).
+Every process is restarted when it exits with a non-zero code (a crash, kill -9): the learner from its
+checkpoint and log, a training actor from its journal, the evaluator with the result it had not had
+acknowledged, the expert as it is, the router on the same endpoint. A process that crashed more than
+``MAX_RESTARTS`` times within ``RESTART_WINDOW_S`` is not restarted again (it fails the run); the k-th
+crash within the window is restarted after ``BACKOFF_S · 2^(k−1)`` seconds, at most ``MAX_BACKOFF_S``
+and at most half of ``transport.departure_grace_s``: an actor's liveliness token is gone from its crash
+until its new incarnation declares one, and the learner takes an actor gone for the grace for a finished
+one, so the other half is left for the new process to start (and for the router's restart, which drops
+every token meanwhile).
 """
 
 from __future__ import annotations
@@ -18,7 +21,6 @@ MAX_RESTARTS = 3
 RESTART_WINDOW_S = 600.0
 BACKOFF_S = 1.0
 MAX_BACKOFF_S = 8.0
-RESTARTED = {"learner", "actor", "expert", "evaluator"}
 LAUNCH_FILE = "launch.json"
 
 
@@ -26,16 +28,14 @@ def recent_crashes(crash_times: list[float], now: float) -> int:
     return sum(1 for t in crash_times if now - t < RESTART_WINDOW_S)
 
 
-def backoff(crash_times: list[float], now: float) -> float:
-    """The wait before restarting a process whose crashes (the latest included) were at ``crash_times``."""
-    return min(BACKOFF_S * 2 ** (recent_crashes(crash_times, now) - 1), MAX_BACKOFF_S)
+def backoff(crash_times: list[float], now: float, departure_grace_s: float) -> float:
+    """The wait before restarting a process whose crashes (the latest included) were at ``crash_times``,
+    in a run whose ``transport.departure_grace_s`` is ``departure_grace_s``."""
+    return min(BACKOFF_S * 2 ** (recent_crashes(crash_times, now) - 1), MAX_BACKOFF_S, departure_grace_s / 2)
 
 
-def restart_decision(role: str, crash_times: list[float], now: float) -> str | None:
-    """None if a process of ``role`` that just crashed (its crashes at ``crash_times``) is restarted,
-    else why not."""
-    if role not in RESTARTED:
-        return f"the {role} is not restarted"
+def restart_decision(crash_times: list[float], now: float) -> str | None:
+    """None if a process that just crashed (its crashes at ``crash_times``) is restarted, else why not."""
     if recent_crashes(crash_times, now) > MAX_RESTARTS:
         return f"more than {MAX_RESTARTS} crashes within {RESTART_WINDOW_S:.0f} s"
     return None

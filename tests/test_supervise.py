@@ -1,0 +1,30 @@
+"""The launcher's restart policy: backoff, its cap from the config, the restart limit."""
+
+from __future__ import annotations
+
+import pytest
+
+from deploy.supervise import BACKOFF_S, MAX_BACKOFF_S, MAX_RESTARTS, RESTART_WINDOW_S, backoff, restart_decision
+
+
+@pytest.mark.parametrize("grace", [0.5, 3.0, 15.0, 60.0])
+def test_a_restart_waits_at_most_half_the_departure_grace(grace):
+    """A restarting actor's token is gone from its crash on; the learner must not take it for finished."""
+    now = 1000.0
+    for crashes in range(1, 8):
+        delay = backoff([now - k for k in range(crashes)], now, grace)
+        assert 0 < delay <= grace / 2 and delay <= MAX_BACKOFF_S
+        assert delay == min(BACKOFF_S * 2 ** (crashes - 1), MAX_BACKOFF_S, grace / 2)
+
+
+def test_the_backoff_doubles_within_the_window_and_starts_over_after_it():
+    now = 10_000.0
+    assert [backoff([now - 1] * (k - 1) + [now], now, 15.0) for k in (1, 2, 3)] == [1.0, 2.0, 4.0]
+    assert backoff([now - RESTART_WINDOW_S - 1, now], now, 15.0) == BACKOFF_S
+
+
+def test_more_than_the_restart_limit_within_the_window_fails_the_run():
+    now = 10_000.0
+    assert restart_decision([now] * MAX_RESTARTS, now) is None
+    assert "crashes within" in restart_decision([now] * (MAX_RESTARTS + 1), now)
+    assert restart_decision([now - RESTART_WINDOW_S - 1] * MAX_RESTARTS + [now], now) is None
