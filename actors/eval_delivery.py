@@ -30,6 +30,11 @@ log = logging.getLogger(__name__)
 RETRY_PAUSE_S = 0.5
 
 
+def describe(identity: tuple[int, int, bool]) -> str:
+    version, episodes, final = identity
+    return f"eval v{version} ({episodes} episodes{', final' if final else ''})"
+
+
 class ResultSender:
     def __init__(self, session: zenoh.Session, keys: Keys, ack_timeout_s: float, pending: Path | None,
                  stop: threading.Event, halted: Callable[[], bool]) -> None:
@@ -47,6 +52,7 @@ class ResultSender:
         payload = encode(result)
         if self.pending is not None:
             replace_atomically(self.pending, lambda out: out.write(payload))
+        log.info("%s sending", describe(result.identity))
         return self._deliver(payload, result.identity)
 
     def send_pending(self) -> EvalAck | None:
@@ -60,8 +66,7 @@ class ResultSender:
             log.error("%s is not an evaluation result (%s); removed", self.pending, exc)
             self.pending.unlink()
             return None
-        log.info("eval v%d (%d episodes%s) left unacknowledged by an earlier incarnation; sending",
-                 *result.identity[:2], ", final" if result.final else "")
+        log.info("%s from an earlier incarnation, sending", describe(result.identity))
         return self._deliver(payload, result.identity)
 
     def _deliver(self, payload: bytes, identity: tuple[int, int, bool]) -> EvalAck | None:
@@ -75,8 +80,8 @@ class ResultSender:
                 if self.pending is not None:
                     self.pending.unlink(missing_ok=True)
                 self.resent += attempts - 1
-                log.info("eval v%d (%d episodes%s) acknowledged%s after %d attempt(s)", *identity[:2],
-                         ", final" if identity[2] else "", " (logged already)" if ack.duplicate else "", attempts)
+                log.info("%s acknowledged%s after %d attempt(s)", describe(identity),
+                         " (logged already)" if ack.duplicate else "", attempts)
                 return ack
             self.stop.wait(RETRY_PAUSE_S)
         return None

@@ -70,6 +70,7 @@ class EvaluationActor:
         policy = NumpyQNetwork(weights.params, weights.dropout)
         if (policy.obs_dim, policy.n_actions) != (self.env.observation_space.shape[0], self.env.action_space.n):
             raise ValueError(f"weights for {policy.obs_dim}→{policy.n_actions} do not fit {self.cfg.run.env_id}")
+        log.info("eval v%d @%d env steps: playing %d episodes", weights.version, weights.env_steps, episodes)
         returns, counts = play_greedy(self.env, policy, episodes, self.seed + 10_000 * self.evals, self.outcome,
                                       self._halted)
         self.evals += 1
@@ -77,8 +78,8 @@ class EvaluationActor:
             return None
         result = EvalResult(weight_version=weights.version, env_steps=weights.env_steps, returns=returns,
                             outcomes=counts, final=weights.final)
-        log.info("eval v%d @%d env steps: %d episodes, mean %.1f ± %.1f%s; sending", weights.version,
-                 weights.env_steps, episodes, returns.mean(), returns.std(), " (final)" if weights.final else "")
+        log.info("eval v%d @%d env steps: %d episodes, mean %.1f ± %.1f%s", weights.version, weights.env_steps,
+                 episodes, returns.mean(), returns.std(), " (final)" if weights.final else "")
         self.sender.send(result)
         return result
 

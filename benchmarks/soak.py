@@ -2,13 +2,14 @@
 
     .venv/bin/python benchmarks/soak.py --minutes 60 --fault-every 180 --out /tmp/soak
 
-Faults cycle through: a training actor, the learner, the expert, the evaluator. Every 10 s the resident
-memory of each process is sampled (``soak.jsonl``). At the end the run is interrupted (SIGINT) and the
-books are closed independently of the learner's own counters:
+Faults cycle through: a training actor, the learner, the expert, the evaluator, the router. Every 10 s
+the resident memory of each process is sampled (``soak.jsonl``). At the end the run is interrupted
+(SIGINT) and the books are closed independently of the learner's own counters:
 
 - duplicated: rows of the learner's last checkpoint (written on SIGINT) equal to another row;
 - lost: env steps the actors took (their journals) minus rows the learner stored minus rows still held
   in the journals for the resumed run (unacknowledged chunks, rows formed but not yet chunked);
+- evaluations: lines of ``evals.jsonl`` and how many of them repeat an evaluation already logged;
 - protocol errors, restarts, aborted episodes, redone updates from ``summary.json``.
 
 Not in CI: it runs as long as it is told. Loopback only; it stops by itself.
@@ -37,7 +38,7 @@ from learner.durable import read_checkpoint  # noqa: E402
 from protocol.codec import decode  # noqa: E402
 from protocol.messages import TransitionChunk  # noqa: E402
 
-FAULTS = [("actor", "0"), ("learner", "0"), ("expert", "0"), ("evaluator", "eval")]
+FAULTS = [("actor", "0"), ("learner", "0"), ("expert", "0"), ("evaluator", "eval"), ("router", "0")]
 
 
 def processes(run_dir: Path) -> list[dict]:
@@ -91,8 +92,11 @@ def books(run_dir: Path, summary: dict, obs_dim: int) -> dict:
         held += len(restored.rows) + sum(chunk_rows(p) for seq, p in restored.unacked.items()
                                          if seq >= ledger["contiguous"] and seq not in ledger["received"])
     stored = int(replay["inserted"])
+    evals = [(e["weight_version"], e["episodes"], e["final"])
+             for e in map(json.loads, (run_dir / "evals.jsonl").read_text().splitlines())]
     return {"actor_env_steps": steps, "stored": stored, "held_in_journals": held,
             "lost": steps - stored - held, "duplicated": repeated_rows(replay["columns"], int(replay["size"])),
+            "evals_logged": len(evals), "evals_duplicated": len(evals) - len(set(evals)),
             "reported_aborted": summary.get("aborted"), "restarts": summary.get("restarts"),
             "protocol_errors": summary.get("protocol_errors"), "redone_updates": summary.get("redone_updates")}
 

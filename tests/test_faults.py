@@ -3,6 +3,7 @@ resumed, a corrupt checkpoint. Each is a real multi-process run on loopback; eve
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import logging
@@ -38,7 +39,8 @@ def record_of(summary: dict, role: str, ident: str = "0") -> dict:
     return record
 
 
-READY = {"actor": "resumes at", "learner": "learner.service INFO recovered", "expert": "serving"}
+READY = {"actor": "resumes at", "learner": "learner.service INFO recovered", "expert": "serving",
+         "router": "zenoh router listening"}
 
 
 def report(name: str, summary: dict, run_dir, role: str | None = None) -> None:
@@ -211,3 +213,105 @@ def test_sigint_ends_every_process_soon_after_a_final_checkpoint(tmp_path, endpo
     assert record_of(summary, "learner")["exit_code"] == 0
     newest = sorted((run_dir / "checkpoints").glob("state-*.ckpt"))[-1]
     assert read_checkpoint(newest)["core"]["replay"]["inserted"] == summary["env_steps"] > 600
+
+
+@pytest.mark.parametrize("algo", ["udwer", "ddqn"])
+def test_a_killed_router_is_restarted_and_nothing_is_lost(tmp_path, endpoint, run_id, algo):
+    """With ``ddqn`` no actor waits on the expert during the outage, so chunks are put into the void."""
+    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "router", 1200, 3000, 2, "--algo", algo)
+    assert code == 0, out
+    router = record_of(summary, "router")
+    assert router["restarts"] == 1 and [c["exit_code"] for c in router["crashes"]] == [-signal.SIGKILL]
+    assert summary["status"] == "ok" and summary["restarts"] == 1
+    t = summary["transitions"]
+    assert t["stored"] == t["sent"] == summary["env_steps"] == summary["actor_env_steps"] == 3000
+    assert t["lost"] == 0 and t["duplicated"] == 0 and t["gaps"] == 0
+    assert summary["protocol_errors"] == 0 and summary["final_eval"]["episodes"] == 3
+    assert_each_finished_episode_logged_once(run_dir, summary)
+    assert_each_evaluation_sent_logged_once(run_dir, summary)
+    report(f"kill -9 router, {algo} (resent chunks {t['resent_chunks']})", summary, run_dir, "router")
+
+
+EVAL_EVENT = re.compile(r"eval v(\d+) (?:@\d+ env steps: (playing)|\((\d+) episodes(, final)?\)"
+                        r"(?: from an earlier incarnation,)? (sending|acknowledged))")
+
+
+def evaluator_events(run_dir) -> list[tuple[str, tuple | None]]:
+    """What the evaluator's log says it did, in order: ("playing", None), or ("sending" | "acknowledged",
+    the evaluation's (weight version, episodes, final))."""
+    events = []
+    for match in EVAL_EVENT.finditer((run_dir / "logs" / "evaluator-eval.log").read_text()):
+        version, playing, episodes, final, what = match.groups()
+        events.append(("playing", None) if playing else (what, (int(version), int(episodes), final is not None)))
+    return events
+
+
+def assert_each_evaluation_sent_logged_once(run_dir, summary: dict) -> None:
+    """evals.jsonl holds every evaluation the evaluator logged as sent, each once; the summary agrees."""
+    logged = [(e["weight_version"], e["episodes"], e["final"])
+              for e in map(json.loads, (run_dir / "evals.jsonl").read_text().splitlines())]
+    sent = {identity for what, identity in evaluator_events(run_dir) if what == "sending"}
+    assert len(logged) == len(set(logged)) == summary["eval_results"]["logged"]
+    assert set(logged) == sent and any(final for _, _, final in sent)
+
+
+def freeze_with_an_evaluation_pending(run_dir, learner_pid: int, timeout: float = 120.0) -> tuple:
+    """SIGSTOP the learner while the evaluator plays, so the result it then sends cannot be acknowledged;
+    returns that result's identity once the evaluator has sent it (the learner still stopped)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if evaluator_events(run_dir)[-1:] != [("playing", None)]:
+            time.sleep(0.02)
+            continue
+        os.kill(learner_pid, signal.SIGSTOP)
+        if evaluator_events(run_dir)[-1][0] != "acknowledged":
+            while time.monotonic() < deadline:
+                what, identity = evaluator_events(run_dir)[-1]
+                if what == "sending":
+                    return identity
+                time.sleep(0.05)
+        os.kill(learner_pid, signal.SIGCONT)
+    raise AssertionError("the evaluator never sent a result while the learner was stopped")
+
+
+@pytest.mark.parametrize("victim", ["learner", "evaluator"])
+def test_an_evaluation_pending_when_a_process_dies_is_logged_exactly_once(tmp_path, endpoint, run_id, victim):
+    """An evaluation every 100 env steps keeps the evaluator playing all along; the learner is stopped
+    (SIGSTOP) while it plays, so its result is sent and stays unacknowledged. Then ``victim`` is killed
+    with SIGKILL: a dead learner's successor gets the result from the evaluator's resends, a dead
+    evaluator's successor sends it again from its pending file (the learner, continued, may have logged
+    it meanwhile and then drops the resend)."""
+    run_dir = tmp_path / "run"
+    proc = launch(run_dir, endpoint, run_id, 3000, 1, "--set", "eval.every_steps=100")
+    learner_pid = None
+    try:
+        wait_for_env_steps(run_dir, 1200)
+        learner_pid = pid_of(run_dir, "learner")
+        pending = freeze_with_an_evaluation_pending(run_dir, learner_pid)
+        assert (run_dir / "journal" / "evaluator.pending").exists()
+        os.kill(pid_of(run_dir, victim, "eval" if victim == "evaluator" else "0"), signal.SIGKILL)
+        killed_at = time.time()
+        if victim == "evaluator":
+            os.kill(learner_pid, signal.SIGCONT)
+        code, out, summary = finish(proc, run_dir)
+    finally:
+        if learner_pid is not None and victim == "evaluator":
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(learner_pid, signal.SIGCONT)
+        reap_group(proc)
+    assert code == 0, out
+    assert record_of(summary, victim, "eval" if victim == "evaluator" else "0")["restarts"] == 1
+    t = summary["transitions"]
+    assert t["stored"] == t["sent"] == summary["actor_env_steps"] == 3000 and t["lost"] == 0
+    assert summary["protocol_errors"] == 0
+    assert_each_evaluation_sent_logged_once(run_dir, summary)
+    evaluator_log = (run_dir / "logs" / "evaluator-eval.log").read_text()
+    version, episodes, _ = pending
+    ack = re.search(rf"(.{{23}}) .*eval v{version} \({episodes} episodes\) acknowledged.*", evaluator_log)
+    assert ack is not None
+    acked_at = datetime.datetime.strptime(ack.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+    if victim == "evaluator":
+        assert f"eval v{version} ({episodes} episodes) from an earlier incarnation, sending" in evaluator_log
+    log.info(f"figures pending eval, kill -9 {victim}: pending {pending}, evaluations logged "
+             f"{summary['eval_results']['logged']}, resends dropped {summary['eval_results']['resends_dropped']}, "
+             f"acknowledged {acked_at - killed_at:.1f} s after the kill: {ack.group(0)[24:]}")
