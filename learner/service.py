@@ -43,7 +43,7 @@ from protocol.envs import solve_threshold
 from protocol.keys import Keys
 from protocol.messages import ActorStatus, Control, EpisodeSummary, EvalAck, EvalResult, Metrics, TransitionChunk
 from protocol.records import JsonLines
-from protocol.transport import Inbox
+from protocol.transport import Inbox, QueryInbox
 
 log = logging.getLogger(__name__)
 
@@ -115,12 +115,12 @@ class Learner:
         self.inboxes = [Inbox(TransitionChunk, self._offer, lambda m: keys.transitions(m.actor_id)),
                         Inbox(EpisodeSummary, self.inbox.put, lambda m: keys.episodes(m.actor_id)),
                         Inbox(ActorStatus, self.inbox.put, lambda m: keys.actor_status(m.actor_id)),
-                        Inbox(EvalResult, self.inbox.put)]
+                        QueryInbox(EvalResult, lambda result, query: self.inbox.put(EvalDelivery(result, query)))]
         self.entities = [
             session.declare_subscriber(keys.transitions("*"), self.inboxes[0]),
             session.declare_subscriber(keys.episodes("*"), self.inboxes[1]),
             session.declare_subscriber(keys.actor_status("*"), self.inboxes[2]),
-            session.declare_queryable(keys.eval_results, self._on_eval_query),
+            session.declare_queryable(keys.eval_results, self.inboxes[3]),
             session.liveliness().declare_subscriber(keys.alive_all("actor"), self._on_actor_liveliness, history=True),
             session.declare_queryable(keys.weights_latest, self._on_weights_query),
         ]
@@ -176,14 +176,6 @@ class Learner:
         ident = str(sample.key_expr).rsplit("/", 1)[-1]
         if ident.isdigit():
             self.inbox.put(Presence(int(ident), alive=sample.kind == zenoh.SampleKind.PUT))
-
-    def _on_eval_query(self, query: zenoh.Query) -> None:
-        """An evaluation for the loop, which replies once it is logged; a bad one gets no reply."""
-        result = self.inboxes[3].decode(query)
-        if result is None:
-            query.drop()
-            return
-        self.inbox.put(EvalDelivery(result, query))
 
     def _on_weights_query(self, query: zenoh.Query) -> None:
         try:

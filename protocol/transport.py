@@ -73,8 +73,8 @@ def decoded_replies(replies: Iterable[zenoh.Reply], expected: type[Message]) -> 
 class Inbox:
     """Decodes samples of one message type into a callback, counting protocol errors.
 
-    Used as a Zenoh subscriber callback (a queryable's callback calls :meth:`decode` itself); the decode
-    happens on Zenoh's thread, so the handler must only hand the message over (e.g. to a queue).
+    Used as a Zenoh subscriber callback; the decode happens on Zenoh's thread, so the handler must only
+    hand the message over (e.g. to a queue).
     ``key_of`` gives the key a message must have come on (an actor cannot speak for another actor id).
     """
 
@@ -101,3 +101,15 @@ class Inbox:
             log.warning("protocol error on %s: %s", sample.key_expr, exc)
             return None
         return msg
+
+
+class QueryInbox(Inbox):
+    """An :class:`Inbox` for a queryable: the handler gets the message and its query, and must reply and
+    then ``drop()`` the query (Zenoh finalises it only then); a bad one is dropped unanswered."""
+
+    def __call__(self, query: zenoh.Query) -> None:
+        msg = self.decode(query)
+        if msg is None:
+            query.drop()
+        else:
+            self.handler(msg, query)

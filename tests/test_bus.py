@@ -237,7 +237,7 @@ def test_the_weights_that_solved_are_kept(bus, run_id, tmp_path):
 
 def test_an_evaluation_is_acknowledged_once_logged_and_logged_once(bus, run_id, tmp_path):
     """Acknowledged only when in evals.jsonl; a resend, also to a restarted learner, is acknowledged but not
-    logged again; a result a dead evaluator left pending is delivered by the next one."""
+    logged again; a result a dead evaluator left pending is delivered by the next one; garbage gets no reply."""
     cfg = load_config(None, ["network.hidden=[16, 16]"])
     keys, stop, run_dir = Keys(run_id), threading.Event(), tmp_path / "run"
     pending = tmp_path / "journal" / "evaluator.pending"
@@ -248,6 +248,8 @@ def test_an_evaluation_is_acknowledged_once_logged_and_logged_once(bus, run_id, 
     learner = Learner(cfg, bus(), keys, run_dir, stop)
     sender = ResultSender(bus(), keys, 5.0, pending, stop, stop.is_set)
     try:
+        assert [r.ok for r in bus().get(keys.eval_results, payload=b"\x93garbage", timeout=2.0)] == []
+        assert learner.protocol_errors == 1
         ack = delivered(learner, sender.send_pending)
         assert (ack.identity, ack.duplicate) == (screen.identity, False) and not pending.exists()
         assert logged_evals(run_dir) == [screen.identity]
