@@ -113,7 +113,8 @@ def main() -> int:
     cmd = [sys.executable, "-m", "deploy.cli", "run", "--actors", "2", "--steps", "100000000", "--listen",
            free_endpoint(), "--run-id", f"soak-{uuid.uuid4().hex[:8]}", "--run-dir", str(run_dir), "--overwrite",
            "--no-progress", "--set", f"learner.buffer_size={args.buffer}", "--set", "learner.checkpoint_every=2000",
-           "--set", "eval.every_steps=20000", "--set", "eval.episodes=10", "--set", "eval.screen_episodes=3"]
+           "--set", "eval.every_steps=20000", "--set", "eval.episodes=10", "--set", "eval.screen_episodes=3",
+           "--set", "run.stop_when_solved=false"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=open(args.out / "udwer.out", "w"), stderr=subprocess.STDOUT,
                             start_new_session=True)
     samples, faults = [], []
