@@ -11,7 +11,7 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 
 import zenoh
 
@@ -58,6 +58,18 @@ def wait_alive(session: zenoh.Session, key: str, count: int = 1, timeout: float 
     return False
 
 
+def decoded_replies(replies: Iterable[zenoh.Reply], expected: type[Message]) -> Iterator[Message | ProtocolError]:
+    """Each ok reply of a query decoded as ``expected``, or the :class:`ProtocolError` saying why it is
+    not one; error replies are skipped."""
+    for reply in replies:
+        if reply.ok is None:
+            continue
+        try:
+            yield decode(reply.ok.payload.to_bytes(), expected)
+        except ProtocolError as exc:
+            yield exc
+
+
 class Inbox:
     """Decodes samples of one message type into a callback, counting protocol errors.
 
@@ -76,16 +88,34 @@ class Inbox:
         self.errors = 0
 
     def __call__(self, sample: zenoh.Sample) -> None:
+        msg = self.decode(sample)
+        if msg is None:
+            return
+        if self.raw:
+            self.handler(msg, sample.payload.to_bytes())
+        else:
+            self.handler(msg)
+
+    def decode(self, sample: zenoh.Sample | zenoh.Query) -> Message | None:
+        """The message a sample (or a query's payload) carries; None, logged and counted, if it is bad."""
         try:
-            payload = sample.payload.to_bytes()
-            msg = decode(payload, self.expected)
+            msg = decode(sample.payload.to_bytes() if sample.payload is not None else b"", self.expected)
             if self.key_of is not None and self.key_of(msg) != str(sample.key_expr):
                 raise ProtocolError(f"{msg.TYPE} for {self.key_of(msg)} arrived on {sample.key_expr}")
         except ProtocolError as exc:
             self.errors += 1
             log.warning("protocol error on %s: %s", sample.key_expr, exc)
-            return
-        if self.raw:
-            self.handler(msg, payload)
+            return None
+        return msg
+
+
+class QueryInbox(Inbox):
+    """An :class:`Inbox` for a queryable: the handler gets the message and its query, and must reply and
+    then ``drop()`` the query (Zenoh finalises it only then); a bad one is dropped unanswered."""
+
+    def __call__(self, query: zenoh.Query) -> None:
+        msg = self.decode(query)
+        if msg is None:
+            query.drop()
         else:
-            self.handler(msg)
+            self.handler(msg, query)
