@@ -1,9 +1,9 @@
 """The learner process's Zenoh shell: it only moves messages between the bus and the learner core.
 
 One pass of :meth:`Learner.run`'s loop: hand every received message to its handler (chunks go to
-:class:`LearnerCore` and, when new, to the durable log; episode summaries, when new, to ``episodes.jsonl``
-and :class:`Progress`; evaluations, when new, to ``evals.jsonl`` and :class:`Progress`, each acknowledged
-by the reply to the evaluator's query once the file is synced), run the updates the rate limiter allows,
+:class:`LearnerCore` and, when new, to the durable log; episode summaries and evaluations to the
+:class:`~learner.run_log.RunLog`, an evaluation acknowledged by the reply to the evaluator's query once
+it is synced), run the updates the rate limiter allows,
 publish new weights when the core says they are due, sync the log and ``episodes.jsonl`` and then grant
 credits (which acknowledge only what is durable: chunks and episode summaries), checkpoint every
 ``learner.checkpoint_every`` updates, and publish metrics. The run ends when every actor has reported
@@ -21,24 +21,20 @@ import logging
 import queue
 import threading
 import time
-import types
-from collections import OrderedDict
 from pathlib import Path
 from typing import NamedTuple
 
-import numpy as np
 import torch
 import zenoh
 
-from learner.accounting import EpisodeLedgers
 from learner.core import LearnerCore
 from learner.durable import DurableStore, learner_state, rebuild, write_checkpoint
 from learner.guidance_data import GuidanceWriter, read_guidance
-from learner.progress import Progress, eval_record
+from learner.run_log import RunLog
 from learner.threads import learner_threads
 from protocol.codec import Message, encode
 from protocol.config import Config
-from protocol.envs import env_facts, solve_threshold
+from protocol.envs import env_facts
 from protocol.keys import Keys
 from protocol.messages import ActorStatus, Control, EpisodeSummary, EvalAck, EvalResult, Metrics, TransitionChunk
 from protocol.records import JsonLines
@@ -47,7 +43,6 @@ from protocol.transport import Inbox, QueryInbox
 log = logging.getLogger(__name__)
 
 CREDIT_INTERVAL_S = 0.01
-RECENT_VERSIONS = 256
 UPDATES_PER_PASS = 16
 
 
@@ -86,29 +81,17 @@ class Learner:
             self.core.preload(chunk)
         if cfg.run.guidance:
             log.info("preloaded %d expert rows from %s", self.core.preloaded_expert_rows, ", ".join(cfg.run.guidance))
-        threshold = solve_threshold(cfg.run.env_id, cfg.run.solve_threshold)
-        if threshold is None:
-            log.warning("%s defines no reward_threshold and run.solve_threshold is unset: never judged solved",
-                        cfg.run.env_id)
-        self.progress = Progress(threshold, cfg.eval.episodes, cfg.run.max_episodes)
         self.status: dict[int, ActorStatus] = {}
         self.departed: dict[int, float] = {}
         self.weights_payload = b""
-        self.recent_params: OrderedDict[int, list[np.ndarray]] = OrderedDict()
-        self.solved_checkpoint: Path | None = None
         self.stop_sent = False
 
         run_dir.mkdir(parents=True, exist_ok=True)
         self.durable = DurableStore(run_dir / "checkpoints", cfg.learner.log_sync)
         self._recover()
-        self.episode_log = JsonLines(run_dir / "episodes.jsonl", cfg.learner.log_sync)
-        self.episode_ledgers = EpisodeLedgers(self.core.ledgers, self.episode_log.records)
-        self.eval_log = JsonLines(run_dir / "evals.jsonl", cfg.learner.log_sync)
-        self.evals_logged = {(r["weight_version"], r["episodes"], r["final"]) for r in self.eval_log.records}
-        self.eval_resends_dropped = 0
+        self.books = RunLog(cfg, run_dir, self.core.ledgers)
         self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
         self.guidance = GuidanceWriter(run_dir / "guidance.msgpack") if cfg.method.uses_expert else None
-        self._replay_progress()
 
         if self.recovered:
             now = time.monotonic()
@@ -148,17 +131,6 @@ class Learner:
                      redo)
         if redo:
             self.durable.log_redone(redo)
-
-    def _replay_progress(self) -> None:
-        """Episodes and evaluations logged before a restart count again (and a resent summary of one of
-        them is a duplicate); the solving weights stay known."""
-        for record in self.episode_log.records:
-            self.progress.on_episode(types.SimpleNamespace(**record))
-        for record in self.eval_log.records:
-            self.progress.on_eval(record)
-        solved = self.run_dir / "checkpoints" / "solved.ckpt"
-        if self.progress.solved_at is not None and solved.exists():
-            self.solved_checkpoint = solved
 
     def checkpoint(self, background: bool = False) -> None:
         """A checkpoint of the whole core; ``background`` while training (the loop goes on meanwhile)."""
@@ -200,13 +172,20 @@ class Learner:
                 if stored and self.guidance is not None:
                     self.guidance.add(msg.chunk)
         elif isinstance(msg, EpisodeSummary):
-            self._on_episode(msg)
+            try:
+                if self.books.episode(msg, self.core.replay.inserted):
+                    self.broadcast_stop("episode budget")
+            except ValueError as exc:
+                self.core.content_errors += 1
+                log.warning("dropped: %s", exc)
         elif isinstance(msg, ActorStatus):
             if msg.actor_id in self.core.ledgers:
                 self.status[msg.actor_id] = msg
         elif isinstance(msg, EvalDelivery):
             try:
-                logged = self._on_eval(msg.result)
+                logged, solved = self.books.evaluation(msg.result)
+                if solved and self.cfg.run.stop_when_solved:
+                    self.broadcast_stop("solved")
                 msg.query.reply(self.keys.eval_results, encode(EvalAck(*msg.result.identity, duplicate=not logged)))
             finally:
                 msg.query.drop()
@@ -216,55 +195,12 @@ class Learner:
             else:
                 self.departed.setdefault(msg.actor_id, time.monotonic())
 
-    def _on_episode(self, msg: EpisodeSummary) -> None:
-        """Log a new summary and count it; a resent one already logged is dropped (``resends_dropped``)."""
-        try:
-            if not self.episode_ledgers.accept(msg.actor_id, msg.seq):
-                return
-        except ValueError as exc:
-            self.core.content_errors += 1
-            log.warning("dropped: %s", exc)
-            return
-        self.episode_log.write({**{k: getattr(msg, k) for k in msg.SCHEMA},
-                                "learner_env_steps": self.core.replay.inserted, "wall_time": time.time()})
-        if self.progress.on_episode(msg):
-            self.broadcast_stop("episode budget")
-
-    def _on_eval(self, msg: EvalResult) -> bool:
-        """Log a new evaluation, synced before it is acknowledged, and judge it; False for a resent one
-        already logged (dropped, ``resends_dropped``)."""
-        if msg.identity in self.evals_logged:
-            self.eval_resends_dropped += 1
-            return False
-        record = eval_record(msg)
-        self.eval_log.write(record)
-        self.eval_log.sync()
-        self.evals_logged.add(msg.identity)
-        if self.progress.on_eval(record):
-            log.info("solved at %d env steps (mean %.1f over %d episodes)", self.progress.solved_at,
-                     record["mean_return"], record["episodes"])
-            self._save_solved(msg.weight_version, record)
-            if self.cfg.run.stop_when_solved:
-                self.broadcast_stop("solved")
-        return True
-
-    def _save_solved(self, version: int, record: dict) -> None:
-        """Keep the weights that solved the task: training goes on and DQN's greedy policy swings."""
-        params = self.recent_params.get(version)
-        if params is None:
-            log.warning("weights v%d that solved the task are no longer held; not saved", version)
-            return
-        self.solved_checkpoint = self.run_dir / "checkpoints" / "solved.ckpt"
-        write_checkpoint(self.solved_checkpoint, {"params": params, "dropout": self.cfg.network.dropout, "eval": record})
-
     # --- outputs ------------------------------------------------------------------------------
 
     def publish_weights(self, final: bool) -> None:
         msg = self.core.weights(final)
         self.durable.log_progress(msg.updates, msg.version)
-        self.recent_params[msg.version] = msg.params
-        while len(self.recent_params) > RECENT_VERSIONS:
-            self.recent_params.popitem(last=False)
+        self.books.remember(msg.version, msg.params)
         self.weights_payload = encode(msg)
         self.weights_pub.put(self.weights_payload)
 
@@ -272,11 +208,11 @@ class Learner:
         """Sync the log and ``episodes.jsonl`` first: a chunk or a summary is acknowledged (and a chunk's
         expert rows join the guidance dataset) only once it is durable."""
         self.durable.sync()
-        self.episode_log.sync()
+        self.books.sync()
         if self.guidance is not None:
             self.guidance.write_durable()
         running = [i for i in self.core.ledgers if not self._done(i)] or list(self.core.ledgers)
-        for credits in self.core.credits(running, self.episode_ledgers.acked()):
+        for credits in self.core.credits(running, self.books.acked()):
             self.credit_pubs[credits.actor_id].put(encode(credits))
 
     def broadcast_stop(self, reason: str) -> None:
@@ -289,7 +225,7 @@ class Learner:
         return sum(i.errors for i in self.inboxes) + self.core.content_errors
 
     def metrics(self, updates_per_s: float) -> dict[str, float]:
-        core, progress = self.core, self.progress
+        core, progress = self.core, self.books.progress
         inserted = core.replay.inserted
         return {"env_steps": inserted, "episodes": progress.episodes, "expert_steps": core.expert_steps,
                 "expert_share": core.expert_steps / max(inserted, 1), "recent_return": progress.recent_return,
@@ -376,13 +312,13 @@ class Learner:
         evaluator = self.keys.alive("evaluator", "eval")
         deadline = time.monotonic() + t.final_eval_timeout_s
         last_seen = time.monotonic()
-        while self.progress.final_eval is None and time.monotonic() < deadline and not self.stop.is_set():
+        while self.books.progress.final_eval is None and time.monotonic() < deadline and not self.stop.is_set():
             self.publish_weights(final=True)
             for _ in range(5):
                 if any(r.ok is not None for r in self.session.liveliness().get(evaluator, timeout=0.5)):
                     last_seen = time.monotonic()
                 self._drain(timeout=0.5)
-                if self.progress.final_eval is not None:
+                if self.books.progress.final_eval is not None:
                     break
             if time.monotonic() - last_seen > t.departure_grace_s:
                 log.warning("no evaluator; finishing without a final evaluation")
@@ -403,14 +339,13 @@ class Learner:
         ledgers = self.core.ledgers
         sent = {i: s.transitions_sent for i, s in self.status.items()}
         lost = sum(max(s.env_steps - ledgers[i].stored, 0) for i, s in self.status.items())
-        progress = self.progress
-        durable = self.durable
+        books, durable = self.books.stats(), self.durable
         return {
             "env_steps": self.core.replay.inserted, "expert_steps": self.core.expert_steps,
-            "steps_by_source": dict(self.core.steps_by_source), "episodes": progress.episodes,
+            "steps_by_source": dict(self.core.steps_by_source), "episodes": books["episodes"],
             "preloaded_expert_rows": self.core.preloaded_expert_rows,
             "guidance": {"path": str(self.guidance.path), "rows": self.guidance.rows} if self.guidance else None,
-            "outcomes": progress.outcomes,
+            "outcomes": books["outcomes"],
             "transitions": {"sent": sum(sent.values()), "stored": sum(ledger.stored for ledger in ledgers.values()),
                             "lost": lost, "duplicated": self.core.replay.repeated_rows() if final else 0,
                             "resends_dropped": sum(ledger.duplicates for ledger in ledgers.values()),
@@ -418,8 +353,8 @@ class Learner:
                             "resent_chunks": sum(s.resent_chunks for s in self.status.values()),
                             "inbox_dropped_chunks": self.dropped_chunks},
             "episode_summaries": {"finished": sum(s.episodes - s.aborted for s in self.status.values()),
-                                  "logged": progress.episodes,
-                                  "resends_dropped": self.episode_ledgers.duplicates},
+                                  "logged": books["episodes"],
+                                  "resends_dropped": self.books.ledgers.duplicates},
             "actor_env_steps": sum(s.env_steps for s in self.status.values()),
             "aborted": sum(s.aborted for s in self.status.values()),
             "redone_updates": self.redone_updates, "recovery_problems": self.recovery_problems,
@@ -431,15 +366,13 @@ class Learner:
                                 "expert_timeouts": s.expert_timeouts if s else 0} for i in ledgers},
             "learner_protocol_errors": self.protocol_errors,
             "weight_version": self.core.version, "learner_updates": self.core.ddqn.updates,
-            "eval_results": {"logged": len(self.evals_logged), "resends_dropped": self.eval_resends_dropped},
-            "evals": progress.evals, "final_eval": progress.final_eval, "solved_at_env_steps": progress.solved_at,
-            "solve_threshold": progress.threshold,
-            "solved_checkpoint": str(self.solved_checkpoint) if self.solved_checkpoint else None,
+            **{k: books[k] for k in ("eval_results", "evals", "final_eval", "solved_at_env_steps", "solve_threshold",
+                                     "solved_checkpoint")},
         }
 
     def close(self) -> None:
         for entity in reversed(self.entities):
             entity.undeclare()
-        for log_file in (self.episode_log, self.eval_log, self.metrics_log, *([self.guidance] if self.guidance else [])):
+        for log_file in (self.books, self.metrics_log, *([self.guidance] if self.guidance else [])):
             log_file.close()
         self.durable.close()

@@ -222,9 +222,9 @@ def test_the_weights_that_solved_are_kept(bus, run_id, tmp_path):
         learner.publish_weights(final=False)
         assert not np.array_equal(learner.core.ddqn.online.export()[0], initial[0])
         delivered(learner, lambda: sender.send(evaluation(0, 250.0, 10)))
-        assert learner.progress.solved_at is None
+        assert learner.books.progress.solved_at is None
         delivered(learner, lambda: sender.send(evaluation(0, 230.0, 100)))
-        assert learner.progress.solved_at == 5000
+        assert learner.books.progress.solved_at == 5000
         saved = read_checkpoint(tmp_path / "run" / "checkpoints" / "solved.ckpt")
         assert len(saved["params"]) == len(initial)
         for got, want in zip(saved["params"], initial):
@@ -266,8 +266,8 @@ def test_an_evaluation_is_acknowledged_once_logged_and_logged_once(bus, run_id, 
     try:
         assert delivered(restarted, lambda: sender.send(screen)).duplicate
         final = delivered(restarted, lambda: sender.send(evaluation(restarted.core.version, -70.0, 100, final=True)))
-        assert not final.duplicate and restarted.progress.final_eval["mean_return"] == -70.0
-        assert [e["episodes"] for e in restarted.progress.evals] == [10, 100]
+        assert not final.duplicate and restarted.books.progress.final_eval["mean_return"] == -70.0
+        assert [e["episodes"] for e in restarted.books.progress.evals] == [10, 100]
     finally:
         restarted.close()
     assert logged_evals(run_dir) == [screen.identity, (3, 100, False), (restarted.core.version, 100, True)]

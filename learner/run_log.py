@@ -1,0 +1,123 @@
+"""The run's books as the learner keeps them: every episode summary and every evaluation logged once,
+durably, and what they say (:class:`Progress`), and the weights that solved the task.
+
+Transport-free: the Zenoh shell hands in the messages and acknowledges them after :meth:`RunLog.sync`
+(episodes) or the return of :meth:`RunLog.evaluation` (evaluations, synced before it returns). A learner
+restarted on the same run directory reads both files back, so it counts what was logged before and
+drops the resends of those.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import types
+from collections import OrderedDict
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from learner.accounting import EpisodeLedgers
+from learner.durable import write_checkpoint
+from learner.progress import Progress, eval_record
+from protocol.config import Config
+from protocol.envs import solve_threshold
+from protocol.messages import EpisodeSummary, EvalResult
+from protocol.records import JsonLines
+
+log = logging.getLogger(__name__)
+
+RECENT_VERSIONS = 256
+"""Weight versions held, so the one an evaluation judged solving can still be saved when its result comes."""
+
+
+class RunLog:
+    """``episodes.jsonl``, ``evals.jsonl``, the progress they make, and ``checkpoints/solved.ckpt``."""
+
+    def __init__(self, cfg: Config, run_dir: Path, actors: Iterable[int]) -> None:
+        self.cfg = cfg
+        threshold = solve_threshold(cfg.run.env_id, cfg.run.solve_threshold)
+        if threshold is None:
+            log.warning("%s defines no reward_threshold and run.solve_threshold is unset: never judged solved",
+                        cfg.run.env_id)
+        self.progress = Progress(threshold, cfg.eval.episodes, cfg.run.max_episodes)
+        self.episodes = JsonLines(run_dir / "episodes.jsonl", cfg.learner.log_sync)
+        self.ledgers = EpisodeLedgers(actors, self.episodes.records)
+        self.evals = JsonLines(run_dir / "evals.jsonl", cfg.learner.log_sync)
+        self.evals_logged = {(r["weight_version"], r["episodes"], r["final"]) for r in self.evals.records}
+        self.eval_resends_dropped = 0
+        self.recent_params: OrderedDict[int, list[np.ndarray]] = OrderedDict()
+        self.solved_path = run_dir / "checkpoints" / "solved.ckpt"
+        for record in self.episodes.records:
+            self.progress.on_episode(types.SimpleNamespace(**record))
+        for record in self.evals.records:
+            self.progress.on_eval(record)
+        self.solved_checkpoint = self.solved_path if self.progress.solved_at is not None and self.solved_path.exists() \
+            else None
+
+    def episode(self, msg: EpisodeSummary, env_steps: int) -> bool:
+        """Log a new summary (``env_steps``: the learner's count when it came) and count it; a resent one
+        already logged is dropped. True once the episode budget is used up. ValueError for an actor
+        not in the run."""
+        if not self.ledgers.accept(msg.actor_id, msg.seq):
+            return False
+        self.episodes.write({**{k: getattr(msg, k) for k in msg.SCHEMA}, "learner_env_steps": env_steps,
+                             "wall_time": time.time()})
+        return self.progress.on_episode(msg)
+
+    def evaluation(self, msg: EvalResult) -> tuple[bool, bool]:
+        """Log a new evaluation, synced before this returns, and judge it: (logged, solved by it). A
+        resent one already logged is dropped: (False, False)."""
+        if msg.identity in self.evals_logged:
+            self.eval_resends_dropped += 1
+            return False, False
+        record = eval_record(msg)
+        self.evals.write(record)
+        self.evals.sync()
+        self.evals_logged.add(msg.identity)
+        solved = self.progress.on_eval(record)
+        if solved:
+            log.info("solved at %d env steps (mean %.1f over %d episodes)", self.progress.solved_at,
+                     record["mean_return"], record["episodes"])
+            self._save_solved(msg.weight_version, record)
+        return True, solved
+
+    def remember(self, version: int, params: list[np.ndarray]) -> None:
+        """The parameters of a weight version just published."""
+        self.recent_params[version] = params
+        while len(self.recent_params) > RECENT_VERSIONS:
+            self.recent_params.popitem(last=False)
+
+    def _save_solved(self, version: int, record: dict) -> None:
+        """Keep the weights that solved the task: training goes on and DQN's greedy policy swings."""
+        params = self.recent_params.get(version)
+        if params is None:
+            log.warning("weights v%d that solved the task are no longer held; not saved", version)
+            return
+        self.solved_path.parent.mkdir(parents=True, exist_ok=True)
+        write_checkpoint(self.solved_path, {"params": params, "dropout": self.cfg.network.dropout, "eval": record})
+        self.solved_checkpoint = self.solved_path
+
+    def sync(self) -> None:
+        """Make the logged episode summaries durable (before :meth:`acked` may be sent)."""
+        self.episodes.sync()
+
+    def acked(self) -> dict[int, int]:
+        """Each actor's contiguous count of logged summaries: its ``Credits.acked_episodes``."""
+        return self.ledgers.acked()
+
+    def stats(self) -> dict:
+        """The summary's figures of episodes, evaluations and the solve."""
+        progress = self.progress
+        return {
+            "episodes": progress.episodes, "outcomes": progress.outcomes,
+            "eval_results": {"logged": len(self.evals_logged), "resends_dropped": self.eval_resends_dropped},
+            "evals": progress.evals, "final_eval": progress.final_eval, "solved_at_env_steps": progress.solved_at,
+            "solve_threshold": progress.threshold,
+            "solved_checkpoint": str(self.solved_checkpoint) if self.solved_checkpoint else None,
+        }
+
+    def close(self) -> None:
+        self.episodes.close()
+        self.evals.close()

@@ -1,0 +1,66 @@
+"""learner.run_log.RunLog: episodes and evaluations logged once each, read back after a restart, and the
+weights that solved kept."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from learner.durable import read_checkpoint
+from learner.run_log import RunLog
+from protocol.config import load_config
+from protocol.messages import EpisodeSummary, EvalResult
+
+CFG = load_config(None, ["run.max_episodes=3"])
+
+
+def summary(actor: int, seq: int, ret: float = 10.0) -> EpisodeSummary:
+    return EpisodeSummary(actor_id=actor, seq=seq, episode=seq, ret=ret, length=100, expert_steps=5,
+                          outcome="success", env_steps=100 * (seq + 1), policy_version=seq)
+
+
+def evaluation(version: int, mean: float, episodes: int, final: bool = False) -> EvalResult:
+    return EvalResult(weight_version=version, env_steps=1000 * version, returns=np.full(episodes, mean, np.float32),
+                      outcomes={"success": float(episodes)}, final=final)
+
+
+def test_each_episode_is_logged_once_and_a_restart_reads_them_back(tmp_path):
+    books = RunLog(CFG, tmp_path, [0, 1])
+    assert not books.episode(summary(0, 0), 100)
+    assert not books.episode(summary(0, 0), 150)
+    assert not books.episode(summary(1, 0), 200)
+    books.sync()
+    assert books.acked() == {0: 1, 1: 1} and books.ledgers.duplicates == 1
+    with pytest.raises(ValueError, match="unknown actor 7"):
+        books.episode(summary(7, 0), 200)
+    books.close()
+
+    again = RunLog(CFG, tmp_path, [0, 1])
+    assert again.progress.episodes == 2 and again.acked() == {0: 1, 1: 1}
+    assert not again.episode(summary(1, 0), 300)
+    assert again.episode(summary(0, 1), 300), "the third episode uses up run.max_episodes = 3"
+    assert again.stats()["episodes"] == 3 and again.stats()["outcomes"]["success"] == 3
+    again.close()
+
+
+def test_an_evaluation_is_logged_once_and_the_solving_weights_are_kept(tmp_path):
+    books = RunLog(CFG, tmp_path, [0])
+    params = [np.full((8, 4), 0.5, np.float32), np.zeros(4, np.float32)]
+    books.remember(3, params)
+    assert books.evaluation(evaluation(3, 250.0, 10)) == (True, False), "a screen of 10 episodes cannot solve"
+    assert books.evaluation(evaluation(3, 230.0, 100)) == (True, True)
+    assert books.evaluation(evaluation(3, 230.0, 100)) == (False, False)
+    saved = read_checkpoint(tmp_path / "checkpoints" / "solved.ckpt")
+    np.testing.assert_array_equal(saved["params"][0], params[0])
+    assert saved["eval"]["mean_return"] == 230.0
+    stats = books.stats()
+    assert stats["solved_at_env_steps"] == 3000 and stats["eval_results"] == {"logged": 2, "resends_dropped": 1}
+    books.close()
+
+    again = RunLog(CFG, tmp_path, [0])
+    assert again.stats()["solved_at_env_steps"] == 3000
+    assert again.stats()["solved_checkpoint"].endswith("solved.ckpt")
+    assert again.evaluation(evaluation(3, 250.0, 10)) == (False, False)
+    assert again.evaluation(evaluation(5, 240.0, 100, final=True)) == (True, False)
+    assert again.stats()["final_eval"]["mean_return"] == 240.0
+    again.close()
