@@ -402,7 +402,9 @@ def steady_rates(run_dir: Path, learning_starts: int) -> dict[str, float]:
     first, last = live[0], live[-1]
     span = max(last["wall_time"] - first["wall_time"], 1e-6)
     return {"env_steps_per_s": (last["env_steps"] - first["env_steps"]) / span,
-            "learner_updates_per_s": (last["updates"] - first["updates"]) / span}
+            "learner_updates_per_s": (last["updates"] - first["updates"]) / span,
+            "learner_train_share": float(np.mean([r.get("train_share", 0.0) for r in live])),
+            "learner_cpu_share": float(np.mean([r.get("cpu_share", 0.0) for r in live]))}
 
 
 def launch(cfg: Config, workdir: Path, name: str) -> tuple[dict, Path]:
@@ -431,6 +433,7 @@ def bench_solve(workdir: Path, out: dict) -> None:
     out["time_to_solve_s"] = records[-1]["wall_time"] - records[0]["wall_time"]
     out["default_wall_s"] = summary["wall_seconds"]
     out["solved_at_env_steps"] = summary["solved_at_env_steps"]
+    out["default_rates"] = steady_rates(run_dir, load_config().learner.learning_starts)
 
 
 # --- report -------------------------------------------------------------------------------------
@@ -488,9 +491,16 @@ def format_table(r: dict) -> str:
     for actors, s in r["scaling"].items():
         rows.append((f"run with {actors} actor(s): env steps/s", f"{s['env_steps_per_s']:,.0f}",
                      f"updates/s {s['learner_updates_per_s']:,.0f}", ""))
+        rows.append(("  learner: share of time in updates / CPU share", f"{100 * s['learner_train_share']:.0f} %",
+                     f"CPU {100 * s['learner_cpu_share']:.0f} %", ""))
     solve = r["time_to_solve_s"]
     rows.append(("default job: time to solve", "skipped (--quick)" if solve is None else f"{solve:.1f} s",
                  "" if solve is None else f"at {r['solved_at_env_steps']} env steps", ""))
+    if solve is not None:
+        d = r["default_rates"]
+        rows.append(("  its learner: updates/s, share in updates", f"{d['learner_updates_per_s']:,.0f}",
+                     f"{100 * d['learner_train_share']:.0f} % in updates, CPU {100 * d['learner_cpu_share']:.0f} %",
+                     ""))
     widths = [max(len(row[i]) for row in rows) for i in range(4)]
     return "\n".join("  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip() for row in rows)
 

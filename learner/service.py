@@ -69,6 +69,22 @@ class EvalDelivery:
     query: zenoh.Query
 
 
+class Window:
+    """One metrics interval of the loop: its updates, its time in updates, the process's CPU time."""
+
+    def __init__(self, updates: int) -> None:
+        self.updates, self.training = updates, 0.0
+        self.wall, self.cpu = time.perf_counter(), time.process_time()
+
+    def close(self, updates: int) -> dict[str, float]:
+        """``updates_per_s``; ``train_share``: the share of the interval spent in updates (the rest waits for
+        data, moves messages, syncs); ``cpu_share``: CPU time the process got per second of it (below
+        ``train_share`` when the machine's other processes take the learner's core)."""
+        wall = max(time.perf_counter() - self.wall, 1e-6)
+        return {"updates_per_s": (updates - self.updates) / wall, "train_share": self.training / wall,
+                "cpu_share": (time.process_time() - self.cpu) / wall}
+
+
 class Learner:
     def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, run_dir: Path, stop: threading.Event) -> None:
         self.cfg, self.session, self.keys, self.run_dir, self.stop = cfg, session, keys, run_dir, stop
@@ -224,12 +240,12 @@ class Learner:
     def protocol_errors(self) -> int:
         return sum(i.errors for i in self.inboxes) + self.core.content_errors
 
-    def metrics(self, updates_per_s: float) -> dict[str, float]:
+    def metrics(self, rates: dict[str, float]) -> dict[str, float]:
         core, progress = self.core, self.books.progress
         inserted = core.replay.inserted
         return {"env_steps": inserted, "episodes": progress.episodes, "expert_steps": core.expert_steps,
                 "expert_share": core.expert_steps / max(inserted, 1), "recent_return": progress.recent_return,
-                "updates": core.ddqn.updates, "updates_per_s": updates_per_s, "weight_version": core.version,
+                "updates": core.ddqn.updates, **rates, "weight_version": core.version,
                 "replay_expert_fraction": core.replay.expert_fraction, "protocol_errors": self.protocol_errors,
                 "policy_lag": core.policy_lag,
                 "last_eval": progress.evals[-1]["mean_return"] if progress.evals else 0.0, **core.last_stats}
@@ -267,19 +283,20 @@ class Learner:
 
     def run(self) -> None:
         next_credit = next_metrics = time.monotonic()
-        window_start, window_updates = time.monotonic(), 0
+        window = Window(self.core.ddqn.updates)
         busy = False
         while not self.stop.is_set() and not self._actors_finished():
             self._drain(timeout=0 if busy else 0.005)
+            started = time.perf_counter()
             busy = self._train()
+            window.training += time.perf_counter() - started
             now = time.monotonic()
             if now >= next_credit:
                 self.grant_credits()
                 next_credit = now + CREDIT_INTERVAL_S
             if now >= next_metrics:
-                rate = (self.core.ddqn.updates - window_updates) / max(now - window_start, 1e-6)
-                window_start, window_updates = now, self.core.ddqn.updates
-                self._publish_metrics(rate)
+                self._publish_metrics(window.close(self.core.ddqn.updates))
+                window = Window(self.core.ddqn.updates)
                 next_metrics = now + self.cfg.transport.metrics_every_s
         if self.stop.is_set():
             self.suspend()
@@ -291,12 +308,12 @@ class Learner:
 
         The stats go first: they are small, and the launcher kills a role still running 4 s after its
         SIGTERM; a checkpoint cut off there leaves the previous one and the log whole."""
-        self._publish_metrics(0.0)
+        self._publish_metrics()
         (self.run_dir / "learner_stats.json").write_text(json.dumps(self.stats(), indent=2))
         self.checkpoint()
 
-    def _publish_metrics(self, rate: float) -> None:
-        values = self.metrics(rate)
+    def _publish_metrics(self, rates: dict[str, float] | None = None) -> None:
+        values = self.metrics(rates or {"updates_per_s": 0.0, "train_share": 0.0, "cpu_share": 0.0})
         self.metrics_log.write({"wall_time": time.time(), **values})
         self.session.put(self.keys.metrics("learner", 0), encode(Metrics(role="learner", id="0", values=values)))
 
@@ -324,7 +341,7 @@ class Learner:
                 log.warning("no evaluator; finishing without a final evaluation")
                 break
         self.session.put(self.keys.control, encode(Control(command="shutdown", reason="finished")))
-        self._publish_metrics(0.0)
+        self._publish_metrics()
         write_checkpoint(self.run_dir / "checkpoints" / "final.ckpt", self.core.ddqn.state_dict())
         self.checkpoint()
         (self.run_dir / "learner_stats.json").write_text(json.dumps(self.stats(final=True), indent=2))

@@ -43,4 +43,5 @@ def test_quick_bench_reports_every_hot_path() -> None:
     assert set(result["scaling"]) == {"1", "2", "4"}
     for rates in result["scaling"].values():
         assert rates["env_steps_per_s"] > 0 and rates["learner_updates_per_s"] > 0 and rates["wall_s"] > 0
+        assert 0 < rates["learner_train_share"] <= 1 and rates["learner_cpu_share"] > 0
     assert result["time_to_solve_s"] is None and result["solved_at_env_steps"] is None
