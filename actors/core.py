@@ -1,7 +1,8 @@
 """The actor without transport: for each observation an action with its uncertainty and its source,
 and from each env step the transitions and, at an episode's end, its summary.
 
-One step: M+1 batched forward passes of the broadcast weights → b (eq. 1) → the expert is asked when
+One step: M+1 batched forward passes of the broadcast weights (one batch for all the envs of a process:
+actors/lanes.py) → b (eq. 1) → the expert is asked when
 the method says so (b ≥ λ, eq. 3; every step for a watching expert, or while a person holds
 control: actors/guidance.py) → ε-exploration on the agent's
 steps → the caller runs ``env.step`` → :meth:`ActorCore.observe` completes the n-step return of step
@@ -62,8 +63,8 @@ class ActorCore:
         self.cfg, self.actor_id, self.obs_dim, self.n_actions = cfg, actor_id, obs_dim, n_actions
         self.query = cfg.method.query
         self.guidance = Guidance(ask, clock, sleep, actor_id) if ask is not None and self.query != "none" else None
-        self.rng = np.random.default_rng(cfg.actor_seed(actor_id))
-        n, c = cfg.run.actors, cfg.control
+        self.rng = self._seeded(0)
+        n, c = cfg.logical_actors, cfg.control
         self.control = ControlTransfer(c.mode, c.threshold, c.rate_start, c.rate_end, c.rate_decay_steps,
                                        c.window, c.expert_budget // n)
         self.returns = NStepReturns(cfg.learner.n_step, cfg.learner.gamma)
@@ -74,22 +75,35 @@ class ActorCore:
         self.steps = self.episodes = self.finished = self.expert_steps = 0
         self.ep_return, self.ep_len, self.ep_expert = 0.0, 0, 0
 
+    def _seeded(self, steps: int) -> np.random.Generator:
+        """The actor's generator from its seed and the env steps it has taken: a restarted incarnation
+        explores on, it does not replay the dead one's draws."""
+        return np.random.default_rng((self.cfg.actor_seed(self.actor_id), steps))
+
     def set_weights(self, weights: PolicyWeights) -> None:
-        policy = NumpyQNetwork(weights.params, weights.dropout)
+        self.set_policy(NumpyQNetwork(weights.params, weights.dropout), weights.version)
+
+    def set_policy(self, policy: NumpyQNetwork, version: int) -> None:
+        """Act with ``policy`` (weights of ``version``), which the envs of one process share."""
         if (policy.obs_dim, policy.n_actions) != (self.obs_dim, self.n_actions):
             raise ValueError(f"weights for {policy.obs_dim}→{policy.n_actions}, "
                              f"env {self.cfg.run.env_id} is {self.obs_dim}→{self.n_actions}")
-        self.policy, self.version = policy, weights.version
+        self.policy, self.version = policy, version
 
     @property
     def global_step(self) -> int:
         """The run's env step as this actor estimates it (schedules are over the whole run)."""
-        return self.steps * self.cfg.run.actors
+        return self.steps * self.cfg.logical_actors
 
     def select(self, obs: np.ndarray) -> Decision:
-        """The step's decision (eqs. 1-3, then ε on the agent's steps)."""
+        """The step's decision with this actor's own MC pass (masks from its generator)."""
+        q_det, q_mc = self.policy.mc_q_values(obs, self.cfg.uncertainty.passes, self.rng)
+        return self.decide(obs, q_det, q_mc)
+
+    def decide(self, obs: np.ndarray, q_det: np.ndarray, q_mc: np.ndarray) -> Decision:
+        """The step's decision from the pass's Q without dropout ``(A,)`` and its MC samples ``(M, A)``
+        (eqs. 1-3, then ε on the agent's steps)."""
         u = self.cfg.uncertainty
-        q_det, q_mc = self.policy.mc_q_values(obs, u.passes, self.rng)
         agent_action = int(np.argmax(q_det))
         b = decision_uncertainty(q_mc, agent_action, u.scalar, u.tau_inv)
         t = self.global_step
@@ -144,6 +158,7 @@ class ActorCore:
         ``finished``: its episodes that ended (the others were aborted), which numbers its summaries."""
         self.steps, self.episodes, self.finished, self.expert_steps = steps, episodes, finished, expert_steps
         self.control.used = expert_budget_used
+        self.rng = self._seeded(steps)
 
     def flush(self, obs: np.ndarray) -> list[Transition]:
         """The transitions still waiting in the n-step window (the actor stops mid-episode)."""

@@ -51,7 +51,7 @@ def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: C
 class EvaluationActor:
     def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, stop: threading.Event) -> None:
         self.cfg, self.session, self.keys, self.stop = cfg, session, keys, stop
-        self.node = ActorNode(session, keys, None, "evaluator")
+        self.node = ActorNode(session, keys, "evaluator")
         self.env = make_env(cfg.run.env_id)
         self.seed = cfg.actor_seed(-1)
         self.evals = 0

@@ -16,13 +16,13 @@ from protocol.transport import session_config, stop_on_signals
 log = logging.getLogger(__name__)
 
 
-def main(cfg: Config, run_id: str, connect: list[str], actor_id: int, evaluate: bool = False,
+def main(cfg: Config, run_id: str, connect: list[str], process: int, evaluate: bool = False,
          zenoh_config: str | None = None, journal: str | None = None) -> int:
     stop = stop_on_signals()
     keys = Keys(run_id)
     with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
         actor = (EvaluationActor(cfg, session, keys, stop) if evaluate else
-                 TrainingActor(cfg, session, keys, actor_id, stop, Path(journal) if journal else None))
+                 TrainingActor(cfg, session, keys, process, stop, Path(journal) if journal else None))
         try:
             actor.run()
         finally:

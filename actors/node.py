@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Sequence
 
 import zenoh
 
@@ -17,12 +18,14 @@ log = logging.getLogger(__name__)
 
 
 class ActorNode:
-    """Subscribes an actor to weights, control and (for ``actor_id``) credits; counts protocol errors."""
+    """Subscribes an actor process to weights and control (once, whatever its lanes) and to each
+    logical actor's credits; announces each logical actor's liveliness (the evaluator's, with no
+    ``actor_ids``); counts protocol errors."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, actor_id: int | None, role: str) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys, role: str, actor_ids: Sequence[int] = ()) -> None:
         self.session = session
         self.keys = keys
-        self.inbound = Inbound(actor_id)
+        self.inbound = Inbound(actor_ids)
         self.inboxes = [
             Inbox(PolicyWeights, self.inbound.on_weights),
             Inbox(Control, self.inbound.on_control),
@@ -31,10 +34,11 @@ class ActorNode:
             session.declare_subscriber(keys.weights, self.inboxes[0]),
             session.declare_subscriber(keys.control, self.inboxes[1]),
         ]
-        if actor_id is not None:
+        for actor_id in actor_ids:
             self.inboxes.append(Inbox(Credits, self.inbound.on_credits))
             self.entities.append(session.declare_subscriber(keys.credits(actor_id), self.inboxes[-1]))
-        self.entities.append(session.liveliness().declare_token(keys.alive(role, "eval" if actor_id is None else actor_id)))
+        for ident in actor_ids or ["eval"]:
+            self.entities.append(session.liveliness().declare_token(keys.alive(role, ident)))
         self.fetch_errors = 0
 
     @property

@@ -46,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--http", metavar="HOST:PORT", help="operator.http: where the human backend serves its page")
     run.add_argument("--guidance", nargs="+", metavar="FILE", type=lambda p: str(Path(p).resolve()),
                      help="run.guidance: guidance datasets of earlier runs to preload as expert rows")
-    run.add_argument("--actors", type=int, help="run.actors")
+    run.add_argument("--actors", type=int, help="actor processes (run.actors)")
+    run.add_argument("--envs", type=int, help="envs per actor process, each a logical actor (actor.envs)")
     run.add_argument("--steps", type=int, help="total env steps over all actors (run.steps)")
     run.add_argument("--seed", type=int, help="run.seed")
     run.add_argument("--run-dir", help="output directory (default runs/<run-id>)")
@@ -94,11 +95,12 @@ def build_parser() -> argparse.ArgumentParser:
     _common(learner)
     learner.add_argument("--run-dir", required=True)
 
-    actor = sub.add_parser("actor", help="a training actor, or with --eval the evaluation actor")
+    actor = sub.add_parser("actor", help="a training actor process, or with --eval the evaluation actor")
     _common(actor)
-    actor.add_argument("--id", type=int, default=0)
+    actor.add_argument("--id", type=int, default=0, help="the actor process's index P (0 .. run.actors - 1); it "
+                       "hosts logical actors P*actor.envs .. P*actor.envs + actor.envs - 1")
     actor.add_argument("--eval", action="store_true")
-    actor.add_argument("--journal", metavar="DIR", help="keep this actor's journal in DIR, so a restarted actor "
+    actor.add_argument("--journal", metavar="DIR", help="keep each lane's journal in DIR, so a restarted actor "
                        "continues where it stopped (udwer run passes <run_dir>/journal)")
 
     expert = sub.add_parser("expert", help="the expert service")
@@ -120,7 +122,7 @@ def _flag_overrides(args: argparse.Namespace, flags: dict[str, str]) -> list[str
 
 
 RUN_FLAGS = {"env": "run.env_id", "algo": "run.algo", "expert": "expert.backend", "actors": "run.actors",
-             "steps": "run.steps", "seed": "run.seed", "http": "operator.http", "guidance": "run.guidance"}
+             "envs": "actor.envs", "steps": "run.steps", "seed": "run.seed", "http": "operator.http", "guidance": "run.guidance"}
 EXPERT_FLAGS = {"backend": "expert.backend", "http": "operator.http"}
 
 

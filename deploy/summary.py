@@ -57,6 +57,8 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "solve_threshold": stats.get("solve_threshold"),
         "transitions": stats.get("transitions", {"sent": 0, "stored": 0, "lost": 0, "duplicated": 0}),
         "actor_env_steps": stats.get("actor_env_steps", 0),
+        "logical_actors": len(stats.get("actors", {})),
+        "actor_processes": cfg.run.actors,
         "episode_summaries": stats.get("episode_summaries", {"finished": 0, "logged": 0, "resends_dropped": 0}),
         "aborted": stats.get("aborted", 0),
         "redone_updates": stats.get("redone_updates", 0),
@@ -104,6 +106,8 @@ def format_table(summary: dict) -> str:
     rows = [
         ("status", summary["status"] + (f" ({summary['failure']})" if summary["failure"] else "")),
         ("algorithm", f"{summary['config']['run']['algo']} on {summary['config']['run']['env_id']}"),
+        ("actors", f"{summary['logical_actors']} logical in {summary['actor_processes']} process(es) of "
+                   f"{summary['config']['actor']['envs']} env(s)"),
         ("env steps", f"{summary['env_steps']:,}"),
         ("expert steps", f"{summary['expert_steps']:,} ({100 * summary['expert_share']:.1f}%)"),
         ("episodes", f"{summary['episodes']:,}  " + " / ".join(f"{k} {v}" for k, v in o.items())),

@@ -37,7 +37,7 @@ class LearnerCore:
                                    make_sampler(self.method.sampler, cfg))
         self.limiter = RateLimiter(L.updates_per_insert, L.learning_starts, L.tolerance)
         self.rng = np.random.default_rng(cfg.run.seed)
-        self.ledgers = {i: ActorLedger() for i in range(cfg.run.actors)}
+        self.ledgers = {i: ActorLedger() for i in range(cfg.logical_actors)}
         self.version = 0
         self.steps_by_source: Counter[str] = Counter()
         self.preloaded_expert_rows = 0

@@ -62,7 +62,7 @@ class Presence:
 class Learner:
     def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, run_dir: Path, stop: threading.Event) -> None:
         self.cfg, self.session, self.keys, self.run_dir, self.stop = cfg, session, keys, run_dir, stop
-        threads, why = learner_threads(cfg.learner.threads, cfg.run.actors)
+        threads, why = learner_threads(cfg.learner.threads, cfg.logical_actors)
         torch.set_num_threads(threads)
         log.info("learner uses %d intra-op thread(s) (%s)", threads, why)
         probe = gym.make(cfg.run.env_id)

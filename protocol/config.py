@@ -71,7 +71,7 @@ class RunSection(Section):
     seed: int = setting(0, "run seed; every actor's seed is derived from it and the actor's index")
     steps: int = setting(150_000, "env steps over all training actors, at most")
     max_episodes: int = setting(0, "training episodes at most (0: no episode budget)")
-    actors: int = setting(1, "training actor processes")
+    actors: int = setting(1, "training actor processes (each steps actor.envs envs)")
     stop_when_solved: bool = setting(True, "stop training once the greedy agent is judged solved")
     solve_threshold: float | None = setting(
         None, "mean greedy return over eval.episodes that counts as solved (unset: the env spec's reward_threshold)")
@@ -83,6 +83,17 @@ class RunSection(Section):
         return {"algo": _one_of(ALGOS, self.algo), "steps": _positive(self.steps),
                 "max_episodes": _at_least(0, self.max_episodes), "actors": _in(1, 64, self.actors),
                 "seed": _at_least(0, self.seed), "guidance": f"no such file: {', '.join(missing)}" if missing else ""}
+
+
+@dataclasses.dataclass
+class ActorSection(Section):
+    """A training actor process: each of its envs is a lane, a logical actor of its own (id, journal,
+    credits, share of the budgets), and their MC-dropout passes run as one batch."""
+
+    envs: int = setting(1, "envs one actor process steps; process p hosts logical actors p*envs ... p*envs+envs-1")
+
+    def check(self) -> dict[str, str]:
+        return {"envs": _in(1, 256, self.envs)}
 
 
 @dataclasses.dataclass
@@ -309,6 +320,7 @@ class TransportSection(Section):
 @dataclasses.dataclass
 class Config:
     run: RunSection = dataclasses.field(default_factory=RunSection)
+    actor: ActorSection = dataclasses.field(default_factory=ActorSection)
     network: NetworkSection = dataclasses.field(default_factory=NetworkSection)
     uncertainty: UncertaintySection = dataclasses.field(default_factory=UncertaintySection)
     control: ControlSection = dataclasses.field(default_factory=ControlSection)
@@ -325,6 +337,15 @@ class Config:
     @property
     def method(self) -> Method:
         return method(self.run.algo)
+
+    @property
+    def logical_actors(self) -> int:
+        """Training actors as the learner counts them: every env of every actor process."""
+        return self.run.actors * self.actor.envs
+
+    def lane_ids(self, process: int) -> range:
+        """The logical actor ids actor process ``process`` hosts."""
+        return range(process * self.actor.envs, (process + 1) * self.actor.envs)
 
     def actor_seed(self, actor_id: int) -> int:
         """Seed of actor ``actor_id``, derived from the run seed (evaluation actor: id -1)."""
@@ -386,6 +407,9 @@ def _validate(cfg: Config, source: str) -> None:
         for key, problem in section.check().items():
             if problem:
                 raise ConfigError(f"{source}: {name}.{key} = {getattr(section, key)!r}: {problem}")
+    if cfg.actor.envs > 1 and cfg.method.uses_expert and cfg.expert.backend == "human":
+        raise ConfigError(f"{source}: actor.envs = {cfg.actor.envs}: a person as the expert (expert.backend = "
+                          "\"human\") flies one env per actor process; use actor.envs = 1 and more run.actors")
     if cfg.learner.buffer_size < cfg.transport.chunk_size:
         raise ConfigError(f"{source}: learner.buffer_size = {cfg.learner.buffer_size}: must be >= transport.chunk_size")
     program = ("operator.fallback", cfg.operator.fallback) if cfg.expert.backend == "human" else (

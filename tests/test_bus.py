@@ -92,9 +92,12 @@ def test_a_bad_request_gets_an_error_reply_not_a_crash(bus, run_id):
 
 
 @pytest.mark.system
-def test_actor_expert_learner_over_the_bus(bus, run_id, tmp_path):
+@pytest.mark.parametrize("envs", [1, 3])
+def test_actor_expert_learner_over_the_bus(bus, run_id, tmp_path, envs):
+    """With ``envs`` = 3 the one actor process is three logical actors to the learner, each with its books."""
     cfg = load_config(None, ["run.steps=800", "learner.learning_starts=200", "learner.batch_size=32",
-                             "learner.weights_every=10", "network.hidden=[32, 32]", "transport.chunk_size=32"])
+                             "learner.weights_every=10", "network.hidden=[32, 32]", "transport.chunk_size=32",
+                             f"actor.envs={envs}"])
     keys = Keys(run_id)
     stop = threading.Event()
     learner = Learner(cfg, bus(), keys, tmp_path / "run", stop)
@@ -119,12 +122,14 @@ def test_actor_expert_learner_over_the_bus(bus, run_id, tmp_path):
     stats = learner.stats(final=True)
     assert stats["transitions"] == {"sent": 800, "stored": 800, "lost": 0, "duplicated": 0, "gaps": 0,
                                     "resent_chunks": 0, "resends_dropped": 0, "inbox_dropped_chunks": 0}
-    assert stats["expert_steps"] == actor.core.expert_steps == stats["steps_by_source"]["heuristic"] > 0
-    assert expert.answers >= actor.core.expert_steps
+    expert_steps = sum(lane.core.expert_steps for lane in actor.lanes)
+    assert stats["expert_steps"] == expert_steps == stats["steps_by_source"]["heuristic"] > 0
+    assert expert.answers >= expert_steps
     assert stats["learner_updates"] > 0 and stats["weight_version"] > 1
     assert stats["learner_protocol_errors"] == 3
-    assert len(actor.core.versions_used) > 1
-    assert stats["actors"]["0"]["done"]
+    assert [lane.core.steps for lane in actor.lanes] == [800 // envs + (i < 800 % envs) for i in range(envs)]
+    assert all(len(lane.core.versions_used) > 1 for lane in actor.lanes)
+    assert set(stats["actors"]) == {str(i) for i in range(envs)} and all(a["done"] for a in stats["actors"].values())
 
 
 @pytest.mark.system
