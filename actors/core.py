@@ -21,8 +21,8 @@ from actors.control import ControlTransfer
 from actors.guidance import Ask, Guidance
 from actors.nstep import NStepReturns
 from actors.policy import NumpyQNetwork
-from actors.uncertainty import decision_uncertainty
-from protocol.config import Config
+from actors.uncertainty import decision_uncertainties
+from protocol.config import Config, UncertaintySection
 from protocol.envs import outcome_rule
 from protocol.messages import (
     SOURCES,
@@ -47,6 +47,13 @@ class Decision(NamedTuple):
     @property
     def by_expert(self) -> bool:
         return self.source != "agent"
+
+
+def agent_proposals(q_det: np.ndarray, q_mc: np.ndarray, u: UncertaintySection) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 2's action (argmax of the row without dropout) and eq. 1's b for N decisions at once, from
+    the batched pass: ``q_det`` (N, A) and the MC samples ``q_mc`` (N, M, A)."""
+    actions = np.argmax(q_det, axis=1)
+    return actions, decision_uncertainties(q_mc, actions, u.scalar, u.tau_inv)
 
 
 class ActorCore:
@@ -97,15 +104,13 @@ class ActorCore:
 
     def select(self, obs: np.ndarray) -> Decision:
         """The step's decision with this actor's own MC pass (masks from its generator)."""
-        q_det, q_mc = self.policy.mc_q_values(obs, self.cfg.uncertainty.passes, self.rng)
-        return self.decide(obs, q_det, q_mc)
+        q_det, q_mc = self.policy.mc_q_values_batch(np.asarray(obs)[None], self.cfg.uncertainty.passes, self.rng)
+        actions, b = agent_proposals(q_det, q_mc, self.cfg.uncertainty)
+        return self.decide(obs, int(actions[0]), float(b[0]))
 
-    def decide(self, obs: np.ndarray, q_det: np.ndarray, q_mc: np.ndarray) -> Decision:
-        """The step's decision from the pass's Q without dropout ``(A,)`` and its MC samples ``(M, A)``
-        (eqs. 1-3, then ε on the agent's steps)."""
-        u = self.cfg.uncertainty
-        agent_action = int(np.argmax(q_det))
-        b = decision_uncertainty(q_mc, agent_action, u.scalar, u.tau_inv)
+    def decide(self, obs: np.ndarray, agent_action: int, b: float) -> Decision:
+        """The step's decision given the agent's proposal and its b (:func:`agent_proposals`): eq. 3,
+        then ε on the agent's steps."""
         t = self.global_step
         if self.guidance is not None:
             asks = self.control.budget_left if self.query == "watch" else self.control.expert_acts(b, t)

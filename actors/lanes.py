@@ -5,9 +5,10 @@ that may step decide from one batched MC-dropout pass.
 Process p of ``run.actors`` hosts the logical actors ``cfg.lane_ids(p)``; the learner keeps its books
 per logical actor and cannot tell lanes of one process from actors of their own. One iteration
 (:func:`step_ready`): the lanes with steps left and a credit for their next step stack their
-observations, ``mc_q_values_batch`` runs N·(M+1) rows in one forward, and each lane decides from its
-rows, steps its env and hands its transitions (and a finished episode's summary) to its outbox. A lane
-without a credit is skipped; the process waits only when no lane may step.
+observations, ``mc_q_values_batch`` runs N·(M+1) rows in one forward, eq. 2's proposals and eq. 1's b
+are computed for all of them at once, and each lane decides from its own, steps its env and hands its
+transitions (and a finished episode's summary) to its outbox. A lane without a credit is skipped; the
+process waits only when no lane may step.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import TYPE_CHECKING
 import gymnasium as gym
 import numpy as np
 
-from actors.core import ActorCore
+from actors.core import ActorCore, agent_proposals
 from actors.journal import ActorProgress
 from actors.outbox import Outbox
 from protocol.config import Config
@@ -72,11 +73,12 @@ class Lane:
         return ActorProgress(core.steps, core.episodes, core.expert_steps, core.control.used,
                              0 if episode_over else core.ep_len, self.aborted)
 
-    def step(self, q_det: np.ndarray, q_mc: np.ndarray) -> EpisodeSummary | None:
-        """Decide from this lane's rows of the batched pass, step the env, queue what the step formed."""
+    def step(self, agent_action: int, b: float) -> EpisodeSummary | None:
+        """Decide from this lane's proposal and b of the batched pass, step the env, queue what the step
+        formed."""
         core, obs = self.core, self.obs
         episode, t = core.episodes, core.ep_len
-        decision = core.decide(obs, q_det, q_mc)
+        decision = core.decide(obs, agent_action, b)
         next_obs, reward, terminated, truncated, _ = self.env.step(decision.action)
         rows, summary = core.observe(obs, decision, float(reward), next_obs, terminated, truncated)
         self.outbox.add(rows, self.progress())
@@ -109,9 +111,10 @@ def step_ready(lanes: list[Lane], rng: np.random.Generator, may_step: Callable[[
     batched MC pass (masks from ``rng``) of the policy the lanes share; returns the lanes that stepped."""
     ready = [lane for lane in lanes if lane.active and may_step(lane)]
     if ready:
-        core = ready[0].core
-        q_det, q_mc = core.policy.mc_q_values_batch(np.stack([lane.obs for lane in ready]),
-                                                    core.cfg.uncertainty.passes, rng)
-        for lane, det, mc in zip(ready, q_det, q_mc):
-            lane.step(det, mc)
+        cfg = ready[0].core.cfg
+        q_det, q_mc = ready[0].core.policy.mc_q_values_batch(np.stack([lane.obs for lane in ready]),
+                                                             cfg.uncertainty.passes, rng)
+        actions, b = agent_proposals(q_det, q_mc, cfg.uncertainty)
+        for lane, action, lane_b in zip(ready, actions.tolist(), b.tolist()):
+            lane.step(action, lane_b)
     return ready

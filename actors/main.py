@@ -8,6 +8,7 @@ from pathlib import Path
 import zenoh
 
 from actors.evaluator import EvaluationActor
+from actors.policy import one_blas_thread
 from actors.runner import TrainingActor
 from protocol.config import Config
 from protocol.keys import Keys
@@ -20,7 +21,7 @@ def main(cfg: Config, run_id: str, connect: list[str], process: int, evaluate: b
          zenoh_config: str | None = None, journal: str | None = None) -> int:
     stop = stop_on_signals()
     keys = Keys(run_id)
-    with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
+    with one_blas_thread(), zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
         actor = (EvaluationActor(cfg, session, keys, stop) if evaluate else
                  TrainingActor(cfg, session, keys, process, stop, Path(journal) if journal else None))
         try:

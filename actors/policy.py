@@ -3,6 +3,19 @@
 from __future__ import annotations
 
 import numpy as np
+from threadpoolctl import threadpool_limits
+
+
+def one_blas_thread() -> threadpool_limits:
+    """numpy's BLAS on one thread, for an actor process (a context manager). The batched pass of
+    N·(M+1) rows is large enough for OpenBLAS to go parallel, and beside the learner, the router and
+    other actors its threads wait on each other: on this 2-core machine, 8 envs per process ran at
+    248 env steps/s with OpenBLAS's default threads and 2,382 with one."""
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+MASK_LEVELS = 1 << 16
+"""Dropout masks are drawn as 16-bit integers (two per 32-bit draw: half the cost of float draws)."""
 
 
 class NumpyQNetwork:
@@ -19,42 +32,43 @@ class NumpyQNetwork:
         self.dropout = dropout
         self.obs_dim = self.layers[0][0].shape[0]
         self.n_actions = self.layers[-1][0].shape[1]
+        self.keep_below = round((1.0 - dropout) * MASK_LEVELS)
+        self.keep = self.keep_below / MASK_LEVELS
+        self.widths = [w.shape[1] for w, _ in self.layers[:-1]]
+        self.mc_weights = [self.layers[0][0], *(w / np.float32(self.keep) for w, _ in self.layers[1:])]
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """Q(s, ·) with dropout off; ``obs`` is ``(d,)`` or ``(n, d)``."""
-        return self._forward(np.atleast_2d(obs).astype(np.float32), None).reshape(
-            (-1, self.n_actions) if np.ndim(obs) == 2 else (self.n_actions,)
-        )
-
-    def mc_q_values(self, obs: np.ndarray, passes: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """Q(s, ·) with dropout off, and ``passes`` MC-dropout samples f^{θ_i}(s) of eq. 1, ``(M, A)``:
-        :meth:`mc_q_values_batch` of the one observation."""
-        q_det, q_mc = self.mc_q_values_batch(np.asarray(obs)[None, :], passes, rng)
-        return q_det[0], q_mc[0]
+        x = np.atleast_2d(obs).astype(np.float32)
+        for w, b in self.layers[:-1]:
+            x = np.maximum(x @ w + b, 0.0)
+        w, b = self.layers[-1]
+        return (x @ w + b).reshape((-1, self.n_actions) if np.ndim(obs) == 2 else (self.n_actions,))
 
     def mc_q_values_batch(self, obs: np.ndarray, passes: int,
                           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Eq. 1's samples for N observations ``(N, d)`` in one forward of N·(M+1) rows: Q with dropout
         off ``(N, A)`` (each observation's row 0, no mask) and the M MC-dropout samples ``(N, M, A)``.
 
-        The masks of all layers are drawn in one call, observation by observation, so the result equals
-        N calls of one observation each on the same ``rng``, in order.
+        A unit is kept iff a 16-bit draw is below ``keep_below``, so with probability q = keep_below/2¹⁶
+        (within 2⁻¹⁷ of 1 − dropout), and scaled by 1/q, so the mean mask is exactly 1; the 1/q is folded
+        into the next layer's weights, and row 0 is multiplied by q instead of masked. The draws of all
+        layers come from one call, observation by observation (an even count of 16-bit words each), so
+        the result equals N calls of one observation each on the same ``rng``, in order.
         """
         obs = np.asarray(obs, np.float32)
         n, rows = obs.shape[0], passes + 1
+        total = sum(self.widths)
+        words = total + total % 2
+        draws = np.frombuffer(rng.bytes(2 * n * rows * words), np.uint16).reshape(n, rows, words)
+        kept = draws[:, 1:, :total] < self.keep_below
         x = np.repeat(obs[:, None, :], rows, axis=1).reshape(n * rows, -1)
-        widths = [w.shape[1] for w, _ in self.layers[:-1]]
-        keep = 1.0 - self.dropout
-        scales = (rng.random((n, rows, sum(widths)), dtype=np.float32) < keep) / np.float32(keep)
-        scales[:, 0] = 1.0
-        out = self._forward(x, np.split(scales.reshape(n * rows, -1), np.cumsum(widths)[:-1], axis=1))
-        out = out.reshape(n, rows, self.n_actions)
+        start = 0
+        for w, (_, b), width in zip(self.mc_weights, self.layers, self.widths):
+            x = np.maximum(x @ w + b, 0.0).reshape(n, rows, width)
+            x[:, 1:] *= kept[:, :, start:start + width]
+            x[:, 0] *= np.float32(self.keep)
+            x = x.reshape(n * rows, width)
+            start += width
+        out = (x @ self.mc_weights[-1] + self.layers[-1][1]).reshape(n, rows, self.n_actions)
         return out[:, 0], out[:, 1:]
-
-    def _forward(self, x: np.ndarray, scales: list[np.ndarray] | None) -> np.ndarray:
-        for i, (w, b) in enumerate(self.layers[:-1]):
-            x = np.maximum(x @ w + b, 0.0)
-            if scales is not None:
-                x = x * scales[i]
-        w, b = self.layers[-1]
-        return x @ w + b

@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 
-def decision_uncertainty(q_samples: np.ndarray, action: int, scalar: str = "chosen", tau_inv: float = 0.0) -> float:
-    """b = E[a_mᵀa_m] − E[a_m]ᵀE[a_m] with the τ⁻¹I term of eq. 1b, from ``q_samples`` of shape (M, A).
+def decision_uncertainties(q_samples: np.ndarray, actions: np.ndarray, scalar: str = "chosen",
+                           tau_inv: float = 0.0) -> np.ndarray:
+    """b = E[a_mᵀa_m] − E[a_m]ᵀE[a_m] with the τ⁻¹I term of eq. 1b, for N decisions at once: ``q_samples``
+    of shape (N, M, A), the chosen ``actions`` (N,); returns b of shape (N,).
 
     Q-values are a vector per state, so eq. 1c needs a scalar:
 
@@ -17,10 +19,15 @@ def decision_uncertainty(q_samples: np.ndarray, action: int, scalar: str = "chos
     """
     q = np.asarray(q_samples, np.float64)
     if scalar == "chosen":
-        column = q[:, action]
-        value = np.mean(column * column) - np.mean(column) ** 2
+        column = q[np.arange(q.shape[0]), :, np.asarray(actions)]
+        value = np.mean(column * column, axis=1) - np.mean(column, axis=1) ** 2
     elif scalar == "mean":
-        value = float(np.mean(np.mean(q * q, axis=0) - np.mean(q, axis=0) ** 2))
+        value = np.mean(np.mean(q * q, axis=1) - np.mean(q, axis=1) ** 2, axis=1)
     else:
         raise ValueError(f"unknown uncertainty scalar {scalar!r}")
-    return max(float(value), 0.0) + tau_inv
+    return np.maximum(value, 0.0) + tau_inv
+
+
+def decision_uncertainty(q_samples: np.ndarray, action: int, scalar: str = "chosen", tau_inv: float = 0.0) -> float:
+    """b of one decision from ``q_samples`` of shape (M, A): :func:`decision_uncertainties` of one."""
+    return float(decision_uncertainties(np.asarray(q_samples)[None], np.array([action]), scalar, tau_inv)[0])

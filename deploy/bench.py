@@ -10,7 +10,8 @@ noisy machine (timing lives here, never in tests).
 - transport: an intervention round trip through the real ExpertService and ExpertClient over a
   loopback router, beside the raw Zenoh query round trip; a weights broadcast from put to applied
   (decoded, policy built) in a subscriber, and its size;
-- the raw env step rate with random actions (the limit an actor's rate will be set beside);
+- the raw env step rate with random actions, beside a real actor process's loop with 1, 8 and 32 envs
+  (lanes deciding from one batched MC-dropout pass);
 - scaling: short real runs through ``deploy.launcher`` with 1, 2 and 4 actors;
 - the default job's time to solve (not with ``--quick``).
 """
@@ -35,8 +36,9 @@ from torch import nn
 from actors.core import ActorCore
 from actors.env import make_env
 from actors.expert_client import ExpertClient
+from actors.lanes import Lane, step_ready
 from actors.outbox import Outbox
-from actors.policy import NumpyQNetwork
+from actors.policy import NumpyQNetwork, one_blas_thread
 from deploy.launcher import Launcher, free_endpoint
 from expert_service.backends import HeuristicExpert
 from expert_service.service import ExpertService
@@ -55,6 +57,7 @@ from protocol.transport import Inbox, session_config, wait_alive
 log = logging.getLogger(__name__)
 
 BATCHES = (128, 256, 512)
+ACTOR_ENVS = (1, 8, 32)
 DRAWS_PER_CALL = 16
 EXPERT_ROWS = 7_500
 ENV_ID = "LunarLander-v3"
@@ -363,34 +366,44 @@ def raw_env_steps_per_s(env_id: str, steps: int) -> float:
     return steps / elapsed
 
 
-def actor_steps_per_s(env_id: str, steps: int) -> float:
-    """A real training actor's loop without waiting on a learner: ``ActorCore`` (M MC-dropout passes
-    batched, b, ε, n-step rows), the outbox's chunking and encoding, and a Zenoh put per chunk."""
-    cfg = load_config(None, [f'run.env_id="{env_id}"', 'run.algo="ddqn"'])
-    env = make_env(env_id)
-    obs_dim, n_actions = int(env.observation_space.shape[0]), int(env.action_space.n)
-    core = ActorCore(cfg, 0, obs_dim, n_actions, None)
-    online = DDQN.from_config(cfg, obs_dim, n_actions).online
-    core.set_weights(PolicyWeights(version=0, env_steps=0, updates=0, dropout=cfg.network.dropout,
-                                   params=online.export(), final=False))
+def actor_steps_per_s(env_id: str, steps: int, envs: int) -> float:
+    """A real training actor process's loop over ``envs`` lanes without waiting on a learner: one batched
+    pass of M MC-dropout rows per lane (``step_ready``), each lane's ``ActorCore`` (b, ε, n-step rows),
+    its outbox's chunking and encoding, and a Zenoh put per chunk, with BLAS on one thread as in an
+    actor process; env steps of all lanes per second."""
+    cfg = load_config(None, [f'run.env_id="{env_id}"', 'run.algo="ddqn"', f"actor.envs={envs}",
+                             f"run.steps={100 * steps * envs}"])
+    probe = make_env(env_id)
+    obs_dim, n_actions = int(probe.observation_space.shape[0]), int(probe.action_space.n)
+    probe.close()
+    policy = NumpyQNetwork(DDQN.from_config(cfg, obs_dim, n_actions).online.export(), cfg.network.dropout)
+    keys = Keys(f"bench-{os.getpid()}")
     endpoint = free_endpoint()
-    with zenoh.open(session_config("router", listen=[endpoint])), \
+    with one_blas_thread(), zenoh.open(session_config("router", listen=[endpoint])), \
             zenoh.open(session_config("client", connect=[endpoint])) as session:
-        publisher = session.declare_publisher(Keys(f"bench-{os.getpid()}").transitions(0))
-        outbox = Outbox(0, obs_dim, cfg.transport.chunk_size, publisher.put, resend_after_s=1e9)
-        obs, _ = env.reset(seed=0)
-        start = time.perf_counter()
-        for _ in range(steps):
-            decision = core.select(obs)
-            next_obs, reward, terminated, truncated, _ = env.step(decision.action)
-            rows, summary = core.observe(obs, decision, float(reward), next_obs, terminated, truncated)
-            outbox.add(rows)
-            outbox.ack(outbox.chunks_sent)
-            obs = env.reset()[0] if summary is not None else next_obs
+        publishers, lanes = [], []
+        for actor_id in cfg.lane_ids(0):
+            chunks, summaries = (session.declare_publisher(key) for key in (keys.transitions(actor_id),
+                                                                             keys.episodes(actor_id)))
+            publishers += [chunks, summaries]
+            core = ActorCore(cfg, actor_id, obs_dim, n_actions, None)
+            core.set_policy(policy, 0)
+            outbox = Outbox(actor_id, obs_dim, cfg.transport.chunk_size, chunks.put, resend_after_s=1e9,
+                            send_summary=summaries.put)
+            lanes.append(Lane(cfg, core, make_env(env_id), outbox))
+            lanes[-1].start()
+        rng = np.random.default_rng(0)
+        taken, start = 0, time.perf_counter()
+        while taken < steps:
+            taken += len(step_ready(lanes, rng, lambda lane: True))
+            for lane in lanes:
+                lane.outbox.ack(lane.outbox.chunks_sent, lane.core.finished)
         elapsed = time.perf_counter() - start
-        publisher.undeclare()
-    env.close()
-    return steps / elapsed
+        for publisher in publishers:
+            publisher.undeclare()
+        for lane in lanes:
+            lane.env.close()
+    return taken / elapsed
 
 
 def steady_rates(run_dir: Path, learning_starts: int) -> dict[str, float]:
@@ -444,8 +457,9 @@ def run_bench(quick: bool, workdir: Path) -> dict:
     log.info("transport")
     bench_transport(sz, out)
     out["env_steps_per_s_raw"] = raw_env_steps_per_s(ENV_ID, sz.env_steps)
-    out["actor_steps_per_s"] = actor_steps_per_s(ENV_ID, sz.env_steps)
-    out["actor_ratio"] = out["actor_steps_per_s"] / out["env_steps_per_s_raw"]
+    out["actor_steps_per_s_envs"] = {str(n): actor_steps_per_s(ENV_ID, sz.env_steps, n) for n in ACTOR_ENVS}
+    out["actor_ratio_envs"] = {n: r / out["env_steps_per_s_raw"] for n, r in out["actor_steps_per_s_envs"].items()}
+    out["actor_steps_per_s"], out["actor_ratio"] = out["actor_steps_per_s_envs"]["1"], out["actor_ratio_envs"]["1"]
     log.info("scaling")
     bench_scaling(sz, workdir, out)
     out["time_to_solve_s"] = out["default_wall_s"] = out["solved_at_env_steps"] = None
@@ -483,8 +497,9 @@ def format_table(r: dict) -> str:
     rows.append(("learner ingest per chunk (decode + add)", f"{r['learner_ingest_us_per_chunk']:.0f} µs",
                  f"{r['chunk_rows']} rows, {r['chunk_bytes']:,} B", ""))
     rows.append(("learner: one credit message (encode + put)", f"{r['credit_put_us']:.0f} µs", "", ""))
-    rows.append(("actor loop (M=10 MC-dropout, n-step, chunks, put)", f"{r['actor_steps_per_s']:,.0f}/s",
-                 f"raw env.step {r['env_steps_per_s_raw']:,.0f}/s", f"{100 * r['actor_ratio']:.0f} %"))
+    for n, steps in r["actor_steps_per_s_envs"].items():
+        rows.append((f"actor loop, {n} env(s) (M=10, n-step, chunks, put)", f"{steps:,.0f}/s",
+                     f"raw env.step {r['env_steps_per_s_raw']:,.0f}/s", f"{100 * r['actor_ratio_envs'][n]:.0f} %"))
     for actors, s in r["scaling"].items():
         rows.append((f"run with {actors} actor(s): env steps/s", f"{s['env_steps_per_s']:,.0f}",
                      f"updates/s {s['learner_updates_per_s']:,.0f}", ""))

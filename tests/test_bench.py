@@ -36,6 +36,10 @@ def test_quick_bench_reports_every_hot_path() -> None:
     assert result["weights_bytes"] > 4 * (8 * 256 + 256 * 256 + 256 * 4)
     assert result["env_steps_per_s_raw"] > 0 and result["actor_steps_per_s"] > 0
     assert result["actor_ratio"] == pytest.approx(result["actor_steps_per_s"] / result["env_steps_per_s_raw"])
+    assert set(result["actor_steps_per_s_envs"]) == set(result["actor_ratio_envs"]) == {"1", "8", "32"}
+    for n, steps in result["actor_steps_per_s_envs"].items():
+        assert steps > 0 and result["actor_ratio_envs"][n] == pytest.approx(steps / result["env_steps_per_s_raw"])
+    assert result["actor_steps_per_s"] == result["actor_steps_per_s_envs"]["1"]
     assert result["credit_put_us"] > 0
     assert set(result["levers_us"]) == {"masks_bernoulli", "masks_sfc64_16bit", "clip_and_adam_torch",
                                         "clip_and_adam_flat", "sample_one_batch", "sample_16_per_call"}

@@ -150,3 +150,23 @@ def test_a_runs_expert_rows_become_a_guidance_dataset_that_a_new_run_preloads(tm
     assert second["env_steps"] == second["transitions"]["stored"] == 1200    # preloaded rows are not env steps
     assert sum(second["steps_by_source"].values()) == 1200
     assert re.search(rf"preloaded expert rows\s+{rows:,}\n", stdout)
+
+
+def test_one_process_of_three_envs_is_three_logical_actors_and_loses_nothing(tmp_path, endpoint, run_id):
+    from test_faults import assert_each_finished_episode_logged_once
+
+    run_dir = tmp_path / "run"
+    summary, stdout = run_small("udwer", 3000, run_dir, endpoint, run_id, "--actors", "1", "--envs", "3")
+    assert summary["status"] == "ok"
+    assert [p["id"] for p in summary["processes"] if p["role"] == "actor"] == ["0"]
+    assert summary["logical_actors"] == 3 and summary["actor_processes"] == 1
+    assert set(summary["actor_weight_versions"]) == {"0", "1", "2"}
+    assert all(v > 1 for v in summary["actor_weight_versions"].values())
+    t = summary["transitions"]
+    assert t["stored"] == t["sent"] == summary["env_steps"] == summary["actor_env_steps"] == 3000
+    assert t["lost"] == 0 and t["duplicated"] == 0 and t["gaps"] == 0
+    assert summary["protocol_errors"] == 0
+    assert_each_finished_episode_logged_once(run_dir, summary)
+    episodes = [json.loads(line) for line in (run_dir / "episodes.jsonl").read_text().splitlines()]
+    assert {e["actor_id"] for e in episodes} == {0, 1, 2}
+    assert "3 logical in 1 process(es) of 3 env(s)" in stdout

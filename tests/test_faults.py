@@ -110,6 +110,22 @@ def test_a_killed_actor_is_restarted_and_what_it_lost_is_counted(tmp_path, endpo
     report("kill -9 actor", summary, run_dir, "actor")
 
 
+def test_a_killed_process_of_three_envs_restarts_every_lane_from_its_journal(tmp_path, endpoint, run_id):
+    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "actor", 1200, 4000, 1,
+                                               "--set", "actor.envs=3")
+    assert code == 0, out
+    assert summary["status"] == "ok" and summary["logical_actors"] == 3
+    assert record_of(summary, "actor")["restarts"] == 1 and summary["restarts"] == 1
+    t = summary["transitions"]
+    assert summary["actor_env_steps"] == 4000 == t["stored"] + t["lost"]
+    assert t["sent"] == t["stored"] and t["duplicated"] == 0 and t["gaps"] == 0
+    assert summary["aborted"] <= 3 and t["lost"] <= 2 * summary["aborted"]
+    actor_log = (run_dir / "logs" / "actor-0.log").read_text()
+    assert {int(i) for i in re.findall(r"actor (\d+) resumes at", actor_log)} == {0, 1, 2}
+    assert_each_finished_episode_logged_once(run_dir, summary)
+    report("kill -9 actor process of 3 envs", summary, run_dir, "actor")
+
+
 @pytest.mark.parametrize("ahead", [None, 1500], ids=["default", "actor-runs-on-while-the-learner-is-down"])
 def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost(tmp_path, endpoint, run_id, ahead):
     """With ``ahead``, the actor may run that far ahead of the updates, so it goes on while the learner is

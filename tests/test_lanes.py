@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from test_cores import Expert, actor_config, weights
-from test_math import torch_net
+from test_math import mc_q_values, torch_net
 
 from actors.core import ActorCore
 from actors.env import make_env
@@ -18,14 +18,15 @@ from protocol.config import ConfigError, load_config
 from protocol.messages import TransitionChunk
 
 
-def test_the_batched_pass_equals_one_pass_per_observation_on_the_same_rng_stream():
-    net = NumpyQNetwork(torch_net(8, 4, [32, 16], 0.3, seed=2).export(), 0.3)
+@pytest.mark.parametrize("hidden", [[32, 16], [15]], ids=["even", "odd-widths"])
+def test_the_batched_pass_equals_one_pass_per_observation_on_the_same_rng_stream(hidden):
+    net = NumpyQNetwork(torch_net(8, 4, hidden, 0.3, seed=2).export(), 0.3)
     obs = np.random.default_rng(5).normal(size=(7, 8)).astype(np.float32)
     q_det, q_mc = net.mc_q_values_batch(obs, 10, np.random.default_rng(11))
     assert q_det.shape == (7, 4) and q_mc.shape == (7, 10, 4)
     one_by_one = np.random.default_rng(11)
     for i in range(7):
-        det, mc = net.mc_q_values(obs[i], 10, one_by_one)
+        det, mc = mc_q_values(net, obs[i], 10, one_by_one)
         np.testing.assert_allclose(q_det[i], det, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(q_mc[i], mc, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(q_det, net.q_values(obs), rtol=1e-5, atol=1e-6)

@@ -452,6 +452,12 @@ def test_numpy_q_values_use_weights_through_the_wire():
     np.testing.assert_allclose(NumpyQNetwork(msg.params, msg.dropout).q_values(obs), ref, atol=1e-5, rtol=0)
 
 
+def mc_q_values(net: NumpyQNetwork, obs: np.ndarray, passes: int, rng: np.random.Generator):
+    """The batched pass of one observation: Q without dropout (A,) and the M samples (M, A)."""
+    q_det, q_mc = net.mc_q_values_batch(np.asarray(obs)[None], passes, rng)
+    return q_det[0], q_mc[0]
+
+
 def identity_net(d: int, dropout: float) -> NumpyQNetwork:
     eye = np.eye(d, dtype=np.float32)
     return NumpyQNetwork([eye, np.zeros(d, np.float32), eye, np.zeros(d, np.float32)], dropout)
@@ -461,7 +467,7 @@ def test_mc_passes_drop_units_at_rate_p_and_rescale_by_keep():
     p, d, passes = 0.25, 6, 2000
     net = identity_net(d, p)
     x = np.arange(1, d + 1, dtype=np.float32)
-    _, samples = net.mc_q_values(x, passes, np.random.default_rng(0))
+    _, samples = mc_q_values(net, x, passes, np.random.default_rng(0))
     assert samples.shape == (passes, d)
     dropped = samples == 0
     kept_values = np.where(dropped, x / (1 - p), samples)
@@ -473,12 +479,12 @@ def test_mc_q_values_row0_is_the_deterministic_output():
     """Docstring: the first result is "Q(s, ·) with dropout off"; runner.py takes argmax of it."""
     net = identity_net(4, 0.5)
     x = np.array([1.0, 2.0, 3.0, 4.0], np.float32)
-    det, _ = net.mc_q_values(x, 5, np.random.default_rng(0))
+    det, _ = mc_q_values(net, x, 5, np.random.default_rng(0))
     np.testing.assert_allclose(det, net.q_values(x), atol=1e-6)
     rand = torch_net(6, 4, [32, 16], 0.3, seed=9)
     np_net = NumpyQNetwork(rand.export(), 0.3)
     obs = np.random.default_rng(1).normal(size=6).astype(np.float32)
-    det, _ = np_net.mc_q_values(obs, 10, np.random.default_rng(0))
+    det, _ = mc_q_values(np_net, obs, 10, np.random.default_rng(0))
     np.testing.assert_allclose(det, np_net.q_values(obs), atol=1e-5)
 
 
@@ -487,7 +493,7 @@ def test_mc_passes_differ_and_mean_approaches_deterministic():
     np_net = NumpyQNetwork(net.export(), 0.2)
     obs = np.random.default_rng(7).normal(size=6).astype(np.float32)
     passes = 4000
-    _, samples = np_net.mc_q_values(obs, passes, np.random.default_rng(0))
+    _, samples = mc_q_values(np_net, obs, passes, np.random.default_rng(0))
     assert samples.shape == (passes, 4)
     assert np.all(samples.std(axis=0) > 1e-4)
     assert len(np.unique(samples[:, 0])) > passes // 2
@@ -496,7 +502,7 @@ def test_mc_passes_differ_and_mean_approaches_deterministic():
     assert np.all(np.abs(samples.mean(axis=0) - ref) < 5 * sem + 1e-4)
     # and roughly for a deeper network
     deep = NumpyQNetwork(torch_net(6, 4, [64, 64], 0.1, seed=5).export(), 0.1)
-    _, s2 = deep.mc_q_values(obs, passes, np.random.default_rng(1))
+    _, s2 = mc_q_values(deep, obs, passes, np.random.default_rng(1))
     scale = np.abs(deep.q_values(obs)).max() + s2.std(axis=0).max()
     assert np.abs(s2.mean(axis=0) - deep.q_values(obs)).max() < 0.1 * scale
 
@@ -504,13 +510,13 @@ def test_mc_passes_differ_and_mean_approaches_deterministic():
 def test_mc_passes_are_reproducible_per_rng_and_zero_dropout_is_deterministic():
     np_net = NumpyQNetwork(torch_net(6, 4, [16, 16], 0.2, seed=1).export(), 0.2)
     obs = np.ones(6, np.float32)
-    _, a = np_net.mc_q_values(obs, 8, np.random.default_rng(42))
-    _, b = np_net.mc_q_values(obs, 8, np.random.default_rng(42))
-    _, c = np_net.mc_q_values(obs, 8, np.random.default_rng(43))
+    _, a = mc_q_values(np_net, obs, 8, np.random.default_rng(42))
+    _, b = mc_q_values(np_net, obs, 8, np.random.default_rng(42))
+    _, c = mc_q_values(np_net, obs, 8, np.random.default_rng(43))
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
     zero = NumpyQNetwork(torch_net(6, 4, [16, 16], 0.2, seed=1).export(), 0.0)
-    det, s = zero.mc_q_values(obs, 8, np.random.default_rng(0))
+    det, s = mc_q_values(zero, obs, 8, np.random.default_rng(0))
     np.testing.assert_allclose(s, np.broadcast_to(zero.q_values(obs), s.shape), atol=1e-6)
     np.testing.assert_allclose(det, zero.q_values(obs), atol=1e-6)
 
