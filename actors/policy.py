@@ -61,14 +61,14 @@ class NumpyQNetwork:
         total = sum(self.widths)
         words = total + total % 2
         draws = np.frombuffer(rng.bytes(2 * n * rows * words), np.uint16).reshape(n, rows, words)
-        kept = draws[:, 1:, :total] < self.keep_below
+        scale = (draws[:, :, :total] < self.keep_below).astype(np.float32)
+        scale[:, 0] = np.float32(self.keep)
+        scale = scale.reshape(n * rows, total)
         x = np.repeat(obs[:, None, :], rows, axis=1).reshape(n * rows, -1)
         start = 0
         for w, (_, b), width in zip(self.mc_weights, self.layers, self.widths):
-            x = np.maximum(x @ w + b, 0.0).reshape(n, rows, width)
-            x[:, 1:] *= kept[:, :, start:start + width]
-            x[:, 0] *= np.float32(self.keep)
-            x = x.reshape(n * rows, width)
+            x = np.maximum(x @ w + b, 0.0)
+            x *= scale[:, start:start + width]
             start += width
         out = (x @ self.mc_weights[-1] + self.layers[-1][1]).reshape(n, rows, self.n_actions)
         return out[:, 0], out[:, 1:]

@@ -18,11 +18,13 @@ def decision_uncertainties(q_samples: np.ndarray, actions: np.ndarray, scalar: s
     Variances are the population form (1/M), exactly as eq. 1a/1b average over the M passes.
     """
     q = np.asarray(q_samples, np.float64)
+    passes = q.shape[1]
     if scalar == "chosen":
         column = q[np.arange(q.shape[0]), :, np.asarray(actions)]
-        value = np.mean(column * column, axis=1) - np.mean(column, axis=1) ** 2
+        value = np.add.reduce(column * column, axis=1) / passes - (np.add.reduce(column, axis=1) / passes) ** 2
     elif scalar == "mean":
-        value = np.mean(np.mean(q * q, axis=1) - np.mean(q, axis=1) ** 2, axis=1)
+        per_action = np.add.reduce(q * q, axis=1) / passes - (np.add.reduce(q, axis=1) / passes) ** 2
+        value = np.add.reduce(per_action, axis=1) / q.shape[2]
     else:
         raise ValueError(f"unknown uncertainty scalar {scalar!r}")
     return np.maximum(value, 0.0) + tau_inv
