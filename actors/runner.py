@@ -161,7 +161,7 @@ class TrainingActor:
             resumed = lane.start()
             if resumed is not None:
                 log.info("%s", resumed)
-        self.masks = self.lanes[0].core.rng.spawn(1)[0]
+        masks = self.lanes[0].core.rng.spawn(1)[0]
         inbound = self.node.inbound
         next_report = time.monotonic()
         while not self.stop.is_set() and not inbound.stop.is_set():
@@ -169,12 +169,11 @@ class TrainingActor:
             if not active:
                 break
             self._apply_weights()
-            stepped = step_ready(active, self.masks, self._may_step)
+            stepped = step_ready(active, masks, self._may_step)
             if not stepped and not self._wait_credit(active):
                 break
-            for lane in active:
-                if lane not in stepped:
-                    lane.outbox.flush()
+            for lane in set(active).difference(stepped):
+                lane.outbox.flush()
             if time.monotonic() >= next_report:
                 next_report = time.monotonic() + self.cfg.transport.metrics_every_s
                 self._report()

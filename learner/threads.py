@@ -25,7 +25,8 @@ def learner_threads(requested: int, actors: int, cores: int | None = None,
     own by the local actors, the services and the work already running, 1 otherwise.
 
     The rate limiter ties the actors' combined pace to the learner's, so an actor process uses well
-    under a core (≈ 10 % of one at 300 updates/s); each is counted as ``ACTOR_CORE_SHARE`` and the
+    under a core (≈ 10 % of one at 300 updates/s); each logical actor (``actors``: every env of every
+    actor process) is counted as ``ACTOR_CORE_SHARE``, which errs towards one thread, and the
     router, expert and evaluator together as ``SERVICES_CORE_SHARE``. A whole core, because the
     stakes are lopsided: on a free core the second thread gained 17-47 %, but with the other core
     busy the update's parallel regions wait for a descheduled thread and the learner fell from
