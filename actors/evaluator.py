@@ -55,7 +55,7 @@ class EvaluationActor:
         """With ``journal`` (a directory) the result awaiting its acknowledgement is kept in
         ``evaluator.pending`` there, and a restarted evaluator delivers it first."""
         self.cfg, self.session, self.keys, self.stop = cfg, session, keys, stop
-        self.node = ActorNode(session, keys, None, "evaluator")
+        self.node = ActorNode(session, keys, "evaluator")
         self.sender = ResultSender(session, keys, cfg.transport.resend_after_s,
                                    journal / "evaluator.pending" if journal is not None else None, stop, self._halted)
         self.env = make_env(cfg.run.env_id)

@@ -8,6 +8,7 @@ from pathlib import Path
 import zenoh
 
 from actors.evaluator import EvaluationActor
+from actors.policy import one_blas_thread
 from actors.runner import TrainingActor
 from protocol.config import Config
 from protocol.keys import Keys
@@ -16,14 +17,14 @@ from protocol.transport import session_config, stop_on_signals
 log = logging.getLogger(__name__)
 
 
-def main(cfg: Config, run_id: str, connect: list[str], actor_id: int, evaluate: bool = False,
+def main(cfg: Config, run_id: str, connect: list[str], process: int, evaluate: bool = False,
          zenoh_config: str | None = None, journal: str | None = None) -> int:
     stop = stop_on_signals()
     keys = Keys(run_id)
-    with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
+    with one_blas_thread(), zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
         journal_dir = Path(journal) if journal else None
         actor = (EvaluationActor(cfg, session, keys, stop, journal_dir) if evaluate else
-                 TrainingActor(cfg, session, keys, actor_id, stop, journal_dir))
+                 TrainingActor(cfg, session, keys, process, stop, journal_dir))
         try:
             actor.run()
         finally:
