@@ -9,12 +9,12 @@ from test_cores import Expert, actor_config, weights
 from test_math import mc_q_values, torch_net
 
 from actors.core import ActorCore
-from actors.env import make_env
 from actors.lanes import Lane, budget_steps, step_ready
 from actors.outbox import Outbox
 from actors.policy import NumpyQNetwork
 from protocol.codec import decode
 from protocol.config import ConfigError, load_config
+from protocol.envs import make_env
 from protocol.messages import TransitionChunk
 
 

@@ -97,10 +97,11 @@ def test_a_person_at_the_page_guides_a_real_run(tmp_path, endpoint, run_id):
     assert re.fullmatch(r"2{5,}0*2+0*", actions), actions
 
     stats = json.loads((run_dir / "expert" / "0.stats.json").read_text())
-    # Each takeover ended by a rule: once by b < λ, and by the lease when the page closed. On a loaded
-    # machine a heartbeat can slip past the lease mid-flight too; ArrowUp still held then takes over again.
+    # Each takeover ended by a rule: by b < λ after the first flight, and by the lease when the page closed.
+    # On a loaded machine a heartbeat can slip past the lease mid-flight, and ArrowUp still held then takes
+    # over again; that flight may end by b < λ too. Never by a release: the page never sent one.
     ends = {k: v for k, v in stats.items() if k.startswith("ended_")}
-    assert stats["ended_b_below_lambda"] == 1 and stats["ended_lease"] >= 1 and ends.get("ended_released", 0) == 0
+    assert stats["ended_b_below_lambda"] >= 1 and stats["ended_lease"] >= 1 and ends.get("ended_released", 0) == 0
     assert stats["takeovers"] == sum(ends.values()) >= 2
 
     summary = json.loads((run_dir / "summary.json").read_text())
