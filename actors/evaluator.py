@@ -21,7 +21,7 @@ from actors.eval_delivery import ResultSender
 from actors.node import ActorNode
 from actors.policy import NumpyQNetwork
 from protocol.config import Config
-from protocol.envs import OUTCOMES, make_env, outcome_rule, solve_threshold
+from protocol.envs import OUTCOMES, facts, make_env, outcome_rule, solve_threshold
 from protocol.keys import Keys
 from protocol.messages import EvalResult, PolicyWeights
 
@@ -67,7 +67,7 @@ class EvaluationActor:
     def _evaluate(self, weights: PolicyWeights, episodes: int) -> EvalResult | None:
         """Play one evaluation and deliver it; None if shut down before it was complete."""
         policy = NumpyQNetwork(weights.params, weights.dropout)
-        if (policy.obs_dim, policy.n_actions) != (self.env.observation_space.shape[0], self.env.action_space.n):
+        if (policy.obs_dim, policy.n_actions) != facts(self.env)[:2]:
             raise ValueError(f"weights for {policy.obs_dim}→{policy.n_actions} do not fit {self.cfg.run.env_id}")
         log.info("eval v%d @%d env steps: playing %d episodes", weights.version, weights.env_steps, episodes)
         returns, counts = play_greedy(self.env, policy, episodes, self.seed + 10_000 * self.evals, self.outcome,

@@ -33,7 +33,7 @@ from actors.outbox import Outbox
 from actors.policy import NumpyQNetwork
 from protocol.codec import encode
 from protocol.config import Config
-from protocol.envs import make_env
+from protocol.envs import facts, make_env
 from protocol.keys import Keys
 from protocol.messages import Metrics
 from protocol.transport import wait_alive
@@ -78,7 +78,7 @@ class TrainingActor:
         cfg, session, keys = self.cfg, self.session, self.keys
         human = cfg.method.uses_expert and cfg.expert.backend == "human"
         env = make_env(cfg.run.env_id, render_mode=operator_render_mode(cfg.run.env_id, human))
-        obs_dim, n_actions = int(env.observation_space.shape[0]), int(env.action_space.n)
+        obs_dim, n_actions, _ = facts(env)
         expert = (ExpertClient(session, keys.expert_act, cfg.control.query_timeout_s, n_actions)
                   if cfg.method.uses_expert else None)
         core = ActorCore(cfg, actor_id, obs_dim, n_actions, expert.ask if expert else None)

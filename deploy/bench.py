@@ -48,7 +48,7 @@ from learner.threads import usable_cores
 from learner.weighting import UdwerWeighting
 from protocol.codec import decode, encode
 from protocol.config import Config, load_config
-from protocol.envs import make_env
+from protocol.envs import facts, make_env
 from protocol.keys import Keys
 from protocol.messages import Credits, InterventionRequest, PolicyWeights, TransitionChunk
 from protocol.records import read_json_lines
@@ -374,7 +374,7 @@ def actor_steps_per_s(env_id: str, steps: int, envs: int) -> float:
     cfg = load_config(None, [f'run.env_id="{env_id}"', 'run.algo="ddqn"', f"actor.envs={envs}",
                              f"run.steps={100 * steps * envs}"])
     probe = make_env(env_id)
-    obs_dim, n_actions = int(probe.observation_space.shape[0]), int(probe.action_space.n)
+    obs_dim, n_actions, _ = facts(probe)
     probe.close()
     policy = NumpyQNetwork(DDQN.from_config(cfg, obs_dim, n_actions).online.export(), cfg.network.dropout)
     keys = Keys(f"bench-{os.getpid()}")

@@ -17,7 +17,7 @@ from actors.policy import NumpyQNetwork
 from expert_service.backends import make_expert
 from learner.core import LearnerCore
 from protocol.config import Config
-from protocol.envs import make_env
+from protocol.envs import facts, make_env
 from protocol.messages import InterventionReply, InterventionRequest, chunk_of
 
 
@@ -39,7 +39,7 @@ class InProcessRun:
         torch.set_num_threads(1)
         self.cfg = cfg
         self.env = make_env(cfg.run.env_id)
-        obs_dim, n_actions = int(self.env.observation_space.shape[0]), int(self.env.action_space.n)
+        obs_dim, n_actions, _ = facts(self.env)
         self.learner = LearnerCore(cfg, obs_dim, n_actions)
         self.actor = ActorCore(cfg, 0, obs_dim, n_actions, local_expert(cfg) if cfg.method.uses_expert else None)
         self.actor.set_weights(self.learner.weights())
