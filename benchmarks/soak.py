@@ -1,10 +1,12 @@
 """Soak: a long ``udwer run`` with a process killed (SIGKILL) every few minutes; memory, losses, duplicates.
 
-    .venv/bin/python benchmarks/soak.py --minutes 60 --fault-every 180 --out /tmp/soak
+    .venv/bin/python benchmarks/soak.py --minutes 60 --fault-every 180 --out /tmp/soak [--actors 2]
+        [--faults actor,learner,expert,evaluator,router]
 
-Faults cycle through: a training actor, the learner, the expert, the evaluator, the router. Every 10 s
-the resident memory of each process is sampled (``soak.jsonl``, plotted in ``soak.png``). At the end the
-run is interrupted (SIGINT) and the books are closed independently of the learner's own counters:
+Faults cycle through the roles of ``--faults`` (all by default): training actor 0, the learner, the expert,
+the evaluator, the router. Every 10 s the resident memory of each process is sampled (``soak.jsonl``,
+plotted in ``soak.png``). At the end the run is interrupted (SIGINT) and the books are closed independently
+of the learner's own counters:
 
 - duplicated: rows of the learner's last checkpoint (written on SIGINT) equal to another row;
 - lost: env steps the actors took (their journals) minus rows the learner stored minus rows still held
@@ -130,10 +132,14 @@ def main() -> int:
     parser.add_argument("--fault-every", type=float, default=180.0, help="seconds between injected faults")
     parser.add_argument("--out", type=Path, default=Path("/tmp/udwer-soak"))
     parser.add_argument("--buffer", type=int, default=50_000, help="learner.buffer_size (small: the ring wraps)")
+    parser.add_argument("--actors", type=int, default=2)
+    parser.add_argument("--faults", default=",".join(role for role, _ in FAULTS),
+                        help="comma-separated roles to kill in turn")
     args = parser.parse_args()
+    faulted = [(role, ident) for role, ident in FAULTS if role in args.faults.split(",")]
     run_dir = args.out / "run"
     args.out.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "deploy.cli", "run", "--actors", "2", "--steps", "100000000", "--listen",
+    cmd = [sys.executable, "-m", "deploy.cli", "run", "--actors", str(args.actors), "--steps", "100000000", "--listen",
            free_endpoint(), "--run-id", f"soak-{uuid.uuid4().hex[:8]}", "--run-dir", str(run_dir), "--overwrite",
            "--no-progress", "--set", f"learner.buffer_size={args.buffer}", "--set", "learner.checkpoint_every=2000",
            "--set", "eval.every_steps=20000", "--set", "eval.episodes=10", "--set", "eval.screen_episodes=3",
@@ -155,7 +161,7 @@ def main() -> int:
                     fh.write(json.dumps(sample) + "\n")
                 next_sample = now + 10
             if now >= next_fault:
-                role, ident = FAULTS[k % len(FAULTS)]
+                role, ident = faulted[k % len(faulted)]
                 k += 1
                 (record,) = [r for r in processes(run_dir) if r["role"] == role and r["id"] == ident]
                 os.kill(record["pid"], signal.SIGKILL)
