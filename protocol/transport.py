@@ -34,10 +34,19 @@ def session_config(
     listen: list[str] | tuple[str, ...] = (),
     config_file: str | None = None,
 ) -> zenoh.Config:
-    """A Zenoh config: from ``config_file`` if given, then mode/endpoints, multicast scouting off."""
+    """A Zenoh config: from ``config_file`` if given, then mode/endpoints, multicast scouting off and Zenoh's
+    shared-memory transport off.
+
+    With shared memory on (eclipse-zenoh's default), a process that puts a message above 3 kB to a local peer
+    copies it into a 16 MB pool of its own, and every receiver and the router map that pool, locked, until
+    they exit: each new publishing process (a restarted learner or actor) cost every subscriber and the router
+    about 19 MB for good, without bound (``benchmarks/zenoh_publisher_memory.py``). Over loopback TCP the
+    memory stays flat across restarts. A config file cannot turn it back on.
+    """
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
         conf.insert_json5("connect/timeout_ms", "-1" if mode == "client" else "0")
