@@ -15,7 +15,8 @@ anonymous mappings; ``shm``: shared-memory segments, ``/dev/shm`` and memfd; ``f
 ``--publisher process`` starts a new process per round, ended with ``--end`` (SIGKILL or SIGTERM);
 ``session`` opens a new session per round in one long-lived publishing process and closes it.
 ``--zenoh`` inserts a key into every session's config (router, subscriber, publishers) after udwer's own
-options, e.g. ``--zenoh transport/shared_memory/enabled=true``. ``--trim`` calls glibc's
+options: udwer's sessions have Zenoh's shared memory off, and ``--zenoh transport/shared_memory/enabled=true``
+brings back the step of ~19 MB per publishing process (docs/RELIABILITY.md). ``--trim`` calls glibc's
 ``malloc_trim(0)`` in the subscriber after each round and prints its resident memory after that too.
 Environment variables (``MALLOC_ARENA_MAX``, ``LD_PRELOAD``...) reach every process.
 
