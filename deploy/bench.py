@@ -142,14 +142,17 @@ def flop_per_row(sizes: list[int]) -> int:
 
 
 def gemm_flop_rate(sizes: list[int], rows: int, budget_s: float) -> float:
-    """FLOP/s of exactly the GEMMs one update runs, back to back on preallocated tensors."""
+    """FLOP/s of exactly the GEMMs one update runs, back to back on preallocated tensors, in the faster
+    of two layouts: nn.Linear's (x·Wᵀ, gᵀ·x, g·W) and the update's blocks ([x, 1]·A, [x, 1]ᵀ·g, g·A[:-1]ᵀ,
+    ``learner.fastnet.BlockLayout``). FLOPs are counted without the bias column."""
     layers = list(zip(sizes, sizes[1:]))
-    acts = [torch.randn(rows, n) for n in sizes]
-    weights = [torch.randn(n_out, n_in) for n_in, n_out in layers]
-    grads = [torch.empty(n_out, n_in) for n_in, n_out in layers]
-    outs = [torch.empty(rows, n) for n in sizes]
+    acts, outs = [torch.randn(rows, n) for n in sizes], [torch.empty(rows, n) for n in sizes]
+    weights, grads = [torch.randn(n_out, n_in) for n_in, n_out in layers], [torch.empty(n_out, n_in) for n_in, n_out in layers]
+    wide_acts, wide_outs = [torch.randn(rows, n + 1) for n in sizes], [torch.empty(rows, n + 1) for n in sizes]
+    blocks, block_grads = ([torch.randn(n_in + 1, n_out) for n_in, n_out in layers],
+                           [torch.empty(n_in + 1, n_out) for n_in, n_out in layers])
 
-    def gemms() -> int:
+    def linear_gemms() -> int:
         for _ in range(3):
             for i, w in enumerate(weights):
                 torch.mm(acts[i], w.T, out=outs[i + 1])
@@ -159,7 +162,17 @@ def gemm_flop_rate(sizes: list[int], rows: int, budget_s: float) -> float:
                 torch.mm(acts[i + 1], w, out=outs[i])
         return 1
 
-    return rate(gemms, budget_s) * flop_per_row(sizes) * rows
+    def block_gemms() -> int:
+        for _ in range(3):
+            for i, a in enumerate(blocks):
+                torch.mm(wide_acts[i], a, out=wide_outs[i + 1][:, :-1])
+        for i, a in enumerate(blocks):
+            torch.mm(wide_acts[i].T, wide_acts[i + 1][:, :-1], out=block_grads[i])
+            if i:
+                torch.mm(wide_acts[i + 1][:, :-1], a[:-1].T, out=wide_outs[i][:, :-1])
+        return 1
+
+    return max(rate(linear_gemms, budget_s), rate(block_gemms, budget_s)) * flop_per_row(sizes) * rows
 
 
 def learner_rates(cfg: Config, replay: ReplayBuffer, batch: int, sz: Sizes) -> dict[str, float]:

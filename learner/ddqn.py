@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from learner.fastnet import DropoutMasks, FastQ, FlatAdam, flatten_parameters
+from learner.fastnet import BlockLayout, DropoutMasks, FastQ, FlatAdam
 from learner.network import QNetwork
 from learner.replay import Batch
 from protocol.config import Config
@@ -155,69 +155,71 @@ class DDQN(_DDQNBase):
         torch.set_flush_denormal(True)
         hidden = [layer.out_features for layer in self.online.body if isinstance(layer, nn.Linear)][:-1]
         self.masks = DropoutMasks(self.dropout, hidden, self.seed)
-        self.online_flat = flatten_parameters(self.online)
-        self.target_flat = flatten_parameters(self.target)
-        self.optimizer = FlatAdam(self.online_flat, self.grad_clip)
-        self.fast_online = FastQ(self._layers(self.online), self.masks.scale)
-        self.fast_target = FastQ(self._layers(self.target), self.masks.scale)
-        grads = [self.optimizer.grad[a:b].view_as(p) for p, a, b in self._spans(self.online)]
-        self.grads = list(zip(grads[::2], grads[1::2]))
-        self._one_hot: dict[int, torch.Tensor] = {}
+        self.layout = BlockLayout(self.online)
+        self.online_flat = self.layout.params
+        self.target_flat = BlockLayout(self.target).params
+        self.optimizer = FlatAdam(self.layout, self.grad_clip)
+        self.fast_online = FastQ(self.layout.blocks(self.online_flat), self.masks.scale)
+        self.fast_target = FastQ(self.layout.blocks(self.target_flat), self.masks.scale)
+        self.grads = self.layout.blocks(self.optimizer.grad)
+        self._row_index: dict[int, np.ndarray] = {}
+        self._grad_q_buffers: dict[int, np.ndarray] = {}
 
-    @staticmethod
-    def _spans(net: QNetwork) -> list[tuple[torch.Tensor, int, int]]:
-        params = list(net.parameters())
-        ends = np.cumsum([p.numel() for p in params])
-        return [(p, int(e - p.numel()), int(e)) for p, e in zip(params, ends)]
-
-    @staticmethod
-    def _layers(net: QNetwork) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        return [(m.weight.detach(), m.bias.detach()) for m in net.body if isinstance(m, nn.Linear)]
-
-    def gradient(self, batch: Batch) -> tuple[dict[str, float], torch.Tensor, torch.Tensor, torch.Tensor]:
+    def gradient(self, batch: Batch) -> tuple[dict[str, float], np.ndarray, np.ndarray, np.ndarray]:
         """∂L/∂θ of eq. 6 (plus the margin term) into ``self.optimizer.grad``, before clipping.
 
         Returns (stats, y, Q(s_i, a_i), Q(s_i, agent_action_i)). With δ = Q(s_i, a_i) − y_i and
         c_i = ω_i·N / B, ∂L/∂Q(s_i, a_i) = c_i·ℓ'(δ_i) (Huber: clip(δ, −1, 1); mse: 2δ); the margin
-        term adds m·c_i·h_i at argmax_a [Q(s_i, a) + l(a_i, a)] and −m·c_i·h_i at a_i.
+        term adds m·c_i·h_i at argmax_a [Q(s_i, a) + l(a_i, a)] and −m·c_i·h_i at a_i. The networks run
+        in torch; this per-row algebra on (B,) and (B, |A|) arrays runs in numpy, where a call costs less.
         """
         rows = len(batch.action)
-        action = torch.from_numpy(batch.action)[:, None]
-        weight = torch.from_numpy(batch.weight / np.float32(rows))
+        at = self._row_starts(rows, self.fast_online.blocks[-1].shape[1])
+        weight = batch.weight / np.float32(rows)
         next_obs = torch.from_numpy(batch.next_obs)
-        next_action = self.fast_online.q_values(next_obs).argmax(dim=1, keepdim=True)
-        bootstrap = torch.from_numpy(np.where(batch.terminated, np.float32(0.0), batch.discount))
-        y = torch.addcmul(torch.from_numpy(batch.reward), bootstrap,
-                          self.fast_target.q_values(next_obs).gather(1, next_action).squeeze(1))
-        q_all = self.fast_online.train_forward(torch.from_numpy(batch.obs), self.masks.draw(rows))
-        q = q_all.gather(1, action).squeeze(1)
+        next_action = at + self.fast_online.q_values(next_obs).numpy().argmax(axis=1)
+        bootstrap = np.where(batch.terminated, np.float32(0.0), batch.discount)
+        y = batch.reward + bootstrap * self.fast_target.q_values(next_obs).numpy().ravel()[next_action]
+        q_all = self.fast_online.train_forward(torch.from_numpy(batch.obs), self.masks.draw(rows)).numpy()
+        taken = at + batch.action
+        q = q_all.ravel()[taken]
         delta = q - y
         if self.huber:
-            slope = delta.clamp(-1.0, 1.0)
-            loss = torch.dot(weight, slope * (delta - 0.5 * slope))
+            slope = np.clip(delta, -1.0, 1.0)
+            loss = float(weight @ (slope * (delta - 0.5 * slope)))
         else:
             slope = 2.0 * delta
-            loss = torch.dot(weight, delta * delta)
-        if rows not in self._one_hot:
-            self._one_hot[rows] = torch.empty(rows, q_all.shape[1])
-        one_hot = self._one_hot[rows].zero_().scatter_(1, action, 1.0)
-        coef = weight * slope
+            loss = float(weight @ (delta * delta))
+        grad_q = self._grad_q(rows, q_all.shape[1])
+        grad_q.fill(0.0)
+        grad_q.ravel()[taken] = weight * slope
         stats = {}
         if self.margin_weight > 0 and batch.expert.any():
-            expert_weight = weight * torch.from_numpy(batch.expert)
-            best, best_action = torch.add(q_all, one_hot, alpha=-self.margin).add_(self.margin).max(dim=1)
-            imitation = torch.dot(expert_weight, best - q)
-            loss = loss + self.margin_weight * imitation
-            stats["margin_loss"] = float(imitation)
-            expert_weight.mul_(self.margin_weight)
-            grad_q = one_hot * (coef - expert_weight)[:, None]
-            grad_q.scatter_add_(1, best_action[:, None], expert_weight[:, None])
-        else:
-            grad_q = one_hot * coef[:, None]
-        agent_q = q_all.gather(1, torch.from_numpy(batch.agent_action)[:, None]).squeeze(1)
-        self.fast_online.backward(grad_q, self.grads)
-        stats.update(loss=float(loss), q_mean=float(q.mean()))
+            expert_weight = weight * batch.expert
+            shifted = q_all + np.float32(self.margin)
+            shifted.ravel()[taken] = q
+            best = at + shifted.argmax(axis=1)
+            imitation = float(expert_weight @ (shifted.ravel()[best] - q))
+            loss += self.margin_weight * imitation
+            stats["margin_loss"] = imitation
+            expert_weight *= np.float32(self.margin_weight)
+            grad_q.ravel()[taken] -= expert_weight
+            grad_q.ravel()[best] += expert_weight
+        agent_q = q_all.ravel()[at + batch.agent_action]
+        self.fast_online.backward(torch.from_numpy(grad_q), self.grads)
+        stats.update(loss=loss, q_mean=float(q.sum()) / rows)
         return stats, y, q, agent_q
+
+    def _row_starts(self, rows: int, actions: int) -> np.ndarray:
+        """Where each row of a C-ordered (rows, actions) array starts in its ravel."""
+        if rows not in self._row_index:
+            self._row_index[rows] = np.arange(0, rows * actions, actions)
+        return self._row_index[rows]
+
+    def _grad_q(self, rows: int, actions: int) -> np.ndarray:
+        if rows not in self._grad_q_buffers:
+            self._grad_q_buffers[rows] = np.empty((rows, actions), np.float32)
+        return self._grad_q_buffers[rows]
 
     def update(self, batch: Batch) -> UpdateResult:
         """One step; returns stats, |δ_i| and Q(s_i, a_i) − Q(s_i, agent_action_i) for priorities."""
@@ -226,7 +228,7 @@ class DDQN(_DDQNBase):
         self.updates += 1
         if self.updates % self.target_update_every == 0:
             self.target_flat.copy_(self.online_flat)
-        return UpdateResult(stats, (y - q).abs_().numpy(), (q - agent_q).numpy())
+        return UpdateResult(stats, np.abs(y - q), q - agent_q)
 
     def state_dict(self) -> dict:
         return {"online": self.online.state_dict(), "target": self.target.state_dict(),

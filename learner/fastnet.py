@@ -1,5 +1,6 @@
 """The Q-network's training step written out by hand on preallocated buffers: dropout masks, forward,
-backward into one flat gradient, grad-norm clipping and Adam over one flat parameter tensor.
+backward into one flat gradient, grad-norm clipping and Adam over one flat parameter tensor laid out so
+that each layer, bias included, is one row-major GEMM.
 
 Autograd, ``nn.Dropout``, ``clip_grad_norm_`` and ``torch.optim.Adam`` dispatch about 60 small ops and
 as many Python calls per update; at batch 128 that overhead costs more than the matmuls. The maths is
@@ -29,7 +30,7 @@ class DropoutMasks:
         self.scale = MASK_LEVELS / self.threshold
         self.widths = widths
         self.bits = np.random.SFC64(seed)
-        self._keep: dict[int, tuple[np.ndarray, torch.Tensor, list[torch.Tensor]]] = {}
+        self._keep: dict[int, tuple[np.ndarray, list[torch.Tensor]]] = {}
 
     def state_dict(self) -> dict:
         """The generator's position as plain ints (a checkpoint loads with ``weights_only=True``)."""
@@ -44,102 +45,149 @@ class DropoutMasks:
     def draw(self, rows: int) -> list[torch.Tensor]:
         """Keep masks of 0.0 and 1.0 (unscaled), (rows, width) per hidden layer; overwritten by the next draw."""
         if rows not in self._keep:
-            kept = np.empty(rows * sum(self.widths), bool)
-            masks = torch.empty(len(kept))
+            masks = torch.empty(rows * sum(self.widths))
             bounds = np.cumsum([0, *self.widths]) * rows
-            self._keep[rows] = kept, masks, [masks[a:b].view(rows, -1) for a, b in zip(bounds, bounds[1:])]
-        kept, masks, views = self._keep[rows]
+            self._keep[rows] = masks.numpy(), [masks[a:b].view(rows, -1) for a, b in zip(bounds, bounds[1:])]
+        kept, views = self._keep[rows]
         words = self.bits.random_raw(-(-len(kept) // 4))
-        np.less(words.view(np.uint16)[: len(kept)], self.threshold, out=kept)
-        masks.copy_(torch.from_numpy(kept))
+        np.less(words.view(np.uint16)[: len(kept)], self.threshold, out=kept, casting="unsafe")
         return views
 
 
-def flatten_parameters(module: nn.Module) -> torch.Tensor:
-    """Move every parameter of ``module`` into one contiguous tensor (the parameters become views of it)."""
-    params = list(module.parameters())
-    flat = torch.cat([p.detach().reshape(-1) for p in params])
-    offset = 0
-    for p in params:
-        p.data = flat[offset: offset + p.numel()].view_as(p)
-        offset += p.numel()
-    return flat
+class BlockLayout:
+    """Every ``nn.Linear`` of a network in one flat tensor, layer i as a block A_i = [W_iᵀ; b_i] of shape
+    (in + 1, out): x·W_iᵀ + b_i = [x, 1]·A_i, one GEMM with the bias inside, both operands row-major.
+
+    The module's parameters become views of the blocks (weight = A[:in].T, bias = A[in]), so torch code,
+    ``state_dict`` and the export still see ordinary Linear layers. :meth:`canonical` gives any tensor of
+    this layout in the order ``module.parameters()`` concatenates (what checkpoints store).
+    """
+
+    def __init__(self, module: nn.Module) -> None:
+        linears = [m for m in module.modules() if isinstance(m, nn.Linear)]
+        self.shapes = [(m.in_features + 1, m.out_features) for m in linears]
+        self.ends = np.cumsum([rows * cols for rows, cols in self.shapes]).tolist()
+        self.params = torch.empty(self.ends[-1])
+        for m, block in zip(linears, self.blocks(self.params)):
+            block[:-1].copy_(m.weight.detach().T)
+            block[-1].copy_(m.bias.detach())
+            m.weight.data, m.bias.data = block[:-1].T, block[-1]
+
+    def blocks(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        """The (in + 1, out) blocks of ``flat``, a tensor of this layout."""
+        return [flat[end - rows * cols: end].view(rows, cols) for (rows, cols), end in zip(self.shapes, self.ends)]
+
+    def canonical(self, flat: torch.Tensor) -> torch.Tensor:
+        """``flat`` as W_1 (out, in), b_1, W_2, b_2, ... each row-major, concatenated: a new tensor."""
+        return torch.cat([part.reshape(-1) for block in self.blocks(flat) for part in (block[:-1].T, block[-1])])
+
+    def load_canonical(self, flat: torch.Tensor, canonical: torch.Tensor) -> None:
+        """Write ``canonical`` (:meth:`canonical`'s order) into ``flat`` (this layout)."""
+        offset = 0
+        for block in self.blocks(flat):
+            for part in (block[:-1].T, block[-1]):
+                part.copy_(canonical[offset: offset + part.numel()].view_as(part))
+                offset += part.numel()
 
 
 class FastQ:
-    """Forward and backward of ``QNetwork`` (Linear → ReLU → Dropout per hidden layer, linear head).
+    """Forward and backward of ``QNetwork`` (Linear → ReLU → Dropout per hidden layer, linear head) on
+    the blocks of a :class:`BlockLayout`.
 
-    ``layers`` are the network's (weight (out, in), bias) pairs. :meth:`train_forward` keeps what
-    :meth:`backward` needs. A hidden activation is stored unscaled, a = ReLU(z)·keep, and the dropout
-    scale 1/q rides on the next matmul's ``alpha``; a > 0 exactly where the unit passed both the ReLU
-    and the mask, which is where the backward lets the gradient through.
+    Each layer's input lives in a preallocated (rows, in + 1) buffer whose last column is the constant
+    that multiplies the bias row. A hidden activation is stored unscaled, a = ReLU(z)·keep, and the
+    dropout scale 1/q rides on the next GEMM's ``alpha``; that layer's constant column is q, so the
+    bias comes out unscaled. a > 0 exactly where the unit passed both the ReLU and the mask, which is
+    where the backward lets the gradient through.
     """
 
-    def __init__(self, layers: list[tuple[torch.Tensor, torch.Tensor]], scale: float) -> None:
-        self.layers = [(w, w.T, b) for w, b in layers]
+    def __init__(self, blocks: list[torch.Tensor], scale: float) -> None:
+        self.blocks = blocks
+        self.weights = [block[:-1].T for block in blocks]
         self.scale = scale
-        self._buffers: dict[tuple[str, int], list[torch.Tensor]] = {}
+        self._buffers: dict[tuple[bool, int], _Buffers] = {}
 
-    def _buffer(self, name: str, rows: int) -> list[torch.Tensor]:
-        """One (rows, out) tensor per layer, allocated on first use for each batch size."""
-        key = (name, rows)
+    def _prepared(self, train: bool, rows: int) -> _Buffers:
+        key = (train, rows)
         if key not in self._buffers:
-            self._buffers[key] = [torch.empty(rows, w.shape[0]) for w, _, _ in self.layers]
+            self._buffers[key] = _Buffers(self.blocks, rows, 1.0 / self.scale if train else 1.0)
         return self._buffers[key]
+
+    def _forward(self, obs: torch.Tensor, keep: list[torch.Tensor] | None) -> torch.Tensor:
+        bufs = self._prepared(keep is not None, obs.shape[0])
+        bufs.obs.copy_(obs)
+        alpha = 1.0
+        for i, (block, x, z) in enumerate(zip(self.blocks, bufs.inputs, bufs.outputs)):
+            torch.addmm(z, x, block, beta=0.0, alpha=alpha, out=z)
+            if i < len(self.weights) - 1:
+                z.relu_()
+                if keep is not None:
+                    z.mul_(keep[i])
+                    alpha = self.scale
+        return bufs.outputs[-1]
 
     def q_values(self, obs: torch.Tensor) -> torch.Tensor:
         """Q(s, ·) with dropout off; the result is overwritten by the next call."""
-        x = obs
-        out = self._buffer("eval", obs.shape[0])
-        for (_, w_t, b), z in zip(self.layers[:-1], out):
-            x = torch.addmm(b, x, w_t, out=z).relu_()
-        _, w_t, b = self.layers[-1]
-        return torch.addmm(b, x, w_t, out=out[-1])
+        return self._forward(obs, None)
 
     def train_forward(self, obs: torch.Tensor, keep: list[torch.Tensor]) -> torch.Tensor:
         """Q(s, ·) with dropout on (0/1 masks ``keep``); the result is overwritten by the next call."""
-        acts = self._buffer("train", obs.shape[0])
-        self.inputs = obs
-        x, alpha = obs, 1.0
-        for (_, w_t, b), a, kept in zip(self.layers[:-1], acts, keep):
-            x, alpha = torch.addmm(b, x, w_t, alpha=alpha, out=a).relu_().mul_(kept), self.scale
-        _, w_t, b = self.layers[-1]
-        return torch.addmm(b, x, w_t, alpha=alpha, out=acts[-1])
+        return self._forward(obs, keep)
 
-    def backward(self, grad_q: torch.Tensor, grads: list[tuple[torch.Tensor, torch.Tensor]]) -> None:
-        """∂L/∂θ into ``grads`` (views of the flat gradient) from ∂L/∂Q of the last :meth:`train_forward`."""
-        acts = self._buffer("train", grad_q.shape[0])
+    def backward(self, grad_q: torch.Tensor, grads: list[torch.Tensor]) -> None:
+        """∂L/∂A_i into ``grads`` (the blocks of the flat gradient) from ∂L/∂Q of the last :meth:`train_forward`.
+
+        ∂L/∂A_i = α_i·X_iᵀ·G_i gives the weights' and the bias's gradient in one GEMM (the constant column
+        times α_i is 1); G_(i−1) = α_i·G_i·W_i masked where X_i > 0.
+        """
+        bufs = self._prepared(True, grad_q.shape[0])
         g = grad_q
-        for i in range(len(self.layers) - 1, -1, -1):
-            w = self.layers[i][0]
-            gw, gb = grads[i]
-            x, alpha = (acts[i - 1], self.scale) if i else (self.inputs, 1.0)
-            torch.addmm(gw, g.T, x, beta=0.0, alpha=alpha, out=gw)
-            torch.sum(g, 0, out=gb)
+        for i in range(len(self.blocks) - 1, -1, -1):
+            alpha = self.scale if i else 1.0
+            torch.addmm(grads[i], bufs.inputs_t[i], g, beta=0.0, alpha=alpha, out=grads[i])
             if i:
-                g = torch.ops.aten.threshold_backward(torch.mm(g, w).mul_(self.scale), x, 0.0)
+                g = torch.addmm(bufs.input_grads[i], g, self.weights[i], beta=0.0, alpha=alpha, out=bufs.input_grads[i])
+                torch.ops.aten.threshold_backward.grad_input(g, bufs.outputs[i - 1], 0.0, grad_input=g)
+
+
+class _Buffers:
+    """One batch size's preallocated tensors: each layer's (rows, in + 1) input X_i with its constant
+    column set, the view of X_(i+1) a layer writes (the last layer: the Q-values), X_iᵀ, and ∂L/∂X_i."""
+
+    def __init__(self, blocks: list[torch.Tensor], rows: int, hidden_constant: float) -> None:
+        self.inputs = [torch.empty(rows, block.shape[0]) for block in blocks]
+        for i, x in enumerate(self.inputs):
+            x[:, -1] = hidden_constant if i else 1.0
+        self.obs = self.inputs[0][:, :-1]
+        self.outputs = [x[:, :-1] for x in self.inputs[1:]] + [torch.empty(rows, blocks[-1].shape[1])]
+        self.inputs_t = [x.T for x in self.inputs]
+        self.input_grads = [torch.empty(rows, block.shape[0] - 1) for block in blocks]
 
 
 class FlatAdam:
-    """Adam (Kingma & Ba; ``torch.optim.Adam``'s defaults) on one flat tensor, after clipping the
-    gradient's global L2 norm to ``max_norm`` as ``clip_grad_norm_`` does: g ← g·min(1, c/(‖g‖ + 1e-6)).
+    """Adam (Kingma & Ba; ``torch.optim.Adam``'s defaults) on a :class:`BlockLayout`'s flat parameters,
+    after clipping the gradient's global L2 norm to ``max_norm`` as ``clip_grad_norm_`` does:
+    g ← g·min(1, c/(‖g‖ + 1e-6)).
 
-    The update is torch's fused Adam kernel called once, on the single flat tensor.
+    The update is torch's fused Adam kernel called once, on the single flat tensor. Its state is saved
+    in the layout's canonical order, so a checkpoint does not depend on the layout.
     """
 
-    def __init__(self, params: torch.Tensor, max_norm: float, betas: tuple[float, float] = (0.9, 0.999),
+    def __init__(self, layout: BlockLayout, max_norm: float, betas: tuple[float, float] = (0.9, 0.999),
                  eps: float = 1e-8) -> None:
-        self.params, self.max_norm, self.betas, self.eps = params, max_norm, betas, eps
-        self.grad = torch.zeros_like(params)
-        self.exp_avg = torch.zeros_like(params)
-        self.exp_avg_sq = torch.zeros_like(params)
+        self.layout, self.params = layout, layout.params
+        self.max_norm, self.betas, self.eps = max_norm, betas, eps
+        self.grad = torch.zeros_like(self.params)
+        self.grad_values = self.grad.numpy()
+        self.exp_avg = torch.zeros_like(self.params)
+        self.exp_avg_sq = torch.zeros_like(self.params)
         self.step_count = torch.zeros(())
         self.lr = 0.0
 
     def step(self, lr: float) -> None:
         """Clip the gradient in place, then one Adam step with learning rate ``lr``."""
         self.lr = lr
-        norm = float(torch.linalg.vector_norm(self.grad))
+        norm = float(np.dot(self.grad_values, self.grad_values)) ** 0.5
         if norm + 1e-6 > self.max_norm:
             self.grad.mul_(self.max_norm / (norm + 1e-6))
         self.step_count += 1
@@ -148,10 +196,10 @@ class FlatAdam:
                            amsgrad=False, maximize=False)
 
     def state_dict(self) -> dict:
-        return {"exp_avg": self.exp_avg, "exp_avg_sq": self.exp_avg_sq, "step": self.step_count}
+        return {"exp_avg": self.layout.canonical(self.exp_avg), "exp_avg_sq": self.layout.canonical(self.exp_avg_sq),
+                "step": self.step_count}
 
     def load_state_dict(self, state: dict) -> None:
-        self.exp_avg.copy_(state["exp_avg"])
-        self.exp_avg_sq.copy_(state["exp_avg_sq"])
+        self.layout.load_canonical(self.exp_avg, state["exp_avg"])
+        self.layout.load_canonical(self.exp_avg_sq, state["exp_avg_sq"])
         self.step_count.copy_(state["step"])
-

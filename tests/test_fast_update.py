@@ -85,7 +85,7 @@ def test_hand_written_gradient_equals_autograd(loss: str) -> None:
     want = flat(p.grad for p in reference.online.parameters())
     assert stats == pytest.approx(want_stats, rel=1e-5)
     assert np.abs(want).max() > 1e-2
-    np.testing.assert_allclose(fast.optimizer.grad.numpy(), want, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(fast.layout.canonical(fast.optimizer.grad).numpy(), want, rtol=1e-4, atol=1e-6)
 
 
 def test_masks_keep_units_at_the_dropout_rate_and_average_one() -> None:
@@ -133,3 +133,17 @@ def test_a_checkpoint_restores_the_update_state(tmp_path) -> None:
     before = restored.online.export()
     restored.update(make_batch(rng, 32, expert_share=0.3))
     assert not np.array_equal(before[0], restored.online.export()[0])
+
+
+def test_block_layout_keeps_the_modules_parameters_and_a_canonical_order() -> None:
+    fast, _ = pair("huber", grad_clip=1.0)
+    layout = fast.layout
+    np.testing.assert_array_equal(layout.canonical(layout.params).numpy(), flat(fast.online.parameters()))
+    for block, module in zip(layout.blocks(layout.params), [m for m in fast.online.body if isinstance(m, torch.nn.Linear)]):
+        assert block.shape == (module.in_features + 1, module.out_features)
+        assert module.weight.data_ptr() == block.data_ptr() and module.bias.data_ptr() == block[-1].data_ptr()
+    scratch = torch.zeros_like(layout.params)
+    layout.load_canonical(scratch, layout.canonical(layout.params))
+    np.testing.assert_array_equal(scratch.numpy(), layout.params.numpy())
+    layout.params.mul_(2.0)
+    np.testing.assert_allclose(fast.online.export()[0], 2.0 * layout.blocks(scratch)[0][:-1].numpy())
