@@ -66,7 +66,7 @@ class ReplayBuffer:
         idx, importance = self.sampler.sample_many(self.size, batch_size, count, rng, step)
         expert = self.expert[idx]
         b = self.columns["b"][idx]
-        weight = np.stack([self.weighting.weights(b[j], expert[j]) for j in range(count)]) * importance
+        weight = self.weighting.weights(b, expert) * importance
         fields = {name: column[idx] for name, column in self.columns.items()}
         fields.update(expert=expert, weight=weight, index=idx)
         return [Batch(**{name: value[j] for name, value in fields.items()}) for j in range(count)]

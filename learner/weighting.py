@@ -27,7 +27,7 @@ class Weighting(Protocol):
         """Entries (b, expert) were overwritten."""
 
     def weights(self, b: np.ndarray, expert: np.ndarray) -> np.ndarray:
-        """N · ω_i for the sampled entries."""
+        """N · ω_i for the sampled entries: one batch, or one batch per row of 2-D arrays."""
 
 
 class _Counts:
@@ -52,7 +52,7 @@ class UniformWeighting(_Counts):
         self._count(expert, -1)
 
     def weights(self, b: np.ndarray, expert: np.ndarray) -> np.ndarray:
-        return np.ones(len(b), np.float32)
+        return np.ones(b.shape, np.float32)
 
 
 class Eq5Weighting(_Counts):
@@ -99,7 +99,7 @@ class UdwerWeighting(_Counts):
       H = max(h, n_h/N) · N / n_h; machine entries share the rest in proportion to r_i.
 
     Σ r over D_m has no O(1) update once r is clipped, so the r_i of a batch are normalised by
-    their mean over the batch's machine rows: N·ω_i = r_i / mean_batch(r) · (1 − H·n_h/N) · N / n_m.
+    their mean over the batch's machine rows (each batch its own, when several come as rows): N·ω_i = r_i / mean_batch(r) · (1 − H·n_h/N) · N / n_m.
     Over a uniformly sampled batch the expert rows then carry share max(h, n_h/N) of the weight in
     expectation, and exactly so when the batch is the whole buffer.
     """
@@ -129,8 +129,9 @@ class UdwerWeighting(_Counts):
         bound = math.log(self.clip)
         r = np.exp(np.clip(log_ratio, -bound, bound))
         machine_rows = ~expert
-        if machine_rows.any():
-            r = r / r[machine_rows].mean()
+        n_machine = np.count_nonzero(machine_rows, axis=-1, keepdims=True)
+        machine_sum = np.sum(r, axis=-1, keepdims=True, where=machine_rows)
+        r = r * np.divide(n_machine, machine_sum, out=np.ones_like(machine_sum), where=n_machine > 0)
         machine = r * (1.0 - share) * n / max(self.n_m, 1)
         expert_w = share * n / max(self.n_h, 1)
         return np.where(expert, expert_w, machine).astype(np.float32)

@@ -222,6 +222,19 @@ def test_eq5_lower_uncertainty_gets_more_weight_and_experts_equal():
     assert np.all(np.diff(ws[m][order]) <= 1e-6 * ws[m].max())   # non-increasing in b
 
 
+@pytest.mark.parametrize("weighting", [UdwerWeighting(0.5, 2.0, 0.3), Eq5Weighting(), UniformWeighting()])
+def test_weights_of_batches_as_rows_equal_each_batch_alone(weighting):
+    rng = np.random.default_rng(4)
+    weighting.insert(rng.random(500).astype(np.float32) + 1e-3, rng.random(500) < 0.1)
+    b = rng.random((5, 32)).astype(np.float32) + 1e-3
+    expert = rng.random((5, 32)) < 0.2
+    expert[1], expert[3] = True, False
+    together = weighting.weights(b, expert)
+    assert together.shape == (5, 32)
+    for row in range(5):
+        np.testing.assert_allclose(together[row], weighting.weights(b[row], expert[row]), rtol=1e-6)
+
+
 @pytest.mark.parametrize("alpha,clip,share", [(0.5, 2.0, 0.3), (1.0, 3.0, 0.05), (2.0, 1.5, 0.5)])
 def test_udwer_incremental_equals_brute_force(alpha, clip, share):
     w = UdwerWeighting(alpha, clip, share)
