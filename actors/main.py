@@ -29,4 +29,4 @@ def main(cfg: Config, run_id: str, connect: list[str], process: int, evaluate: b
             actor.run()
         finally:
             actor.close()
-    return 0
+    return stop.exit_code()

@@ -237,7 +237,8 @@ class Launcher:
                 child.start()
                 self.write_processes()
             return None
-        if child.poll() in (None, 0):
+        code = child.poll()
+        if code is None or code == 0 and child.role != "router":
             return None
         child.crashes.append({"exit_code": child.exit_code, "wall_time": time.time()})
         crash_times = [c["wall_time"] for c in child.crashes]

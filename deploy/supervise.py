@@ -1,8 +1,11 @@
 """When the launcher restarts a crashed process, and what a resumed run remembers of its earlier parts.
 
-Every process is restarted when it exits with a non-zero code (a crash, kill -9): the learner from its
-checkpoint and log, a training actor from its journal, the evaluator with the result it had not had
-acknowledged, the expert as it is, the router on the same endpoint. A process that crashed more than
+A role exits 0 only when the run is over for it (``stop`` or ``shutdown`` from the learner, the learner
+when it has finished); a crash or kill -9 gives a non-zero code, and so does a signal that stopped it
+(128 + the signal's number). The router has no end of its own: the launcher stops it last. So while the
+run goes on, every role that exits with a non-zero code is restarted, and the router whatever its
+code: the learner from its checkpoint and log, a training actor from its journal, the evaluator with
+the result it had not had acknowledged, the expert as it is, the router on the same endpoint. A process that crashed more than
 ``MAX_RESTARTS`` times within ``RESTART_WINDOW_S`` is not restarted again (it fails the run); the k-th
 crash within the window is restarted after ``BACKOFF_S · 2^(k−1)`` seconds, at most ``MAX_BACKOFF_S``
 and at most half of ``transport.departure_grace_s``: an actor's liveliness token is gone from its crash

@@ -57,4 +57,4 @@ def main(cfg: Config, run_id: str, connect: list[str], expert_id: str = "0", run
             if run_dir:
                 (Path(run_dir) / "expert" / f"{expert_id}.stats.json").write_text(json.dumps(values(), indent=2))
     log.info("expert %s answered %d requests", expert_id, service.answers)
-    return 0
+    return stop.exit_code()

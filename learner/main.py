@@ -19,7 +19,8 @@ log = logging.getLogger(__name__)
 def main(cfg: Config, run_id: str, connect: list[str], run_dir: str, zenoh_config: str | None = None) -> int:
     """Run the learner; once it has checkpointed and closed its session, the process ends at once: the
     interpreter's teardown of torch takes seconds on a loaded machine, and an interrupted run must be
-    gone within 5 s."""
+    gone within 5 s. Exit code 0: the run finished; 128 + the signal's number: a signal stopped it
+    after its checkpoint (the launcher restarts it, ``udwer run --resume`` continues it)."""
     stop = stop_on_signals()
     with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
         learner = Learner(cfg, session, Keys(run_id), Path(run_dir), stop)
@@ -28,4 +29,4 @@ def main(cfg: Config, run_id: str, connect: list[str], run_dir: str, zenoh_confi
         finally:
             learner.close()
     logging.shutdown()
-    os._exit(0)
+    os._exit(stop.exit_code())

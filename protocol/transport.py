@@ -20,11 +20,30 @@ from protocol.codec import Message, ProtocolError, decode
 log = logging.getLogger(__name__)
 
 
-def stop_on_signals() -> threading.Event:
+class SignalStop(threading.Event):
+    """Set by SIGINT or SIGTERM (``signal``: the one that came), or by a role's own loop."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.signal: int | None = None
+
+    def exit_code(self) -> int:
+        """What the process exits with: 0 when it ended because the run did, 128 + the signal's number
+        when a signal stopped it (the shell's convention), so that a launcher can tell a role stopped
+        from outside mid-run, and restart it, from one that finished."""
+        return 0 if self.signal is None else 128 + self.signal
+
+
+def stop_on_signals() -> SignalStop:
     """An event that SIGINT or SIGTERM sets; every role's loop watches it, then closes and exits."""
-    stop = threading.Event()
+    stop = SignalStop()
+
+    def on_signal(signum: int, _frame) -> None:
+        stop.signal = signum
+        stop.set()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, on_signal)
     return stop
 
 

@@ -83,13 +83,14 @@ def finish(proc, run_dir, timeout: float = 400) -> tuple[int, str, dict]:
     return proc.returncode, out, json.loads((run_dir / "summary.json").read_text())
 
 
-def kill_mid_run(tmp_path, endpoint, run_id, role: str, at_steps: int, steps: int, actors: int = 1, *extra: str):
-    """Run a job, SIGKILL ``role`` 0 once the learner has stored ``at_steps``; (exit code, stdout, summary)."""
+def kill_mid_run(tmp_path, endpoint, run_id, role: str, at_steps: int, steps: int, actors: int = 1, *extra: str,
+                 sig: int = signal.SIGKILL):
+    """Run a job, send ``sig`` to ``role`` 0 once the learner has stored ``at_steps``; (exit code, stdout, summary)."""
     run_dir = tmp_path / "run"
     proc = launch(run_dir, endpoint, run_id, steps, actors, *extra)
     try:
         wait_for_env_steps(run_dir, at_steps)
-        os.kill(pid_of(run_dir, role, "eval" if role == "evaluator" else "0"), signal.SIGKILL)
+        os.kill(pid_of(run_dir, role, "eval" if role == "evaluator" else "0"), sig)
         return (*finish(proc, run_dir), run_dir)
     finally:
         reap_group(proc)
@@ -154,17 +155,20 @@ def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost
            run_dir, "learner")
 
 
-def test_a_killed_expert_is_restarted_and_asked_again(tmp_path, endpoint, run_id):
-    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "expert", 300, 2500)
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["kill-9", "stopped"])
+def test_a_killed_or_stopped_expert_is_restarted_and_asked_again(tmp_path, endpoint, run_id, sig):
+    """SIGTERM stops the expert cleanly, and it exits 143: not the end of the run, so it is restarted too."""
+    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "expert", 300, 2500, sig=sig)
     assert code == 0, out
     expert = record_of(summary, "expert")
     assert expert["restarts"] == 1
+    assert [c["exit_code"] for c in expert["crashes"]] == [-signal.SIGKILL if sig == signal.SIGKILL else 128 + sig]
     crashed_at = expert["crashes"][0]["wall_time"]
     answers = load_dataset(run_dir / "expert")
     assert (answers.wall_time < crashed_at).any() and (answers.wall_time > crashed_at).any()
     assert summary["expert_timeouts"] > 0
     assert summary["transitions"]["lost"] == 0 and summary["transitions"]["stored"] == 2500
-    report("kill -9 expert", summary, run_dir, "expert")
+    report(f"{'kill -9' if sig == signal.SIGKILL else 'SIGTERM'} expert", summary, run_dir, "expert")
 
 
 @pytest.mark.parametrize("corrupt", [False, True], ids=["resume", "resume-past-a-corrupt-checkpoint"])
@@ -226,18 +230,21 @@ def test_sigint_ends_every_process_soon_after_a_final_checkpoint(tmp_path, endpo
     finally:
         reap_group(proc)
     assert code == 130
-    assert record_of(summary, "learner")["exit_code"] == 0
+    assert record_of(summary, "learner")["exit_code"] == 128 + signal.SIGTERM
     newest = sorted((run_dir / "checkpoints").glob("state-*.ckpt"))[-1]
     assert read_checkpoint(newest)["core"]["replay"]["inserted"] == summary["env_steps"] > 600
 
 
-@pytest.mark.parametrize("algo", ["udwer", "ddqn"])
-def test_a_killed_router_is_restarted_and_nothing_is_lost(tmp_path, endpoint, run_id, algo):
-    """With ``ddqn`` no actor waits on the expert during the outage, so chunks are put into the void."""
-    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "router", 1200, 3000, 2, "--algo", algo)
+@pytest.mark.parametrize("algo,sig", [("udwer", signal.SIGKILL), ("ddqn", signal.SIGTERM)])
+def test_a_killed_or_stopped_router_is_restarted_and_nothing_is_lost(tmp_path, endpoint, run_id, algo, sig):
+    """With ``ddqn`` no actor waits on the expert during the outage, so chunks are put into the void. A router
+    stopped by SIGTERM exits 0, but while the run goes on that is no end either: it is restarted."""
+    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "router", 1200, 3000, 2, "--algo", algo,
+                                               sig=sig)
     assert code == 0, out
     router = record_of(summary, "router")
-    assert router["restarts"] == 1 and [c["exit_code"] for c in router["crashes"]] == [-signal.SIGKILL]
+    assert router["restarts"] == 1
+    assert [c["exit_code"] for c in router["crashes"]] == [-signal.SIGKILL if sig == signal.SIGKILL else 0]
     assert summary["status"] == "ok" and summary["restarts"] == 1
     t = summary["transitions"]
     assert t["stored"] == t["sent"] == summary["env_steps"] == summary["actor_env_steps"] == 3000
@@ -245,7 +252,8 @@ def test_a_killed_router_is_restarted_and_nothing_is_lost(tmp_path, endpoint, ru
     assert summary["protocol_errors"] == 0 and summary["final_eval"]["episodes"] == 3
     assert_each_finished_episode_logged_once(run_dir, summary)
     assert_each_evaluation_sent_logged_once(run_dir, summary)
-    report(f"kill -9 router, {algo} (resent chunks {t['resent_chunks']})", summary, run_dir, "router")
+    report(f"{'kill -9' if sig == signal.SIGKILL else 'SIGTERM'} router, {algo} (resent chunks {t['resent_chunks']})",
+           summary, run_dir, "router")
 
 
 EVAL_EVENT = re.compile(r"eval v(\d+) (?:@\d+ env steps: (playing)|\((\d+) episodes(, final)?\)"
