@@ -142,7 +142,7 @@ def flop_per_row(sizes: list[int]) -> int:
 
 
 def gemm_flop_rate(sizes: list[int], rows: int, budget_s: float) -> float:
-    """FLOP/s of exactly the GEMMs one update runs, back to back on preallocated tensors, in the faster
+    """FLOP/s of GEMMs of the shapes one update runs, back to back on preallocated tensors, in the faster
     of two layouts: nn.Linear's (x·Wᵀ, gᵀ·x, g·W) and the update's blocks ([x, 1]·A, [x, 1]ᵀ·g, g·A[:-1]ᵀ,
     ``learner.fastnet.BlockLayout``). FLOPs are counted without the bias column."""
     layers = list(zip(sizes, sizes[1:]))

@@ -4,7 +4,7 @@ Start order: router → learner (its first weights) → expert → evaluation ac
 The launcher then supervises: it keeps ``processes.json`` current, draws the progress bar from the
 learner's metrics, and restarts a crashed process with a backoff and a limit (``deploy/supervise.py``),
 the router too, on the same endpoint with the same arguments (every role reconnects to it and resends
-what went unacknowledged meanwhile). The run ends when the learner exits; stragglers get SIGTERM, then SIGKILL.
+what went unacknowledged meanwhile). The run ends when the learner exits 0; stragglers get SIGTERM, then SIGKILL.
 SIGINT/SIGTERM to the launcher ends every child within 5 s (the learner checkpoints first), and
 ``udwer run --resume RUN_DIR`` continues such a run.
 """
@@ -33,7 +33,7 @@ from protocol.codec import encode
 from protocol.config import Config, save_config
 from protocol.keys import Keys
 from protocol.messages import Control, Metrics
-from protocol.transport import Inbox, session_config, wait_alive
+from protocol.transport import Inbox, session_config, set_from_signal_handler, wait_alive
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +55,7 @@ class Child:
     exit_code: int | None = None
     crashes: list[dict] = dataclasses.field(default_factory=list)
     restart_at: float | None = None
+    stopped_by: str | None = None
 
     def start(self) -> None:
         with self.log_path.open("ab") as out:
@@ -69,7 +70,7 @@ class Child:
     def record(self) -> dict:
         return {"role": self.role, "id": self.ident, "pid": self.proc.pid if self.proc else None,
                 "exit_code": self.exit_code, "restarts": self.restarts, "crashes": self.crashes,
-                "log": str(self.log_path)}
+                "stopped_by": self.stopped_by, "log": str(self.log_path)}
 
 
 def free_endpoint() -> str:
@@ -153,7 +154,7 @@ class Launcher:
             raise RuntimeError(f"{self.listen} is already in use; pass --listen with a free endpoint")
         start = time.time()
         for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: self.interrupted.set())
+            signal.signal(sig, lambda *_: set_from_signal_handler(self.interrupted))
         router = self._spawn("router", "0", [sys.executable, "-m", "deploy.cli", "router", "--listen", self.listen])
         try:
             wait_listening(self.listen, router)
@@ -238,7 +239,7 @@ class Launcher:
                 self.write_processes()
             return None
         code = child.poll()
-        if code is None or code == 0 and child.role != "router":
+        if code is None or (code == 0 and child.role != "router"):
             return None
         child.crashes.append({"exit_code": child.exit_code, "wall_time": time.time()})
         crash_times = [c["wall_time"] for c in child.crashes]
@@ -278,6 +279,7 @@ class Launcher:
                 alive = [c for c in group if c.poll() is None]
                 for c in alive:
                     os.kill(c.proc.pid, sig)
+                    c.stopped_by = sig.name
                 deadline = time.monotonic() + wait
                 while time.monotonic() < deadline and any(c.poll() is None for c in alive):
                     time.sleep(0.05)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 from pathlib import Path
 
 from protocol.config import Config
@@ -28,6 +29,12 @@ def expert_summary(run_dir: Path) -> dict:
             "fallbacks": fallbacks, "response_latency_ms": latency["wait"], "key_to_env_ms": latency["key_to_env"]}
 
 
+def ended_cleanly(process: dict) -> bool:
+    """Exit 0, or 128 + SIGTERM after the launcher's own SIGTERM at the end (a straggler that stopped when told)."""
+    return process["exit_code"] == 0 or (process.get("stopped_by") == "SIGTERM"
+                                         and process["exit_code"] == 128 + signal.SIGTERM)
+
+
 def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, launcher_errors: int,
                   wall_seconds: float, failure: str | None, interrupted: bool, parts: list[dict]) -> dict:
     """Merge the learner's stats, every process's record and the roles' last metrics. The learner's
@@ -37,7 +44,7 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
     stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
     processes = [c.record() for c in children]
     status = "interrupted" if interrupted else "failed" if failure or not stats else "ok"
-    if status == "ok" and any(p["exit_code"] != 0 for p in processes):
+    if status == "ok" and not all(ended_cleanly(p) for p in processes):
         status, failure = "failed", "a process exited with a non-zero code"
     role_errors = sum(int(v.get("protocol_errors", 0)) for (role, _), v in metrics.items() if role != "learner")
     env_steps = stats.get("env_steps", 0)

@@ -65,6 +65,9 @@ class BlockLayout:
 
     def __init__(self, module: nn.Module) -> None:
         linears = [m for m in module.modules() if isinstance(m, nn.Linear)]
+        if any(m.bias is None for m in linears) or sum(p.numel() for p in module.parameters()) != sum(
+                m.weight.numel() + m.bias.numel() for m in linears):
+            raise ValueError("BlockLayout holds Linear layers with a bias, and no other parameters")
         self.shapes = [(m.in_features + 1, m.out_features) for m in linears]
         self.ends = np.cumsum([rows * cols for rows, cols in self.shapes]).tolist()
         self.params = torch.empty(self.ends[-1])
@@ -110,7 +113,7 @@ class FastQ:
     def _prepared(self, train: bool, rows: int) -> _Buffers:
         key = (train, rows)
         if key not in self._buffers:
-            self._buffers[key] = _Buffers(self.blocks, rows, 1.0 / self.scale if train else 1.0)
+            self._buffers[key] = _Buffers(self.blocks, rows, 1.0 / self.scale if train else None)
         return self._buffers[key]
 
     def _forward(self, obs: torch.Tensor, keep: list[torch.Tensor] | None) -> torch.Tensor:
@@ -152,16 +155,18 @@ class FastQ:
 
 class _Buffers:
     """One batch size's preallocated tensors: each layer's (rows, in + 1) input X_i with its constant
-    column set, the view of X_(i+1) a layer writes (the last layer: the Q-values), X_iᵀ, and ∂L/∂X_i."""
+    column set, the view of X_(i+1) a layer writes (the last layer: the Q-values); for training also X_iᵀ
+    and ∂L/∂X_i of each layer but the first (index i; None at 0)."""
 
-    def __init__(self, blocks: list[torch.Tensor], rows: int, hidden_constant: float) -> None:
+    def __init__(self, blocks: list[torch.Tensor], rows: int, hidden_constant: float | None) -> None:
         self.inputs = [torch.empty(rows, block.shape[0]) for block in blocks]
         for i, x in enumerate(self.inputs):
-            x[:, -1] = hidden_constant if i else 1.0
+            x[:, -1] = hidden_constant if i and hidden_constant is not None else 1.0
         self.obs = self.inputs[0][:, :-1]
         self.outputs = [x[:, :-1] for x in self.inputs[1:]] + [torch.empty(rows, blocks[-1].shape[1])]
-        self.inputs_t = [x.T for x in self.inputs]
-        self.input_grads = [torch.empty(rows, block.shape[0] - 1) for block in blocks]
+        if hidden_constant is not None:
+            self.inputs_t = [x.T for x in self.inputs]
+            self.input_grads = [None] + [torch.empty(rows, block.shape[0] - 1) for block in blocks[1:]]
 
 
 class FlatAdam:

@@ -28,6 +28,6 @@ class QNetwork(nn.Module):
         out = []
         for layer in self.body:
             if isinstance(layer, nn.Linear):
-                out += [layer.weight.detach().T.contiguous().numpy().astype(np.float32),
+                out += [layer.weight.detach().T.numpy().astype(np.float32, order="C"),
                         layer.bias.detach().numpy().astype(np.float32)]
         return out

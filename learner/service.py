@@ -281,7 +281,8 @@ class Learner:
             self.checkpoint(background=True)
         return ran == UPDATES_PER_PASS
 
-    def run(self) -> None:
+    def run(self) -> bool:
+        """Train until every actor is done, then finish the run (True), or until ``stop`` and suspend (False)."""
         next_credit = next_metrics = time.monotonic()
         window = Window(self.core.ddqn.updates)
         busy = False
@@ -300,8 +301,9 @@ class Learner:
                 next_metrics = now + self.cfg.transport.metrics_every_s
         if self.stop.is_set():
             self.suspend()
-        else:
-            self.finish()
+            return False
+        self.finish()
+        return True
 
     def suspend(self) -> None:
         """Interrupted (SIGINT/SIGTERM): write the stats so far, then checkpoint; the run can be resumed.

@@ -99,7 +99,8 @@ class UdwerWeighting(_Counts):
       H = max(h, n_h/N) · N / n_h; machine entries share the rest in proportion to r_i.
 
     Σ r over D_m has no O(1) update once r is clipped, so the r_i of a batch are normalised by
-    their mean over the batch's machine rows (each batch its own, when several come as rows): N·ω_i = r_i / mean_batch(r) · (1 − H·n_h/N) · N / n_m.
+    their mean over the batch's machine rows (each batch its own, when several come as rows):
+    N·ω_i = r_i / mean_batch(r) · (1 − H·n_h/N) · N / n_m.
     Over a uniformly sampled batch the expert rows then carry share max(h, n_h/N) of the weight in
     expectation, and exactly so when the batch is the whole buffer.
     """

@@ -34,13 +34,20 @@ class SignalStop(threading.Event):
         return 0 if self.signal is None else 128 + self.signal
 
 
+def set_from_signal_handler(event: threading.Event) -> None:
+    """``event.set()`` for a signal handler: on a thread of its own, because the handler runs in the main
+    thread, which may hold the event's lock (inside its ``wait``) at that moment, and the lock is not
+    reentrant."""
+    threading.Thread(target=event.set, daemon=True).start()
+
+
 def stop_on_signals() -> SignalStop:
     """An event that SIGINT or SIGTERM sets; every role's loop watches it, then closes and exits."""
     stop = SignalStop()
 
     def on_signal(signum: int, _frame) -> None:
         stop.signal = signum
-        stop.set()
+        set_from_signal_handler(stop)
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)

@@ -48,7 +48,7 @@ def test_twenty_updates_equal_the_reference(loss: str) -> None:
     rng = np.random.default_rng(11)
     clipped = 0
     for step in range(20):
-        batch = make_batch(rng, 64, expert_share=0.0 if step % 7 == 3 else 0.3)
+        batch = make_batch(rng, 32 if step % 3 == 1 else 64, expert_share=0.0 if step % 7 == 3 else 0.3)
         got, want = fast.update(batch), reference.update(batch)
         clipped += bool(np.isclose(float(torch.linalg.vector_norm(fast.optimizer.grad)), grad_clip, rtol=1e-4))
         assert got.stats.keys() == want.stats.keys()

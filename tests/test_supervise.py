@@ -1,9 +1,10 @@
-"""The launcher's restart policy: backoff, its cap from the config, the restart limit."""
+"""The launcher's restart policy: backoff, its cap from the config, the restart limit; which exits are clean."""
 
 from __future__ import annotations
 
 import pytest
 
+from deploy.summary import ended_cleanly
 from deploy.supervise import BACKOFF_S, MAX_BACKOFF_S, MAX_RESTARTS, RESTART_WINDOW_S, backoff, restart_decision
 
 
@@ -28,3 +29,11 @@ def test_more_than_the_restart_limit_within_the_window_fails_the_run():
     assert restart_decision([now] * MAX_RESTARTS, now) is None
     assert "crashes within" in restart_decision([now] * (MAX_RESTARTS + 1), now)
     assert restart_decision([now - RESTART_WINDOW_S - 1] * MAX_RESTARTS + [now], now) is None
+
+
+def test_only_exit_0_or_the_launchers_own_sigterm_is_a_clean_end():
+    assert ended_cleanly({"exit_code": 0, "stopped_by": None})
+    assert ended_cleanly({"exit_code": 143, "stopped_by": "SIGTERM"})
+    assert not ended_cleanly({"exit_code": 143, "stopped_by": None})
+    assert not ended_cleanly({"exit_code": -9, "stopped_by": "SIGKILL"})
+    assert not ended_cleanly({"exit_code": 1, "stopped_by": "SIGTERM"})
