@@ -78,7 +78,7 @@ class ActorCore:
         self.outcome = outcome_rule(cfg.run.env_id)
         self.policy: NumpyQNetwork | None = None
         self.version = -1
-        self.versions_used: set[int] = set()
+        self.weight_versions, self._stepped_version = 0, -1
         self.steps = self.episodes = self.finished = self.expert_steps = 0
         self.ep_return, self.ep_len, self.ep_expert = 0.0, 0, 0
 
@@ -141,7 +141,8 @@ class ActorCore:
         tags = {"b": decision.b, "source": SOURCES.index(decision.source), "agent_action": decision.agent_action,
                 "policy_version": self.version, "episode": self.episodes}
         rows = self.returns.step(obs, decision.action, reward, next_obs, terminated, truncated, tags)
-        self.versions_used.add(self.version)
+        if self.version != self._stepped_version:
+            self.weight_versions, self._stepped_version = self.weight_versions + 1, self.version
         self.steps += 1
         self.ep_return += reward
         self.ep_len += 1

@@ -102,7 +102,7 @@ class Lane:
         return ActorStatus(actor_id=self.actor_id, env_steps=core.steps, episodes=core.episodes,
                            chunks_sent=outbox.chunks_sent, transitions_sent=outbox.transitions_sent,
                            resent_chunks=outbox.resent_chunks, expert_steps=core.expert_steps,
-                           expert_timeouts=expert_timeouts, weight_versions=len(core.versions_used),
+                           expert_timeouts=expert_timeouts, weight_versions=core.weight_versions,
                            aborted=self.aborted, done=done)
 
 

@@ -36,9 +36,10 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
 """Headless Chromium as a person's foreground tab: a page not in front has its timers (the heartbeat)
 throttled to once a second."""
 AGENT_ACTION = 1
-TEST_LEASE_MS = 500
+TEST_LEASE_MS = 1000
 """The page's lease in these tests: on a shared 2-core machine Chromium's 50 ms heartbeat timer slipped
-past 150 ms mid-flight; the lease rule itself is unit-tested on a manual clock (test_operator.py)."""
+past 150 ms mid-flight, and past 500 ms at load 7; the lease rule itself is unit-tested on a manual clock
+(test_operator.py)."""
 
 
 class Rig:

@@ -132,7 +132,7 @@ def test_actor_expert_learner_over_the_bus(bus, run_id, tmp_path, envs):
     assert stats["learner_updates"] > 0 and stats["weight_version"] > 1
     assert stats["learner_protocol_errors"] == 3
     assert [lane.core.steps for lane in actor.lanes] == [800 // envs + (i < 800 % envs) for i in range(envs)]
-    assert all(len(lane.core.versions_used) > 1 for lane in actor.lanes)
+    assert all(lane.core.weight_versions > 1 for lane in actor.lanes)
     assert set(stats["actors"]) == {str(i) for i in range(envs)} and all(a["done"] for a in stats["actors"].values())
 
 
