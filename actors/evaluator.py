@@ -86,7 +86,8 @@ class EvaluationActor:
         return self.stop.is_set() or self.node.inbound.shutdown.is_set()
 
     def run(self) -> None:
-        if self.node.fetch_latest_weights(timeout=self.cfg.transport.startup_timeout_s, stop=self.stop) is None:
+        if self.node.fetch_latest_weights(self.cfg.transport.startup_timeout_s, self.stop,
+                                          self.node.inbound.shutdown) is None:
             raise RuntimeError("no weights from the learner")
         self.sender.send_pending()
         e = self.cfg.eval

@@ -45,11 +45,14 @@ class ActorNode:
     def protocol_errors(self) -> int:
         return self.fetch_errors + sum(i.errors for i in self.inboxes)
 
-    def fetch_latest_weights(self, timeout: float, stop: threading.Event) -> PolicyWeights | None:
-        """Wait for the learner, then ask its ``weights/latest`` queryable (a late joiner's first weights)."""
+    def fetch_latest_weights(self, timeout: float, stop: threading.Event, ended: threading.Event) -> PolicyWeights | None:
+        """Wait for the learner, then ask its ``weights/latest`` queryable (a late joiner's first weights)
+        until they come, ``stop`` is set (a signal) or ``ended`` (the run is over for this process: any
+        control command for a training actor, only ``shutdown`` for the evaluator, which still has the final
+        evaluation to play)."""
         if not wait_alive(self.session, self.keys.alive("learner", 0), timeout=timeout, stop=stop):
             return None
-        while not stop.is_set() and not self.inbound.stop.is_set():
+        while not stop.is_set() and not ended.is_set():
             for weights in decoded_replies(self.session.get(self.keys.weights_latest, timeout=2.0), PolicyWeights):
                 if isinstance(weights, ProtocolError):
                     self.fetch_errors += 1

@@ -154,7 +154,8 @@ class TrainingActor:
                     "protocol_errors": bus.protocol_errors + (self.node.protocol_errors if i == 0 else 0)})))
 
     def run(self) -> None:
-        if self.node.fetch_latest_weights(timeout=self.cfg.transport.startup_timeout_s, stop=self.stop) is None:
+        if self.node.fetch_latest_weights(self.cfg.transport.startup_timeout_s, self.stop,
+                                          self.node.inbound.stop) is None:
             raise RuntimeError("no weights from the learner")
         self._apply_weights()
         for lane in self.lanes:

@@ -157,8 +157,9 @@ def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["kill-9", "stopped"])
 def test_a_killed_or_stopped_expert_is_restarted_and_asked_again(tmp_path, endpoint, run_id, sig):
-    """SIGTERM stops the expert cleanly, and it exits 143: not the end of the run, so it is restarted too."""
-    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "expert", 300, 2500, sig=sig)
+    """SIGTERM stops the expert cleanly, and it exits 143: not the end of the run, so it is restarted too.
+    6,000 steps: the run must outlast the restart for the new expert to be asked (2,500 were over first)."""
+    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "expert", 300, 6000, sig=sig)
     assert code == 0, out
     expert = record_of(summary, "expert")
     assert expert["restarts"] == 1
@@ -167,7 +168,7 @@ def test_a_killed_or_stopped_expert_is_restarted_and_asked_again(tmp_path, endpo
     answers = load_dataset(run_dir / "expert")
     assert (answers.wall_time < crashed_at).any() and (answers.wall_time > crashed_at).any()
     assert summary["expert_timeouts"] > 0
-    assert summary["transitions"]["lost"] == 0 and summary["transitions"]["stored"] == 2500
+    assert summary["transitions"]["lost"] == 0 and summary["transitions"]["stored"] == 6000
     report(f"{'kill -9' if sig == signal.SIGKILL else 'SIGTERM'} expert", summary, run_dir, "expert")
 
 
