@@ -24,8 +24,10 @@ from protocol.messages import SOURCES
 pytestmark = pytest.mark.system
 
 HUMAN = SOURCES.index("human")
-OPERATOR = ['operator.fallback="heuristic"', "operator.offer_timeout_s=1.0", f"operator.lease_ms={2 * TEST_LEASE_MS}",
-            "operator.min_hold_s=0.5", "control.query_timeout_s=2.0"]
+OPERATOR = ['operator.fallback="heuristic"', "operator.offer_timeout_s=1.0", f"operator.lease_ms={TEST_LEASE_MS}",
+            "operator.min_hold_s=3.0", "control.query_timeout_s=2.0"]
+"""A hold of 3 s, longer than the lease: the flight the closing page leaves ends by the lease, not by b < λ
+(with a 0.5 s hold the faster learner's agent was certain enough to end it first)."""
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +60,7 @@ def test_a_person_at_the_page_guides_a_real_run(tmp_path, endpoint, run_id):
     run_dir = tmp_path / "run"
     overrides = [arg for item in OPERATOR for arg in ("--set", item)]
     proc = start_udwer(["run", "--expert", "human", "--http", f"127.0.0.1:{free_port()}", "--actors", "2",
-                        "--steps", "4000", "--listen", endpoint, "--run-id", run_id, "--run-dir", str(run_dir),
+                        "--steps", "8000", "--listen", endpoint, "--run-id", run_id, "--run-dir", str(run_dir),
                         "--no-progress", *SMALL_RUN, *overrides])
     try:
         url = wait_for_file(run_dir / "expert" / "0.url", proc)
