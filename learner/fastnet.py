@@ -80,17 +80,20 @@ class BlockLayout:
         """The (in + 1, out) blocks of ``flat``, a tensor of this layout."""
         return [flat[end - rows * cols: end].view(rows, cols) for (rows, cols), end in zip(self.shapes, self.ends)]
 
+    def _parts(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        """Views of ``flat`` as the module's parameters, in ``module.parameters()`` order: W_1, b_1, W_2, b_2, ..."""
+        return [part for block in self.blocks(flat) for part in (block[:-1].T, block[-1])]
+
     def canonical(self, flat: torch.Tensor) -> torch.Tensor:
         """``flat`` as W_1 (out, in), b_1, W_2, b_2, ... each row-major, concatenated: a new tensor."""
-        return torch.cat([part.reshape(-1) for block in self.blocks(flat) for part in (block[:-1].T, block[-1])])
+        return torch.cat([part.reshape(-1) for part in self._parts(flat)])
 
     def load_canonical(self, flat: torch.Tensor, canonical: torch.Tensor) -> None:
         """Write ``canonical`` (:meth:`canonical`'s order) into ``flat`` (this layout)."""
         offset = 0
-        for block in self.blocks(flat):
-            for part in (block[:-1].T, block[-1]):
-                part.copy_(canonical[offset: offset + part.numel()].view_as(part))
-                offset += part.numel()
+        for part in self._parts(flat):
+            part.copy_(canonical[offset: offset + part.numel()].view_as(part))
+            offset += part.numel()
 
 
 class FastQ:
@@ -122,7 +125,7 @@ class FastQ:
         alpha = 1.0
         for i, (block, x, z) in enumerate(zip(self.blocks, bufs.inputs, bufs.outputs)):
             torch.addmm(z, x, block, beta=0.0, alpha=alpha, out=z)
-            if i < len(self.weights) - 1:
+            if i < len(self.blocks) - 1:
                 z.relu_()
                 if keep is not None:
                     z.mul_(keep[i])
