@@ -1,11 +1,12 @@
-# Two entry points: `make run` (the default UDWER job) and `make test` (lint, then every test).
+# Two entry points: `make run` (the default UDWER job) and `make test` (lint, Chromium for the browser tests,
+# then every test).
 # `make test-fast` runs the unit and in-process tests only (no `system` marker), in under a minute.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 ARGS ?=
 
-.PHONY: setup run test test-fast lint clean
+.PHONY: setup run test test-fast lint browser clean
 
 $(BIN)/udwer: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -21,7 +22,11 @@ run: setup
 lint: setup
 	$(BIN)/ruff check .
 
-test: lint
+# Finds Chromium or installs it (apt as root, else Playwright's); never fails: without one the browser tests do.
+browser: setup
+	$(BIN)/python tests/browser.py
+
+test: lint browser
 	$(BIN)/python -m pytest $(ARGS)
 
 test-fast: setup

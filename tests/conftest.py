@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from browser import BrowserMissing
 
 from deploy.launcher import free_endpoint
 
@@ -26,6 +27,16 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item: pytest.Item):
+    """A browser test with no browser fails with the one line that says what to install, not a traceback."""
+    try:
+        return (yield)
+    except BrowserMissing as exc:
+        missing = str(exc)
+    pytest.fail(missing, pytrace=False)
 
 
 @pytest.fixture

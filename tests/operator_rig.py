@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import gymnasium as gym
 import zenoh
+from browser import find_chromium
 
 from actors.expert_client import ExpertClient
 from actors.guidance import Guidance
@@ -28,7 +29,6 @@ from protocol.keys import Keys
 from protocol.messages import InterventionRequest
 from protocol.transport import session_config, wait_alive
 
-CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
                  "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
@@ -145,12 +145,14 @@ def operator_rig(endpoint: str, run_id: str, run_dir: Path, overrides: list[str]
 
 @contextlib.contextmanager
 def chromium(user_data_dir: Path) -> Iterator:
-    """A fresh headless Chromium context (the system's browser; Playwright never downloads one)."""
+    """A fresh headless Chromium context, of the browser :func:`browser.find_chromium` finds (``BrowserMissing``
+    when there is none)."""
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
+        executable = find_chromium(Path(p.chromium.executable_path))
         context = p.chromium.launch_persistent_context(
-            str(user_data_dir), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS,
+            str(user_data_dir), executable_path=executable, headless=True, args=CHROMIUM_ARGS,
             viewport={"width": 1320, "height": 900})
         try:
             yield context

@@ -1,6 +1,6 @@
 """The human backend and its page in real headless Chromium, over a real Zenoh router.
 
-A missing /usr/bin/chromium fails these tests: CI installs it (.ci/run).
+Chromium is the one tests/browser.py finds (``make test`` installs one where there is none).
 """
 
 from __future__ import annotations
