@@ -6,16 +6,32 @@ Role subcommands import only their own package, so an actor process never loads 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import logging
 import sys
 import time
 from pathlib import Path
 
+from protocol.codec import PROTOCOL_VERSION
 from protocol.config import ALGOS, EXPERTS, ConfigError, load_config, to_toml
 from protocol.keys import check_run_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+
+def _log_level(parser: argparse.ArgumentParser, default: str = "INFO") -> None:
+    parser.add_argument("--log-level", default=default, type=str.upper, choices=LOG_LEVELS,
+                        help="what this process logs to stderr: %(choices)s (default %(default)s)")
+
+
+def _version() -> str:
+    try:
+        version = importlib.metadata.version("udwer")
+    except importlib.metadata.PackageNotFoundError:
+        version = "(not installed)"
+    return f"udwer {version}, wire protocol {PROTOCOL_VERSION}, Python {sys.version.split()[0]}"
 
 
 def _common(parser: argparse.ArgumentParser, connect: bool = True) -> None:
@@ -29,12 +45,14 @@ def _common(parser: argparse.ArgumentParser, connect: bool = True) -> None:
         parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                             help=f"Zenoh router endpoint (repeatable; default {DEFAULT_ENDPOINT})")
         parser.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (auth, TLS); endpoints still apply")
-    parser.add_argument("--log-level", default="INFO")
+    _log_level(parser)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="udwer", description="Uncertainty-based dynamic weighted experience "
                                      "replay for human-in-the-loop DRL, as a distributed actor-learner system.")
+    parser.add_argument("--version", action="version", version=_version(),
+                        help="print the version of udwer, of its wire protocol (roles must match) and of Python")
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run a whole job locally: router, learner, actors, evaluator, expert")
@@ -70,43 +88,48 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--episodes", type=int, help="training episodes per run at most (run.max_episodes)")
     study.add_argument("--expert", choices=EXPERTS, help="expert.backend")
     study.add_argument("--config", help="base run config (TOML or JSON)")
-    study.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    study.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                       help="override one config value of every run (repeatable)")
     study.add_argument("--out", required=True, help="study directory (one run directory per method and seed)")
-    study.add_argument("--log-level", default="INFO")
+    _log_level(study)
 
     report = sub.add_parser("report", help="figures 3-5 and report.md from run or study directories")
     report.add_argument("paths", nargs="+", help="run directories or study directories")
     report.add_argument("--out", help="output directory (default: the first path)")
-    report.add_argument("--log-level", default="INFO")
+    _log_level(report)
 
     bench = sub.add_parser("bench", help="every hot path beside its limit (learner, transport, scaling, solve)")
     bench.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     bench.add_argument("--quick", action="store_true", help="tiny sizes, no default run (CI)")
-    bench.add_argument("--log-level", default="WARNING")
+    _log_level(bench, "WARNING")
 
     router = sub.add_parser("router", help="a Zenoh router (Python session in router mode)")
     router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                         help=f"repeatable; default: the --zenoh-config file's endpoints, else {DEFAULT_ENDPOINT}")
     router.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="other routers")
-    router.add_argument("--zenoh-config")
-    router.add_argument("--log-level", default="INFO")
+    router.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (auth, TLS); --listen and --connect, "
+                        "when given, replace its endpoints")
+    _log_level(router)
 
     learner = sub.add_parser("learner", help="the learner role")
     _common(learner)
-    learner.add_argument("--run-dir", required=True)
+    learner.add_argument("--run-dir", required=True, help="where the learner writes its logs, checkpoints, guidance "
+                         "dataset and learner_stats.json")
 
     actor = sub.add_parser("actor", help="a training actor process, or with --eval the evaluation actor")
     _common(actor)
     actor.add_argument("--id", type=int, default=0, help="the actor process's index P (0 .. run.actors - 1); it "
                        "hosts logical actors P*actor.envs .. P*actor.envs + actor.envs - 1")
-    actor.add_argument("--eval", action="store_true")
+    actor.add_argument("--eval", action="store_true", help="be the evaluation actor: the greedy agent alone on the "
+                       "learner's weights, no expert, nothing stored (then --id is not used)")
     actor.add_argument("--journal", metavar="DIR", help="keep each lane's journal in DIR, so a restarted actor "
                        "continues where it stopped; the evaluator keeps there the result the learner has not "
                        "acknowledged (udwer run passes <run_dir>/journal)")
 
     expert = sub.add_parser("expert", help="the expert service")
     _common(expert)
-    expert.add_argument("--id", default="0")
+    expert.add_argument("--id", default="0", help="the expert service's name: its liveliness token and the file "
+                        "of its answers, <run-dir>/expert/<id>.msgpack (default %(default)s)")
     expert.add_argument("--run-dir", help="where the answers are recorded")
     expert.add_argument("--backend", choices=EXPERTS, help="expert.backend (human: a person at the operator page)")
     expert.add_argument("--http", metavar="HOST:PORT", help="operator.http: where the human backend serves its page")
