@@ -104,6 +104,7 @@ class ActorCore:
 
     def select(self, obs: np.ndarray) -> Decision:
         """The step's decision with this actor's own MC pass (masks from its generator)."""
+        assert self.policy is not None, "no weights yet"
         q_det, q_mc = self.policy.mc_q_values_batch(np.asarray(obs)[None], self.cfg.uncertainty.passes, self.rng)
         actions, b = agent_proposals(q_det, q_mc, self.cfg.uncertainty)
         return self.decide(obs, int(actions[0]), float(b[0]))

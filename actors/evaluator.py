@@ -14,6 +14,7 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import zenoh
 
@@ -28,7 +29,7 @@ from protocol.messages import EvalResult, PolicyWeights
 log = logging.getLogger(__name__)
 
 
-def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: Callable[[bool, bool, float], str],
+def play_greedy(env: gym.Env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: Callable[[bool, bool, float], str],
                 abort: Callable[[], bool] = lambda: False) -> tuple[np.ndarray, dict[str, float]]:
     """Returns and outcome counts of ``episodes`` greedy episodes, the first reset seeded by ``seed``.
 
@@ -94,6 +95,7 @@ class EvaluationActor:
         next_at = e.every_steps
         while not self._halted():
             weights = self.node.inbound.take_weights(-1)
+            assert weights is not None, "the weights fetched at start are held"
             if weights.final:
                 self._evaluate(weights, e.episodes)
                 return

@@ -65,7 +65,7 @@ class Guidance:
         asked = self.clock()
         reply = self._ask(dataclasses.replace(request, held=held))
         self.held = reply is not None and reply.intervene and reply.hold
-        if self.held:
+        if reply is not None and self.held:
             self.pace_hz = reply.pace_hz
             self.last_held_step = asked if held else self.clock()
         return reply if reply is not None and reply.intervene else None

@@ -99,6 +99,7 @@ class Journal:
         contents = read_records(self.path)
         if contents.problem is not None:
             log.warning("%s (the torn tail was never sent)", contents.problem)
+        rows: list[Transition]
         progress, delivery, rows, unacked, summaries = None, Delivery(0, 0, 0), [], {}, {}
         for kind, payload in contents.records:
             if kind == ROWS:
@@ -153,6 +154,7 @@ class Journal:
                 delivery: Delivery) -> None:
         """Rewrite the journal as the unacknowledged chunks and summaries, the counters now and the rows
         not yet chunked."""
+        assert self.progress is not None, "compact follows a step"
         self.writer.close()
         pieces = [frame(CHUNK, CHUNK_HEAD.pack(seq, 0) + payload) for seq, payload in sorted(unacked.items())]
         pieces += [frame(SUMMARY, SUMMARY_HEAD.pack(seq) + payload) for seq, payload in sorted(summaries.items())]

@@ -45,7 +45,7 @@ class Lane:
         self.actor_id = core.actor_id
         self.budget_steps = budget_steps(cfg, self.actor_id)
         self.aborted = 0
-        self.obs: np.ndarray | None = None
+        self.obs: np.ndarray
 
     @property
     def active(self) -> bool:
@@ -111,8 +111,9 @@ def step_ready(lanes: list[Lane], rng: np.random.Generator, may_step: Callable[[
     batched MC pass (masks from ``rng``) of the policy the lanes share; returns the lanes that stepped."""
     ready = [lane for lane in lanes if lane.active and may_step(lane)]
     if ready:
-        cfg = ready[0].core.cfg
-        q_det, q_mc = ready[0].core.policy.mc_q_values_batch(np.stack([lane.obs for lane in ready]),
+        cfg, policy = ready[0].core.cfg, ready[0].core.policy
+        assert policy is not None, "the lanes have weights"
+        q_det, q_mc = policy.mc_q_values_batch(np.stack([lane.obs for lane in ready]),
                                                              cfg.uncertainty.passes, rng)
         actions, b = agent_proposals(q_det, q_mc, cfg.uncertainty)
         for lane, action, lane_b in zip(ready, actions.tolist(), b.tolist()):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Sequence
+from typing import Any
 
 import zenoh
 
@@ -26,10 +27,12 @@ class ActorNode:
         self.session = session
         self.keys = keys
         self.inbound = Inbound(actor_ids)
+        self.inboxes: list[Inbox[Any]]
         self.inboxes = [
             Inbox(PolicyWeights, self.inbound.on_weights),
             Inbox(Control, self.inbound.on_control),
         ]
+        self.entities: list[zenoh.Subscriber[None] | zenoh.LivelinessToken]
         self.entities = [
             session.declare_subscriber(keys.weights, self.inboxes[0]),
             session.declare_subscriber(keys.control, self.inboxes[1]),
@@ -37,7 +40,8 @@ class ActorNode:
         for actor_id in actor_ids:
             self.inboxes.append(Inbox(Credits, self.inbound.on_credits))
             self.entities.append(session.declare_subscriber(keys.credits(actor_id), self.inboxes[-1]))
-        for ident in actor_ids or ["eval"]:
+        idents: Sequence[int | str] = actor_ids or ["eval"]
+        for ident in idents:
             self.entities.append(session.liveliness().declare_token(keys.alive(role, ident)))
         self.fetch_errors = 0
 
@@ -59,9 +63,9 @@ class ActorNode:
                     log.warning("bad weights reply: %s", weights)
                 else:
                     self.inbound.on_weights(weights)
-            weights = self.inbound.wait_weights(timeout=0.5)
-            if weights is not None:
-                return weights
+            latest = self.inbound.wait_weights(timeout=0.5)
+            if latest is not None:
+                return latest
         return None
 
     def close(self) -> None:

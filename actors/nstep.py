@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections import deque
 from typing import Any
 
+import numpy as np
+
 from protocol.messages import Transition
 
 
@@ -23,7 +25,7 @@ class NStepReturns:
         self.n, self.gamma = n, gamma
         self.pending: deque[tuple[Any, int, float, dict]] = deque()
 
-    def step(self, obs, action: int, reward: float, next_obs, terminated: bool, truncated: bool,
+    def step(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray, terminated: bool, truncated: bool,
              tags: dict) -> list[Transition]:
         self.pending.append((obs, action, reward, tags))
         if terminated or truncated:
@@ -32,14 +34,14 @@ class NStepReturns:
             return [self._pop(next_obs, False, False)]
         return []
 
-    def flush(self, next_obs, terminated: bool = False, truncated: bool = False) -> list[Transition]:
+    def flush(self, next_obs: np.ndarray, terminated: bool = False, truncated: bool = False) -> list[Transition]:
         """Emit every pending step (episode end, or the actor stopping mid-episode)."""
         out = []
         while self.pending:
             out.append(self._pop(next_obs, terminated, truncated))
         return out
 
-    def _pop(self, next_obs, terminated: bool, truncated: bool) -> Transition:
+    def _pop(self, next_obs: np.ndarray, terminated: bool, truncated: bool) -> Transition:
         ret = 0.0
         for i, (_, _, reward, _) in enumerate(self.pending):
             ret += self.gamma**i * reward

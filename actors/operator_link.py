@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import io
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 import gymnasium as gym
 import numpy as np
@@ -46,6 +46,8 @@ def lunar_lander_scene(env: gym.Env) -> dict[str, float]:
     from gymnasium.envs.box2d import lunar_lander as ll
 
     u = env.unwrapped
+    if not isinstance(u, ll.LunarLander):
+        raise TypeError(f"a LunarLander scene from {u}")
     scene = {"world_w": ll.VIEWPORT_W / ll.SCALE, "world_h": ll.VIEWPORT_H / ll.SCALE,
              "helipad_x1": float(u.helipad_x1), "helipad_x2": float(u.helipad_x2), "helipad_y": float(u.helipad_y),
              "leg_down": ll.LEG_DOWN / ll.SCALE}
@@ -67,7 +69,7 @@ class OperatorLink:
     """One actor's side of the operator page; ``publish`` is called by the actor loop after every step."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, actor_id: int, env: gym.Env, env_id: str,
-                 clock: Callable[[], float], listeners: list[Callable[[OperatorState], None]] = ()) -> None:
+                 clock: Callable[[], float], listeners: Iterable[Callable[[OperatorState], None]] = ()) -> None:
         self.session, self.actor_id, self.env, self.clock = session, actor_id, env, clock
         self.listeners = list(listeners)
         self.drawn = drawn_by_page(env_id)
@@ -100,11 +102,11 @@ class OperatorLink:
         if not new_scene and now - self.last_sent < self.min_gap:
             return False
         scene = lunar_lander_scene(self.env) if self.drawn and new_scene else {}
-        frame = b"" if self.drawn else jpeg(self.env.render())
+        frame = b"" if self.drawn else jpeg(np.asarray(self.env.render()))
         self.publisher.put(encode(ActorView(
             actor_id=self.actor_id, episode=episode, step=step, obs=np.asarray(obs, np.float32), b=float(b),
             lam=wire_lambda(lam), source=source, action=int(action), reward=float(reward), ret=float(ret),
-            n_actions=int(self.env.action_space.n), frame=frame, scene=scene)))
+            n_actions=facts(self.env).n_actions, frame=frame, scene=scene)))
         self.scene_episode, self.last_sent = episode, now
         self.views_sent += 1
         return True

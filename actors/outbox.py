@@ -22,7 +22,7 @@ from protocol.messages import EpisodeSummary, Transition, chunk_of
 class Unacked:
     """Payloads numbered by seq, each sent again every ``resend_after_s`` until an ack covers it."""
 
-    def __init__(self, send: Callable[[bytes], None], resend_after_s: float) -> None:
+    def __init__(self, send: Callable[[bytes], None] | None, resend_after_s: float) -> None:
         self.send, self.resend_after_s = send, resend_after_s
         self.pending: dict[int, tuple[float, bytes]] = {}
 
@@ -31,6 +31,7 @@ class Unacked:
         self.pending = {seq: (float("-inf"), payload) for seq, payload in payloads.items()}
 
     def put(self, seq: int, payload: bytes) -> None:
+        assert self.send is not None, "a sender for these payloads"
         self.pending[seq] = (time.monotonic(), payload)
         self.send(payload)
 

@@ -83,7 +83,7 @@ class TrainingActor:
                   if cfg.method.uses_expert else None)
         core = ActorCore(cfg, actor_id, obs_dim, n_actions, expert.ask if expert else None)
         link = (OperatorLink(session, keys, actor_id, env, cfg.run.env_id, time.monotonic,
-                             [core.guidance.on_operator_state]) if human else None)
+                             [core.guidance.on_operator_state] if core.guidance else []) if human else None)
         publisher = session.declare_publisher(keys.transitions(actor_id), congestion_control=zenoh.CongestionControl.BLOCK)
         journal = Journal(journal_dir / f"actor-{actor_id}.journal", obs_dim) if journal_dir else None
         episode_key = keys.episodes(actor_id)

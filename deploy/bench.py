@@ -26,6 +26,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -129,7 +130,10 @@ def bench_ingest(replay: ReplayBuffer, rows: int, sz: Sizes, out: dict) -> None:
     out["chunk_rows"], out["chunk_bytes"] = rows, len(payload)
 
 
-def make_ddqn(cls: type, cfg: Config) -> DDQN | ReferenceDDQN:
+Update = TypeVar("Update", DDQN, ReferenceDDQN)
+
+
+def make_ddqn(cls: type[Update], cfg: Config) -> Update:
     return cls.from_config(cfg, OBS_DIM, N_ACTIONS)
 
 

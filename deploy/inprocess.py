@@ -8,6 +8,8 @@ lost or duplicated here by construction; the bus's accounting is tested elsewher
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 
@@ -21,7 +23,7 @@ from protocol.envs import facts, make_env
 from protocol.messages import InterventionReply, InterventionRequest, chunk_of
 
 
-def local_expert(cfg: Config):
+def local_expert(cfg: Config) -> Callable[[InterventionRequest], InterventionReply]:
     """The configured expert backend answering requests directly (what ``ExpertService`` does per query)."""
     e = cfg.expert
     expert = make_expert(e.backend, cfg.run.env_id, e.delay_steps, e.wrong_rate, cfg.actor_seed(1000))

@@ -255,7 +255,7 @@ class Launcher:
         m = self.latest_metrics.get(("learner", "0"))
         if not m:
             return
-        bar.n = min(int(m["env_steps"]), bar.total)
+        bar.n = min(int(m["env_steps"]), int(bar.total or 0))
         bar.set_postfix(episodes=int(m["episodes"]), ret=f"{m['recent_return']:.0f}",
                         expert=f"{100 * m['expert_share']:.1f}%", upd_s=f"{m['updates_per_s']:.0f}",
                         eval=f"{m['last_eval']:.0f}", refresh=False)
@@ -278,6 +278,7 @@ class Launcher:
             for sig, wait in ((signal.SIGTERM, term_wait if group is roles else 0.5), (signal.SIGKILL, 5.0)):
                 alive = [c for c in group if c.poll() is None]
                 for c in alive:
+                    assert c.proc is not None, "a child that polls alive was started"
                     os.kill(c.proc.pid, sig)
                     c.stopped_by = sig.name
                 deadline = time.monotonic() + wait

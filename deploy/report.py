@@ -18,6 +18,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 from protocol.envs import OUTCOMES  # noqa: E402
 from protocol.methods import METHODS  # noqa: E402
@@ -85,7 +87,7 @@ def mean_ci(curves: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return mean, mean - half, mean + half
 
 
-def plot_band(ax, curves: list[np.ndarray], label: str, scale: float = 1.0, alpha: float = 0.2,
+def plot_band(ax: Axes, curves: list[np.ndarray], label: str, scale: float = 1.0, alpha: float = 0.2,
               rate: bool = False) -> None:
     """Mean across seeds as a line, its 95 % interval as a band (kept inside [0, 1] for a ``rate``)."""
     mean, lo, hi = mean_ci(curves)
@@ -96,7 +98,7 @@ def plot_band(ax, curves: list[np.ndarray], label: str, scale: float = 1.0, alph
     ax.fill_between(x, scale * lo, scale * hi, alpha=alpha)
 
 
-def save_figure(fig, path: Path) -> Path:
+def save_figure(fig: Figure, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -124,7 +126,7 @@ def fig3_returns(groups: dict[str, list[Run]], out: Path) -> Path:
         if not curves:
             continue
         plot_band(ax, curves, f"{algo} (n={len(curves)})")
-    thresholds = {r.solve_threshold for runs in groups.values() for r in runs} - {None}
+    thresholds = {r.solve_threshold for runs in groups.values() for r in runs if r.solve_threshold is not None}
     for threshold in thresholds:
         ax.axhline(threshold, color="grey", linestyle=":", linewidth=1, label=f"solved ({threshold:g})")
     ax.set(xlabel="training episode", ylabel=f"episode return (moving average of {SMOOTH})",

@@ -11,7 +11,7 @@ from protocol.transport import session_config, stop_on_signals
 log = logging.getLogger(__name__)
 
 
-def main(listen: list[str], connect: list[str] = (), zenoh_config: str | None = None) -> int:
+def main(listen: list[str], connect: list[str] | tuple[str, ...] = (), zenoh_config: str | None = None) -> int:
     stop = stop_on_signals()
     with zenoh.open(session_config("router", connect=connect, listen=listen, config_file=zenoh_config)):
         log.info("zenoh router listening on %s", ", ".join(listen) or "its config's endpoints")

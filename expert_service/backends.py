@@ -107,7 +107,7 @@ class NoisyExpert(ProgramExpert):
         self.history: dict[int, tuple[int, deque]] = {}
 
     def act(self, request: InterventionRequest) -> int:
-        episode, states = self.history.get(request.actor_id, (None, None))
+        episode, states = self.history.get(request.actor_id, (-1, deque()))
         if episode != request.episode:
             states = deque(maxlen=self.delay_steps + 1)
             self.history[request.actor_id] = (request.episode, states)
@@ -133,7 +133,7 @@ def takes_over(request: InterventionRequest, expert_action: int) -> bool:
     return expert_action != request.agent_action and lunar_lander.in_danger(request.obs)
 
 
-def make_expert(backend: str, env_id: str, delay_steps: int, wrong_rate: float, seed: int) -> Expert:
+def make_expert(backend: str, env_id: str, delay_steps: int, wrong_rate: float, seed: int) -> ProgramExpert:
     if backend == "heuristic":
         return HeuristicExpert(env_id)
     if backend == "noisy":

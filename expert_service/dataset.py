@@ -8,7 +8,7 @@ a record torn by a crash mid-write.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import msgpack
 import numpy as np
@@ -75,7 +75,7 @@ def load_dataset(path: str | Path) -> ExpertDataset:
     """Read an answer file (or every ``*.msgpack`` in a directory) into arrays."""
     path = Path(path)
     files = sorted(path.glob("*.msgpack")) if path.is_dir() else [path]
-    rows = []
+    rows: list[list[Any]] = []
     for file in files:
         with file.open("rb") as fh:
             rows.extend(msgpack.Unpacker(fh, raw=False))

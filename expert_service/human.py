@@ -10,6 +10,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import zenoh
 
@@ -58,6 +59,7 @@ class HumanBackend:
         self._versions: dict[int, int] = {}
         self.session, self.keys = session, keys
         self.state_publisher = session.declare_publisher(keys.operator_state)
+        self.inboxes: list[Inbox[Any]]
         self.inboxes = [Inbox(ActorView, self._on_view, key_of=lambda v: keys.view(v.actor_id)),
                         Inbox(EpisodeSummary, self.live.on_episode, key_of=lambda e: keys.episodes(e.actor_id)),
                         Inbox(Metrics, self.live.on_metrics)]

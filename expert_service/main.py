@@ -9,7 +9,7 @@ from pathlib import Path
 
 import zenoh
 
-from expert_service.backends import make_expert
+from expert_service.backends import Backend, make_expert
 from expert_service.dataset import AnswerRecorder
 from expert_service.service import ExpertService
 from protocol.codec import encode
@@ -29,6 +29,7 @@ def main(cfg: Config, run_id: str, connect: list[str], expert_id: str = "0", run
     seed = cfg.actor_seed(1000 + zlib.crc32(expert_id.encode()) % 1000)
     recorder = AnswerRecorder(Path(run_dir) / "expert" / f"{expert_id}.msgpack") if run_dir else None
     with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
+        backend: Backend
         if e.backend == "human":
             from expert_service.human import HumanBackend
 
@@ -40,7 +41,7 @@ def main(cfg: Config, run_id: str, connect: list[str], expert_id: str = "0", run
         else:
             backend = make_expert(e.backend, cfg.run.env_id, e.delay_steps, e.wrong_rate, seed)
         service = ExpertService(session, keys, backend, expert_id, recorder)
-        control_inbox = Inbox(Control, lambda msg: msg.command == "shutdown" and stop.set())
+        control_inbox = Inbox(Control, lambda msg: stop.set() if msg.command == "shutdown" else None)
         control = session.declare_subscriber(keys.control, control_inbox)
         log.info("expert %s (%s) serving %s", expert_id, backend.name, keys.expert_act)
         values = lambda: {"answers": service.answers, "interventions": service.interventions,

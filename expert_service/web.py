@@ -153,6 +153,7 @@ class OperatorPage:
         if self._live is not None:
             await self._live.close(1000, "another page took over")
         self._live = ws
+        assert self._wake is not None, "the server's loop is running"
         log.info("operator page connected from %s", ws.remote_address)
         sender = asyncio.create_task(self._send(ws))
         try:
@@ -176,6 +177,7 @@ class OperatorPage:
 
     async def _send(self, ws: ServerConnection) -> None:
         loop = asyncio.get_running_loop()
+        assert self._wake is not None, "the server's loop is running"
         version, scene = -1, (-1, -1)
         next_status = next_panel = 0.0
         try:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import copy
-from typing import NamedTuple
+from typing import Any, NamedTuple, Self
 
 import numpy as np
 import torch
@@ -58,7 +58,7 @@ class _DDQNBase:
         self.updates = 0
 
     @classmethod
-    def from_config(cls, cfg: Config, obs_dim: int, n_actions: int):
+    def from_config(cls, cfg: Config, obs_dim: int, n_actions: int) -> Self:
         """The update a run's config describes (the imitation term only for a method that has it)."""
         L = cfg.learner
         return cls(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, L.lr, L.loss, L.grad_clip,
@@ -79,7 +79,7 @@ class ReferenceDDQN(_DDQNBase):
     update before the hand-written one, which ``udwer bench`` measures as the baseline).
     """
 
-    def __init__(self, *args, masks: DropoutMasks | None = None, **kwargs) -> None:
+    def __init__(self, *args: Any, masks: DropoutMasks | None = None, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.masks = masks
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=self.lr, fused=True)
@@ -150,7 +150,7 @@ class DDQN(_DDQNBase):
     slower on this CPU.
     """
 
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         torch.set_flush_denormal(True)
         hidden = [layer.out_features for layer in self.online.body if isinstance(layer, nn.Linear)][:-1]

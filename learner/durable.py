@@ -28,7 +28,7 @@ import struct
 import threading
 import time
 from pathlib import Path
-from typing import Any, BinaryIO, NamedTuple
+from typing import TYPE_CHECKING, Any, BinaryIO, NamedTuple, cast
 
 import numpy as np
 import torch
@@ -36,6 +36,9 @@ import torch
 from protocol.codec import decode
 from protocol.messages import TransitionChunk
 from protocol.records import RecordWriter, read_records, replace_atomically
+
+if TYPE_CHECKING:
+    from learner.core import LearnerCore
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +84,7 @@ class _Hashing:
     def __init__(self, out: BinaryIO) -> None:
         self.out, self.digest, self.size = out, hashlib.sha256(), 0
 
-    def write(self, data) -> int:
+    def write(self, data: bytes) -> int:
         self.digest.update(data)
         self.size += len(data)
         return self.out.write(data)
@@ -97,7 +100,7 @@ def write_checkpoint(path: Path, state: dict) -> int:
 
     def fill(out: BinaryIO) -> None:
         hashing = _Hashing(out)
-        torch.save(storable, hashing)
+        torch.save(storable, cast(BinaryIO, hashing))
         out.write(FOOTER.pack(MAGIC, hashing.size, hashing.digest.digest()))
         sizes.append(hashing.size + FOOTER.size)
 
@@ -200,20 +203,24 @@ class DurableStore:
         return Recovery(state, chunks, updates, version, redone, problems)
 
     def log_chunk(self, payload: bytes) -> None:
+        assert self.log is not None, "recover() opened the log"
         self.log.append(CHUNK, payload)
 
     def log_progress(self, updates: int, version: int) -> None:
         """Record the update count and the version about to be broadcast, written to the OS at once: a
         restarted learner then never publishes a version an actor has already seen."""
+        assert self.log is not None, "recover() opened the log"
         self.log.append(PROGRESS, COUNTS.pack(updates, version))
         self.log.sync(durable=False)
 
     def log_redone(self, updates: int) -> None:
+        assert self.log is not None, "recover() opened the log"
         self.log.append(REDONE, COUNTS.pack(updates, 0))
         self.log.sync()
 
     def sync(self) -> bool:
         """Make every logged record durable (before the Credits that acknowledge its chunks go out)."""
+        assert self.log is not None, "recover() opened the log"
         return self.log.sync()
 
     def checkpoint(self, state: dict, background: bool = False) -> None:
@@ -225,6 +232,7 @@ class DurableStore:
         learner's loop goes on; ``state`` must then be a snapshot nothing else changes. Until the file
         is whole, recovery uses the previous checkpoint and replays the older segments too."""
         self.wait()
+        assert self.log is not None, "recover() opened the log"
         self.log.close()
         self.generation += 1
         self.log = RecordWriter(self._log_path(self.generation), self.sync_mode)
@@ -262,12 +270,12 @@ class DurableStore:
             self.log = None
 
 
-def learner_state(core, redone_updates: int) -> dict:
+def learner_state(core: LearnerCore, redone_updates: int) -> dict:
     """What a checkpoint holds: the core's whole state, and the updates redone by recoveries so far."""
     return {"core": core.state_dict(), "redone_updates": redone_updates}
 
 
-def rebuild(core, recovery: Recovery) -> tuple[int, int]:
+def rebuild(core: LearnerCore, recovery: Recovery) -> tuple[int, int]:
     """Bring ``core`` (freshly built from the run's config) to the acknowledged state: the checkpoint,
     then every logged chunk through ``ingest``, in the order they were first ingested. The weight
     version goes past any version logged. Returns (updates this recovery must redo, redone in all)."""

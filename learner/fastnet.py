@@ -152,7 +152,9 @@ class FastQ:
             alpha = self.scale if i else 1.0
             torch.addmm(grads[i], bufs.inputs_t[i], g, beta=0.0, alpha=alpha, out=grads[i])
             if i:
-                g = torch.addmm(bufs.input_grads[i], g, self.weights[i], beta=0.0, alpha=alpha, out=bufs.input_grads[i])
+                grad_in = bufs.input_grads[i]
+                assert grad_in is not None, "every block but the first has input gradients"
+                g = torch.addmm(grad_in, g, self.weights[i], beta=0.0, alpha=alpha, out=grad_in)
                 torch.ops.aten.threshold_backward.grad_input(g, bufs.outputs[i - 1], 0.0, grad_input=g)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import deque
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -32,7 +33,7 @@ class Progress:
         self.final_eval: dict | None = None
         self.solved_at: int | None = None
 
-    def on_episode(self, msg: EpisodeSummary) -> bool:
+    def on_episode(self, msg: EpisodeSummary | SimpleNamespace) -> bool:
         """Count one episode; True once the episode budget is used up."""
         self.episodes += 1
         self.outcomes[msg.outcome] += 1

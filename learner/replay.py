@@ -2,19 +2,25 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import dataclasses
 
 import numpy as np
 
 from learner.sampling import Sampler, UniformSampler
 from learner.state import load_object_state, object_state
 from learner.weighting import Weighting
-from protocol.messages import SOURCES, TRANSITION_COLUMNS, TransitionChunk
+from protocol.messages import SOURCES, TRANSITION_COLUMNS, Columns, TransitionChunk
 
-Batch = NamedTuple("Batch", [*((name, np.ndarray) for name in TRANSITION_COLUMNS),
-                             ("expert", np.ndarray), ("weight", np.ndarray), ("index", np.ndarray)])
-Batch.__doc__ = """A sampled batch: every transition column, ``expert`` (source is not the agent), the loss
-weights N·ω_i and the buffer indices."""
+
+@dataclasses.dataclass
+class Batch(Columns):
+    """A sampled batch: every transition column, ``expert`` (source is not the agent), the loss weights N·ω_i
+    and the buffer indices."""
+
+    expert: np.ndarray
+    weight: np.ndarray
+    index: np.ndarray
+
 
 AGENT = SOURCES.index("agent")
 

@@ -8,6 +8,7 @@ importance weights 1/(N·P(i)) (``sample``) and, if prioritised, takes new prior
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -33,7 +34,7 @@ class Sampler(Protocol):
 
 
 class _OneBatch:
-    def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self: Sampler, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
         idx, importance = self.sample_many(size, batch, 1, rng, step)
         return idx[0], importance[0]
 
@@ -191,6 +192,7 @@ def phil_priority(td_abs: np.ndarray, advantage: np.ndarray, expert: np.ndarray,
     return td_abs + np.where(expert, bonus, 0.0)
 
 
+SAMPLERS: dict[str, Callable[[Config], Sampler]]
 SAMPLERS = {"uniform": lambda cfg: UniformSampler(),
             "expert_share": lambda cfg: ExpertShareSampler(cfg.learner.buffer_size, cfg.udwer.expert_share),
             "prioritized": lambda cfg: PrioritizedSampler(cfg.learner.buffer_size, cfg.phil.alpha, cfg.phil.beta,

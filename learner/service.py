@@ -22,7 +22,7 @@ import queue
 import threading
 import time
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 import zenoh
@@ -112,18 +112,21 @@ class Learner:
         if self.recovered:
             now = time.monotonic()
             self.departed = {i: now for i in self.core.ledgers}
-        self.inbox: queue.SimpleQueue[Arrival | Message | Presence] = queue.SimpleQueue()
+        self.inbox: queue.SimpleQueue[Arrival | Message | Presence | EvalDelivery] = queue.SimpleQueue()
         self.chunk_slots = threading.BoundedSemaphore(cfg.transport.inbox_size)
         self.dropped_chunks = 0
+        self.eval_inbox = QueryInbox(EvalResult, lambda result, query: self.inbox.put(EvalDelivery(result, query)))
+        self.inboxes: list[Inbox[Any]]
         self.inboxes = [Inbox(TransitionChunk, self._offer, lambda m: keys.transitions(m.actor_id), raw=True),
                         Inbox(EpisodeSummary, self.inbox.put, lambda m: keys.episodes(m.actor_id)),
                         Inbox(ActorStatus, self.inbox.put, lambda m: keys.actor_status(m.actor_id)),
-                        QueryInbox(EvalResult, lambda result, query: self.inbox.put(EvalDelivery(result, query)))]
+                        self.eval_inbox]
+        self.entities: list[zenoh.Subscriber[None] | zenoh.Queryable[None] | zenoh.Publisher | zenoh.LivelinessToken]
         self.entities = [
             session.declare_subscriber(keys.transitions("*"), self.inboxes[0]),
             session.declare_subscriber(keys.episodes("*"), self.inboxes[1]),
             session.declare_subscriber(keys.actor_status("*"), self.inboxes[2]),
-            session.declare_queryable(keys.eval_results, self.inboxes[3]),
+            session.declare_queryable(keys.eval_results, self.eval_inbox),
             session.liveliness().declare_subscriber(keys.alive_all("actor"), self._on_actor_liveliness, history=True),
             session.declare_queryable(keys.weights_latest, self._on_weights_query),
         ]
@@ -175,7 +178,7 @@ class Learner:
         finally:
             query.drop()
 
-    def handle(self, msg: Arrival | Message | Presence) -> None:
+    def handle(self, msg: Arrival | Message | Presence | EvalDelivery) -> None:
         if isinstance(msg, Arrival):
             self.chunk_slots.release()
             try:
@@ -392,6 +395,8 @@ class Learner:
     def close(self) -> None:
         for entity in reversed(self.entities):
             entity.undeclare()
-        for log_file in (self.books, self.metrics_log, *([self.guidance] if self.guidance else [])):
+        log_files: tuple[RunLog | JsonLines | GuidanceWriter, ...]
+        log_files = (self.books, self.metrics_log, *([self.guidance] if self.guidance else []))
+        for log_file in log_files:
             log_file.close()
         self.durable.close()

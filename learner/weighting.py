@@ -10,6 +10,7 @@ the expert's: entries whose stored ``source`` is not the agent, which is eq. 5's
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -138,6 +139,7 @@ class UdwerWeighting(_Counts):
         return np.where(expert, expert_w, machine).astype(np.float32)
 
 
+WEIGHTINGS: dict[str, Callable[[UdwerSection], Weighting]]
 WEIGHTINGS = {"uniform": lambda section: UniformWeighting(), "eq5": lambda section: Eq5Weighting(),
               "udwer": lambda section: UdwerWeighting(section.alpha, section.clip, section.expert_share)}
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar, overload
 
 import msgpack
 import numpy as np
@@ -197,10 +197,15 @@ class Message:
 REGISTRY: dict[str, type[Message]] = {}
 
 
-def message(cls: type) -> type:
+M = TypeVar("M", bound="Message")
+
+
+def message(cls: type[M]) -> type[M]:
     """Register a dataclass as a wire message type (its ``TYPE`` must be unique)."""
     if cls.TYPE in REGISTRY:
         raise ValueError(f"duplicate message type {cls.TYPE!r}")
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"{cls.__name__}: a message must be a dataclass")
     names = {f.name for f in dataclasses.fields(cls)}
     if names != set(cls.SCHEMA):
         raise ValueError(f"{cls.__name__}: schema fields {sorted(cls.SCHEMA)} != dataclass fields {sorted(names)}")
@@ -214,6 +219,14 @@ def encode(msg: Message) -> bytes:
     data = msgpack.packb({"v": PROTOCOL_VERSION, "t": msg.TYPE, "f": fields}, use_bin_type=True)
     decode(data, type(msg))
     return data
+
+
+@overload
+def decode(data: bytes, expected: type[M]) -> M: ...
+
+
+@overload
+def decode(data: bytes, expected: None = None) -> Message: ...
 
 
 def decode(data: bytes, expected: type[Message] | None = None) -> Message:

@@ -10,7 +10,7 @@ by the actor that played it, the learner that logs it and the report.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 
@@ -74,7 +74,7 @@ def facts(env: gym.Env) -> EnvFacts:
                     float(env.metadata.get("render_fps") or DEFAULT_RENDER_FPS))
 
 
-def make_env(env_id: str, **kwargs) -> gym.Env:
+def make_env(env_id: str, **kwargs: Any) -> gym.Env:
     """``gym.make(env_id, **kwargs)``, refused (ValueError) unless udwer can drive it."""
     env = gym.make(env_id, **kwargs)
     try:

@@ -15,7 +15,7 @@ Who sends what (keys in :mod:`protocol.keys`):
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
@@ -61,15 +61,65 @@ tuple). ``b``, ``source`` (index into :data:`SOURCES`) and ``agent_action`` (wha
 either way) belong to step t. Rank-2 columns hold one observation vector per row.
 """
 
-Transition = NamedTuple("Transition", [(name, Any) for name in TRANSITION_COLUMNS])
-Transition.__doc__ = "One row of a TransitionChunk, with the fields of :data:`TRANSITION_COLUMNS`."
+
+def check_columns(cls: type, fields: tuple[str, ...]) -> None:
+    """Raise TypeError unless ``fields`` are :data:`TRANSITION_COLUMNS` in order: the typed classes that spell
+    the columns out (so an editor and the type checker see them) follow the one definition."""
+    if fields != tuple(TRANSITION_COLUMNS):
+        raise TypeError(f"{cls.__name__}: fields {fields} are not TRANSITION_COLUMNS {tuple(TRANSITION_COLUMNS)}")
 
 
-class _Transitions(Message):
+class Transition(NamedTuple):
+    """One row of a TransitionChunk, with the fields of :data:`TRANSITION_COLUMNS`."""
+
+    obs: np.ndarray
+    action: int
+    reward: float
+    next_obs: np.ndarray
+    terminated: bool
+    truncated: bool
+    discount: float
+    b: float
+    source: int
+    agent_action: int
+    policy_version: int
+    episode: int
+
+
+check_columns(Transition, Transition._fields)
+
+
+@dataclasses.dataclass
+class Columns:
+    """Rows of transitions, one array per column of :data:`TRANSITION_COLUMNS`: what a chunk carries and a
+    sampled batch holds."""
+
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    discount: np.ndarray
+    b: np.ndarray
+    source: np.ndarray
+    agent_action: np.ndarray
+    policy_version: np.ndarray
+    episode: np.ndarray
+
+
+check_columns(Columns, tuple(f.name for f in dataclasses.fields(Columns)))
+
+
+@message
+@dataclasses.dataclass
+class TransitionChunk(Columns, Message):
     """Consecutive transitions of one actor, numbered by ``seq`` from 0 (columns: :data:`TRANSITION_COLUMNS`)."""
 
     TYPE = "transitions"
     SCHEMA = {"actor_id": Int(0, 1 << 20), "seq": Int(0), **TRANSITION_COLUMNS}
+    actor_id: int
+    seq: int
 
     def __len__(self) -> int:
         return int(self.action.shape[0])
@@ -94,17 +144,12 @@ class _Transitions(Message):
             raise ProtocolError(f"transitions: source outside 0..{len(SOURCES) - 1}")
 
 
-TransitionChunk = message(dataclasses.make_dataclass(
-    "TransitionChunk", [("actor_id", int), ("seq", int), *((name, np.ndarray) for name in TRANSITION_COLUMNS)],
-    bases=(_Transitions,)))
-
-
 def chunk_of(actor_id: int, seq: int, rows: list[Transition], obs_dim: int) -> TransitionChunk:
     """The chunk holding ``rows``, each column in its schema dtype."""
-    columns = Transition(*zip(*rows))
+    columns = dict(zip(TRANSITION_COLUMNS, zip(*rows)))
     arrays = {}
     for name, spec in TRANSITION_COLUMNS.items():
-        array = np.asarray(getattr(columns, name), spec.dtype)
+        array = np.asarray(columns[name], spec.dtype)
         arrays[name] = array.reshape(-1, obs_dim) if spec.ndim == 2 else array
     return TransitionChunk(actor_id=actor_id, seq=seq, **arrays)
 

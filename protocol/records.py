@@ -51,6 +51,7 @@ def read_records(path: Path) -> Contents:
     if not path.exists():
         return Contents([], 0, None)
     data = path.read_bytes()
+    records: list[Record]
     records, pos = [], 0
     while pos < len(data):
         if len(data) - pos < HEADER.size:
@@ -115,7 +116,7 @@ class RecordWriter:
         os.close(self._fd)
 
 
-def replace_atomically(path: Path, fill: Callable[[BinaryIO], None]) -> None:
+def replace_atomically(path: Path, fill: Callable[[BinaryIO], object]) -> None:
     """Write ``path`` whole or not at all: ``fill`` writes a temp file beside it, then fsync, rename
     and fsync of the directory, so a crash at any point leaves either the old file or the new one."""
     tmp = path.with_name(path.name + ".tmp")

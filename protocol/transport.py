@@ -12,10 +12,12 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
+from types import FrameType
+from typing import Generic
 
 import zenoh
 
-from protocol.codec import Message, ProtocolError, decode
+from protocol.codec import M, ProtocolError, decode
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +47,7 @@ def stop_on_signals() -> SignalStop:
     """An event that SIGINT or SIGTERM sets; every role's loop watches it, then closes and exits."""
     stop = SignalStop()
 
-    def on_signal(signum: int, _frame) -> None:
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
         stop.signal = signum
         set_from_signal_handler(stop)
 
@@ -93,7 +95,7 @@ def wait_alive(session: zenoh.Session, key: str, count: int = 1, timeout: float 
     return False
 
 
-def decoded_replies(replies: Iterable[zenoh.Reply], expected: type[Message]) -> Iterator[Message | ProtocolError]:
+def decoded_replies(replies: Iterable[zenoh.Reply], expected: type[M]) -> Iterator[M | ProtocolError]:
     """Each ok reply of a query decoded as ``expected``, or the :class:`ProtocolError` saying why it is
     not one; error replies are skipped."""
     for reply in replies:
@@ -105,7 +107,7 @@ def decoded_replies(replies: Iterable[zenoh.Reply], expected: type[Message]) -> 
             yield exc
 
 
-class Inbox:
+class Inbox(Generic[M]):
     """Decodes samples of one message type into a callback, counting protocol errors.
 
     Used as a Zenoh subscriber callback; the decode happens on Zenoh's thread, so the handler must
@@ -114,8 +116,8 @@ class Inbox:
     bytes (to store them as they came).
     """
 
-    def __init__(self, expected: type[Message], handler: Callable[..., None],
-                 key_of: Callable[[Message], str] | None = None, raw: bool = False) -> None:
+    def __init__(self, expected: type[M], handler: Callable[..., None],
+                 key_of: Callable[[M], str] | None = None, raw: bool = False) -> None:
         self.expected = expected
         self.handler = handler
         self.key_of = key_of
@@ -131,7 +133,7 @@ class Inbox:
         else:
             self.handler(msg)
 
-    def decode(self, sample: zenoh.Sample | zenoh.Query) -> Message | None:
+    def decode(self, sample: zenoh.Sample | zenoh.Query) -> M | None:
         """The message a sample (or a query's payload) carries; None, logged and counted, if it is bad."""
         try:
             msg = decode(sample.payload.to_bytes() if sample.payload is not None else b"", self.expected)
@@ -144,11 +146,11 @@ class Inbox:
         return msg
 
 
-class QueryInbox(Inbox):
+class QueryInbox(Inbox[M]):
     """An :class:`Inbox` for a queryable: the handler gets the message and its query, and must reply and
     then ``drop()`` the query (Zenoh finalises it only then); a bad one is dropped unanswered."""
 
-    def __call__(self, query: zenoh.Query) -> None:
+    def __call__(self, query: zenoh.Query) -> None:  # type: ignore[override]  # a queryable's callback, not a subscriber's
         msg = self.decode(query)
         if msg is None:
             query.drop()

@@ -58,13 +58,13 @@ def chunk(seq: int, n: int = 16, actor_id: int = 0, obs_dim: int = OBS_DIM) -> T
 def test_every_view_of_a_transition_has_every_column():
     names = set(TRANSITION_COLUMNS)
     assert Transition._fields == tuple(TRANSITION_COLUMNS)
-    assert [f.name for f in dataclasses.fields(TransitionChunk)] == ["actor_id", "seq", *TRANSITION_COLUMNS]
+    assert [f.name for f in dataclasses.fields(TransitionChunk)] == [*TRANSITION_COLUMNS, "actor_id", "seq"]
     replay = ReplayBuffer(8, OBS_DIM, UniformWeighting())
     assert set(replay.columns) >= names
     for name, spec in TRANSITION_COLUMNS.items():
         assert replay.columns[name].dtype == np.dtype(spec.dtype)
         assert replay.columns[name].ndim == spec.ndim
-    assert set(Batch._fields) >= names | {"expert", "weight", "index"}
+    assert {f.name for f in dataclasses.fields(Batch)} >= names | {"expert", "weight", "index"}
 
 
 def test_every_column_survives_the_way_from_actor_to_batch():
