@@ -1,12 +1,12 @@
-# Two entry points: `make run` (the default UDWER job) and `make test` (lint, Chromium for the browser tests,
-# then every test).
+# Two entry points: `make run` (the default UDWER job) and `make test` (lint, type check, Chromium for the
+# browser tests, then every test).
 # `make test-fast` runs the unit and in-process tests only (no `system` marker), in under a minute.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 ARGS ?=
 
-.PHONY: setup run test test-fast lint browser clean
+.PHONY: setup run test test-fast lint typecheck browser clean
 
 $(BIN)/udwer: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -22,15 +22,18 @@ run: setup
 lint: setup
 	$(BIN)/ruff check .
 
+typecheck: setup
+	$(BIN)/mypy
+
 # Finds Chromium or installs it (apt as root, else Playwright's); never fails: without one the browser tests do.
 browser: setup
 	$(BIN)/python tests/browser.py
 
-test: lint browser
+test: lint typecheck browser
 	$(BIN)/python -m pytest $(ARGS)
 
 test-fast: setup
 	$(BIN)/python -m pytest -m "not system" $(ARGS)
 
 clean:
-	rm -rf $(VENV) *.egg-info
+	rm -rf $(VENV) *.egg-info .mypy_cache
