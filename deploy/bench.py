@@ -51,6 +51,7 @@ from protocol.config import Config, load_config
 from protocol.envs import facts, make_env
 from protocol.keys import Keys
 from protocol.messages import Credits, InterventionRequest, PolicyWeights, TransitionChunk
+from protocol.methods import without_expert
 from protocol.records import read_json_lines
 from protocol.transport import Inbox, session_config, wait_alive
 
@@ -384,7 +385,7 @@ def actor_steps_per_s(env_id: str, steps: int, envs: int) -> float:
     pass of M MC-dropout rows per lane (``step_ready``), each lane's ``ActorCore`` (b, ε, n-step rows),
     its outbox's chunking and encoding, and a Zenoh put per chunk, with BLAS on one thread as in an
     actor process; env steps of all lanes per second."""
-    cfg = load_config(None, [f'run.env_id="{env_id}"', 'run.algo="ddqn"', f"actor.envs={envs}",
+    cfg = load_config(None, [f'run.env_id="{env_id}"', f'run.algo="{without_expert()[0]}"', f"actor.envs={envs}",
                              f"run.steps={100 * steps * envs}"])
     probe = make_env(env_id)
     obs_dim, n_actions, _ = facts(probe)

@@ -2,8 +2,8 @@
 
 One transition's way through it: :meth:`LearnerCore.ingest` checks the chunk against the env, lets the
 actor's ledger drop a duplicate, and writes the rows into the replay (eq. 4); :meth:`train` draws
-weighted batches (eq. 5), runs the DDQN update on the loss of eq. 6 and, for a method that updates
-priorities, writes them back; :meth:`weights` exports the parameters the actors run.
+weighted batches (eq. 5), runs the DDQN update on the loss of eq. 6 and hands each update's result to
+the sampler (a prioritised one takes new priorities from it); :meth:`weights` exports the parameters the actors run.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from learner.accounting import ActorLedger
 from learner.ddqn import DDQN
 from learner.rate_limiter import RateLimiter
 from learner.replay import AGENT, ReplayBuffer
-from learner.sampling import make_sampler, phil_priority
+from learner.sampling import make_sampler
 from learner.state import load_object_state, object_state
 from learner.weighting import make_weighting
 from protocol.config import Config
@@ -33,7 +33,7 @@ class LearnerCore:
         self.method = cfg.method
         L = cfg.learner
         self.ddqn = DDQN.from_config(cfg, obs_dim, n_actions)
-        self.replay = ReplayBuffer(L.buffer_size, obs_dim, make_weighting(self.method.weighting, cfg.udwer),
+        self.replay = ReplayBuffer(L.buffer_size, obs_dim, make_weighting(self.method.weighting, cfg),
                                    make_sampler(self.method.sampler, cfg))
         self.limiter = RateLimiter(L.updates_per_insert, L.learning_starts, L.tolerance)
         self.rng = np.random.default_rng(cfg.run.seed)
@@ -94,21 +94,20 @@ class LearnerCore:
         allows; returns how many ran.
 
         The pass's batches are drawn in one sampling call (exact: the buffer does not change within a
-        pass), one by one where the method updates priorities after each update. Every
+        pass), one by one where the sampler's draws depend on each update. Every
         ``learner.weights_every`` updates the weight version goes up: new weights are due."""
         L = self.cfg.learner
         due = self.updates_due()
         ran = due if updates is None else min(updates, due)
-        per_draw = 1 if self.method.updates_priorities else max(ran, 1)
+        sampler = self.replay.sampler
+        per_draw = 1 if sampler.draws_after_each_update else max(ran, 1)
         for start in range(ran):
             if start % per_draw == 0:
                 batches = iter(self.replay.sample_many(L.batch_size, min(per_draw, ran - start), self.rng,
                                                        self.ddqn.updates))
             batch = next(batches)
             result = self.ddqn.update(batch)
-            if self.method.updates_priorities:
-                self.replay.sampler.update(batch.index, phil_priority(result.td_abs, result.advantage, batch.expert,
-                                                                      self.cfg.phil.adv_clip))
+            sampler.after_update(batch, result)
             self.last_stats = result.stats
             if self.ddqn.updates % L.weights_every == 0:
                 self.version += 1
@@ -141,7 +140,7 @@ class LearnerCore:
         """A snapshot of everything a restarted learner needs to continue exactly: networks, optimiser,
         replay with its weighting sums and sampler state, ledgers, counters, numpy's and torch's RNGs (the
         dropout masks' generator is part of the DDQN's own state)."""
-        return {"ddqn": copy.deepcopy(self.ddqn.state_dict()), "torch_rng": torch.get_rng_state(),
+        return {"networks": copy.deepcopy(self.ddqn.state_dict()), "torch_rng": torch.get_rng_state(),
                 "replay": self.replay.state_dict(),
                 "ledgers": {i: object_state(ledger) for i, ledger in self.ledgers.items()},
                 "rng": self.rng.bit_generator.state, "version": self.version,
@@ -149,7 +148,7 @@ class LearnerCore:
                 "preloaded_expert_rows": self.preloaded_expert_rows}
 
     def load_state_dict(self, state: dict) -> None:
-        self.ddqn.load_state_dict(state["ddqn"])
+        self.ddqn.load_state_dict(state["networks"])
         torch.set_rng_state(state["torch_rng"])
         self.replay.load_state_dict(state["replay"])
         for i, ledger_state in state["ledgers"].items():

@@ -2,21 +2,32 @@
 (``udwer``), or by priority (the PHIL baseline).
 
 A sampler sees every write (``on_write``, with the expert flags written), draws batch indices with
-importance weights 1/(N·P(i)) (``sample``) and, if prioritised, takes new priorities after each update
-(``update``).
+importance weights 1/(N·P(i)) (``sample``) and sees the result of every update on a batch it drew
+(``after_update``): a prioritised one takes its new priorities from it, and says that its next draw
+depends on it (``draws_after_each_update``).
 """
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import TYPE_CHECKING, ClassVar, Protocol
 
 import numpy as np
 
+from learner.registry import Factory, build
+from protocol import methods
 from protocol.config import Config
 from protocol.schedule import linear_schedule
 
+if TYPE_CHECKING:
+    from learner.ddqn import UpdateResult
+    from learner.replay import Batch
+
 
 class Sampler(Protocol):
+    draws_after_each_update: ClassVar[bool]
+    """True: each update changes the draws (priorities), so the learner draws a pass's batches one at a
+    time, each after the last update; False: a pass's batches are drawn in one call."""
+
     def on_write(self, idx: np.ndarray, expert: np.ndarray) -> None:
         """Entries ``idx`` were (over)written, the expert's where ``expert``."""
 
@@ -28,11 +39,13 @@ class Sampler(Protocol):
         """``count`` independent batches at once, as (count, batch) arrays: the same draws as ``count``
         calls of :meth:`sample` while the buffer and the priorities do not change in between."""
 
-    def update(self, idx: np.ndarray, priority: np.ndarray) -> None:
-        """New priorities for sampled entries."""
+    def after_update(self, batch: Batch, result: UpdateResult) -> None:
+        """The update on ``batch`` (drawn by this sampler) gave ``result``."""
 
 
 class _OneBatch:
+    draws_after_each_update = False
+
     def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
         idx, importance = self.sample_many(size, batch, 1, rng, step)
         return idx[0], importance[0]
@@ -46,7 +59,7 @@ class UniformSampler(_OneBatch):
                     step: int) -> tuple[np.ndarray, np.ndarray]:
         return rng.integers(0, size, size=(count, batch)), np.ones((count, batch), np.float32)
 
-    def update(self, idx: np.ndarray, priority: np.ndarray) -> None:
+    def after_update(self, batch: Batch, result: UpdateResult) -> None:
         pass
 
 
@@ -104,7 +117,7 @@ class ExpertShareSampler(_OneBatch):
         importance = np.where(from_expert, n_h / (share * size), (size - n_h) / ((1.0 - share) * size))
         return idx, importance.astype(np.float32)
 
-    def update(self, idx: np.ndarray, priority: np.ndarray) -> None:
+    def after_update(self, batch: Batch, result: UpdateResult) -> None:
         pass
 
 
@@ -153,13 +166,15 @@ class PrioritizedSampler(_OneBatch):
 
     P(i) = p_i^α / Σ_j p_j^α, drawn stratified over the batch; importance weights
     w_i = (N·P(i))^−β / max_batch w, with β annealed linearly to 1 over ``beta_steps`` updates.
-    New entries get the largest priority seen so far, so each is replayed at least once soon.
+    New entries get the largest priority seen so far, so each is replayed at least once soon; after each
+    update the batch's entries get PHIL's priority (:func:`phil_priority`).
     """
 
+    draws_after_each_update = True
 
-    def __init__(self, capacity: int, alpha: float, beta: float, beta_steps: int, eps: float) -> None:
+    def __init__(self, capacity: int, alpha: float, beta: float, beta_steps: int, eps: float, adv_clip: float) -> None:
         self.tree = SumTree(capacity)
-        self.alpha, self.beta, self.beta_steps, self.eps = alpha, beta, beta_steps, eps
+        self.alpha, self.beta, self.beta_steps, self.eps, self.adv_clip = alpha, beta, beta_steps, eps, adv_clip
         self.max_priority = 1.0
 
     def on_write(self, idx: np.ndarray, expert: np.ndarray) -> None:
@@ -176,7 +191,11 @@ class PrioritizedSampler(_OneBatch):
         weight = (size * np.maximum(prob, 1e-12)) ** -beta
         return idx, (weight / weight.max(axis=1, keepdims=True)).astype(np.float32)
 
-    def update(self, idx: np.ndarray, priority: np.ndarray) -> None:
+    def after_update(self, batch: Batch, result: UpdateResult) -> None:
+        self.prioritize(batch.index, phil_priority(result.td_abs, result.advantage, batch.expert, self.adv_clip))
+
+    def prioritize(self, idx: np.ndarray, priority: np.ndarray) -> None:
+        """New priorities for entries ``idx`` (plus the floor ``eps``)."""
         priority = np.asarray(priority, np.float64) + self.eps
         self.max_priority = max(self.max_priority, float(priority.max()))
         self.tree.set(idx, priority**self.alpha)
@@ -191,14 +210,14 @@ def phil_priority(td_abs: np.ndarray, advantage: np.ndarray, expert: np.ndarray,
     return td_abs + np.where(expert, bonus, 0.0)
 
 
-SAMPLERS = {"uniform": lambda cfg: UniformSampler(),
-            "expert_share": lambda cfg: ExpertShareSampler(cfg.learner.buffer_size, cfg.udwer.expert_share),
-            "prioritized": lambda cfg: PrioritizedSampler(cfg.learner.buffer_size, cfg.phil.alpha, cfg.phil.beta,
-                                                          cfg.phil.beta_steps, cfg.phil.eps)}
+SAMPLERS: dict[str, Factory[Sampler]] = {
+    "uniform": lambda section, capacity: UniformSampler(),
+    "expert_share": lambda section, capacity: ExpertShareSampler(capacity, section.expert_share),
+    "prioritized": lambda section, capacity: PrioritizedSampler(capacity, section.alpha, section.beta,
+                                                                section.beta_steps, section.eps, section.adv_clip)}
+"""Every sampler by the name ``protocol.methods.SAMPLERS`` gives it (with the config section it is made from)."""
 
 
 def make_sampler(name: str, cfg: Config) -> Sampler:
-    """The sampler a method names (``protocol.methods``), sized and tuned from ``cfg``."""
-    if name not in SAMPLERS:
-        raise ValueError(f"no sampler {name!r} (known: {', '.join(SAMPLERS)})")
-    return SAMPLERS[name](cfg)
+    """The sampler a method names, sized by ``learner.buffer_size`` and tuned from its config section."""
+    return build("sampler", SAMPLERS, methods.SAMPLERS, name, cfg)

@@ -14,7 +14,9 @@ from typing import Protocol
 
 import numpy as np
 
-from protocol.config import UdwerSection
+from learner.registry import Factory, build
+from protocol import methods
+from protocol.config import Config
 
 B_FLOOR = 1e-8
 
@@ -138,12 +140,12 @@ class UdwerWeighting(_Counts):
         return np.where(expert, expert_w, machine).astype(np.float32)
 
 
-WEIGHTINGS = {"uniform": lambda section: UniformWeighting(), "eq5": lambda section: Eq5Weighting(),
-              "udwer": lambda section: UdwerWeighting(section.alpha, section.clip, section.expert_share)}
+WEIGHTINGS: dict[str, Factory[Weighting]] = {
+    "uniform": lambda section, capacity: UniformWeighting(), "eq5": lambda section, capacity: Eq5Weighting(),
+    "udwer": lambda section, capacity: UdwerWeighting(section.alpha, section.clip, section.expert_share)}
+"""Every weighting by the name ``protocol.methods.WEIGHTINGS`` gives it (with the config section it is made from)."""
 
 
-def make_weighting(name: str, udwer: UdwerSection) -> Weighting:
-    """The weighting a method names (``protocol.methods``); ``udwer`` holds the udwer weighting's knobs."""
-    if name not in WEIGHTINGS:
-        raise ValueError(f"no weighting {name!r} (known: {', '.join(WEIGHTINGS)})")
-    return WEIGHTINGS[name](udwer)
+def make_weighting(name: str, cfg: Config) -> Weighting:
+    """The weighting a method names, tuned from its config section."""
+    return build("weighting", WEIGHTINGS, methods.WEIGHTINGS, name, cfg)

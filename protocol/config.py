@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from protocol import lunar_lander
-from protocol.methods import METHODS, Method, method
+from protocol.methods import DEFAULT, METHODS, PART_SECTIONS, Method, method, without_expert
 from protocol.records import SYNC_MODES
 
 ALGOS = tuple(METHODS)
@@ -38,7 +38,8 @@ def setting(default: Any, doc: str) -> Any:
 
 class Section:
     """A ``[section]`` of the run config. ``check`` maps a field to what is wrong with it ("" if nothing);
-    ``applies`` says whether the section matters for this run (others are not validated)."""
+    ``applies`` says whether the section matters for this run (others are not validated). A section a
+    weighting or sampler reads (``protocol.methods``) applies only to the methods whose parts read it."""
 
     def check(self) -> dict[str, str]:
         return {}
@@ -67,7 +68,7 @@ def _one_of(choices: tuple[str, ...], value: str) -> str:
 @dataclasses.dataclass
 class RunSection(Section):
     env_id: str = setting("LunarLander-v3", "gymnasium env id; discrete actions and a flat Box observation")
-    algo: str = setting("udwer", f"training method, one of {', '.join(METHODS)} (protocol/methods.py)")
+    algo: str = setting(DEFAULT, f"training method, one of {', '.join(METHODS)} (protocol/methods.py)")
     seed: int = setting(0, "run seed; every actor's seed is derived from it and the actor's index")
     steps: int = setting(150_000, "env steps over all training actors, at most")
     max_episodes: int = setting(0, "training episodes at most (0: no episode budget)")
@@ -260,9 +261,6 @@ class UdwerSection(Section):
     clip: float = setting(2.0, "machine weights are clipped to [1/clip, clip]")
     expert_share: float = setting(0.3, "at least this share of every batch (and its weight) is expert rows")
 
-    def applies(self, cfg: Config) -> bool:
-        return cfg.method.weighting == "udwer" or cfg.method.sampler == "expert_share"
-
     def check(self) -> dict[str, str]:
         return {"alpha": _in(0, 2, self.alpha), "clip": _at_least(1, self.clip),
                 "expert_share": _in(0, 1, self.expert_share, open_hi=True)}
@@ -277,9 +275,6 @@ class PhilSection(Section):
     beta_steps: int = setting(100_000, "... over this many updates")
     eps: float = setting(0.01, "priority floor")
     adv_clip: float = setting(5.0, "bound on the expert rows' Q-advantage bonus")
-
-    def applies(self, cfg: Config) -> bool:
-        return cfg.method.sampler == "prioritized"
 
     def check(self) -> dict[str, str]:
         return {"alpha": _in(0, 1, self.alpha), "beta": _in(0, 1, self.beta),
@@ -337,6 +332,10 @@ class Config:
     @property
     def method(self) -> Method:
         return method(self.run.algo)
+
+    def uses(self, section: str) -> bool:
+        """Whether the section called ``section`` matters for this run's method and setup."""
+        return (section not in PART_SECTIONS or section in self.method.sections) and getattr(self, section).applies(self)
 
     @property
     def logical_actors(self) -> int:
@@ -402,7 +401,7 @@ def _validate(cfg: Config, source: str) -> None:
     sections = [f.name for f in dataclasses.fields(Config)]
     for name in sections:
         section = getattr(cfg, name)
-        if name != "run" and not section.applies(cfg):
+        if name != "run" and not cfg.uses(name):
             continue
         for key, problem in section.check().items():
             if problem:
@@ -419,7 +418,8 @@ def _validate(cfg: Config, source: str) -> None:
                          (cfg.method.query == "watch", f"run.algo = {cfg.run.algo!r} (its danger test)")):
         if needed and not lunar_lander.is_lunar_lander(cfg.run.env_id):
             raise ConfigError(f"{source}: run.env_id = {cfg.run.env_id!r}: {what} knows LunarLander only; "
-                              "use run.algo = \"ddqn\" for other envs")
+                              f"use a method without an expert (run.algo = {' or '.join(map(repr, without_expert()))}) "
+                              "for other envs")
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
@@ -469,7 +469,7 @@ def to_toml(cfg: Config) -> str:
         lines.append("")
         if section.__doc__ and not section.__doc__.startswith(type(section).__name__ + "("):
             lines.append(f"# {' '.join(section.__doc__.split())}")
-        if section_field.name != "run" and not section.applies(cfg):
+        if section_field.name != "run" and not cfg.uses(section_field.name):
             lines.append(f"# (not used by method {cfg.run.algo!r})")
         lines.append(f"[{section_field.name}]")
         for f in dataclasses.fields(section):

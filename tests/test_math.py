@@ -291,14 +291,14 @@ def test_each_algorithm_gets_the_replay_its_name_promises(algo, sampler, weighti
     cfg = Config()
     method = METHODS[algo]
     assert type(make_sampler(method.sampler, cfg)) is sampler
-    assert type(make_weighting(method.weighting, cfg.udwer)) is weighting
+    assert type(make_weighting(method.weighting, cfg)) is weighting
 
 
 def test_an_unknown_replay_part_is_refused_by_name():
     with pytest.raises(ValueError, match="no sampler 'td3'"):
         make_sampler("td3", Config())
     with pytest.raises(ValueError, match="no weighting 'td3'"):
-        make_weighting("td3", Config().udwer)
+        make_weighting("td3", Config())
 
 
 def test_expert_share_sampler_tracks_the_expert_rows_of_the_ring():

@@ -45,9 +45,9 @@ def test_sum_tree_sums_and_finds():
 
 
 def test_prioritized_sampler_draws_in_proportion_and_weights_by_importance():
-    sampler = PrioritizedSampler(4, alpha=1.0, beta=1.0, beta_steps=0, eps=1e-9)
+    sampler = PrioritizedSampler(4, alpha=1.0, beta=1.0, beta_steps=0, eps=1e-9, adv_clip=5.0)
     sampler.on_write(np.arange(4), np.zeros(4, bool))
-    sampler.update(np.arange(4), np.array([1.0, 1.0, 2.0, 4.0]))
+    sampler.prioritize(np.arange(4), np.array([1.0, 1.0, 2.0, 4.0]))
     rng = np.random.default_rng(0)
     counts = np.zeros(4)
     for _ in range(500):
