@@ -33,7 +33,7 @@ from operator_rig import chromium  # noqa: E402
 
 from deploy.launcher import free_endpoint  # noqa: E402
 from expert_service.dataset import load_dataset  # noqa: E402
-from protocol.lunar_lander import heuristic_pilot  # noqa: E402
+from expert_service.lunar_lander import heuristic_pilot  # noqa: E402
 
 log = logging.getLogger("operator_solve")
 

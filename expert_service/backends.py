@@ -7,7 +7,7 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
-from protocol import lunar_lander
+from expert_service.lunar_lander import heuristic_pilot, in_danger
 from protocol.messages import InterventionReply, InterventionRequest
 
 
@@ -83,7 +83,7 @@ class HeuristicExpert(ProgramExpert):
     name = "heuristic"
 
     def __init__(self, env_id: str) -> None:
-        self._pilot = lunar_lander.heuristic_pilot(env_id)
+        self._pilot = heuristic_pilot(env_id)
 
     def act(self, request: InterventionRequest) -> int:
         return self._pilot(request.obs)
@@ -130,7 +130,7 @@ def takes_over(request: InterventionRequest, expert_action: int) -> bool:
     """
     if request.kind == "takeover":
         return True
-    return expert_action != request.agent_action and lunar_lander.in_danger(request.obs)
+    return expert_action != request.agent_action and in_danger(request.obs)
 
 
 def make_expert(backend: str, env_id: str, delay_steps: int, wrong_rate: float, seed: int) -> Expert:

@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from actors.core import ActorCore, Decision
+from expert_service.lunar_lander import heuristic_pilot
 from learner.core import LearnerCore
 from learner.network import QNetwork
 from learner.replay import Batch, ReplayBuffer
 from learner.weighting import UniformWeighting
-from protocol import lunar_lander
 from protocol.codec import decode, encode
 from protocol.config import load_config
 from protocol.envs import make_env, outcome_rule
@@ -297,7 +297,7 @@ def play_episode(core: ActorCore, env, seed: int):
 def test_observe_emits_each_step_once_with_its_source_and_the_episode_summary():
     """LunarLander, the heuristic pilot taking over for the first 60 steps, then the agent."""
     env = make_env("LunarLander-v3")
-    pilot = lunar_lander.heuristic_pilot("LunarLander-v3")
+    pilot = heuristic_pilot("LunarLander-v3")
 
     def ask(request: InterventionRequest) -> InterventionReply:
         return InterventionReply(action=pilot(request.obs), intervene=True, expert_id="pilot", source="heuristic")

@@ -1,9 +1,12 @@
-"""protocol.envs and protocol.lunar_lander: how each env family's episodes end, and what "solved" means."""
+"""protocol.envs and protocol.lunar_lander: how each env family's episodes end, and what "solved" means (and that
+the expert's heuristic pilot knows LunarLander only)."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
+from expert_service.lunar_lander import heuristic_pilot
 from protocol import lunar_lander
 from protocol.envs import OUTCOMES, family, make_env, outcome_rule, solve_threshold
 
@@ -58,8 +61,8 @@ def test_lunar_lander_is_named_and_other_envs_are_refused():
     assert not lunar_lander.is_lunar_lander("LunarLanderContinuous-v3")
     assert not lunar_lander.is_lunar_lander("CartPole-v1")
     with pytest.raises(ValueError, match="the heuristic pilot knows LunarLander only, not CartPole-v1"):
-        lunar_lander.heuristic_pilot("CartPole-v1")
-    lunar_lander.require("LunarLander-v3", "x")
+        heuristic_pilot("CartPole-v1")
+    assert heuristic_pilot("gymnasium/LunarLander-v3")(np.zeros(8, np.float32)) in range(4)
 
 
 def play(env, policy, seed: int) -> tuple[bool, bool, float, int]:
@@ -77,7 +80,7 @@ def test_the_lunar_lander_rule_reads_the_real_env():
     """The heuristic pilot lands (success); a lander that never fires an engine crashes (failure)."""
     env = make_env("LunarLander-v3")
     rule = outcome_rule("LunarLander-v3")
-    pilot = lunar_lander.heuristic_pilot("LunarLander-v3")
+    pilot = heuristic_pilot("LunarLander-v3")
     landed = play(env, pilot, seed=3)
     assert landed[0] and rule(*landed[:3]) == "success"
     crashed = play(env, lambda obs: 0, seed=3)

@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from expert_service.backends import takes_over
+from expert_service.lunar_lander import in_danger
 from learner.ddqn import DDQN, large_margin_loss
 from learner.replay import Batch
 from learner.sampling import PrioritizedSampler, SumTree, phil_priority
-from protocol.lunar_lander import in_danger
 from protocol.messages import SOURCES, InterventionRequest
 
 
