@@ -20,10 +20,10 @@ import numpy as np
 from actors.control import ControlTransfer
 from actors.guidance import Ask, Guidance
 from actors.nstep import NStepReturns
+from actors.outcomes import outcome_rule
 from actors.policy import NumpyQNetwork
 from actors.uncertainty import decision_uncertainties
 from protocol.config import Config, UncertaintySection
-from protocol.envs import outcome_rule
 from protocol.messages import (
     SOURCES,
     EpisodeSummary,

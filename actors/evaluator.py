@@ -19,9 +19,10 @@ import zenoh
 
 from actors.eval_delivery import ResultSender
 from actors.node import ActorNode
+from actors.outcomes import outcome_rule
 from actors.policy import NumpyQNetwork
 from protocol.config import Config
-from protocol.envs import OUTCOMES, facts, make_env, outcome_rule, solve_threshold
+from protocol.envs import OUTCOMES, facts, make_env, solve_threshold
 from protocol.keys import Keys
 from protocol.messages import EvalResult, PolicyWeights
 

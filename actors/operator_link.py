@@ -17,9 +17,8 @@ import gymnasium as gym
 import numpy as np
 import zenoh
 
-from protocol import lunar_lander
 from protocol.codec import encode
-from protocol.envs import facts
+from protocol.envs import facts, is_lunar_lander
 from protocol.keys import Keys
 from protocol.messages import wire_lambda
 from protocol.operator import ActorView, OperatorState
@@ -32,7 +31,7 @@ JPEG_QUALITY = 70
 
 def drawn_by_page(env_id: str) -> bool:
     """Whether the page draws this env from observation and scene (else it needs rendered frames)."""
-    return lunar_lander.is_lunar_lander(env_id)
+    return is_lunar_lander(env_id)
 
 
 def operator_render_mode(env_id: str, human_expert: bool) -> str | None:

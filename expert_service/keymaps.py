@@ -9,8 +9,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Iterable
 
-from protocol import lunar_lander
-from protocol.envs import family
+from protocol.envs import family, is_lunar_lander
 
 DIRECTIONS = {"arrowup": "up", "w": "up", "arrowdown": "down", "s": "down",
               "arrowleft": "left", "a": "left", "arrowright": "right", "d": "right"}
@@ -55,7 +54,7 @@ def _map(actions: dict[tuple[str, ...], int], noop: int, labels: dict[int, str])
 def keymap_for(env_id: str, n_actions: int) -> KeyMap:
     """The key map of ``env_id``: LunarLander, CartPole, Acrobot and MountainCar are known; any other
     env maps the digits 0-9 to its first ten actions."""
-    if lunar_lander.is_lunar_lander(env_id):
+    if is_lunar_lander(env_id):
         return _map({("down",): 0, ("up",): 2, ("left",): 1, ("right",): 3, ("up", "left"): 1, ("up", "right"): 3}, 0,
                     {0: "engines off", 1: "left engine: push left", 2: "main engine", 3: "right engine: push right"})
     if family(env_id) == "CartPole":

@@ -8,7 +8,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from protocol.lunar_lander import is_lunar_lander
+from protocol.envs import is_lunar_lander
 
 
 def heuristic_pilot(env_id: str) -> Callable[[np.ndarray], int]:

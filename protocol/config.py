@@ -16,7 +16,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from protocol import lunar_lander
+from protocol.envs import is_lunar_lander
 from protocol.methods import DEFAULT, METHODS, PART_SECTIONS, Method, method, without_expert
 from protocol.records import SYNC_MODES
 
@@ -416,7 +416,7 @@ def _validate(cfg: Config, source: str) -> None:
     pilot_needed = cfg.method.uses_expert and program[1] in ("heuristic", "noisy")
     for needed, what in ((pilot_needed, f"{program[0]} = {program[1]!r} (the heuristic pilot)"),
                          (cfg.method.query == "watch", f"run.algo = {cfg.run.algo!r} (its danger test)")):
-        if needed and not lunar_lander.is_lunar_lander(cfg.run.env_id):
+        if needed and not is_lunar_lander(cfg.run.env_id):
             raise ConfigError(f"{source}: run.env_id = {cfg.run.env_id!r}: {what} knows LunarLander only; "
                               f"use a method without an expert (run.algo = {' or '.join(map(repr, without_expert()))}) "
                               "for other envs")

@@ -1,48 +1,20 @@
-"""What udwer knows about an environment: making it (checked), its shape and rate, how its episodes end
-and what "solved" means.
+"""What every role knows of an environment: making it (checked), its shape and rate, its family, the
+outcomes an episode can have and what "solved" means.
 
-Outcomes are generic: ``success``, ``failure``, ``terminated`` (the env ended the episode and no rule
-says whether that was good) and ``timeout`` (truncated by the time limit). A per-env rule refines them
-where the env's meaning is known. Every role reads the same rule, so an episode is counted the same way
-by the actor that played it, the learner that logs it and the report.
+The outcomes are a vocabulary on the wire (``EpisodeSummary.outcome``, ``EvalResult.outcomes``): the
+actors classify each episode they play (``actors/outcomes.py``), the learner and the report count
+what they are sent.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import NamedTuple
 
 import gymnasium as gym
 
-from protocol import lunar_lander
-
 DEFAULT_RENDER_FPS = 50.0
 
 OUTCOMES = ("success", "failure", "terminated", "timeout")
-
-OutcomeRule = Callable[[bool, bool, float], str]
-
-
-def _generic(terminated: bool, truncated: bool, last_reward: float) -> str:
-    return "terminated" if terminated else "timeout"
-
-
-def _cartpole(terminated: bool, truncated: bool, last_reward: float) -> str:
-    """The pole fell or the cart left the track (terminated), or it balanced to the time limit."""
-    return "failure" if terminated else "success"
-
-
-def _goal_reached(terminated: bool, truncated: bool, last_reward: float) -> str:
-    """Acrobot, MountainCar: the episode terminates only when the goal is reached."""
-    return "success" if terminated else "timeout"
-
-
-RULES: dict[str, OutcomeRule] = {
-    "LunarLander": lunar_lander.outcome,
-    "CartPole": _cartpole,
-    "Acrobot": _goal_reached,
-    "MountainCar": _goal_reached,
-}
 
 
 def family(env_id: str) -> str:
@@ -50,9 +22,10 @@ def family(env_id: str) -> str:
     return env_id.rsplit("/", 1)[-1].split("-v", 1)[0]
 
 
-def outcome_rule(env_id: str) -> OutcomeRule:
-    """The function (terminated, truncated, last reward) → outcome for ``env_id``."""
-    return RULES.get(family(env_id), _generic)
+def is_lunar_lander(env_id: str) -> bool:
+    """Whether ``env_id`` is discrete LunarLander (any version or namespace), the env the expert's
+    programs and the operator page's scene know."""
+    return family(env_id) == "LunarLander"
 
 
 class EnvFacts(NamedTuple):

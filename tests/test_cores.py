@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from actors.core import ActorCore, Decision
+from actors.outcomes import outcome_rule
 from expert_service.lunar_lander import heuristic_pilot
 from learner.core import LearnerCore
 from learner.network import QNetwork
@@ -18,7 +19,7 @@ from learner.replay import Batch, ReplayBuffer
 from learner.weighting import UniformWeighting
 from protocol.codec import decode, encode
 from protocol.config import load_config
-from protocol.envs import make_env, outcome_rule
+from protocol.envs import make_env
 from protocol.messages import (
     SOURCES,
     TRANSITION_COLUMNS,

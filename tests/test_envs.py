@@ -1,4 +1,4 @@
-"""protocol.envs and protocol.lunar_lander: how each env family's episodes end, and what "solved" means (and that
+"""protocol.envs and actors.outcomes: how each env family's episodes end, and what "solved" means (and that
 the expert's heuristic pilot knows LunarLander only)."""
 
 from __future__ import annotations
@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from actors.outcomes import outcome_rule
 from expert_service.lunar_lander import heuristic_pilot
-from protocol import lunar_lander
-from protocol.envs import OUTCOMES, family, make_env, outcome_rule, solve_threshold
+from protocol.envs import OUTCOMES, family, is_lunar_lander, make_env, solve_threshold
 
 # (env_id, terminated, truncated, last reward) → outcome
 CASES = [
@@ -56,10 +56,10 @@ def test_a_configured_solve_threshold_wins():
 
 
 def test_lunar_lander_is_named_and_other_envs_are_refused():
-    assert lunar_lander.is_lunar_lander("LunarLander-v3")
-    assert lunar_lander.is_lunar_lander("gymnasium/LunarLander-v3")
-    assert not lunar_lander.is_lunar_lander("LunarLanderContinuous-v3")
-    assert not lunar_lander.is_lunar_lander("CartPole-v1")
+    assert is_lunar_lander("LunarLander-v3")
+    assert is_lunar_lander("gymnasium/LunarLander-v3")
+    assert not is_lunar_lander("LunarLanderContinuous-v3")
+    assert not is_lunar_lander("CartPole-v1")
     with pytest.raises(ValueError, match="the heuristic pilot knows LunarLander only, not CartPole-v1"):
         heuristic_pilot("CartPole-v1")
     assert heuristic_pilot("gymnasium/LunarLander-v3")(np.zeros(8, np.float32)) in range(4)
