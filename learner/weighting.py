@@ -10,6 +10,7 @@ the expert's: entries whose stored ``source`` is not the agent, which is eq. 5's
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -32,32 +33,44 @@ class Weighting(Protocol):
         """N · ω_i for the sampled entries: one batch, or one batch per row of 2-D arrays."""
 
 
-class _Counts:
+def floored(b: np.ndarray) -> np.ndarray:
+    """b in float64, floored at ``B_FLOOR`` so that b⁻¹ and log b stay finite."""
+    return np.maximum(b.astype(np.float64), B_FLOOR)
+
+
+class _Sums:
+    """n_m and n_h, and where a weighting names a ``term``, Σ_{D_m} term(b) (``machine_sum``), each kept
+    incrementally as entries are written and overwritten."""
+
+    term: Callable[[np.ndarray], np.ndarray] | None = None
+
     def __init__(self) -> None:
         self.n_m = 0
         self.n_h = 0
+        self.machine_sum = 0.0
 
-    def _count(self, expert: np.ndarray, sign: int) -> None:
+    def insert(self, b: np.ndarray, expert: np.ndarray) -> None:
+        self._count(b, expert, +1)
+
+    def remove(self, b: np.ndarray, expert: np.ndarray) -> None:
+        self._count(b, expert, -1)
+
+    def _count(self, b: np.ndarray, expert: np.ndarray, sign: int) -> None:
         n_h = int(np.count_nonzero(expert))
         self.n_h += sign * n_h
         self.n_m += sign * (len(expert) - n_h)
+        if self.term is not None:
+            self.machine_sum += sign * float(np.sum(self.term(floored(b[~expert]))))
 
 
-class UniformWeighting(_Counts):
+class UniformWeighting(_Sums):
     """ω_i = 1/N for every entry: plain experience replay ("equal sampling" HIRL, and DDQN)."""
-
-
-    def insert(self, b: np.ndarray, expert: np.ndarray) -> None:
-        self._count(expert, +1)
-
-    def remove(self, b: np.ndarray, expert: np.ndarray) -> None:
-        self._count(expert, -1)
 
     def weights(self, b: np.ndarray, expert: np.ndarray) -> np.ndarray:
         return np.ones(b.shape, np.float32)
 
 
-class Eq5Weighting(_Counts):
+class Eq5Weighting(_Sums):
     """Eq. 5 as its proof reads it::
 
         ω_i = (b_i⁻¹ / Σ_{j∈D_m} b_j⁻¹) · n_m / (n_m + n_h)    for i ∈ D_m
@@ -66,29 +79,14 @@ class Eq5Weighting(_Counts):
     so Σ ω = 1. Σ_{D_m} b⁻¹ is kept incrementally; b is floored at 1e-8 so b⁻¹ stays finite.
     """
 
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.inv_sum = 0.0
-
-    def _inv_machine(self, b: np.ndarray, expert: np.ndarray) -> float:
-        return float(np.sum(1.0 / np.maximum(b[~expert].astype(np.float64), B_FLOOR)))
-
-    def insert(self, b: np.ndarray, expert: np.ndarray) -> None:
-        self._count(expert, +1)
-        self.inv_sum += self._inv_machine(b, expert)
-
-    def remove(self, b: np.ndarray, expert: np.ndarray) -> None:
-        self._count(expert, -1)
-        self.inv_sum = max(self.inv_sum - self._inv_machine(b, expert), 0.0)
+    term = staticmethod(np.reciprocal)
 
     def weights(self, b: np.ndarray, expert: np.ndarray) -> np.ndarray:
-        inv = 1.0 / np.maximum(b.astype(np.float64), B_FLOOR)
-        machine = inv / max(self.inv_sum, B_FLOOR) * self.n_m
+        machine = self.term(floored(b)) / max(self.machine_sum, B_FLOOR) * self.n_m
         return np.where(expert, 1.0, machine).astype(np.float32)
 
 
-class UdwerWeighting(_Counts):
+class UdwerWeighting(_Sums):
     """The variant of eq. 5 that keeps its intent without its heavy tail (our default, ``udwer``).
 
     Eq. 5's b⁻¹ lets a few near-zero-b entries take a whole batch. Here:
@@ -107,34 +105,23 @@ class UdwerWeighting(_Counts):
     expectation, and exactly so when the batch is the whole buffer.
     """
 
+    term = staticmethod(np.log)
 
     def __init__(self, alpha: float, clip: float, expert_share: float) -> None:
         super().__init__()
         self.alpha, self.clip, self.expert_share = alpha, clip, expert_share
-        self.log_sum = 0.0
-
-    def _log_machine(self, b: np.ndarray, expert: np.ndarray) -> float:
-        return float(np.sum(np.log(np.maximum(b[~expert].astype(np.float64), B_FLOOR))))
-
-    def insert(self, b: np.ndarray, expert: np.ndarray) -> None:
-        self._count(expert, +1)
-        self.log_sum += self._log_machine(b, expert)
-
-    def remove(self, b: np.ndarray, expert: np.ndarray) -> None:
-        self._count(expert, -1)
-        self.log_sum -= self._log_machine(b, expert)
 
     def weights(self, b: np.ndarray, expert: np.ndarray) -> np.ndarray:
         n = self.n_m + self.n_h
         share = max(self.expert_share, self.n_h / n) if self.n_h else 0.0
-        mean_log = self.log_sum / self.n_m if self.n_m else 0.0
-        log_ratio = -self.alpha * (np.log(np.maximum(b.astype(np.float64), B_FLOOR)) - mean_log)
+        mean_log = self.machine_sum / self.n_m if self.n_m else 0.0
+        log_ratio = -self.alpha * (self.term(floored(b)) - mean_log)
         bound = math.log(self.clip)
         r = np.exp(np.clip(log_ratio, -bound, bound))
         machine_rows = ~expert
         n_machine = np.count_nonzero(machine_rows, axis=-1, keepdims=True)
-        machine_sum = np.sum(r, axis=-1, keepdims=True, where=machine_rows)
-        r = r * np.divide(n_machine, machine_sum, out=np.ones_like(machine_sum), where=n_machine > 0)
+        r_sum = np.sum(r, axis=-1, keepdims=True, where=machine_rows)
+        r = r * np.divide(n_machine, r_sum, out=np.ones_like(r_sum), where=n_machine > 0)
         machine = r * (1.0 - share) * n / max(self.n_m, 1)
         expert_w = share * n / max(self.n_h, 1)
         return np.where(expert, expert_w, machine).astype(np.float32)
