@@ -43,27 +43,34 @@ class Sampler(Protocol):
         """The update on ``batch`` (drawn by this sampler) gave ``result``."""
 
 
-class _OneBatch:
+def uniform_draw(size: int, batch: int, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` batches drawn uniformly from the first ``size`` entries, every importance weight 1."""
+    return rng.integers(0, size, size=(count, batch)), np.ones((count, batch), np.float32)
+
+
+class _Base:
+    """One batch is ``sample_many``'s first; an update changes nothing (a prioritised sampler overrides both)."""
+
     draws_after_each_update = False
 
     def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
         idx, importance = self.sample_many(size, batch, 1, rng, step)
         return idx[0], importance[0]
 
+    def after_update(self, batch: Batch, result: UpdateResult) -> None:
+        pass
 
-class UniformSampler(_OneBatch):
+
+class UniformSampler(_Base):
     def on_write(self, idx: np.ndarray, expert: np.ndarray) -> None:
         pass
 
     def sample_many(self, size: int, batch: int, count: int, rng: np.random.Generator,
                     step: int) -> tuple[np.ndarray, np.ndarray]:
-        return rng.integers(0, size, size=(count, batch)), np.ones((count, batch), np.float32)
-
-    def after_update(self, batch: Batch, result: UpdateResult) -> None:
-        pass
+        return uniform_draw(size, batch, count, rng)
 
 
-class ExpertShareSampler(_OneBatch):
+class ExpertShareSampler(_Base):
     """Uniform within D_h and within D_m, with a share s = max(h, n_h/N) of each batch drawn from D_h.
 
     UDWER's weighting gives the expert rows at least a share h of the loss (``UdwerWeighting``).
@@ -74,7 +81,6 @@ class ExpertShareSampler(_OneBatch):
     about s·B expert rows whose loss weights the importance weights cancel to 1. When n_h/N ≥ h
     the target is plain uniform sampling, and that is what it draws.
     """
-
 
     def __init__(self, capacity: int, expert_share: float) -> None:
         self.expert_share = expert_share
@@ -103,7 +109,7 @@ class ExpertShareSampler(_OneBatch):
         """Batch j holds k_j = ⌊s·B + u_j⌋ rows from D_h first, then B − k_j rows from D_m."""
         n_h, share = self.n_h, self.expert_share
         if n_h == 0 or n_h >= share * size:
-            return rng.integers(0, size, size=(count, batch)), np.ones((count, batch), np.float32)
+            return uniform_draw(size, batch, count, rng)
         k = (share * batch + rng.random(count)).astype(np.int64)
         from_expert = np.arange(batch) < k[:, None]
         machine = rng.integers(0, size, size=count * batch - int(k.sum()))
@@ -116,9 +122,6 @@ class ExpertShareSampler(_OneBatch):
         idx[~from_expert] = machine
         importance = np.where(from_expert, n_h / (share * size), (size - n_h) / ((1.0 - share) * size))
         return idx, importance.astype(np.float32)
-
-    def after_update(self, batch: Batch, result: UpdateResult) -> None:
-        pass
 
 
 class SumTree:
@@ -161,7 +164,7 @@ class SumTree:
         return pos - self.leaves
 
 
-class PrioritizedSampler(_OneBatch):
+class PrioritizedSampler(_Base):
     """Prioritised experience replay (Schaul et al. 2016) as PHIL-TD3 uses it.
 
     P(i) = p_i^α / Σ_j p_j^α, drawn stratified over the batch; importance weights
