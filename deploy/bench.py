@@ -43,9 +43,7 @@ from expert_service.backends import HeuristicExpert
 from expert_service.service import ExpertService
 from learner.ddqn import DDQN, ReferenceDDQN
 from learner.replay import ReplayBuffer
-from learner.sampling import ExpertShareSampler
 from learner.threads import usable_cores
-from learner.weighting import UdwerWeighting
 from protocol.codec import decode, encode
 from protocol.config import Config, load_config
 from protocol.envs import facts, make_env
@@ -97,9 +95,9 @@ def percentiles_ms(seconds: list[float]) -> dict[str, float]:
 # --- learner ------------------------------------------------------------------------------------
 
 def full_replay(size: int, rng: np.random.Generator) -> ReplayBuffer:
-    """A buffer of ``size`` LunarLander-shaped rows, ``EXPERT_ROWS``/1M of them the expert's, with
-    the ``udwer`` weighting and sampler."""
-    replay = ReplayBuffer(size, OBS_DIM, UdwerWeighting(0.5, 2.0, 0.3), ExpertShareSampler(size, 0.3))
+    """A buffer of ``size`` LunarLander-shaped rows, ``EXPERT_ROWS``/1M of them the expert's, with the
+    default method's weighting and sampler at their default knobs."""
+    replay = ReplayBuffer.for_run(load_config(overrides=[f"learner.buffer_size={size}"]), OBS_DIM)
     rows = min(size, 50_000)
     for seq in range(size // rows):
         replay.add(transition_chunk(rows, seq, rng))

@@ -18,9 +18,7 @@ from learner.accounting import ActorLedger
 from learner.ddqn import DDQN
 from learner.rate_limiter import RateLimiter
 from learner.replay import AGENT, ReplayBuffer
-from learner.sampling import make_sampler
 from learner.state import load_object_state, object_state
-from learner.weighting import make_weighting
 from protocol.config import Config
 from protocol.messages import SOURCES, Credits, PolicyWeights, TransitionChunk
 
@@ -33,8 +31,7 @@ class LearnerCore:
         self.method = cfg.method
         L = cfg.learner
         self.ddqn = DDQN.from_config(cfg, obs_dim, n_actions)
-        self.replay = ReplayBuffer(L.buffer_size, obs_dim, make_weighting(self.method.weighting, cfg),
-                                   make_sampler(self.method.sampler, cfg))
+        self.replay = ReplayBuffer.for_run(cfg, obs_dim)
         self.limiter = RateLimiter(L.updates_per_insert, L.learning_starts, L.tolerance)
         self.rng = np.random.default_rng(cfg.run.seed)
         self.ledgers = {i: ActorLedger() for i in range(cfg.logical_actors)}

@@ -6,9 +6,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from learner.sampling import Sampler, UniformSampler
+from learner.sampling import Sampler, UniformSampler, make_sampler
 from learner.state import load_object_state, object_state
-from learner.weighting import Weighting
+from learner.weighting import Weighting, make_weighting
+from protocol.config import Config
 from protocol.messages import SOURCES, TRANSITION_COLUMNS, TransitionChunk
 
 Batch = NamedTuple("Batch", [*((name, np.ndarray) for name in TRANSITION_COLUMNS),
@@ -87,6 +88,12 @@ class ReplayBuffer:
         self.cursor, self.size, self.inserted = int(state["cursor"]), size, int(state["inserted"])
         load_object_state(self.weighting, state["weighting"])
         load_object_state(self.sampler, state["sampler"])
+
+    @classmethod
+    def for_run(cls, cfg: Config, obs_dim: int) -> ReplayBuffer:
+        """A run's replay: ``learner.buffer_size`` rows, with the weighting and sampler its method names."""
+        method = cfg.method
+        return cls(cfg.learner.buffer_size, obs_dim, make_weighting(method.weighting, cfg), make_sampler(method.sampler, cfg))
 
     @property
     def expert_fraction(self) -> float:
