@@ -70,6 +70,16 @@ class _DDQNBase:
         """``lr`` falling linearly to ``lr_end`` over the first ``lr_decay_updates`` updates, then flat."""
         return linear_schedule(self.lr, self.lr_end, self.lr_decay_updates, self.updates) if self.lr_decay_updates else self.lr
 
+    def _count_update(self) -> None:
+        """One more update; every ``target_update_every`` updates the target network takes the online one's
+        parameters."""
+        self.updates += 1
+        if self.updates % self.target_update_every == 0:
+            self._sync_target()
+
+    def _sync_target(self) -> None:
+        raise NotImplementedError
+
 
 class ReferenceDDQN(_DDQNBase):
     """The update in plain torch autograd: the readable definition of eq. 6 with the margin term.
@@ -124,13 +134,14 @@ class ReferenceDDQN(_DDQNBase):
         loss.backward()
         nn.utils.clip_grad_norm_(self.online.parameters(), self.grad_clip)
         self.optimizer.step()
-        self.updates += 1
-        if self.updates % self.target_update_every == 0:
-            self.target.load_state_dict(self.online.state_dict())
+        self._count_update()
         with torch.no_grad():
             td_abs = (y - q).abs().numpy()
             advantage = (q - q_all.gather(1, torch.from_numpy(batch.agent_action)[:, None]).squeeze(1)).numpy()
         return UpdateResult(stats, td_abs, advantage)
+
+    def _sync_target(self) -> None:
+        self.target.load_state_dict(self.online.state_dict())
 
 
 class DDQN(_DDQNBase):
@@ -225,10 +236,11 @@ class DDQN(_DDQNBase):
         """One step; returns stats, |δ_i| and Q(s_i, a_i) − Q(s_i, agent_action_i) for priorities."""
         stats, y, q, agent_q = self.gradient(batch)
         self.optimizer.step(self.learning_rate())
-        self.updates += 1
-        if self.updates % self.target_update_every == 0:
-            self.target_flat.copy_(self.online_flat)
+        self._count_update()
         return UpdateResult(stats, np.abs(y - q), q - agent_q)
+
+    def _sync_target(self) -> None:
+        self.target_flat.copy_(self.online_flat)
 
     def state_dict(self) -> dict:
         return {"online": self.online.state_dict(), "target": self.target.state_dict(),
