@@ -21,8 +21,10 @@ from protocol.methods import DEFAULT, METHODS, PART_SECTIONS, Method, method, wi
 from protocol.records import SYNC_MODES
 
 ALGOS = tuple(METHODS)
-EXPERTS = ("heuristic", "noisy", "human")
-FALLBACKS = ("agent", "heuristic", "noisy")
+PROGRAMS = ("heuristic", "noisy")
+"""The expert backends that are programs (both fly the heuristic pilot, which knows LunarLander only)."""
+EXPERTS = (*PROGRAMS, "human")
+FALLBACKS = ("agent", *PROGRAMS)
 
 
 class ConfigError(ValueError):
@@ -413,7 +415,7 @@ def _validate(cfg: Config, source: str) -> None:
         raise ConfigError(f"{source}: learner.buffer_size = {cfg.learner.buffer_size}: must be >= transport.chunk_size")
     program = ("operator.fallback", cfg.operator.fallback) if cfg.expert.backend == "human" else (
         "expert.backend", cfg.expert.backend)
-    pilot_needed = cfg.method.uses_expert and program[1] in ("heuristic", "noisy")
+    pilot_needed = cfg.method.uses_expert and program[1] in PROGRAMS
     for needed, what in ((pilot_needed, f"{program[0]} = {program[1]!r} (the heuristic pilot)"),
                          (cfg.method.query == "watch", f"run.algo = {cfg.run.algo!r} (its danger test)")):
         if needed and not is_lunar_lander(cfg.run.env_id):
