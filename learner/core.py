@@ -109,7 +109,7 @@ class LearnerCore:
             if self.method.updates_priorities:
                 self.replay.sampler.update(batch.index, phil_priority(result.td_abs, result.advantage, batch.expert,
                                                                       self.cfg.phil.adv_clip))
-            self.last_stats = result.stats
+            self.last_stats = {**result.stats, "td_error": float(result.td_abs.mean())}
             if self.ddqn.updates % L.weights_every == 0:
                 self.version += 1
         return ran

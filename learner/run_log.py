@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from learner.accounting import EpisodeLedgers
+from learner.board import RunBoard
 from learner.durable import write_checkpoint
 from learner.progress import Progress, eval_record
 from protocol.config import Config
@@ -33,10 +34,11 @@ RECENT_VERSIONS = 256
 
 
 class RunLog:
-    """``episodes.jsonl``, ``evals.jsonl``, the progress they make, and ``checkpoints/solved.ckpt``."""
+    """``episodes.jsonl``, ``evals.jsonl``, the progress they make, and ``checkpoints/solved.ckpt``; each
+    new episode and evaluation also goes to ``board`` (TensorBoard), if given."""
 
-    def __init__(self, cfg: Config, run_dir: Path, actors: Iterable[int]) -> None:
-        self.cfg = cfg
+    def __init__(self, cfg: Config, run_dir: Path, actors: Iterable[int], board: RunBoard | None = None) -> None:
+        self.cfg, self.board = cfg, board
         threshold = solve_threshold(cfg.run.env_id, cfg.run.solve_threshold)
         if threshold is None:
             log.warning("%s defines no reward_threshold and run.solve_threshold is unset: never judged solved",
@@ -64,6 +66,8 @@ class RunLog:
             return False
         self.episodes.write({**{k: getattr(msg, k) for k in msg.SCHEMA}, "learner_env_steps": env_steps,
                              "wall_time": time.time()})
+        if self.board is not None:
+            self.board.episode(msg, env_steps)
         return self.progress.on_episode(msg)
 
     def evaluation(self, msg: EvalResult) -> tuple[bool, bool]:
@@ -77,6 +81,8 @@ class RunLog:
         self.evals.sync()
         self.evals_logged.add(msg.identity)
         solved = self.progress.on_eval(record)
+        if self.board is not None:
+            self.board.evaluation(record, solved)
         if solved:
             log.info("solved at %d env steps (mean %.1f over %d episodes)", self.progress.solved_at,
                      record["mean_return"], record["episodes"])

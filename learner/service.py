@@ -27,6 +27,7 @@ from typing import NamedTuple
 import torch
 import zenoh
 
+from learner.board import RunBoard
 from learner.core import LearnerCore
 from learner.durable import DurableStore, learner_state, rebuild, write_checkpoint
 from learner.guidance_data import GuidanceWriter, read_guidance
@@ -105,7 +106,8 @@ class Learner:
         run_dir.mkdir(parents=True, exist_ok=True)
         self.durable = DurableStore(run_dir / "checkpoints", cfg.learner.log_sync)
         self._recover()
-        self.books = RunLog(cfg, run_dir, self.core.ledgers)
+        self.board = RunBoard(run_dir / "tb")
+        self.books = RunLog(cfg, run_dir, self.core.ledgers, self.board)
         self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
         self.guidance = GuidanceWriter(run_dir / "guidance.msgpack") if cfg.method.uses_expert else None
 
@@ -118,12 +120,14 @@ class Learner:
         self.inboxes = [Inbox(TransitionChunk, self._offer, lambda m: keys.transitions(m.actor_id), raw=True),
                         Inbox(EpisodeSummary, self.inbox.put, lambda m: keys.episodes(m.actor_id)),
                         Inbox(ActorStatus, self.inbox.put, lambda m: keys.actor_status(m.actor_id)),
-                        QueryInbox(EvalResult, lambda result, query: self.inbox.put(EvalDelivery(result, query)))]
+                        QueryInbox(EvalResult, lambda result, query: self.inbox.put(EvalDelivery(result, query))),
+                        Inbox(Metrics, self.board.role_metrics)]
         self.entities = [
             session.declare_subscriber(keys.transitions("*"), self.inboxes[0]),
             session.declare_subscriber(keys.episodes("*"), self.inboxes[1]),
             session.declare_subscriber(keys.actor_status("*"), self.inboxes[2]),
             session.declare_queryable(keys.eval_results, self.inboxes[3]),
+            session.declare_subscriber(keys.metrics_all, self.inboxes[4]),
             session.liveliness().declare_subscriber(keys.alive_all("actor"), self._on_actor_liveliness, history=True),
             session.declare_queryable(keys.weights_latest, self._on_weights_query),
         ]
@@ -182,6 +186,7 @@ class Learner:
                 stored = self.core.ingest(msg.chunk)
                 if stored:
                     self.durable.log_chunk(msg.payload)
+                    self.board.chunk(msg.chunk, self.core.replay.inserted)
             except ValueError as exc:
                 log.warning("dropped: %s", exc)
             else:
@@ -247,6 +252,7 @@ class Learner:
                 "expert_share": core.expert_steps / max(inserted, 1), "recent_return": progress.recent_return,
                 "updates": core.ddqn.updates, **rates, "weight_version": core.version,
                 "replay_expert_fraction": core.replay.expert_fraction, "protocol_errors": self.protocol_errors,
+                "replay_fill": core.replay.size / core.replay.capacity,
                 "policy_lag": core.policy_lag,
                 "last_eval": progress.evals[-1]["mean_return"] if progress.evals else 0.0, **core.last_stats}
 
@@ -317,6 +323,7 @@ class Learner:
     def _publish_metrics(self, rates: dict[str, float] | None = None) -> None:
         values = self.metrics(rates or {"updates_per_s": 0.0, "train_share": 0.0, "cpu_share": 0.0})
         self.metrics_log.write({"wall_time": time.time(), **values})
+        self.board.learner(values)
         self.session.put(self.keys.metrics("learner", 0), encode(Metrics(role="learner", id="0", values=values)))
 
     def finish(self) -> None:
@@ -392,6 +399,6 @@ class Learner:
     def close(self) -> None:
         for entity in reversed(self.entities):
             entity.undeclare()
-        for log_file in (self.books, self.metrics_log, *([self.guidance] if self.guidance else [])):
+        for log_file in (self.books, self.metrics_log, self.board, *([self.guidance] if self.guidance else [])):
             log_file.close()
         self.durable.close()

@@ -1,0 +1,143 @@
+"""The run's TensorBoard event files, written beside its JSONL logs by the learner, the run's bookkeeper.
+
+``<run_dir>/tb/<part>/`` holds one TensorBoard run per part of the run: ``learner``, ``actor-<id>`` for
+each logical actor, ``evaluator`` and ``expert-<id>``. The tags are the same in every run directory, so
+``tensorboard --logdir <study dir>`` lays a study's runs and their parts side by side on one chart per
+tag. Every point's step is the learner's count of stored env steps when it was written (the x-axis
+of the whole run); its wall time is when it was written.
+
+- ``learner``: ``learner/<name>`` for every value of the learner's metrics (loss, td_error, q_mean,
+  updates_per_s, replay_fill, weight_version, expert_share, ...).
+- ``actor-<id>``: ``actor/b_mean`` and ``actor/b_max`` over each chunk of its transitions,
+  ``actor/expert_share`` of each chunk's steps, ``actor/<name>`` for its metrics (lambda, env_steps,
+  ...); ``episode/return``, ``episode/length``, ``episode/expert_share`` and ``episode/<outcome>`` (1 if
+  the episode ended so, else 0: smoothed, the outcome's rate) for each training episode.
+- ``evaluator``: ``eval/mean_return``, ``eval/std_return`` and ``eval/<outcome>_rate`` of each
+  evaluation (``eval_final/...`` for the final one), ``eval/solved`` when it judged the task solved.
+- ``expert-<id>``: ``expert/answers`` and ``expert/interventions``; a person's backend adds
+  ``operator/human_answers``, ``operator/takeovers``, ``fallbacks/<source>``, ``control_ended/<why>``
+  and ``latency_ms/<name>_<percentile>`` (request → answer, key → env, heartbeat gaps).
+
+The writes come from the learner's loop and from Zenoh's threads (the roles' metrics): one lock
+serialises them, as ``tensorboard.summary.Writer`` is not thread-safe.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import threading
+import time
+from pathlib import Path
+
+from tensorboard.summary import Writer
+
+from protocol.envs import OUTCOMES
+from protocol.messages import SOURCES, EpisodeSummary, Metrics, TransitionChunk
+
+log = logging.getLogger(__name__)
+
+AGENT = SOURCES.index("agent")
+
+FLUSH_EVERY_S = 5.0
+"""How often the event files are flushed (TensorBoard shows a live run this far behind at most)."""
+
+EXPERT_GROUPS = (("wait_", "latency_ms"), ("key_to_env_", "latency_ms"), ("heartbeat_gap_", "latency_ms"),
+                 ("fallback_", "fallbacks"), ("ended_", "control_ended"))
+"""An expert metric's name prefix → its tag group (the prefix kept where it names the latency)."""
+
+EXPERT_OWN = ("answers", "interventions", "protocol_errors")
+
+PART_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
+"""A role id that may name a part's directory (a Metrics message's id comes off the bus)."""
+
+
+def expert_tag(name: str) -> str:
+    """The tag of one value of an expert's metrics."""
+    if name in EXPERT_OWN:
+        return f"expert/{name}"
+    for prefix, group in EXPERT_GROUPS:
+        if name.startswith(prefix):
+            return f"{group}/{name if group == 'latency_ms' else name[len(prefix):]}"
+    return f"operator/{name}"
+
+
+ROLE_TAGS = {"actor": lambda name: f"actor/{name}", "expert": expert_tag}
+"""The roles whose metrics messages the board writes, each with its values' tags."""
+
+
+class RunBoard:
+    """The TensorBoard writers of one run's parts, created as each part first reports."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.writers: dict[str, Writer] = {}
+        self.env_steps = 0
+        self.lock = threading.Lock()
+        self.flushed = time.monotonic()
+
+    def _scalars(self, part: str, values: dict[str, float], step: int) -> None:
+        """Write ``values`` (tag → value) to ``part``'s run; non-finite values (λ = ∞) are left out."""
+        with self.lock:
+            writer = self.writers.get(part)
+            if writer is None:
+                writer = self.writers[part] = Writer(str(self.root / part))
+            wall = time.time()
+            for tag, value in values.items():
+                if math.isfinite(value) and abs(value) < 1e30:
+                    writer.add_scalar(tag, value, step, wall_time=wall)
+
+    def learner(self, values: dict[str, float]) -> None:
+        """One record of the learner's metrics (``env_steps`` among them); flushes every part's events
+        every :data:`FLUSH_EVERY_S`."""
+        self.env_steps = int(values["env_steps"])
+        self._scalars("learner", {f"learner/{k}": float(v) for k, v in values.items()}, self.env_steps)
+        if time.monotonic() - self.flushed >= FLUSH_EVERY_S:
+            self.flush()
+
+    def chunk(self, chunk: TransitionChunk, env_steps: int) -> None:
+        """A stored chunk: its actor's b and the expert's share of its steps."""
+        self.env_steps = env_steps
+        self._scalars(f"actor-{chunk.actor_id}", {"actor/b_mean": float(chunk.b.mean()),
+                                                  "actor/b_max": float(chunk.b.max()),
+                                                  "actor/expert_share": float((chunk.source != AGENT).mean())}, env_steps)
+
+    def episode(self, msg: EpisodeSummary, env_steps: int) -> None:
+        """A training episode, logged once."""
+        values = {"episode/return": msg.ret, "episode/length": float(msg.length),
+                  "episode/expert_share": msg.expert_steps / msg.length}
+        values.update({f"episode/{outcome}": float(msg.outcome == outcome) for outcome in OUTCOMES})
+        self._scalars(f"actor-{msg.actor_id}", values, env_steps)
+
+    def evaluation(self, record: dict, solved: bool) -> None:
+        """An evaluation as ``evals.jsonl`` logs it (:func:`learner.progress.eval_record`)."""
+        group = "eval_final" if record["final"] else "eval"
+        values = {f"{group}/mean_return": record["mean_return"], f"{group}/std_return": record["std_return"]}
+        values.update({f"{group}/{k}_rate": v / record["episodes"] for k, v in record["outcomes"].items()})
+        if solved:
+            values["eval/solved"] = 1.0
+        self._scalars("evaluator", values, record["env_steps"])
+
+    def role_metrics(self, msg: Metrics) -> None:
+        """Another role's metrics message (the learner's own come through :meth:`learner`); one whose id
+        cannot name a directory is dropped and logged."""
+        tag = ROLE_TAGS.get(msg.role)
+        if tag is None:
+            return
+        if not PART_ID.fullmatch(msg.id):
+            log.warning("tensorboard: %s metrics with id %r dropped (not a name)", msg.role, msg.id)
+            return
+        self._scalars(f"{msg.role}-{msg.id}", {tag(k): v for k, v in msg.values.items()}, self.env_steps)
+
+    def flush(self) -> None:
+        with self.lock:
+            for writer in self.writers.values():
+                writer.flush()
+            self.flushed = time.monotonic()
+
+    def close(self) -> None:
+        with self.lock:
+            for writer in self.writers.values():
+                writer.close()
+            self.writers.clear()
