@@ -105,7 +105,7 @@ class LearnerCore:
             batch = next(batches)
             result = self.ddqn.update(batch)
             sampler.after_update(batch, result)
-            self.last_stats = result.stats
+            self.last_stats = {**result.stats, "td_error": float(result.td_abs.mean())}
             if self.ddqn.updates % L.weights_every == 0:
                 self.version += 1
         return ran
