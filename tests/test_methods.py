@@ -159,7 +159,7 @@ def test_a_prioritised_sampler_takes_phils_priorities_from_each_update():
 NAMES = set(METHODS)
 PARTS = set(methods.WEIGHTINGS) | set(methods.SAMPLERS)
 ALGO_SETTING = re.compile(r"algo\s*=\s*\\?[\"']?(" + "|".join(sorted(NAMES)) + r")\b")
-ALLOWED = {(Path("deploy/cli.py"), "udwer"): "the command's own name (prog)"}
+ALLOWED = {(Path("deploy/cli.py"), "udwer"): "the command's and the installed package's own name"}
 
 
 def method_names_in(source: str, where: Path) -> list[str]:
