@@ -13,8 +13,8 @@ import pytest
 
 from learner import sampling, weighting
 from learner.core import LearnerCore
-from learner.sampling import SAMPLERS, PrioritizedSampler
-from learner.weighting import WEIGHTINGS
+from learner.sampling import SAMPLERS, PrioritizedSampler, make_sampler
+from learner.weighting import WEIGHTINGS, make_weighting
 from protocol import methods
 from protocol.config import PART_SECTIONS, ConfigError, load_config
 from protocol.messages import SOURCES, chunk_of
@@ -27,7 +27,6 @@ TABLE = {Path(methods.__file__), Path(weighting.__file__), Path(sampling.__file_
 OBS_DIM, N_ACTIONS = 4, 3
 SMALL = ["learner.buffer_size=256", "learner.batch_size=16", "learner.learning_starts=16",
          "transport.chunk_size=16", "network.hidden=[16]"]
-
 
 
 def small_config(algo: str, *overrides: str):
@@ -58,9 +57,13 @@ def test_every_method_is_well_formed():
 
 def test_the_table_and_the_learner_register_the_same_parts_each_reading_a_real_section():
     assert set(WEIGHTINGS) == set(methods.WEIGHTINGS) and set(SAMPLERS) == set(methods.SAMPLERS)
-    cfg = load_config()
+    cfg = small_config(methods.DEFAULT)
     for section in PART_SECTIONS:
         assert hasattr(cfg, section), f"no config section [{section}]"
+    for name in WEIGHTINGS:                    # each is made from the section the table names for it
+        assert make_weighting(name, cfg) is not None
+    for name in SAMPLERS:
+        assert make_sampler(name, cfg).draws_after_each_update in (True, False)
 
 
 @pytest.mark.parametrize("algo", sorted(METHODS))
