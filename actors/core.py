@@ -73,14 +73,15 @@ class ActorCore:
         self.rng = self._seeded(0)
         n, c = cfg.logical_actors, cfg.control
         self.control = ControlTransfer(c.mode, c.threshold, c.rate_start, c.rate_end, c.rate_decay_steps,
-                                       c.window, c.expert_budget // n)
+                                       c.window, cfg.expert_budget_steps() // n)
         self.returns = NStepReturns(cfg.learner.n_step, cfg.learner.gamma)
         self.outcome = outcome_rule(cfg.run.env_id)
         self.policy: NumpyQNetwork | None = None
         self.version = -1
         self.weight_versions, self._stepped_version = 0, -1
-        self.steps = self.episodes = self.finished = self.expert_steps = 0
-        self.ep_return, self.ep_len, self.ep_expert = 0.0, 0, 0
+        self.steps = self.episodes = self.finished = self.expert_steps = self.handovers = 0
+        self.ep_return, self.ep_len, self.ep_expert, self.ep_handovers = 0.0, 0, 0, 0
+        self.last_by_expert = False
 
     def _seeded(self, steps: int) -> np.random.Generator:
         """The actor's generator from its seed and the env steps it has taken: a restarted incarnation
@@ -148,21 +149,28 @@ class ActorCore:
         self.ep_len += 1
         self.ep_expert += decision.by_expert
         self.expert_steps += decision.by_expert
+        handover = decision.by_expert and not self.last_by_expert
+        self.ep_handovers += handover
+        self.handovers += handover
+        self.last_by_expert = decision.by_expert
         if not (terminated or truncated):
             return rows, None
         summary = EpisodeSummary(actor_id=self.actor_id, seq=self.finished, episode=self.episodes, ret=self.ep_return,
-                                 length=self.ep_len, expert_steps=self.ep_expert,
+                                 length=self.ep_len, expert_steps=self.ep_expert, handovers=self.ep_handovers,
                                  outcome=self.outcome(terminated, truncated, reward), env_steps=self.steps,
                                  policy_version=self.version)
         self.episodes += 1
         self.finished += 1
-        self.ep_return, self.ep_len, self.ep_expert = 0.0, 0, 0
+        self.ep_return, self.ep_len, self.ep_expert, self.ep_handovers = 0.0, 0, 0, 0
+        self.last_by_expert = False
         return rows, summary
 
-    def resume(self, steps: int, episodes: int, finished: int, expert_steps: int, expert_budget_used: int) -> None:
+    def resume(self, steps: int, episodes: int, finished: int, expert_steps: int, handovers: int,
+               expert_budget_used: int) -> None:
         """Continue the counters of an earlier incarnation of this actor (schedules, budget, numbering);
         ``finished``: its episodes that ended (the others were aborted), which numbers its summaries."""
         self.steps, self.episodes, self.finished, self.expert_steps = steps, episodes, finished, expert_steps
+        self.handovers = handovers
         self.control.used = expert_budget_used
         self.rng = self._seeded(steps)
 

@@ -49,6 +49,7 @@ class ActorProgress(NamedTuple):
     steps: int
     episodes: int
     expert_steps: int
+    handovers: int
     expert_budget_used: int
     episode_length: int
     aborted: int
@@ -105,7 +106,8 @@ class Journal:
                 rows.extend(Transition(*record) for record in np.frombuffer(payload, self.dtype))
             elif kind == STATE:
                 values = STATE_RECORD.unpack(payload)
-                progress, delivery = ActorProgress(*values[:6]), Delivery(*values[6:])
+                cut = len(ActorProgress._fields)
+                progress, delivery = ActorProgress(*values[:cut]), Delivery(*values[cut:])
             elif kind == CHUNK:
                 seq, taken = CHUNK_HEAD.unpack_from(payload)
                 del rows[:taken]

@@ -179,6 +179,33 @@ def _median(values: list) -> str:
     return "not solved" if math.isinf(middle) else f"{middle:,.0f}"
 
 
+def person_cost_lines(groups: dict[str, list[Run]]) -> list[str]:
+    """The person's cost per method (``summary.json``'s ``human_cost``): to the solve per seed with the
+    median, and over the run; runs from before the cost was counted show "-"."""
+    lines = ["", "## A person's cost: steps flown, handovers (mean length), steps attended (seconds at the run's pace)", "",
+             "Attended: robot-gated, flown + a reaction allowance per handover (the page's measured response "
+             "latency when a person flew, else 1 s); human-gated, every env step.", "",
+             "| method | gate | flown to solve, per seed | median | handovers to solve (mean length) | "
+             "attended to solve (s), per seed | median (s) | over the run: flown / handovers / attended (s), mean |",
+             "|---|---|---|---|---|---|---|---|"]
+    for algo, runs in groups.items():
+        costs = [r.summary.get("human_cost") for r in runs]
+        if not any(costs):
+            lines.append(f"| {algo} | - | - | - | - | - | - | - |")
+            continue
+        known = [c for c in costs if c]
+        solves = [c["to_solve"] if c else None for c in costs]
+        fmt = lambda c, key: "-" if c is None else f"{c[key]:,}"  # noqa: E731
+        hand = ", ".join("-" if c is None else f"{c['handovers']:,}" + (
+            f" ({c['mean_handover_steps']:.0f})" if c["mean_handover_steps"] else "") for c in solves)
+        run_means = [statistics.mean(c["run"][k] for c in known) for k in ("flown", "handovers", "attended_s")]
+        lines.append(f"| {algo} | {known[0]['gate']} | {', '.join(fmt(c, 'flown') for c in solves)} | "
+                     f"{_median([c and c['flown'] for c in solves])} | {hand} | "
+                     f"{', '.join(fmt(c, 'attended_s') for c in solves)} | {_median([c and c['attended_s'] for c in solves])} | "
+                     f"{run_means[0]:,.0f} / {run_means[1]:,.0f} / {run_means[2]:,.0f} |")
+    return lines
+
+
 def report_markdown(groups: dict[str, list[Run]], figures: list[Path]) -> str:
     unfinished = [f"{r.path.name} ({r.summary.get('status', 'unknown')})" for runs in groups.values() for r in runs
                   if r.summary.get("status") != "ok"]
@@ -217,6 +244,7 @@ def report_markdown(groups: dict[str, list[Run]], figures: list[Path]) -> str:
         lines.append(f"| {algo} | {', '.join(fmt(s) for s in solved)} | {_median(solved)} | "
                      f"{', '.join(fmt(e) for e in expert)} | {_median(expert)} | {100 * share:.1f} % | {final_txt} | "
                      f"{statistics.mean(r.summary['wall_seconds'] for r in runs):.0f} |")
+    lines += person_cost_lines(groups)
     lines += ["", "Seeds: " + "; ".join(f"{a}: {', '.join(str(r.seed) for r in runs)}" for a, runs in groups.items()),
               "", "## Figures", ""]
     lines += [f"![{p.stem}]({p.name})" for p in figures]

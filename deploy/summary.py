@@ -6,8 +6,10 @@ import json
 import signal
 from pathlib import Path
 
+from protocol import cost
 from protocol.config import Config
-from protocol.envs import OUTCOMES
+from protocol.envs import OUTCOMES, env_facts
+from protocol.records import read_json_lines
 
 
 def expert_summary(run_dir: Path) -> dict:
@@ -29,6 +31,34 @@ def expert_summary(run_dir: Path) -> dict:
             "fallbacks": fallbacks, "response_latency_ms": latency["wait"], "key_to_env_ms": latency["key_to_env"]}
 
 
+def human_cost(cfg: Config, stats: dict, expert: dict, episodes: list[dict], render_fps: float) -> dict:
+    """What the run cost a person (``protocol.cost``), over the whole run and up to the solve, at the pace
+    a person flies it. Over the run: the learner's stored expert steps and the actors' handovers (an
+    episode the run's end cut short included). To the solve: the training episodes the learner had
+    received by the solving evaluation's env steps (as the report counts expert steps to solve).
+
+    The reaction allowance per handover of a robot-gated method is the page's measured response latency
+    (request → a person's answer, p50) when a person answered, else ``cost.DEFAULT_REACTION_S``."""
+    gate, pace = cfg.method.gate, cfg.flying_pace(render_fps)
+    latency = expert["response_latency_ms"]
+    measured = cfg.expert.backend == "human" and expert["human_answers"] > 0 and "p50" in latency
+    reaction_s = latency["p50"] / 1000.0 if measured else cost.DEFAULT_REACTION_S
+    reaction_steps = reaction_s * pace
+    run = cost.cost(gate, stats.get("env_steps", 0), stats.get("expert_steps", 0), stats.get("handovers", 0),
+                    reaction_steps)
+    solved_at = stats.get("solved_at_env_steps")
+    to_solve = None
+    if solved_at is not None:
+        seen = [e for e in episodes if e["learner_env_steps"] <= solved_at]
+        to_solve = cost.cost(gate, solved_at, sum(e["expert_steps"] for e in seen),
+                             sum(e["handovers"] for e in seen), reaction_steps).as_dict(pace)
+    budget = cost.budget_steps(cfg.control.expert_budget, pace)
+    return {"gate": gate, "pace_hz": pace, "reaction_s": round(reaction_s, 3),
+            "reaction_from": "the page's response latency p50" if measured else "default (no person answered)",
+            "run": run.as_dict(pace), "to_solve": to_solve,
+            "expert_budget": {"given": cfg.control.expert_budget, "steps": budget, "seconds": round(budget / pace, 1)}}
+
+
 def ended_cleanly(process: dict) -> bool:
     """Exit 0, or 128 + SIGTERM after the launcher's own SIGTERM at the end (a straggler that stopped when told)."""
     return process["exit_code"] == 0 or (process.get("stopped_by") == "SIGTERM"
@@ -48,6 +78,8 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         status, failure = "failed", "a process exited with a non-zero code"
     role_errors = sum(int(v.get("protocol_errors", 0)) for (role, _), v in metrics.items() if role != "learner")
     env_steps = stats.get("env_steps", 0)
+    expert = expert_summary(run_dir)
+    episodes = read_json_lines(run_dir / "episodes.jsonl")[0]
     return {
         "status": status,
         "failure": failure,
@@ -58,7 +90,9 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "episodes": stats.get("episodes", 0),
         "outcomes": stats.get("outcomes", dict.fromkeys(OUTCOMES, 0)),
         "steps_by_source": stats.get("steps_by_source", {}),
-        "expert": expert_summary(run_dir),
+        "expert": expert,
+        "handovers": stats.get("handovers", 0),
+        "human_cost": human_cost(cfg, stats, expert, episodes, env_facts(cfg.run.env_id).render_fps),
         "preloaded_expert_rows": stats.get("preloaded_expert_rows", 0),
         "guidance": stats.get("guidance"),
         "solve_threshold": stats.get("solve_threshold"),
@@ -93,6 +127,27 @@ def _percentiles(latency: dict) -> str:
     return f"p50 {latency['p50']:.0f} ms, p99 {latency['p99']:.0f} ms" if latency else "-"
 
 
+def _cost_text(c: dict) -> str:
+    mean = "" if c["mean_handover_steps"] is None else f" (mean {c['mean_handover_steps']:.1f} steps)"
+    return (f"flown {c['flown']:,} steps ({c['flown_s']:.0f} s) in {c['handovers']:,} handovers{mean}; "
+            f"attended {c['attended']:,} steps ({c['attended_s']:.0f} s)")
+
+
+def cost_rows(summary: dict) -> list[tuple[str, str]]:
+    """The table's rows about what the run cost a person (none for a method without an expert)."""
+    h = summary.get("human_cost")
+    if h is None or h["gate"] == "none":
+        return []
+    rule = (f"flown + {h['reaction_s']:g} s reaction per handover, {h['reaction_from']}" if h["gate"] == "robot"
+            else "every env step (the expert watches and decides)")
+    budget = h["expert_budget"]
+    return [("person's cost", _cost_text(h["run"])),
+            ("  to solve", _cost_text(h["to_solve"]) if h["to_solve"] else "not solved"),
+            ("  attended is", f"{h['gate']}-gated: {rule}; seconds at {h['pace_hz']:g} Hz"),
+            ("expert budget", f"{budget['steps']:,} steps ({budget['seconds']:g} s of flying), given as "
+                              f"{budget['given']!r}")]
+
+
 def operator_rows(summary: dict) -> list[tuple[str, str]]:
     """The table's rows about a person as the expert and the guidance datasets (none if not used)."""
     rows = []
@@ -120,6 +175,7 @@ def format_table(summary: dict) -> str:
         ("expert steps", f"{summary['expert_steps']:,} ({100 * summary['expert_share']:.1f}%)"),
         ("episodes", f"{summary['episodes']:,}  " + " / ".join(f"{k} {v}" for k, v in o.items())),
         ("steps by source", ", ".join(f"{k} {v:,}" for k, v in summary["steps_by_source"].items()) or "-"),
+        *cost_rows(summary),
         *operator_rows(summary),
         ("transitions", f"sent {t['sent']:,}  stored {t['stored']:,}  lost {t['lost']}  duplicated {t['duplicated']}"),
         ("faults", f"restarts {summary['restarts']}  aborted episodes {summary['aborted']}  "

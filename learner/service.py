@@ -361,6 +361,7 @@ class Learner:
         books, durable = self.books.stats(), self.durable
         return {
             "env_steps": self.core.replay.inserted, "expert_steps": self.core.expert_steps,
+            "handovers": sum(s.handovers for s in self.status.values()),
             "steps_by_source": dict(self.core.steps_by_source), "episodes": books["episodes"],
             "preloaded_expert_rows": self.core.preloaded_expert_rows,
             "guidance": {"path": str(self.guidance.path), "rows": self.guidance.rows} if self.guidance else None,

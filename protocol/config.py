@@ -16,7 +16,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from protocol import lunar_lander
+from protocol import cost, envs, lunar_lander
 from protocol.methods import METHODS, Method, method
 from protocol.records import SYNC_MODES
 
@@ -127,7 +127,9 @@ class ControlSection(Section):
     rate_end: float = setting(0.03, "adaptive: target share after rate_decay_steps")
     rate_decay_steps: int = setting(30_000, "adaptive: env steps over which the target share falls linearly")
     window: int = setting(2_000, "adaptive: recent steps whose b and expert share set lambda")
-    expert_budget: int = setting(7_500, "expert steps over the whole run, shared equally by the actors")
+    expert_budget: int | str = setting(7_500, "expert steps over the whole run, shared equally by the actors; or "
+                                       "seconds of a person's flying as \"<number>s\" (e.g. \"20s\"), counted at "
+                                       "the run's pace: operator.pace_hz, else the env's render_fps")
     query_timeout_s: float = setting(0.5, "an expert silent this long leaves the step to the agent")
 
     def applies(self, cfg: Config) -> bool:
@@ -137,7 +139,7 @@ class ControlSection(Section):
         return {"mode": _one_of(("fixed", "adaptive"), self.mode), "threshold": _at_least(0, self.threshold),
                 "rate_start": _in(0, 1, self.rate_start), "rate_end": _in(0, 1, self.rate_end),
                 "rate_decay_steps": _at_least(0, self.rate_decay_steps), "window": _at_least(10, self.window),
-                "expert_budget": _at_least(0, self.expert_budget), "query_timeout_s": _positive(self.query_timeout_s)}
+                "expert_budget": cost.budget_problem(self.expert_budget), "query_timeout_s": _positive(self.query_timeout_s)}
 
 
 @dataclasses.dataclass
@@ -343,6 +345,17 @@ class Config:
         """Training actors as the learner counts them: every env of every actor process."""
         return self.run.actors * self.actor.envs
 
+    def flying_pace(self, render_fps: float) -> float:
+        """Steps per second a person flies this run at (the unit of a budget given in seconds)."""
+        return cost.flying_pace(self.operator.pace_hz, render_fps)
+
+    def expert_budget_steps(self) -> int:
+        """``control.expert_budget`` in env steps; given in seconds, at :meth:`flying_pace` of the env."""
+        budget = self.control.expert_budget
+        if isinstance(budget, int):
+            return budget
+        return cost.budget_steps(budget, self.flying_pace(envs.env_facts(self.run.env_id).render_fps))
+
     def lane_ids(self, process: int) -> range:
         """The logical actor ids actor process ``process`` hosts."""
         return range(process * self.actor.envs, (process + 1) * self.actor.envs)
@@ -358,7 +371,16 @@ class Config:
 def _coerce(source: str, field: str, expected: Any, value: Any) -> Any:
     origin = typing.get_origin(expected)
     if origin in (typing.Union, types.UnionType):
-        (expected,) = [t for t in typing.get_args(expected) if t is not type(None)]
+        choices = [t for t in typing.get_args(expected) if t is not type(None)]
+        if len(choices) > 1:
+            for choice in choices:
+                try:
+                    return _coerce(source, field, choice, value)
+                except ConfigError:
+                    pass
+            names = " or ".join(getattr(t, "__name__", str(t)) for t in choices)
+            raise ConfigError(f"{source}: {field}: expected {names}, got {value!r}")
+        (expected,) = choices
         origin = typing.get_origin(expected)
     if origin is list:
         (item,) = typing.get_args(expected)

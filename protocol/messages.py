@@ -115,7 +115,8 @@ class EpisodeSummary(Message):
     """One finished training episode of an actor, resent until acknowledged (``Credits.acked_episodes``).
 
     ``seq`` numbers the actor's summaries without gaps (its episodes minus those aborted before this one),
-    so the learner can acknowledge them by one count and drop a resent one as a duplicate."""
+    so the learner can acknowledge them by one count and drop a resent one as a duplicate.
+    ``handovers``: the episode's separate runs of consecutive expert steps (a person's context switches)."""
 
     TYPE = "episode"
     SCHEMA = {
@@ -125,6 +126,7 @@ class EpisodeSummary(Message):
         "ret": Float(),
         "length": Int(1),
         "expert_steps": Int(0),
+        "handovers": Int(0),
         "outcome": Str(16, OUTCOMES),
         "env_steps": Int(0),
         "policy_version": Int(0),
@@ -135,6 +137,7 @@ class EpisodeSummary(Message):
     ret: float
     length: int
     expert_steps: int
+    handovers: int
     outcome: str
     env_steps: int
     policy_version: int
@@ -142,6 +145,9 @@ class EpisodeSummary(Message):
     def validate(self) -> None:
         if self.expert_steps > self.length:
             raise ProtocolError("episode: expert_steps exceeds length")
+        if self.handovers > self.expert_steps or (self.handovers == 0) != (self.expert_steps == 0):
+            raise ProtocolError("episode: handovers must be at least 1 and at most expert_steps when the expert "
+                                "acted, 0 otherwise")
 
 
 @message
@@ -149,7 +155,7 @@ class EpisodeSummary(Message):
 class ActorStatus(Message):
     """An actor's running totals over all its incarnations; ``done`` marks its last message, sent after
     every chunk is acked. ``aborted`` counts episodes cut short by a crash of the actor (they have no
-    outcome and no summary)."""
+    outcome and no summary). ``handovers``: separate runs of consecutive expert steps within an episode."""
 
     TYPE = "actor_status"
     SCHEMA = {
@@ -160,6 +166,7 @@ class ActorStatus(Message):
         "transitions_sent": Int(0),
         "resent_chunks": Int(0),
         "expert_steps": Int(0),
+        "handovers": Int(0),
         "expert_timeouts": Int(0),
         "weight_versions": Int(0),
         "aborted": Int(0),
@@ -172,6 +179,7 @@ class ActorStatus(Message):
     transitions_sent: int
     resent_chunks: int
     expert_steps: int
+    handovers: int
     expert_timeouts: int
     weight_versions: int
     aborted: int

@@ -23,6 +23,9 @@ class Method:
     :param sampler: how a batch is drawn, a key of ``learner.sampling.SAMPLERS``.
     :param updates_priorities: the learner writes new sampling priorities after every update.
     :param imitation: the large-margin imitation term applies to the expert's rows.
+    :param gate: who decides that the expert acts, which sets what a person pays (``protocol.cost``):
+        ``robot`` (the agent asks: the steps flown and a reaction per handover), ``human`` (the expert
+        watches every step: every env step) or ``none`` (no expert).
     :param summary: one line for the command line's help and the report.
     """
 
@@ -32,6 +35,7 @@ class Method:
     sampler: str
     updates_priorities: bool
     imitation: bool
+    gate: str
     summary: str
 
     @property
@@ -40,15 +44,15 @@ class Method:
 
 
 METHODS: dict[str, Method] = {m.name: m for m in (
-    Method("udwer", "takeover", "udwer", "expert_share", False, True,
+    Method("udwer", "takeover", "udwer", "expert_share", False, True, "robot",
            "control transfer at b >= lambda, bounded uncertainty weights, the expert's share drawn per batch"),
-    Method("eq5", "takeover", "eq5", "uniform", False, True,
+    Method("eq5", "takeover", "eq5", "uniform", False, True, "robot",
            "control transfer at b >= lambda, the paper's eq. 5 weights taken literally"),
-    Method("uniform", "takeover", "uniform", "uniform", False, True,
+    Method("uniform", "takeover", "uniform", "uniform", False, True, "robot",
            "control transfer at b >= lambda, uniform replay"),
-    Method("phil", "watch", "uniform", "prioritized", True, True,
+    Method("phil", "watch", "uniform", "prioritized", True, True, "human",
            "PHIL-style: the expert watches every step and takes over in risky states; prioritised replay"),
-    Method("ddqn", "none", "uniform", "uniform", False, False, "double DQN alone, no expert"),
+    Method("ddqn", "none", "uniform", "uniform", False, False, "none", "double DQN alone, no expert"),
 )}
 
 

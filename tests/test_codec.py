@@ -69,10 +69,10 @@ def make_weights() -> m.PolicyWeights:
 SAMPLES = {
     "TransitionChunk": make_chunk,
     "EpisodeSummary": lambda: m.EpisodeSummary(actor_id=1, seq=3, episode=4, ret=-123.25, length=250, expert_steps=17,
-                                               outcome="failure", env_steps=9000, policy_version=33),
+                                               handovers=4, outcome="failure", env_steps=9000, policy_version=33),
     "ActorStatus": lambda: m.ActorStatus(actor_id=3, env_steps=100, episodes=2, chunks_sent=5, transitions_sent=320,
-                                         resent_chunks=1, expert_steps=9, expert_timeouts=2, weight_versions=4, aborted=1,
-                                         done=True),
+                                         resent_chunks=1, expert_steps=9, handovers=3, expert_timeouts=2, weight_versions=4,
+                                         aborted=1, done=True),
     "PolicyWeights": make_weights,
     "InterventionRequest": lambda: m.InterventionRequest(
         actor_id=0, episode=2, step=41, obs=np.linspace(-1, 1, OBS_DIM, dtype=np.float32), agent_action=3,
@@ -189,6 +189,16 @@ def test_operator_fields_are_checked():
     raw = raw_of(SAMPLES["OperatorState"]())
     raw["f"]["claim"] = -2
     with pytest.raises(ProtocolError, match="'claim'"):
+        decode(pack(raw))
+
+
+@pytest.mark.parametrize("expert_steps, handovers", [(17, 0), (17, 18), (0, 1)])
+def test_an_episode_summary_with_impossible_handovers_is_refused(expert_steps, handovers):
+    with pytest.raises(ProtocolError, match="handovers"):
+        encode(dataclasses.replace(SAMPLES["EpisodeSummary"](), expert_steps=expert_steps, handovers=handovers))
+    raw = raw_of(SAMPLES["EpisodeSummary"]())
+    raw["f"].update(expert_steps=expert_steps, handovers=handovers)
+    with pytest.raises(ProtocolError, match="handovers"):
         decode(pack(raw))
 
 

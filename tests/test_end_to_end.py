@@ -46,6 +46,21 @@ def test_two_actor_run_loses_nothing_and_uses_new_weights(tmp_path, endpoint, ru
     assert len(answers) >= summary["expert_steps"]
     assert answers.obs.shape == (len(answers), 8)
     assert "transitions" in result.stdout and "lost 0" in result.stdout
+    check_handovers(summary, answers, [json.loads(e) for e in episodes])
+    assert "person's cost" in result.stdout and "robot-gated: flown + 1 s reaction per handover" in result.stdout
+
+
+def check_handovers(summary: dict, answers, episodes: list[dict]) -> None:
+    """The handovers the actors counted are the runs of consecutive steps the expert's own record says it
+    took (each answer the actor waited past its timeout for may split or drop one), and the person's cost
+    follows from them: robot-gated, 1 s (50 steps at LunarLander's 50 Hz) per handover."""
+    took = {(a, e, s) for a, e, s, i in zip(answers.actor_id, answers.episode, answers.step, answers.intervene) if i}
+    recount = sum((a, e, s - 1) not in took for a, e, s in took)
+    assert abs(summary["handovers"] - recount) <= summary["expert_timeouts"]
+    assert 0 < sum(e["handovers"] for e in episodes) <= summary["handovers"] <= summary["expert_steps"]
+    run = summary["human_cost"]["run"]
+    assert (run["flown"], run["handovers"]) == (summary["expert_steps"], summary["handovers"])
+    assert run["attended"] == min(summary["expert_steps"] + 50 * summary["handovers"], summary["env_steps"])
 
 
 def run_small(algo: str, steps: int, run_dir, endpoint: str, run_id: str, *extra: str) -> tuple[dict, object]:

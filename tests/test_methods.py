@@ -9,6 +9,7 @@ from learner.core import LearnerCore
 from learner.sampling import SAMPLERS
 from learner.weighting import WEIGHTINGS
 from protocol.config import ConfigError, load_config
+from protocol.cost import GATES
 from protocol.messages import SOURCES, chunk_of
 from protocol.methods import METHODS, QUERIES, method
 
@@ -41,6 +42,9 @@ def test_every_method_is_well_formed():
         assert m.sampler in SAMPLERS, f"{name}: sampler {m.sampler!r} is not registered"
         assert m.summary.strip(), name
         assert m.uses_expert is (m.query != "none")
+        assert m.gate in GATES and (m.gate == "none") is not m.uses_expert, name
+        # the agent asks (takeover): robot-gated; the expert decides (watch): a person watches every step
+        assert m.gate != "human" or m.query == "watch", name
         # a prioritised sampler that never gets priorities would draw by the first max priority forever
         assert m.updates_priorities is (m.sampler == "prioritized"), name
 

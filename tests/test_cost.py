@@ -1,0 +1,172 @@
+"""A person's cost: handovers counted by the actor, flown / handovers / attended over the run and to the
+solve as the summary reports them, and an expert budget given in seconds of flying."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from actors.core import ActorCore
+from deploy.report import by_algo, find_runs, report_markdown
+from deploy.summary import cost_rows, human_cost
+from learner.network import QNetwork
+from protocol import cost, lunar_lander
+from protocol.config import ConfigError, load_config
+from protocol.envs import make_env
+from protocol.messages import InterventionReply, InterventionRequest, PolicyWeights
+
+FLOWN_STEPS = ({*range(0, 10), *range(20, 30), 50}, set(range(5)))
+"""Per episode, the steps the scripted expert flies: episode 0 also flies from step 60 to its end."""
+
+
+def scripted_actor(*overrides: str) -> ActorCore:
+    """An actor asked at every step (λ = 0) whose expert takes the steps of ``FLOWN_STEPS``, flying them
+    as the heuristic pilot (so that the episodes end)."""
+    pilot = lunar_lander.heuristic_pilot("LunarLander-v3")
+
+    def ask(request: InterventionRequest) -> InterventionReply:
+        flies = request.step in FLOWN_STEPS[request.episode] or (request.episode == 0 and request.step >= 60)
+        return InterventionReply(action=pilot(request.obs), intervene=flies, expert_id="script", source="heuristic")
+
+    cfg = load_config(overrides=["network.hidden=[16]", "control.mode=fixed", "control.threshold=0",
+                                 "control.expert_budget=100000", *overrides])
+    core = ActorCore(cfg, 0, 8, 4, ask)
+    torch.manual_seed(0)
+    core.set_weights(PolicyWeights(version=1, env_steps=0, updates=0, dropout=0.1,
+                                   params=QNetwork(8, 4, [16], 0.1).export(), final=False))
+    return core
+
+
+def play(core: ActorCore, episodes: int) -> list:
+    env = make_env("LunarLander-v3")
+    summaries = []
+    obs, _ = env.reset(seed=3)
+    while len(summaries) < episodes:
+        decision = core.select(obs)
+        next_obs, reward, terminated, truncated, _ = env.step(decision.action)
+        _, summary = core.observe(obs, decision, float(reward), next_obs, terminated, truncated)
+        obs = next_obs
+        if summary is not None:
+            summaries.append(summary)
+            obs, _ = env.reset()
+    env.close()
+    return summaries
+
+
+def test_the_actor_counts_each_run_of_expert_steps_in_an_episode_as_one_handover():
+    """Episode 0: steps 0-9, 20-29, 50 and 60 to the end (4 handovers); episode 1 starts with the expert
+    again at step 0 (steps 0-4): a new episode is a new handover even though the expert flew the last step."""
+    core = scripted_actor()
+    first, second = play(core, 2)
+    assert (first.handovers, first.expert_steps) == (4, 21 + first.length - 60)
+    assert (second.handovers, second.expert_steps) == (1, 5)
+    assert core.handovers == 5 and core.expert_steps == first.expert_steps + second.expert_steps
+
+
+def episode_records(summaries, env_steps_when_logged):
+    return [{"expert_steps": s.expert_steps, "handovers": s.handovers, "learner_env_steps": at}
+            for s, at in zip(summaries, env_steps_when_logged)]
+
+
+def test_the_summary_counts_flown_handovers_and_attended_over_the_run_and_to_the_solve():
+    core = scripted_actor()
+    first, second = play(core, 2)
+    episodes = episode_records([first, second], [first.length, first.length + second.length + 600])
+    flown = first.expert_steps + second.expert_steps
+    env_steps = first.length + second.length + 1000      # the run went on past the two episodes
+    stats = {"env_steps": env_steps, "expert_steps": flown, "handovers": core.handovers,
+             "solved_at_env_steps": first.length + 500}
+    no_person = {"human_answers": 0, "response_latency_ms": {}}
+    h = human_cost(core.cfg, stats, no_person, episodes, render_fps=50.0)
+    assert (h["gate"], h["pace_hz"], h["reaction_s"]) == ("robot", 50.0, 1.0)
+    assert h["run"] == {"env_steps": env_steps, "flown": flown, "handovers": 5, "mean_handover_steps": round(flown / 5, 2),
+                        "attended": flown + 5 * 50, "flown_s": round(flown / 50, 1),
+                        "attended_s": round((flown + 250) / 50, 1)}
+    solve = h["to_solve"]                       # only the first episode had arrived by the solving env steps
+    assert (solve["env_steps"], solve["flown"], solve["handovers"], solve["attended"]) == (
+        first.length + 500, first.expert_steps, 4, first.expert_steps + 4 * 50)
+    assert h["expert_budget"] == {"given": 100000, "steps": 100000, "seconds": 2000.0}
+    rows = dict(cost_rows({"human_cost": h}))
+    assert rows["person's cost"] == (f"flown {flown:,} steps ({flown / 50:.0f} s) in 5 handovers (mean {flown / 5:.1f} "
+                                     f"steps); attended {flown + 250:,} steps ({(flown + 250) / 50:.0f} s)")
+    assert "robot-gated: flown + 1 s reaction per handover, default (no person answered)" in rows["  attended is"]
+
+    person = {"human_answers": 12, "response_latency_ms": {"p50": 400.0, "p99": 900.0}}
+    human_cfg = load_config(overrides=["expert.backend=human", "operator.pace_hz=20"])
+    h = human_cost(human_cfg, {**stats, "solved_at_env_steps": None}, person, episodes, render_fps=50.0)
+    assert (h["pace_hz"], h["reaction_s"], h["reaction_from"]) == (20.0, 0.4, "the page's response latency p50")
+    assert h["run"]["attended"] == flown + round(5 * 0.4 * 20) and h["to_solve"] is None
+    assert dict(cost_rows({"human_cost": h}))["  to solve"] == "not solved"
+
+
+def test_a_human_gated_method_costs_every_env_step_and_one_without_an_expert_nothing():
+    stats = {"env_steps": 3000, "expert_steps": 120, "handovers": 9, "solved_at_env_steps": 2000}
+    episodes = [{"expert_steps": 100, "handovers": 7, "learner_env_steps": 1900}]
+    none = {"human_answers": 0, "response_latency_ms": {}}
+    h = human_cost(load_config(overrides=["run.algo=phil"]), stats, none, episodes, 50.0)
+    assert h["gate"] == "human" and (h["run"]["attended"], h["run"]["attended_s"]) == (3000, 60.0)
+    assert (h["to_solve"]["attended"], h["to_solve"]["flown"], h["to_solve"]["handovers"]) == (2000, 100, 7)
+    h = human_cost(load_config(overrides=["run.algo=ddqn"]), {**stats, "expert_steps": 0, "handovers": 0}, none, [], 50.0)
+    assert h["run"]["attended"] == 0 and cost_rows({"human_cost": h}) == []
+
+
+@pytest.mark.parametrize("given, pace, steps", [("20s", 0, 1000), ("20 s", 20, 400), ("1.5s", 0, 75), (300, 0, 300)])
+def test_the_expert_budget_may_be_given_in_seconds_of_flying_at_the_runs_pace(given, pace, steps):
+    value = f'"{given}"' if isinstance(given, str) else str(given)
+    cfg = load_config(overrides=[f"control.expert_budget={value}", f"operator.pace_hz={pace}"])
+    assert cfg.control.expert_budget == given and cfg.expert_budget_steps() == steps
+    assert ActorCore(cfg, 0, 8, 4, None).control.budget == steps
+
+
+def test_a_budget_in_seconds_is_shared_by_the_actors_like_one_in_steps():
+    cfg = load_config(overrides=['control.expert_budget="20s"', "run.actors=2", "actor.envs=2"])
+    assert ActorCore(cfg, 3, 8, 4, None).control.budget == 250
+
+
+@pytest.mark.parametrize("value, problem", [('"20m"', 'seconds of flying such as "20s"'), ("-5", ">= 0 steps"),
+                                            ("2.5", "expected int or str, got 2.5")])
+def test_a_bad_expert_budget_is_refused_naming_field_value_and_source(tmp_path, value, problem):
+    path = tmp_path / "run.toml"
+    path.write_text(f"[control]\nexpert_budget = {value}\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    message = str(err.value)
+    assert str(path) in message and "control.expert_budget" in message and problem in message
+
+
+def test_cost_rounds_the_reaction_allowance_to_whole_steps_and_knows_its_gates():
+    assert cost.cost("robot", 1000, 100, 3, 12.4).attended == 137
+    assert cost.cost("robot", 1000, 200, 150, 50.0).attended == 1000     # the allowances overlap: watched throughout
+    assert cost.cost("robot", 1000, 0, 0, 50.0).mean_handover is None
+    with pytest.raises(ValueError, match="unknown gate"):
+        cost.cost("both", 1, 1, 1, 1.0)
+    assert np.isclose(cost.budget_steps("0.5s", 50.0), 25)
+
+
+def test_the_report_shows_each_methods_cost_to_the_solve_per_seed_and_over_the_run(tmp_path):
+    def run(name, algo, seed, gate, solve):
+        path = tmp_path / name
+        path.mkdir()
+        cost_of = lambda flown, handovers, attended: {  # noqa: E731
+            "env_steps": 5000, "flown": flown, "handovers": handovers, "mean_handover_steps": flown / handovers,
+            "attended": attended, "flown_s": flown / 50, "attended_s": attended / 50}
+        summary = {"status": "ok", "config": {"run": {"algo": algo, "seed": seed}}, "solved_at_env_steps": 4000,
+                   "final_eval": None, "expert_share": 0.1, "wall_seconds": 1.0,
+                   "human_cost": {"gate": gate, "run": cost_of(600, 20, 1600),
+                                  "to_solve": cost_of(*solve) if solve else None}}
+        (path / "summary.json").write_text(json.dumps(summary))
+        (path / "episodes.jsonl").write_text("")
+
+    run("u0", "udwer", 0, "robot", (400, 10, 900))
+    run("u1", "udwer", 1, "robot", (500, 20, 1500))
+    run("u2", "udwer", 2, "robot", None)
+    run("p0", "phil", 0, "human", (300, 6, 4000))
+    report = report_markdown(by_algo(find_runs([tmp_path])), [])
+    table = report.split("## A person's cost", 1)[1].split("\n\n", 3)[2]
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")] for line in table.splitlines()[2:]}
+    assert rows["udwer"][1:] == ["robot", "400, 500, -", "500", "10 (40), 20 (25), -", "18.0, 30.0, -", "30",
+                                 "600 / 20 / 32"]
+    assert rows["phil"][1:] == ["human", "300", "300", "6 (50)", "80.0", "80", "600 / 20 / 32"]
