@@ -41,6 +41,9 @@ class Method:
     :param weighting: the replay's loss weights (eq. 5 and variants), a key of :data:`WEIGHTINGS`.
     :param sampler: how a batch is drawn, a key of :data:`SAMPLERS`.
     :param imitation: the large-margin imitation term applies to the expert's rows.
+    :param gate: who decides that the expert acts, which sets what a person pays (``protocol.cost``):
+        ``robot`` (the agent asks: the steps flown and a reaction per handover), ``human`` (the expert
+        watches every step: every env step) or ``none`` (no expert).
     :param summary: one line for the command line's help and the report.
     """
 
@@ -49,6 +52,7 @@ class Method:
     weighting: str
     sampler: str
     imitation: bool
+    gate: str
     summary: str
 
     @property
@@ -62,15 +66,15 @@ class Method:
 
 
 METHODS: dict[str, Method] = {m.name: m for m in (
-    Method("udwer", "takeover", "udwer", "expert_share", True,
+    Method("udwer", "takeover", "udwer", "expert_share", True, "robot",
            "control transfer at b >= lambda, bounded uncertainty weights, the expert's share drawn per batch"),
-    Method("eq5", "takeover", "eq5", "uniform", True,
+    Method("eq5", "takeover", "eq5", "uniform", True, "robot",
            "control transfer at b >= lambda, the paper's eq. 5 weights taken literally"),
-    Method("uniform", "takeover", "uniform", "uniform", True,
+    Method("uniform", "takeover", "uniform", "uniform", True, "robot",
            "control transfer at b >= lambda, uniform replay"),
-    Method("phil", "watch", "uniform", "prioritized", True,
+    Method("phil", "watch", "uniform", "prioritized", True, "human",
            "PHIL-style: the expert watches every step and takes over in risky states; prioritised replay"),
-    Method("ddqn", "none", "uniform", "uniform", False, "double DQN alone, no expert"),
+    Method("ddqn", "none", "uniform", "uniform", False, "none", "double DQN alone, no expert"),
 )}
 
 DEFAULT = "udwer"

@@ -17,6 +17,7 @@ from learner.sampling import SAMPLERS, PrioritizedSampler, make_sampler
 from learner.weighting import WEIGHTINGS, make_weighting
 from protocol import methods
 from protocol.config import PART_SECTIONS, ConfigError, load_config
+from protocol.cost import GATES
 from protocol.messages import SOURCES, chunk_of
 from protocol.methods import METHODS, QUERIES, method
 
@@ -52,6 +53,9 @@ def test_every_method_is_well_formed():
         assert m.sampler in methods.SAMPLERS, f"{name}: sampler {m.sampler!r} is not registered"
         assert m.summary.strip(), name
         assert m.uses_expert is (m.query != "none")
+        assert m.gate in GATES and (m.gate == "none") is not m.uses_expert, name
+        # the agent asks (takeover): robot-gated; the expert decides (watch): a person watches every step
+        assert m.gate != "human" or m.query == "watch", name
     assert methods.DEFAULT in METHODS and methods.without_expert()
 
 
