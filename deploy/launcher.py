@@ -275,7 +275,7 @@ class Launcher:
             deadline = time.monotonic() + wait_first
             while time.monotonic() < deadline and any(c.poll() is None for c in group):
                 time.sleep(0.1)
-            for sig, wait in ((signal.SIGTERM, term_wait if group is roles else 0.5), (signal.SIGKILL, 5.0)):
+            for sig, wait in ((signal.SIGTERM, term_wait), (signal.SIGKILL, 5.0)):
                 alive = [c for c in group if c.poll() is None]
                 for c in alive:
                     os.kill(c.proc.pid, sig)
