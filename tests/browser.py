@@ -71,8 +71,9 @@ def _step(what: str, command: list[str]) -> bool:
         log.warning("%s failed: %s", what, exc)
         return False
     if done.returncode != 0:
-        tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or ["(no output)"]
-        log.warning("%s failed (exit %d): %s", what, done.returncode, tail[0])
+        lines = [line.strip() for line in (done.stderr or done.stdout).splitlines() if line.strip()] or ["(no output)"]
+        reason = next((line for line in lines if line.startswith(("E:", "Error"))), lines[-1])
+        log.warning("%s failed (exit %d): %s", what, done.returncode, reason)
     return done.returncode == 0
 
 
