@@ -22,7 +22,7 @@ import queue
 import threading
 import time
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 import zenoh
@@ -114,9 +114,11 @@ class Learner:
         if self.recovered:
             now = time.monotonic()
             self.departed = {i: now for i in self.core.ledgers}
-        self.inbox: queue.SimpleQueue[Arrival | Message | Presence] = queue.SimpleQueue()
+        self.inbox: queue.SimpleQueue[Arrival | Message | Presence | EvalDelivery] = queue.SimpleQueue()
         self.chunk_slots = threading.BoundedSemaphore(cfg.transport.inbox_size)
         self.dropped_chunks = 0
+        self.eval_inbox = QueryInbox(EvalResult, lambda result, query: self.inbox.put(EvalDelivery(result, query)))
+        self.inboxes: list[Inbox[Any]]
         self.inboxes = [Inbox(TransitionChunk, self._offer, lambda m: keys.transitions(m.actor_id), raw=True),
                         Inbox(EpisodeSummary, self.inbox.put, lambda m: keys.episodes(m.actor_id)),
                         Inbox(ActorStatus, self.inbox.put, lambda m: keys.actor_status(m.actor_id)),
@@ -179,7 +181,7 @@ class Learner:
         finally:
             query.drop()
 
-    def handle(self, msg: Arrival | Message | Presence) -> None:
+    def handle(self, msg: Arrival | Message | Presence | EvalDelivery) -> None:
         if isinstance(msg, Arrival):
             self.chunk_slots.release()
             try:
