@@ -4,7 +4,8 @@ Every ``eval.every_steps`` env steps of training it takes the newest weights, pl
 of ``screen_episodes``; only a screen at or above the solve threshold earns the full
 ``eval.episodes`` run that can declare the task solved (an independent sample, so the screen's
 selection does not bias it). On the final weights it always plays the full evaluation, then exits.
-Each result is delivered until the learner acknowledges it (:mod:`actors.eval_delivery`).
+Each result is resent until the learner acknowledges it (:mod:`actors.eval_delivery`), and the next
+evaluation waits for that. Its ``step`` plays one whole evaluation when one is due.
 """
 
 from __future__ import annotations
@@ -15,17 +16,20 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 from actors.eval_delivery import ResultSender
 from actors.node import ActorNode
 from actors.policy import NumpyQNetwork
+from protocol.bus import Bus, run_steps
 from protocol.config import Config
 from protocol.envs import OUTCOMES, facts, make_env, outcome_rule, solve_threshold
 from protocol.keys import Keys
 from protocol.messages import EvalResult, PolicyWeights
 
 log = logging.getLogger(__name__)
+
+WAIT_S = 0.1
+RETRY_S = 0.5
 
 
 def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: Callable[[bool, bool, float], str],
@@ -50,22 +54,27 @@ def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: C
 
 
 class EvaluationActor:
-    def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, stop: threading.Event,
-                 journal: Path | None = None) -> None:
+    def __init__(self, cfg: Config, bus: Bus, keys: Keys, stop: threading.Event, journal: Path | None = None) -> None:
         """With ``journal`` (a directory) the result awaiting its acknowledgement is kept in
         ``evaluator.pending`` there, and a restarted evaluator delivers it first."""
-        self.cfg, self.session, self.keys, self.stop = cfg, session, keys, stop
-        self.node = ActorNode(session, keys, "evaluator")
-        self.sender = ResultSender(session, keys, cfg.transport.resend_after_s,
-                                   journal / "evaluator.pending" if journal is not None else None, stop, self._halted)
+        self.cfg, self.bus, self.keys, self.stop = cfg, bus, keys, stop
+        self.clock = bus.clock
+        self.node = ActorNode(bus, keys, "evaluator")
+        self.sender = ResultSender(bus, keys, cfg.transport.resend_after_s,
+                                   journal / "evaluator.pending" if journal is not None else None)
         self.env = make_env(cfg.run.env_id)
         self.seed = cfg.actor_seed(-1)
         self.evals = 0
         self.outcome = outcome_rule(cfg.run.env_id)
         self.threshold = solve_threshold(cfg.run.env_id, cfg.run.solve_threshold)
+        self.started = self.clock.now()
+        self.next_at = cfg.eval.every_steps
+        self.full_due: PolicyWeights | None = None
+        self.final_sent = False
+        self.fetched = False
 
     def _evaluate(self, weights: PolicyWeights, episodes: int) -> EvalResult | None:
-        """Play one evaluation and deliver it; None if shut down before it was complete."""
+        """Play one evaluation and send it; None if shut down before it was complete."""
         policy = NumpyQNetwork(weights.params, weights.dropout)
         if (policy.obs_dim, policy.n_actions) != facts(self.env)[:2]:
             raise ValueError(f"weights for {policy.obs_dim}→{policy.n_actions} do not fit {self.cfg.run.env_id}")
@@ -85,28 +94,52 @@ class EvaluationActor:
     def _halted(self) -> bool:
         return self.stop.is_set() or self.node.inbound.shutdown.is_set()
 
-    def run(self) -> None:
-        if self.node.fetch_latest_weights(self.cfg.transport.startup_timeout_s, self.stop,
-                                          self.node.inbound.shutdown) is None:
-            raise RuntimeError("no weights from the learner")
-        self.sender.send_pending()
+    def step(self) -> float | None:
+        """Deliver the result in flight first; then the evaluation that is due: the full one after a screen
+        that reached the threshold, one every ``eval.every_steps`` of training, the full one on the final
+        weights (after whose acknowledgement the evaluator is done)."""
+        if self._halted():
+            return None
+        if not self.fetched:
+            return self._fetch()
+        if not self.sender.delivered():
+            return min(self.sender.next_due() or WAIT_S, WAIT_S)
+        if self.final_sent:
+            return None
         e = self.cfg.eval
-        next_at = e.every_steps
-        while not self._halted():
-            weights = self.node.inbound.take_weights(-1)
-            if weights.final:
-                self._evaluate(weights, e.episodes)
-                return
-            if weights.env_steps < next_at:
-                self.stop.wait(0.1)
-                continue
-            next_at = (weights.env_steps // e.every_steps + 1) * e.every_steps
-            if e.screen_episodes and e.screen_episodes < e.episodes:
-                screen = self._evaluate(weights, e.screen_episodes)
-                if screen is None or self.threshold is None or float(screen.returns.mean()) < self.threshold:
-                    continue
+        if self.full_due is not None:
+            weights, self.full_due = self.full_due, None
             self._evaluate(weights, e.episodes)
+            return 0.0
+        weights = self.node.inbound.take_weights(-1)
+        if weights.final:
+            self.final_sent = self._evaluate(weights, e.episodes) is not None
+            return 0.0
+        if weights.env_steps < self.next_at:
+            return WAIT_S
+        self.next_at = (weights.env_steps // e.every_steps + 1) * e.every_steps
+        if e.screen_episodes and e.screen_episodes < e.episodes:
+            screen = self._evaluate(weights, e.screen_episodes)
+            if screen is not None and self.threshold is not None and float(screen.returns.mean()) >= self.threshold:
+                self.full_due = weights
+        else:
+            self._evaluate(weights, e.episodes)
+        return 0.0
+
+    def _fetch(self) -> float:
+        """The learner's first weights, then whatever an earlier incarnation left to deliver."""
+        if self.node.fetch_latest_weights() is None:
+            if self.clock.now() - self.started > self.cfg.transport.startup_timeout_s:
+                raise RuntimeError("no weights from the learner")
+            return RETRY_S
+        self.fetched = True
+        self.sender.send_pending()
+        return 0.0
+
+    def run(self) -> None:
+        run_steps(self, self.bus)
 
     def close(self) -> None:
+        self.sender.close()
         self.node.close()
         self.env.close()

@@ -12,7 +12,7 @@ from actors.policy import one_blas_thread
 from actors.runner import TrainingActor
 from protocol.config import Config
 from protocol.keys import Keys
-from protocol.transport import session_config, stop_on_signals
+from protocol.transport import ZenohBus, session_config, stop_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -23,10 +23,12 @@ def main(cfg: Config, run_id: str, connect: list[str], process: int, evaluate: b
     keys = Keys(run_id)
     with one_blas_thread(), zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
         journal_dir = Path(journal) if journal else None
-        actor = (EvaluationActor(cfg, session, keys, stop, journal_dir) if evaluate else
-                 TrainingActor(cfg, session, keys, process, stop, journal_dir))
+        bus = ZenohBus(session)
+        actor = (EvaluationActor(cfg, bus, keys, stop, journal_dir) if evaluate else
+                 TrainingActor(cfg, bus, keys, process, stop, journal_dir))
         try:
             actor.run()
         finally:
             actor.close()
+            bus.close()
     return stop.exit_code()

@@ -1,20 +1,19 @@
-"""The Zenoh side shared by the training and the evaluation actor: subscriptions and weight fetch."""
+"""The bus side shared by the training and the evaluation actor: subscriptions and the first weights."""
 
 from __future__ import annotations
 
 import logging
-import threading
 from collections.abc import Sequence
 
-import zenoh
-
 from actors.inbound import Inbound
+from protocol.bus import Bus, Inbox, decoded_replies
 from protocol.codec import ProtocolError
 from protocol.keys import Keys
 from protocol.messages import Control, Credits, PolicyWeights
-from protocol.transport import Inbox, decoded_replies, wait_alive
 
 log = logging.getLogger(__name__)
+
+WEIGHTS_QUERY_S = 2.0
 
 
 class ActorNode:
@@ -22,49 +21,41 @@ class ActorNode:
     logical actor's credits; announces each logical actor's liveliness (the evaluator's, with no
     ``actor_ids``); counts protocol errors."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, role: str, actor_ids: Sequence[int] = ()) -> None:
-        self.session = session
+    def __init__(self, bus: Bus, keys: Keys, role: str, actor_ids: Sequence[int] = ()) -> None:
+        self.bus = bus
         self.keys = keys
         self.inbound = Inbound(actor_ids)
-        self.inboxes = [
-            Inbox(PolicyWeights, self.inbound.on_weights),
-            Inbox(Control, self.inbound.on_control),
-        ]
-        self.entities = [
-            session.declare_subscriber(keys.weights, self.inboxes[0]),
-            session.declare_subscriber(keys.control, self.inboxes[1]),
-        ]
+        self.inboxes = [Inbox(PolicyWeights, self.inbound.on_weights), Inbox(Control, self.inbound.on_control)]
+        self.handles = [bus.subscribe(keys.weights, self.inboxes[0].on), bus.subscribe(keys.control, self.inboxes[1].on)]
         for actor_id in actor_ids:
             self.inboxes.append(Inbox(Credits, self.inbound.on_credits))
-            self.entities.append(session.declare_subscriber(keys.credits(actor_id), self.inboxes[-1]))
+            self.handles.append(bus.subscribe(keys.credits(actor_id), self.inboxes[-1].on))
         for ident in actor_ids or ["eval"]:
-            self.entities.append(session.liveliness().declare_token(keys.alive(role, ident)))
+            self.handles.append(bus.announce(keys.alive(role, ident)))
         self.fetch_errors = 0
 
     @property
     def protocol_errors(self) -> int:
         return self.fetch_errors + sum(i.errors for i in self.inboxes)
 
-    def fetch_latest_weights(self, timeout: float, stop: threading.Event, ended: threading.Event) -> PolicyWeights | None:
-        """Wait for the learner, then ask its ``weights/latest`` queryable (a late joiner's first weights)
-        until they come, ``stop`` is set (a signal) or ``ended`` (the run is over for this process: any
-        control command for a training actor, only ``shutdown`` for the evaluator, which still has the final
-        evaluation to play)."""
-        if not wait_alive(self.session, self.keys.alive("learner", 0), timeout=timeout, stop=stop):
-            return None
-        while not stop.is_set() and not ended.is_set():
-            for weights in decoded_replies(self.session.get(self.keys.weights_latest, timeout=2.0), PolicyWeights):
-                if isinstance(weights, ProtocolError):
-                    self.fetch_errors += 1
-                    log.warning("bad weights reply: %s", weights)
-                else:
-                    self.inbound.on_weights(weights)
-            weights = self.inbound.wait_weights(timeout=0.5)
-            if weights is not None:
-                return weights
-        return None
+    def learner_alive(self) -> bool:
+        return self.bus.alive(self.keys.alive("learner", 0)) > 0
+
+    def fetch_latest_weights(self) -> PolicyWeights | None:
+        """A late joiner's first weights: once the learner is known, ask its ``weights/latest`` queryable
+        (a query sent before the queryable is known gets no reply). None: not yet, ask again later."""
+        weights = self.inbound.take_weights(-1)
+        if weights is not None or not self.learner_alive():
+            return weights
+        for reply in decoded_replies(self.bus.query(self.keys.weights_latest, b"", WEIGHTS_QUERY_S), PolicyWeights):
+            if isinstance(reply, ProtocolError):
+                self.fetch_errors += 1
+                log.warning("bad weights reply: %s", reply)
+            else:
+                self.inbound.on_weights(reply)
+        return self.inbound.take_weights(-1)
 
     def close(self) -> None:
-        for entity in reversed(self.entities):
-            entity.undeclare()
-        self.entities = []
+        for handle in reversed(self.handles):
+            handle.close()
+        self.handles = []

@@ -1,4 +1,4 @@
-"""The actor's Zenoh link to a person's operator page: learns the operator state, shows its steps.
+"""The actor's link to a person's operator page over the bus: learns the operator state, shows its steps.
 
 It subscribes to ``operator/state`` (forwarding every state to its listeners, e.g.
 :meth:`actors.guidance.Guidance.on_operator_state`) and, while the operator watches this actor,
@@ -15,15 +15,14 @@ from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
-import zenoh
 
 from protocol import lunar_lander
+from protocol.bus import Bus, Inbox
 from protocol.codec import encode
 from protocol.envs import facts
 from protocol.keys import Keys
 from protocol.messages import wire_lambda
 from protocol.operator import ActorView, OperatorState
-from protocol.transport import Inbox
 
 log = logging.getLogger(__name__)
 
@@ -66,9 +65,10 @@ def jpeg(frame: np.ndarray) -> bytes:
 class OperatorLink:
     """One actor's side of the operator page; ``publish`` is called by the actor loop after every step."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, actor_id: int, env: gym.Env, env_id: str,
+    def __init__(self, bus: Bus, keys: Keys, actor_id: int, env: gym.Env, env_id: str,
                  clock: Callable[[], float], listeners: list[Callable[[OperatorState], None]] = ()) -> None:
-        self.session, self.actor_id, self.env, self.clock = session, actor_id, env, clock
+        self.bus, self.actor_id, self.env, self.clock = bus, actor_id, env, clock
+        self.key = keys.view(actor_id)
         self.listeners = list(listeners)
         self.drawn = drawn_by_page(env_id)
         self.min_gap = 1.0 / facts(env).render_fps
@@ -76,9 +76,8 @@ class OperatorLink:
         self.scene_episode = -1
         self.last_sent = -np.inf
         self.views_sent = 0
-        self.publisher = session.declare_publisher(keys.view(actor_id))
         self.inbox = Inbox(OperatorState, self._on_state)
-        self.subscriber = session.declare_subscriber(keys.operator_state, self.inbox)
+        self.subscriber = bus.subscribe(keys.operator_state, self.inbox.on)
 
     def _on_state(self, state: OperatorState) -> None:
         watched = state.present and state.watch == self.actor_id
@@ -101,7 +100,7 @@ class OperatorLink:
             return False
         scene = lunar_lander_scene(self.env) if self.drawn and new_scene else {}
         frame = b"" if self.drawn else jpeg(self.env.render())
-        self.publisher.put(encode(ActorView(
+        self.bus.put(self.key, encode(ActorView(
             actor_id=self.actor_id, episode=episode, step=step, obs=np.asarray(obs, np.float32), b=float(b),
             lam=wire_lambda(lam), source=source, action=int(action), reward=float(reward), ret=float(ret),
             n_actions=int(self.env.action_space.n), frame=frame, scene=scene)))
@@ -114,5 +113,4 @@ class OperatorLink:
         return self.inbox.errors
 
     def close(self) -> None:
-        self.subscriber.undeclare()
-        self.publisher.undeclare()
+        self.subscriber.close()

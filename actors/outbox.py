@@ -4,71 +4,38 @@ the learner acknowledges it.
 Zenoh drops a ``put`` silently while the router is away (or the learner is down), so delivery is ours:
 each chunk keeps its ``seq`` and each summary its own ``seq``; the learner acknowledges both with
 cumulative counts in ``Credits`` (``acked_seq``: all chunks below it are stored; ``acked_episodes``: all
-summaries below it are logged) and discards duplicates. With a :class:`~actors.journal.Journal` every
+summaries below it are logged) and discards duplicates; both resend through
+:class:`~protocol.resend.Resender`. With a :class:`~actors.journal.Journal` every
 formed row, chunk and summary is on disk before it could be lost, and :meth:`Outbox.restore` takes up
 what a dead incarnation left.
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 
 from actors.journal import ActorProgress, Delivery, Journal
+from protocol.bus import Clock, WallClock
 from protocol.codec import encode
 from protocol.messages import EpisodeSummary, Transition, chunk_of
-
-
-class Unacked:
-    """Payloads numbered by seq, each sent again every ``resend_after_s`` until an ack covers it."""
-
-    def __init__(self, send: Callable[[bytes], None], resend_after_s: float) -> None:
-        self.send, self.resend_after_s = send, resend_after_s
-        self.pending: dict[int, tuple[float, bytes]] = {}
-
-    def restore(self, payloads: dict[int, bytes]) -> None:
-        """Take up payloads an earlier incarnation sent; they are due for resending at once."""
-        self.pending = {seq: (float("-inf"), payload) for seq, payload in payloads.items()}
-
-    def put(self, seq: int, payload: bytes) -> None:
-        self.pending[seq] = (time.monotonic(), payload)
-        self.send(payload)
-
-    def ack(self, acked: int) -> bool:
-        """Forget every payload with seq < ``acked``; True if there were any."""
-        done = [seq for seq in self.pending if seq < acked]
-        for seq in done:
-            del self.pending[seq]
-        return bool(done)
-
-    def resend_due(self) -> int:
-        """Send again every payload unacknowledged for ``resend_after_s``; returns how many."""
-        now, resent = time.monotonic(), 0
-        for seq, (sent_at, payload) in list(self.pending.items()):
-            if now - sent_at >= self.resend_after_s:
-                self.put(seq, payload)
-                resent += 1
-        return resent
-
-    @property
-    def payloads(self) -> dict[int, bytes]:
-        return {seq: payload for seq, (_, payload) in self.pending.items()}
+from protocol.resend import Resender
 
 
 class Outbox:
     def __init__(self, actor_id: int, obs_dim: int, chunk_size: int, send: Callable[[bytes], None],
                  resend_after_s: float, journal: Journal | None = None,
-                 send_summary: Callable[[bytes], None] | None = None) -> None:
+                 send_summary: Callable[[bytes], None] | None = None, clock: Clock | None = None) -> None:
         """``send`` puts a chunk on the bus, ``send_summary`` an episode summary (an actor that sends
-        none passes no ``send_summary``)."""
+        none passes no ``send_summary``); ``clock`` times the resends (the wall clock by default)."""
         self.actor_id = actor_id
         self.chunk_size = chunk_size
         self.journal = journal
         self.rows: list[Transition] = []
         self.obs_dim = obs_dim
         self.next_seq = 0
-        self.chunks = Unacked(send, resend_after_s)
-        self.summaries = Unacked(send_summary, resend_after_s)
+        clock = clock or WallClock()
+        self.chunks = Resender(send, resend_after_s, clock)
+        self.summaries = Resender(send_summary, resend_after_s, clock)
         self.transitions_sent = 0
         self.resent_chunks = 0
         self.resent_summaries = 0

@@ -1,16 +1,18 @@
-"""The training actor process's Zenoh shell: the loop over its lanes (:mod:`actors.lanes`), and the bus.
+"""The training actor process's shell: its lanes (:mod:`actors.lanes`) stepped over the bus.
 
-One pass: apply the newest weights (one subscription and one policy per process, shared by the lanes)
-→ every lane with a rate-limiter credit steps, from one batched MC pass (``step_ready``); a lane
-without one is skipped and its partial chunk sent, and the process waits only when no lane may step →
-each lane's transitions join its outbox (chunked, resent until acknowledged), and so does a finished
-episode's summary. Each lane is a logical actor on the bus: its own transitions, episodes, status and
-credits keys, liveliness token, expert querier and journal. With a person as the expert
-(``expert.backend = "human"``, one env per process) the lane also owns an :class:`OperatorLink`: it
-learns the operator's state and shows its steps while watched. With a journal directory, a process
-restarted after a crash continues each lane from its journal: the dead incarnation's counters, chunk
-numbering and unacknowledged chunks and summaries (``actors/journal.py``); the episode each lane was in
-is counted as aborted.
+One :meth:`TrainingActor.step`: apply the newest weights (one subscription and one policy per process,
+shared by the lanes) → every lane with a rate-limiter credit steps, from one batched MC pass
+(``step_ready``); a lane without one is skipped and its partial chunk sent → each lane takes the acks its
+credits carry and resends what is due (every step, whether it stepped or waits) → status and metrics on
+their cadence. When no lane may step, the step returns and the actor sleeps until a message comes (a
+credit) or the next resend or report is due. Each lane is a logical actor on the bus: its own
+transitions, episodes, status and credits keys, liveliness token, expert querier and journal. With a
+person as the expert (``expert.backend = "human"``, one env per process) the lane also owns an
+:class:`OperatorLink`: it learns the operator's state and shows its steps while watched. With a journal
+directory, a process restarted after a crash continues each lane from its journal: the dead
+incarnation's counters, chunk numbering and unacknowledged chunks and summaries (``actors/journal.py``);
+the episode each lane was in is counted as aborted. At the end every lane's last rows are chunked and
+resent until acknowledged (at most ``transport.drain_timeout_s``), then its last status goes out.
 """
 
 from __future__ import annotations
@@ -18,10 +20,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import threading
-import time
 from pathlib import Path
-
-import zenoh
 
 from actors.core import ActorCore
 from actors.expert_client import ExpertClient
@@ -31,21 +30,25 @@ from actors.node import ActorNode
 from actors.operator_link import OperatorLink, operator_render_mode
 from actors.outbox import Outbox
 from actors.policy import NumpyQNetwork
+from protocol.bus import Bus, run_steps
 from protocol.codec import encode
 from protocol.config import Config
 from protocol.envs import facts, make_env
 from protocol.keys import Keys
 from protocol.messages import Metrics
-from protocol.transport import wait_alive
 
 log = logging.getLogger(__name__)
 
 
+LEARNER_CHECK_S = 5.0
+WAIT_S = 0.2
+RETRY_S = 0.5
+
+
 @dataclasses.dataclass
 class LaneBus:
-    """A lane's own Zenoh entities."""
+    """A lane's own parts on the bus."""
 
-    publisher: zenoh.Publisher
     expert: ExpertClient | None
     link: OperatorLink | None
 
@@ -56,40 +59,42 @@ class LaneBus:
     def close(self) -> None:
         if self.link is not None:
             self.link.close()
-        if self.expert is not None:
-            self.expert.close()
-        self.publisher.undeclare()
 
 
 class TrainingActor:
-    def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, process: int, stop: threading.Event,
+    def __init__(self, cfg: Config, bus: Bus, keys: Keys, process: int, stop: threading.Event,
                  journal_dir: Path | None = None) -> None:
         """Actor process ``process`` (0 … run.actors − 1), hosting logical actors ``cfg.lane_ids(process)``."""
         if not 0 <= process < cfg.run.actors:
             raise ValueError(f"actor process {process}: run.actors = {cfg.run.actors} (processes 0 .. {cfg.run.actors - 1})")
-        self.cfg, self.session, self.keys, self.process, self.stop = cfg, session, keys, process, stop
+        self.cfg, self.bus, self.keys, self.process, self.stop = cfg, bus, keys, process, stop
+        self.clock = bus.clock
         ids = cfg.lane_ids(process)
-        self.node = ActorNode(session, keys, "actor", ids)
+        self.node = ActorNode(bus, keys, "actor", ids)
         self.buses: list[LaneBus] = []
         self.lanes = [self._lane(i, journal_dir) for i in ids]
         self.version = -1
+        self.phase = "start"
+        self.started = self.last_seen = self.next_check = self.next_report = self.clock.now()
+        self.drain_deadline = 0.0
+        self.interrupted = False
+        self.masks = None
 
     def _lane(self, actor_id: int, journal_dir: Path | None) -> Lane:
-        cfg, session, keys = self.cfg, self.session, self.keys
+        cfg, bus, keys, clock = self.cfg, self.bus, self.keys, self.clock
         human = cfg.method.uses_expert and cfg.expert.backend == "human"
         env = make_env(cfg.run.env_id, render_mode=operator_render_mode(cfg.run.env_id, human))
         obs_dim, n_actions, _ = facts(env)
-        expert = (ExpertClient(session, keys.expert_act, cfg.control.query_timeout_s, n_actions)
+        expert = (ExpertClient(bus, keys.expert_act, cfg.control.query_timeout_s, n_actions)
                   if cfg.method.uses_expert else None)
-        core = ActorCore(cfg, actor_id, obs_dim, n_actions, expert.ask if expert else None)
-        link = (OperatorLink(session, keys, actor_id, env, cfg.run.env_id, time.monotonic,
+        core = ActorCore(cfg, actor_id, obs_dim, n_actions, expert.ask if expert else None, clock.now, clock.sleep)
+        link = (OperatorLink(bus, keys, actor_id, env, cfg.run.env_id, clock.now,
                              [core.guidance.on_operator_state]) if human else None)
-        publisher = session.declare_publisher(keys.transitions(actor_id), congestion_control=zenoh.CongestionControl.BLOCK)
         journal = Journal(journal_dir / f"actor-{actor_id}.journal", obs_dim) if journal_dir else None
-        episode_key = keys.episodes(actor_id)
-        outbox = Outbox(actor_id, obs_dim, cfg.transport.chunk_size, publisher.put, cfg.transport.resend_after_s,
-                        journal, lambda payload: session.put(episode_key, payload))
-        self.buses.append(LaneBus(publisher, expert, link))
+        chunk_key, episode_key = keys.transitions(actor_id), keys.episodes(actor_id)
+        outbox = Outbox(actor_id, obs_dim, cfg.transport.chunk_size, lambda payload: bus.put(chunk_key, payload),
+                        cfg.transport.resend_after_s, journal, lambda payload: bus.put(episode_key, payload), clock)
+        self.buses.append(LaneBus(expert, link))
         return Lane(cfg, core, env, outbox, link)
 
     def _apply_weights(self) -> None:
@@ -103,38 +108,17 @@ class TrainingActor:
     def _may_step(self, lane: Lane) -> bool:
         return self.node.inbound.may_step(lane.actor_id, lane.core.steps)
 
-    def _wait_credit(self, active: list[Lane]) -> bool:
-        """Block until the rate limiter grants a next step to one of the ``active`` lanes; send every
-        partial chunk first and resend unacked chunks meanwhile.
-
-        Raises if the learner has been gone for ``transport.learner_gone_s`` (a multi-host run whose
-        learner died).
-        """
-        inbound, gone_after = self.node.inbound, self.cfg.transport.learner_gone_s
-        for lane in active:
-            lane.outbox.flush()
-        steps = {lane.actor_id: lane.core.steps for lane in active}
-        last_seen = next_check = time.monotonic()
-        while not self.stop.is_set():
-            if inbound.wait_credit(steps, timeout=0.2):
-                return True
-            if inbound.stop.is_set():
-                return False
-            self._acknowledge()
-            now = time.monotonic()
-            if now >= next_check:
-                next_check = now + 5.0
-                if wait_alive(self.session, self.keys.alive("learner", 0), timeout=1.0):
-                    last_seen = now
-                elif now - last_seen > gone_after:
-                    raise RuntimeError(f"actor process {self.process}: no learner for {gone_after:.0f} s")
-        return False
-
     def _acknowledge(self) -> None:
+        """Every lane takes the acks its credits carry and resends what is due."""
         for lane in self.lanes:
             grant = self.node.inbound.grants[lane.actor_id]
             lane.outbox.ack(grant.acked_seq, grant.acked_episodes)
             lane.outbox.resend_due()
+
+    def _next_resend(self) -> float:
+        due = [d for lane in self.lanes for d in (lane.outbox.chunks.next_due(), lane.outbox.summaries.next_due())
+               if d is not None]
+        return min(due, default=WAIT_S)
 
     def _status_payload(self, i: int, done: bool) -> bytes:
         expert = self.buses[i].expert
@@ -143,65 +127,97 @@ class TrainingActor:
     def _report(self) -> None:
         """Each lane's status and metrics; the process's own protocol errors (weights, control, credits)
         count once, with its first lane."""
-        self._acknowledge()
         for i, (lane, bus) in enumerate(zip(self.lanes, self.buses)):
             core = lane.core
-            self.session.put(self.keys.actor_status(lane.actor_id), self._status_payload(i, done=False))
-            self.session.put(self.keys.metrics("actor", lane.actor_id), encode(Metrics(
+            self.bus.put(self.keys.actor_status(lane.actor_id), self._status_payload(i, done=False))
+            self.bus.put(self.keys.metrics("actor", lane.actor_id), encode(Metrics(
                 role="actor", id=str(lane.actor_id), values={
                     "env_steps": core.steps, "episodes": core.episodes, "expert_steps": core.expert_steps,
                     "lambda": min(core.control.last_lambda, 1e30), "weight_version": core.version,
                     "protocol_errors": bus.protocol_errors + (self.node.protocol_errors if i == 0 else 0)})))
 
-    def run(self) -> None:
-        if self.node.fetch_latest_weights(self.cfg.transport.startup_timeout_s, self.stop,
-                                          self.node.inbound.stop) is None:
-            raise RuntimeError("no weights from the learner")
+    def step(self) -> float | None:
+        return getattr(self, f"_{self.phase}")()
+
+    def _start(self) -> float | None:
+        """Wait for the learner's first weights, then take up each lane's journal."""
+        if self.stop.is_set():
+            return None
+        if self.node.inbound.stop.is_set():
+            raise RuntimeError("the run ended before the learner's weights came")
+        if self.node.fetch_latest_weights() is None:
+            if self.clock.now() - self.started > self.cfg.transport.startup_timeout_s:
+                raise RuntimeError("no weights from the learner")
+            return RETRY_S
         self._apply_weights()
         for lane in self.lanes:
             resumed = lane.start()
             if resumed is not None:
                 log.info("%s", resumed)
-        masks = self.lanes[0].core.rng.spawn(1)[0]
-        inbound = self.node.inbound
-        next_report = time.monotonic()
-        while not self.stop.is_set() and not inbound.stop.is_set():
-            active = [lane for lane in self.lanes if lane.active]
-            if not active:
-                break
-            self._apply_weights()
-            stepped = step_ready(active, masks, self._may_step)
-            if not stepped and not self._wait_credit(active):
-                break
-            for lane in set(active).difference(stepped):
-                lane.outbox.flush()
-            if time.monotonic() >= next_report:
-                next_report = time.monotonic() + self.cfg.transport.metrics_every_s
-                self._report()
-        interrupted = self.stop.is_set() or inbound.shutdown.is_set()
+        self.masks = self.lanes[0].core.rng.spawn(1)[0]
+        self.phase = "running"
+        return 0.0
+
+    def _running(self) -> float:
+        active = [lane for lane in self.lanes if lane.active]
+        if self.stop.is_set() or self.node.inbound.stop.is_set() or not active:
+            self._finish()
+            return 0.0
+        self._apply_weights()
+        stepped = step_ready(active, self.masks, self._may_step)
+        for lane in set(active).difference(stepped):
+            lane.outbox.flush()
+        self._acknowledge()
+        now = self.clock.now()
+        if now >= self.next_report:
+            self.next_report = now + self.cfg.transport.metrics_every_s
+            self._report()
+        if stepped:
+            return 0.0
+        self._check_learner(now)
+        return min(WAIT_S, self._next_resend(), self.next_report - now)
+
+    def _check_learner(self, now: float) -> None:
+        """Raise if the learner has been gone for ``transport.learner_gone_s`` (a multi-host run whose
+        learner died)."""
+        if now < self.next_check:
+            return
+        self.next_check = now + LEARNER_CHECK_S
+        if self.node.learner_alive():
+            self.last_seen = now
+        elif now - self.last_seen > self.cfg.transport.learner_gone_s:
+            raise RuntimeError(f"actor process {self.process}: no learner for {self.cfg.transport.learner_gone_s:.0f} s")
+
+    def _finish(self) -> None:
+        self.interrupted = self.stop.is_set() or self.node.inbound.shutdown.is_set()
         for lane in self.lanes:
-            lane.finish(episode_over=not interrupted)
-        self._drain()
+            lane.finish(episode_over=not self.interrupted)
+        self.drain_deadline = self.clock.now() + self.cfg.transport.drain_timeout_s
+        self.phase = "draining"
+
+    def _draining(self) -> float | None:
+        """Resend until the learner has acknowledged every lane's chunks and summaries; then the last status."""
+        self._acknowledge()
+        sent = {lane.actor_id: (lane.outbox.chunks_sent, lane.core.finished) for lane in self.lanes}
+        if self.node.inbound.acked(sent):
+            self._acknowledge()
+        elif self.clock.now() < self.drain_deadline and not self.stop.is_set():
+            return min(WAIT_S, self._next_resend())
+        else:
+            for lane in self.lanes:
+                if lane.outbox.unacked or lane.outbox.summaries.pending:
+                    log.warning("actor %d: %d chunks and %d episode summaries never acknowledged", lane.actor_id,
+                                len(lane.outbox.unacked), len(lane.outbox.summaries.pending))
         for i, lane in enumerate(self.lanes):
-            self.session.put(self.keys.actor_status(lane.actor_id), self._status_payload(i, done=not interrupted))
+            self.bus.put(self.keys.actor_status(lane.actor_id), self._status_payload(i, done=not self.interrupted))
             core, outbox = lane.core, lane.outbox
             log.info("actor %d done: %d steps, %d episodes, %d expert steps, %d chunks (%d resent), "
                      "%d episode summaries resent by this incarnation", lane.actor_id, core.steps, core.episodes,
                      core.expert_steps, outbox.chunks_sent, outbox.resent_chunks, outbox.resent_summaries)
+        return None
 
-    def _drain(self) -> None:
-        """Resend until the learner has acknowledged every lane's chunks and summaries."""
-        deadline = time.monotonic() + self.cfg.transport.drain_timeout_s
-        sent = {lane.actor_id: (lane.outbox.chunks_sent, lane.core.finished) for lane in self.lanes}
-        while time.monotonic() < deadline and not self.stop.is_set():
-            done = self.node.inbound.wait_acked(sent, timeout=0.2)
-            self._acknowledge()
-            if done:
-                return
-        for lane in self.lanes:
-            if lane.outbox.unacked or lane.outbox.summaries.pending:
-                log.warning("actor %d: %d chunks and %d episode summaries never acknowledged", lane.actor_id,
-                            len(lane.outbox.unacked), len(lane.outbox.summaries.pending))
+    def run(self) -> None:
+        run_steps(self, self.bus)
 
     def close(self) -> None:
         for lane, bus in zip(self.lanes, self.buses):

@@ -46,13 +46,14 @@ from learner.replay import ReplayBuffer
 from learner.sampling import ExpertShareSampler
 from learner.threads import usable_cores
 from learner.weighting import UdwerWeighting
+from protocol.bus import Inbox
 from protocol.codec import decode, encode
 from protocol.config import Config, load_config
 from protocol.envs import facts, make_env
 from protocol.keys import Keys
 from protocol.messages import Credits, InterventionRequest, PolicyWeights, TransitionChunk
 from protocol.records import read_json_lines
-from protocol.transport import Inbox, session_config, wait_alive
+from protocol.transport import ZenohBus, session_config, wait_alive
 
 log = logging.getLogger(__name__)
 
@@ -275,13 +276,14 @@ def bench_transport(sz: Sizes, out: dict) -> None:
     with zenoh.open(session_config("router", listen=[endpoint])), \
             zenoh.open(session_config("client", connect=[endpoint])) as server, \
             zenoh.open(session_config("client", connect=[endpoint])) as client_side:
-        service = ExpertService(server, keys, HeuristicExpert(ENV_ID), "0", None)
+        server_bus, client_bus = ZenohBus(server), ZenohBus(client_side)
+        service = ExpertService(server_bus, keys, HeuristicExpert(ENV_ID), "0", None)
         raw = server.declare_queryable(raw_key, lambda q: (q.reply(raw_key, b"x"), q.drop()))
         raw_token = server.liveliness().declare_token(f"{raw_key}/alive")
         try:
             wait_alive(client_side, keys.alive("expert", "0"))
             wait_alive(client_side, f"{raw_key}/alive")
-            client = ExpertClient(client_side, keys.expert_act, 2.0, N_ACTIONS)
+            client = ExpertClient(client_bus, keys.expert_act, 2.0, N_ACTIONS)
             request = InterventionRequest(actor_id=0, episode=0, step=0, obs=obs, agent_action=0, b=1.0, lam=0.5,
                                           held=False, n_actions=N_ACTIONS)
             raw_querier = client_side.declare_querier(raw_key, timeout=2.0)
@@ -292,13 +294,14 @@ def bench_transport(sz: Sizes, out: dict) -> None:
                     round_trips(lambda: list(raw_querier.get(payload=b"x")), sz.round_trips))
             finally:
                 raw_querier.undeclare()
-                client.close()
             bench_weights(server, client_side, keys, sz, out)
             bench_credit_put(server, client_side, keys, sz, out)
         finally:
             raw_token.undeclare()
             raw.undeclare()
             service.close()
+            server_bus.close()
+            client_bus.close()
 
 
 def bench_weights(publisher_side: zenoh.Session, subscriber_side: zenoh.Session, keys: Keys, sz: Sizes,

@@ -29,11 +29,12 @@ from tqdm import tqdm
 
 from deploy.summary import build_summary, format_table
 from deploy.supervise import backoff, part_record, read_launch, restart_decision, write_launch
+from protocol.bus import Inbox
 from protocol.codec import encode
 from protocol.config import Config, save_config
 from protocol.keys import Keys
 from protocol.messages import Control, Metrics
-from protocol.transport import Inbox, session_config, set_from_signal_handler, wait_alive
+from protocol.transport import session_config, set_from_signal_handler, wait_alive
 
 log = logging.getLogger(__name__)
 

@@ -18,13 +18,13 @@ from expert_service.keymaps import keymap_for
 from expert_service.operator import Operator
 from expert_service.panel import Panel
 from expert_service.web import OperatorPage
+from protocol.bus import Inbox
 from protocol.codec import encode
 from protocol.config import Config
 from protocol.envs import env_facts
 from protocol.keys import Keys
 from protocol.messages import EpisodeSummary, InterventionRequest, Metrics
 from protocol.operator import ActorView, OperatorState
-from protocol.transport import Inbox
 
 log = logging.getLogger(__name__)
 

@@ -1,62 +1,82 @@
-"""The Zenoh queryable on ``udwer/<run>/expert/act``: decode request → backend → reply → record.
+"""The expert role: the queryable on ``udwer/<run>/expert/act`` (decode request → backend → reply → record)
+and its step (metrics on their cadence, until ``shutdown``).
 
 A "wait" answer (queued for a person) is not an answer yet: it is neither counted nor recorded."""
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
-import time
-
-import zenoh
+from pathlib import Path
 
 from expert_service.backends import Backend
 from expert_service.dataset import AnswerRecorder
+from protocol.bus import Bus, Inbox, Refused, run_steps
 from protocol.codec import ProtocolError, decode, encode
 from protocol.keys import Keys
-from protocol.messages import InterventionRequest
+from protocol.messages import Control, InterventionRequest, Metrics
 
 log = logging.getLogger(__name__)
 
 
 class ExpertService:
-    """Answers every actor's intervention queries; bad requests get a Zenoh error reply and are counted."""
+    """Answers every actor's intervention queries; bad requests get an error reply and are counted. With
+    ``stats`` (a path) its figures are written there when it closes. The backend is its creator's to close."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, backend: Backend, expert_id: str,
-                 recorder: AnswerRecorder | None) -> None:
-        self.backend, self.expert_id, self.recorder = backend, expert_id, recorder
+    def __init__(self, bus: Bus, keys: Keys, backend: Backend, expert_id: str, recorder: AnswerRecorder | None,
+                 stop: threading.Event | None = None, metrics_every_s: float = 1.0, stats: Path | None = None) -> None:
+        self.bus, self.keys, self.backend, self.expert_id, self.recorder = bus, keys, backend, expert_id, recorder
+        self.stop, self.metrics_every_s, self.stats = stop or threading.Event(), metrics_every_s, stats
         self.answers = 0
         self.interventions = 0
         self.protocol_errors = 0
         self._lock = threading.Lock()
-        self.queryable = session.declare_queryable(keys.expert_act, self._on_query)
-        self.token = session.liveliness().declare_token(keys.alive("expert", expert_id))
+        self.control = Inbox(Control, lambda msg: msg.command == "shutdown" and self.stop.set())
+        self.handles = [bus.serve(keys.expert_act, self._answer), bus.subscribe(keys.control, self.control.on),
+                        bus.announce(keys.alive("expert", expert_id))]
+        self.next_metrics = bus.clock.now()
 
-    def _on_query(self, query: zenoh.Query) -> None:
-        """Reply once, then drop the query at once: Zenoh finalises a query only when it is dropped,
-        and a lingering reference (a logged exception's traceback) would keep the asker waiting."""
+    def _answer(self, _key: str, payload: bytes) -> bytes:
         try:
-            try:
-                request = decode(query.payload.to_bytes() if query.payload is not None else b"", InterventionRequest)
-            except ProtocolError as exc:
-                with self._lock:
-                    self.protocol_errors += 1
-                log.warning("bad intervention request: %s", str(exc))
-                query.reply_err(f"protocol error: {exc}")
-                return
+            request = decode(payload, InterventionRequest)
+        except ProtocolError as exc:
             with self._lock:
-                answer = self.backend.answer(request)
-                if not answer.wait:
-                    self.answers += 1
-                    self.interventions += answer.intervene
-                    if self.recorder is not None:
-                        self.recorder.record(request, answer, time.time())
-            query.reply(query.key_expr, encode(answer.reply(self.expert_id)))
-        finally:
-            query.drop()
+                self.protocol_errors += 1
+            log.warning("bad intervention request: %s", str(exc))
+            raise Refused(f"protocol error: {exc}") from None
+        with self._lock:
+            answer = self.backend.answer(request)
+            if not answer.wait:
+                self.answers += 1
+                self.interventions += answer.intervene
+                if self.recorder is not None:
+                    self.recorder.record(request, answer, self.bus.clock.wall())
+        return encode(answer.reply(self.expert_id))
+
+    def values(self) -> dict[str, float]:
+        return {"answers": self.answers, "interventions": self.interventions,
+                "protocol_errors": self.protocol_errors + self.backend.protocol_errors + self.control.errors,
+                **self.backend.metrics()}
+
+    def step(self) -> float | None:
+        if self.stop.is_set():
+            return None
+        now = self.bus.clock.now()
+        if now >= self.next_metrics:
+            self.next_metrics = now + self.metrics_every_s
+            self.bus.put(self.keys.metrics("expert", self.expert_id),
+                         encode(Metrics(role="expert", id=self.expert_id, values=self.values())))
+        return self.next_metrics - now
+
+    def run(self) -> None:
+        run_steps(self, self.bus)
 
     def close(self) -> None:
-        self.token.undeclare()
-        self.queryable.undeclare()
+        for handle in reversed(self.handles):
+            handle.close()
         if self.recorder is not None:
             self.recorder.close()
+        if self.stats is not None:
+            self.stats.write_text(json.dumps(self.values(), indent=2))
+        log.info("expert %s answered %d requests", self.expert_id, self.answers)

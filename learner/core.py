@@ -39,6 +39,7 @@ class LearnerCore:
         self.rng = np.random.default_rng(cfg.run.seed)
         self.ledgers = {i: ActorLedger() for i in range(cfg.logical_actors)}
         self.version = 0
+        self.final = False
         self.steps_by_source: Counter[str] = Counter()
         self.preloaded_expert_rows = 0
         self.content_errors = 0
@@ -116,9 +117,22 @@ class LearnerCore:
 
     # --- out ----------------------------------------------------------------------------------
 
-    def weights(self, final: bool = False) -> PolicyWeights:
+    def weights(self) -> PolicyWeights:
+        """The weights of the current version (final once :meth:`conclude` was called)."""
         return PolicyWeights(version=self.version, env_steps=self.replay.inserted, updates=self.ddqn.updates,
-                             dropout=self.cfg.network.dropout, params=self.ddqn.online.export(), final=final)
+                             dropout=self.cfg.network.dropout, params=self.ddqn.online.export(), final=self.final)
+
+    def conclude(self) -> None:
+        """Training is over: the weights as they are become the final version, one past every version
+        published so far."""
+        if not self.final:
+            self.final = True
+            self.version += 1
+
+    def continue_versions(self, logged_version: int) -> None:
+        """A recovered learner goes past every version it may have published (``logged_version``, from
+        its log) and its checkpoint's: an actor never sees one version number twice."""
+        self.version = max(self.version, logged_version) + 1
 
     def credits(self, running: list[int], episodes_logged: dict[int, int]) -> list[Credits]:
         """Share the rate limiter's slack among the ``running`` actors; each may also run the n − 1 steps

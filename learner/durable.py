@@ -267,6 +267,20 @@ def learner_state(core, redone_updates: int) -> dict:
     return {"core": core.state_dict(), "redone_updates": redone_updates}
 
 
+def recover(core, durable: DurableStore) -> tuple[bool, int, list[str]]:
+    """Rebuild ``core`` from the newest good checkpoint and the log after it (nothing on a fresh run):
+    (whether there was anything, the updates redone by recoveries in all, the problems met)."""
+    recovery = durable.recover()
+    recovered = recovery.state is not None or bool(recovery.chunks)
+    redo, redone = rebuild(core, recovery)
+    if recovered:
+        log.info("recovered: %d updates from the checkpoint, %d chunks from the log, %d env steps stored; "
+                 "%d updates to redo", core.ddqn.updates, len(recovery.chunks), core.replay.inserted, redo)
+    if redo:
+        durable.log_redone(redo)
+    return recovered, redone, recovery.problems
+
+
 def rebuild(core, recovery: Recovery) -> tuple[int, int]:
     """Bring ``core`` (freshly built from the run's config) to the acknowledged state: the checkpoint,
     then every logged chunk through ``ingest``, in the order they were first ingested. The weight
@@ -279,5 +293,5 @@ def rebuild(core, recovery: Recovery) -> tuple[int, int]:
         core.ingest(decode(payload, TransitionChunk))
     redo = max(0, recovery.logged_updates - base)
     if recovery.state is not None or recovery.chunks or recovery.logged_version:
-        core.version = max(core.version, recovery.logged_version) + 1
+        core.continue_versions(recovery.logged_version)
     return redo, before + recovery.redone_logged + redo

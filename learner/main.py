@@ -11,7 +11,7 @@ import zenoh
 from learner.service import Learner
 from protocol.config import Config
 from protocol.keys import Keys
-from protocol.transport import session_config, stop_on_signals
+from protocol.transport import ZenohBus, session_config, stop_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -24,10 +24,12 @@ def main(cfg: Config, run_id: str, connect: list[str], run_dir: str, zenoh_confi
     ``udwer run --resume`` continues it)."""
     stop = stop_on_signals()
     with zenoh.open(session_config("client", connect=connect, config_file=zenoh_config)) as session:
-        learner = Learner(cfg, session, Keys(run_id), Path(run_dir), stop)
+        bus = ZenohBus(session)
+        learner = Learner(cfg, bus, Keys(run_id), Path(run_dir), stop)
         try:
             finished = learner.run()
         finally:
             learner.close()
+            bus.close()
     logging.shutdown()
     os._exit(0 if finished else stop.exit_code())

@@ -1,7 +1,7 @@
 """The run's books as the learner keeps them: every episode summary and every evaluation logged once,
 durably, and what they say (:class:`Progress`), and the weights that solved the task.
 
-Transport-free: the Zenoh shell hands in the messages and acknowledges them after :meth:`RunLog.sync`
+Transport-free: the learner's shell hands in the messages and acknowledges them after :meth:`RunLog.sync`
 (episodes) or the return of :meth:`RunLog.evaluation` (evaluations, synced before it returns). A learner
 restarted on the same run directory reads both files back, so it counts what was logged before and
 drops the resends of those.
@@ -10,7 +10,6 @@ drops the resends of those.
 from __future__ import annotations
 
 import logging
-import time
 import types
 from collections import OrderedDict
 from collections.abc import Iterable
@@ -21,6 +20,7 @@ import numpy as np
 from learner.accounting import EpisodeLedgers
 from learner.durable import write_checkpoint
 from learner.progress import Progress, eval_record
+from protocol.bus import Clock
 from protocol.config import Config
 from protocol.envs import solve_threshold
 from protocol.messages import EpisodeSummary, EvalResult
@@ -35,8 +35,9 @@ RECENT_VERSIONS = 256
 class RunLog:
     """``episodes.jsonl``, ``evals.jsonl``, the progress they make, and ``checkpoints/solved.ckpt``."""
 
-    def __init__(self, cfg: Config, run_dir: Path, actors: Iterable[int]) -> None:
-        self.cfg = cfg
+    def __init__(self, cfg: Config, run_dir: Path, actors: Iterable[int], clock: Clock) -> None:
+        """``clock`` gives the ``wall_time`` of each logged episode."""
+        self.cfg, self.clock = cfg, clock
         threshold = solve_threshold(cfg.run.env_id, cfg.run.solve_threshold)
         if threshold is None:
             log.warning("%s defines no reward_threshold and run.solve_threshold is unset: never judged solved",
@@ -63,7 +64,7 @@ class RunLog:
         if not self.ledgers.accept(msg.actor_id, msg.seq):
             return False
         self.episodes.write({**{k: getattr(msg, k) for k in msg.SCHEMA}, "learner_env_steps": env_steps,
-                             "wall_time": time.time()})
+                             "wall_time": self.clock.wall()})
         return self.progress.on_episode(msg)
 
     def evaluation(self, msg: EvalResult) -> tuple[bool, bool]:
@@ -112,6 +113,7 @@ class RunLog:
         progress = self.progress
         return {
             "episodes": progress.episodes, "outcomes": progress.outcomes,
+            "episode_resends_dropped": self.ledgers.duplicates,
             "eval_results": {"logged": len(self.evals_logged), "resends_dropped": self.eval_resends_dropped},
             "evals": progress.evals, "final_eval": progress.final_eval, "solved_at_env_steps": progress.solved_at,
             "solve_threshold": progress.threshold,

@@ -64,6 +64,10 @@ class Keys:
         return f"{self.root}/eval/results"
 
     @property
+    def eval_acks(self) -> str:
+        return f"{self.root}/eval/acks"
+
+    @property
     def control(self) -> str:
         return f"{self.root}/control"
 

@@ -1,4 +1,4 @@
-"""Opening Zenoh sessions the same way in every role, and waiting for peers.
+"""Zenoh: sessions opened the same way in every role, and the :class:`~protocol.bus.Bus` over one.
 
 Multicast scouting is always off: peers are found through explicit endpoints only, so two runs
 on one machine (or two test runs) never see each other unless they share a router.
@@ -11,11 +11,11 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable
 
 import zenoh
 
-from protocol.codec import Message, ProtocolError, decode
+from protocol.bus import Clock, Refused, WallClock
 
 log = logging.getLogger(__name__)
 
@@ -93,64 +93,95 @@ def wait_alive(session: zenoh.Session, key: str, count: int = 1, timeout: float 
     return False
 
 
-def decoded_replies(replies: Iterable[zenoh.Reply], expected: type[Message]) -> Iterator[Message | ProtocolError]:
-    """Each ok reply of a query decoded as ``expected``, or the :class:`ProtocolError` saying why it is
-    not one; error replies are skipped."""
-    for reply in replies:
-        if reply.ok is None:
-            continue
-        try:
-            yield decode(reply.ok.payload.to_bytes(), expected)
-        except ProtocolError as exc:
-            yield exc
+class _Declared:
+    """A Zenoh entity a :class:`ZenohBus` declared; closing it undeclares it."""
+
+    def __init__(self, bus: ZenohBus, entity) -> None:
+        self.bus, self.entity = bus, entity
+        bus.declared.append(self)
+
+    def close(self) -> None:
+        if self in self.bus.declared:
+            self.bus.declared.remove(self)
+            self.entity.undeclare()
 
 
-class Inbox:
-    """Decodes samples of one message type into a callback, counting protocol errors.
+class ZenohBus:
+    """The :class:`~protocol.bus.Bus` over one Zenoh session (the caller opens and closes the session).
 
-    Used as a Zenoh subscriber callback; the decode happens on Zenoh's thread, so the handler must
-    only hand the message over (e.g. to a queue). ``key_of`` gives the key a message must have come
-    on (an actor cannot speak for another actor id). With ``raw`` the handler also gets the payload's
-    bytes (to store them as they came).
+    Every put goes through a publisher declared once per key, blocking under congestion rather than
+    dropping (an outage still drops: no route, nothing to block on). ``session`` stays reachable for the
+    parts that exist only on Zenoh (a person's operator page).
     """
 
-    def __init__(self, expected: type[Message], handler: Callable[..., None],
-                 key_of: Callable[[Message], str] | None = None, raw: bool = False) -> None:
-        self.expected = expected
-        self.handler = handler
-        self.key_of = key_of
-        self.raw = raw
-        self.errors = 0
+    def __init__(self, session: zenoh.Session, clock: Clock | None = None) -> None:
+        self.session = session
+        self.clock = clock or WallClock()
+        self.declared: list[_Declared] = []
+        self.publishers: dict[str, zenoh.Publisher] = {}
+        self.queriers: dict[tuple[str, float], zenoh.Querier] = {}
+        self.arrived = threading.Event()
 
-    def __call__(self, sample: zenoh.Sample) -> None:
-        msg = self.decode(sample)
-        if msg is None:
-            return
-        if self.raw:
-            self.handler(msg, sample.payload.to_bytes())
-        else:
-            self.handler(msg)
+    def put(self, key: str, payload: bytes) -> None:
+        publisher = self.publishers.get(key)
+        if publisher is None:
+            publisher = self.publishers[key] = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK)
+        publisher.put(payload)
 
-    def decode(self, sample: zenoh.Sample | zenoh.Query) -> Message | None:
-        """The message a sample (or a query's payload) carries; None, logged and counted, if it is bad."""
+    def subscribe(self, key: str, handler: Callable[[str, bytes], None]) -> _Declared:
+        def on_sample(sample: zenoh.Sample) -> None:
+            handler(str(sample.key_expr), sample.payload.to_bytes())
+            self.arrived.set()
+
+        return _Declared(self, self.session.declare_subscriber(key, on_sample))
+
+    def serve(self, key: str, answer: Callable[[str, bytes], bytes]) -> _Declared:
+        def on_query(query: zenoh.Query) -> None:
+            """Reply once, then drop the query at once: Zenoh finalises a query only when it is dropped,
+            and a lingering reference (a logged exception's traceback) would keep the asker waiting."""
+            try:
+                try:
+                    reply = answer(str(query.key_expr), query.payload.to_bytes() if query.payload is not None else b"")
+                except Refused as exc:
+                    query.reply_err(str(exc))
+                    return
+                query.reply(query.key_expr, reply)
+            finally:
+                query.drop()
+
+        return _Declared(self, self.session.declare_queryable(key, on_query))
+
+    def query(self, key: str, payload: bytes, timeout: float) -> list[bytes]:
+        querier = self.queriers.get((key, timeout))
+        if querier is None:
+            querier = self.queriers[(key, timeout)] = self.session.declare_querier(key, timeout=timeout)
         try:
-            msg = decode(sample.payload.to_bytes() if sample.payload is not None else b"", self.expected)
-            if self.key_of is not None and self.key_of(msg) != str(sample.key_expr):
-                raise ProtocolError(f"{msg.TYPE} for {self.key_of(msg)} arrived on {sample.key_expr}")
-        except ProtocolError as exc:
-            self.errors += 1
-            log.warning("protocol error on %s: %s", sample.key_expr, exc)
-            return None
-        return msg
+            return [r.ok.payload.to_bytes() for r in querier.get(payload=payload) if r.ok is not None]
+        except zenoh.ZError as exc:
+            log.warning("query on %s failed: %s", key, exc)
+            return []
 
+    def announce(self, key: str) -> _Declared:
+        return _Declared(self, self.session.liveliness().declare_token(key))
 
-class QueryInbox(Inbox):
-    """An :class:`Inbox` for a queryable: the handler gets the message and its query, and must reply and
-    then ``drop()`` the query (Zenoh finalises it only then); a bad one is dropped unanswered."""
+    def alive(self, key: str) -> int:
+        return sum(1 for r in self.session.liveliness().get(key, timeout=1.0) if r.ok is not None)
 
-    def __call__(self, query: zenoh.Query) -> None:
-        msg = self.decode(query)
-        if msg is None:
-            query.drop()
-        else:
-            self.handler(msg, query)
+    def watch(self, key: str, handler: Callable[[str, bool], None]) -> _Declared:
+        def on_token(sample: zenoh.Sample) -> None:
+            handler(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            self.arrived.set()
+
+        return _Declared(self, self.session.liveliness().declare_subscriber(key, on_token, history=True))
+
+    def wait(self, timeout: float) -> None:
+        self.arrived.wait(timeout)
+        self.arrived.clear()
+
+    def close(self) -> None:
+        for entity in reversed(self.declared):
+            entity.close()
+        for entity in [*self.queriers.values(), *self.publishers.values()]:
+            entity.undeclare()
+        self.queriers, self.publishers = {}, {}

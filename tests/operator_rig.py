@@ -26,7 +26,7 @@ from expert_service.service import ExpertService
 from protocol.config import load_config
 from protocol.keys import Keys
 from protocol.messages import InterventionRequest
-from protocol.transport import session_config, wait_alive
+from protocol.transport import ZenohBus, session_config, wait_alive
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -50,7 +50,8 @@ class Rig:
         self.router = self.client(mode="router")
         self.backend = HumanBackend(self.cfg, self.client(), self.keys, "0", seed=0)
         self.recorder_path = run_dir / "expert" / "0.msgpack"
-        self.service = ExpertService(self.sessions[-1], self.keys, self.backend, "0", AnswerRecorder(self.recorder_path))
+        self.buses = [ZenohBus(self.sessions[-1])]
+        self.service = ExpertService(self.buses[0], self.keys, self.backend, "0", AnswerRecorder(self.recorder_path))
         self.url = self.backend.start()
         self.actors: list[ScriptedActor] = []
 
@@ -63,7 +64,8 @@ class Rig:
     def actor(self, actor_id: int, script: Callable[[int], tuple[float, float]], steps: int) -> ScriptedActor:
         session = self.client()
         assert wait_alive(session, self.keys.alive("expert", "0"), timeout=10)
-        actor = ScriptedActor(session, self.keys, actor_id, script, steps)
+        self.buses.append(ZenohBus(session))
+        actor = ScriptedActor(self.buses[-1], self.keys, actor_id, script, steps)
         self.actors.append(actor)
         return actor
 
@@ -75,6 +77,8 @@ class Rig:
             actor.close()
         self.service.close()
         self.backend.close()
+        for bus in self.buses:
+            bus.close()
         for session in reversed(self.sessions):
             session.close()
 
@@ -87,14 +91,14 @@ class Step(NamedTuple):
 class ScriptedActor(threading.Thread):
     """Steps LunarLander as an actor would: ``script(step) -> (b, λ)``; the agent's action is always 1."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, actor_id: int,
+    def __init__(self, bus: ZenohBus, keys: Keys, actor_id: int,
                  script: Callable[[int], tuple[float, float]], steps: int) -> None:
         super().__init__(daemon=True)
         self.actor_id, self.script, self.steps = actor_id, script, steps
         self.env = gym.make("LunarLander-v3")
-        self.client = ExpertClient(session, keys.expert_act, timeout_s=1.0, n_actions=4)
+        self.client = ExpertClient(bus, keys.expert_act, timeout_s=1.0, n_actions=4)
         self.guidance = Guidance(self.client.ask, time.monotonic, time.sleep, actor_id=actor_id)
-        self.link = OperatorLink(session, keys, actor_id, self.env, "LunarLander-v3", time.monotonic,
+        self.link = OperatorLink(bus, keys, actor_id, self.env, "LunarLander-v3", time.monotonic,
                                  [self.guidance.on_operator_state])
         self.decisions: list[tuple[float, Step]] = []
         self.stop = threading.Event()
@@ -130,7 +134,6 @@ class ScriptedActor(threading.Thread):
 
     def close(self) -> None:
         self.link.close()
-        self.client.close()
         self.env.close()
 
 

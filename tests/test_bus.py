@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import json
-import queue
 import threading
 import time
 import types
-from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -25,8 +23,8 @@ from learner.service import Learner
 from protocol.codec import encode
 from protocol.config import load_config
 from protocol.keys import Keys
-from protocol.messages import EvalAck, EvalResult, InterventionRequest, TransitionChunk
-from protocol.transport import session_config, wait_alive
+from protocol.messages import EvalResult, InterventionRequest, TransitionChunk
+from protocol.transport import ZenohBus, session_config, wait_alive
 
 OBS = np.array([0.1, 1.2, -0.3, -0.5, 0.05, 0.0, 0.0, 0.0], np.float32)
 
@@ -43,14 +41,19 @@ def chunk(actor_id: int, obs_dim: int, rows: int = 4) -> TransitionChunk:
 
 @pytest.fixture
 def bus(endpoint):
-    """A router and a factory of client sessions connected to it; everything closed afterwards."""
+    """A router and a factory of client endpoints (a :class:`ZenohBus` each) connected to it; everything
+    closed afterwards."""
     sessions = [zenoh.open(session_config("router", listen=[endpoint]))]
+    buses: list[ZenohBus] = []
 
-    def client() -> zenoh.Session:
+    def client() -> ZenohBus:
         sessions.append(zenoh.open(session_config("client", connect=[endpoint])))
-        return sessions[-1]
+        buses.append(ZenohBus(sessions[-1]))
+        return buses[-1]
 
     yield client
+    for endpoint_bus in reversed(buses):
+        endpoint_bus.close()
     for session in reversed(sessions):
         session.close()
 
@@ -62,7 +65,6 @@ def test_query_without_expert_falls_back_within_timeout(bus, run_id):
                                            held=False, n_actions=4)) is None
     assert time.monotonic() - start < 1.5
     assert client.timeouts == 1
-    client.close()
 
 
 def test_expert_answers_with_the_heuristic_and_records(bus, run_id, tmp_path):
@@ -70,13 +72,12 @@ def test_expert_answers_with_the_heuristic_and_records(bus, run_id, tmp_path):
     expert_session, actor_session = bus(), bus()
     recorder_path = tmp_path / "expert" / "0.msgpack"
     service = ExpertService(expert_session, keys, HeuristicExpert("LunarLander-v3"), "0", AnswerRecorder(recorder_path))
-    assert wait_alive(actor_session, keys.alive("expert", "0"), timeout=10)
+    assert wait_alive(actor_session.session, keys.alive("expert", "0"), timeout=10)
     client = ExpertClient(actor_session, keys.expert_act, timeout_s=2.0, n_actions=4)
     expected = heuristic(types.SimpleNamespace(unwrapped=types.SimpleNamespace(continuous=False)), OBS)
     reply = client.ask(InterventionRequest(actor_id=3, episode=7, step=11, obs=OBS, agent_action=0, b=0.5, lam=0.25,
                                            held=False, n_actions=4))
     assert (reply.action, reply.intervene, reply.source, reply.hold, reply.wait) == (expected, True, "heuristic", False, False)
-    client.close()
     service.close()
     data = load_dataset(recorder_path)
     assert len(data) == 1 and data.actor_id[0] == 3 and data.step[0] == 11 and data.action[0] == expected
@@ -86,7 +87,7 @@ def test_expert_answers_with_the_heuristic_and_records(bus, run_id, tmp_path):
 def test_a_bad_request_gets_an_error_reply_not_a_crash(bus, run_id):
     keys = Keys(run_id)
     service = ExpertService(bus(), keys, HeuristicExpert("LunarLander-v3"), "0", None)
-    other = bus()
+    other = bus().session
     assert wait_alive(other, keys.alive("expert", "0"), timeout=10)
     replies = list(other.get(keys.expert_act, payload=b"\x93garbage", timeout=2.0))
     assert [r.ok for r in replies] == [None], [(r.ok, r.err and r.err.payload.to_string()) for r in replies]
@@ -146,9 +147,10 @@ def test_nothing_lost_across_a_router_restart(endpoint, run_id, tmp_path):
     router = zenoh.open(session_config("router", listen=[endpoint]))
     clients = [zenoh.open(session_config("client", connect=[endpoint])) for _ in range(3)]
     stop = threading.Event()
-    learner = Learner(cfg, clients[0], keys, tmp_path / "run", stop)
-    expert = ExpertService(clients[1], keys, HeuristicExpert(cfg.run.env_id), "0", None)
-    actor = TrainingActor(cfg, clients[2], keys, 0, stop)
+    buses = [ZenohBus(session) for session in clients]
+    learner = Learner(cfg, buses[0], keys, tmp_path / "run", stop)
+    expert = ExpertService(buses[1], keys, HeuristicExpert(cfg.run.env_id), "0", None)
+    actor = TrainingActor(cfg, buses[2], keys, 0, stop)
     threads = [threading.Thread(target=learner.run), threading.Thread(target=actor.run)]
     try:
         for thread in threads:
@@ -170,6 +172,8 @@ def test_nothing_lost_across_a_router_restart(endpoint, run_id, tmp_path):
         actor.close()
         expert.close()
         learner.close()
+        for endpoint_bus in buses:
+            endpoint_bus.close()
         for session in clients:
             session.close()
         router.close()
@@ -180,23 +184,16 @@ def test_nothing_lost_across_a_router_restart(endpoint, run_id, tmp_path):
     assert stats["actors"]["0"]["done"]
 
 
-def delivered(learner: Learner, send: Callable[[], EvalAck | None]) -> EvalAck | None:
-    """Run the evaluator's ``send`` while the learner's loop handles what arrives, as the processes do."""
-    acks = []
-    sender = threading.Thread(target=lambda: acks.append(send()))
-    sender.start()
-    serve_while(learner, sender)
-    sender.join()
-    return acks[0]
-
-
-def serve_while(learner: Learner, sender: threading.Thread) -> None:
-    """Hand the learner what it receives while ``sender`` runs."""
-    while sender.is_alive():
-        try:
-            learner.handle(learner.inbox.get(timeout=0.05))
-        except queue.Empty:
-            pass
+def delivered(learner: Learner, sender: ResultSender, timeout: float = 60.0) -> bool:
+    """Step the learner's side (what it received) until ``sender`` says its result is acknowledged, as the
+    two processes would; whether the acknowledgement said "logged already"."""
+    identity = sender.identity
+    deadline = time.monotonic() + timeout
+    while not sender.delivered():
+        assert time.monotonic() < deadline, f"{identity} never acknowledged"
+        learner.inbox.drain(learner.handle)
+        time.sleep(0.02)
+    return identity in sender.duplicates
 
 
 def evaluation(version: int, returns: float, episodes: int, final: bool = False) -> EvalResult:
@@ -216,19 +213,19 @@ def test_the_weights_that_solved_are_kept(bus, run_id, tmp_path):
     cfg = load_config(None, ["network.hidden=[16, 16]", "run.stop_when_solved=false"])
     keys, stop = Keys(run_id), threading.Event()
     learner = Learner(cfg, bus(), keys, tmp_path / "run", stop)
-    sender = ResultSender(bus(), keys, 5.0, None, stop, stop.is_set)
+    sender = ResultSender(bus(), keys, 5.0, None)
     try:
         assert cfg.run.algo == "udwer" and learner.core.ddqn.margin_weight == cfg.imitation.weight > 0
         initial = learner.core.ddqn.online.export()
         with torch.no_grad():
             for param in learner.core.ddqn.online.parameters():
                 param.add_(1.0)
-        learner.core.version += 1
-        learner.publish_weights(final=False)
         assert not np.array_equal(learner.core.ddqn.online.export()[0], initial[0])
-        delivered(learner, lambda: sender.send(evaluation(0, 250.0, 10)))
+        sender.send(evaluation(0, 250.0, 10))
+        delivered(learner, sender)
         assert learner.books.progress.solved_at is None
-        delivered(learner, lambda: sender.send(evaluation(0, 230.0, 100)))
+        sender.send(evaluation(0, 230.0, 100))
+        delivered(learner, sender)
         assert learner.books.progress.solved_at == 5000
         saved = read_checkpoint(tmp_path / "run" / "checkpoints" / "solved.ckpt")
         assert len(saved["params"]) == len(initial)
@@ -247,21 +244,28 @@ def test_an_evaluation_is_acknowledged_once_logged_and_logged_once(bus, run_id, 
     keys, stop, run_dir = Keys(run_id), threading.Event(), tmp_path / "run"
     pending = tmp_path / "journal" / "evaluator.pending"
     screen = evaluation(3, -80.0, 10)
-    dead = ResultSender(bus(), keys, 5.0, pending, stop, lambda: True)
-    assert dead.send(screen) is None and pending.exists()
+    dead = ResultSender(bus(), keys, 5.0, pending)
+    dead.send(screen)
+    dead.close()
+    assert pending.exists()
 
     learner = Learner(cfg, bus(), keys, run_dir, stop)
-    sender = ResultSender(bus(), keys, 5.0, pending, stop, stop.is_set)
+    sender = ResultSender(bus(), keys, 5.0, pending)
     try:
-        assert [r.ok for r in bus().get(keys.eval_results, payload=b"\x93garbage", timeout=2.0)] == []
+        garbage = bus()
+        time.sleep(1.0)
+        garbage.put(keys.eval_results, b"\x93garbage")
+        deadline = time.monotonic() + 30
+        while learner.protocol_errors == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert learner.protocol_errors == 1
-        ack = delivered(learner, sender.send_pending)
-        assert (ack.identity, ack.duplicate) == (screen.identity, False) and not pending.exists()
+        assert sender.send_pending()
+        assert not delivered(learner, sender) and not pending.exists()
         assert logged_evals(run_dir) == [screen.identity]
-        again = delivered(learner, lambda: sender.send(screen))
-        assert again.duplicate and not pending.exists()
-        full = delivered(learner, lambda: sender.send(evaluation(3, -75.0, 100)))
-        assert not full.duplicate
+        sender.send(screen)
+        assert delivered(learner, sender) and not pending.exists()
+        sender.send(evaluation(3, -75.0, 100))
+        assert not delivered(learner, sender)
         assert learner.stats()["eval_results"] == {"logged": 2, "resends_dropped": 1}
     finally:
         learner.close()
@@ -269,9 +273,10 @@ def test_an_evaluation_is_acknowledged_once_logged_and_logged_once(bus, run_id, 
 
     restarted = Learner(cfg, bus(), keys, run_dir, stop)
     try:
-        assert delivered(restarted, lambda: sender.send(screen)).duplicate
-        final = delivered(restarted, lambda: sender.send(evaluation(restarted.core.version, -70.0, 100, final=True)))
-        assert not final.duplicate and restarted.books.progress.final_eval["mean_return"] == -70.0
+        sender.send(screen)
+        assert delivered(restarted, sender)
+        sender.send(evaluation(restarted.core.version, -70.0, 100, final=True))
+        assert not delivered(restarted, sender) and restarted.books.progress.final_eval["mean_return"] == -70.0
         assert [e["episodes"] for e in restarted.books.progress.evals] == [10, 100]
     finally:
         restarted.close()
@@ -279,24 +284,18 @@ def test_an_evaluation_is_acknowledged_once_logged_and_logged_once(bus, run_id, 
 
 
 def test_an_evaluation_is_asked_again_until_a_learner_answers(bus, run_id, tmp_path):
-    """No learner yet: the result waits (on disk); once one is up, the same call delivers it."""
+    """No learner yet: the result waits (on disk) and is resent; once one is up, a resend is acknowledged."""
     cfg = load_config(None, ["network.hidden=[16, 16]"])
     keys, stop = Keys(run_id), threading.Event()
     pending = tmp_path / "journal" / "evaluator.pending"
-    sender = ResultSender(bus(), keys, 1.0, pending, stop, stop.is_set)
-    acks = []
-    thread = threading.Thread(target=lambda: acks.append(sender.send(evaluation(1, -100.0, 10))))
-    thread.start()
+    sender = ResultSender(bus(), keys, 0.5, pending)
+    sender.send(evaluation(1, -100.0, 10))
+    time.sleep(1.5)
+    assert not sender.delivered() and pending.exists()
+    learner = Learner(cfg, bus(), keys, tmp_path / "run", stop)
     try:
-        time.sleep(1.5)
-        assert pending.exists() and thread.is_alive()
-        learner = Learner(cfg, bus(), keys, tmp_path / "run", stop)
-        try:
-            serve_while(learner, thread)
-        finally:
-            learner.close()
+        assert not delivered(learner, sender)
     finally:
-        stop.set()
-        thread.join(timeout=30)
-    assert acks[0] is not None and not acks[0].duplicate and not pending.exists()
+        learner.close()
+    assert sender.resent >= 2 and not pending.exists()
     assert logged_evals(tmp_path / "run") == [(1, 10, False)]

@@ -39,7 +39,7 @@ def record_of(summary: dict, role: str, ident: str = "0") -> dict:
     return record
 
 
-READY = {"actor": "resumes at", "learner": "learner.service INFO recovered", "expert": "serving",
+READY = {"actor": "resumes at", "learner": "learner.durable INFO recovered", "expert": "serving",
          "router": "zenoh router listening"}
 
 

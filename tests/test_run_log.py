@@ -8,6 +8,7 @@ import pytest
 
 from learner.durable import read_checkpoint
 from learner.run_log import RunLog
+from protocol.bus import WallClock
 from protocol.config import load_config
 from protocol.messages import EpisodeSummary, EvalResult
 
@@ -25,7 +26,7 @@ def evaluation(version: int, mean: float, episodes: int, final: bool = False) ->
 
 
 def test_each_episode_is_logged_once_and_a_restart_reads_them_back(tmp_path):
-    books = RunLog(CFG, tmp_path, [0, 1])
+    books = RunLog(CFG, tmp_path, [0, 1], WallClock())
     assert not books.episode(summary(0, 0), 100)
     assert not books.episode(summary(0, 0), 150)
     assert not books.episode(summary(1, 0), 200)
@@ -35,7 +36,7 @@ def test_each_episode_is_logged_once_and_a_restart_reads_them_back(tmp_path):
         books.episode(summary(7, 0), 200)
     books.close()
 
-    again = RunLog(CFG, tmp_path, [0, 1])
+    again = RunLog(CFG, tmp_path, [0, 1], WallClock())
     assert again.progress.episodes == 2 and again.acked() == {0: 1, 1: 1}
     assert not again.episode(summary(1, 0), 300)
     assert again.episode(summary(0, 1), 300), "the third episode uses up run.max_episodes = 3"
@@ -44,7 +45,7 @@ def test_each_episode_is_logged_once_and_a_restart_reads_them_back(tmp_path):
 
 
 def test_an_evaluation_is_logged_once_and_the_solving_weights_are_kept(tmp_path):
-    books = RunLog(CFG, tmp_path, [0])
+    books = RunLog(CFG, tmp_path, [0], WallClock())
     params = [np.full((8, 4), 0.5, np.float32), np.zeros(4, np.float32)]
     books.remember(3, params)
     assert books.evaluation(evaluation(3, 250.0, 10)) == (True, False), "a screen of 10 episodes cannot solve"
@@ -57,7 +58,7 @@ def test_an_evaluation_is_logged_once_and_the_solving_weights_are_kept(tmp_path)
     assert stats["solved_at_env_steps"] == 3000 and stats["eval_results"] == {"logged": 2, "resends_dropped": 1}
     books.close()
 
-    again = RunLog(CFG, tmp_path, [0])
+    again = RunLog(CFG, tmp_path, [0], WallClock())
     assert again.stats()["solved_at_env_steps"] == 3000
     assert again.stats()["solved_checkpoint"].endswith("solved.ckpt")
     assert again.evaluation(evaluation(3, 250.0, 10)) == (False, False)

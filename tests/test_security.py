@@ -92,18 +92,18 @@ def test_roles_reach_their_keys_and_actors_cannot_forge_weights(router, run_id):
     learner, actor, expert = (role_session(router, r) for r in ("learner", "actor", "expert"))
     try:
         at_learner, at_actor = [], []
-        subs = [collect(learner, f"{keys.root}/**", at_learner), collect(actor, keys.weights, at_actor)]
+        subs = [collect(learner, f"{keys.root}/**", at_learner), collect(actor, keys.weights, at_actor),
+                collect(actor, keys.eval_acks, at_actor)]
         queryable = expert.declare_queryable(keys.expert_act, lambda q: (q.reply(q.key_expr, b"action"), q.drop()))
-        evals = learner.declare_queryable(keys.eval_results, lambda q: (q.reply(q.key_expr, b"logged"), q.drop()))
         time.sleep(1.0)
         actor.put(keys.transitions(0), b"chunk")
+        actor.put(keys.eval_results, b"result")
         actor.put(keys.weights, b"forged weights")
         learner.put(keys.weights, b"real weights")
+        learner.put(keys.eval_acks, b"logged")
         replies = [r.ok.payload.to_bytes() for r in actor.get(keys.expert_act, timeout=3.0) if r.ok is not None]
-        acks = [r.ok.payload.to_bytes() for r in actor.get(keys.eval_results, payload=b"result", timeout=3.0)
-                if r.ok is not None]
         time.sleep(1.0)
-        assert acks == [b"logged"]
+        assert (keys.eval_results, b"result") in at_learner and (keys.eval_acks, b"logged") in at_actor
         assert (keys.transitions(0), b"chunk") in at_learner
         assert (keys.weights, b"forged weights") not in at_learner
         assert (keys.weights, b"real weights") in at_actor
@@ -111,7 +111,7 @@ def test_roles_reach_their_keys_and_actors_cannot_forge_weights(router, run_id):
         expert.put(keys.weights, b"expert forgery")
         time.sleep(0.5)
         assert (keys.weights, b"expert forgery") not in at_learner + at_actor
-        for entity in (*subs, queryable, evals):
+        for entity in (*subs, queryable):
             entity.undeclare()
     finally:
         for session in (learner, actor, expert):
@@ -131,7 +131,7 @@ def test_the_operator_answers_and_watches_but_cannot_publish_weights_or_transiti
                 f"{keys.root}/actor/*/view", f"{keys.root}/actor/*/episodes", keys.metrics_all, keys.control,
                 keys.weights, f"{keys.root}/actor/*/transitions", f"{keys.root}/actor/*/credits")),
             operator.declare_queryable(keys.expert_act, lambda q: (q.reply(q.key_expr, b"person's action"), q.drop())),
-            learner.declare_queryable(keys.eval_results, lambda q: (asked.append(q.payload.to_bytes()), q.drop())),
+            learner.declare_subscriber(keys.eval_results, lambda s: asked.append(s.payload.to_bytes())),
             operator.liveliness().declare_token(keys.alive("expert", "person")),
             operator.liveliness().declare_token(keys.alive("learner", 0)),
         ]
@@ -146,7 +146,6 @@ def test_the_operator_answers_and_watches_but_cannot_publish_weights_or_transiti
         for key in (keys.metrics("learner", 0), keys.control, keys.weights, keys.credits(0)):
             learner.put(key, b"from the learner")
         replies = [r.ok.payload.to_bytes() for r in actor.get(keys.expert_act, timeout=3.0) if r.ok is not None]
-        list(operator.get(keys.eval_results, payload=b"operator forgery", timeout=1.0))
         alive = {str(r.ok.key_expr) for r in learner.liveliness().get(f"{keys.root}/alive/**", timeout=2.0)
                  if r.ok is not None}
 

@@ -1,0 +1,135 @@
+"""The learner's view of the run around it, without transport: which actors are still running, when the
+run is over, and the run's figures at the end.
+
+- :class:`Roster`: each logical actor's last status and whether its liveliness token is gone; an actor is
+  done once it reported ``done`` or has been gone for ``transport.departure_grace_s`` (a router outage is
+  shorter). The run's training is over when every actor is done.
+- :class:`Ending`: after that, the final weights go out (resent until acknowledged) and the learner waits
+  for the evaluator's final evaluation, for at most ``transport.final_eval_timeout_s``, and not at all
+  once the evaluator has been gone for the grace.
+- :func:`run_stats`: ``learner_stats.json``, the figures ``summary.json`` is built from.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from protocol.config import TransportSection
+from protocol.messages import ActorStatus
+
+
+class Roster:
+    def __init__(self, actors: Iterable[int], grace_s: float) -> None:
+        self.actors = list(actors)
+        self.grace_s = grace_s
+        self.status: dict[int, ActorStatus] = {}
+        self.departed: dict[int, float] = {}
+
+    def on_status(self, msg: ActorStatus) -> None:
+        if msg.actor_id in self.actors:
+            self.status[msg.actor_id] = msg
+
+    def on_presence(self, actor_id: int, alive: bool, now: float) -> None:
+        """Actor ``actor_id``'s token appeared or went away (exit, crash, or a router outage)."""
+        if alive:
+            self.departed.pop(actor_id, None)
+        else:
+            self.departed.setdefault(actor_id, now)
+
+    def all_departed(self, now: float) -> None:
+        """A recovered learner counts every actor as gone until its token is seen again."""
+        self.departed = dict.fromkeys(self.actors, now)
+
+    def done(self, actor_id: int, now: float) -> bool:
+        status = self.status.get(actor_id)
+        gone = now - self.departed.get(actor_id, now) >= self.grace_s
+        return status is not None and status.done or gone
+
+    def running(self, now: float) -> list[int]:
+        """The actors still running (every actor when none is: the credits of a run that ends)."""
+        return [i for i in self.actors if not self.done(i, now)] or list(self.actors)
+
+    def finished(self, now: float) -> bool:
+        return all(self.done(i, now) for i in self.actors)
+
+    def figures(self, stored: dict[int, int]) -> dict:
+        """What the actors' statuses say, against ``stored`` (rows stored per actor)."""
+        status = self.status.values()
+        return {
+            "sent": sum(s.transitions_sent for s in status),
+            "lost": sum(max(s.env_steps - stored[i], 0) for i, s in self.status.items()),
+            "resent_chunks": sum(s.resent_chunks for s in status),
+            "finished_episodes": sum(s.episodes - s.aborted for s in status),
+            "actor_env_steps": sum(s.env_steps for s in status),
+            "aborted": sum(s.aborted for s in status),
+            "actors": {str(i): {"done": (s := self.status.get(i)) is not None and s.done,
+                                "departed": i in self.departed,
+                                "weight_versions": s.weight_versions if s else 0,
+                                "expert_timeouts": s.expert_timeouts if s else 0} for i in self.actors},
+        }
+
+
+class Ending:
+    """The wait for the final evaluation once the actors are done; :meth:`over` says why it ended."""
+
+    def __init__(self, t: TransportSection, now: float, evaluator_alive: bool) -> None:
+        self.deadline = now + t.final_eval_timeout_s
+        self.grace_s = t.departure_grace_s
+        self.last_seen = now
+        self.evaluator_alive = evaluator_alive
+
+    def on_evaluator(self, alive: bool, now: float) -> None:
+        if self.evaluator_alive:
+            self.last_seen = now
+        self.evaluator_alive = alive
+
+    def over(self, now: float, final_logged: bool) -> str | None:
+        """None while the final evaluation is worth waiting for; else why the wait ended."""
+        if self.evaluator_alive:
+            self.last_seen = now
+        if final_logged:
+            return "final evaluation logged"
+        if now >= self.deadline:
+            return "no final evaluation within transport.final_eval_timeout_s"
+        if now - self.last_seen > self.grace_s:
+            return "no evaluator"
+        return None
+
+    def pause(self, now: float) -> float:
+        """Until the next reason to look again, if nothing arrives."""
+        return max(0.0, min(self.deadline, self.last_seen + self.grace_s) - now) + 1e-3
+
+
+def run_stats(core, roster: Roster, books: dict, durable, extra: dict, final: bool) -> dict:
+    """The run's figures. ``lost``: env steps an actor took whose transitions were never stored (a crashed
+    actor's n-step window; anything unacknowledged at the end). ``duplicated``: rows stored twice, counted
+    in the replay itself, only at the end (``final``; null before: not measured); ``resends_dropped``:
+    chunks that arrived again and were dropped as duplicates. ``episode_summaries``: the episodes the
+    actors finished (not aborted), those logged, and resent summaries dropped as already logged;
+    ``eval_results`` likewise for the evaluations in ``evals.jsonl``. ``extra``: the shell's own figures
+    (guidance, redone updates, recovery problems, protocol errors, inbox drops)."""
+    ledgers = core.ledgers
+    actors = roster.figures({i: ledger.stored for i, ledger in ledgers.items()})
+    return {
+        "env_steps": core.replay.inserted, "expert_steps": core.expert_steps,
+        "steps_by_source": dict(core.steps_by_source), "episodes": books["episodes"],
+        "preloaded_expert_rows": core.preloaded_expert_rows, "guidance": extra["guidance"],
+        "outcomes": books["outcomes"],
+        "transitions": {"sent": actors["sent"], "stored": sum(ledger.stored for ledger in ledgers.values()),
+                        "lost": actors["lost"], "duplicated": core.replay.repeated_rows() if final else None,
+                        "resends_dropped": sum(ledger.duplicates for ledger in ledgers.values()),
+                        "gaps": sum(ledger.gaps for ledger in ledgers.values()),
+                        "resent_chunks": actors["resent_chunks"],
+                        "inbox_dropped_chunks": extra["inbox_dropped_chunks"]},
+        "episode_summaries": {"finished": actors["finished_episodes"], "logged": books["episodes"],
+                              "resends_dropped": books["episode_resends_dropped"]},
+        "actor_env_steps": actors["actor_env_steps"], "aborted": actors["aborted"],
+        "redone_updates": extra["redone_updates"], "recovery_problems": extra["recovery_problems"],
+        "checkpoint": {"written": durable.checkpoints_written, "last_bytes": durable.checkpoint_bytes,
+                       "last_seconds": round(durable.checkpoint_seconds, 3)},
+        "actors": actors["actors"],
+        "learner_protocol_errors": extra["protocol_errors"],
+        "weight_version": core.version, "learner_updates": core.ddqn.updates,
+        **{k: books[k] for k in ("eval_results", "evals", "final_eval", "solved_at_env_steps", "solve_threshold",
+                                 "solved_checkpoint")},
+    }

@@ -1,0 +1,330 @@
+"""The whole job in one thread: an in-memory network, a virtual clock, and the simulation that steps the roles.
+
+Every role runs its own code (the same ``step()`` it runs over Zenoh) against a :class:`MemoryBus`
+endpoint of one :class:`MemoryNetwork`. Nothing takes wall time: the :class:`Simulation` steps every role
+that is due, delivers what they put in the order it was sent, and when nobody is due moves the
+:class:`VirtualClock` to the next thing that is (a role's wake-up, a delayed message, a fault). So the same
+config and seed give the same run, bit for bit.
+
+With :class:`NetworkFaults` the network, from its own seed, delays (and so reorders), drops and
+duplicates messages, as FoundationDB's simulation does: the whole distributed system in one thread, every
+failure replayable. The simulation also takes the router down for a while (every message lost, every
+liveliness token gone), cuts one role off (a partition), and stops a role and starts a fresh one in its
+place (a killed process: only what it made durable survives).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+import itertools
+import logging
+from collections.abc import Callable
+
+import numpy as np
+
+from protocol.bus import Refused, Role, key_matches
+
+log = logging.getLogger(__name__)
+
+
+class VirtualClock:
+    """Time that passes only when the simulation moves it (or a role sleeps)."""
+
+    EPOCH = 1_700_000_000.0
+    """What ``wall()`` reads at virtual time 0: a fixed date, so the logs' wall times repeat too."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def wall(self) -> float:
+        return self.EPOCH + self.t
+
+    def sleep(self, seconds: float) -> None:
+        self.t += max(seconds, 0.0)
+
+    def advance_to(self, t: float) -> None:
+        self.t = max(self.t, t)
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkFaults:
+    """What the simulated network does to each message (each copy to each subscriber, each query).
+
+    ``delay_s``: each delivery waits a uniform draw in [0, delay_s] (so messages overtake each other);
+    ``drop``: the chance a delivery (or a query's answer) is lost; ``duplicate``: the chance it arrives
+    twice."""
+
+    delay_s: float = 0.0
+    drop: float = 0.0
+    duplicate: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.delay_s < 0 or not 0 <= self.drop < 1 or not 0 <= self.duplicate < 1:
+            raise ValueError(f"network faults out of range: {self}")
+
+
+class _Entity:
+    def __init__(self, bus: MemoryBus, kind: str, key: str, handler=None) -> None:
+        self.bus, self.kind, self.key, self.handler = bus, kind, key, handler
+        self.seen: set[str] = set()
+        bus.entities.append(self)
+        bus.network.changed()
+
+    def close(self) -> None:
+        if self in self.bus.entities:
+            self.bus.entities.remove(self)
+            self.bus.network.changed()
+
+
+class MemoryBus:
+    """One role's endpoint on a :class:`MemoryNetwork` (the in-memory :class:`~protocol.bus.Bus`)."""
+
+    def __init__(self, network: MemoryNetwork, name: str) -> None:
+        self.network, self.name, self.clock = network, name, network.clock
+        self.entities: list[_Entity] = []
+        self.woken = False
+        network.endpoints.append(self)
+
+    def _of(self, kind: str) -> list[_Entity]:
+        return [e for e in self.entities if e.kind == kind]
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.network.put(self, key, payload)
+
+    def subscribe(self, key: str, handler: Callable[[str, bytes], None]) -> _Entity:
+        return _Entity(self, "sub", key, handler)
+
+    def serve(self, key: str, answer: Callable[[str, bytes], bytes]) -> _Entity:
+        return _Entity(self, "queryable", key, answer)
+
+    def query(self, key: str, payload: bytes, timeout: float) -> list[bytes]:
+        return self.network.query(self, key, payload, timeout)
+
+    def announce(self, key: str) -> _Entity:
+        return _Entity(self, "token", key)
+
+    def alive(self, key: str) -> int:
+        return sum(key_matches(key, token) for token in self.network.visible_tokens(self))
+
+    def watch(self, key: str, handler: Callable[[str, bool], None]) -> _Entity:
+        return _Entity(self, "watch", key, handler)
+
+    def wait(self, timeout: float) -> None:
+        raise RuntimeError("a role on the in-memory bus is stepped by its Simulation, it never waits")
+
+    def close(self) -> None:
+        self.entities.clear()
+        if self in self.network.endpoints:
+            self.network.endpoints.remove(self)
+        self.network.changed()
+
+
+class MemoryNetwork:
+    """Every endpoint of one simulated job, and what travels between them."""
+
+    def __init__(self, clock: VirtualClock, seed: int = 0, faults: NetworkFaults = NetworkFaults()) -> None:
+        self.clock, self.faults = clock, faults
+        self.rng = np.random.default_rng(seed)
+        self.endpoints: list[MemoryBus] = []
+        self.events: list[tuple[float, int, Callable[[], None]]] = []
+        self.order = itertools.count()
+        self.router_down = False
+        self.cut_off: set[str] = set()
+        self.dropped = self.duplicated = 0
+
+    def reachable(self, a: MemoryBus, b: MemoryBus) -> bool:
+        return a is b or not (self.router_down or a.name in self.cut_off or b.name in self.cut_off)
+
+    def schedule(self, at: float, action: Callable[[], None]) -> None:
+        heapq.heappush(self.events, (at, next(self.order), action))
+
+    def _deliver(self, bus: MemoryBus, sub: _Entity, key: str, payload: bytes) -> None:
+        def arrive() -> None:
+            if sub in bus.entities:
+                bus.woken = True
+                sub.handler(key, payload)
+
+        return arrive
+
+    def _copies(self) -> int:
+        """How many copies of one delivery arrive (0: lost), drawn from the network's faults."""
+        f = self.faults
+        if f.drop and self.rng.random() < f.drop:
+            self.dropped += 1
+            return 0
+        if f.duplicate and self.rng.random() < f.duplicate:
+            self.duplicated += 1
+            return 2
+        return 1
+
+    def put(self, sender: MemoryBus, key: str, payload: bytes) -> None:
+        for bus in list(self.endpoints):
+            for sub in bus._of("sub"):
+                if key_matches(sub.key, key) and self.reachable(sender, bus):
+                    for _ in range(self._copies()):
+                        delay = self.rng.uniform(0, self.faults.delay_s) if self.faults.delay_s else 0.0
+                        self.schedule(self.clock.now() + delay, self._deliver(bus, sub, key, payload))
+
+    def query(self, sender: MemoryBus, key: str, payload: bytes, timeout: float) -> list[bytes]:
+        """Every reachable queryable answers at once; one that is lost, refused or absent costs the asker
+        its whole ``timeout``, as it would on Zenoh."""
+        replies = []
+        for bus in list(self.endpoints):
+            for queryable in bus._of("queryable"):
+                if key_matches(queryable.key, key) and self.reachable(sender, bus) and self._copies():
+                    try:
+                        replies.append(queryable.handler(key, payload))
+                    except Refused:
+                        pass
+        if not replies:
+            self.clock.sleep(timeout)
+        return replies
+
+    def visible_tokens(self, viewer: MemoryBus) -> list[str]:
+        return [t.key for bus in self.endpoints if self.reachable(viewer, bus) for t in bus._of("token")]
+
+    def changed(self) -> None:
+        """Tokens, endpoints or faults changed: every watcher learns of each token it gained or lost."""
+        for bus in self.endpoints:
+            visible = self.visible_tokens(bus)
+            for watch in bus._of("watch"):
+                now = {t for t in visible if key_matches(watch.key, t)}
+                for token in sorted(now - watch.seen):
+                    self.schedule(self.clock.now(), self._deliver(bus, watch, token, True))
+                for token in sorted(watch.seen - now):
+                    self.schedule(self.clock.now(), self._deliver(bus, watch, token, False))
+                watch.seen = now
+
+    def set_router(self, up: bool) -> None:
+        self.router_down = not up
+        self.changed()
+
+    def set_cut_off(self, name: str, cut: bool) -> None:
+        (self.cut_off.add if cut else self.cut_off.discard)(name)
+        self.changed()
+
+    def deliver_due(self) -> None:
+        while self.events and self.events[0][0] <= self.clock.now():
+            heapq.heappop(self.events)[2]()
+
+    @property
+    def next_event(self) -> float | None:
+        return self.events[0][0] if self.events else None
+
+
+@dataclasses.dataclass
+class Slot:
+    """A role in the simulation: how to start it on an endpoint, and its current incarnation."""
+
+    name: str
+    start: Callable[[MemoryBus], Role]
+    role: Role | None = None
+    bus: MemoryBus | None = None
+    wake_at: float = 0.0
+    done: bool = False
+    restarts: int = 0
+
+
+@dataclasses.dataclass
+class Fault:
+    """At the first moment ``when()`` holds: ``kind`` ("stop": the role is killed and a fresh one started
+    ``down_s`` later; "router": every message lost and every token gone for ``down_s``; "partition": the
+    role cut off from everyone for ``down_s``) on ``role``."""
+
+    kind: str
+    when: Callable[[], bool]
+    down_s: float
+    role: str = ""
+    happened_at: float | None = None
+
+
+class Simulation:
+    """Steps the roles of one job on a :class:`MemoryNetwork` until ``finished()``."""
+
+    def __init__(self, network: MemoryNetwork, faults: list[Fault] = ()) -> None:
+        self.network, self.clock = network, network.clock
+        self.slots: list[Slot] = []
+        self.faults = list(faults)
+        self.pending: list[tuple[float, Callable[[], None]]] = []
+
+    def add(self, name: str, start: Callable[[MemoryBus], Role]) -> Slot:
+        """Start role ``name`` now (its ``start`` builds it on a fresh endpoint)."""
+        slot = Slot(name, start)
+        self._start(slot)
+        self.slots.append(slot)
+        return slot
+
+    def _start(self, slot: Slot) -> None:
+        slot.bus = MemoryBus(self.network, slot.name)
+        slot.role, slot.done, slot.wake_at = slot.start(slot.bus), False, self.clock.now()
+
+    def _kill(self, slot: Slot) -> None:
+        """Like SIGKILL: the endpoint vanishes, the role's files are closed, nothing else of it survives."""
+        log.info("simulation: %s killed at %.2f s", slot.name, self.clock.now())
+        slot.bus.close()
+        slot.role.close()
+        slot.role = None
+
+    def _restart(self, slot: Slot) -> None:
+        log.info("simulation: %s restarted at %.2f s", slot.name, self.clock.now())
+        slot.restarts += 1
+        self._start(slot)
+
+    def _inject(self) -> None:
+        for fault in self.faults:
+            if fault.happened_at is not None or not fault.when():
+                continue
+            fault.happened_at = end = self.clock.now()
+            end += fault.down_s
+            if fault.kind == "stop":
+                slot = self.slot(fault.role)
+                self._kill(slot)
+                self.pending.append((end, lambda slot=slot: self._restart(slot)))
+            elif fault.kind == "router":
+                self.network.set_router(up=False)
+                self.pending.append((end, lambda: self.network.set_router(up=True)))
+            elif fault.kind == "partition":
+                self.network.set_cut_off(fault.role, cut=True)
+                self.pending.append((end, lambda name=fault.role: self.network.set_cut_off(name, cut=False)))
+            else:
+                raise ValueError(f"unknown fault {fault.kind!r}")
+        for due in [p for p in self.pending if p[0] <= self.clock.now()]:
+            self.pending.remove(due)
+            due[1]()
+
+    def slot(self, name: str) -> Slot:
+        return next(s for s in self.slots if s.name == name)
+
+    def run(self, finished: Callable[[], bool], max_virtual_s: float) -> bool:
+        """Step until ``finished()``; False if ``max_virtual_s`` of virtual time passed first."""
+        while not finished():
+            self._inject()
+            self.network.deliver_due()
+            ready = [s for s in self.slots if s.role is not None and not s.done
+                     and (s.bus.woken or s.wake_at <= self.clock.now())]
+            for slot in ready:
+                slot.bus.woken = False
+                pause = slot.role.step()
+                if pause is None:
+                    slot.done = True
+                else:
+                    slot.wake_at = self.clock.now() + pause
+            if ready:
+                continue
+            times = [s.wake_at for s in self.slots if s.role is not None and not s.done]
+            times += [t for t, _ in self.pending] + ([self.network.next_event] if self.network.events else [])
+            if not times or min(times) > max_virtual_s:
+                return False
+            self.clock.advance_to(min(times))
+        return True
+
+    def close(self) -> None:
+        for slot in self.slots:
+            if slot.role is not None:
+                slot.bus.close()
+                slot.role.close()
+                slot.role = None
