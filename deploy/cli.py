@@ -16,6 +16,7 @@ from protocol.config import ALGOS, EXPERTS, ConfigError, load_config, to_toml
 from protocol.keys import check_run_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+BUSES = ("zenoh", "memory")
 
 
 def _common(parser: argparse.ArgumentParser, connect: bool = True) -> None:
@@ -57,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--resume", metavar="RUN_DIR", help="continue the interrupted run in RUN_DIR with its own config "
                      "and run id, from its last checkpoint (no other config options)")
     run.add_argument("--print-config", action="store_true", help="print the resolved config as TOML and exit")
+    run.add_argument("--bus", choices=BUSES, default="zenoh", help="zenoh: every role its own process over an "
+                     "embedded router; memory: the whole job in this process on the in-memory bus and a virtual "
+                     "clock, so that one config and seed give the same run bit for bit (no person as the expert)")
 
     config = sub.add_parser("config", help="print the resolved config as TOML, each field with its meaning")
     _common(config, connect=False)
@@ -197,10 +201,19 @@ def main(argv: list[str] | None = None) -> int:
         print(to_toml(cfg), end="")
         return 0
     if args.command == "run":
-        from deploy.launcher import run
-
         run_id = args.run_id or f"{cfg.run.algo}-s{cfg.run.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
         run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / run_id
+        if args.bus == "memory":
+            from deploy import simulate
+
+            try:
+                simulate.check_simulable(cfg)
+            except ConfigError as exc:
+                print(f"udwer: {exc}", file=sys.stderr)
+                return 2
+            return simulate.run(cfg, run_id, run_dir, overwrite=args.overwrite)
+        from deploy.launcher import run
+
         return run(cfg, run_id, run_dir, args.listen, progress=not args.no_progress, overwrite=args.overwrite)
     connect = args.connect or [DEFAULT_ENDPOINT]
     if args.command == "learner":

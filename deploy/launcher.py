@@ -107,6 +107,19 @@ def wait_listening(endpoint: str, child: Child, timeout: float = 30.0) -> None:
     raise RuntimeError(f"router did not listen on {endpoint} within {timeout:.0f}s")
 
 
+def prepare_run_dir(cfg: Config, run_id: str, run_dir: Path, overwrite: bool) -> None:
+    """A fresh run directory with ``config.json`` and ``launch.json``; an earlier run's is refused unless
+    ``overwrite``."""
+    if run_dir.exists() and any(run_dir.iterdir()):
+        if not overwrite:
+            raise RunDirInUse(f"{run_dir} holds an earlier run (expert recordings, logs, checkpoints); pick "
+                              "another --run-dir, pass --resume to continue it, or --overwrite to delete it first")
+        shutil.rmtree(run_dir)
+    (run_dir / "logs").mkdir(parents=True)
+    save_config(cfg, run_dir / "config.json")
+    write_launch(run_dir, run_id, [])
+
+
 class Launcher:
     def __init__(self, cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = True,
                  overwrite: bool = False, resume: bool = False) -> None:
@@ -120,16 +133,8 @@ class Launcher:
         self.config_path = run_dir / "config.json"
         self.journal_dir = run_dir / "journal"
         self.parts: list[dict] = read_launch(run_dir)["parts"] if resume else []
-        if resume:
-            return
-        if run_dir.exists() and any(run_dir.iterdir()):
-            if not overwrite:
-                raise RunDirInUse(f"{run_dir} holds an earlier run (expert recordings, logs, checkpoints); pick "
-                                  "another --run-dir, pass --resume to continue it, or --overwrite to delete it first")
-            shutil.rmtree(run_dir)
-        (run_dir / "logs").mkdir(parents=True)
-        save_config(cfg, self.config_path)
-        write_launch(run_dir, run_id, [])
+        if not resume:
+            prepare_run_dir(cfg, run_id, run_dir, overwrite)
 
     def _argv(self, role: str, *extra: str) -> list[str]:
         return [sys.executable, "-m", "deploy.cli", role, "--config", str(self.config_path),

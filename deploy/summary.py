@@ -62,7 +62,7 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "preloaded_expert_rows": stats.get("preloaded_expert_rows", 0),
         "guidance": stats.get("guidance"),
         "solve_threshold": stats.get("solve_threshold"),
-        "transitions": stats.get("transitions", {"sent": 0, "stored": 0, "lost": 0, "duplicated": 0}),
+        "transitions": stats.get("transitions", {"sent": 0, "stored": 0, "lost": 0, "duplicated": None}),
         "actor_env_steps": stats.get("actor_env_steps", 0),
         "logical_actors": len(stats.get("actors", {})),
         "actor_processes": cfg.run.actors,
@@ -121,7 +121,8 @@ def format_table(summary: dict) -> str:
         ("episodes", f"{summary['episodes']:,}  " + " / ".join(f"{k} {v}" for k, v in o.items())),
         ("steps by source", ", ".join(f"{k} {v:,}" for k, v in summary["steps_by_source"].items()) or "-"),
         *operator_rows(summary),
-        ("transitions", f"sent {t['sent']:,}  stored {t['stored']:,}  lost {t['lost']}  duplicated {t['duplicated']}"),
+        ("transitions", f"sent {t['sent']:,}  stored {t['stored']:,}  lost {t['lost']}  duplicated "
+                        + ("not measured (counted at the run's end)" if t["duplicated"] is None else str(t["duplicated"]))),
         ("faults", f"restarts {summary['restarts']}  aborted episodes {summary['aborted']}  "
                    f"redone updates {summary['redone_updates']:,}  parts {len(summary['parts'])}"),
         ("learner updates", f"{summary['learner_updates']:,}  (weight version {summary['weight_version']})"),

@@ -32,7 +32,8 @@ class ExpertService:
         self.interventions = 0
         self.protocol_errors = 0
         self._lock = threading.Lock()
-        self.control = Inbox(Control, lambda msg: msg.command == "shutdown" and self.stop.set())
+        self.shutdown = threading.Event()
+        self.control = Inbox(Control, lambda msg: msg.command == "shutdown" and self.shutdown.set())
         self.handles = [bus.serve(keys.expert_act, self._answer), bus.subscribe(keys.control, self.control.on),
                         bus.announce(keys.alive("expert", expert_id))]
         self.next_metrics = bus.clock.now()
@@ -60,7 +61,8 @@ class ExpertService:
                 **self.backend.metrics()}
 
     def step(self) -> float | None:
-        if self.stop.is_set():
+        """Metrics when due; None once the run is shut down or ``stop`` (a signal) is set."""
+        if self.stop.is_set() or self.shutdown.is_set():
             return None
         now = self.bus.clock.now()
         if now >= self.next_metrics:

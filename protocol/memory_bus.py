@@ -126,8 +126,8 @@ class MemoryBus:
 class MemoryNetwork:
     """Every endpoint of one simulated job, and what travels between them."""
 
-    def __init__(self, clock: VirtualClock, seed: int = 0, faults: NetworkFaults = NetworkFaults()) -> None:
-        self.clock, self.faults = clock, faults
+    def __init__(self, clock: VirtualClock, seed: int = 0, faults: NetworkFaults | None = None) -> None:
+        self.clock, self.faults = clock, faults or NetworkFaults()
         self.rng = np.random.default_rng(seed)
         self.endpoints: list[MemoryBus] = []
         self.events: list[tuple[float, int, Callable[[], None]]] = []
@@ -142,7 +142,7 @@ class MemoryNetwork:
     def schedule(self, at: float, action: Callable[[], None]) -> None:
         heapq.heappush(self.events, (at, next(self.order), action))
 
-    def _deliver(self, bus: MemoryBus, sub: _Entity, key: str, payload: bytes) -> None:
+    def _deliver(self, bus: MemoryBus, sub: _Entity, key: str, payload) -> Callable[[], None]:
         def arrive() -> None:
             if sub in bus.entities:
                 bus.woken = True

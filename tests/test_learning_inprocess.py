@@ -1,17 +1,23 @@
-"""Learning through the cores alone (no bus, one process): the greedy agent clearly beats random play."""
+"""Learning in one process through the processes' own code: the whole job on the in-memory bus (lanes,
+outbox, acks, credits, rate limiter, evaluator, expert service, learner, run log); the greedy agent clearly
+beats random play."""
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 
 from actors.evaluator import play_greedy
 from actors.policy import NumpyQNetwork
-from deploy.inprocess import InProcessRun
+from deploy.simulate import MemoryRun
+from learner.core import LearnerCore
 from protocol.config import load_config
+from protocol.envs import make_env, outcome_rule
 
 
-def random_returns(run: InProcessRun, episodes: int, seed: int) -> np.ndarray:
-    env = run.env
+def random_returns(env_id: str, episodes: int, seed: int) -> np.ndarray:
+    env = make_env(env_id)
     env.action_space.seed(seed)
     out = np.zeros(episodes)
     for i in range(episodes):
@@ -24,29 +30,30 @@ def random_returns(run: InProcessRun, episodes: int, seed: int) -> np.ndarray:
     return out
 
 
-def test_udwer_cores_learn_lunar_lander_in_process():
-    """6,000 env steps with the heuristic expert: the best of three greedy snapshots (10 episodes each,
-    a snapshot of DQN swings a lot) is 100 above random play, and the expert's rows reached the replay."""
-    cfg = load_config(None, ["network.hidden=[64, 64]", "run.seed=0"])
-    run = InProcessRun(cfg)
-    snapshots = []
-    for _ in range(3):
-        run.run(2000)
-        snapshots.append(run.greedy_returns(10).mean())
-    baseline = random_returns(run, 10, seed=12345).mean()
+def test_udwer_learns_lunar_lander_in_one_process_on_the_memory_bus(tmp_path):
+    """6,000 env steps with the heuristic expert: the best of three greedy evaluations by the evaluator
+    (10 episodes each, a snapshot of DQN swings a lot) is 100 above random play, nothing is lost or
+    duplicated, and the expert's rows reached the replay."""
+    cfg = load_config(None, ["network.hidden=[64, 64]", "run.seed=0", "run.steps=6000", "run.stop_when_solved=false",
+                             "eval.every_steps=2000", "eval.episodes=10", "eval.screen_episodes=0"])
+    summary = MemoryRun(cfg, "learn", tmp_path / "run").run()
+    assert summary["status"] == "ok" and summary["bus"] == "memory"
+    evals = [json.loads(line) for line in (tmp_path / "run" / "evals.jsonl").read_text().splitlines()]
+    assert [e["env_steps"] for e in evals if not e["final"]] == [2000, 4000, 6000]
+    baseline = random_returns(cfg.run.env_id, 10, seed=12345).mean()
     assert baseline < -100
-    assert max(snapshots) > baseline + 100, (snapshots, baseline)
-    core = run.learner
-    assert core.replay.inserted == 6000 and core.ddqn.updates > 4000
-    assert 0 < core.steps_by_source["heuristic"] == int(core.replay.expert[: core.replay.size].sum())
-    assert run.actor.expert_steps == core.expert_steps
-    assert all(e.outcome in ("success", "failure", "timeout") for e in run.episodes)
+    assert max(e["mean_return"] for e in evals) > baseline + 100, (evals, baseline)
+    t = summary["transitions"]
+    assert t["sent"] == t["stored"] == summary["env_steps"] == 6000 and t["lost"] == t["duplicated"] == 0
+    assert summary["learner_updates"] > 4000
+    assert 0 < summary["steps_by_source"]["heuristic"] == summary["expert_steps"] == summary["expert"]["answers"]
+    assert summary["episodes"] == summary["episode_summaries"]["finished"] > 0
 
 
 def test_play_greedy_counts_outcomes_by_the_env_rule():
     cfg = load_config(None, ["network.hidden=[8]", 'run.env_id="CartPole-v1"', 'run.algo="ddqn"'])
-    run = InProcessRun(cfg)
-    w = run.learner.weights()
-    returns, counts = play_greedy(run.env, NumpyQNetwork(w.params, w.dropout), 5, 0, run.actor.outcome)
+    w = LearnerCore(cfg, 4, 2).weights()
+    returns, counts = play_greedy(make_env(cfg.run.env_id), NumpyQNetwork(w.params, w.dropout), 5, 0,
+                                  outcome_rule(cfg.run.env_id))
     assert counts["success"] + counts["failure"] == 5 and counts["timeout"] == counts["terminated"] == 0
     assert counts["success"] == int((returns >= 500).sum())

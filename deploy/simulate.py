@@ -1,0 +1,160 @@
+"""``udwer run --bus memory``: the whole job in one process, on the in-memory bus and a virtual clock.
+
+The roles are the processes' own objects (``Learner``, ``ExpertService``, ``EvaluationActor``,
+``TrainingActor`` with its lanes, outbox, journal, acks and credits), built on endpoints of one
+:class:`~protocol.memory_bus.MemoryNetwork` and stepped by a :class:`~protocol.memory_bus.Simulation`
+in the launcher's start order. No decision depends on wall time, and torch and numpy each run on one
+thread, so the same config and seed give the same run, bit for bit: ``evals.jsonl``, ``episodes.jsonl``
+and the final weights. The run directory holds what a Zenoh run's does (``summary.json`` with
+``"bus": "memory"``), except per-role logs: every role logs to this process's log.
+
+A person cannot be simulated: ``expert.backend = "human"`` is refused here. With ``network`` faults and a
+list of :class:`~protocol.memory_bus.Fault` the same job runs on a network that loses, delays and
+duplicates messages, and with roles killed and restarted at chosen points (``tests/test_simulated_faults.py``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+
+import torch
+
+from actors.evaluator import EvaluationActor
+from actors.policy import one_blas_thread
+from actors.runner import TrainingActor
+from deploy.launcher import RunDirInUse, prepare_run_dir
+from deploy.summary import build_summary, format_table
+from deploy.supervise import part_record, write_launch
+from expert_service.main import program_expert
+from learner.service import Learner
+from protocol.bus import Inbox
+from protocol.config import Config, ConfigError
+from protocol.keys import Keys
+from protocol.memory_bus import Fault, MemoryBus, MemoryNetwork, NetworkFaults, Simulation, Slot, VirtualClock
+from protocol.messages import Metrics
+from protocol.transport import stop_on_signals
+
+log = logging.getLogger(__name__)
+
+NO_FAULTS = NetworkFaults()
+
+MAX_VIRTUAL_S = 7 * 24 * 3600.0
+"""A run that has not ended after a simulated week is stuck (every role waiting on another)."""
+
+
+def check_simulable(cfg: Config) -> None:
+    """Raise :class:`ConfigError` for what the in-memory bus cannot run."""
+    if cfg.method.uses_expert and cfg.expert.backend == "human":
+        raise ConfigError("--bus memory: expert.backend = \"human\" needs a person at the operator page, who is "
+                          "neither simulated nor repeatable; run it on the Zenoh bus (the default), or pick "
+                          "--expert heuristic or noisy")
+
+
+def repeatable(cfg: Config) -> Config:
+    """``cfg`` with the learner on one torch thread (an automatic choice follows the machine's load, and a
+    different thread count can change the last bits of a sum)."""
+    if cfg.learner.threads:
+        return cfg
+    return dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, threads=1))
+
+
+@dataclasses.dataclass
+class SimulatedRole:
+    """A role's entry in ``processes.json`` and the summary: no pid, restarts as the faults made them."""
+
+    slot: Slot
+    role: str
+    ident: str
+
+    def record(self) -> dict:
+        return {"role": self.role, "id": self.ident, "pid": None, "exit_code": 0 if self.slot.done else None,
+                "restarts": self.slot.restarts, "crashes": [], "stopped_by": None, "log": None}
+
+
+class MemoryRun:
+    """One job on the in-memory bus; :meth:`run` returns its summary."""
+
+    def __init__(self, cfg: Config, run_id: str, run_dir: Path, overwrite: bool = False,
+                 network: NetworkFaults = NO_FAULTS, faults: list[Fault] = (), stop: threading.Event | None = None,
+                 network_seed: int | None = None) -> None:
+        check_simulable(cfg)
+        self.cfg, self.run_id, self.run_dir = repeatable(cfg), run_id, run_dir
+        self.keys = Keys(run_id)
+        self.stop = stop or threading.Event()
+        prepare_run_dir(self.cfg, run_id, run_dir, overwrite)
+        self.clock = VirtualClock()
+        seed = cfg.run.seed if network_seed is None else network_seed
+        self.network = MemoryNetwork(self.clock, seed, network)
+        self.sim = Simulation(self.network, list(faults))
+        self.roles: list[SimulatedRole] = []
+        self.latest_metrics: dict[tuple[str, str], dict[str, float]] = {}
+
+    def _add(self, role: str, ident: str, start) -> Slot:
+        slot = self.sim.add(f"{role}-{ident}", start)
+        self.roles.append(SimulatedRole(slot, role, ident))
+        return slot
+
+    @property
+    def learner(self) -> Learner | None:
+        """The learner's current incarnation (None while a fault has it down)."""
+        return self.sim.slot("learner-0").role
+
+    def run(self) -> dict:
+        cfg, keys, run_dir, stop = self.cfg, self.keys, self.run_dir, self.stop
+        journal = run_dir / "journal"
+        start, cpu = time.time(), time.process_time()
+        threads = torch.get_num_threads()
+        observer = self.network_observer()
+        try:
+            with one_blas_thread():
+                self._add("learner", "0", lambda bus: Learner(cfg, bus, keys, run_dir, stop))
+                if cfg.method.uses_expert:
+                    self._add("expert", "0", lambda bus: program_expert(cfg, bus, keys, "0", run_dir, stop))
+                self._add("evaluator", "eval", lambda bus: EvaluationActor(cfg, bus, keys, stop, journal))
+                for i in range(cfg.run.actors):
+                    self._add("actor", str(i), lambda bus, i=i: TrainingActor(cfg, bus, keys, i, stop, journal))
+                ended = self.sim.run(lambda: all(s.done for s in self.sim.slots), MAX_VIRTUAL_S)
+        finally:
+            self.sim.close()
+            observer.close()
+            torch.set_num_threads(threads)
+        interrupted = stop.is_set()
+        failure = None if ended or interrupted else f"the simulated run was stuck at {self.clock.now():.0f} s virtual"
+        status = "interrupted" if interrupted else "failed" if failure else "ended"
+        parts = [part_record(start, status, [r.record() for r in self.roles])]
+        write_launch(run_dir, self.run_id, parts)
+        (run_dir / "processes.json").write_text(json.dumps([r.record() for r in self.roles], indent=2))
+        summary = build_summary(run_dir, cfg, self.roles, self.latest_metrics, 0, time.time() - start, failure,
+                                interrupted, parts)
+        summary["bus"] = "memory"
+        summary["cpu_seconds"] = round(time.process_time() - cpu, 1)
+        summary["virtual_seconds"] = round(self.clock.now(), 1)
+        summary["network"] = {"dropped": self.network.dropped, "duplicated": self.network.duplicated}
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        return summary
+
+    def network_observer(self) -> MemoryBus:
+        """An endpoint of the launcher's own: the roles' latest metrics, for the summary."""
+        bus = MemoryBus(self.network, "launcher")
+        inbox = Inbox(Metrics, lambda msg: self.latest_metrics.__setitem__((msg.role, msg.id), msg.values))
+        bus.subscribe(self.keys.metrics_all, inbox.on)
+        return bus
+
+
+def run(cfg: Config, run_id: str, run_dir: Path, overwrite: bool = False) -> int:
+    """``udwer run --bus memory``; the exit code of ``udwer run`` (0 done, 1 failed, 2 refused, 130 interrupted)."""
+    try:
+        job = MemoryRun(cfg, run_id, run_dir, overwrite, stop=stop_on_signals())
+    except RunDirInUse as exc:
+        log.error("%s", exc)
+        return 2
+    summary = job.run()
+    print(format_table(summary))
+    if summary["status"] == "interrupted":
+        return 130
+    return 0 if summary["status"] == "ok" else 1

@@ -1,0 +1,136 @@
+"""The in-memory bus and its simulation: delivery, liveliness and faults as the roles rely on them, and a
+whole job that repeats bit for bit."""
+
+from __future__ import annotations
+
+import hashlib
+
+import pytest
+
+from deploy.simulate import MemoryRun, check_simulable
+from protocol.bus import Refused, key_matches
+from protocol.config import ConfigError, load_config
+from protocol.memory_bus import MemoryBus, MemoryNetwork, NetworkFaults, VirtualClock
+
+
+def network(faults: NetworkFaults | None = None, seed: int = 0) -> tuple[MemoryNetwork, MemoryBus, MemoryBus]:
+    net = MemoryNetwork(VirtualClock(), seed, faults)
+    return net, MemoryBus(net, "a"), MemoryBus(net, "b")
+
+
+def test_key_expressions_match_as_zenoh_s_do():
+    assert key_matches("udwer/r/actor/*/transitions", "udwer/r/actor/3/transitions")
+    assert not key_matches("udwer/r/actor/*/transitions", "udwer/r/actor/3/episodes")
+    assert key_matches("udwer/r/metrics/**", "udwer/r/metrics/actor/0")
+    assert key_matches("udwer/r/metrics/**", "udwer/r/metrics")
+    assert not key_matches("udwer/r/weights", "udwer/r/weights/latest")
+
+
+def test_puts_arrive_in_order_once_delivered_and_wake_the_receiver():
+    net, a, b = network()
+    got = []
+    b.subscribe("k/*", lambda key, payload: got.append((key, payload)))
+    a.put("k/1", b"x")
+    a.put("k/2", b"y")
+    a.put("other", b"z")
+    assert got == [] and not b.woken
+    net.deliver_due()
+    assert got == [("k/1", b"x"), ("k/2", b"y")] and b.woken
+
+
+def test_a_query_is_answered_by_every_reachable_queryable_and_a_refusal_costs_the_timeout():
+    net, a, b = network()
+
+    def answer(key: str, payload: bytes) -> bytes:
+        if payload == b"bad":
+            raise Refused("protocol error")
+        return payload.upper()
+
+    b.serve("q", answer)
+    assert a.query("q", b"hi", timeout=2.0) == [b"HI"] and net.clock.now() == 0.0
+    assert a.query("q", b"bad", timeout=2.0) == [] and net.clock.now() == 2.0
+    net.set_router(up=False)
+    assert a.query("q", b"hi", timeout=2.0) == [] and net.clock.now() == 4.0
+
+
+def test_liveliness_is_seen_by_watchers_and_vanishes_in_an_outage_and_with_its_endpoint():
+    net, a, b = network()
+    events = []
+    b.watch("alive/*", lambda key, alive: events.append((key, alive)))
+    token = a.announce("alive/x")
+    net.deliver_due()
+    assert b.alive("alive/*") == 1 and events == [("alive/x", True)]
+    net.set_router(up=False)
+    net.deliver_due()
+    assert b.alive("alive/*") == 0 and events[-1] == ("alive/x", False)
+    net.set_router(up=True)
+    net.deliver_due()
+    assert events[-1] == ("alive/x", True)
+    token.close()
+    net.deliver_due()
+    assert events[-1] == ("alive/x", False)
+    a.announce("alive/y")
+    a.close()
+    net.deliver_due()
+    assert b.alive("alive/*") == 0 and events[-2:] == [("alive/y", True), ("alive/y", False)]
+
+
+def test_a_cut_off_endpoint_neither_sends_nor_receives():
+    net, a, b = network()
+    got = []
+    b.subscribe("k", lambda key, payload: got.append(payload))
+    net.set_cut_off("a", cut=True)
+    a.put("k", b"lost")
+    net.set_cut_off("a", cut=False)
+    a.put("k", b"kept")
+    net.deliver_due()
+    assert got == [b"kept"]
+
+
+def delivered(seed: int) -> list[tuple[float, bytes]]:
+    net, a, b = network(NetworkFaults(delay_s=0.5, drop=0.2, duplicate=0.2), seed)
+    got = []
+    b.subscribe("k", lambda key, payload: got.append((net.clock.now(), payload)))
+    for i in range(200):
+        a.put("k", str(i).encode())
+    while net.events:
+        net.clock.advance_to(net.next_event)
+        net.deliver_due()
+    return got
+
+
+def test_a_faulty_network_delays_drops_duplicates_and_reorders_the_same_way_for_one_seed():
+    got = delivered(seed=7)
+    payloads = [p for _, p in got]
+    assert len(set(payloads)) < 200 < len(payloads) + len(set(payloads))
+    assert len(payloads) > len(set(payloads))
+    assert payloads != sorted(payloads, key=int)
+    assert all(t1 <= t2 for (t1, _), (t2, _) in zip(got, got[1:]))
+    assert delivered(seed=7) == got and delivered(seed=8) != got
+
+
+def test_a_person_as_the_expert_is_refused_on_the_memory_bus():
+    with pytest.raises(ConfigError, match="human"):
+        check_simulable(load_config(None, ['expert.backend="human"']))
+
+
+SHORT = ["network.hidden=[32, 32]", "run.steps=1500", "learner.learning_starts=300", "run.stop_when_solved=false",
+         "eval.every_steps=500", "eval.episodes=3", "eval.screen_episodes=0"]
+
+
+def digests(run_dir) -> dict[str, str]:
+    files = ("evals.jsonl", "episodes.jsonl", "checkpoints/final.ckpt")
+    return {name: hashlib.sha256((run_dir / name).read_bytes()).hexdigest() for name in files}
+
+
+def test_one_config_and_seed_give_the_same_run_bit_for_bit(tmp_path):
+    """Two runs of seed 0 (the processes' code on the in-memory bus): the same evaluations, episodes and
+    final weights, byte for byte; seed 1 differs."""
+    runs = {}
+    for name, seed in (("first", 0), ("second", 0), ("other", 1)):
+        cfg = load_config(None, [*SHORT, f"run.seed={seed}"])
+        summary = MemoryRun(cfg, name, tmp_path / name).run()
+        assert summary["status"] == "ok" and summary["transitions"]["stored"] == 1500
+        runs[name] = digests(tmp_path / name)
+    assert runs["first"] == runs["second"]
+    assert all(runs["other"][k] != runs["first"][k] for k in runs["first"])
