@@ -43,15 +43,14 @@ from expert_service.backends import HeuristicExpert
 from expert_service.service import ExpertService
 from learner.ddqn import DDQN, ReferenceDDQN
 from learner.replay import ReplayBuffer
-from learner.sampling import ExpertShareSampler
 from learner.threads import usable_cores
-from learner.weighting import UdwerWeighting
 from protocol.bus import Inbox
 from protocol.codec import decode, encode
 from protocol.config import Config, load_config
 from protocol.envs import facts, make_env
 from protocol.keys import Keys
 from protocol.messages import Credits, InterventionRequest, PolicyWeights, TransitionChunk
+from protocol.methods import without_expert
 from protocol.records import read_json_lines
 from protocol.transport import ZenohBus, session_config, wait_alive
 
@@ -97,9 +96,9 @@ def percentiles_ms(seconds: list[float]) -> dict[str, float]:
 # --- learner ------------------------------------------------------------------------------------
 
 def full_replay(size: int, rng: np.random.Generator) -> ReplayBuffer:
-    """A buffer of ``size`` LunarLander-shaped rows, ``EXPERT_ROWS``/1M of them the expert's, with
-    the ``udwer`` weighting and sampler."""
-    replay = ReplayBuffer(size, OBS_DIM, UdwerWeighting(0.5, 2.0, 0.3), ExpertShareSampler(size, 0.3))
+    """A buffer of ``size`` LunarLander-shaped rows, ``EXPERT_ROWS``/1M of them the expert's, with the
+    default method's weighting and sampler at their default knobs."""
+    replay = ReplayBuffer.for_run(load_config(overrides=[f"learner.buffer_size={size}"]), OBS_DIM)
     rows = min(size, 50_000)
     for seq in range(size // rows):
         replay.add(transition_chunk(rows, seq, rng))
@@ -387,7 +386,7 @@ def actor_steps_per_s(env_id: str, steps: int, envs: int) -> float:
     pass of M MC-dropout rows per lane (``step_ready``), each lane's ``ActorCore`` (b, ε, n-step rows),
     its outbox's chunking and encoding, and a Zenoh put per chunk, with BLAS on one thread as in an
     actor process; env steps of all lanes per second."""
-    cfg = load_config(None, [f'run.env_id="{env_id}"', 'run.algo="ddqn"', f"actor.envs={envs}",
+    cfg = load_config(None, [f'run.env_id="{env_id}"', f'run.algo="{without_expert()[0]}"', f"actor.envs={envs}",
                              f"run.steps={100 * steps * envs}"])
     probe = make_env(env_id)
     obs_dim, n_actions, _ = facts(probe)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import torch
 
+from learner.board import RunBoard
 from learner.core import LearnerCore
 from learner.durable import DurableStore, learner_state, recover, write_checkpoint
 from learner.guidance_data import GuidanceWriter, read_guidance
@@ -61,7 +62,8 @@ class Learner:
         run_dir.mkdir(parents=True, exist_ok=True)
         self.durable = DurableStore(run_dir / "checkpoints", cfg.learner.log_sync)
         recovered, self.redone_updates, self.recovery_problems = recover(self.core, self.durable)
-        self.books = RunLog(cfg, run_dir, self.core.ledgers, self.clock)
+        self.board = RunBoard(run_dir / "tb")
+        self.books = RunLog(cfg, run_dir, self.core.ledgers, self.clock, self.board)
         self.roster = Roster(self.core.ledgers, cfg.transport.departure_grace_s)
         if recovered:
             self.roster.all_departed(self.clock.now())
@@ -71,8 +73,8 @@ class Learner:
         self.inboxes = [Inbox(TransitionChunk, self.inbox.offer, lambda m: keys.transitions(m.actor_id), raw=True),
                         Inbox(EpisodeSummary, self.inbox.put, lambda m: keys.episodes(m.actor_id)),
                         Inbox(ActorStatus, self.inbox.put, lambda m: keys.actor_status(m.actor_id)),
-                        Inbox(EvalResult, self.inbox.put)]
-        keyed = (keys.transitions("*"), keys.episodes("*"), keys.actor_status("*"), keys.eval_results)
+                        Inbox(EvalResult, self.inbox.put), Inbox(Metrics, self.board.role_metrics)]
+        keyed = (keys.transitions("*"), keys.episodes("*"), keys.actor_status("*"), keys.eval_results, keys.metrics_all)
         self.handles = [bus.subscribe(key, inbox.on) for key, inbox in zip(keyed, self.inboxes)]
         self.handles += [bus.watch(keys.alive_all("actor"), self.inbox.presence),
                          bus.watch(keys.alive("evaluator", "eval"), self.inbox.presence),
@@ -94,6 +96,7 @@ class Learner:
                 return
             if stored:
                 self.durable.log_chunk(msg.payload)
+                self.board.chunk(msg.chunk, self.core.replay.inserted)
                 if self.guidance is not None:
                     self.guidance.add(msg.chunk)
         elif isinstance(msg, EpisodeSummary):
@@ -221,10 +224,12 @@ class Learner:
         values = {"env_steps": inserted, "episodes": progress.episodes, "expert_steps": core.expert_steps,
                   "expert_share": core.expert_steps / max(inserted, 1), "recent_return": progress.recent_return,
                   "updates": core.ddqn.updates, **(rates or Window.IDLE), "weight_version": core.version,
-                  "replay_expert_fraction": core.replay.expert_fraction, "protocol_errors": self.protocol_errors,
+                  "replay_expert_fraction": core.replay.expert_fraction,
+                  "replay_fill": core.replay.size / core.replay.capacity, "protocol_errors": self.protocol_errors,
                   "policy_lag": core.policy_lag,
                   "last_eval": progress.evals[-1]["mean_return"] if progress.evals else 0.0, **core.last_stats}
         self.metrics_log.write({"wall_time": self.clock.wall(), **values})
+        self.board.learner(values)
         self.bus.put(self.keys.metrics("learner", 0), encode(Metrics(role="learner", id="0", values=values)))
 
     @property
@@ -241,6 +246,6 @@ class Learner:
     def close(self) -> None:
         for handle in reversed(self.handles):
             handle.close()
-        for log_file in (self.books, self.metrics_log, *([self.guidance] if self.guidance else [])):
+        for log_file in (self.books, self.metrics_log, self.board, *([self.guidance] if self.guidance else [])):
             log_file.close()
         self.durable.close()

@@ -9,11 +9,12 @@ import json
 import numpy as np
 
 from actors.evaluator import play_greedy
+from actors.outcomes import outcome_rule
 from actors.policy import NumpyQNetwork
 from deploy.simulate import MemoryRun
 from learner.core import LearnerCore
 from protocol.config import load_config
-from protocol.envs import make_env, outcome_rule
+from protocol.envs import make_env
 
 
 def random_returns(env_id: str, episodes: int, seed: int) -> np.ndarray:
