@@ -9,6 +9,7 @@ the sampler (a prioritised one takes new priorities from it); :meth:`weights` ex
 from __future__ import annotations
 
 import copy
+import logging
 from collections import Counter
 
 import numpy as np
@@ -16,11 +17,15 @@ import torch
 
 from learner.accounting import ActorLedger
 from learner.ddqn import DDQN
+from learner.guidance_data import read_guidance
 from learner.rate_limiter import RateLimiter
 from learner.replay import AGENT, ReplayBuffer
 from learner.state import load_object_state, object_state
 from protocol.config import Config
+from protocol.envs import env_facts
 from protocol.messages import SOURCES, Credits, PolicyWeights, TransitionChunk
+
+log = logging.getLogger(__name__)
 
 
 class LearnerCore:
@@ -71,6 +76,17 @@ class LearnerCore:
             self.steps_by_source[SOURCES[code]] += int(count)
         self.policy_lag = float(np.mean(self.version - chunk.policy_version))
         return True
+
+    @classmethod
+    def for_run(cls, cfg: Config) -> LearnerCore:
+        """The core of a run of ``cfg``'s env, with the expert rows of its guidance datasets preloaded."""
+        env = env_facts(cfg.run.env_id)
+        core = cls(cfg, env.obs_dim, env.n_actions)
+        for chunk in read_guidance(cfg.run.guidance):
+            core.preload(chunk)
+        if cfg.run.guidance:
+            log.info("preloaded %d expert rows from %s", core.preloaded_expert_rows, ", ".join(cfg.run.guidance))
+        return core
 
     def preload(self, chunk: TransitionChunk) -> None:
         """Store the expert rows of an earlier run (a guidance dataset) before any actor's; they count

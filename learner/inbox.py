@@ -10,12 +10,12 @@ from __future__ import annotations
 import dataclasses
 import queue
 import threading
-import time
 from collections.abc import Callable
 from typing import NamedTuple
 
-from protocol.bus import Clock
-from protocol.messages import TransitionChunk
+from protocol.bus import Bus, Inbox
+from protocol.keys import Keys
+from protocol.messages import ActorStatus, EpisodeSummary, EvalResult, Metrics, TransitionChunk
 
 
 class Arrival(NamedTuple):
@@ -35,10 +35,26 @@ class Presence:
 
 
 class LearnerInbox:
-    def __init__(self, chunk_slots: int) -> None:
+    """The learner's subscriptions (each actor's chunks, episodes and status on its own keys, the
+    evaluations, the actors' and the evaluator's liveliness) and what they delivered, in arrival order.
+    ``role_metrics`` gets every role's metrics as they come (the TensorBoard board)."""
+
+    def __init__(self, bus: Bus, keys: Keys, chunk_slots: int, role_metrics: Callable[[Metrics], None]) -> None:
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self.slots = threading.BoundedSemaphore(chunk_slots)
         self.dropped_chunks = 0
+        self.inboxes = [Inbox(TransitionChunk, self.offer, lambda m: keys.transitions(m.actor_id), raw=True),
+                        Inbox(EpisodeSummary, self.put, lambda m: keys.episodes(m.actor_id)),
+                        Inbox(ActorStatus, self.put, lambda m: keys.actor_status(m.actor_id)),
+                        Inbox(EvalResult, self.put), Inbox(Metrics, role_metrics)]
+        keyed = (keys.transitions("*"), keys.episodes("*"), keys.actor_status("*"), keys.eval_results, keys.metrics_all)
+        self.handles = [bus.subscribe(key, inbox.on) for key, inbox in zip(keyed, self.inboxes)]
+        self.handles += [bus.watch(keys.alive_all("actor"), self.presence),
+                         bus.watch(keys.alive("evaluator", "eval"), self.presence)]
+
+    @property
+    def protocol_errors(self) -> int:
+        return sum(i.errors for i in self.inboxes)
 
     def offer(self, chunk: TransitionChunk, payload: bytes) -> None:
         if not self.slots.acquire(blocking=False):
@@ -68,20 +84,6 @@ class LearnerInbox:
                 self.slots.release()
             handle(msg)
 
-
-class Window:
-    """One metrics interval of the learner: its updates, its time in updates, the process's CPU time."""
-
-    IDLE = {"updates_per_s": 0.0, "train_share": 0.0, "cpu_share": 0.0}
-
-    def __init__(self, clock: Clock, updates: int) -> None:
-        self.clock, self.updates, self.training = clock, updates, 0.0
-        self.start, self.cpu = clock.now(), time.process_time()
-
-    def close(self, updates: int) -> dict[str, float]:
-        """``updates_per_s``; ``train_share``: the share of the interval spent in updates (the rest waits for
-        data, moves messages, syncs); ``cpu_share``: CPU time the process got per second of it (below
-        ``train_share`` when the machine's other processes take the learner's core)."""
-        span = max(self.clock.now() - self.start, 1e-6)
-        return {"updates_per_s": (updates - self.updates) / span, "train_share": self.training / span,
-                "cpu_share": (time.process_time() - self.cpu) / span}
+    def close(self) -> None:
+        for handle in reversed(self.handles):
+            handle.close()

@@ -16,6 +16,7 @@ from collections.abc import Iterable
 
 from protocol.config import TransportSection
 from protocol.messages import ActorStatus
+from protocol.resend import Resender
 
 
 class Roster:
@@ -71,9 +72,11 @@ class Roster:
 
 
 class Ending:
-    """The wait for the final evaluation once the actors are done; :meth:`over` says why it ended."""
+    """The wait for the final evaluation once the actors are done, the final weights (``final``, sent once
+    already) resent meanwhile; :meth:`over` says why it ended."""
 
-    def __init__(self, t: TransportSection, now: float, evaluator_alive: bool) -> None:
+    def __init__(self, t: TransportSection, now: float, evaluator_alive: bool, final: Resender) -> None:
+        self.final = final
         self.deadline = now + t.final_eval_timeout_s
         self.grace_s = t.departure_grace_s
         self.last_seen = now
@@ -89,16 +92,19 @@ class Ending:
         if self.evaluator_alive:
             self.last_seen = now
         if final_logged:
+            self.final.ack(1)
             return "final evaluation logged"
         if now >= self.deadline:
             return "no final evaluation within transport.final_eval_timeout_s"
         if now - self.last_seen > self.grace_s:
             return "no evaluator"
+        self.final.resend_due()
         return None
 
     def pause(self, now: float) -> float:
-        """Until the next reason to look again, if nothing arrives."""
-        return max(0.0, min(self.deadline, self.last_seen + self.grace_s) - now) + 1e-3
+        """Until the next reason to look again (a resend, a deadline), if nothing arrives."""
+        due = max(0.0, min(self.deadline, self.last_seen + self.grace_s) - now) + 1e-3
+        return min(due, self.final.next_due() or due)
 
 
 def run_stats(core, roster: Roster, books: dict, durable, extra: dict, final: bool) -> dict:

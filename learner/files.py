@@ -1,0 +1,76 @@
+"""Everything the learner keeps in its run directory, behind one object: the durable store (checkpoints and
+the chunk log, :mod:`learner.durable`), the :class:`~learner.run_log.RunLog` (episodes, evaluations, the
+solving weights), ``metrics.jsonl``, the TensorBoard board, the guidance dataset and ``learner_stats.json``.
+Opening it on a run directory that holds a checkpoint or a log rebuilds the core's acknowledged state."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from learner.board import RunBoard
+from learner.durable import DurableStore, learner_state, recover, write_checkpoint
+from learner.guidance_data import GuidanceWriter
+from learner.run_log import RunLog
+from protocol.bus import Clock
+from protocol.config import Config
+from protocol.messages import PolicyWeights, TransitionChunk
+from protocol.records import JsonLines
+
+
+class RunFiles:
+    def __init__(self, cfg: Config, run_dir: Path, core, clock: Clock) -> None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.run_dir, self.clock = run_dir, clock
+        self.durable = DurableStore(run_dir / "checkpoints", cfg.learner.log_sync)
+        self.recovered, self.redone_updates, self.recovery_problems = recover(core, self.durable)
+        self.board = RunBoard(run_dir / "tb")
+        self.books = RunLog(cfg, run_dir, core.ledgers, clock, self.board)
+        self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
+        self.guidance = GuidanceWriter(run_dir / "guidance.msgpack") if cfg.method.uses_expert else None
+
+    def stored(self, chunk: TransitionChunk, payload: bytes, inserted: int) -> None:
+        """A chunk the core has just stored: into the log (acknowledged once synced), the board, the guidance."""
+        self.durable.log_chunk(payload)
+        self.board.chunk(chunk, inserted)
+        if self.guidance is not None:
+            self.guidance.add(chunk)
+
+    def published(self, msg: PolicyWeights) -> None:
+        self.durable.log_progress(msg.updates, msg.version)
+        self.books.remember(msg.version, msg.params)
+
+    def sync(self) -> None:
+        """Make the chunk log and ``episodes.jsonl`` durable (before the credits that acknowledge them), and
+        let the guidance dataset take the expert rows that now are."""
+        self.durable.sync()
+        self.books.sync()
+        if self.guidance is not None:
+            self.guidance.write_durable()
+
+    def metrics(self, values: dict[str, float]) -> None:
+        self.metrics_log.write({"wall_time": self.clock.wall(), **values})
+        self.board.learner(values)
+
+    def checkpoint(self, core, background: bool = False) -> None:
+        """A checkpoint of the whole core; ``background`` while training (the loop goes on meanwhile)."""
+        self.durable.sync()
+        self.durable.checkpoint(learner_state(core, self.redone_updates), background)
+
+    def final(self, core) -> None:
+        write_checkpoint(self.run_dir / "checkpoints" / "final.ckpt", core.ddqn.state_dict())
+        self.checkpoint(core)
+
+    def write_stats(self, stats: dict) -> None:
+        (self.run_dir / "learner_stats.json").write_text(json.dumps(stats, indent=2))
+
+    def figures(self) -> dict:
+        """The files' part of the run's stats (:func:`learner.roster.run_stats`'s ``extra``)."""
+        guidance = {"path": str(self.guidance.path), "rows": self.guidance.rows} if self.guidance else None
+        return {"guidance": guidance, "redone_updates": self.redone_updates,
+                "recovery_problems": self.recovery_problems}
+
+    def close(self) -> None:
+        for log_file in (self.books, self.metrics_log, self.board, *([self.guidance] if self.guidance else [])):
+            log_file.close()
+        self.durable.close()

@@ -1,0 +1,86 @@
+"""The learner's roster, the end of its run and its figures, without a bus."""
+
+from __future__ import annotations
+
+from learner.core import LearnerCore
+from learner.durable import DurableStore
+from learner.roster import Ending, Roster, run_stats
+from learner.run_log import RunLog
+from protocol.bus import WallClock
+from protocol.config import load_config
+from protocol.memory_bus import VirtualClock
+from protocol.messages import ActorStatus
+from protocol.resend import Resender
+
+
+def status(actor_id: int, steps: int, done: bool) -> ActorStatus:
+    return ActorStatus(actor_id=actor_id, env_steps=steps, episodes=3, chunks_sent=2, transitions_sent=steps,
+                       resent_chunks=1, expert_steps=5, handovers=2, expert_timeouts=0, weight_versions=4, aborted=1,
+                       done=done)
+
+
+def test_an_actor_is_done_when_it_says_so_or_after_the_grace_it_has_been_gone():
+    roster = Roster([0, 1], grace_s=15.0)
+    roster.on_status(status(0, 100, done=True))
+    roster.on_status(status(7, 100, done=True))
+    assert roster.done(0, 0.0) and not roster.done(1, 0.0) and 7 not in roster.status
+    roster.on_presence(1, alive=False, now=10.0)
+    assert not roster.done(1, 24.9) and roster.done(1, 25.0) and roster.finished(25.0)
+    roster.on_presence(1, alive=True, now=20.0)
+    assert not roster.done(1, 100.0) and roster.running(100.0) == [1]
+    roster.on_status(status(1, 50, done=True))
+    assert roster.finished(100.0) and roster.running(100.0) == [0, 1]
+
+
+def test_a_recovered_learner_counts_every_actor_as_gone_until_it_is_seen():
+    roster = Roster([0, 1], grace_s=15.0)
+    roster.all_departed(5.0)
+    roster.on_presence(0, alive=True, now=6.0)
+    assert roster.running(19.9) == [0, 1] and roster.running(20.0) == [0]
+
+
+def ending(alive: bool) -> tuple[Ending, list[bytes], VirtualClock]:
+    cfg = load_config(None, ["transport.final_eval_timeout_s=100", "transport.departure_grace_s=15"])
+    clock, sent = VirtualClock(), []
+    final = Resender(sent.append, 2.5, clock)
+    final.put(0, b"final weights")
+    return Ending(cfg.transport, clock.now(), alive, final), sent, clock
+
+
+def test_the_final_weights_are_resent_until_the_final_evaluation_is_logged():
+    end, sent, clock = ending(alive=True)
+    for t in (1.0, 2.5, 5.0):
+        clock.advance_to(t)
+        assert end.over(clock.now(), final_logged=False) is None
+    assert sent == [b"final weights"] * 3 and end.pause(clock.now()) <= 2.5
+    assert end.over(6.0, final_logged=True) == "final evaluation logged" and not end.final.pending
+
+
+def test_the_wait_ends_when_the_evaluator_is_gone_for_the_grace_or_at_the_deadline():
+    end, _, _ = ending(alive=True)
+    end.on_evaluator(False, 10.0)
+    assert end.over(25.0, final_logged=False) is None
+    assert end.over(25.1, final_logged=False) == "no evaluator"
+    end, _, _ = ending(alive=True)
+    assert end.over(99.9, final_logged=False) is None
+    assert end.over(100.0, final_logged=False).startswith("no final evaluation")
+
+
+def test_duplicated_is_counted_at_the_end_and_not_measured_before(tmp_path):
+    cfg = load_config(None, ["network.hidden=[8]"])
+    core = LearnerCore(cfg, 8, 4)
+    roster = Roster(core.ledgers, 15.0)
+    roster.on_status(status(0, 40, done=False))
+    durable = DurableStore(tmp_path / "checkpoints")
+    books = RunLog(cfg, tmp_path, core.ledgers, WallClock())
+    extra = {"guidance": None, "redone_updates": 0, "recovery_problems": [], "protocol_errors": 0,
+             "inbox_dropped_chunks": 0}
+    try:
+        early = run_stats(core, roster, books.stats(), durable, extra, final=False)
+        final = run_stats(core, roster, books.stats(), durable, extra, final=True)
+    finally:
+        books.close()
+        durable.close()
+    assert early["transitions"]["duplicated"] is None and final["transitions"]["duplicated"] == 0
+    assert early["transitions"]["lost"] == 40 and early["transitions"]["sent"] == 40
+    assert early["aborted"] == 1 and early["handovers"] == 2 and early["actors"]["0"]["weight_versions"] == 4
