@@ -1,12 +1,13 @@
 # Two entry points: `make run` (the default UDWER job) and `make test` (lint, Chromium for the browser tests,
 # then every test).
-# `make test-fast` runs the unit and in-process tests only (no `system` marker), in under a minute.
+# `make test-fast` runs the unit and in-process tests only (no `system` or `simulation` marker), in under a
+# minute; `make test-sim` the simulated fault scenarios on the in-memory bus.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 ARGS ?=
 
-.PHONY: setup run test test-fast lint browser clean
+.PHONY: setup run test test-fast test-sim lint browser clean
 
 $(BIN)/udwer: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -30,7 +31,10 @@ test: lint browser
 	$(BIN)/python -m pytest $(ARGS)
 
 test-fast: setup
-	$(BIN)/python -m pytest -m "not system" $(ARGS)
+	$(BIN)/python -m pytest -m "not system and not simulation" $(ARGS)
+
+test-sim: setup
+	$(BIN)/python -m pytest -m simulation $(ARGS)
 
 clean:
 	rm -rf $(VENV) *.egg-info

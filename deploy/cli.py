@@ -95,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                        help="override one config value of every run (repeatable)")
     study.add_argument("--out", required=True, help="study directory (one run directory per method and seed)")
+    study.add_argument("--bus", choices=BUSES, default="zenoh", help="zenoh: each run a multi-process job, one "
+                       "after the other; memory: each run one process on the in-memory bus (repeatable), as many "
+                       "in parallel as there are cores")
     _log_level(study)
 
     report = sub.add_parser("report", help="figures 3-5 and report.md from run or study directories")
@@ -203,8 +206,13 @@ def main(argv: list[str] | None = None) -> int:
             extra = [f"run.steps={args.steps}"] if args.steps else []
             extra += [f"run.max_episodes={args.episodes}"] if args.episodes else []
             extra += [f'expert.backend="{args.expert}"'] if args.expert else []
-            load_config(args.config, [*args.overrides, *extra])
-            report = run_study(algos, parse_seeds(args.seeds), Path(args.out), args.config, [*args.overrides, *extra])
+            base = load_config(args.config, [*args.overrides, *extra])
+            if args.bus == "memory":
+                from deploy.simulate import check_simulable
+
+                check_simulable(base)
+            report = run_study(algos, parse_seeds(args.seeds), Path(args.out), args.config, [*args.overrides, *extra],
+                               args.bus)
             if report is None:
                 return 130
             print(report)

@@ -73,7 +73,9 @@ class SimulatedRole:
 
     def record(self) -> dict:
         return {"role": self.role, "id": self.ident, "pid": None, "exit_code": 0 if self.slot.done else None,
-                "restarts": self.slot.restarts, "crashes": [], "stopped_by": None, "log": None}
+                "restarts": self.slot.restarts,
+                "crashes": [{"exit_code": None, "virtual_time": t} for t in self.slot.killed_at], "stopped_by": None,
+                "log": None}
 
 
 class MemoryRun:
@@ -98,6 +100,15 @@ class MemoryRun:
         slot = self.sim.add(f"{role}-{ident}", start)
         self.roles.append(SimulatedRole(slot, role, ident))
         return slot
+
+    def inject(self, kind: str, at_steps: int, down_s: float, role: str = "") -> None:
+        """A :class:`~protocol.memory_bus.Fault` once the learner has stored ``at_steps`` env steps: ``kind``
+        "stop" (``role``, e.g. "actor-0", killed and started again ``down_s`` later), "router" or "partition"."""
+        def due() -> bool:
+            learner = self.learner
+            return learner is not None and learner.core.replay.inserted >= at_steps
+
+        self.sim.faults.append(Fault(kind, due, down_s, role))
 
     @property
     def learner(self) -> Learner | None:

@@ -1,16 +1,24 @@
-"""``udwer study``: every (method, seed) as a full multi-process run, resumable, then the report."""
+"""``udwer study``: every (method, seed) as a full run, resumable, then the report.
+
+On the Zenoh bus each run is a multi-process job, one after the other (the roles of one already fill the
+machine). On the in-memory bus (``--bus memory``) each run is one process and repeats exactly, so the
+runs go in parallel, as many as there are usable cores, each logging to its ``logs/run.log``.
+"""
 
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import uuid
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from tqdm import tqdm
 
 from deploy.launcher import Launcher, free_endpoint
 from deploy.report import write_report
-from protocol.config import ConfigError, load_config
+from learner.threads import usable_cores
+from protocol.config import Config, ConfigError, load_config
 
 log = logging.getLogger(__name__)
 
@@ -29,7 +37,47 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def run_study(algos: list[str], seeds: list[int], out: Path, config: str | None, overrides: list[str]) -> Path | None:
+def finished(run_dir: Path) -> bool:
+    summary = run_dir / "summary.json"
+    return summary.exists() and '"status": "ok"' in summary.read_text()
+
+
+def run_config(algo: str, seed: int, config: str | None, overrides: list[str]) -> Config:
+    return load_config(config, ["run.stop_when_solved=false", *overrides, f'run.algo="{algo}"', f"run.seed={seed}"])
+
+
+def memory_job(algo: str, seed: int, out: Path, config: str | None, overrides: list[str]) -> dict:
+    """One (method, seed) on the in-memory bus, in a worker process of its own; its summary."""
+    from deploy.simulate import MemoryRun
+    from protocol.transport import stop_on_signals
+
+    run_dir = out / f"{algo}-s{seed}"
+    job = MemoryRun(run_config(algo, seed, config, overrides), f"study-{algo}-s{seed}", run_dir, overwrite=True,
+                    stop=stop_on_signals())
+    handler = logging.FileHandler(run_dir / "logs" / "run.log")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
+    root = logging.getLogger()
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+    try:
+        return job.run()
+    finally:
+        root.removeHandler(handler)
+        handler.close()
+
+
+def report_run(run_dir: Path, result: dict) -> bool:
+    """Log one run's outcome; False if it was interrupted."""
+    log.info("%s: %s, solved at %s, %.0f s", run_dir.name, result["status"], result["solved_at_env_steps"],
+             result["wall_seconds"])
+    if result["status"] == "interrupted":
+        log.warning("study interrupted during %s; run the same command again to resume", run_dir.name)
+        return False
+    return True
+
+
+def run_study(algos: list[str], seeds: list[int], out: Path, config: str | None, overrides: list[str],
+              bus: str = "zenoh") -> Path | None:
     """Run what is not finished yet (a run with an ``ok`` summary is kept), then write the report.
 
     Returns the report's path, or None if a run was interrupted (SIGINT/SIGTERM): the study stops there.
@@ -38,23 +86,30 @@ def run_study(algos: list[str], seeds: list[int], out: Path, config: str | None,
     so that the training-episode statistics of all methods cover the same number of steps.
     """
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(algo, seed) for seed in seeds for algo in algos]
-    with tqdm(total=len(jobs), unit="run", desc="udwer study") as bar:
+    jobs = [(algo, seed) for seed in seeds for algo in algos if not finished(out / f"{algo}-s{seed}")]
+    with tqdm(total=len(seeds) * len(algos), initial=len(seeds) * len(algos) - len(jobs), unit="run",
+              desc="udwer study") as bar:
+        if bus == "memory":
+            return write_report([out], out) if _in_parallel(jobs, out, config, overrides, bar) else None
         for algo, seed in jobs:
             run_dir = out / f"{algo}-s{seed}"
-            summary = run_dir / "summary.json"
-            if summary.exists() and '"status": "ok"' in summary.read_text():
-                bar.update()
-                continue
-            cfg = load_config(config, ["run.stop_when_solved=false", *overrides,
-                                       f'run.algo="{algo}"', f"run.seed={seed}"])
             bar.set_postfix(run=run_dir.name)
-            result = Launcher(cfg, f"study-{algo}-s{seed}-{uuid.uuid4().hex[:6]}", run_dir, free_endpoint(),
-                              progress=False, overwrite=True).run()
-            log.info("%s: %s, solved at %s, %.0f s", run_dir.name, result["status"], result["solved_at_env_steps"],
-                     result["wall_seconds"])
-            if result["status"] == "interrupted":
-                log.warning("study interrupted during %s; run the same command again to resume", run_dir.name)
+            result = Launcher(run_config(algo, seed, config, overrides), f"study-{algo}-s{seed}-{uuid.uuid4().hex[:6]}",
+                              run_dir, free_endpoint(), progress=False, overwrite=True).run()
+            if not report_run(run_dir, result):
                 return None
             bar.update()
     return write_report([out], out)
+
+
+def _in_parallel(jobs: list[tuple[str, int]], out: Path, config: str | None, overrides: list[str], bar: tqdm) -> bool:
+    """Every job on the in-memory bus, one worker process per usable core; False if one was interrupted."""
+    complete = True
+    spawn = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(usable_cores(), max(len(jobs), 1)), mp_context=spawn) as pool:
+        futures = {pool.submit(memory_job, algo, seed, out, config, overrides): out / f"{algo}-s{seed}"
+                   for algo, seed in jobs}
+        for future in as_completed(futures):
+            complete = report_run(futures[future], future.result()) and complete
+            bar.update()
+    return complete

@@ -227,6 +227,7 @@ class Slot:
     wake_at: float = 0.0
     done: bool = False
     restarts: int = 0
+    killed_at: list[float] = dataclasses.field(default_factory=list)
 
 
 @dataclasses.dataclass
@@ -265,6 +266,7 @@ class Simulation:
     def _kill(self, slot: Slot) -> None:
         """Like SIGKILL: the endpoint vanishes, the role's files are closed, nothing else of it survives."""
         log.info("simulation: %s killed at %.2f s", slot.name, self.clock.now())
+        slot.killed_at.append(self.clock.now())
         slot.bus.close()
         slot.role.close()
         slot.role = None

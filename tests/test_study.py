@@ -99,3 +99,23 @@ def test_a_rate_band_stays_between_0_and_100_percent():
     plot_band(ax, [np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 1.0])], "two seeds", scale=100, rate=True)
     band = ax.collections[0].get_paths()[0].vertices[:, 1]
     assert band.min() == 0.0 and band.max() == 100.0
+
+
+def test_a_study_on_the_memory_bus_runs_its_pairs_in_parallel_and_repeats(tmp_path):
+    """Each (method, seed) a worker process on the in-memory bus; a second study of the same pairs logs the
+    same evaluations and episodes, byte for byte."""
+    logged = []
+    for name in ("first", "second"):
+        out = tmp_path / name
+        args = ["study", "--bus", "memory", "--algos", "udwer,ddqn", "--seeds", "0", "--steps", "1200",
+                "--out", str(out), *SMALL_RUN]
+        result, _, _ = run_udwer(args, out, timeout=900)
+        assert result.returncode == 0, result.stdout
+        for algo in ("udwer", "ddqn"):
+            summary = json.loads((out / f"{algo}-s0" / "summary.json").read_text())
+            assert summary["status"] == "ok" and summary["bus"] == "memory" and summary["env_steps"] == 1200
+            assert (out / f"{algo}-s0" / "logs" / "run.log").stat().st_size > 0
+        assert (out / "report.md").exists()
+        logged.append({algo: [(out / f"{algo}-s0" / f).read_bytes() for f in ("evals.jsonl", "episodes.jsonl")]
+                       for algo in ("udwer", "ddqn")})
+    assert logged[0] == logged[1]

@@ -1,0 +1,125 @@
+"""The fault scenarios of tests/test_faults.py, each as a simulated twin on the in-memory bus: the same
+roles, killed and restarted, cut off, or behind a router that goes away, at chosen points of the run and on
+a virtual clock, so each runs in seconds and repeats exactly: two runs of one seed keep the same books."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import pytest
+
+from deploy.simulate import MemoryRun
+from protocol.config import load_config
+from protocol.memory_bus import NetworkFaults
+
+pytestmark = pytest.mark.simulation
+
+SIM_RUN = ["network.hidden=[32, 32]", "learner.learning_starts=256", "learner.batch_size=32",
+           "learner.weights_every=20", "learner.checkpoint_every=200", "learner.buffer_size=20000",
+           "eval.episodes=3", "eval.screen_episodes=0", "eval.every_steps=1000", "run.stop_when_solved=false"]
+
+BOOKS = ("lost", "duplicated", "resends_dropped", "gaps", "resent_chunks", "stored", "sent")
+
+
+def run_twice(tmp_path, steps: int, faults: list[tuple], extra: list[str] = (),
+              network: NetworkFaults | None = None) -> dict:
+    """Run the scenario twice on seed 0; assert both runs keep the same books; the first's summary."""
+    books = []
+    for name in ("first", "second"):
+        cfg = load_config(None, [*SIM_RUN, f"run.steps={steps}", *extra])
+        job = MemoryRun(cfg, name, tmp_path / name, network=network or NetworkFaults())
+        for kind, at_steps, down_s, role in faults:
+            job.inject(kind, at_steps, down_s, role)
+        summary = job.run()
+        assert summary["status"] == "ok", summary["failure"]
+        books.append(figures(summary, tmp_path / name))
+    assert books[0] == books[1]
+    return json.loads((tmp_path / "first" / "summary.json").read_text())
+
+
+def figures(summary: dict, run_dir) -> dict:
+    """What must repeat: the transitions' books, restarts, aborted episodes, redone updates, the logs."""
+    logs = {f: hashlib.sha256((run_dir / f).read_bytes()).hexdigest() for f in ("evals.jsonl", "episodes.jsonl")}
+    return {**{k: summary["transitions"][k] for k in BOOKS}, "restarts": summary["restarts"],
+            "aborted": summary["aborted"], "redone_updates": summary["redone_updates"],
+            "expert_timeouts": summary["expert_timeouts"], "network": summary["network"],
+            "episode_resends_dropped": summary["episode_summaries"]["resends_dropped"], **logs}
+
+
+def assert_each_finished_episode_logged_once(run_dir, summary: dict) -> None:
+    logged = [json.loads(line) for line in (run_dir / "episodes.jsonl").read_text().splitlines()]
+    ids = [(e["actor_id"], e["seq"]) for e in logged]
+    assert len(set(ids)) == len(ids)
+    book = summary["episode_summaries"]
+    assert len(ids) == book["finished"] == book["logged"] == summary["episodes"] > 0
+
+
+def role(summary: dict, name: str, ident: str = "0") -> dict:
+    (record,) = [p for p in summary["processes"] if p["role"] == name and p["id"] == ident]
+    return record
+
+
+def test_a_killed_actor_is_restarted_from_its_journal_and_what_it_lost_is_counted(tmp_path):
+    summary = run_twice(tmp_path, 4000, [("stop", 1200, 2.0, "actor-0")], ["run.actors=2"])
+    assert role(summary, "actor")["restarts"] == 1 and summary["restarts"] == 1
+    t = summary["transitions"]
+    assert summary["actor_env_steps"] == 4000 == t["stored"] + t["lost"]
+    assert t["sent"] == t["stored"] and t["duplicated"] == 0 and t["gaps"] == 0
+    assert summary["aborted"] in (0, 1) and t["lost"] <= 2 * summary["aborted"]
+    assert_each_finished_episode_logged_once(tmp_path / "first", summary)
+
+
+@pytest.mark.parametrize("ahead", [None, 1500], ids=["default", "actor-runs-on-while-the-learner-is-down"])
+def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost(tmp_path, ahead):
+    extra = [f"learner.tolerance={ahead}"] if ahead else []
+    summary = run_twice(tmp_path, 3000, [("stop", 1500, 3.0, "learner-0")], extra)
+    assert role(summary, "learner")["restarts"] == 1
+    t = summary["transitions"]
+    assert t["stored"] == t["sent"] == summary["env_steps"] == summary["actor_env_steps"] == 3000
+    assert t["lost"] == 0 and t["duplicated"] == 0 and t["gaps"] == 0
+    assert summary["recovery_problems"] == [] and summary["protocol_errors"] == 0
+    assert summary["final_eval"]["episodes"] == 3
+    assert_each_finished_episode_logged_once(tmp_path / "first", summary)
+
+
+def test_a_killed_expert_is_restarted_and_asked_again(tmp_path):
+    summary = run_twice(tmp_path, 3000, [("stop", 600, 5.0, "expert-0")])
+    assert role(summary, "expert")["restarts"] == 1
+    assert summary["expert_timeouts"] > 0
+    assert summary["transitions"]["lost"] == 0 and summary["transitions"]["stored"] == 3000
+    answers_after = summary["expert"]["answers"]
+    assert answers_after > 0
+
+
+@pytest.mark.parametrize("algo", ["udwer", "ddqn"])
+def test_a_router_outage_loses_nothing(tmp_path, algo):
+    summary = run_twice(tmp_path, 3000, [("router", 1200, 2.0, "")], ["run.actors=2", f'run.algo="{algo}"'])
+    t = summary["transitions"]
+    assert t["stored"] == t["sent"] == summary["env_steps"] == summary["actor_env_steps"] == 3000
+    assert t["lost"] == 0 and t["duplicated"] == 0 and t["gaps"] == 0
+    assert summary["protocol_errors"] == 0 and summary["final_eval"]["episodes"] == 3
+    assert_each_finished_episode_logged_once(tmp_path / "first", summary)
+
+
+@pytest.mark.parametrize("victim", ["learner-0", "actor-0", "evaluator-eval"])
+def test_a_partitioned_role_catches_up_once_the_network_heals(tmp_path, victim):
+    """Cut off for 10 s (less than transport.departure_grace_s): whatever went unacknowledged meanwhile is
+    resent, nothing is lost or stored twice."""
+    summary = run_twice(tmp_path, 3000, [("partition", 1200, 10.0, victim)])
+    t = summary["transitions"]
+    assert t["stored"] == t["sent"] == summary["actor_env_steps"] == 3000 and t["lost"] == 0
+    assert t["duplicated"] == 0 and t["gaps"] == 0 and summary["final_eval"]["episodes"] == 3
+    assert_each_finished_episode_logged_once(tmp_path / "first", summary)
+
+
+def test_a_network_that_delays_drops_and_duplicates_loses_and_doubles_nothing(tmp_path):
+    """Every message may be late (so out of order), lost or doubled; the resends and the ledgers make the
+    books whole, and the same seed draws the same faults."""
+    summary = run_twice(tmp_path, 3000, [], ["transport.resend_after_s=1.0"],
+                        NetworkFaults(delay_s=0.05, drop=0.05, duplicate=0.05))
+    t = summary["transitions"]
+    assert summary["network"]["dropped"] > 0 and summary["network"]["duplicated"] > 0
+    assert t["stored"] == t["sent"] == summary["actor_env_steps"] == 3000 and t["lost"] == 0
+    assert t["duplicated"] == 0 and t["resends_dropped"] > 0
+    assert_each_finished_episode_logged_once(tmp_path / "first", summary)
