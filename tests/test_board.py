@@ -9,6 +9,7 @@ from board_events import read_board, values
 
 from learner.board import RunBoard, expert_tag
 from learner.run_log import RunLog
+from protocol.bus import WallClock
 from protocol.config import load_config
 from protocol.messages import TRANSITION_COLUMNS, EpisodeSummary, EvalResult, Metrics, TransitionChunk
 
@@ -68,7 +69,7 @@ def test_expert_tags_group_an_operators_metrics():
 def test_the_run_log_writes_each_episode_and_evaluation_once(tmp_path):
     cfg = load_config(None, ["eval.episodes=4", "eval.screen_episodes=0"])
     board = RunBoard(tmp_path / "tb")
-    books = RunLog(cfg, tmp_path, [0], board)
+    books = RunLog(cfg, tmp_path, [0], WallClock(), board)
     books.episode(episode(0, 0, -120.0, "failure"), 300)
     books.episode(episode(0, 0, -120.0, "failure"), 350)
     books.episode(episode(0, 1, 230.0, "success"), 500)
