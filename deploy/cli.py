@@ -18,6 +18,7 @@ from protocol.config import ALGOS, EXPERTS, ConfigError, load_config, to_toml
 from protocol.keys import check_run_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+BUSES = ("zenoh", "memory")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 
@@ -75,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--resume", metavar="RUN_DIR", help="continue the interrupted run in RUN_DIR with its own config "
                      "and run id, from its last checkpoint (no other config options)")
     run.add_argument("--print-config", action="store_true", help="print the resolved config as TOML and exit")
+    run.add_argument("--bus", choices=BUSES, default="zenoh", help="zenoh: every role its own process over an "
+                     "embedded router; memory: the whole job in this process on the in-memory bus and a virtual "
+                     "clock, so that one config and seed give the same run bit for bit (no person as the expert)")
 
     config = sub.add_parser("config", help="print the resolved config as TOML, each field with its meaning")
     _common(config, connect=False)
@@ -91,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                        help="override one config value of every run (repeatable)")
     study.add_argument("--out", required=True, help="study directory (one run directory per method and seed)")
+    study.add_argument("--bus", choices=BUSES, default="zenoh", help="zenoh: each run a multi-process job, one "
+                       "after the other; memory: each run one process on the in-memory bus (repeatable), as many "
+                       "in parallel as there are cores")
     _log_level(study)
 
     report = sub.add_parser("report", help="figures 3-5 and report.md from run or study directories")
@@ -199,8 +206,13 @@ def main(argv: list[str] | None = None) -> int:
             extra = [f"run.steps={args.steps}"] if args.steps else []
             extra += [f"run.max_episodes={args.episodes}"] if args.episodes else []
             extra += [f'expert.backend="{args.expert}"'] if args.expert else []
-            load_config(args.config, [*args.overrides, *extra])
-            report = run_study(algos, parse_seeds(args.seeds), Path(args.out), args.config, [*args.overrides, *extra])
+            base = load_config(args.config, [*args.overrides, *extra])
+            if args.bus == "memory":
+                from deploy.simulate import check_simulable
+
+                check_simulable(base)
+            report = run_study(algos, parse_seeds(args.seeds), Path(args.out), args.config, [*args.overrides, *extra],
+                               args.bus)
             if report is None:
                 return 130
             print(report)
@@ -220,10 +232,19 @@ def main(argv: list[str] | None = None) -> int:
         print(to_toml(cfg), end="")
         return 0
     if args.command == "run":
-        from deploy.launcher import run
-
         run_id = args.run_id or f"{cfg.run.algo}-s{cfg.run.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
         run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / run_id
+        if args.bus == "memory":
+            from deploy import simulate
+
+            try:
+                simulate.check_simulable(cfg)
+            except ConfigError as exc:
+                print(f"udwer: {exc}", file=sys.stderr)
+                return 2
+            return simulate.run(cfg, run_id, run_dir, overwrite=args.overwrite)
+        from deploy.launcher import run
+
         return run(cfg, run_id, run_dir, args.listen, progress=not args.no_progress, overwrite=args.overwrite)
     connect = args.connect or [DEFAULT_ENDPOINT]
     if args.command == "learner":

@@ -9,6 +9,7 @@ the sampler (a prioritised one takes new priorities from it); :meth:`weights` ex
 from __future__ import annotations
 
 import copy
+import logging
 from collections import Counter
 
 import numpy as np
@@ -16,11 +17,15 @@ import torch
 
 from learner.accounting import ActorLedger
 from learner.ddqn import DDQN
+from learner.guidance_data import read_guidance
 from learner.rate_limiter import RateLimiter
 from learner.replay import AGENT, ReplayBuffer
 from learner.state import load_object_state, object_state
 from protocol.config import Config
+from protocol.envs import env_facts
 from protocol.messages import SOURCES, Credits, PolicyWeights, TransitionChunk
+
+log = logging.getLogger(__name__)
 
 
 class LearnerCore:
@@ -36,6 +41,7 @@ class LearnerCore:
         self.rng = np.random.default_rng(cfg.run.seed)
         self.ledgers = {i: ActorLedger() for i in range(cfg.logical_actors)}
         self.version = 0
+        self.final = False
         self.steps_by_source: Counter[str] = Counter()
         self.preloaded_expert_rows = 0
         self.content_errors = 0
@@ -70,6 +76,17 @@ class LearnerCore:
             self.steps_by_source[SOURCES[code]] += int(count)
         self.policy_lag = float(np.mean(self.version - chunk.policy_version))
         return True
+
+    @classmethod
+    def for_run(cls, cfg: Config) -> LearnerCore:
+        """The core of a run of ``cfg``'s env, with the expert rows of its guidance datasets preloaded."""
+        env = env_facts(cfg.run.env_id)
+        core = cls(cfg, env.obs_dim, env.n_actions)
+        for chunk in read_guidance(cfg.run.guidance):
+            core.preload(chunk)
+        if cfg.run.guidance:
+            log.info("preloaded %d expert rows from %s", core.preloaded_expert_rows, ", ".join(cfg.run.guidance))
+        return core
 
     def preload(self, chunk: TransitionChunk) -> None:
         """Store the expert rows of an earlier run (a guidance dataset) before any actor's; they count
@@ -112,9 +129,22 @@ class LearnerCore:
 
     # --- out ----------------------------------------------------------------------------------
 
-    def weights(self, final: bool = False) -> PolicyWeights:
+    def weights(self) -> PolicyWeights:
+        """The weights of the current version (final once :meth:`conclude` was called)."""
         return PolicyWeights(version=self.version, env_steps=self.replay.inserted, updates=self.ddqn.updates,
-                             dropout=self.cfg.network.dropout, params=self.ddqn.online.export(), final=final)
+                             dropout=self.cfg.network.dropout, params=self.ddqn.online.export(), final=self.final)
+
+    def conclude(self) -> None:
+        """Training is over: the weights as they are become the final version, one past every version
+        published so far."""
+        if not self.final:
+            self.final = True
+            self.version += 1
+
+    def continue_versions(self, logged_version: int) -> None:
+        """A recovered learner goes past every version it may have published (``logged_version``, from
+        its log) and its checkpoint's: an actor never sees one version number twice."""
+        self.version = max(self.version, logged_version) + 1
 
     def credits(self, running: list[int], episodes_logged: dict[int, int]) -> list[Credits]:
         """Share the rate limiter's slack among the ``running`` actors; each may also run the n − 1 steps
