@@ -13,6 +13,7 @@ import logging
 import threading
 from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import zenoh
@@ -28,9 +29,34 @@ from protocol.messages import EvalResult, PolicyWeights
 log = logging.getLogger(__name__)
 
 
+class Episode(NamedTuple):
+    """One greedy episode: its return, outcome and length in steps."""
+
+    ret: float
+    outcome: str
+    length: int
+
+
+def greedy_episode(env, policy: NumpyQNetwork, seed: int, outcome: Callable[[bool, bool, float], str],
+                   on_step: Callable[[int], None] = lambda t: None) -> Episode:
+    """One episode of the greedy agent (argmax of Q with dropout off) from ``env.reset(seed=seed)``;
+    ``on_step(t)`` is called at the reset (t = 0) and after each step t (an env made with
+    ``render_mode="rgb_array"`` may render its frame there)."""
+    obs, _ = env.reset(seed=seed)
+    on_step(0)
+    done, total, t = False, 0.0, 0
+    while not done:
+        obs, reward, terminated, truncated, _ = env.step(int(np.argmax(policy.q_values(obs))))
+        total += float(reward)
+        t += 1
+        on_step(t)
+        done = terminated or truncated
+    return Episode(total, outcome(terminated, truncated, float(reward)), t)
+
+
 def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: Callable[[bool, bool, float], str],
                 abort: Callable[[], bool] = lambda: False) -> tuple[np.ndarray, dict[str, float]]:
-    """Returns and outcome counts of ``episodes`` greedy episodes, the first reset seeded by ``seed``.
+    """Returns and outcome counts of ``episodes`` greedy episodes, episode i from the reset seed ``seed + i``.
 
     If ``abort()`` turns true between episodes, only the episodes played so far are returned."""
     returns = np.zeros(episodes, np.float32)
@@ -38,14 +64,9 @@ def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: C
     for i in range(episodes):
         if abort():
             return returns[:i], counts
-        obs, _ = env.reset(seed=seed + i)
-        done, total = False, 0.0
-        while not done:
-            obs, reward, terminated, truncated, _ = env.step(int(np.argmax(policy.q_values(obs))))
-            total += float(reward)
-            done = terminated or truncated
-        returns[i] = total
-        counts[outcome(terminated, truncated, float(reward))] += 1
+        episode = greedy_episode(env, policy, seed + i, outcome)
+        returns[i] = episode.ret
+        counts[episode.outcome] += 1
     return returns, counts
 
 

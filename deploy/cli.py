@@ -79,6 +79,18 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--out", help="output directory (default: the first path)")
     report.add_argument("--log-level", default="INFO")
 
+    play = sub.add_parser("play", help="watch a run's greedy agent: an MP4 or GIF of its episodes, each episode's "
+                          "return and outcome")
+    play.add_argument("run_dir", metavar="RUN_DIR", help="the run directory (runs/<run-id>)")
+    play.add_argument("--weights", choices=("solved", "final"), default="solved",
+                      help="checkpoints/solved.ckpt (the weights whose evaluation solved the task; default) or "
+                      "checkpoints/final.ckpt (the learner's last weights)")
+    play.add_argument("--episodes", type=int, default=3, help="episodes to play (default 3)")
+    play.add_argument("--out", metavar="FILE", help="the clip, .mp4 or .gif (default RUN_DIR/play-<weights>.mp4)")
+    play.add_argument("--seed", type=int, help="reset seed of the first episode, episode i gets seed + i (default: "
+                      "the run's evaluation actor's, so the episodes are those of its first evaluation)")
+    play.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+
     bench = sub.add_parser("bench", help="every hot path beside its limit (learner, transport, scaling, solve)")
     bench.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     bench.add_argument("--quick", action="store_true", help="tiny sizes, no default run (CI)")
@@ -144,6 +156,22 @@ def _resume(args: argparse.Namespace) -> int:
     return run(cfg, launch["run_id"], run_dir, args.listen, progress=not args.no_progress, resume=True)
 
 
+def _play(args: argparse.Namespace) -> int:
+    from deploy.play import play
+
+    try:
+        played = play(Path(args.run_dir), args.weights, args.episodes, Path(args.out) if args.out else None, args.seed)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"udwer play: {exc}", file=sys.stderr)
+        return 2
+    for i, (episode, seed) in enumerate(zip(played.episodes, played.seeds)):
+        print(f"episode {i + 1} (seed {seed}): return {episode.ret:.3f}, {episode.outcome}, {episode.length} steps")
+    returns = [e.ret for e in played.episodes]
+    print(f"mean return {sum(returns) / len(returns):.3f} over {len(returns)} episodes; {played.frames} frames "
+          f"in {played.out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -166,6 +194,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"udwer report: {exc}", file=sys.stderr)
                 return 2
             return 0
+        if args.command == "play":
+            return _play(args)
         if args.command == "study":
             from deploy.study import parse_seeds, run_study
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import statistics
 from pathlib import Path
@@ -19,6 +20,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from deploy.play import play  # noqa: E402
+from learner.durable import CheckpointError  # noqa: E402
 from protocol.envs import OUTCOMES  # noqa: E402
 from protocol.methods import METHODS  # noqa: E402
 from protocol.records import read_json_lines  # noqa: E402
@@ -28,6 +31,10 @@ SMOOTH = 20
 RATE_WINDOW = 50
 LEGACY_OUTCOMES = {"win": "success", "lose": "failure", "overtime": "timeout"}
 TABLE1 = ("success", "timeout", "failure")
+STILLS = 6
+"""Frames in the strip of each method's solved agent."""
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass
@@ -171,6 +178,48 @@ def fig5_guidance(groups: dict[str, list[Run]], out: Path) -> Path:
     return save_figure(fig, out / "fig5_guidance.png")
 
 
+@dataclasses.dataclass
+class Watched:
+    """One greedy episode of a method's solved agent: a frame strip and the clip of the whole episode."""
+
+    algo: str
+    run: Run
+    strip: Path
+    clip: Path
+    caption: str
+
+
+def watch_solved(groups: dict[str, list[Run]], out: Path) -> list[Watched]:
+    """For each method, its first run (by seed) that kept solving weights (``checkpoints/solved.ckpt``):
+    one episode of that greedy agent with the evaluator's first seed, as ``solved_<method>.gif`` and a
+    strip of :data:`STILLS` frames from start to end, ``solved_<method>.png``. A run whose weights
+    cannot be read is logged and passed over."""
+    watched = []
+    for algo, runs in groups.items():
+        for run in runs:
+            if not (run.path / "checkpoints" / "solved.ckpt").exists():
+                continue
+            try:
+                played = play(run.path, "solved", 1, out / f"solved_{algo}.gif", stills=STILLS)
+            except (CheckpointError, ValueError, FileNotFoundError) as exc:
+                log.warning("%s: its solved agent is not shown: %s", run.path, exc)
+                continue
+            episode = played.episodes[0]
+            solved_at = run.summary.get("solved_at_env_steps")
+            caption = (f"{algo}, seed {run.seed}" + (f" (solved at {solved_at:,} env steps)" if solved_at else "")
+                       + f": greedy episode of reset seed {played.seeds[0]}, return {episode.ret:.1f}, "
+                       f"{episode.outcome}, {episode.length} steps")
+            fig, axes = plt.subplots(1, len(played.stills), figsize=(2.6 * len(played.stills), 2.2))
+            for ax, (t, image) in zip(np.atleast_1d(axes), played.stills):
+                ax.imshow(image)
+                ax.set_title(f"step {t}", fontsize=9)
+                ax.axis("off")
+            fig.suptitle(caption, fontsize=9)
+            watched.append(Watched(algo, run, save_figure(fig, out / f"solved_{algo}.png"), played.out, caption))
+            break
+    return watched
+
+
 def _median(values: list) -> str:
     """Median with "not solved" (None) counted as infinitely late."""
     if not values:
@@ -179,7 +228,7 @@ def _median(values: list) -> str:
     return "not solved" if math.isinf(middle) else f"{middle:,.0f}"
 
 
-def report_markdown(groups: dict[str, list[Run]], figures: list[Path]) -> str:
+def report_markdown(groups: dict[str, list[Run]], figures: list[Path], watched: list[Watched]) -> str:
     unfinished = [f"{r.path.name} ({r.summary.get('status', 'unknown')})" for runs in groups.values() for r in runs
                   if r.summary.get("status") != "ok"]
     lines = ["# udwer study report", "",
@@ -220,7 +269,12 @@ def report_markdown(groups: dict[str, list[Run]], figures: list[Path]) -> str:
     lines += ["", "Seeds: " + "; ".join(f"{a}: {', '.join(str(r.seed) for r in runs)}" for a, runs in groups.items()),
               "", "## Figures", ""]
     lines += [f"![{p.stem}]({p.name})" for p in figures]
-    return "\n".join(lines) + "\n"
+    lines += ["", "## The solved agent", ""]
+    lines += [line for w in watched for line in (f"![solved {w.algo}]({w.strip.name})", "",
+                                                 f"{w.caption}; the whole episode: [{w.clip.name}]({w.clip.name})", "")]
+    if not watched:
+        lines.append("No run kept solving weights (checkpoints/solved.ckpt).")
+    return "\n".join(lines).rstrip("\n") + "\n"
 
 
 def write_report(paths: list[Path], out: Path) -> Path:
@@ -228,5 +282,5 @@ def write_report(paths: list[Path], out: Path) -> Path:
     groups = by_algo(find_runs(paths))
     figures = [fig3_returns(groups, out), fig4_outcomes(groups, out), fig5_guidance(groups, out)]
     path = out / "report.md"
-    path.write_text(report_markdown(groups, figures))
+    path.write_text(report_markdown(groups, figures, watch_solved(groups, out)))
     return path

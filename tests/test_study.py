@@ -71,7 +71,7 @@ def test_table1_counts_the_first_episodes_and_names_unfinished_runs(tmp_path):
     (found,) = find_runs([tmp_path])
     assert outcome_counts(found, limit=3) == {"success": 1, "failure": 1, "terminated": 0, "timeout": 1}
     assert outcome_counts(found) == {"success": 3, "failure": 1, "terminated": 0, "timeout": 1}
-    assert "Not finished, counted up to where they stopped: run (interrupted)." in report_markdown(by_algo([found]), [])
+    assert "Not finished, counted up to where they stopped: run (interrupted)." in report_markdown(by_algo([found]), [], [])
 
 
 def test_an_interrupted_study_stops_instead_of_starting_the_next_run(tmp_path):
