@@ -1,22 +1,23 @@
 """The run's TensorBoard event files, written beside its JSONL logs by the learner, the run's bookkeeper.
 
-``<run_dir>/tb/<part>/`` holds one TensorBoard run per part of the run: ``learner``, ``actor-<id>`` for
-each logical actor, ``evaluator`` and ``expert-<id>``. The tags are the same in every run directory, so
-``tensorboard --logdir <study dir>`` lays a study's runs and their parts side by side on one chart per
-tag. Every point's step is the learner's count of stored env steps when it was written (the x-axis
+``<run_dir>/tb/`` is the run's TensorBoard run: the learner's and the evaluator's scalars; beside them,
+``tb/actor-<id>/`` for each logical actor and ``tb/expert-<id>/`` for each expert are runs of their own.
+The tags are the same in every run directory, so ``tensorboard --logdir <study dir>`` lays a study's
+runs side by side on one chart per tag, each run in one colour on the learner's and the evaluator's
+charts. Every point's step is the learner's count of stored env steps when it was written (the x-axis
 of the whole run); its wall time is when it was written.
 
-- ``learner``: ``learner/<name>`` for every value of the learner's metrics (loss, td_error, q_mean,
-  updates_per_s, replay_fill, weight_version, expert_share, ...).
+- ``tb/``: ``learner/<name>`` for every value of the learner's metrics (loss, td_error, q_mean,
+  updates_per_s, replay_fill, weight_version, expert_share, ...); ``eval/mean_return``,
+  ``eval/std_return`` and ``eval/<outcome>_rate`` of each evaluation (``eval_final/...`` for the final
+  one), ``eval/solved`` when it judged the task solved.
 - ``actor-<id>``: ``actor/b_mean`` and ``actor/b_max`` over each chunk of its transitions,
   ``actor/expert_share`` of each chunk's steps, ``actor/<name>`` for its metrics (lambda, env_steps,
   ...); ``episode/return``, ``episode/length``, ``episode/expert_share`` and ``episode/<outcome>`` (1 if
   the episode ended so, else 0: smoothed, the outcome's rate) for each training episode.
-- ``evaluator``: ``eval/mean_return``, ``eval/std_return`` and ``eval/<outcome>_rate`` of each
-  evaluation (``eval_final/...`` for the final one), ``eval/solved`` when it judged the task solved.
 - ``expert-<id>``: ``expert/answers`` and ``expert/interventions``; a person's backend adds
   ``operator/human_answers``, ``operator/takeovers``, ``fallbacks/<source>``, ``control_ended/<why>``
-  and ``latency_ms/<name>_<percentile>`` (request → answer, key → env, heartbeat gaps).
+  and ``latency/<name>_<percentile>_ms`` (request → answer, key → env, heartbeat gaps).
 
 The writes come from the learner's loop and from Zenoh's threads (the roles' metrics): one lock
 serialises them, as ``tensorboard.summary.Writer`` is not thread-safe.
@@ -38,12 +39,15 @@ from protocol.messages import SOURCES, EpisodeSummary, Metrics, TransitionChunk
 
 log = logging.getLogger(__name__)
 
+RUN = ""
+"""The part of the learner's and the evaluator's scalars: ``tb/`` itself."""
+
 AGENT = SOURCES.index("agent")
 
 FLUSH_EVERY_S = 5.0
 """How often the event files are flushed (TensorBoard shows a live run this far behind at most)."""
 
-EXPERT_GROUPS = (("wait_", "latency_ms"), ("key_to_env_", "latency_ms"), ("heartbeat_gap_", "latency_ms"),
+EXPERT_GROUPS = (("wait_", "latency"), ("key_to_env_", "latency"), ("heartbeat_gap_", "latency"),
                  ("fallback_", "fallbacks"), ("ended_", "control_ended"))
 """An expert metric's name prefix → its tag group (the prefix kept where it names the latency)."""
 
@@ -59,7 +63,7 @@ def expert_tag(name: str) -> str:
         return f"expert/{name}"
     for prefix, group in EXPERT_GROUPS:
         if name.startswith(prefix):
-            return f"{group}/{name if group == 'latency_ms' else name[len(prefix):]}"
+            return f"{group}/{name if group == 'latency' else name[len(prefix):]}"
     return f"operator/{name}"
 
 
@@ -68,7 +72,8 @@ ROLE_TAGS = {"actor": lambda name: f"actor/{name}", "expert": expert_tag}
 
 
 class RunBoard:
-    """The TensorBoard writers of one run's parts, created as each part first reports."""
+    """The TensorBoard writers of one run's parts (:data:`RUN`, ``actor-<id>``, ``expert-<id>``), created as
+    each part first reports."""
 
     def __init__(self, root: Path) -> None:
         self.root = root
@@ -82,7 +87,7 @@ class RunBoard:
         with self.lock:
             writer = self.writers.get(part)
             if writer is None:
-                writer = self.writers[part] = Writer(str(self.root / part))
+                writer = self.writers[part] = Writer(str(self.root / part) if part else str(self.root))
             wall = time.time()
             for tag, value in values.items():
                 if math.isfinite(value) and abs(value) < 1e30:
@@ -92,7 +97,7 @@ class RunBoard:
         """One record of the learner's metrics (``env_steps`` among them); flushes every part's events
         every :data:`FLUSH_EVERY_S`."""
         self.env_steps = int(values["env_steps"])
-        self._scalars("learner", {f"learner/{k}": float(v) for k, v in values.items()}, self.env_steps)
+        self._scalars(RUN, {f"learner/{k}": float(v) for k, v in values.items()}, self.env_steps)
         if time.monotonic() - self.flushed >= FLUSH_EVERY_S:
             self.flush()
 
@@ -117,7 +122,7 @@ class RunBoard:
         values.update({f"{group}/{k}_rate": v / record["episodes"] for k, v in record["outcomes"].items()})
         if solved:
             values["eval/solved"] = 1.0
-        self._scalars("evaluator", values, record["env_steps"])
+        self._scalars(RUN, values, record["env_steps"])
 
     def role_metrics(self, msg: Metrics) -> None:
         """Another role's metrics message (the learner's own come through :meth:`learner`); one whose id

@@ -9,13 +9,15 @@ from tensorboard.util import tensor_util
 
 
 def read_board(root: Path) -> dict[str, dict[str, list[tuple[int, float]]]]:
-    """Part (``learner``, ``actor-0``, ...) → tag → its (step, value) points, in the order written."""
+    """Part (``.``: ``root`` itself, the learner's and the evaluator's; ``actor-0``, ...) → tag → its (step,
+    value) points, in the order written."""
     parts = {}
-    for part in sorted(p for p in root.iterdir() if p.is_dir()):
+    for part in [root, *sorted(p for p in root.iterdir() if p.is_dir())]:
         events = EventAccumulator(str(part), size_guidance={"tensors": 0})
         events.Reload()
-        parts[part.name] = {tag: [(e.step, float(tensor_util.make_ndarray(e.tensor_proto))) for e in events.Tensors(tag)]
-                            for tag in events.Tags()["tensors"]}
+        parts[part.relative_to(root).as_posix()] = {
+            tag: [(e.step, float(tensor_util.make_ndarray(e.tensor_proto))) for e in events.Tensors(tag)]
+            for tag in events.Tags()["tensors"]}
     return parts
 
 

@@ -34,7 +34,7 @@ def test_each_part_is_a_tensorboard_run_with_its_scalars(tmp_path):
     board.role_metrics(Metrics(role="actor", id="1", values={"lambda": float("inf")}))
     board.role_metrics(Metrics(role="expert", id="0", values={
         "answers": 9.0, "human_answers": 7.0, "takeovers": 2.0, "fallback_agent": 1.0, "ended_lease": 1.0,
-        "wait_p50": 120.0, "key_to_env_p99": 30.0}))
+        "wait_p50_ms": 120.0, "key_to_env_p99_ms": 30.0, "wait_n": 4.0}))
     board.role_metrics(Metrics(role="expert", id="../../x", values={"answers": 1.0}))
     board.role_metrics(Metrics(role="learner", id="0", values={"loss": 9.0}))
     board.learner({"env_steps": 200, "loss": 0.25, "td_error": 0.5, "q_mean": 4.0, "replay_fill": 0.2,
@@ -42,8 +42,8 @@ def test_each_part_is_a_tensorboard_run_with_its_scalars(tmp_path):
     board.close()
 
     parts = read_board(tmp_path / "tb")
-    assert sorted(parts) == ["actor-1", "expert-0", "learner"]
-    learner = parts["learner"]
+    assert sorted(parts) == [".", "actor-1", "expert-0"]
+    learner = parts["."]
     assert learner["learner/loss"] == [(100, 0.5), (200, 0.25)]
     assert values(learner["learner/weight_version"]) == [2, 3]
     for tag in ("td_error", "q_mean", "replay_fill", "updates_per_s"):
@@ -53,14 +53,14 @@ def test_each_part_is_a_tensorboard_run_with_its_scalars(tmp_path):
     assert actor["actor/expert_share"] == [(104, 0.5)]
     assert actor["actor/lambda"] == [(104, 0.25)], "an infinite λ (no expert asked) is left out"
     assert sorted(parts["expert-0"]) == ["control_ended/lease", "expert/answers", "fallbacks/agent",
-                                         "latency_ms/key_to_env_p99", "latency_ms/wait_p50", "operator/human_answers",
-                                         "operator/takeovers"]
-    assert parts["expert-0"]["latency_ms/wait_p50"] == [(104, 120.0)]
+                                         "latency/key_to_env_p99_ms", "latency/wait_n", "latency/wait_p50_ms",
+                                         "operator/human_answers", "operator/takeovers"]
+    assert parts["expert-0"]["latency/wait_p50_ms"] == [(104, 120.0)]
 
 
 def test_expert_tags_group_an_operators_metrics():
     assert expert_tag("interventions") == "expert/interventions"
-    assert expert_tag("heartbeat_gap_p99") == "latency_ms/heartbeat_gap_p99"
+    assert expert_tag("heartbeat_gap_p99_ms") == "latency/heartbeat_gap_p99_ms"
     assert expert_tag("fallback_heuristic") == "fallbacks/heuristic"
     assert expert_tag("page_refused") == "operator/page_refused"
 
@@ -84,7 +84,7 @@ def test_the_run_log_writes_each_episode_and_evaluation_once(tmp_path):
     assert actor["episode/return"] == [(300, -120.0), (500, 230.0)]
     assert values(actor["episode/failure"]) == [1.0, 0.0] and values(actor["episode/success"]) == [0.0, 1.0]
     assert values(actor["episode/length"]) == [200, 200] and values(actor["episode/expert_share"]) == [0.25, 0.25]
-    evaluator = parts["evaluator"]
+    evaluator = parts["."]
     assert evaluator["eval/mean_return"] == [(480, 220.0)]
     assert evaluator["eval/success_rate"] == [(480, 1.0)]
     assert evaluator["eval/solved"] == [(480, 1.0)]

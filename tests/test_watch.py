@@ -44,9 +44,9 @@ def run(tmp_path_factory):
 def test_tensorboard_holds_every_parts_scalars(run):
     run_dir, summary = run
     parts = read_board(run_dir / "tb")
-    assert sorted(parts) == ["actor-0", "evaluator", "expert-0", "learner"]
+    assert sorted(parts) == [".", "actor-0", "expert-0"]
 
-    learner = parts["learner"]
+    learner = parts["."]
     for tag in ("loss", "td_error", "q_mean", "updates_per_s", "replay_fill", "weight_version"):
         assert learner[f"learner/{tag}"], tag
     assert all(math.isfinite(v) and v >= 0 for v in values(learner["learner/loss"]) + values(learner["learner/td_error"]))
@@ -69,7 +69,7 @@ def test_tensorboard_holds_every_parts_scalars(run):
 
     final = json.loads((run_dir / "evals.jsonl").read_text().splitlines()[-1])
     assert final["final"]
-    assert parts["evaluator"]["eval_final/mean_return"] == [(STEPS, pytest.approx(final["mean_return"], abs=1e-3))]
+    assert learner["eval_final/mean_return"] == [(STEPS, pytest.approx(final["mean_return"], abs=1e-3))]
     answers = values(parts["expert-0"]["expert/answers"])
     assert answers == sorted(answers) and 0 < answers[-1] <= summary["expert_steps"] + 64
 
