@@ -3,6 +3,8 @@ evaluation actor plays them."""
 
 from __future__ import annotations
 
+import json
+
 import imageio.v2 as imageio
 import numpy as np
 import pytest
@@ -11,6 +13,7 @@ from actors.evaluator import play_greedy
 from actors.policy import NumpyQNetwork
 from deploy.cli import main
 from deploy.play import load_policy, play
+from deploy.report import write_report
 from learner.core import LearnerCore
 from learner.durable import write_checkpoint
 from protocol.config import load_config, save_config
@@ -87,3 +90,23 @@ def test_the_cli_prints_each_episode_and_refuses_what_it_cannot_play(run_dir, tm
     assert main(["play", str(tmp_path / "nowhere")]) == 2
     assert "holds no config.json" in capsys.readouterr().err
     assert main(["play", str(path), "--weights", "final", "--episodes", "0"]) == 2
+
+
+def test_the_report_shows_the_solved_agent(run_dir, tmp_path):
+    path = run_dir[0]
+    (path / "episodes.jsonl").write_text(json.dumps({"outcome": "success", "ret": 500.0, "expert_steps": 0, "length": 500,
+                                                     "learner_env_steps": 500}) + "\n")
+    (path / "summary.json").write_text(json.dumps({"status": "ok", "config": {"run": {"algo": "ddqn", "seed": 4}},
+                                                   "solved_at_env_steps": 500, "final_eval": None, "expert_share": 0.0,
+                                                   "wall_seconds": 1.0, "solve_threshold": 475.0}))
+    report = write_report([path], tmp_path / "report").read_text()
+    played = play(path, "solved", 1)
+    caption = (f"ddqn, seed 4 (solved at 500 env steps): greedy episode of reset seed {played.seeds[0]}, "
+               f"return {played.episodes[0].ret:.1f}, {played.episodes[0].outcome}, {played.episodes[0].length} steps")
+    assert f"![solved ddqn](solved_ddqn.png)\n\n{caption}; the whole episode: [solved_ddqn.gif](solved_ddqn.gif)" in report
+    strip = imageio.imread(tmp_path / "report" / "solved_ddqn.png")
+    assert strip.shape[1] > 4 * strip.shape[0]
+    assert len(imageio.mimread(tmp_path / "report" / "solved_ddqn.gif")) >= 1
+
+    (path / "checkpoints" / "solved.ckpt").unlink()
+    assert "No run kept solving weights" in write_report([path], tmp_path / "again").read_text()
