@@ -11,8 +11,8 @@ of the whole run); its wall time is when it was written.
   updates_per_s, replay_fill, weight_version, expert_share, ...); ``eval/mean_return``,
   ``eval/std_return`` and ``eval/<outcome>_rate`` of each evaluation (``eval_final/...`` for the final
   one), ``eval/solved`` when it judged the task solved.
-- ``actor-<id>``: ``actor/b_mean`` and ``actor/b_max`` over each chunk of its transitions,
-  ``actor/expert_share`` of each chunk's steps, ``actor/<name>`` for its metrics (lambda, env_steps,
+- ``actor-<id>``: ``actor/b_mean``, ``actor/b_max`` and ``actor/expert_share`` of the steps it sent in
+  each interval of the learner's metrics (written with them), ``actor/<name>`` for its metrics (lambda, env_steps,
   ...); ``episode/return``, ``episode/length``, ``episode/expert_share`` and ``episode/<outcome>`` (1 if
   the episode ended so, else 0: smoothed, the outcome's rate) for each training episode.
 - ``expert-<id>``: ``expert/answers`` and ``expert/interventions``; a person's backend adds
@@ -25,6 +25,7 @@ serialises them, as ``tensorboard.summary.Writer`` is not thread-safe.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import re
@@ -32,6 +33,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 from tensorboard.summary import Writer
 
 from protocol.envs import OUTCOMES
@@ -71,6 +73,26 @@ ROLE_TAGS = {"actor": lambda name: f"actor/{name}", "expert": expert_tag}
 """The roles whose metrics messages the board writes, each with its values' tags."""
 
 
+@dataclasses.dataclass
+class StepsSeen:
+    """What one actor's stored steps showed since the learner's last metrics record."""
+
+    steps: int = 0
+    b_sum: float = 0.0
+    b_max: float = 0.0
+    expert: int = 0
+
+    def add(self, chunk: TransitionChunk) -> None:
+        self.steps += len(chunk)
+        self.b_sum += float(chunk.b.sum())
+        self.b_max = max(self.b_max, float(chunk.b.max()))
+        self.expert += int(np.count_nonzero(chunk.source != AGENT))
+
+    def scalars(self) -> dict[str, float]:
+        return {"actor/b_mean": self.b_sum / self.steps, "actor/b_max": self.b_max,
+                "actor/expert_share": self.expert / self.steps}
+
+
 class RunBoard:
     """The TensorBoard writers of one run's parts (:data:`RUN`, ``actor-<id>``, ``expert-<id>``), created as
     each part first reports."""
@@ -78,8 +100,9 @@ class RunBoard:
     def __init__(self, root: Path) -> None:
         self.root = root
         self.writers: dict[str, Writer] = {}
-        self.env_steps = 0
+        self.env_steps: int | None = None
         self.lock = threading.Lock()
+        self.steps_seen: dict[int, StepsSeen] = {}
         self.flushed = time.monotonic()
 
     def _scalars(self, part: str, values: dict[str, float], step: int) -> None:
@@ -98,15 +121,15 @@ class RunBoard:
         every :data:`FLUSH_EVERY_S`."""
         self.env_steps = int(values["env_steps"])
         self._scalars(RUN, {f"learner/{k}": float(v) for k, v in values.items()}, self.env_steps)
+        for actor_id, seen in self.steps_seen.items():
+            self._scalars(f"actor-{actor_id}", seen.scalars(), self.env_steps)
+        self.steps_seen.clear()
         if time.monotonic() - self.flushed >= FLUSH_EVERY_S:
             self.flush()
 
-    def chunk(self, chunk: TransitionChunk, env_steps: int) -> None:
-        """A stored chunk: its actor's b and the expert's share of its steps."""
-        self.env_steps = env_steps
-        self._scalars(f"actor-{chunk.actor_id}", {"actor/b_mean": float(chunk.b.mean()),
-                                                  "actor/b_max": float(chunk.b.max()),
-                                                  "actor/expert_share": float((chunk.source != AGENT).mean())}, env_steps)
+    def chunk(self, chunk: TransitionChunk) -> None:
+        """A stored chunk: its actor's b and who acted, counted until the learner's next metrics record."""
+        self.steps_seen.setdefault(chunk.actor_id, StepsSeen()).add(chunk)
 
     def episode(self, msg: EpisodeSummary, env_steps: int) -> None:
         """A training episode, logged once."""
@@ -125,10 +148,11 @@ class RunBoard:
         self._scalars(RUN, values, record["env_steps"])
 
     def role_metrics(self, msg: Metrics) -> None:
-        """Another role's metrics message (the learner's own come through :meth:`learner`); one whose id
-        cannot name a directory is dropped and logged."""
+        """Another role's metrics message (the learner's own come through :meth:`learner`), at the learner's
+        last step (none before the learner's first record); one whose id cannot name a directory
+        is dropped and logged."""
         tag = ROLE_TAGS.get(msg.role)
-        if tag is None:
+        if tag is None or self.env_steps is None:
             return
         if not PART_ID.fullmatch(msg.id):
             log.warning("tensorboard: %s metrics with id %r dropped (not a name)", msg.role, msg.id)

@@ -186,7 +186,7 @@ class Learner:
                 stored = self.core.ingest(msg.chunk)
                 if stored:
                     self.durable.log_chunk(msg.payload)
-                    self.board.chunk(msg.chunk, self.core.replay.inserted)
+                    self.board.chunk(msg.chunk)
             except ValueError as exc:
                 log.warning("dropped: %s", exc)
             else:

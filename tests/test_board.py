@@ -27,9 +27,11 @@ def episode(actor: int, seq: int, ret: float, outcome: str) -> EpisodeSummary:
 
 def test_each_part_is_a_tensorboard_run_with_its_scalars(tmp_path):
     board = RunBoard(tmp_path / "tb")
+    board.role_metrics(Metrics(role="actor", id="1", values={"lambda": 0.5}))
     board.learner({"env_steps": 100, "loss": 0.5, "td_error": 0.7, "q_mean": 3.0, "replay_fill": 0.1,
                    "updates_per_s": 400.0, "weight_version": 2})
-    board.chunk(chunk(1, [0.1, 0.3, 0.5, 0.3], [0, 2, 2, 0]), 104)
+    board.chunk(chunk(1, [0.1, 0.3, 0.5, 0.3], [0, 2, 2, 0]))
+    board.chunk(chunk(1, [0.2, 0.4], [0, 0]))
     board.role_metrics(Metrics(role="actor", id="1", values={"lambda": 0.25, "env_steps": 52.0}))
     board.role_metrics(Metrics(role="actor", id="1", values={"lambda": float("inf")}))
     board.role_metrics(Metrics(role="expert", id="0", values={
@@ -49,13 +51,15 @@ def test_each_part_is_a_tensorboard_run_with_its_scalars(tmp_path):
     for tag in ("td_error", "q_mean", "replay_fill", "updates_per_s"):
         assert len(learner[f"learner/{tag}"]) == 2
     actor = parts["actor-1"]
-    assert actor["actor/b_mean"] == [(104, pytest.approx(0.3))] and actor["actor/b_max"] == [(104, 0.5)]
-    assert actor["actor/expert_share"] == [(104, 0.5)]
-    assert actor["actor/lambda"] == [(104, 0.25)], "an infinite λ (no expert asked) is left out"
+    # the steps stored in an interval of the learner's metrics, written with its next record
+    assert actor["actor/b_mean"] == [(200, pytest.approx(0.3))] and actor["actor/b_max"] == [(200, 0.5)]
+    assert actor["actor/expert_share"] == [(200, pytest.approx(1 / 3))]
+    # none before the learner's first record (no step to put it at); an infinite λ (no expert asked) left out
+    assert actor["actor/lambda"] == [(100, 0.25)]
     assert sorted(parts["expert-0"]) == ["control_ended/lease", "expert/answers", "fallbacks/agent",
                                          "latency/key_to_env_p99_ms", "latency/wait_n", "latency/wait_p50_ms",
                                          "operator/human_answers", "operator/takeovers"]
-    assert parts["expert-0"]["latency/wait_p50_ms"] == [(104, 120.0)]
+    assert parts["expert-0"]["latency/wait_p50_ms"] == [(100, 120.0)]
 
 
 def test_expert_tags_group_an_operators_metrics():
