@@ -16,11 +16,12 @@ import imageio.v2 as imageio
 import numpy as np
 
 from actors.evaluator import Episode, greedy_episode
+from actors.outcomes import outcome_rule
 from actors.policy import NumpyQNetwork
 from learner.durable import read_checkpoint
 from learner.network import QNetwork
 from protocol.config import Config, load_config
-from protocol.envs import facts, make_env, outcome_rule
+from protocol.envs import facts, make_env
 
 log = logging.getLogger(__name__)
 

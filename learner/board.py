@@ -12,9 +12,10 @@ of the whole run); its wall time is when it was written.
   ``eval/std_return`` and ``eval/<outcome>_rate`` of each evaluation (``eval_final/...`` for the final
   one), ``eval/solved`` when it judged the task solved.
 - ``actor-<id>``: ``actor/b_mean``, ``actor/b_max`` and ``actor/expert_share`` of the steps it sent in
-  each interval of the learner's metrics (written with them), ``actor/<name>`` for its metrics (lambda, env_steps,
-  ...); ``episode/return``, ``episode/length``, ``episode/expert_share`` and ``episode/<outcome>`` (1 if
-  the episode ended so, else 0: smoothed, the outcome's rate) for each training episode.
+  each interval of the learner's metrics (written with them), ``actor/<name>`` for its metrics
+  (lambda, env_steps, ...); for each training episode ``episode/return``, ``episode/length``,
+  ``episode/expert_share``, ``episode/handovers`` (runs of consecutive expert steps) and
+  ``episode/<outcome>`` (1 if the episode ended so, else 0: smoothed, the outcome's rate).
 - ``expert-<id>``: ``expert/answers`` and ``expert/interventions``; a person's backend adds
   ``operator/human_answers``, ``operator/takeovers``, ``fallbacks/<source>``, ``control_ended/<why>``
   and ``latency/<name>_<percentile>_ms`` (request → answer, key → env, heartbeat gaps).
@@ -134,7 +135,7 @@ class RunBoard:
     def episode(self, msg: EpisodeSummary, env_steps: int) -> None:
         """A training episode, logged once."""
         values = {"episode/return": msg.ret, "episode/length": float(msg.length),
-                  "episode/expert_share": msg.expert_steps / msg.length}
+                  "episode/expert_share": msg.expert_steps / msg.length, "episode/handovers": float(msg.handovers)}
         values.update({f"episode/{outcome}": float(msg.outcome == outcome) for outcome in OUTCOMES})
         self._scalars(f"actor-{msg.actor_id}", values, env_steps)
 

@@ -16,13 +16,16 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from protocol import lunar_lander
-from protocol.methods import METHODS, Method, method
+from protocol import cost, envs
+from protocol.envs import is_lunar_lander
+from protocol.methods import DEFAULT, METHODS, PART_SECTIONS, Method, method, without_expert
 from protocol.records import SYNC_MODES
 
 ALGOS = tuple(METHODS)
-EXPERTS = ("heuristic", "noisy", "human")
-FALLBACKS = ("agent", "heuristic", "noisy")
+PROGRAMS = ("heuristic", "noisy")
+"""The expert backends that are programs (both fly the heuristic pilot, which knows LunarLander only)."""
+EXPERTS = (*PROGRAMS, "human")
+FALLBACKS = ("agent", *PROGRAMS)
 
 
 class ConfigError(ValueError):
@@ -38,7 +41,8 @@ def setting(default: Any, doc: str) -> Any:
 
 class Section:
     """A ``[section]`` of the run config. ``check`` maps a field to what is wrong with it ("" if nothing);
-    ``applies`` says whether the section matters for this run (others are not validated)."""
+    ``applies`` says whether the section matters for this run (others are not validated). A section a
+    weighting or sampler reads (``protocol.methods``) applies only to the methods whose parts read it."""
 
     def check(self) -> dict[str, str]:
         return {}
@@ -67,7 +71,7 @@ def _one_of(choices: tuple[str, ...], value: str) -> str:
 @dataclasses.dataclass
 class RunSection(Section):
     env_id: str = setting("LunarLander-v3", "gymnasium env id; discrete actions and a flat Box observation")
-    algo: str = setting("udwer", f"training method, one of {', '.join(METHODS)} (protocol/methods.py)")
+    algo: str = setting(DEFAULT, f"training method, one of {', '.join(METHODS)} (protocol/methods.py)")
     seed: int = setting(0, "run seed; every actor's seed is derived from it and the actor's index")
     steps: int = setting(150_000, "env steps over all training actors, at most")
     max_episodes: int = setting(0, "training episodes at most (0: no episode budget)")
@@ -127,7 +131,9 @@ class ControlSection(Section):
     rate_end: float = setting(0.03, "adaptive: target share after rate_decay_steps")
     rate_decay_steps: int = setting(30_000, "adaptive: env steps over which the target share falls linearly")
     window: int = setting(2_000, "adaptive: recent steps whose b and expert share set lambda")
-    expert_budget: int = setting(7_500, "expert steps over the whole run, shared equally by the actors")
+    expert_budget: int | str = setting(7_500, "expert steps over the whole run, shared equally by the actors; or "
+                                       "seconds of a person's flying as \"<number>s\" (e.g. \"20s\"), counted at "
+                                       "the run's pace: operator.pace_hz, else the env's render_fps")
     query_timeout_s: float = setting(0.5, "an expert silent this long leaves the step to the agent")
 
     def applies(self, cfg: Config) -> bool:
@@ -137,7 +143,7 @@ class ControlSection(Section):
         return {"mode": _one_of(("fixed", "adaptive"), self.mode), "threshold": _at_least(0, self.threshold),
                 "rate_start": _in(0, 1, self.rate_start), "rate_end": _in(0, 1, self.rate_end),
                 "rate_decay_steps": _at_least(0, self.rate_decay_steps), "window": _at_least(10, self.window),
-                "expert_budget": _at_least(0, self.expert_budget), "query_timeout_s": _positive(self.query_timeout_s)}
+                "expert_budget": cost.budget_problem(self.expert_budget), "query_timeout_s": _positive(self.query_timeout_s)}
 
 
 @dataclasses.dataclass
@@ -260,9 +266,6 @@ class UdwerSection(Section):
     clip: float = setting(2.0, "machine weights are clipped to [1/clip, clip]")
     expert_share: float = setting(0.3, "at least this share of every batch (and its weight) is expert rows")
 
-    def applies(self, cfg: Config) -> bool:
-        return cfg.method.weighting == "udwer" or cfg.method.sampler == "expert_share"
-
     def check(self) -> dict[str, str]:
         return {"alpha": _in(0, 2, self.alpha), "clip": _at_least(1, self.clip),
                 "expert_share": _in(0, 1, self.expert_share, open_hi=True)}
@@ -277,9 +280,6 @@ class PhilSection(Section):
     beta_steps: int = setting(100_000, "... over this many updates")
     eps: float = setting(0.01, "priority floor")
     adv_clip: float = setting(5.0, "bound on the expert rows' Q-advantage bonus")
-
-    def applies(self, cfg: Config) -> bool:
-        return cfg.method.sampler == "prioritized"
 
     def check(self) -> dict[str, str]:
         return {"alpha": _in(0, 1, self.alpha), "beta": _in(0, 1, self.beta),
@@ -338,10 +338,25 @@ class Config:
     def method(self) -> Method:
         return method(self.run.algo)
 
+    def uses(self, section: str) -> bool:
+        """Whether the section called ``section`` matters for this run's method and setup."""
+        return (section not in PART_SECTIONS or section in self.method.sections) and getattr(self, section).applies(self)
+
     @property
     def logical_actors(self) -> int:
         """Training actors as the learner counts them: every env of every actor process."""
         return self.run.actors * self.actor.envs
+
+    def flying_pace(self, render_fps: float) -> float:
+        """Steps per second a person flies this run at (the unit of a budget given in seconds)."""
+        return cost.flying_pace(self.operator.pace_hz, render_fps)
+
+    def expert_budget_steps(self) -> int:
+        """``control.expert_budget`` in env steps; given in seconds, at :meth:`flying_pace` of the env."""
+        budget = self.control.expert_budget
+        if isinstance(budget, int):
+            return budget
+        return cost.budget_steps(budget, self.flying_pace(envs.env_facts(self.run.env_id).render_fps))
 
     def lane_ids(self, process: int) -> range:
         """The logical actor ids actor process ``process`` hosts."""
@@ -358,7 +373,16 @@ class Config:
 def _coerce(source: str, field: str, expected: Any, value: Any) -> Any:
     origin = typing.get_origin(expected)
     if origin in (typing.Union, types.UnionType):
-        (expected,) = [t for t in typing.get_args(expected) if t is not type(None)]
+        choices = [t for t in typing.get_args(expected) if t is not type(None)]
+        if len(choices) > 1:
+            for choice in choices:
+                try:
+                    return _coerce(source, field, choice, value)
+                except ConfigError:
+                    pass
+            names = " or ".join(getattr(t, "__name__", str(t)) for t in choices)
+            raise ConfigError(f"{source}: {field}: expected {names}, got {value!r}")
+        (expected,) = choices
         origin = typing.get_origin(expected)
     if origin is list:
         (item,) = typing.get_args(expected)
@@ -402,7 +426,7 @@ def _validate(cfg: Config, source: str) -> None:
     sections = [f.name for f in dataclasses.fields(Config)]
     for name in sections:
         section = getattr(cfg, name)
-        if name != "run" and not section.applies(cfg):
+        if name != "run" and not cfg.uses(name):
             continue
         for key, problem in section.check().items():
             if problem:
@@ -414,12 +438,13 @@ def _validate(cfg: Config, source: str) -> None:
         raise ConfigError(f"{source}: learner.buffer_size = {cfg.learner.buffer_size}: must be >= transport.chunk_size")
     program = ("operator.fallback", cfg.operator.fallback) if cfg.expert.backend == "human" else (
         "expert.backend", cfg.expert.backend)
-    pilot_needed = cfg.method.uses_expert and program[1] in ("heuristic", "noisy")
+    pilot_needed = cfg.method.uses_expert and program[1] in PROGRAMS
     for needed, what in ((pilot_needed, f"{program[0]} = {program[1]!r} (the heuristic pilot)"),
                          (cfg.method.query == "watch", f"run.algo = {cfg.run.algo!r} (its danger test)")):
-        if needed and not lunar_lander.is_lunar_lander(cfg.run.env_id):
+        if needed and not is_lunar_lander(cfg.run.env_id):
             raise ConfigError(f"{source}: run.env_id = {cfg.run.env_id!r}: {what} knows LunarLander only; "
-                              "use run.algo = \"ddqn\" for other envs")
+                              f"use a method without an expert (run.algo = {' or '.join(map(repr, without_expert()))}) "
+                              "for other envs")
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
@@ -469,7 +494,7 @@ def to_toml(cfg: Config) -> str:
         lines.append("")
         if section.__doc__ and not section.__doc__.startswith(type(section).__name__ + "("):
             lines.append(f"# {' '.join(section.__doc__.split())}")
-        if section_field.name != "run" and not section.applies(cfg):
+        if section_field.name != "run" and not cfg.uses(section_field.name):
             lines.append(f"# (not used by method {cfg.run.algo!r})")
         lines.append(f"[{section_field.name}]")
         for f in dataclasses.fields(section):

@@ -21,8 +21,8 @@ def chunk(actor: int, b: list[float], source: list[int]) -> TransitionChunk:
 
 
 def episode(actor: int, seq: int, ret: float, outcome: str) -> EpisodeSummary:
-    return EpisodeSummary(actor_id=actor, seq=seq, episode=seq, ret=ret, length=200, expert_steps=50, outcome=outcome,
-                          env_steps=200 * (seq + 1), policy_version=1)
+    return EpisodeSummary(actor_id=actor, seq=seq, episode=seq, ret=ret, length=200, expert_steps=50, handovers=2,
+                          outcome=outcome, env_steps=200 * (seq + 1), policy_version=1)
 
 
 def test_each_part_is_a_tensorboard_run_with_its_scalars(tmp_path):
@@ -88,6 +88,7 @@ def test_the_run_log_writes_each_episode_and_evaluation_once(tmp_path):
     assert actor["episode/return"] == [(300, -120.0), (500, 230.0)]
     assert values(actor["episode/failure"]) == [1.0, 0.0] and values(actor["episode/success"]) == [0.0, 1.0]
     assert values(actor["episode/length"]) == [200, 200] and values(actor["episode/expert_share"]) == [0.25, 0.25]
+    assert values(actor["episode/handovers"]) == [2, 2]
     evaluator = parts["."]
     assert evaluator["eval/mean_return"] == [(480, 220.0)]
     assert evaluator["eval/success_rate"] == [(480, 1.0)]

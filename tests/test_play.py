@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from actors.evaluator import play_greedy
+from actors.outcomes import outcome_rule
 from actors.policy import NumpyQNetwork
 from deploy.cli import main
 from deploy.play import load_policy, play
@@ -17,7 +18,7 @@ from deploy.report import write_report
 from learner.core import LearnerCore
 from learner.durable import write_checkpoint
 from protocol.config import load_config, save_config
-from protocol.envs import make_env, outcome_rule
+from protocol.envs import make_env
 
 ENV = "CartPole-v1"
 

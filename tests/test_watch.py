@@ -16,12 +16,13 @@ from board_events import read_board, values
 from conftest import SMALL_RUN, run_udwer
 
 from actors.evaluator import play_greedy
+from actors.outcomes import outcome_rule
 from actors.policy import NumpyQNetwork
 from deploy.launcher import free_endpoint
 from learner.durable import read_checkpoint
 from learner.network import QNetwork
 from protocol.config import load_config
-from protocol.envs import make_env, outcome_rule
+from protocol.envs import make_env
 
 pytestmark = pytest.mark.system
 
