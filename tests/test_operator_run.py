@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+from board_events import read_board, values
 from conftest import SMALL_RUN, leftover_children, reap_group, start_udwer
 from operator_rig import TEST_LEASE_MS, chromium
 
@@ -112,3 +113,8 @@ def test_a_person_at_the_page_guides_a_real_run(tmp_path, endpoint, run_id):
     assert e["fallbacks"]["heuristic"] >= 1 and summary["steps_by_source"]["heuristic"] == e["fallbacks"]["heuristic"]
     assert summary["guidance"]["rows"] == summary["expert_steps"] and e["response_latency_ms"]["p99"] > 0
     assert "human answers" in out and "fallbacks" in out
+
+    board = read_board(run_dir / "tb")["expert-0"]                      # TensorBoard saw the person too
+    assert 1 <= max(values(board["operator/human_answers"])) <= e["human_answers"]
+    assert 1 <= max(values(board["operator/takeovers"])) <= stats["takeovers"]
+    assert max(values(board["fallbacks/heuristic"])) >= 1 and max(values(board["latency/wait_p99_ms"])) > 0
