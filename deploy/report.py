@@ -299,10 +299,12 @@ def report_markdown(groups: dict[str, list[Run]], figures: list[Path], watched: 
               "", "## Figures", ""]
     lines += [f"![{p.stem}]({p.name})" for p in figures]
     lines += ["", "## The solved agent", ""]
-    lines += [line for w in watched for line in (f"![solved {w.algo}]({w.strip.name})", "",
-                                                 f"{w.caption}; the whole episode: [{w.clip.name}]({w.clip.name})", "")]
-    if not watched:
-        lines.append("No run kept solving weights (checkpoints/solved.ckpt).")
+    shown = {w.algo: w for w in watched}
+    for algo in groups:
+        w = shown.get(algo)
+        lines += ([f"![solved {algo}]({w.strip.name})", "",
+                   f"{w.caption}; the whole episode: [{w.clip.name}]({w.clip.name})", ""] if w else
+                  [f"{algo}: no run kept solving weights (checkpoints/solved.ckpt).", ""])
     return "\n".join(lines).rstrip("\n") + "\n"
 
 

@@ -110,4 +110,4 @@ def test_the_report_shows_the_solved_agent(run_dir, tmp_path):
     assert len(imageio.mimread(tmp_path / "report" / "solved_ddqn.gif")) >= 1
 
     (path / "checkpoints" / "solved.ckpt").unlink()
-    assert "No run kept solving weights" in write_report([path], tmp_path / "again").read_text()
+    assert "ddqn: no run kept solving weights (checkpoints/solved.ckpt)." in write_report([path], tmp_path / "again").read_text()
