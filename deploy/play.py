@@ -129,7 +129,7 @@ def play(run_dir: Path, weights: str = "solved", episodes: int = 3, out: Path | 
         clip = Clip(out, env_facts.render_fps)
 
         def frame(t: int) -> None:
-            image = env.render()
+            image = np.asarray(env.render())
             clip.add(image)
             if not played and t in at:
                 kept.append((t, image))
