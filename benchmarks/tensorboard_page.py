@@ -68,6 +68,7 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as profile, chromium(Path(profile)) as browser:
             page = browser.new_page()
             page.set_viewport_size({"width": 1600, "height": 1350})
+            page.set_default_timeout(120_000)                     # a loaded machine renders 12 charts slowly
             started = time.perf_counter()
             page.goto(f"{url}/#scalars&tagFilter={urllib.parse.quote(args.tags, safe='')}")
             page.wait_for_load_state("networkidle")
