@@ -104,6 +104,7 @@ class RunBoard:
         self.env_steps: int | None = None
         self.lock = threading.Lock()
         self.steps_seen: dict[int, StepsSeen] = {}
+        self.refused: set[tuple[str, str]] = set()
         self.flushed = time.monotonic()
 
     def _scalars(self, part: str, values: dict[str, float], step: int) -> None:
@@ -151,12 +152,14 @@ class RunBoard:
     def role_metrics(self, msg: Metrics) -> None:
         """Another role's metrics message (the learner's own come through :meth:`learner`), at the learner's
         last step (none before the learner's first record); one whose id cannot name a directory
-        is dropped and logged."""
+        is dropped (logged once per role and id)."""
         tag = ROLE_TAGS.get(msg.role)
         if tag is None or self.env_steps is None:
             return
         if not PART_ID.fullmatch(msg.id):
-            log.warning("tensorboard: %s metrics with id %r dropped (not a name)", msg.role, msg.id)
+            if (msg.role, msg.id) not in self.refused:
+                self.refused.add((msg.role, msg.id))
+                log.warning("tensorboard: %s metrics with id %r dropped (not a name)", msg.role, msg.id)
             return
         self._scalars(f"{msg.role}-{msg.id}", {tag(k): v for k, v in msg.values.items()}, self.env_steps)
 

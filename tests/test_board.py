@@ -25,7 +25,7 @@ def episode(actor: int, seq: int, ret: float, outcome: str) -> EpisodeSummary:
                           outcome=outcome, env_steps=200 * (seq + 1), policy_version=1)
 
 
-def test_each_part_is_a_tensorboard_run_with_its_scalars(tmp_path):
+def test_each_part_is_a_tensorboard_run_with_its_scalars(tmp_path, caplog):
     board = RunBoard(tmp_path / "tb")
     board.role_metrics(Metrics(role="actor", id="1", values={"lambda": 0.5}))
     board.learner({"env_steps": 100, "loss": 0.5, "td_error": 0.7, "q_mean": 3.0, "replay_fill": 0.1,
@@ -38,6 +38,8 @@ def test_each_part_is_a_tensorboard_run_with_its_scalars(tmp_path):
         "answers": 9.0, "human_answers": 7.0, "takeovers": 2.0, "fallback_agent": 1.0, "ended_lease": 1.0,
         "wait_p50_ms": 120.0, "key_to_env_p99_ms": 30.0, "wait_n": 4.0}))
     board.role_metrics(Metrics(role="expert", id="../../x", values={"answers": 1.0}))
+    board.role_metrics(Metrics(role="expert", id="../../x", values={"answers": 1.0}))
+    assert [r.getMessage() for r in caplog.records] == ["tensorboard: expert metrics with id '../../x' dropped (not a name)"]
     board.role_metrics(Metrics(role="learner", id="0", values={"loss": 9.0}))
     board.learner({"env_steps": 200, "loss": 0.25, "td_error": 0.5, "q_mean": 4.0, "replay_fill": 0.2,
                    "updates_per_s": 410.0, "weight_version": 3})
