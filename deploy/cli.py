@@ -181,10 +181,11 @@ def _resume(args: argparse.Namespace) -> int:
 
 def _play(args: argparse.Namespace) -> int:
     from deploy.play import play
+    from learner.durable import CheckpointError
 
     try:
         played = play(Path(args.run_dir), args.weights, args.episodes, Path(args.out) if args.out else None, args.seed)
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, ValueError, CheckpointError) as exc:
         print(f"udwer play: {exc}", file=sys.stderr)
         return 2
     for i, (episode, seed) in enumerate(zip(played.episodes, played.seeds)):

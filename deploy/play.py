@@ -28,7 +28,8 @@ log = logging.getLogger(__name__)
 WEIGHTS = ("solved", "final")
 FORMATS = (".mp4", ".gif")
 GIF_STRIDE = 2
-"""A GIF keeps every second frame at half the size (a GIF holds every frame uncompressed in time)."""
+"""A GIF keeps every second frame at half the size (imageio's GIF writer holds every frame in memory until
+the file is closed, and a GIF compresses frames far less than H.264)."""
 
 
 def run_config(run_dir: Path) -> Config:
@@ -78,7 +79,7 @@ class Clip:
         if self.gif:
             self.writer = imageio.get_writer(path, duration=1000.0 * GIF_STRIDE / fps, loop=0)
         else:
-            self.writer = imageio.get_writer(path, fps=fps, macro_block_size=8)
+            self.writer = imageio.get_writer(path, fps=fps, macro_block_size=2)   # H.264 in yuv420p: even sizes
 
     def add(self, frame: np.ndarray) -> None:
         if self.gif:

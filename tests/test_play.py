@@ -91,6 +91,10 @@ def test_the_cli_prints_each_episode_and_refuses_what_it_cannot_play(run_dir, tm
     assert main(["play", str(tmp_path / "nowhere")]) == 2
     assert "holds no config.json" in capsys.readouterr().err
     assert main(["play", str(path), "--weights", "final", "--episodes", "0"]) == 2
+    assert "--episodes 0: expected at least 1" in capsys.readouterr().err
+    (path / "checkpoints" / "final.ckpt").write_bytes(b"not a checkpoint")
+    assert main(["play", str(path), "--weights", "final"]) == 2
+    assert "final.ckpt: truncated (16 bytes, no footer)" in capsys.readouterr().err
 
 
 def test_the_report_shows_the_solved_agent(run_dir, tmp_path):
