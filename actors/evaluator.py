@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
+import gymnasium as gym
 import numpy as np
 import zenoh
 
@@ -38,7 +39,7 @@ class Episode(NamedTuple):
     length: int
 
 
-def greedy_episode(env, policy: NumpyQNetwork, seed: int, outcome: Callable[[bool, bool, float], str],
+def greedy_episode(env: gym.Env, policy: NumpyQNetwork, seed: int, outcome: Callable[[bool, bool, float], str],
                    on_step: Callable[[int], None] = lambda t: None) -> Episode:
     """One episode of the greedy agent (argmax of Q with dropout off) from ``env.reset(seed=seed)``;
     ``on_step(t)`` is called at the reset (t = 0) and after each step t (an env made with
@@ -55,7 +56,7 @@ def greedy_episode(env, policy: NumpyQNetwork, seed: int, outcome: Callable[[boo
     return Episode(total, outcome(terminated, truncated, float(reward)), t)
 
 
-def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: Callable[[bool, bool, float], str],
+def play_greedy(env: gym.Env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: Callable[[bool, bool, float], str],
                 abort: Callable[[], bool] = lambda: False) -> tuple[np.ndarray, dict[str, float]]:
     """Returns and outcome counts of ``episodes`` greedy episodes, episode i from the reset seed ``seed + i``.
 
@@ -116,6 +117,7 @@ class EvaluationActor:
         next_at = e.every_steps
         while not self._halted():
             weights = self.node.inbound.take_weights(-1)
+            assert weights is not None, "the weights fetched at start are held"
             if weights.final:
                 self._evaluate(weights, e.episodes)
                 return
