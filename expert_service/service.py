@@ -19,6 +19,9 @@ from protocol.messages import Control, InterventionRequest, Metrics
 
 log = logging.getLogger(__name__)
 
+SIGNAL_CHECK_S = 0.25
+"""The longest the expert sleeps between steps: a signal sets ``stop`` without waking the bus."""
+
 
 class ExpertService:
     """Answers every actor's intervention queries; bad requests get an error reply and are counted. With
@@ -69,7 +72,7 @@ class ExpertService:
             self.next_metrics = now + self.metrics_every_s
             self.bus.put(self.keys.metrics("expert", self.expert_id),
                          encode(Metrics(role="expert", id=self.expert_id, values=self.values())))
-        return self.next_metrics - now
+        return min(self.next_metrics - now, SIGNAL_CHECK_S)
 
     def run(self) -> None:
         run_steps(self, self.bus)

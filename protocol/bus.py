@@ -94,6 +94,9 @@ class Role(Protocol):
     def step(self) -> float | None:
         """Do what is due now; the seconds until the next thing is due unless a message comes (None: done)."""
 
+    def close(self) -> None:
+        """Release what the role holds (its entities on the bus, its files)."""
+
 
 def run_steps(role: Role, bus: Bus) -> None:
     """A role's ``run()``: step until done, waiting between steps for what the step asked or a message."""
