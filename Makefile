@@ -1,5 +1,5 @@
-# Two entry points: `make run` (the default UDWER job) and `make test` (lint, Chromium for the browser tests,
-# then every test).
+# Two entry points: `make run` (the default UDWER job) and `make test` (lint, type check, Chromium for the
+# browser tests, then every test).
 # `make test-fast` runs the unit and in-process tests only (no `system` or `simulation` marker), in under a
 # minute; `make test-sim` the simulated fault scenarios on the in-memory bus.
 PYTHON ?= python3
@@ -7,7 +7,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 ARGS ?=
 
-.PHONY: setup run test test-fast test-sim lint browser clean
+.PHONY: setup run test test-fast test-sim lint typecheck browser clean
 
 $(BIN)/udwer: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -23,11 +23,14 @@ run: setup
 lint: setup
 	$(BIN)/ruff check .
 
+typecheck: setup
+	$(BIN)/mypy
+
 # Finds Chromium or installs it (apt as root, else Playwright's); never fails: without one the browser tests do.
 browser: setup
 	$(BIN)/python tests/browser.py
 
-test: lint browser
+test: lint typecheck browser
 	$(BIN)/python -m pytest $(ARGS)
 
 test-fast: setup
@@ -37,4 +40,4 @@ test-sim: setup
 	$(BIN)/python -m pytest -m simulation $(ARGS)
 
 clean:
-	rm -rf $(VENV) *.egg-info
+	rm -rf $(VENV) *.egg-info .mypy_cache

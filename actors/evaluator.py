@@ -15,6 +15,7 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 
 from actors.eval_delivery import ResultSender
@@ -33,7 +34,7 @@ WAIT_S = 0.1
 RETRY_S = 0.5
 
 
-def play_greedy(env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: Callable[[bool, bool, float], str],
+def play_greedy(env: gym.Env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: Callable[[bool, bool, float], str],
                 abort: Callable[[], bool] = lambda: False) -> tuple[np.ndarray, dict[str, float]]:
     """Returns and outcome counts of ``episodes`` greedy episodes, the first reset seeded by ``seed``.
 

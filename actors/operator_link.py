@@ -44,6 +44,8 @@ def lunar_lander_scene(env: gym.Env) -> dict[str, float]:
     from gymnasium.envs.box2d import lunar_lander as ll
 
     u = env.unwrapped
+    if not isinstance(u, ll.LunarLander):
+        raise TypeError(f"a LunarLander scene from {u}")
     scene = {"world_w": ll.VIEWPORT_W / ll.SCALE, "world_h": ll.VIEWPORT_H / ll.SCALE,
              "helipad_x1": float(u.helipad_x1), "helipad_x2": float(u.helipad_x2), "helipad_y": float(u.helipad_y),
              "leg_down": ll.LEG_DOWN / ll.SCALE}
@@ -102,7 +104,7 @@ class OperatorLink:
         self.bus.put(self.key, encode(ActorView(
             actor_id=self.actor_id, episode=episode, step=step, obs=np.asarray(obs, np.float32), b=float(b),
             lam=wire_lambda(lam), source=source, action=int(action), reward=float(reward), ret=float(ret),
-            n_actions=int(self.env.action_space.n), frame=frame, scene=scene)))
+            n_actions=facts(self.env).n_actions, frame=frame, scene=scene)))
         self.scene_episode, self.last_sent = episode, now
         self.views_sent += 1
         return True

@@ -12,6 +12,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable
+from types import FrameType
 
 import zenoh
 
@@ -45,7 +46,7 @@ def stop_on_signals() -> SignalStop:
     """An event that SIGINT or SIGTERM sets; every role's loop watches it, then closes and exits."""
     stop = SignalStop()
 
-    def on_signal(signum: int, _frame) -> None:
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
         stop.signal = signum
         set_from_signal_handler(stop)
 

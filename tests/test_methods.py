@@ -13,8 +13,8 @@ import pytest
 
 from learner import sampling, weighting
 from learner.core import LearnerCore
-from learner.sampling import SAMPLERS, PrioritizedSampler
-from learner.weighting import WEIGHTINGS
+from learner.sampling import SAMPLERS, PrioritizedSampler, make_sampler
+from learner.weighting import WEIGHTINGS, make_weighting
 from protocol import methods
 from protocol.config import PART_SECTIONS, ConfigError, load_config
 from protocol.cost import GATES
@@ -28,7 +28,6 @@ TABLE = {Path(methods.__file__), Path(weighting.__file__), Path(sampling.__file_
 OBS_DIM, N_ACTIONS = 4, 3
 SMALL = ["learner.buffer_size=256", "learner.batch_size=16", "learner.learning_starts=16",
          "transport.chunk_size=16", "network.hidden=[16]"]
-
 
 
 def small_config(algo: str, *overrides: str):
@@ -62,9 +61,13 @@ def test_every_method_is_well_formed():
 
 def test_the_table_and_the_learner_register_the_same_parts_each_reading_a_real_section():
     assert set(WEIGHTINGS) == set(methods.WEIGHTINGS) and set(SAMPLERS) == set(methods.SAMPLERS)
-    cfg = load_config()
+    cfg = small_config(methods.DEFAULT)
     for section in PART_SECTIONS:
         assert hasattr(cfg, section), f"no config section [{section}]"
+    for name in WEIGHTINGS:                    # each is made from the section the table names for it
+        assert make_weighting(name, cfg) is not None
+    for name in SAMPLERS:
+        assert make_sampler(name, cfg).draws_after_each_update in (True, False)
 
 
 @pytest.mark.parametrize("algo", sorted(METHODS))
@@ -163,7 +166,7 @@ def test_a_prioritised_sampler_takes_phils_priorities_from_each_update():
 NAMES = set(METHODS)
 PARTS = set(methods.WEIGHTINGS) | set(methods.SAMPLERS)
 ALGO_SETTING = re.compile(r"algo\s*=\s*\\?[\"']?(" + "|".join(sorted(NAMES)) + r")\b")
-ALLOWED = {(Path("deploy/cli.py"), "udwer"): "the command's own name (prog)"}
+ALLOWED = {(Path("deploy/cli.py"), "udwer"): "the command's and the installed package's own name"}
 
 
 def method_names_in(source: str, where: Path) -> list[str]:
