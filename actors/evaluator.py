@@ -113,19 +113,20 @@ class EvaluationActor:
             weights, self.full_due = self.full_due, None
             self._evaluate(weights, e.episodes)
             return 0.0
-        weights = self.node.inbound.take_weights(-1)
-        if weights.final:
-            self.final_sent = self._evaluate(weights, e.episodes) is not None
+        latest = self.node.inbound.take_weights(-1)
+        assert latest is not None, "fetched before the first step"
+        if latest.final:
+            self.final_sent = self._evaluate(latest, e.episodes) is not None
             return 0.0
-        if weights.env_steps < self.next_at:
+        if latest.env_steps < self.next_at:
             return WAIT_S
-        self.next_at = (weights.env_steps // e.every_steps + 1) * e.every_steps
+        self.next_at = (latest.env_steps // e.every_steps + 1) * e.every_steps
         if e.screen_episodes and e.screen_episodes < e.episodes:
-            screen = self._evaluate(weights, e.screen_episodes)
+            screen = self._evaluate(latest, e.screen_episodes)
             if screen is not None and self.threshold is not None and float(screen.returns.mean()) >= self.threshold:
-                self.full_due = weights
+                self.full_due = latest
         else:
-            self._evaluate(weights, e.episodes)
+            self._evaluate(latest, e.episodes)
         return 0.0
 
     def _fetch(self) -> float:

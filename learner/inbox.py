@@ -43,10 +43,11 @@ class LearnerInbox:
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self.slots = threading.BoundedSemaphore(chunk_slots)
         self.dropped_chunks = 0
-        self.inboxes = [Inbox(TransitionChunk, self.offer, lambda m: keys.transitions(m.actor_id), raw=True),
-                        Inbox(EpisodeSummary, self.put, lambda m: keys.episodes(m.actor_id)),
-                        Inbox(ActorStatus, self.put, lambda m: keys.actor_status(m.actor_id)),
-                        Inbox(EvalResult, self.put), Inbox(Metrics, role_metrics)]
+        chunks: Inbox[TransitionChunk] = Inbox(TransitionChunk, self.offer, lambda m: keys.transitions(m.actor_id),
+                                               raw=True)
+        episodes: Inbox[EpisodeSummary] = Inbox(EpisodeSummary, self.put, lambda m: keys.episodes(m.actor_id))
+        status: Inbox[ActorStatus] = Inbox(ActorStatus, self.put, lambda m: keys.actor_status(m.actor_id))
+        self.inboxes: list[Inbox] = [chunks, episodes, status, Inbox(EvalResult, self.put), Inbox(Metrics, role_metrics)]
         keyed = (keys.transitions("*"), keys.episodes("*"), keys.actor_status("*"), keys.eval_results, keys.metrics_all)
         self.handles = [bus.subscribe(key, inbox.on) for key, inbox in zip(keyed, self.inboxes)]
         self.handles += [bus.watch(keys.alive_all("actor"), self.presence),
@@ -62,7 +63,7 @@ class LearnerInbox:
             return
         self.queue.put(Arrival(chunk, payload))
 
-    def put(self, msg) -> None:
+    def put(self, msg: object) -> None:
         self.queue.put(msg)
 
     def presence(self, key: str, alive: bool) -> None:

@@ -16,9 +16,11 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Iterable, Iterator
-from typing import Protocol
+from typing import Any, Generic, Protocol, TypeVar
 
 from protocol.codec import Message, ProtocolError, decode
+
+M = TypeVar("M", bound=Message)
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +62,9 @@ class Refused(Exception):
 class Bus(Protocol):
     """One role's endpoint on the network."""
 
-    clock: Clock
+    @property
+    def clock(self) -> Clock:
+        """The time every role on this bus reads."""
 
     def put(self, key: str, payload: bytes) -> None:
         """Send to every subscriber of ``key``; lost without a word if nobody is reachable now."""
@@ -105,7 +109,7 @@ def run_steps(role: Role, bus: Bus) -> None:
             bus.wait(pause)
 
 
-def decoded_replies(replies: Iterable[bytes], expected: type[Message]) -> Iterator[Message | ProtocolError]:
+def decoded_replies(replies: Iterable[bytes], expected: type[M]) -> Iterator[M | ProtocolError]:
     """Each reply of a query decoded as ``expected``, or the :class:`ProtocolError` saying why it is not one."""
     for reply in replies:
         try:
@@ -114,7 +118,7 @@ def decoded_replies(replies: Iterable[bytes], expected: type[Message]) -> Iterat
             yield exc
 
 
-class Inbox:
+class Inbox(Generic[M]):
     """Decodes payloads of one message type into a callback, counting protocol errors.
 
     A :meth:`Bus.subscribe` handler (``inbox.on``), or a Zenoh subscriber callback (``inbox`` itself, for
@@ -123,15 +127,15 @@ class Inbox:
     actor id). With ``raw`` the callback also gets the payload's bytes (to store them as they came).
     """
 
-    def __init__(self, expected: type[Message], handler: Callable[..., None],
-                 key_of: Callable[[Message], str] | None = None, raw: bool = False) -> None:
+    def __init__(self, expected: type[M], handler: Callable[..., None],
+                 key_of: Callable[[M], str] | None = None, raw: bool = False) -> None:
         self.expected = expected
         self.handler = handler
         self.key_of = key_of
         self.raw = raw
         self.errors = 0
 
-    def __call__(self, sample) -> None:
+    def __call__(self, sample: Any) -> None:
         self.on(str(sample.key_expr), sample.payload.to_bytes())
 
     def on(self, key: str, payload: bytes) -> None:
@@ -143,7 +147,7 @@ class Inbox:
         else:
             self.handler(msg)
 
-    def decode(self, key: str, payload: bytes) -> Message | None:
+    def decode(self, key: str, payload: bytes) -> M | None:
         """The message ``payload`` carries; None, logged and counted, if it is bad."""
         try:
             msg = decode(payload, self.expected)

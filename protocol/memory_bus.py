@@ -16,10 +16,12 @@ place (a killed process: only what it made durable survives).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import heapq
 import itertools
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -68,7 +70,7 @@ class NetworkFaults:
 
 
 class _Entity:
-    def __init__(self, bus: MemoryBus, kind: str, key: str, handler=None) -> None:
+    def __init__(self, bus: MemoryBus, kind: str, key: str, handler: Any = None) -> None:
         self.bus, self.kind, self.key, self.handler = bus, kind, key, handler
         self.seen: set[str] = set()
         bus.entities.append(self)
@@ -142,7 +144,7 @@ class MemoryNetwork:
     def schedule(self, at: float, action: Callable[[], None]) -> None:
         heapq.heappush(self.events, (at, next(self.order), action))
 
-    def _deliver(self, bus: MemoryBus, sub: _Entity, key: str, payload) -> Callable[[], None]:
+    def _deliver(self, bus: MemoryBus, sub: _Entity, key: str, payload: bytes | bool) -> Callable[[], None]:
         def arrive() -> None:
             if sub in bus.entities:
                 bus.woken = True
@@ -246,7 +248,7 @@ class Fault:
 class Simulation:
     """Steps the roles of one job on a :class:`MemoryNetwork` until ``finished()``."""
 
-    def __init__(self, network: MemoryNetwork, faults: list[Fault] = ()) -> None:
+    def __init__(self, network: MemoryNetwork, faults: Sequence[Fault] = ()) -> None:
         self.network, self.clock = network, network.clock
         self.slots: list[Slot] = []
         self.faults = list(faults)
@@ -267,8 +269,13 @@ class Simulation:
         """Like SIGKILL: the endpoint vanishes, the role's files are closed, nothing else of it survives."""
         log.info("simulation: %s killed at %.2f s", slot.name, self.clock.now())
         slot.killed_at.append(self.clock.now())
-        slot.bus.close()
-        slot.role.close()
+        self._stop(slot)
+
+    @staticmethod
+    def _stop(slot: Slot) -> None:
+        if slot.role is not None and slot.bus is not None:
+            slot.bus.close()
+            slot.role.close()
         slot.role = None
 
     def _restart(self, slot: Slot) -> None:
@@ -285,13 +292,13 @@ class Simulation:
             if fault.kind == "stop":
                 slot = self.slot(fault.role)
                 self._kill(slot)
-                self.pending.append((end, lambda slot=slot: self._restart(slot)))
+                self.pending.append((end, functools.partial(self._restart, slot)))
             elif fault.kind == "router":
                 self.network.set_router(up=False)
                 self.pending.append((end, lambda: self.network.set_router(up=True)))
             elif fault.kind == "partition":
                 self.network.set_cut_off(fault.role, cut=True)
-                self.pending.append((end, lambda name=fault.role: self.network.set_cut_off(name, cut=False)))
+                self.pending.append((end, functools.partial(self.network.set_cut_off, fault.role, cut=False)))
             else:
                 raise ValueError(f"unknown fault {fault.kind!r}")
         for due in [p for p in self.pending if p[0] <= self.clock.now()]:
@@ -306,11 +313,11 @@ class Simulation:
         while not finished():
             self._inject()
             self.network.deliver_due()
-            ready = [s for s in self.slots if s.role is not None and not s.done
+            ready = [(s, s.role, s.bus) for s in self.slots if s.role is not None and s.bus is not None and not s.done
                      and (s.bus.woken or s.wake_at <= self.clock.now())]
-            for slot in ready:
-                slot.bus.woken = False
-                pause = slot.role.step()
+            for slot, role, bus in ready:
+                bus.woken = False
+                pause = role.step()
                 if pause is None:
                     slot.done = True
                 else:
@@ -318,7 +325,7 @@ class Simulation:
             if ready:
                 continue
             times = [s.wake_at for s in self.slots if s.role is not None and not s.done]
-            times += [t for t, _ in self.pending] + ([self.network.next_event] if self.network.events else [])
+            times += [t for t, _ in self.pending] + [t for t in (self.network.next_event,) if t is not None]
             if not times or min(times) > max_virtual_s:
                 return False
             self.clock.advance_to(min(times))
@@ -326,7 +333,4 @@ class Simulation:
 
     def close(self) -> None:
         for slot in self.slots:
-            if slot.role is not None:
-                slot.bus.close()
-                slot.role.close()
-                slot.role = None
+            self._stop(slot)

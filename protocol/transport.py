@@ -13,6 +13,7 @@ import threading
 import time
 from collections.abc import Callable
 from types import FrameType
+from typing import Any
 
 import zenoh
 
@@ -97,7 +98,7 @@ def wait_alive(session: zenoh.Session, key: str, count: int = 1, timeout: float 
 class _Declared:
     """A Zenoh entity a :class:`ZenohBus` declared; closing it undeclares it."""
 
-    def __init__(self, bus: ZenohBus, entity) -> None:
+    def __init__(self, bus: ZenohBus, entity: Any) -> None:
         self.bus, self.entity = bus, entity
         bus.declared.append(self)
 
@@ -183,6 +184,8 @@ class ZenohBus:
     def close(self) -> None:
         for entity in reversed(self.declared):
             entity.close()
-        for entity in [*self.queriers.values(), *self.publishers.values()]:
-            entity.undeclare()
+        for querier in self.queriers.values():
+            querier.undeclare()
+        for publisher in self.publishers.values():
+            publisher.undeclare()
         self.queriers, self.publishers = {}, {}
