@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import io
 import logging
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -67,7 +67,7 @@ class OperatorLink:
     """One actor's side of the operator page; ``publish`` is called by the actor loop after every step."""
 
     def __init__(self, bus: Bus, keys: Keys, actor_id: int, env: gym.Env, env_id: str,
-                 clock: Callable[[], float], listeners: Iterable[Callable[[OperatorState], None]] = ()) -> None:
+                 clock: Callable[[], float], listeners: Sequence[Callable[[OperatorState], None]] = ()) -> None:
         self.bus, self.actor_id, self.env, self.clock = bus, actor_id, env, clock
         self.key = keys.view(actor_id)
         self.listeners = list(listeners)

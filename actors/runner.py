@@ -166,7 +166,7 @@ class TrainingActor:
             self._finish()
             return 0.0
         self._apply_weights()
-        assert self.masks is not None, "the lanes have started"
+        assert self.masks is not None, "set when the actor started"
         stepped = step_ready(active, self.masks, self._may_step)
         for lane in set(active).difference(stepped):
             lane.outbox.flush()

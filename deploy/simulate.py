@@ -21,7 +21,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
@@ -84,7 +84,7 @@ class MemoryRun:
     """One job on the in-memory bus; :meth:`run` returns its summary."""
 
     def __init__(self, cfg: Config, run_id: str, run_dir: Path, overwrite: bool = False,
-                 network: NetworkFaults = NO_FAULTS, faults: Iterable[Fault] = (), stop: threading.Event | None = None,
+                 network: NetworkFaults = NO_FAULTS, faults: Sequence[Fault] = (), stop: threading.Event | None = None,
                  network_seed: int | None = None) -> None:
         check_simulable(cfg)
         self.cfg, self.run_id, self.run_dir = repeatable(cfg), run_id, run_dir
@@ -131,8 +131,7 @@ class MemoryRun:
                     self._add("expert", "0", lambda bus: program_expert(cfg, bus, keys, "0", run_dir, stop))
                 self._add("evaluator", "eval", lambda bus: EvaluationActor(cfg, bus, keys, stop, journal))
                 for i in range(cfg.run.actors):
-                    self._add("actor", str(i), functools.partial(TrainingActor, cfg, keys=keys, process=i, stop=stop,
-                                                                 journal_dir=journal))
+                    self._add("actor", str(i), functools.partial(self._actor, i))
                 ended = self.sim.run(lambda: all(s.done for s in self.sim.slots), MAX_VIRTUAL_S)
         finally:
             self.sim.close()
@@ -152,6 +151,9 @@ class MemoryRun:
         summary["network"] = {"dropped": self.network.dropped, "duplicated": self.network.duplicated}
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
+
+    def _actor(self, process: int, bus: MemoryBus) -> TrainingActor:
+        return TrainingActor(self.cfg, bus, self.keys, process, self.stop, self.run_dir / "journal")
 
     def network_observer(self) -> MemoryBus:
         """An endpoint of the launcher's own: the roles' latest metrics, for the summary."""

@@ -19,6 +19,9 @@ from protocol.messages import Control, InterventionRequest, Metrics
 
 log = logging.getLogger(__name__)
 
+SIGNAL_CHECK_S = 0.25
+"""The longest the expert sleeps between steps: a signal sets ``stop`` without waking the bus."""
+
 
 class ExpertService:
     """Answers every actor's intervention queries; bad requests get an error reply and are counted. With
@@ -33,10 +36,14 @@ class ExpertService:
         self.protocol_errors = 0
         self._lock = threading.Lock()
         self.shutdown = threading.Event()
-        self.control = Inbox(Control, lambda msg: self.shutdown.set() if msg.command == "shutdown" else None)
+        self.control = Inbox(Control, self._on_control)
         self.handles = [bus.serve(keys.expert_act, self._answer), bus.subscribe(keys.control, self.control.on),
                         bus.announce(keys.alive("expert", expert_id))]
         self.next_metrics = bus.clock.now()
+
+    def _on_control(self, msg: Control) -> None:
+        if msg.command == "shutdown":
+            self.shutdown.set()
 
     def _answer(self, _key: str, payload: bytes) -> bytes:
         try:
@@ -69,7 +76,7 @@ class ExpertService:
             self.next_metrics = now + self.metrics_every_s
             self.bus.put(self.keys.metrics("expert", self.expert_id),
                          encode(Metrics(role="expert", id=self.expert_id, values=self.values())))
-        return self.next_metrics - now
+        return min(self.next_metrics - now, SIGNAL_CHECK_S)
 
     def run(self) -> None:
         run_steps(self, self.bus)

@@ -11,10 +11,9 @@ import dataclasses
 import queue
 import threading
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 from protocol.bus import Bus, Inbox
-from protocol.codec import Message
 from protocol.keys import Keys
 from protocol.messages import ActorStatus, EpisodeSummary, EvalResult, Metrics, TransitionChunk
 
@@ -41,14 +40,14 @@ class LearnerInbox:
     ``role_metrics`` gets every role's metrics as they come (the TensorBoard board)."""
 
     def __init__(self, bus: Bus, keys: Keys, chunk_slots: int, role_metrics: Callable[[Metrics], None]) -> None:
-        self.queue: queue.SimpleQueue[Arrival | Message | Presence] = queue.SimpleQueue()
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self.slots = threading.BoundedSemaphore(chunk_slots)
         self.dropped_chunks = 0
-        self.inboxes: list[Inbox[Any]]
-        self.inboxes = [Inbox(TransitionChunk, self.offer, lambda m: keys.transitions(m.actor_id), raw=True),
-                        Inbox(EpisodeSummary, self.put, lambda m: keys.episodes(m.actor_id)),
-                        Inbox(ActorStatus, self.put, lambda m: keys.actor_status(m.actor_id)),
-                        Inbox(EvalResult, self.put), Inbox(Metrics, role_metrics)]
+        chunks: Inbox[TransitionChunk] = Inbox(TransitionChunk, self.offer, lambda m: keys.transitions(m.actor_id),
+                                               raw=True)
+        episodes: Inbox[EpisodeSummary] = Inbox(EpisodeSummary, self.put, lambda m: keys.episodes(m.actor_id))
+        status: Inbox[ActorStatus] = Inbox(ActorStatus, self.put, lambda m: keys.actor_status(m.actor_id))
+        self.inboxes: list[Inbox] = [chunks, episodes, status, Inbox(EvalResult, self.put), Inbox(Metrics, role_metrics)]
         keyed = (keys.transitions("*"), keys.episodes("*"), keys.actor_status("*"), keys.eval_results, keys.metrics_all)
         self.handles = [bus.subscribe(key, inbox.on) for key, inbox in zip(keyed, self.inboxes)]
         self.handles += [bus.watch(keys.alive_all("actor"), self.presence),
@@ -64,7 +63,7 @@ class LearnerInbox:
             return
         self.queue.put(Arrival(chunk, payload))
 
-    def put(self, msg: Message) -> None:
+    def put(self, msg: object) -> None:
         self.queue.put(msg)
 
     def presence(self, key: str, alive: bool) -> None:
@@ -75,7 +74,7 @@ class LearnerInbox:
         elif ident.isdigit():
             self.queue.put(Presence(int(ident), alive))
 
-    def drain(self, handle: Callable[[Arrival | Message | Presence], None]) -> None:
+    def drain(self, handle: Callable[[object], None]) -> None:
         """Hand every message waiting now to ``handle``, in the order they came."""
         while True:
             try:

@@ -16,9 +16,11 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Iterable, Iterator
-from typing import Any, Generic, Protocol
+from typing import Any, Generic, Protocol, TypeVar
 
-from protocol.codec import M, ProtocolError, decode
+from protocol.codec import Message, ProtocolError, decode
+
+M = TypeVar("M", bound=Message)
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +64,7 @@ class Bus(Protocol):
 
     @property
     def clock(self) -> Clock:
-        """The time of this endpoint's network: the wall clock, or a simulation's virtual one."""
+        """The time every role on this bus reads."""
 
     def put(self, key: str, payload: bytes) -> None:
         """Send to every subscriber of ``key``; lost without a word if nobody is reachable now."""
@@ -97,7 +99,7 @@ class Role(Protocol):
         """Do what is due now; the seconds until the next thing is due unless a message comes (None: done)."""
 
     def close(self) -> None:
-        """Release what the role holds (its handles on the bus, its files)."""
+        """Release what the role holds (its entities on the bus, its files)."""
 
 
 def run_steps(role: Role, bus: Bus) -> None:

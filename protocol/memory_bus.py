@@ -20,7 +20,7 @@ import functools
 import heapq
 import itertools
 import logging
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -70,7 +70,7 @@ class NetworkFaults:
 
 
 class _Entity:
-    def __init__(self, bus: MemoryBus, kind: str, key: str, handler: Callable[..., Any] | None = None) -> None:
+    def __init__(self, bus: MemoryBus, kind: str, key: str, handler: Any = None) -> None:
         self.bus, self.kind, self.key, self.handler = bus, kind, key, handler
         self.seen: set[str] = set()
         bus.entities.append(self)
@@ -146,7 +146,7 @@ class MemoryNetwork:
 
     def _deliver(self, bus: MemoryBus, sub: _Entity, key: str, payload: bytes | bool) -> Callable[[], None]:
         def arrive() -> None:
-            if sub in bus.entities and sub.handler is not None:
+            if sub in bus.entities:
                 bus.woken = True
                 sub.handler(key, payload)
 
@@ -177,8 +177,7 @@ class MemoryNetwork:
         replies = []
         for bus in list(self.endpoints):
             for queryable in bus._of("queryable"):
-                if key_matches(queryable.key, key) and self.reachable(sender, bus) and self._copies() \
-                        and queryable.handler is not None:
+                if key_matches(queryable.key, key) and self.reachable(sender, bus) and self._copies():
                     try:
                         replies.append(queryable.handler(key, payload))
                     except Refused:
@@ -249,7 +248,7 @@ class Fault:
 class Simulation:
     """Steps the roles of one job on a :class:`MemoryNetwork` until ``finished()``."""
 
-    def __init__(self, network: MemoryNetwork, faults: Iterable[Fault] = ()) -> None:
+    def __init__(self, network: MemoryNetwork, faults: Sequence[Fault] = ()) -> None:
         self.network, self.clock = network, network.clock
         self.slots: list[Slot] = []
         self.faults = list(faults)
@@ -270,9 +269,13 @@ class Simulation:
         """Like SIGKILL: the endpoint vanishes, the role's files are closed, nothing else of it survives."""
         log.info("simulation: %s killed at %.2f s", slot.name, self.clock.now())
         slot.killed_at.append(self.clock.now())
-        assert slot.bus is not None and slot.role is not None, "a running role is killed"
-        slot.bus.close()
-        slot.role.close()
+        self._stop(slot)
+
+    @staticmethod
+    def _stop(slot: Slot) -> None:
+        if slot.role is not None and slot.bus is not None:
+            slot.bus.close()
+            slot.role.close()
         slot.role = None
 
     def _restart(self, slot: Slot) -> None:
@@ -310,12 +313,11 @@ class Simulation:
         while not finished():
             self._inject()
             self.network.deliver_due()
-            ready = [s for s in self.slots if s.role is not None and s.bus is not None and not s.done
+            ready = [(s, s.role, s.bus) for s in self.slots if s.role is not None and s.bus is not None and not s.done
                      and (s.bus.woken or s.wake_at <= self.clock.now())]
-            for slot in ready:
-                assert slot.bus is not None and slot.role is not None, "only running roles are ready"
-                slot.bus.woken = False
-                pause = slot.role.step()
+            for slot, role, bus in ready:
+                bus.woken = False
+                pause = role.step()
                 if pause is None:
                     slot.done = True
                 else:
@@ -323,8 +325,7 @@ class Simulation:
             if ready:
                 continue
             times = [s.wake_at for s in self.slots if s.role is not None and not s.done]
-            upcoming = self.network.next_event
-            times += [t for t, _ in self.pending] + ([upcoming] if upcoming is not None else [])
+            times += [t for t, _ in self.pending] + [t for t in (self.network.next_event,) if t is not None]
             if not times or min(times) > max_virtual_s:
                 return False
             self.clock.advance_to(min(times))
@@ -332,8 +333,4 @@ class Simulation:
 
     def close(self) -> None:
         for slot in self.slots:
-            if slot.role is not None:
-                assert slot.bus is not None, "a running role has its endpoint"
-                slot.bus.close()
-                slot.role.close()
-                slot.role = None
+            self._stop(slot)

@@ -18,7 +18,7 @@ from protocol.bus import Clock
 class Resender:
     """Payloads numbered by seq, each sent again every ``resend_after_s`` until an ack covers it."""
 
-    def __init__(self, send: Callable[[bytes], None] | None, resend_after_s: float, clock: Clock) -> None:
+    def __init__(self, send: Callable[[bytes], None], resend_after_s: float, clock: Clock) -> None:
         self.send, self.resend_after_s, self.clock = send, resend_after_s, clock
         self.pending: dict[int, tuple[float, bytes]] = {}
         self.resent = 0
@@ -28,7 +28,6 @@ class Resender:
         self.pending = {seq: (float("-inf"), payload) for seq, payload in payloads.items()}
 
     def put(self, seq: int, payload: bytes) -> None:
-        assert self.send is not None, "a sender for these payloads"
         self.pending[seq] = (self.clock.now(), payload)
         self.send(payload)
 
