@@ -19,12 +19,16 @@ class ControlTransfer:
     Q does, so a quantile of past b lags behind; the adaptive mode therefore also holds the expert
     back while its share of the last ``window`` steps is above r_t. Once ``budget`` expert steps are
     used, the agent keeps control.
+
+    With ``agree_window`` > 0 the adaptive target asks less once the agent agrees with the expert:
+    r_t is scaled by 1 − a, where a is the share of the last ``agree_window`` expert steps at which the
+    agent had proposed the expert's action (:meth:`record_agreement`).
     """
 
     REFRESH_EVERY = 32
 
     def __init__(self, mode: str, threshold: float, rate_start: float, rate_end: float,
-                 rate_decay_steps: int, window: int, budget: int) -> None:
+                 rate_decay_steps: int, window: int, budget: int, agree_window: int = 0) -> None:
         if mode not in ("fixed", "adaptive"):
             raise ValueError(f"unknown control mode {mode!r}")
         self.mode = mode
@@ -37,9 +41,21 @@ class ControlTransfer:
         self.used = 0
         self.last_lambda = 0.0
         self._since_refresh = self.REFRESH_EVERY
+        self.agreed: deque[bool] = deque(maxlen=max(agree_window, 1))
+        self.agree_window = agree_window
 
     def target_rate(self, t: int) -> float:
-        return linear_schedule(self.rate_start, self.rate_end, self.rate_decay_steps, t)
+        rate = linear_schedule(self.rate_start, self.rate_end, self.rate_decay_steps, t)
+        return rate * (1.0 - self.agreement) if self.agree_window else rate
+
+    @property
+    def agreement(self) -> float:
+        """Share of the recent expert steps at which the agent proposed the expert's action (0 before any)."""
+        return sum(self.agreed) / len(self.agreed) if self.agreed else 0.0
+
+    def record_agreement(self, agreed: bool) -> None:
+        """At an expert step: whether the agent's proposal was the expert's action."""
+        self.agreed.append(agreed)
 
     def current_lambda(self, t: int) -> float:
         if self.mode == "fixed":

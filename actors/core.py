@@ -72,8 +72,9 @@ class ActorCore:
         self.guidance = Guidance(ask, clock, sleep, actor_id) if ask is not None and self.query != "none" else None
         self.rng = self._seeded(0)
         n, c = cfg.logical_actors, cfg.control
+        self.demo_steps = c.demo_steps // n
         self.control = ControlTransfer(c.mode, c.threshold, c.rate_start, c.rate_end, c.rate_decay_steps,
-                                       c.window, cfg.expert_budget_steps() // n)
+                                       c.window, cfg.expert_budget_steps() // n, c.agree_window)
         self.returns = NStepReturns(cfg.learner.n_step, cfg.learner.gamma)
         self.outcome = outcome_rule(cfg.run.env_id)
         self.policy: NumpyQNetwork | None = None
@@ -81,7 +82,7 @@ class ActorCore:
         self.weight_versions, self._stepped_version = 0, -1
         self.steps = self.episodes = self.finished = self.expert_steps = self.handovers = 0
         self.ep_return, self.ep_len, self.ep_expert, self.ep_handovers = 0.0, 0, 0, 0
-        self.last_by_expert = False
+        self.last_by_expert = self.expert_holds = False
 
     def _seeded(self, steps: int) -> np.random.Generator:
         """The actor's generator from its seed and the env steps it has taken: a restarted incarnation
@@ -115,10 +116,13 @@ class ActorCore:
         t = self.global_step
         if self.guidance is not None:
             asks = self.control.budget_left if self.query == "watch" else self.control.expert_acts(b, t)
+            asks = asks or ((self.expert_holds or self.steps < self.demo_steps) and self.control.budget_left)
             asking = asks or self.guidance.holding
             reply = self.guidance.decide(self._request(obs, agent_action, b), asks) if asking else None
             self.control.record_step(reply is not None)
+            self.expert_holds = reply is not None and self.cfg.control.until_agree and reply.action != agent_action
             if reply is not None:
+                self.control.record_agreement(reply.action == agent_action)
                 return Decision(reply.action, b, reply.source, agent_action)
         e = self.cfg.exploration
         if self.rng.random() < linear_schedule(e.eps_start, e.eps_end, e.eps_decay_steps, t):
@@ -162,7 +166,7 @@ class ActorCore:
         self.episodes += 1
         self.finished += 1
         self.ep_return, self.ep_len, self.ep_expert, self.ep_handovers = 0.0, 0, 0, 0
-        self.last_by_expert = False
+        self.last_by_expert = self.expert_holds = False
         return rows, summary
 
     def resume(self, steps: int, episodes: int, finished: int, expert_steps: int, handovers: int,

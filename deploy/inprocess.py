@@ -47,6 +47,7 @@ class InProcessRun:
         self.seq = 0
         self.obs_dim = obs_dim
         self.episodes: list = []
+        self.obs: np.ndarray | None = None
 
     def _send(self, force: bool = False) -> None:
         size = self.cfg.transport.chunk_size
@@ -56,8 +57,11 @@ class InProcessRun:
             self.seq += 1
 
     def run(self, steps: int) -> None:
-        """Take ``steps`` env steps, training as the rate limiter allows after every chunk."""
-        obs, _ = self.env.reset(seed=int(self.actor.rng.integers(2**31)))
+        """Take ``steps`` more env steps, training as the rate limiter allows after every chunk; a later
+        call continues the episode in progress."""
+        obs = self.obs
+        if obs is None:
+            obs, _ = self.env.reset(seed=int(self.actor.rng.integers(2**31)))
         for _ in range(steps):
             decision = self.actor.select(obs)
             next_obs, reward, terminated, truncated, _ = self.env.step(decision.action)
@@ -72,11 +76,19 @@ class InProcessRun:
             self.learner.train()
             if self.learner.version != version:
                 self.actor.set_weights(self.learner.weights())
-        self.rows += self.actor.flush(obs)
+        self.obs = obs
+
+    def finish(self) -> None:
+        """End the run: the transitions still in the actor's n-step window go to the learner."""
+        self.rows += self.actor.flush(self.obs)
         self._send(force=True)
 
     def greedy_returns(self, episodes: int, seed: int = 12345) -> np.ndarray:
         """Returns of ``episodes`` greedy episodes of the agent alone, with the learner's current weights."""
         w = self.learner.weights()
-        returns, _ = play_greedy(self.env, NumpyQNetwork(w.params, w.dropout), episodes, seed, self.actor.outcome)
+        env = make_env(self.cfg.run.env_id)
+        try:
+            returns, _ = play_greedy(env, NumpyQNetwork(w.params, w.dropout), episodes, seed, self.actor.outcome)
+        finally:
+            env.close()
         return returns

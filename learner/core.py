@@ -41,6 +41,7 @@ class LearnerCore:
         self.version = 0
         self.steps_by_source: Counter[str] = Counter()
         self.preloaded_expert_rows = 0
+        self.pretrained = 0
         self.content_errors = 0
         self.policy_lag = 0.0
         self.last_stats: dict[str, float] = {}
@@ -86,8 +87,17 @@ class LearnerCore:
 
     # --- work ---------------------------------------------------------------------------------
 
+    def _pretrain_left(self) -> int:
+        """Pre-training updates still to run (``learner.pretrain_updates``, DQfD): due at once when the
+        replay first holds ``learner.learning_starts`` rows (a demonstration, preloaded guidance)."""
+        L = self.cfg.learner
+        started = self.pretrained > 0 or self.replay.size >= L.learning_starts
+        return L.pretrain_updates - self.pretrained if started else 0
+
     def updates_due(self) -> int:
-        return self.limiter.updates_due(self.replay.inserted, self.ddqn.updates)
+        """Pre-training left, then what the rate limiter allows: it counts only the updates after the
+        pre-training, so the replay ratio of the run's own steps is the configured one."""
+        return self._pretrain_left() + self.limiter.updates_due(self.replay.inserted, self.ddqn.updates - self.pretrained)
 
     def train(self, updates: int | None = None) -> int:
         """Run up to ``updates`` updates (None: all that are due), never beyond what the rate limiter
@@ -97,8 +107,9 @@ class LearnerCore:
         pass), one by one where the method updates priorities after each update. Every
         ``learner.weights_every`` updates the weight version goes up: new weights are due."""
         L = self.cfg.learner
-        due = self.updates_due()
+        due, pretrain = self.updates_due(), self._pretrain_left()
         ran = due if updates is None else min(updates, due)
+        self.pretrained += min(ran, pretrain)
         per_draw = 1 if self.method.updates_priorities else max(ran, 1)
         for start in range(ran):
             if start % per_draw == 0:
@@ -124,7 +135,7 @@ class LearnerCore:
         """Share the rate limiter's slack among the ``running`` actors; each may also run the n − 1 steps
         whose transitions wait in its n-step window (not stored yet, never flushed while it waits).
         ``episodes_logged``: per actor, how many of its episode summaries are logged, contiguous."""
-        slack = max(0, self.limiter.insert_allowance(self.ddqn.updates) - self.replay.inserted)
+        slack = max(0, self.limiter.insert_allowance(self.ddqn.updates - self.pretrained) - self.replay.inserted)
         share = -(-slack // max(len(running), 1))
         window = self.cfg.learner.n_step - 1
         return [Credits(actor_id=i, allowed_steps=ledger.stored + share + window, acked_seq=ledger.contiguous,
@@ -146,7 +157,7 @@ class LearnerCore:
                 "ledgers": {i: object_state(ledger) for i, ledger in self.ledgers.items()},
                 "rng": self.rng.bit_generator.state, "version": self.version,
                 "steps_by_source": dict(self.steps_by_source), "content_errors": self.content_errors,
-                "preloaded_expert_rows": self.preloaded_expert_rows}
+                "preloaded_expert_rows": self.preloaded_expert_rows, "pretrained": self.pretrained}
 
     def load_state_dict(self, state: dict) -> None:
         self.ddqn.load_state_dict(state["ddqn"])
@@ -159,3 +170,4 @@ class LearnerCore:
         self.steps_by_source = Counter(state["steps_by_source"])
         self.content_errors = state["content_errors"]
         self.preloaded_expert_rows = state["preloaded_expert_rows"]
+        self.pretrained = state["pretrained"]

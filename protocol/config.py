@@ -131,6 +131,12 @@ class ControlSection(Section):
                                        "seconds of a person's flying as \"<number>s\" (e.g. \"20s\"), counted at "
                                        "the run's pace: operator.pace_hz, else the env's render_fps")
     query_timeout_s: float = setting(0.5, "an expert silent this long leaves the step to the agent")
+    demo_steps: int = setting(0, "the expert flies each actor's first demo_steps / actors env steps, whole episodes "
+                              "from the run's start (a demonstration; part of expert_budget), before b >= lambda decides")
+    until_agree: bool = setting(False, "an expert that took over (b >= lambda) keeps control, asked at every step "
+                                "whatever b is, until the agent proposes the action the expert takes")
+    agree_window: int = setting(0, "adaptive: the target share is scaled by 1 - a, a the share of the last "
+                                "agree_window expert steps at which the agent proposed the expert's action (0: off)")
 
     def applies(self, cfg: Config) -> bool:
         return cfg.method.uses_expert
@@ -139,7 +145,8 @@ class ControlSection(Section):
         return {"mode": _one_of(("fixed", "adaptive"), self.mode), "threshold": _at_least(0, self.threshold),
                 "rate_start": _in(0, 1, self.rate_start), "rate_end": _in(0, 1, self.rate_end),
                 "rate_decay_steps": _at_least(0, self.rate_decay_steps), "window": _at_least(10, self.window),
-                "expert_budget": cost.budget_problem(self.expert_budget), "query_timeout_s": _positive(self.query_timeout_s)}
+                "expert_budget": cost.budget_problem(self.expert_budget), "query_timeout_s": _positive(self.query_timeout_s),
+                "agree_window": _in(0, 100_000, self.agree_window), "demo_steps": _at_least(0, self.demo_steps)}
 
 
 @dataclasses.dataclass
@@ -208,6 +215,9 @@ class LearnerSection(Section):
     batch_size: int = setting(128, "transitions per update")
     buffer_size: int = setting(1_000_000, "replay capacity in transitions (a ring: the oldest are overwritten)")
     learning_starts: int = setting(1_000, "transitions stored before the first update")
+    pretrain_updates: int = setting(0, "updates run at once when the replay first holds learning_starts rows (DQfD's "
+                                    "pre-training on a demonstration: control.demo_steps, or --guidance), beside the "
+                                    "replay ratio's")
     target_update_every: int = setting(250, "updates between copies of the online network into the target")
     updates_per_insert: float = setting(1.0, "replay ratio: updates per stored transition (the rate limiter)")
     tolerance: int = setting(500, "transitions the actors may run ahead of the replay ratio")
@@ -229,6 +239,7 @@ class LearnerSection(Section):
             "n_step": _in(1, 100, self.n_step), "batch_size": _at_least(1, self.batch_size),
             "buffer_size": _at_least(self.batch_size, self.buffer_size),
             "learning_starts": _at_least(self.batch_size, self.learning_starts),
+            "pretrain_updates": _at_least(0, self.pretrain_updates),
             "target_update_every": _at_least(1, self.target_update_every),
             "updates_per_insert": _positive(self.updates_per_insert),
             "tolerance": "" if self.updates_per_insert <= 0

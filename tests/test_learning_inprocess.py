@@ -33,6 +33,7 @@ def test_udwer_cores_learn_lunar_lander_in_process():
     for _ in range(3):
         run.run(2000)
         snapshots.append(run.greedy_returns(10).mean())
+    run.finish()
     baseline = random_returns(run, 10, seed=12345).mean()
     assert baseline < -100
     assert max(snapshots) > baseline + 100, (snapshots, baseline)

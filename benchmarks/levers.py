@@ -1,0 +1,132 @@
+"""Paired-seed comparison of settings ("levers") on in-process runs, counting a person's cost.
+
+    .venv/bin/python benchmarks/levers.py run --name default --seeds 0-4 [--steps 30000] [--set k=v ...]
+    .venv/bin/python benchmarks/levers.py compare runs/levers/default.jsonl runs/levers/other.jsonl
+
+``run`` trains ``deploy.inprocess.InProcessRun`` (one actor and the learner in one process, a seed
+repeats bit for bit) per seed, judging it as ``udwer run`` does: every ``eval.every_steps`` env steps a
+screen of ``eval.screen_episodes`` greedy episodes, and when it reaches the threshold a full
+evaluation of ``eval.episodes``; the first full evaluation at or above it solves the run, which stops
+there. Each seed appends one JSON line to ``--out`` (default ``runs/levers/<name>.jsonl``): env steps,
+expert steps flown, handovers and attended steps (robot-gated, 1 s at 50 Hz per handover) at the
+solve, every evaluation, the wall time. A seed already in the file is skipped.
+
+``compare`` pairs the seeds two files share and prints per seed and as medians: env steps and steps
+flown to solve (an unsolved seed counts as the step budget), the handovers, and the paired difference
+with its spread; a Wilcoxon signed-rank p-value when scipy is installed. Prints; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from deploy.inprocess import InProcessRun  # noqa: E402
+from deploy.study import parse_seeds  # noqa: E402
+from protocol import cost  # noqa: E402
+from protocol.config import load_config  # noqa: E402
+from protocol.envs import env_facts, solve_threshold  # noqa: E402
+
+log = logging.getLogger("levers")
+
+
+def one_seed(overrides: list[str], seed: int, steps: int) -> dict:
+    cfg = load_config(None, [*overrides, f"run.seed={seed}"])
+    threshold = solve_threshold(cfg.run.env_id, cfg.run.solve_threshold)
+    pace = cfg.flying_pace(env_facts(cfg.run.env_id).render_fps)
+    run = InProcessRun(cfg)
+    started, evals, solved = time.monotonic(), [], None
+    every = cfg.eval.every_steps
+    while run.actor.steps < steps and solved is None:
+        run.run(min(every, steps - run.actor.steps))
+        actor = run.actor
+        point = {"env_steps": actor.steps, "flown": actor.expert_steps, "handovers": actor.handovers}
+        k = len(evals)
+        screen = run.greedy_returns(cfg.eval.screen_episodes, seed=10_000 * (k + 1)) if cfg.eval.screen_episodes else None
+        point["screen"] = None if screen is None else round(float(screen.mean()), 1)
+        if screen is None or screen.mean() >= threshold:
+            full = run.greedy_returns(cfg.eval.episodes, seed=10_000 * (k + 1) + 5_000)
+            point.update(mean=round(float(full.mean()), 1), std=round(float(full.std()), 1),
+                         landed=int((full >= 200).sum()))
+            if full.mean() >= threshold:
+                solved = point
+        evals.append(point)
+        log.info("seed %d: %s", seed, point)
+    gate = cfg.method.gate
+    at = solved or evals[-1]
+    attended = cost.cost(gate, at["env_steps"], at["flown"], at["handovers"], cost.DEFAULT_REACTION_S * pace).attended
+    return {"seed": seed, "overrides": overrides, "steps": steps, "solved_at": solved and solved["env_steps"],
+            "flown": at["flown"], "handovers": at["handovers"], "attended": attended,
+            "final": {k: at.get(k) for k in ("mean", "std", "landed")}, "evals": evals,
+            "wall_seconds": round(time.monotonic() - started, 1)}
+
+
+def run_command(args: argparse.Namespace) -> None:
+    out = Path(args.out or f"runs/levers/{args.name}.jsonl")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    done = {json.loads(line)["seed"] for line in out.read_text().splitlines()} if out.exists() else set()
+    for seed in parse_seeds(args.seeds):
+        if seed in done:
+            continue
+        record = one_seed(args.set, seed, args.steps)
+        with out.open("a") as f:
+            f.write(json.dumps({"name": args.name, **record}) + "\n")
+        print(f"{args.name} seed {seed}: solved at {record['solved_at']}, flown {record['flown']}, "
+              f"handovers {record['handovers']}, {record['wall_seconds']:.0f} s", flush=True)
+
+
+def load(path: str) -> dict[int, dict]:
+    return {r["seed"]: r for r in map(json.loads, Path(path).read_text().splitlines())}
+
+
+def compare_command(args: argparse.Namespace) -> None:
+    a, b = load(args.base), load(args.other)
+    seeds = sorted(set(a) & set(b))
+    solved = lambda r: r["solved_at"] if r["solved_at"] is not None else r["steps"]  # noqa: E731
+    print(f"{args.base} vs {args.other}, seeds {seeds}")
+    print("seed | env steps to solve | flown | handovers | attended")
+    for s in seeds:
+        print(f"{s} | {solved(a[s])} → {solved(b[s])} | {a[s]['flown']} → {b[s]['flown']} | "
+              f"{a[s]['handovers']} → {b[s]['handovers']} | {a[s]['attended']} → {b[s]['attended']}")
+    for key, get in (("env steps to solve", solved), ("flown", lambda r: r["flown"]),
+                     ("handovers", lambda r: r["handovers"]), ("attended", lambda r: r["attended"])):
+        base, other = [get(a[s]) for s in seeds], [get(b[s]) for s in seeds]
+        diff = [o - x for x, o in zip(base, other)]
+        line = (f"{key}: median {statistics.median(base):,.0f} → {statistics.median(other):,.0f}; paired difference "
+                f"median {statistics.median(diff):+,.0f} (min {min(diff):+,}, max {max(diff):+,}), "
+                f"{sum(d < 0 for d in diff)}/{len(diff)} seeds lower")
+        try:
+            from scipy.stats import wilcoxon
+            if any(diff):
+                line += f", Wilcoxon p = {wilcoxon(base, other).pvalue:.3f}"
+        except ImportError:
+            pass
+        print(line)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest="command", required=True)
+    run = commands.add_parser("run")
+    run.add_argument("--name", required=True)
+    run.add_argument("--seeds", default="0-4")
+    run.add_argument("--steps", type=int, default=30_000)
+    run.add_argument("--set", action="append", default=[])
+    run.add_argument("--out")
+    compare = commands.add_parser("compare")
+    compare.add_argument("base")
+    compare.add_argument("other")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    (run_command if args.command == "run" else compare_command)(args)
+
+
+if __name__ == "__main__":
+    main()
