@@ -12,8 +12,9 @@ import torch
 from actors.core import ActorCore
 from deploy.report import by_algo, find_runs, report_markdown
 from deploy.summary import cost_rows, human_cost
+from expert_service import lunar_lander
 from learner.network import QNetwork
-from protocol import cost, lunar_lander
+from protocol import cost
 from protocol.config import ConfigError, load_config
 from protocol.envs import make_env
 from protocol.messages import InterventionReply, InterventionRequest, PolicyWeights
