@@ -21,11 +21,14 @@ class ControlTransfer:
     used, the agent keeps control.
 
     With ``agree_window`` > 0 the adaptive target asks less once the agent agrees with the expert:
-    r_t is scaled by 1 − a, where a is the share of the last ``agree_window`` expert steps at which the
-    agent had proposed the expert's action (:meth:`record_agreement`).
+    r_t is scaled by max(1 − a, 0.1), where a counts the agent's proposals that were the expert's action
+    among the last ``agree_window`` expert steps, over ``agree_window`` (:meth:`record_agreement`; steps
+    not seen yet count as disagreement, so a few lucky agreements cannot stop the asking). The floor keeps
+    the expert asked, so that a is still measured.
     """
 
     REFRESH_EVERY = 32
+    AGREED_FLOOR = 0.1
 
     def __init__(self, mode: str, threshold: float, rate_start: float, rate_end: float,
                  rate_decay_steps: int, window: int, budget: int, agree_window: int = 0) -> None:
@@ -46,12 +49,12 @@ class ControlTransfer:
 
     def target_rate(self, t: int) -> float:
         rate = linear_schedule(self.rate_start, self.rate_end, self.rate_decay_steps, t)
-        return rate * (1.0 - self.agreement) if self.agree_window else rate
+        return rate * max(1.0 - self.agreement, self.AGREED_FLOOR) if self.agree_window else rate
 
     @property
     def agreement(self) -> float:
-        """Share of the recent expert steps at which the agent proposed the expert's action (0 before any)."""
-        return sum(self.agreed) / len(self.agreed) if self.agreed else 0.0
+        """The agent's proposals that were the expert's action, of the last ``agree_window`` expert steps."""
+        return sum(self.agreed) / self.agree_window if self.agree_window else 0.0
 
     def record_agreement(self, agreed: bool) -> None:
         """At an expert step: whether the agent's proposal was the expert's action."""

@@ -72,7 +72,7 @@ class ActorCore:
         self.guidance = Guidance(ask, clock, sleep, actor_id) if ask is not None and self.query != "none" else None
         self.rng = self._seeded(0)
         n, c = cfg.logical_actors, cfg.control
-        self.demo_steps = c.demo_steps // n
+        self.demo_steps = cfg.demonstration[0] // n
         self.control = ControlTransfer(c.mode, c.threshold, c.rate_start, c.rate_end, c.rate_decay_steps,
                                        c.window, cfg.expert_budget_steps() // n, c.agree_window)
         self.returns = NStepReturns(cfg.learner.n_step, cfg.learner.gamma)
@@ -138,7 +138,7 @@ class ActorCore:
         return InterventionRequest(actor_id=self.actor_id, episode=self.episodes, step=self.ep_len,
                                    obs=np.asarray(obs, np.float32), agent_action=agent_action, b=float(b),
                                    lam=wire_lambda(self.lam), held=False, n_actions=self.n_actions,
-                                   kind=self.query)
+                                   kind="watch" if self.query == "watch" else "takeover")
 
     def observe(self, obs: np.ndarray, decision: Decision, reward: float, next_obs: np.ndarray, terminated: bool,
                 truncated: bool) -> tuple[list[Transition], EpisodeSummary | None]:

@@ -30,9 +30,9 @@ if TYPE_CHECKING:
 
 
 def budget_steps(cfg: Config, actor_id: int) -> int:
-    """Logical actor ``actor_id``'s share of ``run.steps``: the run's steps split over every lane."""
-    n = cfg.logical_actors
-    return cfg.run.steps // n + (1 if actor_id < cfg.run.steps % n else 0)
+    """Logical actor ``actor_id``'s share of the run's steps (``Config.step_budget``) split over every lane."""
+    n, steps = cfg.logical_actors, cfg.step_budget
+    return steps // n + (1 if actor_id < steps % n else 0)
 
 
 class Lane:

@@ -1,13 +1,15 @@
 """Paired-seed comparison of settings ("levers") on in-process runs, counting a person's cost.
 
-    .venv/bin/python benchmarks/levers.py run --name default --seeds 0-4 [--steps 30000] [--set k=v ...]
+    .venv/bin/python benchmarks/levers.py run --name default --seeds 0-4 [--steps 30000] [--keep-going] [--set k=v ...]
     .venv/bin/python benchmarks/levers.py compare runs/levers/default.jsonl runs/levers/other.jsonl
 
 ``run`` trains ``deploy.inprocess.InProcessRun`` (one actor and the learner in one process, a seed
 repeats bit for bit) per seed, judging it as ``udwer run`` does: every ``eval.every_steps`` env steps a
 screen of ``eval.screen_episodes`` greedy episodes, and when it reaches the threshold a full
 evaluation of ``eval.episodes``; the first full evaluation at or above it solves the run, which stops
-there. Each seed appends one JSON line to ``--out`` (default ``runs/levers/<name>.jsonl``): env steps,
+there (with ``--keep-going`` it runs on to ``--steps`` and ends with a full evaluation: the greedy return
+on a fixed budget). A method that only flies a demonstration (``bc``) takes its steps, trains, and is
+evaluated once. Each seed appends one JSON line to ``--out`` (default ``runs/levers/<name>.jsonl``): env steps,
 expert steps flown, handovers and attended steps (robot-gated, 1 s at 50 Hz per handover) at the
 solve, every evaluation, the wall time. A seed already in the file is skipped.
 
@@ -37,15 +39,17 @@ from protocol.envs import env_facts, solve_threshold  # noqa: E402
 log = logging.getLogger("levers")
 
 
-def one_seed(overrides: list[str], seed: int, steps: int) -> dict:
+def one_seed(overrides: list[str], seed: int, steps: int, keep_going: bool) -> dict:
     cfg = load_config(None, [*overrides, f"run.seed={seed}"])
     threshold = solve_threshold(cfg.run.env_id, cfg.run.solve_threshold)
     pace = cfg.flying_pace(env_facts(cfg.run.env_id).render_fps)
     run = InProcessRun(cfg)
     started, evals, solved = time.monotonic(), [], None
-    every = cfg.eval.every_steps
-    while run.actor.steps < steps and solved is None:
+    every, steps = cfg.eval.every_steps, min(steps, cfg.step_budget)
+    while run.actor.steps < steps and (solved is None or keep_going):
         run.run(min(every, steps - run.actor.steps))
+        if run.actor.steps == steps:
+            run.finish()
         actor = run.actor
         point = {"env_steps": actor.steps, "flown": actor.expert_steps, "handovers": actor.handovers}
         k = len(evals)
@@ -55,16 +59,20 @@ def one_seed(overrides: list[str], seed: int, steps: int) -> dict:
             full = run.greedy_returns(cfg.eval.episodes, seed=10_000 * (k + 1) + 5_000)
             point.update(mean=round(float(full.mean()), 1), std=round(float(full.std()), 1),
                          landed=int((full >= 200).sum()))
-            if full.mean() >= threshold:
+            if full.mean() >= threshold and solved is None:
                 solved = point
         evals.append(point)
         log.info("seed %d: %s", seed, point)
+    if "mean" not in evals[-1] and (keep_going or solved is None):
+        full = run.greedy_returns(cfg.eval.episodes, seed=10_000 * len(evals) + 5_000)
+        evals[-1].update(mean=round(float(full.mean()), 1), std=round(float(full.std()), 1),
+                         landed=int((full >= 200).sum()))
     gate = cfg.method.gate
-    at = solved or evals[-1]
+    at = evals[-1] if keep_going else solved or evals[-1]
     attended = cost.cost(gate, at["env_steps"], at["flown"], at["handovers"], cost.DEFAULT_REACTION_S * pace).attended
     return {"seed": seed, "overrides": overrides, "steps": steps, "solved_at": solved and solved["env_steps"],
             "flown": at["flown"], "handovers": at["handovers"], "attended": attended,
-            "final": {k: at.get(k) for k in ("mean", "std", "landed")}, "evals": evals,
+            "final": {k: evals[-1].get(k) for k in ("mean", "std", "landed")}, "evals": evals,
             "wall_seconds": round(time.monotonic() - started, 1)}
 
 
@@ -75,7 +83,7 @@ def run_command(args: argparse.Namespace) -> None:
     for seed in parse_seeds(args.seeds):
         if seed in done:
             continue
-        record = one_seed(args.set, seed, args.steps)
+        record = one_seed(args.set, seed, args.steps, args.keep_going)
         with out.open("a") as f:
             f.write(json.dumps({"name": args.name, **record}) + "\n")
         print(f"{args.name} seed {seed}: solved at {record['solved_at']}, flown {record['flown']}, "
@@ -91,16 +99,18 @@ def compare_command(args: argparse.Namespace) -> None:
     seeds = sorted(set(a) & set(b))
     solved = lambda r: r["solved_at"] if r["solved_at"] is not None else r["steps"]  # noqa: E731
     print(f"{args.base} vs {args.other}, seeds {seeds}")
-    print("seed | env steps to solve | flown | handovers | attended")
+    print("seed | env steps to solve | flown | handovers | attended | final greedy (landed of 100)")
     for s in seeds:
         print(f"{s} | {solved(a[s])} → {solved(b[s])} | {a[s]['flown']} → {b[s]['flown']} | "
-              f"{a[s]['handovers']} → {b[s]['handovers']} | {a[s]['attended']} → {b[s]['attended']}")
+              f"{a[s]['handovers']} → {b[s]['handovers']} | {a[s]['attended']} → {b[s]['attended']} | "
+              f"{a[s]['final']['mean']} ({a[s]['final']['landed']}) → {b[s]['final']['mean']} ({b[s]['final']['landed']})")
     for key, get in (("env steps to solve", solved), ("flown", lambda r: r["flown"]),
-                     ("handovers", lambda r: r["handovers"]), ("attended", lambda r: r["attended"])):
+                     ("handovers", lambda r: r["handovers"]), ("attended", lambda r: r["attended"]),
+                     ("final greedy", lambda r: r["final"]["mean"])):
         base, other = [get(a[s]) for s in seeds], [get(b[s]) for s in seeds]
         diff = [o - x for x, o in zip(base, other)]
         line = (f"{key}: median {statistics.median(base):,.0f} → {statistics.median(other):,.0f}; paired difference "
-                f"median {statistics.median(diff):+,.0f} (min {min(diff):+,}, max {max(diff):+,}), "
+                f"median {statistics.median(diff):+,.0f} (min {min(diff):+,.0f}, max {max(diff):+,.0f}), "
                 f"{sum(d < 0 for d in diff)}/{len(diff)} seeds lower")
         try:
             from scipy.stats import wilcoxon
@@ -119,6 +129,7 @@ def main() -> None:
     run.add_argument("--seeds", default="0-4")
     run.add_argument("--steps", type=int, default=30_000)
     run.add_argument("--set", action="append", default=[])
+    run.add_argument("--keep-going", action="store_true", help="run to --steps even once solved; a final evaluation")
     run.add_argument("--out")
     compare = commands.add_parser("compare")
     compare.add_argument("base")

@@ -79,9 +79,12 @@ class InProcessRun:
         self.obs = obs
 
     def finish(self) -> None:
-        """End the run: the transitions still in the actor's n-step window go to the learner."""
+        """End the run: the transitions still in the actor's n-step window go to the learner, which runs
+        the updates then due (all of a demonstration's training, for one that ends the run)."""
         self.rows += self.actor.flush(self.obs)
         self._send(force=True)
+        self.learner.train()
+        self.actor.set_weights(self.learner.weights())
 
     def greedy_returns(self, episodes: int, seed: int = 12345) -> np.ndarray:
         """Returns of ``episodes`` greedy episodes of the agent alone, with the learner's current weights."""

@@ -210,7 +210,7 @@ class Launcher:
             raise RuntimeError(f"{child.role} {child.ident} did not come up within {timeout:.0f} s; see {child.log_path}")
 
     def _supervise(self) -> None:
-        bar = tqdm(total=self.cfg.run.steps, unit="step", dynamic_ncols=True, disable=not self.progress or None,
+        bar = tqdm(total=self.cfg.step_budget, unit="step", dynamic_ncols=True, disable=not self.progress or None,
                    desc=f"udwer {self.cfg.run.algo}")
         learner = next(c for c in self.children if c.role == "learner")
         try:

@@ -138,7 +138,7 @@ def cost_rows(summary: dict) -> list[tuple[str, str]]:
     h = summary.get("human_cost")
     if h is None or h["gate"] == "none":
         return []
-    rule = (f"flown + {h['reaction_s']:g} s reaction per handover, {h['reaction_from']}" if h["gate"] == "robot"
+    rule = (f"flown + {h['reaction_s']:g} s reaction per handover, {h['reaction_from']}" if h["gate"] in ("robot", "demo")
             else "every env step (the expert watches and decides)")
     budget = h["expert_budget"]
     return [("person's cost", _cost_text(h["run"])),

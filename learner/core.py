@@ -16,23 +16,33 @@ import torch
 
 from learner.accounting import ActorLedger
 from learner.ddqn import DDQN
+from learner.imitation import ImitationPolicy
 from learner.rate_limiter import RateLimiter
 from learner.replay import AGENT, ReplayBuffer
 from learner.state import load_object_state, object_state
 from protocol.config import Config
 from protocol.messages import SOURCES, Credits, PolicyWeights, TransitionChunk
 
+OBJECTIVES = {"td": DDQN, "imitation": ImitationPolicy}
+"""The update of each ``protocol.methods.OBJECTIVES`` name; each has ``from_config``, ``update``, ``updates``,
+``online`` and its state."""
+
 
 class LearnerCore:
-    """DDQN, replay, rate limiter and per-actor ledgers of one run, importable and testable without Zenoh."""
+    """DDQN (or the imitation policy: ``self.ddqn`` is the method's objective), replay, rate limiter and
+    per-actor ledgers of one run, importable and testable without Zenoh.
+
+    A run with a demonstration (``Config.demonstration``) starts learning once the replay holds all of
+    it: the pre-training updates are due at once then, and the replay ratio counts from there."""
 
     def __init__(self, cfg: Config, obs_dim: int, n_actions: int) -> None:
         self.cfg, self.obs_dim, self.n_actions = cfg, obs_dim, n_actions
         self.method = cfg.method
         L = cfg.learner
-        self.ddqn = DDQN.from_config(cfg, obs_dim, n_actions)
+        self.ddqn = OBJECTIVES[self.method.objective].from_config(cfg, obs_dim, n_actions)
         self.replay = ReplayBuffer.for_run(cfg, obs_dim)
-        self.limiter = RateLimiter(L.updates_per_insert, L.learning_starts, L.tolerance)
+        self.pretrain_updates, self.learning_starts = cfg.demonstration[1], cfg.learning_starts
+        self.limiter = RateLimiter(L.updates_per_insert, self.learning_starts, L.tolerance)
         self.rng = np.random.default_rng(cfg.run.seed)
         self.ledgers = {i: ActorLedger() for i in range(cfg.logical_actors)}
         self.version = 0
@@ -85,11 +95,10 @@ class LearnerCore:
     # --- work ---------------------------------------------------------------------------------
 
     def _pretrain_left(self) -> int:
-        """Pre-training updates still to run (``learner.pretrain_updates``, DQfD): due at once when the
-        replay first holds ``learner.learning_starts`` rows (a demonstration, preloaded guidance)."""
-        L = self.cfg.learner
-        started = self.pretrained > 0 or self.replay.size >= L.learning_starts
-        return L.pretrain_updates - self.pretrained if started else 0
+        """Pre-training updates still to run (DQfD's, or ``bc``'s whole training): due at once when the
+        replay first holds the rows learning starts at (the demonstration, or preloaded guidance)."""
+        started = self.pretrained > 0 or self.replay.size >= self.learning_starts
+        return self.pretrain_updates - self.pretrained if started else 0
 
     def updates_due(self) -> int:
         """Pre-training left, then what the rate limiter allows: it counts only the updates after the

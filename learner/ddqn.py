@@ -33,6 +33,17 @@ def large_margin_loss(q_all: torch.Tensor, expert_action: torch.Tensor, margin: 
     return (q_all + margins).max(dim=1).values - q_all.gather(1, expert_action[:, None]).squeeze(1)
 
 
+def autograd_step(optimizer: torch.optim.Optimizer, module: nn.Module, loss: torch.Tensor, lr: float,
+                  grad_clip: float) -> None:
+    """One optimiser step on ``loss`` at learning rate ``lr``, the gradient's global norm clipped at ``grad_clip``."""
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    nn.utils.clip_grad_norm_(module.parameters(), grad_clip)
+    optimizer.step()
+
+
 class UpdateResult(NamedTuple):
     stats: dict[str, float]
     td_abs: np.ndarray
@@ -118,12 +129,7 @@ class ReferenceDDQN(_DDQNBase):
     def update(self, batch: Batch) -> UpdateResult:
         """One step; returns stats, |δ_i| and Q(s_i, a_i) − Q(s_i, agent_action_i) for priorities."""
         loss, stats, y, q, q_all = self.loss(batch)
-        for group in self.optimizer.param_groups:
-            group["lr"] = self.learning_rate()
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(self.online.parameters(), self.grad_clip)
-        self.optimizer.step()
+        autograd_step(self.optimizer, self.online, loss, self.learning_rate(), self.grad_clip)
         self.updates += 1
         if self.updates % self.target_update_every == 0:
             self.target.load_state_dict(self.online.state_dict())

@@ -124,6 +124,20 @@ class ExpertShareSampler(_Base):
         return idx, importance.astype(np.float32)
 
 
+class ExpertOnlySampler(ExpertShareSampler):
+    """Uniform over D_h alone, importance weights 1: the imitation baselines learn from the expert's rows
+    only. While D_h is empty it draws uniformly (the imitation update skips rows of the agent)."""
+
+    def __init__(self, capacity: int) -> None:
+        super().__init__(capacity, 1.0)
+
+    def sample_many(self, size: int, batch: int, count: int, rng: np.random.Generator,
+                    step: int) -> tuple[np.ndarray, np.ndarray]:
+        if self.n_h == 0:
+            return uniform_draw(size, batch, count, rng)
+        return self.members[rng.integers(0, self.n_h, size=(count, batch))], np.ones((count, batch), np.float32)
+
+
 class SumTree:
     """A binary tree whose leaves hold non-negative masses and whose nodes hold their subtree's sum.
 
@@ -216,6 +230,7 @@ def phil_priority(td_abs: np.ndarray, advantage: np.ndarray, expert: np.ndarray,
 SAMPLERS: dict[str, Factory[Sampler]] = {
     "uniform": lambda section, capacity: UniformSampler(),
     "expert_share": lambda section, capacity: ExpertShareSampler(capacity, section.expert_share),
+    "expert_only": lambda section, capacity: ExpertOnlySampler(capacity),
     "prioritized": lambda section, capacity: PrioritizedSampler(capacity, section.alpha, section.beta,
                                                                 section.beta_steps, section.eps, section.adv_clip)}
 """Every sampler by the name ``protocol.methods.SAMPLERS`` gives it (with the config section it is made from)."""

@@ -288,11 +288,12 @@ class Learner:
         return ran == UPDATES_PER_PASS
 
     def run(self) -> bool:
-        """Train until every actor is done, then finish the run (True), or until ``stop`` and suspend (False)."""
+        """Train until every actor is done and the updates due are run (a demonstration's training comes
+        at its end), then finish the run (True), or until ``stop`` and suspend (False)."""
         next_credit = next_metrics = time.monotonic()
         window = Window(self.core.ddqn.updates)
         busy = False
-        while not self.stop.is_set() and not self._actors_finished():
+        while not self.stop.is_set() and (busy or not self._actors_finished()):
             self._drain(timeout=0 if busy else 0.005)
             started = time.perf_counter()
             busy = self._train()

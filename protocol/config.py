@@ -297,6 +297,18 @@ class PhilSection(Section):
 
 
 @dataclasses.dataclass
+class BcSection(Section):
+    """The ``bc`` baseline: a demonstration, then imitation of it, and no other step of the env."""
+
+    steps: int = setting(1_000, "expert steps the demonstration flies: whole episodes from the run's start, the last "
+                         "one cut at this count (shared by the actors; at most run.steps)")
+    updates: int = setting(3_000, "gradient steps of the imitation once the whole demonstration is in the replay")
+
+    def check(self) -> dict[str, str]:
+        return {"steps": _at_least(1, self.steps), "updates": _at_least(1, self.updates)}
+
+
+@dataclasses.dataclass
 class EvalSection(Section):
     every_steps: int = setting(2_500, "env steps between greedy evaluations")
     episodes: int = setting(100, "episodes of a full evaluation (the one that can declare the task solved)")
@@ -339,6 +351,7 @@ class Config:
     imitation: ImitationSection = dataclasses.field(default_factory=ImitationSection)
     udwer: UdwerSection = dataclasses.field(default_factory=UdwerSection)
     phil: PhilSection = dataclasses.field(default_factory=PhilSection)
+    bc: BcSection = dataclasses.field(default_factory=BcSection)
     eval: EvalSection = dataclasses.field(default_factory=EvalSection)
     transport: TransportSection = dataclasses.field(default_factory=TransportSection)
     operator: OperatorSection = dataclasses.field(default_factory=OperatorSection)
@@ -355,6 +368,28 @@ class Config:
     def logical_actors(self) -> int:
         """Training actors as the learner counts them: every env of every actor process."""
         return self.run.actors * self.actor.envs
+
+    @property
+    def step_budget(self) -> int:
+        """Env steps over all training actors: ``run.steps``, at most the demonstration of a method that
+        only flies one (``bc``)."""
+        return min(self.run.steps, self.bc.steps) if self.method.query == "demo" else self.run.steps
+
+    @property
+    def demonstration(self) -> tuple[int, int]:
+        """(env steps the expert flies from the run's start, updates run at once when they are all in):
+        ``[bc]`` for a method that only flies a demonstration, else ``control.demo_steps`` and
+        ``learner.pretrain_updates`` (DQfD)."""
+        if self.method.query == "demo":
+            return self.step_budget, self.bc.updates
+        return self.control.demo_steps, self.learner.pretrain_updates
+
+    @property
+    def learning_starts(self) -> int:
+        """Rows stored before the first update: ``learner.learning_starts``, and not before a demonstration
+        is all in (``bc``'s, however short, is the whole run: learning starts right after it)."""
+        demo_steps = self.demonstration[0]
+        return demo_steps if self.method.query == "demo" else max(self.learner.learning_starts, demo_steps)
 
     def flying_pace(self, render_fps: float) -> float:
         """Steps per second a person flies this run at (the unit of a budget given in seconds)."""

@@ -11,7 +11,9 @@ that every one of them counts a person's time the same way.
   ``reaction_s`` is the page's measured response latency when a person flew the run, and
   :data:`DEFAULT_REACTION_S` otherwise; never more than the env steps there were (handovers closer
   together than the allowance overlap: the person watched throughout). A human-gated method (the expert watches every step and
-  decides) costs every env step. A method without an expert costs nothing.
+  decides) costs every env step. A demonstration costs the steps flown and a reaction at each of its
+  episodes' start (each is a handover; the env waits for the person, so nothing overlaps). A method
+  without an expert costs nothing.
 """
 
 from __future__ import annotations
@@ -19,8 +21,9 @@ from __future__ import annotations
 import dataclasses
 import re
 
-GATES = ("robot", "human", "none")
-"""Who decides that the expert acts: the agent (``robot``), the watching expert (``human``), nobody."""
+GATES = ("robot", "human", "demo", "none")
+"""Who decides that the expert acts: the agent (``robot``), the watching expert (``human``), the run's
+plan (``demo``: the expert flies a demonstration, whole episodes, as ``bc``'s), nobody."""
 
 DEFAULT_REACTION_S = 1.0
 """A person's reaction allowance per handover when no page measured one (no person flew the run)."""
@@ -74,8 +77,9 @@ class Cost:
 def cost(gate: str, env_steps: int, flown: int, handovers: int, reaction_steps: float) -> Cost:
     """The cost of ``env_steps`` steps of which the expert flew ``flown`` in ``handovers`` handovers, a
     person reacting in ``reaction_steps`` steps per handover (rounded to whole steps in the total, and
-    at most ``env_steps``)."""
+    robot-gated, at most ``env_steps``)."""
     if gate not in GATES:
         raise ValueError(f"unknown gate {gate!r} (known: {', '.join(GATES)})")
-    attended = {"robot": min(flown + round(handovers * reaction_steps), env_steps), "human": env_steps, "none": 0}[gate]
+    asked = flown + round(handovers * reaction_steps)
+    attended = {"robot": min(asked, env_steps), "demo": asked, "human": env_steps, "none": 0}[gate]
     return Cost(env_steps, flown, handovers, attended)

@@ -20,13 +20,17 @@ from __future__ import annotations
 
 import dataclasses
 
-QUERIES = ("none", "takeover", "watch")
+QUERIES = ("none", "takeover", "watch", "demo")
+
+OBJECTIVES = ("td", "imitation")
+"""What the learner trains: ``td``, the DDQN on eq. 6 (plus the imitation term where ``imitation``);
+``imitation``, a softmax policy by cross-entropy on the expert's rows alone (``learner/imitation.py``)."""
 
 WEIGHTINGS: dict[str, str | None] = {"uniform": None, "eq5": None, "udwer": "udwer"}
 """Every weighting a method may name → the config section it reads (None: it has no knobs). Its class is
 registered under the same name in ``learner.weighting.WEIGHTINGS``."""
 
-SAMPLERS: dict[str, str | None] = {"uniform": None, "expert_share": "udwer", "prioritized": "phil"}
+SAMPLERS: dict[str, str | None] = {"uniform": None, "expert_share": "udwer", "prioritized": "phil", "expert_only": None}
 """Every sampler a method may name → the config section it reads; its class is in ``learner.sampling.SAMPLERS``."""
 
 
@@ -37,13 +41,16 @@ class Method:
     :param name: the ``run.algo`` value.
     :param query: what the actor asks the expert: ``none`` (no expert), ``takeover`` (the agent hands
         control over at b ≥ λ, eq. 3) or ``watch`` (the expert sees every step and itself decides to
-        take over, PHIL's supervisor).
+        take over, PHIL's supervisor) or ``demo`` (the expert flies a demonstration of ``[bc]`` steps from
+        the run's start, and that is the run).
     :param weighting: the replay's loss weights (eq. 5 and variants), a key of :data:`WEIGHTINGS`.
     :param sampler: how a batch is drawn, a key of :data:`SAMPLERS`.
-    :param imitation: the large-margin imitation term applies to the expert's rows.
+    :param imitation: the large-margin imitation term applies to the expert's rows (``td`` only).
+    :param objective: what the learner trains, one of :data:`OBJECTIVES`.
     :param gate: who decides that the expert acts, which sets what a person pays (``protocol.cost``):
         ``robot`` (the agent asks: the steps flown and a reaction per handover), ``human`` (the expert
-        watches every step: every env step) or ``none`` (no expert).
+        watches every step: every env step), ``demo`` (a person flies a demonstration: the steps flown and
+        a reaction at each episode's start) or ``none`` (no expert).
     :param summary: one line for the command line's help and the report.
     """
 
@@ -52,6 +59,7 @@ class Method:
     weighting: str
     sampler: str
     imitation: bool
+    objective: str
     gate: str
     summary: str
 
@@ -61,26 +69,36 @@ class Method:
 
     @property
     def sections(self) -> tuple[str, ...]:
-        """The config sections this method's weighting and sampler read."""
-        return tuple(dict.fromkeys(s for s in (WEIGHTINGS[self.weighting], SAMPLERS[self.sampler]) if s))
+        """The config sections this method's weighting, sampler and query read."""
+        parts = (WEIGHTINGS[self.weighting], SAMPLERS[self.sampler], QUERY_SECTIONS.get(self.query))
+        return tuple(dict.fromkeys(s for s in parts if s))
 
 
 METHODS: dict[str, Method] = {m.name: m for m in (
-    Method("udwer", "takeover", "udwer", "expert_share", True, "robot",
+    Method("udwer", "takeover", "udwer", "expert_share", True, "td", "robot",
            "control transfer at b >= lambda, bounded uncertainty weights, the expert's share drawn per batch"),
-    Method("eq5", "takeover", "eq5", "uniform", True, "robot",
+    Method("eq5", "takeover", "eq5", "uniform", True, "td", "robot",
            "control transfer at b >= lambda, the paper's eq. 5 weights taken literally"),
-    Method("uniform", "takeover", "uniform", "uniform", True, "robot",
+    Method("uniform", "takeover", "uniform", "uniform", True, "td", "robot",
            "control transfer at b >= lambda, uniform replay"),
-    Method("phil", "watch", "uniform", "prioritized", True, "human",
+    Method("phil", "watch", "uniform", "prioritized", True, "td", "human",
            "PHIL-style: the expert watches every step and takes over in risky states; prioritised replay"),
-    Method("ddqn", "none", "uniform", "uniform", False, "none", "double DQN alone, no expert"),
+    Method("ddqn", "none", "uniform", "uniform", False, "td", "none", "double DQN alone, no expert"),
+    Method("bc", "demo", "uniform", "expert_only", False, "imitation", "demo",
+           "behaviour cloning: the expert flies [bc] steps of whole episodes, the policy imitates them, no other steps"),
+    Method("hgdagger", "watch", "uniform", "expert_only", False, "imitation", "human",
+           "HG-DAgger: the expert watches every step and takes over in risky states (phil's gate); imitation only"),
+    Method("thrifty", "takeover", "uniform", "expert_only", False, "imitation", "robot",
+           "ThriftyDAgger-style: the agent asks at b >= lambda as udwer does; the policy imitates the expert only"),
 )}
 
 DEFAULT = "udwer"
 """The method a config that names none runs."""
 
-PART_SECTIONS = frozenset(s for s in (*WEIGHTINGS.values(), *SAMPLERS.values()) if s)
+QUERY_SECTIONS: dict[str, str] = {"demo": "bc"}
+"""The config section a query reads (the demonstration's length and training)."""
+
+PART_SECTIONS = frozenset(s for s in (*WEIGHTINGS.values(), *SAMPLERS.values(), *QUERY_SECTIONS.values()) if s)
 """The config sections that only the methods whose parts read them use."""
 
 

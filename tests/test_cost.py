@@ -171,3 +171,10 @@ def test_the_report_shows_each_methods_cost_to_the_solve_per_seed_and_over_the_r
     assert rows["udwer"][1:] == ["robot", "400, 500, -", "500", "10 (40), 20 (25), -", "18.0, 30.0, -", "30",
                                  "600 / 20 / 32"]
     assert rows["phil"][1:] == ["human", "300", "300", "6 (50)", "80.0", "80", "600 / 20 / 32"]
+
+
+def test_a_demonstration_costs_its_steps_and_a_reaction_per_episode_without_the_cap():
+    """bc's person flies 1,000 steps in 4 episodes: attended 1,000 + 4 × 50 steps, more than the run's steps."""
+    h = human_cost(load_config(overrides=["run.algo=bc"]), {"env_steps": 1000, "expert_steps": 1000, "handovers": 4},
+                   {"human_answers": 0, "response_latency_ms": {}}, [], 50.0)
+    assert h["gate"] == "demo" and (h["run"]["attended"], h["run"]["attended_s"]) == (1200, 24.0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from actors.evaluator import play_greedy
 from actors.policy import NumpyQNetwork
@@ -51,3 +52,33 @@ def test_play_greedy_counts_outcomes_by_the_env_rule():
     returns, counts = play_greedy(run.env, NumpyQNetwork(w.params, w.dropout), 5, 0, run.actor.outcome)
     assert counts["success"] + counts["failure"] == 5 and counts["timeout"] == counts["terminated"] == 0
     assert counts["success"] == int((returns >= 500).sum())
+
+
+def imitation_run(algo: str, steps: int, *overrides: str) -> InProcessRun:
+    cfg = load_config(None, [f"run.algo={algo}", "network.hidden=[64, 64]", "run.seed=0", "learner.lr=1e-3", *overrides])
+    run = InProcessRun(cfg)
+    run.run(steps)
+    run.finish()
+    return run
+
+
+@pytest.mark.parametrize("algo", ["thrifty", "hgdagger"])
+def test_an_imitation_baseline_learns_lunar_lander_from_the_experts_rows_alone(algo):
+    """2,500 env steps, one update per two: the greedy policy (10 episodes) averages above 50 (random play
+    about −180; measured: thrifty 190, hgdagger 118), and every update drew only the expert's rows."""
+    run = imitation_run(algo, 2500, "learner.updates_per_insert=0.5")
+    core = run.learner
+    assert 0 < run.actor.expert_steps < 2500 and core.ddqn.updates == 750
+    assert core.last_stats["imitation_rows"] == core.cfg.learner.batch_size
+    assert run.greedy_returns(10).mean() > 50
+
+
+def test_bc_clones_a_demonstration_of_whole_expert_episodes_and_takes_no_other_step():
+    """1,000 steps of the heuristic pilot in whole episodes from the start (4 of them, the last cut), then
+    1,500 updates at once: the clone averages above 50 over 10 greedy episodes (measured: 150)."""
+    run = imitation_run("bc", 1000, "bc.updates=1500")
+    assert run.cfg.step_budget == 1000 and run.actor.steps == run.actor.expert_steps == 1000
+    assert run.actor.handovers == len(run.episodes) + 1
+    core = run.learner
+    assert core.replay.size == 1000 and core.replay.expert[:1000].all() and core.ddqn.updates == 1500
+    assert run.greedy_returns(10).mean() > 50

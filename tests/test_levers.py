@@ -55,9 +55,13 @@ def test_the_hold_ends_with_the_episode_and_with_the_budget():
 def test_the_adaptive_target_shrinks_with_the_agents_agreement_with_the_expert():
     ctrl = ControlTransfer("adaptive", 1.0, 0.4, 0.4, 0, 100, budget=10**9, agree_window=4)
     assert ctrl.target_rate(0) == pytest.approx(0.4)
-    for agreed in (True, False, True, True, True):           # the window keeps the last 4: 3 of them agreed
+    ctrl.record_agreement(True)                                # one lucky agreement: 1 of the 4 it needs
+    assert ctrl.agreement == 0.25 and ctrl.target_rate(0) == pytest.approx(0.3)
+    for agreed in (False, True, True, True):                   # the window keeps the last 4: 3 of them agreed
         ctrl.record_agreement(agreed)
     assert ctrl.agreement == 0.75 and ctrl.target_rate(0) == pytest.approx(0.1)
+    ctrl.record_agreement(True)
+    assert ctrl.agreement == 1.0 and ctrl.target_rate(0) == pytest.approx(0.04)   # never below a tenth
     assert ControlTransfer("adaptive", 1.0, 0.4, 0.4, 0, 100, budget=10).target_rate(0) == pytest.approx(0.4)
 
 

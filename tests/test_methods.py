@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from learner import sampling, weighting
+from learner.core import OBJECTIVES as OBJECTIVE_CLASSES
 from learner.core import LearnerCore
 from learner.sampling import SAMPLERS, PrioritizedSampler
 from learner.weighting import WEIGHTINGS
@@ -19,7 +20,7 @@ from protocol import methods
 from protocol.config import PART_SECTIONS, ConfigError, load_config
 from protocol.cost import GATES
 from protocol.messages import SOURCES, chunk_of
-from protocol.methods import METHODS, QUERIES, method
+from protocol.methods import METHODS, OBJECTIVES, QUERIES, method
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("protocol", "actors", "learner", "expert_service", "deploy")
@@ -27,7 +28,7 @@ TABLE = {Path(methods.__file__), Path(weighting.__file__), Path(sampling.__file_
 
 OBS_DIM, N_ACTIONS = 4, 3
 SMALL = ["learner.buffer_size=256", "learner.batch_size=16", "learner.learning_starts=16",
-         "transport.chunk_size=16", "network.hidden=[16]"]
+         "transport.chunk_size=16", "network.hidden=[16]", "bc.steps=32", "bc.updates=10"]
 
 
 
@@ -57,6 +58,8 @@ def test_every_method_is_well_formed():
         assert m.gate in GATES and (m.gate == "none") is not m.uses_expert, name
         # the agent asks (takeover): robot-gated; the expert decides (watch): a person watches every step
         assert m.gate != "human" or m.query == "watch", name
+        assert (m.gate == "demo") is (m.query == "demo"), name
+        assert m.objective in OBJECTIVES and (m.objective == "td" or not m.imitation), name
     assert methods.DEFAULT in METHODS and methods.without_expert()
 
 
@@ -71,7 +74,8 @@ def test_the_table_and_the_learner_register_the_same_parts_each_reading_a_real_s
 def test_a_method_validates_exactly_the_sections_its_parts_read(algo):
     cfg = small_config(algo)
     m = METHODS[algo]
-    assert set(m.sections) == {methods.WEIGHTINGS[m.weighting], methods.SAMPLERS[m.sampler]} - {None}
+    assert set(m.sections) == {methods.WEIGHTINGS[m.weighting], methods.SAMPLERS[m.sampler],
+                               methods.QUERY_SECTIONS.get(m.query)} - {None}
     for section in PART_SECTIONS:
         assert cfg.uses(section) is (section in m.sections), section
 
@@ -93,8 +97,10 @@ def test_the_learner_builds_the_replay_parts_its_method_names(algo):
              (core.replay.sampler, SAMPLERS[m.sampler], methods.SAMPLERS[m.sampler])]
     for built, factory, section in parts:
         assert type(built) is type(factory(getattr(cfg, section) if section else None, capacity))
-    assert core.ddqn.margin_weight == (2.5 if m.imitation else 0.0)
-    assert core.ddqn.margin == cfg.imitation.margin
+    assert type(core.ddqn) is OBJECTIVE_CLASSES[m.objective]
+    if m.objective == "td":
+        assert core.ddqn.margin_weight == (2.5 if m.imitation else 0.0)
+        assert core.ddqn.margin == cfg.imitation.margin
 
 
 @pytest.mark.parametrize("algo", sorted(METHODS))
@@ -108,7 +114,8 @@ def test_the_imitation_term_trains_only_for_a_method_that_has_it(algo):
 
 
 def test_an_unknown_method_is_refused_by_name():
-    with pytest.raises(ValueError, match=r"unknown method 'td3' \(known: udwer, eq5, uniform, phil, ddqn\)"):
+    with pytest.raises(ValueError, match=r"unknown method 'td3' \(known: udwer, eq5, uniform, phil, ddqn, bc, hgdagger, "
+                                         r"thrifty\)"):
         method("td3")
     with pytest.raises(ConfigError) as err:
         load_config(overrides=["run.algo=td3"])
