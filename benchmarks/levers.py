@@ -15,12 +15,14 @@ solve, every evaluation, the wall time. A seed already in the file is skipped.
 
 ``compare`` pairs the seeds two files share and prints per seed and as medians: env steps and steps
 flown to solve (an unsolved seed counts as the step budget), the handovers, and the paired difference
-with its spread; a Wilcoxon signed-rank p-value when scipy is installed. Prints; asserts nothing.
+with its spread, and the exact two-sided p-value of a paired sign-flip permutation test of the mean
+difference (with 5 seeds the smallest possible is 2/32 = 0.0625). Prints; asserts nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
 import statistics
@@ -94,6 +96,14 @@ def load(path: str) -> dict[int, dict]:
     return {r["seed"]: r for r in map(json.loads, Path(path).read_text().splitlines())}
 
 
+def sign_flip_p(diff: list[float]) -> float:
+    """Exact two-sided p of the paired permutation test: the share of the 2^n sign patterns whose mean
+    difference is at least as far from 0 as the observed one."""
+    observed = abs(sum(diff))
+    patterns = list(itertools.product((1, -1), repeat=len(diff)))
+    return sum(abs(sum(s * d for s, d in zip(signs, diff))) >= observed - 1e-9 for signs in patterns) / len(patterns)
+
+
 def compare_command(args: argparse.Namespace) -> None:
     a, b = load(args.base), load(args.other)
     seeds = sorted(set(a) & set(b))
@@ -112,13 +122,7 @@ def compare_command(args: argparse.Namespace) -> None:
         line = (f"{key}: median {statistics.median(base):,.0f} → {statistics.median(other):,.0f}; paired difference "
                 f"median {statistics.median(diff):+,.0f} (min {min(diff):+,.0f}, max {max(diff):+,.0f}), "
                 f"{sum(d < 0 for d in diff)}/{len(diff)} seeds lower")
-        try:
-            from scipy.stats import wilcoxon
-            if any(diff):
-                line += f", Wilcoxon p = {wilcoxon(base, other).pvalue:.3f}"
-        except ImportError:
-            pass
-        print(line)
+        print(f"{line}, sign-flip p = {sign_flip_p(diff):.3f}")
 
 
 def main() -> None:
