@@ -18,6 +18,7 @@ from protocol.config import ALGOS, EXPERTS, ConfigError, load_config, to_toml
 from protocol.keys import check_run_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+BUSES = ("zenoh", "memory")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 
@@ -75,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--resume", metavar="RUN_DIR", help="continue the interrupted run in RUN_DIR with its own config "
                      "and run id, from its last checkpoint (no other config options)")
     run.add_argument("--print-config", action="store_true", help="print the resolved config as TOML and exit")
+    run.add_argument("--bus", choices=BUSES, default="zenoh", help="zenoh: every role its own process over an "
+                     "embedded router; memory: the whole job in this process on the in-memory bus and a virtual "
+                     "clock, so that one config and seed give the same run bit for bit (no person as the expert)")
 
     config = sub.add_parser("config", help="print the resolved config as TOML, each field with its meaning")
     _common(config, connect=False)
@@ -91,12 +95,27 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                        help="override one config value of every run (repeatable)")
     study.add_argument("--out", required=True, help="study directory (one run directory per method and seed)")
+    study.add_argument("--bus", choices=BUSES, default="zenoh", help="zenoh: each run a multi-process job, one "
+                       "after the other; memory: each run one process on the in-memory bus (repeatable), as many "
+                       "in parallel as there are cores")
     _log_level(study)
 
     report = sub.add_parser("report", help="figures 3-5 and report.md from run or study directories")
     report.add_argument("paths", nargs="+", help="run directories or study directories")
     report.add_argument("--out", help="output directory (default: the first path)")
     _log_level(report)
+
+    play = sub.add_parser("play", help="watch a run's greedy agent: an MP4 or GIF of its episodes, each episode's "
+                          "return and outcome")
+    play.add_argument("run_dir", metavar="RUN_DIR", help="the run directory (runs/<run-id>)")
+    play.add_argument("--weights", choices=("solved", "final"), default="solved",
+                      help="checkpoints/solved.ckpt (the weights whose evaluation solved the task; default) or "
+                      "checkpoints/final.ckpt (the learner's last weights)")
+    play.add_argument("--episodes", type=int, default=3, help="episodes to play (default 3)")
+    play.add_argument("--out", metavar="FILE", help="the clip, .mp4 or .gif (default RUN_DIR/play-<weights>.mp4)")
+    play.add_argument("--seed", type=int, help="reset seed of the first episode, episode i gets seed + i (default: "
+                      "the run's evaluation actor's, so the episodes are those of its first evaluation)")
+    _log_level(play, "WARNING")
 
     bench = sub.add_parser("bench", help="every hot path beside its limit (learner, transport, scaling, solve)")
     bench.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -167,6 +186,23 @@ def _resume(args: argparse.Namespace) -> int:
     return run(cfg, launch["run_id"], run_dir, args.listen, progress=not args.no_progress, resume=True)
 
 
+def _play(args: argparse.Namespace) -> int:
+    from deploy.play import play
+    from learner.durable import CheckpointError
+
+    try:
+        played = play(Path(args.run_dir), args.weights, args.episodes, Path(args.out) if args.out else None, args.seed)
+    except (FileNotFoundError, ValueError, CheckpointError) as exc:
+        print(f"udwer play: {exc}", file=sys.stderr)
+        return 2
+    for i, (episode, seed) in enumerate(zip(played.episodes, played.seeds)):
+        print(f"episode {i + 1} (seed {seed}): return {episode.ret:.3f}, {episode.outcome}, {episode.length} steps")
+    returns = [e.ret for e in played.episodes]
+    print(f"mean return {sum(returns) / len(returns):.3f} over {len(returns)} episodes; {played.frames} frames "
+          f"in {played.out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -189,6 +225,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"udwer report: {exc}", file=sys.stderr)
                 return 2
             return 0
+        if args.command == "play":
+            return _play(args)
         if args.command == "study":
             from deploy.study import parse_seeds, run_study
 
@@ -199,8 +237,13 @@ def main(argv: list[str] | None = None) -> int:
             extra = [f"run.steps={args.steps}"] if args.steps else []
             extra += [f"run.max_episodes={args.episodes}"] if args.episodes else []
             extra += [f'expert.backend="{args.expert}"'] if args.expert else []
-            load_config(args.config, [*args.overrides, *extra])
-            report = run_study(algos, parse_seeds(args.seeds), Path(args.out), args.config, [*args.overrides, *extra])
+            base = load_config(args.config, [*args.overrides, *extra])
+            if args.bus == "memory":
+                from deploy.simulate import check_simulable
+
+                check_simulable(base)
+            report = run_study(algos, parse_seeds(args.seeds), Path(args.out), args.config, [*args.overrides, *extra],
+                               args.bus)
             if report is None:
                 return 130
             print(report)
@@ -220,10 +263,19 @@ def main(argv: list[str] | None = None) -> int:
         print(to_toml(cfg), end="")
         return 0
     if args.command == "run":
-        from deploy.launcher import run
-
         run_id = args.run_id or f"{cfg.run.algo}-s{cfg.run.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
         run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / run_id
+        if args.bus == "memory":
+            from deploy import simulate
+
+            try:
+                simulate.check_simulable(cfg)
+            except ConfigError as exc:
+                print(f"udwer: {exc}", file=sys.stderr)
+                return 2
+            return simulate.run(cfg, run_id, run_dir, overwrite=args.overwrite)
+        from deploy.launcher import run
+
         return run(cfg, run_id, run_dir, args.listen, progress=not args.no_progress, overwrite=args.overwrite)
     connect = args.connect or [DEFAULT_ENDPOINT]
     if args.command == "learner":

@@ -29,11 +29,12 @@ from tqdm import tqdm
 
 from deploy.summary import build_summary, format_table
 from deploy.supervise import backoff, part_record, read_launch, restart_decision, write_launch
+from protocol.bus import Inbox
 from protocol.codec import encode
 from protocol.config import Config, save_config
 from protocol.keys import Keys
 from protocol.messages import Control, Metrics
-from protocol.transport import Inbox, session_config, set_from_signal_handler, wait_alive
+from protocol.transport import session_config, set_from_signal_handler, wait_alive
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +107,19 @@ def wait_listening(endpoint: str, child: Child, timeout: float = 30.0) -> None:
     raise RuntimeError(f"router did not listen on {endpoint} within {timeout:.0f}s")
 
 
+def prepare_run_dir(cfg: Config, run_id: str, run_dir: Path, overwrite: bool) -> None:
+    """A fresh run directory with ``config.json`` and ``launch.json``; an earlier run's is refused unless
+    ``overwrite``."""
+    if run_dir.exists() and any(run_dir.iterdir()):
+        if not overwrite:
+            raise RunDirInUse(f"{run_dir} holds an earlier run (expert recordings, logs, checkpoints); pick "
+                              "another --run-dir, pass --resume to continue it, or --overwrite to delete it first")
+        shutil.rmtree(run_dir)
+    (run_dir / "logs").mkdir(parents=True)
+    save_config(cfg, run_dir / "config.json")
+    write_launch(run_dir, run_id, [])
+
+
 class Launcher:
     def __init__(self, cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = True,
                  overwrite: bool = False, resume: bool = False) -> None:
@@ -119,16 +133,8 @@ class Launcher:
         self.config_path = run_dir / "config.json"
         self.journal_dir = run_dir / "journal"
         self.parts: list[dict] = read_launch(run_dir)["parts"] if resume else []
-        if resume:
-            return
-        if run_dir.exists() and any(run_dir.iterdir()):
-            if not overwrite:
-                raise RunDirInUse(f"{run_dir} holds an earlier run (expert recordings, logs, checkpoints); pick "
-                                  "another --run-dir, pass --resume to continue it, or --overwrite to delete it first")
-            shutil.rmtree(run_dir)
-        (run_dir / "logs").mkdir(parents=True)
-        save_config(cfg, self.config_path)
-        write_launch(run_dir, run_id, [])
+        if not resume:
+            prepare_run_dir(cfg, run_id, run_dir, overwrite)
 
     def _argv(self, role: str, *extra: str) -> list[str]:
         return [sys.executable, "-m", "deploy.cli", role, "--config", str(self.config_path),
@@ -255,7 +261,7 @@ class Launcher:
         m = self.latest_metrics.get(("learner", "0"))
         if not m:
             return
-        bar.n = min(int(m["env_steps"]), bar.total)
+        bar.n = min(int(m["env_steps"]), int(bar.total or 0))
         bar.set_postfix(episodes=int(m["episodes"]), ret=f"{m['recent_return']:.0f}",
                         expert=f"{100 * m['expert_share']:.1f}%", upd_s=f"{m['updates_per_s']:.0f}",
                         eval=f"{m['last_eval']:.0f}", refresh=False)
@@ -275,9 +281,10 @@ class Launcher:
             deadline = time.monotonic() + wait_first
             while time.monotonic() < deadline and any(c.poll() is None for c in group):
                 time.sleep(0.1)
-            for sig, wait in ((signal.SIGTERM, term_wait if group is roles else 0.5), (signal.SIGKILL, 5.0)):
+            for sig, wait in ((signal.SIGTERM, term_wait), (signal.SIGKILL, 5.0)):
                 alive = [c for c in group if c.poll() is None]
                 for c in alive:
+                    assert c.proc is not None, "a child that polls alive was started"
                     os.kill(c.proc.pid, sig)
                     c.stopped_by = sig.name
                 deadline = time.monotonic() + wait

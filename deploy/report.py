@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import statistics
+from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
@@ -18,7 +20,11 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
+from deploy.play import play  # noqa: E402
+from learner.durable import CheckpointError  # noqa: E402
 from protocol.envs import OUTCOMES  # noqa: E402
 from protocol.methods import METHODS  # noqa: E402
 from protocol.records import read_json_lines  # noqa: E402
@@ -28,6 +34,10 @@ SMOOTH = 20
 RATE_WINDOW = 50
 LEGACY_OUTCOMES = {"win": "success", "lose": "failure", "overtime": "timeout"}
 TABLE1 = ("success", "timeout", "failure")
+STILLS = 6
+"""Frames in the strip of each method's solved agent."""
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass
@@ -85,7 +95,7 @@ def mean_ci(curves: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return mean, mean - half, mean + half
 
 
-def plot_band(ax, curves: list[np.ndarray], label: str, scale: float = 1.0, alpha: float = 0.2,
+def plot_band(ax: Axes, curves: list[np.ndarray], label: str, scale: float = 1.0, alpha: float = 0.2,
               rate: bool = False) -> None:
     """Mean across seeds as a line, its 95 % interval as a band (kept inside [0, 1] for a ``rate``)."""
     mean, lo, hi = mean_ci(curves)
@@ -96,7 +106,7 @@ def plot_band(ax, curves: list[np.ndarray], label: str, scale: float = 1.0, alph
     ax.fill_between(x, scale * lo, scale * hi, alpha=alpha)
 
 
-def save_figure(fig, path: Path) -> Path:
+def save_figure(fig: Figure, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -124,7 +134,7 @@ def fig3_returns(groups: dict[str, list[Run]], out: Path) -> Path:
         if not curves:
             continue
         plot_band(ax, curves, f"{algo} (n={len(curves)})")
-    thresholds = {r.solve_threshold for runs in groups.values() for r in runs} - {None}
+    thresholds = {r.solve_threshold for runs in groups.values() for r in runs if r.solve_threshold is not None}
     for threshold in thresholds:
         ax.axhline(threshold, color="grey", linestyle=":", linewidth=1, label=f"solved ({threshold:g})")
     ax.set(xlabel="training episode", ylabel=f"episode return (moving average of {SMOOTH})",
@@ -171,6 +181,48 @@ def fig5_guidance(groups: dict[str, list[Run]], out: Path) -> Path:
     return save_figure(fig, out / "fig5_guidance.png")
 
 
+@dataclasses.dataclass
+class Watched:
+    """One greedy episode of a method's solved agent: a frame strip and the clip of the whole episode."""
+
+    algo: str
+    run: Run
+    strip: Path
+    clip: Path
+    caption: str
+
+
+def watch_solved(groups: dict[str, list[Run]], out: Path) -> list[Watched]:
+    """For each method, its first run (by seed) that kept solving weights (``checkpoints/solved.ckpt``):
+    one episode of that greedy agent with the evaluator's first seed, as ``solved_<method>.gif`` and a
+    strip of :data:`STILLS` frames from start to end, ``solved_<method>.png``. A run whose weights
+    cannot be read is logged and passed over."""
+    watched = []
+    for algo, runs in groups.items():
+        for run in runs:
+            if not (run.path / "checkpoints" / "solved.ckpt").exists():
+                continue
+            try:
+                played = play(run.path, "solved", 1, out / f"solved_{algo}.gif", stills=STILLS)
+            except (CheckpointError, ValueError, FileNotFoundError) as exc:
+                log.warning("%s: its solved agent is not shown: %s", run.path, exc)
+                continue
+            episode = played.episodes[0]
+            solved_at = run.summary.get("solved_at_env_steps")
+            caption = (f"{algo}, seed {run.seed}" + (f" (solved at {solved_at:,} env steps)" if solved_at else "")
+                       + f": greedy episode of reset seed {played.seeds[0]}, return {episode.ret:.1f}, "
+                       f"{episode.outcome}, {episode.length} steps")
+            fig, axes = plt.subplots(1, len(played.stills), figsize=(2.6 * len(played.stills), 2.2))
+            for ax, (t, image) in zip(np.atleast_1d(axes), played.stills):
+                ax.imshow(image)
+                ax.set_title(f"step {t}", fontsize=9)
+                ax.axis("off")
+            fig.suptitle(caption, fontsize=9)
+            watched.append(Watched(algo, run, save_figure(fig, out / f"solved_{algo}.png"), played.out, caption))
+            break
+    return watched
+
+
 def _median(values: list) -> str:
     """Median with "not solved" (None) counted as infinitely late."""
     if not values:
@@ -206,7 +258,7 @@ def person_cost_lines(groups: dict[str, list[Run]]) -> list[str]:
     return lines
 
 
-def report_markdown(groups: dict[str, list[Run]], figures: list[Path]) -> str:
+def report_markdown(groups: dict[str, list[Run]], figures: list[Path], watched: Sequence[Watched] = ()) -> str:
     unfinished = [f"{r.path.name} ({r.summary.get('status', 'unknown')})" for runs in groups.values() for r in runs
                   if r.summary.get("status") != "ok"]
     lines = ["# udwer study report", "",
@@ -248,7 +300,14 @@ def report_markdown(groups: dict[str, list[Run]], figures: list[Path]) -> str:
     lines += ["", "Seeds: " + "; ".join(f"{a}: {', '.join(str(r.seed) for r in runs)}" for a, runs in groups.items()),
               "", "## Figures", ""]
     lines += [f"![{p.stem}]({p.name})" for p in figures]
-    return "\n".join(lines) + "\n"
+    lines += ["", "## The solved agent", ""]
+    shown = {w.algo: w for w in watched}
+    for algo in groups:
+        w = shown.get(algo)
+        lines += ([f"![solved {algo}]({w.strip.name})", "",
+                   f"{w.caption}; the whole episode: [{w.clip.name}]({w.clip.name})", ""] if w else
+                  [f"{algo}: no run kept solving weights (checkpoints/solved.ckpt).", ""])
+    return "\n".join(lines).rstrip("\n") + "\n"
 
 
 def write_report(paths: list[Path], out: Path) -> Path:
@@ -256,5 +315,5 @@ def write_report(paths: list[Path], out: Path) -> Path:
     groups = by_algo(find_runs(paths))
     figures = [fig3_returns(groups, out), fig4_outcomes(groups, out), fig5_guidance(groups, out)]
     path = out / "report.md"
-    path.write_text(report_markdown(groups, figures))
+    path.write_text(report_markdown(groups, figures, watch_solved(groups, out)))
     return path

@@ -8,7 +8,7 @@ what they are sent.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 
@@ -47,7 +47,7 @@ def facts(env: gym.Env) -> EnvFacts:
                     float(env.metadata.get("render_fps") or DEFAULT_RENDER_FPS))
 
 
-def make_env(env_id: str, **kwargs) -> gym.Env:
+def make_env(env_id: str, **kwargs: Any) -> gym.Env:
     """``gym.make(env_id, **kwargs)``, refused (ValueError) unless udwer can drive it."""
     env = gym.make(env_id, **kwargs)
     try:
