@@ -1,17 +1,16 @@
-"""Paired-seed comparison of settings ("levers") on in-process runs, counting a person's cost.
+"""Paired-seed comparison of settings ("levers") on the in-memory bus, counting a person's cost.
 
     .venv/bin/python benchmarks/levers.py run --name default --seeds 0-4 [--steps 30000] [--keep-going] [--set k=v ...]
     .venv/bin/python benchmarks/levers.py compare runs/levers/default.jsonl runs/levers/other.jsonl
 
-``run`` trains ``deploy.inprocess.InProcessRun`` (one actor and the learner in one process, a seed
-repeats bit for bit) per seed, judging it as ``udwer run`` does: every ``eval.every_steps`` env steps a
-screen of ``eval.screen_episodes`` greedy episodes, and when it reaches the threshold a full
-evaluation of ``eval.episodes``; the first full evaluation at or above it solves the run, which stops
-there (with ``--keep-going`` it runs on to ``--steps`` and ends with a full evaluation: the greedy return
-on a fixed budget). A method that only flies a demonstration (``bc``) takes its steps, trains, and is
-evaluated once. Each seed appends one JSON line to ``--out`` (default ``runs/levers/<name>.jsonl``): env steps,
-expert steps flown, handovers and attended steps (robot-gated, 1 s at 50 Hz per handover) at the
-solve, every evaluation, the wall time. A seed already in the file is skipped.
+``run`` runs the whole job per seed as ``udwer run --bus memory`` does (``deploy.simulate.MemoryRun``:
+every role in one process, a seed repeats bit for bit), judged as every run is: the evaluator's screen
+and full evaluations, solved at the first full one at or above the threshold, where the run stops (with
+``--keep-going`` it runs on to ``--steps``: the greedy return of its final evaluation on a fixed
+budget). Each seed appends one JSON line to ``--out`` (default ``runs/levers/<name>.jsonl``): env steps,
+expert steps flown, handovers and attended steps at the solve (``summary.json``'s ``human_cost``; over
+the run if it did not solve, or with ``--keep-going``), the final evaluation, the wall time; its run
+directory is ``runs/levers/<name>/s<seed>``. A seed already in the file is skipped.
 
 ``compare`` pairs the seeds two files share and prints per seed and as medians: env steps and steps
 flown to solve (an unsolved seed counts as the step budget), the handovers, and the paired difference
@@ -32,50 +31,26 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from deploy.inprocess import InProcessRun  # noqa: E402
+from deploy.simulate import MemoryRun  # noqa: E402
 from deploy.study import parse_seeds  # noqa: E402
-from protocol import cost  # noqa: E402
 from protocol.config import load_config  # noqa: E402
-from protocol.envs import env_facts, solve_threshold  # noqa: E402
 
 log = logging.getLogger("levers")
 
 
-def one_seed(overrides: list[str], seed: int, steps: int, keep_going: bool) -> dict:
-    cfg = load_config(None, [*overrides, f"run.seed={seed}"])
-    threshold = solve_threshold(cfg.run.env_id, cfg.run.solve_threshold)
-    pace = cfg.flying_pace(env_facts(cfg.run.env_id).render_fps)
-    run = InProcessRun(cfg)
-    started, evals, solved = time.monotonic(), [], None
-    every, steps = cfg.eval.every_steps, min(steps, cfg.step_budget)
-    while run.actor.steps < steps and (solved is None or keep_going):
-        run.run(min(every, steps - run.actor.steps))
-        if run.actor.steps == steps:
-            run.finish()
-        actor = run.actor
-        point = {"env_steps": actor.steps, "flown": actor.expert_steps, "handovers": actor.handovers}
-        k = len(evals)
-        screen = run.greedy_returns(cfg.eval.screen_episodes, seed=10_000 * (k + 1)) if cfg.eval.screen_episodes else None
-        point["screen"] = None if screen is None else round(float(screen.mean()), 1)
-        if screen is None or screen.mean() >= threshold:
-            full = run.greedy_returns(cfg.eval.episodes, seed=10_000 * (k + 1) + 5_000)
-            point.update(mean=round(float(full.mean()), 1), std=round(float(full.std()), 1),
-                         landed=int((full >= 200).sum()))
-            if full.mean() >= threshold and solved is None:
-                solved = point
-        evals.append(point)
-        log.info("seed %d: %s", seed, point)
-    if "mean" not in evals[-1] and (keep_going or solved is None):
-        full = run.greedy_returns(cfg.eval.episodes, seed=10_000 * len(evals) + 5_000)
-        evals[-1].update(mean=round(float(full.mean()), 1), std=round(float(full.std()), 1),
-                         landed=int((full >= 200).sum()))
-    gate = cfg.method.gate
-    at = evals[-1] if keep_going else solved or evals[-1]
-    attended = cost.cost(gate, at["env_steps"], at["flown"], at["handovers"], cost.DEFAULT_REACTION_S * pace).attended
-    return {"seed": seed, "overrides": overrides, "steps": steps, "solved_at": solved and solved["env_steps"],
-            "flown": at["flown"], "handovers": at["handovers"], "attended": attended,
-            "final": {k: evals[-1].get(k) for k in ("mean", "std", "landed")}, "evals": evals,
-            "wall_seconds": round(time.monotonic() - started, 1)}
+def one_seed(name: str, overrides: list[str], seed: int, steps: int, keep_going: bool) -> dict:
+    cfg = load_config(None, [f"run.steps={steps}", *overrides, f"run.seed={seed}",
+                             f"run.stop_when_solved={str(not keep_going).lower()}"])
+    started = time.monotonic()
+    summary = MemoryRun(cfg, f"{name}-s{seed}", Path("runs/levers") / name / f"s{seed}", overwrite=True).run()
+    cost = summary["human_cost"]
+    at = cost["run"] if keep_going or cost["to_solve"] is None else cost["to_solve"]
+    final = summary["final_eval"] or {}
+    return {"seed": seed, "overrides": overrides, "steps": cfg.step_budget, "solved_at": summary["solved_at_env_steps"],
+            "flown": at["flown"], "handovers": at["handovers"], "attended": at["attended"],
+            "final": {"mean": final.get("mean_return"), "std": final.get("std_return"),
+                      "landed": final.get("outcomes", {}).get("success")},
+            "evals": summary["evals"], "wall_seconds": round(time.monotonic() - started, 1)}
 
 
 def run_command(args: argparse.Namespace) -> None:
@@ -85,7 +60,7 @@ def run_command(args: argparse.Namespace) -> None:
     for seed in parse_seeds(args.seeds):
         if seed in done:
             continue
-        record = one_seed(args.set, seed, args.steps, args.keep_going)
+        record = one_seed(args.name, args.set, seed, args.steps, args.keep_going)
         with out.open("a") as f:
             f.write(json.dumps({"name": args.name, **record}) + "\n")
         print(f"{args.name} seed {seed}: solved at {record['solved_at']}, flown {record['flown']}, "

@@ -17,8 +17,8 @@ import torch
 
 from learner.accounting import ActorLedger
 from learner.ddqn import DDQN
-from learner.imitation import ImitationPolicy
 from learner.guidance_data import read_guidance
+from learner.imitation import ImitationPolicy
 from learner.rate_limiter import RateLimiter
 from learner.replay import AGENT, ReplayBuffer
 from learner.state import load_object_state, object_state

@@ -275,7 +275,8 @@ class UdwerSection(Section):
 
     alpha: float = setting(0.5, "machine rows weigh (b / geometric-mean b)^-alpha")
     clip: float = setting(2.0, "machine weights are clipped to [1/clip, clip]")
-    expert_share: float = setting(0.3, "at least this share of every batch (and its weight) is expert rows")
+    expert_share: float = setting(0.5, "at least this share of every batch (and its weight) is expert rows (RLPD's "
+                                  "half-expert batches; 0.3 before issue 20's paired-seed measurement)")
 
     def check(self) -> dict[str, str]:
         return {"alpha": _in(0, 2, self.alpha), "clip": _at_least(1, self.clip),
