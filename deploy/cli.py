@@ -181,10 +181,13 @@ def main(argv: list[str] | None = None) -> int:
 
             return bench_main(args.json, args.quick)
         if args.command == "report":
+            from deploy.comparison import STATISTICS_MD
             from deploy.report import write_report
 
+            out = Path(args.out or args.paths[0])
             try:
-                print(write_report([Path(p) for p in args.paths], Path(args.out or args.paths[0])))
+                report = write_report([Path(p) for p in args.paths], out)
+                print((out / STATISTICS_MD).read_text() + str(report))
             except FileNotFoundError as exc:
                 print(f"udwer report: {exc}", file=sys.stderr)
                 return 2

@@ -19,6 +19,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from deploy.comparison import write_statistics  # noqa: E402
+from deploy.headline import headline_figures  # noqa: E402
 from protocol.envs import OUTCOMES  # noqa: E402
 from protocol.methods import METHODS  # noqa: E402
 from protocol.records import read_json_lines  # noqa: E402
@@ -206,7 +208,7 @@ def person_cost_lines(groups: dict[str, list[Run]]) -> list[str]:
     return lines
 
 
-def report_markdown(groups: dict[str, list[Run]], figures: list[Path]) -> str:
+def report_markdown(groups: dict[str, list[Run]], figures: list[Path], statistics_section: list[str] = ()) -> str:
     unfinished = [f"{r.path.name} ({r.summary.get('status', 'unknown')})" for runs in groups.values() for r in runs
                   if r.summary.get("status") != "ok"]
     lines = ["# udwer study report", "",
@@ -245,6 +247,7 @@ def report_markdown(groups: dict[str, list[Run]], figures: list[Path]) -> str:
                      f"{', '.join(fmt(e) for e in expert)} | {_median(expert)} | {100 * share:.1f} % | {final_txt} | "
                      f"{statistics.mean(r.summary['wall_seconds'] for r in runs):.0f} |")
     lines += person_cost_lines(groups)
+    lines += ["", *statistics_section]
     lines += ["", "Seeds: " + "; ".join(f"{a}: {', '.join(str(r.seed) for r in runs)}" for a, runs in groups.items()),
               "", "## Figures", ""]
     lines += [f"![{p.stem}]({p.name})" for p in figures]
@@ -254,7 +257,8 @@ def report_markdown(groups: dict[str, list[Run]], figures: list[Path]) -> str:
 def write_report(paths: list[Path], out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     groups = by_algo(find_runs(paths))
-    figures = [fig3_returns(groups, out), fig4_outcomes(groups, out), fig5_guidance(groups, out)]
+    figures = [*headline_figures(groups, out), fig3_returns(groups, out), fig4_outcomes(groups, out),
+               fig5_guidance(groups, out)]
     path = out / "report.md"
-    path.write_text(report_markdown(groups, figures))
+    path.write_text(report_markdown(groups, figures, write_statistics(groups, out)))
     return path

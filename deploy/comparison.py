@@ -1,0 +1,240 @@
+"""The statistics of ``udwer report``: per metric, every method's IQM [95 % CI] across its seeds, then
+every pair of methods compared on the seeds both ran (the definitions in ``deploy.stats``).
+
+Only finished runs (``summary.json`` status ``ok``) count; the others are named. Runs of different envs
+are never pooled: each env has its own tables. Two methods are paired seed by seed: the ``k``-th run of
+seed ``s`` of one (in path order) with the ``k``-th run of seed ``s`` of the other, so that two studies of
+the same seeds passed together pair within each study.
+
+Unsolved runs are *censored*: their env steps (or expert steps flown) to solve are unknown but at least
+what the run used, and count as that. A per-seed value shown as ``≥ v`` is such a lower bound, and an
+IQM marked ``≥`` is one too (it would rise if those runs had gone on to solve later); the paired tests
+see the censored value, which keeps the sign of a difference to a solved run but can understate its size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from deploy import stats
+from protocol.methods import METHODS
+
+if TYPE_CHECKING:
+    from deploy.report import Run
+
+STATISTICS_JSON = "statistics.json"
+STATISTICS_MD = "statistics.md"
+
+
+@dataclasses.dataclass(frozen=True)
+class Value:
+    """One run's value of a metric."""
+
+    value: float
+    censored: bool = False
+    """An unsolved run: the value is a lower bound of what solving would have taken."""
+
+
+def uses_expert(run: Run) -> bool:
+    known = METHODS.get(run.algo)
+    return known.uses_expert if known else run.summary.get("expert_steps", 0) > 0
+
+
+def steps_to_solve(run: Run) -> Value:
+    solved = run.summary.get("solved_at_env_steps")
+    return Value(solved) if solved is not None else Value(run.summary["env_steps"], censored=True)
+
+
+def flown_at(run: Run, env_steps) -> np.ndarray:
+    """Expert steps flown in the training episodes the learner had received by each of ``env_steps``."""
+    received = np.array([e["learner_env_steps"] for e in run.episodes], dtype=np.int64)
+    order = np.argsort(received, kind="stable")
+    flown = np.concatenate([[0], np.cumsum(np.array([e["expert_steps"] for e in run.episodes], np.int64)[order])])
+    return flown[np.searchsorted(received[order], np.asarray(env_steps), side="right")]
+
+
+def flown_to_solve(run: Run) -> Value:
+    """From ``summary.json``'s ``human_cost`` where the run counted it, else from its episode log; 0, never
+    censored, for a method that asks no expert."""
+    if not uses_expert(run):
+        return Value(0)
+    cost = run.summary.get("human_cost") or {}
+    solved = run.summary.get("solved_at_env_steps")
+    if solved is not None:
+        return Value(cost["to_solve"]["flown"] if cost.get("to_solve") else int(flown_at(run, [solved])[0]))
+    return Value(cost["run"]["flown"] if cost.get("run") else run.summary.get("expert_steps", 0), censored=True)
+
+
+def final_return(run: Run) -> Value | None:
+    final = run.summary.get("final_eval")
+    return Value(final["mean_return"]) if final else None
+
+
+def final_successes(run: Run) -> Value | None:
+    final = run.summary.get("final_eval")
+    if not final or "outcomes" not in final:
+        return None
+    return Value(100.0 * final["outcomes"]["success"] / final["episodes"])
+
+
+@dataclasses.dataclass(frozen=True)
+class Metric:
+    key: str
+    title: str
+    higher_is_better: bool
+    measure: Callable[[Run], Value | None]
+    """The run's value, None where the run has none (no final evaluation)."""
+    digits: int
+    """Decimals shown."""
+
+
+METRICS = (
+    Metric("env_steps_to_solve", "env steps to solve", False, steps_to_solve, 0),
+    Metric("flown_to_solve", "expert steps flown to solve", False, flown_to_solve, 0),
+    Metric("final_return", "final greedy return (mean over the final evaluation's episodes)", True, final_return, 1),
+    Metric("final_successes", "final greedy successes (% of the final evaluation's episodes; LunarLander: landed)",
+           True, final_successes, 1),
+)
+
+
+def pair_keys(runs: list[Run]) -> list[tuple[int, int]]:
+    """(seed, occurrence of that seed in path order) for each of ``runs``, in their order."""
+    seen: dict[int, int] = {}
+    keys = {}
+    for run in sorted(runs, key=lambda r: (r.seed, str(r.path))):
+        keys[id(run)] = (run.seed, seen.get(run.seed, 0))
+        seen[run.seed] = seen.get(run.seed, 0) + 1
+    return [keys[id(r)] for r in runs]
+
+
+def is_lower_bound(values: np.ndarray, censored: np.ndarray, higher_is_better: bool) -> bool:
+    """Whether the IQM depends on a censored value: it changes when those are made worse still."""
+    if not censored.any():
+        return False
+    worse = values.copy()
+    worse[censored] += (-1 if higher_is_better else 1) * (1.0 + 10 * np.abs(values).max())
+    return not np.isclose(stats.iqm(worse), stats.iqm(values))
+
+
+def metric_stats(metric: Metric, groups: dict[str, list[Run]]) -> dict:
+    """One metric's IQM [95 % CI] per method and its paired comparisons, as plain data."""
+    methods, paired_values = [], {}
+    for algo, runs in groups.items():
+        measured = [(r, v) for r in runs if (v := metric.measure(r)) is not None]
+        if not measured:
+            continue
+        values = np.array([v.value for _, v in measured], dtype=np.float64)
+        censored = np.array([v.censored for _, v in measured])
+        lo, hi = stats.bootstrap_ci(values)
+        methods.append({"algo": algo, "runs": [r.path.name for r, _ in measured], "seeds": [r.seed for r, _ in measured],
+                        "values": values.tolist(), "censored": censored.tolist(), "iqm": float(stats.iqm(values)),
+                        "iqm_is_lower_bound": is_lower_bound(values, censored, metric.higher_is_better),
+                        "ci": [lo, hi], "median": float(np.median(values))})
+        paired_values[algo] = dict(zip(pair_keys([r for r, _ in measured]), values))
+    pairs = []
+    names = [m["algo"] for m in methods]
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            common = sorted(set(paired_values[a]) & set(paired_values[b]))
+            if not common:
+                continue
+            test = stats.paired_test([paired_values[a][k] for k in common], [paired_values[b][k] for k in common],
+                                     metric.higher_is_better)
+            pairs.append({"a": a, "b": b, **dataclasses.asdict(test)})
+    for pair, adjusted in zip(pairs, stats.holm([p["wilcoxon_p"] for p in pairs])):
+        pair["holm_p"] = adjusted
+        pair["significant"] = stats.significant(adjusted)
+    return {"key": metric.key, "title": metric.title, "higher_is_better": metric.higher_is_better,
+            "digits": metric.digits, "methods": methods, "pairs": pairs}
+
+
+def compare(groups: dict[str, list[Run]]) -> dict:
+    """Every metric's statistics per env, over the finished runs; the unfinished ones named."""
+    finished = {algo: [r for r in runs if r.summary.get("status") == "ok"] for algo, runs in groups.items()}
+    envs = sorted({r.summary["config"]["run"]["env_id"] for runs in finished.values() for r in runs})
+    by_env = []
+    for env in envs:
+        env_groups = {algo: [r for r in runs if r.summary["config"]["run"]["env_id"] == env]
+                      for algo, runs in finished.items()}
+        env_groups = {algo: runs for algo, runs in env_groups.items() if runs}
+        by_env.append({"env_id": env, "metrics": [metric_stats(m, env_groups) for m in METRICS]})
+    left_out = [r.path.name for runs in groups.values() for r in runs if r.summary.get("status") != "ok"]
+    return {"reps": stats.REPS, "confidence": stats.CONFIDENCE, "alpha": stats.ALPHA, "left_out": left_out,
+            "envs": by_env}
+
+
+def _number(value: float, digits: int) -> str:
+    return f"{value:,.{digits}f}".replace("-", "−")
+
+
+def _p(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3g}"
+
+
+def _verdict(pair: dict) -> str:
+    if pair["wilcoxon_p"] is None:
+        return "equal on every seed"
+    if not pair["significant"]:
+        return "not significant"
+    return f"**{pair['a'] if pair['a_better'] > pair['b_better'] else pair['b']} better**"
+
+
+def metric_lines(metric: dict) -> list[str]:
+    digits, direction = metric["digits"], "higher" if metric["higher_is_better"] else "lower"
+    lines = [f"#### {metric['title']} ({direction} is better)", "",
+             "| method | runs | IQM [95 % CI] | median | per seed (≥: not solved, a lower bound) |",
+             "|---|---|---|---|---|"]
+    for m in metric["methods"]:
+        seeds = ", ".join(f"s{s} {'≥' if c else ''}{_number(v, digits)}"
+                          for s, v, c in zip(m["seeds"], m["values"], m["censored"]))
+        lo, hi = m["ci"]
+        lines.append(f"| {m['algo']} | {len(m['values'])} | {'≥' if m['iqm_is_lower_bound'] else ''}"
+                     f"{_number(m['iqm'], digits)} [{_number(lo, digits)}, {_number(hi, digits)}] | "
+                     f"{_number(m['median'], digits)} | {seeds} |")
+    if metric["pairs"]:
+        lines += ["", "| pair (a − b) | paired seeds | a better / tie / b better | median of a − b | Wilcoxon p "
+                      "(smallest possible) | Holm-adjusted | paired t-test p | at 0.05 |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for p in metric["pairs"]:
+            lines.append(f"| {p['a']} − {p['b']} | {p['n']} | {p['a_better']} / {p['ties']} / {p['b_better']} | "
+                         f"{_number(p['median_difference'], digits)} | {_p(p['wilcoxon_p'])} ({_p(p['smallest_p'])}) | "
+                         f"{_p(p['holm_p'])} | {_p(p['ttest_p'])} | {_verdict(p)} |")
+    return lines + [""]
+
+
+def statistics_lines(result: dict) -> list[str]:
+    """The report's statistics section, markdown."""
+    lines = ["## Statistics across seeds", "",
+             f"IQM: the interquartile mean over the runs, the mean of what is left once the lowest and highest "
+             f"quarter (⌊n/4⌋ runs each) are cut; below 4 runs it is the mean. [95 % CI]: the percentile interval "
+             f"of the IQM over {result['reps']:,} bootstrap resamples of the runs, stratified by env (seeded: the same "
+             f"runs give the same interval); below about 5 runs it is too narrow, as it only resamples the runs "
+             f"there are. Not solved: counted as the env steps, or the expert steps flown, the run used (a lower "
+             f"bound, marked ≥). Pairs: the same seeds of two methods, seed by seed; Wilcoxon signed-rank, "
+             f"two-sided, tied seeds dropped, with the smallest p its number of untied seeds allows (2/2^m: 0.25 "
+             f"with 3, 0.0625 with 5, it cannot reach 0.05 below 6 seeds); Holm-adjusted over the pairs of one "
+             f"metric; the verdict is that adjusted p against {result['alpha']:g}, and anything above it is "
+             f"\"not significant\", which with few seeds says little either way: the test's power is low. The "
+             f"paired t-test's p is beside it; it assumes normally distributed differences.", ""]
+    if result["left_out"]:
+        lines += [f"Left out, not finished: {', '.join(result['left_out'])}.", ""]
+    for env in result["envs"]:
+        lines += [f"### {env['env_id']}", ""]
+        for metric in env["metrics"]:
+            lines += metric_lines(metric)
+    return lines
+
+
+def write_statistics(groups: dict[str, list[Run]], out: Path) -> list[str]:
+    """``statistics.json`` (the numbers) and ``statistics.md`` (the section) in ``out``; the section's lines."""
+    result = compare(groups)
+    (out / STATISTICS_JSON).write_text(json.dumps(result, indent=1) + "\n")
+    lines = statistics_lines(result)
+    (out / STATISTICS_MD).write_text("\n".join(lines) + "\n")
+    return lines
