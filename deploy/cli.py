@@ -167,6 +167,13 @@ def _resume(args: argparse.Namespace) -> int:
     return run(cfg, launch["run_id"], run_dir, args.listen, progress=not args.no_progress, resume=True)
 
 
+def _print_report(report: Path) -> None:
+    """The statistics a report's directory holds, then the report's path."""
+    from deploy.comparison import STATISTICS_MD
+
+    print((report.parent / STATISTICS_MD).read_text() + str(report))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -181,13 +188,10 @@ def main(argv: list[str] | None = None) -> int:
 
             return bench_main(args.json, args.quick)
         if args.command == "report":
-            from deploy.comparison import STATISTICS_MD
             from deploy.report import write_report
 
-            out = Path(args.out or args.paths[0])
             try:
-                report = write_report([Path(p) for p in args.paths], out)
-                print((out / STATISTICS_MD).read_text() + str(report))
+                _print_report(write_report([Path(p) for p in args.paths], Path(args.out or args.paths[0])))
             except FileNotFoundError as exc:
                 print(f"udwer report: {exc}", file=sys.stderr)
                 return 2
@@ -206,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
             report = run_study(algos, parse_seeds(args.seeds), Path(args.out), args.config, [*args.overrides, *extra])
             if report is None:
                 return 130
-            print(report)
+            _print_report(report)
             return 0
         flags = {"run": RUN_FLAGS, "config": RUN_FLAGS, "expert": EXPERT_FLAGS}.get(args.command, {})
         overrides = _flag_overrides(args, flags)

@@ -46,6 +46,10 @@ def uses_expert(run: Run) -> bool:
     return known.uses_expert if known else run.summary.get("expert_steps", 0) > 0
 
 
+def env_of(run: Run) -> str:
+    return run.summary["config"]["run"].get("env_id", "env not recorded")
+
+
 def steps_to_solve(run: Run) -> Value:
     solved = run.summary.get("solved_at_env_steps")
     return Value(solved) if solved is not None else Value(run.summary["env_steps"], censored=True)
@@ -157,11 +161,10 @@ def metric_stats(metric: Metric, groups: dict[str, list[Run]]) -> dict:
 def compare(groups: dict[str, list[Run]]) -> dict:
     """Every metric's statistics per env, over the finished runs; the unfinished ones named."""
     finished = {algo: [r for r in runs if r.summary.get("status") == "ok"] for algo, runs in groups.items()}
-    envs = sorted({r.summary["config"]["run"]["env_id"] for runs in finished.values() for r in runs})
+    envs = sorted({env_of(r) for runs in finished.values() for r in runs})
     by_env = []
     for env in envs:
-        env_groups = {algo: [r for r in runs if r.summary["config"]["run"]["env_id"] == env]
-                      for algo, runs in finished.items()}
+        env_groups = {algo: [r for r in runs if env_of(r) == env] for algo, runs in finished.items()}
         env_groups = {algo: runs for algo, runs in env_groups.items() if runs}
         by_env.append({"env_id": env, "metrics": [metric_stats(m, env_groups) for m in METRICS]})
     left_out = [r.path.name for runs in groups.values() for r in runs if r.summary.get("status") != "ok"]

@@ -23,7 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from deploy import stats  # noqa: E402
-from deploy.comparison import final_return, flown_at, uses_expert  # noqa: E402
+from deploy.comparison import env_of, final_return, flown_at, uses_expert  # noqa: E402
 from protocol.records import read_json_lines  # noqa: E402
 
 if TYPE_CHECKING:
@@ -38,7 +38,7 @@ FIGURE = "return_by_flown.png"
 
 def eval_curve(run: Run) -> tuple[np.ndarray, np.ndarray] | None:
     """Steps flown by each of the run's evaluations and their mean greedy returns, in env-step order."""
-    evals = sorted(read_json_lines(run.path / "evals.jsonl")[0], key=lambda e: (e["env_steps"], e["final"]))
+    evals = sorted(read_json_lines(run.path / "evals.jsonl")[0], key=lambda e: (e["env_steps"], e.get("final", False)))
     if not evals:
         return None
     return flown_at(run, [e["env_steps"] for e in evals]), np.array([e["mean_return"] for e in evals], np.float64)
@@ -53,8 +53,7 @@ def value_at(curve: tuple[np.ndarray, np.ndarray], grid: np.ndarray) -> np.ndarr
 
 def iqm_band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """IQM and 95 % interval across the rows (seeds) of ``values``, column by column."""
-    bands = [stats.bootstrap_ci(column, reps=BAND_REPS) for column in values.T]
-    lo, hi = (np.array(b) for b in zip(*bands))
+    lo, hi = stats.bootstrap_band(values, reps=BAND_REPS)
     return np.asarray(stats.iqm(values, axis=0)), lo, hi
 
 
@@ -77,12 +76,11 @@ def plot_without_expert(ax, algo: str, finals: list[float], color: str) -> None:
 
 def headline_figures(groups: dict[str, list[Run]], out: Path) -> list[Path]:
     """The figure in ``out``, one per env when the runs are of several (their returns never share axes)."""
-    envs = sorted({r.summary["config"]["run"]["env_id"] for runs in groups.values() for r in runs})
+    envs = sorted({env_of(r) for runs in groups.values() for r in runs})
     if len(envs) == 1:
         return [return_by_flown(groups, out / FIGURE)]
-    return [return_by_flown({algo: [r for r in runs if r.summary["config"]["run"]["env_id"] == env]
-                             for algo, runs in groups.items()}, out / FIGURE.replace(".png", f"_{env}.png"))
-            for env in envs]
+    return [return_by_flown({algo: [r for r in runs if env_of(r) == env] for algo, runs in groups.items()},
+                            out / FIGURE.replace(".png", f"_{env}.png")) for env in envs]
 
 
 def return_by_flown(groups: dict[str, list[Run]], path: Path) -> Path:

@@ -15,9 +15,10 @@ written out with numpy and scipy because the package itself pulls arch, statsmod
   bootstrap over seeds. It only resamples the seeds observed, so with few seeds (below about 5) the
   interval is too narrow.
 - **Paired tests** on the same seeds (differences ``a - b`` seed by seed): the Wilcoxon signed-rank test,
-  two-sided, pairs with equal values dropped (Wilcoxon's rule), scipy's exact distribution where there
-  are no tied differences and else its normal approximation; with ``m`` untied pairs the smallest p it
-  can give is ``2 / 2**m`` (0.25 for 3 seeds: it cannot reach 0.05 below 6). Beside it the paired
+  two-sided, pairs with equal values dropped (Wilcoxon's rule), p from scipy's exact distribution, or
+  where differences tie or pairs were dropped from its exact permutation over all sign patterns (up to
+  13 seeds; its normal approximation beyond); with ``m`` untied pairs the smallest p it can give is
+  ``2 / 2**m`` (0.25 for 3 seeds: it cannot reach 0.05 below 6). Beside it the paired
   t-test, which can, but assumes normally distributed differences. Across the pairs of one metric the
   Wilcoxon p-values are Holm-adjusted (Holm 1979), which keeps the chance of any false finding among
   them at or below alpha.
@@ -73,6 +74,16 @@ def bootstrap_ci(scores, statistic=iqm, reps: int = REPS, confidence: float = CO
     values = statistic(stratified_resamples(scores, reps, np.random.default_rng(seed)), axis=1)
     lo, hi = np.percentile(values, [50 * (1 - confidence), 50 * (1 + confidence)])
     return float(lo), float(hi)
+
+
+def bootstrap_band(values, reps: int = REPS, confidence: float = CONFIDENCE, seed: int = 0,
+                   statistic=iqm) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`bootstrap_ci` of each column of ``values`` (runs × points, one task), all columns from the
+    same resampled runs: column ``j``'s interval is exactly ``bootstrap_ci(values[:, j])``'s."""
+    array = _as_runs_by_tasks(values)
+    rows = np.random.default_rng(seed).integers(0, array.shape[0], size=(reps, array.shape[0]))
+    lo, hi = np.percentile(statistic(array[rows], axis=1), [50 * (1 - confidence), 50 * (1 + confidence)], axis=0)
+    return lo, hi
 
 
 def smallest_wilcoxon_p(untied: int) -> float:

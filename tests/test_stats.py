@@ -59,6 +59,13 @@ def test_the_interval_is_the_same_for_the_same_scores_and_refuses_what_it_cannot
         stats.bootstrap_ci([1.0], confidence=1.0)
 
 
+def test_a_band_is_each_columns_interval_from_one_set_of_resamples():
+    values = np.array([[0.0, 10.0, 5.0], [3.0, 40.0, 5.0], [6.0, 20.0, 5.0], [9.0, 30.0, 5.0]])   # runs × points
+    lo, hi = stats.bootstrap_band(values, reps=3000)
+    assert [(a, b) for a, b in zip(lo, hi)] == [stats.bootstrap_ci(values[:, j], reps=3000) for j in range(3)]
+    assert (lo[2], hi[2]) == (5.0, 5.0) and lo[1] < hi[1]
+
+
 def test_wilcoxon_p_is_the_exact_share_of_sign_patterns_at_least_as_extreme():
     # Differences 1, 2, -3, 4, 5, 6: W- = 3. Subsets of ranks 1..6 summing to <= 3: {}, {1}, {2}, {3}, {1, 2}.
     test = stats.paired_test([11, 12, 7, 14, 15, 16], [10] * 6, higher_is_better=True)

@@ -12,7 +12,7 @@ from matplotlib.figure import Figure
 
 from deploy import stats
 from deploy.cli import main
-from deploy.comparison import STATISTICS_JSON, STATISTICS_MD
+from deploy.comparison import STATISTICS_JSON, STATISTICS_MD, write_statistics
 from deploy.headline import FIGURE, eval_curve, plot_method, value_at
 from deploy.report import by_algo, find_runs, write_report
 from deploy.summary import build_summary
@@ -23,14 +23,15 @@ from protocol.messages import EpisodeSummary, EvalResult
 BUDGET, EPISODE, EVERY = 20_000, 500, 2_500
 
 
-def write_run(study, algo, seed, flown_per_episode, solved_at, final_return, final_landed, status_ok=True):
+def write_run(study, algo, seed, flown_per_episode, solved_at, final_return, final_landed, status_ok=True,
+              env="LunarLander-v3"):
     """40 training episodes of 500 steps, each logged as the learner received it (``learner_env_steps``
     500, 1000, ...), with ``flown_per_episode`` expert steps in 5 handovers; a 10-episode screen every
     2,500 env steps returning 10 × its index (100 at 25,000); at ``solved_at`` a full 100-episode
     evaluation of 210 (solving); the final evaluation at the budget."""
-    run_dir = study / f"{algo}-s{seed}"
+    run_dir = study / f"{algo}-{env}-s{seed}"
     run_dir.mkdir(parents=True)
-    cfg = load_config(None, [f"run.steps={BUDGET}", f'run.algo="{algo}"', f"run.seed={seed}"])
+    cfg = load_config(None, [f"run.steps={BUDGET}", f'run.algo="{algo}"', f"run.seed={seed}", f'run.env_id="{env}"'])
     books = RunLog(cfg, run_dir, [0])
     for i in range(BUDGET // EPISODE):
         books.episode(EpisodeSummary(actor_id=0, seq=i, episode=i, ret=0.0, length=EPISODE,
@@ -145,29 +146,43 @@ def test_six_seeds_all_one_way_are_significant_and_fewer_never_are(tmp_path):
     for seed in range(6):
         write_run(tmp_path, "udwer", seed, 50, 5000, 250 + seed, 95)
         write_run(tmp_path, "uniform", seed, 100, 10000, 200 + 2 * seed, 90)
-    write_report([tmp_path], tmp_path)
+    write_statistics(by_algo(find_runs([tmp_path])), tmp_path)
     _, pairs = metric(tmp_path, "final_return")
     pair = pairs[("udwer", "uniform")]
     assert pair["wilcoxon_p"] == pytest.approx(1 / 32) and pair["holm_p"] == pytest.approx(1 / 32)
     assert pair["significant"]
-    row = next(line for line in (tmp_path / "report.md").read_text().split("#### final greedy return", 1)[1].splitlines()
+    section = (tmp_path / STATISTICS_MD).read_text()
+    row = next(line for line in section.split("#### final greedy return", 1)[1].splitlines()
                if line.startswith("| udwer − uniform"))
     assert row.endswith("| **udwer better** |")
-    assert "| udwer − uniform | 6 | 6 / 0 / 0 | −5,000 | 0.0312 (0.0312) | 0.0312 | - | **udwer better** |" in \
-        (tmp_path / "report.md").read_text()
+    assert "| udwer − uniform | 6 | 6 / 0 / 0 | −5,000 | 0.0312 (0.0312) | 0.0312 | - | **udwer better** |" in section
 
 
 def test_an_unfinished_run_is_left_out_of_the_statistics_and_named(tmp_path):
     write_run(tmp_path, "udwer", 0, 50, 5000, 250, 95)
     write_run(tmp_path, "udwer", 1, 50, 7500, 240, 90, status_ok=False)
-    write_report([tmp_path], tmp_path)
+    write_statistics(by_algo(find_runs([tmp_path])), tmp_path)
     methods, _ = metric(tmp_path, "env_steps_to_solve")
     assert methods["udwer"]["seeds"] == [0]
-    assert "Left out, not finished: udwer-s1." in (tmp_path / STATISTICS_MD).read_text()
+    assert "Left out, not finished: udwer-LunarLander-v3-s1." in (tmp_path / STATISTICS_MD).read_text()
+
+
+def test_runs_of_different_envs_are_never_pooled(tmp_path):
+    for seed in range(2):
+        write_run(tmp_path, "ddqn", seed, 0, None, 100 + seed, 0, env="CartPole-v1")
+        write_run(tmp_path, "ddqn", seed, 0, None, -100 - seed, 0)
+    write_report([tmp_path], tmp_path)
+    envs = json.loads((tmp_path / STATISTICS_JSON).read_text())["envs"]
+    finals = {e["env_id"]: next(m for m in e["metrics"] if m["key"] == "final_return")["methods"][0]["values"]
+              for e in envs}
+    assert finals == {"CartPole-v1": [100, 101], "LunarLander-v3": [-100, -101]}
+    assert "### CartPole-v1" in (tmp_path / STATISTICS_MD).read_text()
+    assert {p.name for p in tmp_path.glob("return_by_flown*.png")} == {"return_by_flown_CartPole-v1.png",
+                                                                      "return_by_flown_LunarLander-v3.png"}
 
 
 def test_a_seeds_curve_is_its_last_evaluation_within_each_number_of_steps_flown(study):
-    (run,) = [r for r in find_runs([study / "udwer-s0"])]
+    (run,) = find_runs([study / "udwer-LunarLander-v3-s0"])
     flown, returns = eval_curve(run)
     # Screens every 2,500 env steps (flown: 5 episodes × 50 each), the solving evaluation at 5,000, the final.
     assert flown.tolist() == [250, 500, 500, 750, 1000, 1250, 1500, 1750, 2000, 2000]
