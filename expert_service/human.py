@@ -10,6 +10,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import zenoh
 
@@ -18,13 +19,13 @@ from expert_service.keymaps import keymap_for
 from expert_service.operator import Operator
 from expert_service.panel import Panel
 from expert_service.web import OperatorPage
+from protocol.bus import Inbox
 from protocol.codec import encode
 from protocol.config import Config
 from protocol.envs import env_facts
 from protocol.keys import Keys
 from protocol.messages import EpisodeSummary, InterventionRequest, Metrics
 from protocol.operator import ActorView, OperatorState
-from protocol.transport import Inbox
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +59,7 @@ class HumanBackend:
         self._versions: dict[int, int] = {}
         self.session, self.keys = session, keys
         self.state_publisher = session.declare_publisher(keys.operator_state)
+        self.inboxes: list[Inbox[Any]]
         self.inboxes = [Inbox(ActorView, self._on_view, key_of=lambda v: keys.view(v.actor_id)),
                         Inbox(EpisodeSummary, self.live.on_episode, key_of=lambda e: keys.episodes(e.actor_id)),
                         Inbox(Metrics, self.live.on_metrics)]
