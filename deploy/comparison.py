@@ -8,8 +8,9 @@ the same seeds passed together pair within each study.
 
 Unsolved runs are *censored*: their env steps (or expert steps flown) to solve are unknown but at least
 what the run used, and count as that. A per-seed value shown as ``≥ v`` is such a lower bound, and an
-IQM marked ``≥`` is one too (it would rise if those runs had gone on to solve later); the paired tests
-see the censored value, which keeps the sign of a difference to a solved run but can understate its size.
+IQM marked ``≥`` is one too (it would rise if those runs had gone on to solve later). In a pair, a seed
+whose order is unknown (:func:`order_known`) counts as a tie; otherwise the paired tests see the censored
+value, which keeps the sign of the difference but can understate its size.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from deploy import stats
 from protocol.methods import METHODS
@@ -55,7 +57,7 @@ def steps_to_solve(run: Run) -> Value:
     return Value(solved) if solved is not None else Value(run.summary["env_steps"], censored=True)
 
 
-def flown_at(run: Run, env_steps) -> np.ndarray:
+def flown_at(run: Run, env_steps: ArrayLike) -> np.ndarray:
     """Expert steps flown in the training episodes the learner had received by each of ``env_steps``."""
     received = np.array([e["learner_env_steps"] for e in run.episodes], dtype=np.int64)
     order = np.argsort(received, kind="stable")
@@ -117,6 +119,15 @@ def pair_keys(runs: list[Run]) -> list[tuple[int, int]]:
     return [keys[id(r)] for r in runs]
 
 
+def order_known(a: Value, b: Value, higher_is_better: bool) -> bool:
+    """Whether it is known which of two runs did better: not if both are censored, nor if a censored
+    one's bound is already at least as good as the other's value (solving could have taken either side)."""
+    def worse(x: Value, y: Value) -> bool:
+        return x.value < y.value if higher_is_better else x.value > y.value
+    return not (a.censored and b.censored) and not (a.censored and not worse(a, b)) and \
+        not (b.censored and not worse(b, a))
+
+
 def is_lower_bound(values: np.ndarray, censored: np.ndarray, higher_is_better: bool) -> bool:
     """Whether the IQM depends on a censored value: it changes when those are made worse still."""
     if not censored.any():
@@ -128,7 +139,8 @@ def is_lower_bound(values: np.ndarray, censored: np.ndarray, higher_is_better: b
 
 def metric_stats(metric: Metric, groups: dict[str, list[Run]]) -> dict:
     """One metric's IQM [95 % CI] per method and its paired comparisons, as plain data."""
-    methods, paired_values = [], {}
+    methods: list[dict] = []
+    paired_values: dict[str, dict[tuple[int, int], Value]] = {}
     for algo, runs in groups.items():
         measured = [(r, v) for r in runs if (v := metric.measure(r)) is not None]
         if not measured:
@@ -140,7 +152,7 @@ def metric_stats(metric: Metric, groups: dict[str, list[Run]]) -> dict:
                         "values": values.tolist(), "censored": censored.tolist(), "iqm": float(stats.iqm(values)),
                         "iqm_is_lower_bound": is_lower_bound(values, censored, metric.higher_is_better),
                         "ci": [lo, hi], "median": float(np.median(values))})
-        paired_values[algo] = dict(zip(pair_keys([r for r, _ in measured]), values))
+        paired_values[algo] = dict(zip(pair_keys([r for r, _ in measured]), (v for _, v in measured)))
     pairs = []
     names = [m["algo"] for m in methods]
     for i, a in enumerate(names):
@@ -148,7 +160,10 @@ def metric_stats(metric: Metric, groups: dict[str, list[Run]]) -> dict:
             common = sorted(set(paired_values[a]) & set(paired_values[b]))
             if not common:
                 continue
-            test = stats.paired_test([paired_values[a][k] for k in common], [paired_values[b][k] for k in common],
+            seeds_a, seeds_b = [paired_values[a][k] for k in common], [paired_values[b][k] for k in common]
+            known = [order_known(x, y, metric.higher_is_better) for x, y in zip(seeds_a, seeds_b)]
+            test = stats.paired_test([x.value for x in seeds_a], [y.value if k else x.value
+                                                                  for x, y, k in zip(seeds_a, seeds_b, known)],
                                      metric.higher_is_better)
             pairs.append({"a": a, "b": b, **dataclasses.asdict(test)})
     for pair, adjusted in zip(pairs, stats.holm([p["wilcoxon_p"] for p in pairs])):
@@ -190,8 +205,9 @@ def _verdict(pair: dict) -> str:
 
 def metric_lines(metric: dict) -> list[str]:
     digits, direction = metric["digits"], "higher" if metric["higher_is_better"] else "lower"
+    censored = any(any(m["censored"]) for m in metric["methods"])
     lines = [f"#### {metric['title']} ({direction} is better)", "",
-             "| method | runs | IQM [95 % CI] | median | per seed (≥: not solved, a lower bound) |",
+             f"| method | runs | IQM [95 % CI] | median | per seed{' (≥: not solved, a lower bound)' if censored else ''} |",
              "|---|---|---|---|---|"]
     for m in metric["methods"]:
         seeds = ", ".join(f"s{s} {'≥' if c else ''}{_number(v, digits)}"
@@ -201,7 +217,7 @@ def metric_lines(metric: dict) -> list[str]:
                      f"{_number(m['iqm'], digits)} [{_number(lo, digits)}, {_number(hi, digits)}] | "
                      f"{_number(m['median'], digits)} | {seeds} |")
     if metric["pairs"]:
-        lines += ["", "| pair (a − b) | paired seeds | a better / tie / b better | median of a − b | Wilcoxon p "
+        lines += ["", "| pair (a − b) | paired seeds | a better / tie or unknown / b better | median of a − b | Wilcoxon p "
                       "(smallest possible) | Holm-adjusted | paired t-test p | at 0.05 |",
                   "|---|---|---|---|---|---|---|---|"]
         for p in metric["pairs"]:
@@ -214,17 +230,20 @@ def metric_lines(metric: dict) -> list[str]:
 def statistics_lines(result: dict) -> list[str]:
     """The report's statistics section, markdown."""
     lines = ["## Statistics across seeds", "",
-             f"IQM: the interquartile mean over the runs, the mean of what is left once the lowest and highest "
-             f"quarter (⌊n/4⌋ runs each) are cut; below 4 runs it is the mean. [95 % CI]: the percentile interval "
-             f"of the IQM over {result['reps']:,} bootstrap resamples of the runs, stratified by env (seeded: the same "
-             f"runs give the same interval); below about 5 runs it is too narrow, as it only resamples the runs "
-             f"there are. Not solved: counted as the env steps, or the expert steps flown, the run used (a lower "
-             f"bound, marked ≥). Pairs: the same seeds of two methods, seed by seed; Wilcoxon signed-rank, "
-             f"two-sided, tied seeds dropped, with the smallest p its number of untied seeds allows (2/2^m: 0.25 "
-             f"with 3, 0.0625 with 5, it cannot reach 0.05 below 6 seeds); Holm-adjusted over the pairs of one "
-             f"metric; the verdict is that adjusted p against {result['alpha']:g}, and anything above it is "
-             f"\"not significant\", which with few seeds says little either way: the test's power is low. The "
-             f"paired t-test's p is beside it; it assumes normally distributed differences.", ""]
+             "- **IQM**: the interquartile mean of the runs, the mean of those left once the best and the worst "
+             "quarter (⌊n/4⌋ runs each) are cut; below 4 runs, the mean.",
+             f"- **[95 % CI]**: the percentile interval of the IQM over {result['reps']:,} bootstrap resamples of "
+             "the runs, stratified by env, seeded (the same runs give the same interval); it only resamples the "
+             "runs there are, so below about 5 it is too narrow.",
+             "- **≥**: a run that did not solve counts as the env steps, or the expert steps flown, it used: a "
+             "lower bound. An IQM marked ≥ depends on such a run and would rise had it solved later.",
+             "- **Pairs**: the same seeds of two methods, seed by seed; a seed where it is unknown which did "
+             "better (both unsolved, or the unsolved one's bound already the better value) counts as a tie. "
+             "Wilcoxon signed-rank, two-sided, tied seeds dropped; in brackets the smallest p its untied seeds "
+             "allow (2/2^m: 0.25 with 3, 0.0625 with 5; below 6 seeds it cannot reach 0.05). Holm-adjusted over "
+             "the pairs of one metric. The paired t-test's p beside it assumes normally distributed differences.",
+             f"- **Verdict**: the Holm-adjusted Wilcoxon p against {result['alpha']:g}; above it, \"not "
+             "significant\", which with few seeds says little either way: the test's power is low.", ""]
     if result["left_out"]:
         lines += [f"Left out, not finished: {', '.join(result['left_out'])}.", ""]
     for env in result["envs"]:

@@ -27,6 +27,8 @@ from deploy.comparison import env_of, final_return, flown_at, uses_expert  # noq
 from protocol.records import read_json_lines  # noqa: E402
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
     from deploy.report import Run
 
 GRID = 200
@@ -57,7 +59,7 @@ def iqm_band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.asarray(stats.iqm(values, axis=0)), lo, hi
 
 
-def plot_method(ax, algo: str, curves: list[tuple[np.ndarray, np.ndarray]], color: str = "C0") -> None:
+def plot_method(ax: Axes, algo: str, curves: list[tuple[np.ndarray, np.ndarray]], color: str = "C0") -> None:
     top = max(float(flown[-1]) for flown, _ in curves)
     start = max(float(flown[0]) for flown, _ in curves)
     grid = np.linspace(start, top, GRID) if top > start else np.array([start])
@@ -67,7 +69,7 @@ def plot_method(ax, algo: str, curves: list[tuple[np.ndarray, np.ndarray]], colo
     ax.scatter([flown[-1] for flown, _ in curves], [returns[-1] for _, returns in curves], color=color, s=18, zorder=3)
 
 
-def plot_without_expert(ax, algo: str, finals: list[float], color: str) -> None:
+def plot_without_expert(ax: Axes, algo: str, finals: list[float], color: str) -> None:
     level = float(stats.iqm(finals))
     lo, hi = stats.bootstrap_ci(finals, reps=BAND_REPS)
     ax.axhline(level, linestyle="--", color=color, label=f"{algo} (no expert; final greedy, n={len(finals)})")
@@ -97,14 +99,15 @@ def return_by_flown(groups: dict[str, list[Run]], path: Path) -> Path:
         if curves:
             plot_method(ax, algo, curves, f"C{i}")
         paces |= {r.summary["human_cost"]["pace_hz"] for r in runs if r.summary.get("human_cost")}
-    for threshold in sorted({r.solve_threshold for runs in groups.values() for r in runs} - {None}):
+    for threshold in sorted({r.solve_threshold for runs in groups.values() for r in runs if r.solve_threshold is not None}):
         ax.axhline(threshold, color="grey", linestyle=":", linewidth=1, label=f"solved ({threshold:g})")
     if len(paces) == 1:
         pace = paces.pop()
         top = ax.secondary_xaxis("top", functions=(lambda x: x / pace, lambda s: s * pace))
         top.set_xlabel(f"seconds of a person's flying at {pace:g} Hz")
     ax.set(xlabel="expert steps flown", ylabel="greedy return (evaluation mean)",
-           title="Greedy return against expert steps flown: IQM and 95 % bootstrap CI across seeds")
+           title="Greedy return against expert steps flown\n"
+                 "line: IQM across seeds; band: its 95 % bootstrap CI; dot: a seed's final evaluation")
     ax.set_xlim(left=0)
     ax.grid(alpha=0.3)
     ax.legend(loc="best")

@@ -11,6 +11,7 @@ import dataclasses
 import json
 import math
 import statistics
+from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
@@ -210,7 +211,7 @@ def person_cost_lines(groups: dict[str, list[Run]]) -> list[str]:
     return lines
 
 
-def report_markdown(groups: dict[str, list[Run]], figures: list[Path], statistics_section: list[str] = ()) -> str:
+def report_markdown(groups: dict[str, list[Run]], figures: list[Path], statistics_section: Sequence[str] = ()) -> str:
     unfinished = [f"{r.path.name} ({r.summary.get('status', 'unknown')})" for runs in groups.values() for r in runs
                   if r.summary.get("status") != "ok"]
     lines = ["# udwer study report", "",

@@ -27,8 +27,11 @@ written out with numpy and scipy because the package itself pulls arch, statsmod
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy import stats
 
 REPS = 50_000
@@ -39,12 +42,16 @@ ALPHA = 0.05
 """Significance level of the paired comparisons (on the Holm-adjusted Wilcoxon p)."""
 
 
-def iqm(scores, axis: int | None = None) -> np.ndarray | float:
-    """Interquartile mean over all of ``scores`` (``axis=None``) or along ``axis``."""
+def iqm(scores: ArrayLike, axis: int | None = None) -> Any:
+    """Interquartile mean over all of ``scores`` (``axis=None``, a number) or along ``axis`` (an array)."""
     return stats.trim_mean(np.asarray(scores, dtype=np.float64), 0.25, axis=axis)
 
 
-def _as_runs_by_tasks(scores) -> np.ndarray:
+Statistic = Callable[..., Any]
+"""A statistic of scores that takes ``axis`` as :func:`iqm` does."""
+
+
+def _as_runs_by_tasks(scores: ArrayLike) -> np.ndarray:
     array = np.asarray(scores, dtype=np.float64)
     if array.ndim == 1:
         array = array[:, None]
@@ -55,7 +62,7 @@ def _as_runs_by_tasks(scores) -> np.ndarray:
     return array
 
 
-def stratified_resamples(scores, reps: int, rng: np.random.Generator) -> np.ndarray:
+def stratified_resamples(scores: ArrayLike, reps: int, rng: np.random.Generator) -> np.ndarray:
     """``reps`` stratified resamples of ``scores`` (runs × tasks, or one task as a 1-D array), each
     flattened: shape ``(reps, runs * tasks)``. Task ``t``'s column of a resample holds only task ``t``'s runs."""
     array = _as_runs_by_tasks(scores)
@@ -64,7 +71,7 @@ def stratified_resamples(scores, reps: int, rng: np.random.Generator) -> np.ndar
     return array[rows, np.arange(tasks)].reshape(reps, runs * tasks)
 
 
-def bootstrap_ci(scores, statistic=iqm, reps: int = REPS, confidence: float = CONFIDENCE,
+def bootstrap_ci(scores: ArrayLike, statistic: Statistic = iqm, reps: int = REPS, confidence: float = CONFIDENCE,
                  seed: int = 0) -> tuple[float, float]:
     """Percentile interval of ``statistic`` (called with ``axis=1`` on the resamples) over ``reps``
     stratified resamples, drawn from a generator seeded with ``seed`` (the same scores give the same
@@ -76,8 +83,8 @@ def bootstrap_ci(scores, statistic=iqm, reps: int = REPS, confidence: float = CO
     return float(lo), float(hi)
 
 
-def bootstrap_band(values, reps: int = REPS, confidence: float = CONFIDENCE, seed: int = 0,
-                   statistic=iqm) -> tuple[np.ndarray, np.ndarray]:
+def bootstrap_band(values: ArrayLike, reps: int = REPS, confidence: float = CONFIDENCE, seed: int = 0,
+                   statistic: Statistic = iqm) -> tuple[np.ndarray, np.ndarray]:
     """:func:`bootstrap_ci` of each column of ``values`` (runs × points, one task), all columns from the
     same resampled runs: column ``j``'s interval is exactly ``bootstrap_ci(values[:, j])``'s."""
     array = _as_runs_by_tasks(values)
@@ -111,20 +118,20 @@ class Paired:
     """The smallest p the exact Wilcoxon test can give on this many untied pairs."""
 
 
-def paired_test(a, b, higher_is_better: bool) -> Paired:
+def paired_test(a: ArrayLike, b: ArrayLike, higher_is_better: bool) -> Paired:
     """Compare ``a`` and ``b``, two equally long sequences of one metric, element ``i`` of both from seed ``i``."""
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    if a.shape != b.shape or a.ndim != 1 or a.size == 0:
-        raise ValueError(f"paired scores must be two equally long non-empty sequences, got {a.shape} and {b.shape}")
-    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if x.shape != y.shape or x.ndim != 1 or x.size == 0:
+        raise ValueError(f"paired scores must be two equally long non-empty sequences, got {x.shape} and {y.shape}")
+    if not (np.isfinite(x).all() and np.isfinite(y).all()):
         raise ValueError("paired scores must be finite")
-    diff = a - b
+    diff = x - y
     sign = diff if higher_is_better else -diff
     untied = int(np.count_nonzero(diff))
-    wilcoxon_p = float(stats.wilcoxon(a, b, zero_method="wilcox").pvalue) if untied else None
+    wilcoxon_p = float(stats.wilcoxon(x, y, zero_method="wilcox").pvalue) if untied else None
     ttest_p = None
     if diff.size >= 2 and np.ptp(diff) > 0:
-        ttest_p = float(stats.ttest_rel(a, b).pvalue)
+        ttest_p = float(stats.ttest_rel(x, y).pvalue)
     return Paired(n=int(diff.size), a_better=int((sign > 0).sum()), ties=int(diff.size - untied),
                   b_better=int((sign < 0).sum()), median_difference=float(np.median(diff)),
                   wilcoxon_p=wilcoxon_p, ttest_p=ttest_p, smallest_p=smallest_wilcoxon_p(untied))

@@ -12,11 +12,12 @@ from matplotlib.figure import Figure
 
 from deploy import stats
 from deploy.cli import main
-from deploy.comparison import STATISTICS_JSON, STATISTICS_MD, write_statistics
+from deploy.comparison import STATISTICS_JSON, STATISTICS_MD, Value, order_known, write_statistics
 from deploy.headline import FIGURE, eval_curve, plot_method, value_at
 from deploy.report import by_algo, find_runs, write_report
 from deploy.summary import build_summary
 from learner.run_log import RunLog
+from protocol.bus import WallClock
 from protocol.config import load_config
 from protocol.messages import EpisodeSummary, EvalResult
 
@@ -32,7 +33,7 @@ def write_run(study, algo, seed, flown_per_episode, solved_at, final_return, fin
     run_dir = study / f"{algo}-{env}-s{seed}"
     run_dir.mkdir(parents=True)
     cfg = load_config(None, [f"run.steps={BUDGET}", f'run.algo="{algo}"', f"run.seed={seed}", f'run.env_id="{env}"'])
-    books = RunLog(cfg, run_dir, [0])
+    books = RunLog(cfg, run_dir, [0], WallClock())
     for i in range(BUDGET // EPISODE):
         books.episode(EpisodeSummary(actor_id=0, seq=i, episode=i, ret=0.0, length=EPISODE,
                                      expert_steps=flown_per_episode, handovers=5 if flown_per_episode else 0,
@@ -112,8 +113,23 @@ def test_expert_steps_flown_to_solve_are_those_of_the_episodes_received_by_the_s
     assert methods["udwer"]["iqm"] == 875
     assert methods["uniform"]["values"] == [2000, 2500, 4000, 4000] and methods["uniform"]["iqm"] == 3250
     assert methods["ddqn"]["values"] == [0, 0, 0, 0] and methods["ddqn"]["censored"] == [False] * 4
-    assert pairs[("udwer", "uniform")]["wilcoxon_p"] == pytest.approx(2 / 16)     # 4 seeds, all one way
-    assert pairs[("udwer", "uniform")]["smallest_p"] == pytest.approx(2 / 16)
+    pair = pairs[("udwer", "uniform")]
+    # Seed 2: 1,000 against ≥ 4,000, udwer's for sure; seed 3: ≥ 2,000 against ≥ 4,000, either might have won.
+    assert (pair["a_better"], pair["ties"], pair["b_better"]) == (3, 1, 0)
+    assert pair["wilcoxon_p"] == pytest.approx(2 / 8) and pair["smallest_p"] == pytest.approx(2 / 8)
+    assert pair["median_difference"] == -1625.0                  # −1,500, −1,750, −3,000 and the tie's 0
+
+
+@pytest.mark.parametrize("a, b, known", [
+    (Value(5000), Value(20000, censored=True), True),            # solved before the other's whole run
+    (Value(20000, censored=True), Value(20000, censored=True), False),
+    (Value(1000, censored=True), Value(1500), False),            # unsolved at 1,000: it might have needed more
+    (Value(2000, censored=True), Value(1500), True),             # already flew more than the other needed
+    (Value(1500), Value(1500), True),
+])
+def test_a_pairs_order_is_known_unless_a_censored_bound_leaves_it_open(a, b, known):
+    assert order_known(a, b, higher_is_better=False) is known
+    assert order_known(b, a, higher_is_better=False) is known
 
 
 def test_final_return_and_landings_come_from_the_final_evaluation(study):
@@ -138,7 +154,9 @@ def test_the_report_tables_show_iqm_interval_per_seed_and_every_pairs_p_values(s
     assert rows["uniform"][2].startswith("≥16,250 [")
     assert rows["udwer − uniform"] == ["udwer − uniform", "4", "3 / 1 / 0", "−5,000", "0.25 (0.25)", "0.75", "0.0917",
                                        "not significant"]
-    assert "it cannot reach 0.05 below 6 seeds" in section
+    assert "| method | runs | IQM [95 % CI] | median | per seed (≥: not solved, a lower bound) |" in steps
+    assert "| method | runs | IQM [95 % CI] | median | per seed |" in section.split("#### final greedy return", 1)[1]
+    assert "below 6 seeds it cannot reach 0.05" in section
     assert "![return_by_flown](return_by_flown.png)" in report
 
 
