@@ -23,6 +23,8 @@ import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from deploy.comparison import write_statistics  # noqa: E402
+from deploy.headline import headline_figures  # noqa: E402
 from deploy.play import play  # noqa: E402
 from learner.durable import CheckpointError  # noqa: E402
 from protocol.envs import OUTCOMES  # noqa: E402
@@ -258,7 +260,8 @@ def person_cost_lines(groups: dict[str, list[Run]]) -> list[str]:
     return lines
 
 
-def report_markdown(groups: dict[str, list[Run]], figures: list[Path], watched: Sequence[Watched] = ()) -> str:
+def report_markdown(groups: dict[str, list[Run]], figures: list[Path], watched: Sequence[Watched] = (),
+                    statistics_section: Sequence[str] = ()) -> str:
     unfinished = [f"{r.path.name} ({r.summary.get('status', 'unknown')})" for runs in groups.values() for r in runs
                   if r.summary.get("status") != "ok"]
     lines = ["# udwer study report", "",
@@ -297,6 +300,7 @@ def report_markdown(groups: dict[str, list[Run]], figures: list[Path], watched: 
                      f"{', '.join(fmt(e) for e in expert)} | {_median(expert)} | {100 * share:.1f} % | {final_txt} | "
                      f"{statistics.mean(r.summary['wall_seconds'] for r in runs):.0f} |")
     lines += person_cost_lines(groups)
+    lines += ["", *statistics_section]
     lines += ["", "Seeds: " + "; ".join(f"{a}: {', '.join(str(r.seed) for r in runs)}" for a, runs in groups.items()),
               "", "## Figures", ""]
     lines += [f"![{p.stem}]({p.name})" for p in figures]
@@ -313,7 +317,8 @@ def report_markdown(groups: dict[str, list[Run]], figures: list[Path], watched: 
 def write_report(paths: list[Path], out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     groups = by_algo(find_runs(paths))
-    figures = [fig3_returns(groups, out), fig4_outcomes(groups, out), fig5_guidance(groups, out)]
+    figures = [*headline_figures(groups, out), fig3_returns(groups, out), fig4_outcomes(groups, out),
+               fig5_guidance(groups, out)]
     path = out / "report.md"
-    path.write_text(report_markdown(groups, figures, watch_solved(groups, out)))
+    path.write_text(report_markdown(groups, figures, watch_solved(groups, out), write_statistics(groups, out)))
     return path
