@@ -31,6 +31,7 @@ from deploy.summary import build_summary, format_table
 from deploy.supervise import backoff, part_record, read_launch, restart_decision, write_launch
 from protocol.codec import encode
 from protocol.config import Config, save_config
+from protocol.guard import THREAD_DIED_EXIT
 from protocol.keys import Keys
 from protocol.messages import Control, Metrics
 from protocol.transport import Inbox, session_config, set_from_signal_handler, wait_alive
@@ -247,7 +248,8 @@ class Launcher:
         if reason is not None:
             return f"{child.role} {child.ident} exited with code {child.exit_code} ({reason}); see {child.log_path}"
         delay = backoff(crash_times, time.time(), self.cfg.transport.departure_grace_s)
-        log.warning("%s %s exited with %s; restarting in %.0f s", child.role, child.ident, child.exit_code, delay)
+        log.warning("%s %s exited with %s%s; restarting in %.0f s", child.role, child.ident, child.exit_code,
+                    " (one of its threads died; see its log)" if code == THREAD_DIED_EXIT else "", delay)
         child.restart_at = now + delay
         self.write_processes()
         return None

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from protocol.config import Config
 from protocol.envs import OUTCOMES
+from protocol.guard import THREAD_DIED_EXIT
 
 
 def expert_summary(run_dir: Path) -> dict:
@@ -24,8 +25,9 @@ def expert_summary(run_dir: Path) -> dict:
     first = experts.get("0", {})
     latency = {name: {q: first[f"{name}_{q}_ms"] for q in ("p50", "p99") if f"{name}_{q}_ms" in first}
                for name in ("wait", "key_to_env")}
-    return {"answers": sum(int(v.get("answers", 0)) for v in experts.values()),
-            "human_answers": sum(int(v.get("human_answers", 0)) for v in experts.values()),
+    total = lambda key: sum(int(v.get(key, 0)) for v in experts.values())  # noqa: E731
+    return {"answers": total("answers"), "human_answers": total("human_answers"),
+            "page_refused": total("page_refused"), "page_dropped": total("page_dropped"),
             "fallbacks": fallbacks, "response_latency_ms": latency["wait"], "key_to_env_ms": latency["key_to_env"]}
 
 
@@ -71,6 +73,8 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "aborted": stats.get("aborted", 0),
         "redone_updates": stats.get("redone_updates", 0),
         "restarts": sum(p["restarts"] for part in parts for p in part["processes"]),
+        "thread_deaths": sum(c["exit_code"] == THREAD_DIED_EXIT for part in parts for p in part["processes"]
+                             for c in p["crashes"]),
         "recovery_problems": stats.get("recovery_problems", []),
         "protocol_errors": stats.get("learner_protocol_errors", 0) + role_errors + launcher_errors,
         "weight_version": stats.get("weight_version", 0),
@@ -100,6 +104,7 @@ def operator_rows(summary: dict) -> list[tuple[str, str]]:
         e = summary["expert"]
         rows += [("human answers", f"{e['human_answers']:,}"),
                  ("fallbacks", ", ".join(f"{k} {v:,}" for k, v in e["fallbacks"].items()) or "none"),
+                 ("page refused", f"{e['page_refused']:,} connections, {e['page_dropped']:,} messages dropped"),
                  ("response latency", _percentiles(e["response_latency_ms"])),
                  ("key to env", _percentiles(e["key_to_env_ms"]))]
     if summary.get("preloaded_expert_rows"):
@@ -122,7 +127,8 @@ def format_table(summary: dict) -> str:
         ("steps by source", ", ".join(f"{k} {v:,}" for k, v in summary["steps_by_source"].items()) or "-"),
         *operator_rows(summary),
         ("transitions", f"sent {t['sent']:,}  stored {t['stored']:,}  lost {t['lost']}  duplicated {t['duplicated']}"),
-        ("faults", f"restarts {summary['restarts']}  aborted episodes {summary['aborted']}  "
+        ("faults", f"restarts {summary['restarts']}  thread deaths {summary['thread_deaths']}  "
+                   f"aborted episodes {summary['aborted']}  "
                    f"redone updates {summary['redone_updates']:,}  parts {len(summary['parts'])}"),
         ("learner updates", f"{summary['learner_updates']:,}  (weight version {summary['weight_version']})"),
         ("protocol errors", str(summary["protocol_errors"])),

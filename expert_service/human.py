@@ -18,9 +18,10 @@ from expert_service.keymaps import keymap_for
 from expert_service.operator import Operator
 from expert_service.panel import Panel
 from expert_service.web import OperatorPage
-from protocol.codec import encode
+from protocol.codec import ProtocolError, encode
 from protocol.config import Config
 from protocol.envs import env_facts
+from protocol.guard import OnDeath, exit_role, guarded_thread
 from protocol.keys import Keys
 from protocol.messages import EpisodeSummary, InterventionRequest, Metrics
 from protocol.operator import ActorView, OperatorState
@@ -31,6 +32,11 @@ log = logging.getLogger(__name__)
 STATE_POLL_S = 0.02
 END_NAMES = {"b < lambda": "b_below_lambda", "released": "released", "lease": "lease"}
 """Why a person's control ended, as a metric's name: ``ended_<name>``."""
+MAX_KEYS = 16
+"""The most keys a page's ``keys`` message may name (a person holds a few; a longer list is refused)."""
+MAX_KEY_NAME = 32
+WATCH = OperatorState.SCHEMA["watch"]
+"""The page's ``watch`` is checked as the OperatorState that carries it to the actors will be."""
 
 
 class HumanBackend:
@@ -39,7 +45,9 @@ class HumanBackend:
     name = "human"
 
     def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, operator_id: str, seed: int,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, on_death: OnDeath = exit_role) -> None:
+        """``on_death``: what the death of the state publisher or the page's server does (by default the
+        expert exits; see :mod:`protocol.guard`)."""
         o = cfg.operator
         self.env_id, self.operator_id, self.state_every_s = cfg.run.env_id, operator_id, o.state_every_s
         env = env_facts(cfg.run.env_id)
@@ -64,9 +72,9 @@ class HumanBackend:
         self.subscribers = [session.declare_subscriber(key, inbox) for key, inbox in
                             zip((keys.views_all, keys.episodes_all, keys.metrics_all), self.inboxes)]
         host, _, port = o.http.rpartition(":")
-        self.page = OperatorPage(host.strip("[]"), int(port), self)
+        self.page = OperatorPage(host.strip("[]"), int(port), self, on_death)
         self._stop = threading.Event()
-        self._publisher_thread = threading.Thread(target=self._publish_state, name="operator-state", daemon=True)
+        self._publisher_thread = guarded_thread("operator-state", self._publish_state, on_death)
 
     def start(self) -> str:
         url = self.page.start()
@@ -130,13 +138,24 @@ class HumanBackend:
             view["scene"] = scene
         return version, view, frame
 
-    def page_message(self, message: dict, transit_s: float) -> None:
-        if message.get("type") == "keys" and isinstance(message.get("keys"), list):
-            self.operator.page_input([k for k in message["keys"][:16] if isinstance(k, str) and len(k) <= 32],
-                                     transit_s)
-        elif message.get("type") == "watch" and isinstance(message.get("actor"), int):
-            self.operator.page_watch(message["actor"])
+    def page_message(self, message: dict, transit_s: float) -> bool:
+        kind = message.get("type")
+        if kind == "keys":
+            keys = message.get("keys")
+            if not (isinstance(keys, list) and len(keys) <= MAX_KEYS
+                    and all(isinstance(k, str) and len(k) <= MAX_KEY_NAME for k in keys)):
+                return False
+            self.operator.page_input(keys, transit_s)
+        elif kind == "watch":
+            try:
+                actor = WATCH.check("watch", message.get("actor"))
+            except ProtocolError:
+                return False
+            self.operator.page_watch(actor)
+        else:
+            return False
         self.page.notify()
+        return True
 
     def page_gone(self) -> None:
         self.operator.page_gone()
@@ -159,7 +178,7 @@ class HumanBackend:
     def metrics(self) -> dict[str, float]:
         stats = self.operator.stats()
         values = {"human_answers": stats["human_answers"], "takeovers": stats["takeovers"],
-                  "page_refused": self.page.refused}
+                  "page_refused": self.page.refused, "page_dropped": self.page.dropped}
         values.update({f"fallback_{k}": v for k, v in stats["fallbacks"].items()})
         values.update({f"ended_{END_NAMES[k]}": v for k, v in stats["ends"].items()})
         for name in ("wait", "key_to_env", "heartbeat_gap"):
@@ -168,7 +187,8 @@ class HumanBackend:
 
     @property
     def protocol_errors(self) -> int:
-        return sum(i.errors for i in self.inboxes)
+        """Bad messages from the bus and from the page."""
+        return sum(i.errors for i in self.inboxes) + self.page.dropped
 
     def close(self) -> None:
         self._stop.set()

@@ -28,7 +28,10 @@ from urllib.parse import parse_qs
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
+from websockets.frames import CloseCode
 from websockets.http11 import Request, Response
+
+from protocol.guard import OnDeath, exit_role, guarded_thread
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +56,8 @@ class Hub(Protocol):
         """The watched actor's view if newer than version ``after``: (version, json, jpeg or b"");
         the json carries the scene only if it is not ``scene_sent`` (actor, episode)."""
 
-    def page_message(self, message: dict, transit_s: float) -> None: ...
+    def page_message(self, message: dict, transit_s: float) -> bool:
+        """Apply one message of the page; False if it is not a message the page sends (nothing changed)."""
 
     def page_gone(self) -> None: ...
 
@@ -76,10 +80,11 @@ def _response(status: http.HTTPStatus, body: bytes, content_type: str) -> Respon
 class OperatorPage:
     """Serves ``static/`` and the WebSocket at ``/ws`` on ``host:port`` (port 0: any free port)."""
 
-    def __init__(self, host: str, port: int, hub: Hub) -> None:
+    def __init__(self, host: str, port: int, hub: Hub, on_death: OnDeath = exit_role) -> None:
         self.host, self.port, self.hub = host, port, hub
         self.token = None if is_loopback(host) else secrets.token_urlsafe(18)
         self.refused = 0
+        self.dropped = 0
         self._ready = threading.Event()
         self._error: BaseException | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -87,7 +92,7 @@ class OperatorPage:
         self._wake: asyncio.Event | None = None
         self._live: ServerConnection | None = None
         self._input = False
-        self._thread = threading.Thread(target=self._run, name="operator-page", daemon=True)
+        self._thread = guarded_thread("operator-page", self._run, on_death)
 
     @property
     def url(self) -> str:
@@ -103,18 +108,22 @@ class OperatorPage:
 
     def notify(self) -> None:
         """Something new to show (any thread): wake the page's sender."""
-        if self._loop is not None and self._wake is not None:
+        if self._loop is not None and self._wake is not None and self._thread.is_alive():
             self._loop.call_soon_threadsafe(self._wake.set)
 
     def close(self) -> None:
-        if self._loop is not None and self._stop is not None:
+        if self._loop is not None and self._stop is not None and self._thread.is_alive():
             self._loop.call_soon_threadsafe(self._stop.set)
         self._thread.join(5.0)
 
     def _run(self) -> None:
+        """The server's loop; a failure to start is raised by start() in the caller's thread, any later
+        one ends this (guarded) thread."""
         try:
             asyncio.run(self._main())
-        except BaseException as exc:  # reported to start(), which raises it in the caller's thread
+        except BaseException as exc:
+            if self._ready.is_set():
+                raise
             self._error = exc
             self._ready.set()
 
@@ -157,22 +166,33 @@ class OperatorPage:
         sender = asyncio.create_task(self._send(ws))
         try:
             async for raw in ws:
-                try:
-                    message = json.loads(raw)
-                except ValueError:
-                    continue
-                if isinstance(message, dict):
-                    self.hub.page_message(message, ws.latency / 2)
+                if self._receive(raw, ws.latency / 2):
                     self._input = True
                     self._wake.set()
-        except ConnectionClosed:
-            pass
+        except ConnectionClosed as closed:
+            if closed.sent is not None and closed.sent.code == CloseCode.MESSAGE_TOO_BIG:
+                self._drop("an over-size message")
         finally:
             sender.cancel()
             if self._live is ws:
                 self._live = None
                 self.hub.page_gone()
                 log.info("operator page disconnected")
+
+    def _receive(self, raw: str | bytes, transit_s: float) -> bool:
+        """One message of the page; anything but a JSON object the hub accepts is counted and dropped."""
+        try:
+            message = json.loads(raw) if isinstance(raw, str) else None
+        except ValueError:
+            message = None
+        if isinstance(message, dict) and self.hub.page_message(message, transit_s):
+            return True
+        self._drop("a malformed message")
+        return False
+
+    def _drop(self, what: str) -> None:
+        self.dropped += 1
+        log.warning("operator page: dropped %s (%d so far)", what, self.dropped)
 
     async def _send(self, ws: ServerConnection) -> None:
         loop = asyncio.get_running_loop()

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from protocol.codec import decode
+from protocol.guard import OnDeath, exit_role, guarded_thread
 from protocol.messages import TransitionChunk
 from protocol.records import RecordWriter, read_records, replace_atomically
 
@@ -140,8 +141,10 @@ class Recovery(NamedTuple):
 class DurableStore:
     """Checkpoints and the chunk log of one learner in ``directory`` (see the module docstring)."""
 
-    def __init__(self, directory: Path, sync: str = "fsync") -> None:
-        self.dir, self.sync_mode = directory, sync
+    def __init__(self, directory: Path, sync: str = "fsync", on_death: OnDeath = exit_role) -> None:
+        """``on_death``: what a background writer that died does (by default the learner exits; see
+        :mod:`protocol.guard`)."""
+        self.dir, self.sync_mode, self.on_death = directory, sync, on_death
         self.dir.mkdir(parents=True, exist_ok=True)
         self.log: RecordWriter | None = None
         self.generation = 0
@@ -229,7 +232,8 @@ class DurableStore:
         self.generation += 1
         self.log = RecordWriter(self._log_path(self.generation), self.sync_mode)
         if background:
-            self._writer = threading.Thread(target=self._write, args=(self.generation, state), daemon=True)
+            generation = self.generation
+            self._writer = guarded_thread("checkpoint-writer", lambda: self._write(generation, state), self.on_death)
             self._writer.start()
         else:
             self._write(self.generation, state)

@@ -48,7 +48,9 @@ class Rig:
         self.cfg = load_config(None, ['operator.http="127.0.0.1:0"', f"operator.lease_ms={TEST_LEASE_MS}", *overrides])
         self.sessions: list[zenoh.Session] = []
         self.router = self.client(mode="router")
-        self.backend = HumanBackend(self.cfg, self.client(), self.keys, "0", seed=0)
+        self.deaths: list[str] = []
+        """What each thread of the backend that died said (in a role, the expert would exit)."""
+        self.backend = HumanBackend(self.cfg, self.client(), self.keys, "0", seed=0, on_death=self.deaths.append)
         self.recorder_path = run_dir / "expert" / "0.msgpack"
         self.service = ExpertService(self.sessions[-1], self.keys, self.backend, "0", AnswerRecorder(self.recorder_path))
         self.url = self.backend.start()

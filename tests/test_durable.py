@@ -9,6 +9,7 @@ import pytest
 import torch
 from test_cores import chunk, counters, learner
 
+from learner import durable
 from learner.accounting import EpisodeLedgers
 from learner.durable import (
     FOOTER,
@@ -189,3 +190,17 @@ def test_episode_summaries_are_logged_once_and_acknowledged_contiguously_across_
     assert restarted.acked() == {0: 3, 1: 0}
     assert not restarted.accept(0, 1) and restarted.accept(1, 0) and not restarted.accept(1, 1)
     assert restarted.acked() == {0: 3, 1: 2}
+
+
+def test_a_checkpoint_writer_that_dies_fails_the_learner(tmp_path, monkeypatch):
+    deaths = []
+    store = DurableStore(tmp_path, "flush", on_death=deaths.append)
+    store.recover()
+
+    def disk_full(path, state):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(durable, "write_checkpoint", disk_full)
+    store.checkpoint(learner_state(learner(), 0), background=True)
+    store.wait()
+    assert deaths == ["thread checkpoint-writer died: OSError: [Errno 28] No space left on device"]

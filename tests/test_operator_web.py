@@ -1,0 +1,124 @@
+"""The operator page's server against hostile and broken clients, over a real router, without a browser:
+raw WebSocket clients send what a page never would, and every long-lived thread of the backend is killed
+once to see that its death is not silent."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+import websockets.exceptions
+import websockets.sync.client
+from operator_rig import operator_rig
+
+from protocol.guard import DEATHS, THREAD_DIED_EXIT
+from protocol.operator import OperatorState
+from protocol.transport import Inbox
+
+
+def origin(rig) -> str:
+    return rig.url.split("?")[0].rstrip("/")
+
+
+def connect(rig, **kw):
+    ws_url = origin(rig).replace("http://", "ws://") + "/ws"
+    return websockets.sync.client.connect(ws_url, origin=kw.pop("origin", origin(rig)), **kw)
+
+
+def received(ws, kind: str, timeout: float = 5.0) -> dict:
+    """The next message of type ``kind`` the server sends this client."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        raw = ws.recv(timeout=max(deadline - time.monotonic(), 0.01))
+        if isinstance(raw, str) and json.loads(raw)["type"] == kind:
+            return json.loads(raw)
+    raise AssertionError(f"no {kind} message within {timeout} s")
+
+
+def states_on_the_bus(rig) -> list[OperatorState]:
+    states: list[OperatorState] = []
+    rig.sessions[-1].declare_subscriber(rig.keys.operator_state, Inbox(OperatorState, states.append))
+    return states
+
+
+def eventually(condition, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.02)
+    return condition()
+
+
+@pytest.mark.parametrize("actor", [-5, 10**30, 2**63, True, 1.0, "0", None])
+def test_a_bad_watch_is_dropped_and_the_operator_state_keeps_flowing(endpoint, run_id, tmp_path, actor):
+    with operator_rig(endpoint, run_id, tmp_path) as rig:
+        states = states_on_the_bus(rig)
+        with connect(rig) as ws:
+            received(ws, "hello")
+            ws.send(json.dumps({"type": "watch", "actor": actor}))
+            ws.send(json.dumps({"type": "watch", "actor": 3}))
+            assert received(ws, "status")
+            assert eventually(lambda: rig.backend.operator.watch_choice == 3)
+            seen = len(states)
+            assert eventually(lambda: len(states) >= seen + 2)       # re-published every 0.5 s, still
+        assert rig.backend.page.dropped == 1 and rig.backend.protocol_errors == 1
+        assert rig.backend.metrics()["page_dropped"] == 1
+        assert rig.deaths == [] and all(-1 <= s.watch <= 1 << 20 for s in states)
+
+
+def test_keys_lists_a_page_never_sends_are_dropped(endpoint, run_id, tmp_path):
+    with operator_rig(endpoint, run_id, tmp_path) as rig:
+        with connect(rig) as ws:
+            received(ws, "hello")
+            for keys in (["ArrowUp"] * 17, ["ArrowUp", 7], ["x" * 33], "ArrowUp", None):
+                ws.send(json.dumps({"type": "keys", "keys": keys}))
+            for message in ("not json", b'{"type": "keys", "keys": []}', "[1, 2]", '{"type": "fly"}'):
+                ws.send(message)
+            ws.send(json.dumps({"type": "keys", "keys": ["ArrowUp"]}))
+            assert eventually(lambda: rig.backend.operator.held == {"up"})
+            assert rig.backend.page.dropped == 9
+        assert rig.deaths == []
+
+
+def test_an_over_size_frame_is_counted_and_closes_only_its_connection(endpoint, run_id, tmp_path):
+    with operator_rig(endpoint, run_id, tmp_path) as rig:
+        with connect(rig) as ws:
+            received(ws, "hello")
+            ws.send(json.dumps({"type": "keys", "keys": ["ArrowUp"] * 10_000}))
+            with pytest.raises(websockets.exceptions.ConnectionClosed) as closed:
+                while True:
+                    ws.recv(timeout=5)
+        assert closed.value.rcvd.code == 1009
+        assert eventually(lambda: rig.backend.page.dropped == 1)
+        with connect(rig) as ws:
+            assert received(ws, "hello") and received(ws, "status")
+
+
+def test_killing_the_operator_state_thread_fails_the_role(endpoint, run_id, tmp_path, monkeypatch):
+    with operator_rig(endpoint, run_id, tmp_path) as rig:
+        before = DEATHS["operator-state"]
+        monkeypatch.setattr(rig.backend.operator, "state", lambda: 1 / 0)
+        assert eventually(lambda: rig.deaths)
+        assert rig.deaths == ["thread operator-state died: ZeroDivisionError: division by zero"]
+        assert DEATHS["operator-state"] == before + 1
+
+
+def test_killing_the_page_server_thread_fails_the_role(endpoint, run_id, tmp_path):
+    with operator_rig(endpoint, run_id, tmp_path) as rig:
+        page = rig.backend.page
+        page._loop.call_soon_threadsafe(lambda: [task.cancel() for task in asyncio.all_tasks(page._loop)])
+        assert eventually(lambda: rig.deaths)
+        assert rig.deaths[0].startswith("thread operator-page died: CancelledError")
+
+
+def test_a_dead_guarded_thread_ends_its_process_with_the_thread_died_code():
+    script = ("import time\nfrom protocol.guard import guarded_thread\n"
+              "guarded_thread('worker', lambda: 1 / 0).start()\ntime.sleep(30)\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert done.returncode == THREAD_DIED_EXIT
+    assert "thread worker died" in done.stderr and "ZeroDivisionError" in done.stderr
