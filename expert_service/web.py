@@ -3,7 +3,8 @@
 Browsers cannot speak Zenoh, so the page talks JSON over a WebSocket to this server, which runs an
 asyncio loop on its own thread. Bound to anything but loopback, the page and the WebSocket require
 the random token printed at start (``?token=...``); the WebSocket also requires an Origin of this
-very server, so another site open in the same browser cannot connect. One page is live at a time: a
+very server, so another site open in the same browser cannot connect, and every request must name
+this server in its Host (so a site that rebinds its name to this address cannot either). One page is live at a time: a
 new connection replaces the previous one.
 
 Server → page: ``hello`` once, ``status`` ~10 times a second and after every input, ``panel`` every
@@ -41,6 +42,7 @@ CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; c
 STATUS_EVERY_S = 0.1
 PANEL_EVERY_S = 1.0
 MAX_PAGE_MESSAGE = 16 * 1024
+LOOPBACK_NAMES = {"localhost", "127.0.0.1", "[::1]"}
 
 
 class Hub(Protocol):
@@ -140,8 +142,26 @@ class OperatorPage:
         given = parse_qs(query).get("token", [""])[0]
         return self.token is None or secrets.compare_digest(given, self.token)
 
+    def _host_ok(self, host: str | None) -> bool:
+        """The request's Host names this server: one of the names of a loopback address it is bound
+        to, or the address itself (so a site that rebinds its own name to 127.0.0.1 is refused); any
+        name when bound to every interface, where the token guards the page instead."""
+        name, _, port = (host or "").rpartition(":")
+        if port != str(self.port):
+            return False
+        if self.host in ("0.0.0.0", "::"):
+            return True
+        names = {self.host.lower(), f"[{self.host.lower()}]"}
+        if is_loopback(self.host):
+            names |= LOOPBACK_NAMES
+        return name.lower() in names
+
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
         path, _, query = request.path.partition("?")
+        if not self._host_ok(request.headers.get("Host")):
+            self.refused += 1
+            log.warning("operator page: refused a request for host %r", request.headers.get("Host"))
+            return _response(http.HTTPStatus.FORBIDDEN, b"this server does not serve that host name\n", "text/plain")
         if path == "/ws":
             origin, host = request.headers.get("Origin"), request.headers.get("Host")
             if not self._token_ok(query) or origin != f"http://{host}":

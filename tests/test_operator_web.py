@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import socket
 import subprocess
 import sys
 import time
@@ -122,3 +123,28 @@ def test_a_dead_guarded_thread_ends_its_process_with_the_thread_died_code():
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert done.returncode == THREAD_DIED_EXIT
     assert "thread worker died" in done.stderr and "ZeroDivisionError" in done.stderr
+
+
+def raw_status(rig, path: str, host: str, extra: str = "") -> int:
+    """The HTTP status of one request sent byte by byte, with any Host and headers a page could not set."""
+    port = rig.backend.page.port
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+        sock.sendall(f"GET {path} HTTP/1.1\r\nHost: {host}\r\n{extra}\r\n".encode())
+        return int(sock.recv(4096).split(b" ", 2)[1])
+
+
+HANDSHAKE = ("Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+             "Sec-WebSocket-Version: 13\r\nOrigin: http://{host}\r\n")
+
+
+def test_a_page_or_websocket_for_another_host_name_is_refused(endpoint, run_id, tmp_path):
+    """DNS rebinding: a site whose name now resolves to 127.0.0.1 sends its own name as Host and as Origin."""
+    with operator_rig(endpoint, run_id, tmp_path) as rig:
+        port = rig.backend.page.port
+        for host in (f"evil.example:{port}", f"127.0.0.1.evil.example:{port}", f"127.0.0.1:{port + 1}", ""):
+            assert raw_status(rig, "/", host) == 403
+            assert raw_status(rig, "/ws", host, HANDSHAKE.format(host=host)) == 403
+        for host in (f"127.0.0.1:{port}", f"localhost:{port}", f"LOCALHOST:{port}"):
+            assert raw_status(rig, "/", host) == 200
+            assert raw_status(rig, "/ws", host, HANDSHAKE.format(host=host)) == 101
+        assert rig.backend.page.refused == 8
