@@ -203,7 +203,7 @@ class OperatorPage:
         """One message of the page; anything but a JSON object the hub accepts is counted and dropped."""
         try:
             message = json.loads(raw) if isinstance(raw, str) else None
-        except ValueError:
+        except (ValueError, RecursionError):
             message = None
         if isinstance(message, dict) and self.hub.page_message(message, transit_s):
             return True

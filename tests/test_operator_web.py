@@ -148,3 +148,17 @@ def test_a_page_or_websocket_for_another_host_name_is_refused(endpoint, run_id, 
             assert raw_status(rig, "/", host) == 200
             assert raw_status(rig, "/ws", host, HANDSHAKE.format(host=host)) == 101
         assert rig.backend.page.refused == 8
+
+
+def test_deeply_nested_json_is_counted_and_dropped_and_the_connection_stays(endpoint, run_id, tmp_path):
+    with operator_rig(endpoint, run_id, tmp_path) as rig:
+        with connect(rig) as ws:
+            received(ws, "hello")
+            nested = "[" * 8000 + "]" * 8000
+            assert len(nested) < 16 * 1024
+            ws.send(nested)
+            ws.send('{"type": "keys", "keys": ' + nested + "}")
+            ws.send(json.dumps({"type": "keys", "keys": ["ArrowUp"]}))
+            assert eventually(lambda: rig.backend.operator.held == {"up"})
+            assert received(ws, "status")
+        assert rig.backend.page.dropped == 2 and rig.deaths == []
