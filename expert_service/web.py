@@ -93,6 +93,7 @@ class OperatorPage:
         self._stop: asyncio.Event | None = None
         self._wake: asyncio.Event | None = None
         self._live: ServerConnection | None = None
+        self._closing: set[asyncio.Task] = set()
         self._input = False
         self._thread = guarded_thread("operator-page", self._run, on_death)
 
@@ -179,14 +180,19 @@ class OperatorPage:
         return _response(http.HTTPStatus.OK, file.read_bytes(), CONTENT_TYPES[file.suffix])
 
     async def _handler(self, ws: ServerConnection) -> None:
-        if self._live is not None:
-            await self._live.close(1000, "another page took over")
-        self._live = ws
+        """The live page's connection. A new one replaces it at once: the old one is closed in the
+        background (a peer that never reads would hold its close handshake for the close timeout) and
+        whatever it still sends is ignored."""
+        replaced, self._live = self._live, ws
+        if replaced is not None:
+            closing = asyncio.create_task(replaced.close(1000, "another page took over"))
+            self._closing.add(closing)
+            closing.add_done_callback(self._closing.discard)
         log.info("operator page connected from %s", ws.remote_address)
         sender = asyncio.create_task(self._send(ws))
         try:
             async for raw in ws:
-                if self._receive(raw, ws.latency / 2):
+                if ws is self._live and self._receive(raw, ws.latency / 2):
                     self._input = True
                     self._wake.set()
         except ConnectionClosed as closed:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 
 import pytest
@@ -145,3 +146,20 @@ def test_the_websocket_needs_the_token_off_loopback(endpoint, run_id, tmp_path):
         with websockets.sync.client.connect(f"{ws_url}?token={token}", origin=base.rstrip("/")) as ws:
             assert json.loads(ws.recv())["type"] == "hello"
         assert rig.backend.page.refused == 4
+
+
+def test_the_page_says_when_its_data_is_stale_and_recovers(endpoint, run_id, tmp_path, monkeypatch):
+    with operator_rig(endpoint, run_id, tmp_path) as rig, chromium(tmp_path / "profile") as browser:
+        page = open_page(browser, rig.url)
+        status, frozen = rig.backend.status, threading.Event()
+
+        def freezes_the_server_once():
+            if not frozen.is_set():
+                frozen.set()
+                time.sleep(3.0)                # on the server's loop: nothing goes out meanwhile
+            return status()
+
+        monkeypatch.setattr(rig.backend, "status", freezes_the_server_once)
+        page.wait_for_selector("#conn.stale", timeout=10_000)
+        assert "stale" in page.inner_text("#conn")
+        page.wait_for_selector("#conn.live", timeout=10_000)

@@ -162,3 +162,16 @@ def test_deeply_nested_json_is_counted_and_dropped_and_the_connection_stays(endp
             assert eventually(lambda: rig.backend.operator.held == {"up"})
             assert received(ws, "status")
         assert rig.backend.page.dropped == 2 and rig.deaths == []
+
+
+def test_a_peer_that_never_reads_does_not_hold_up_the_page_that_replaces_it(endpoint, run_id, tmp_path):
+    with operator_rig(endpoint, run_id, tmp_path) as rig:
+        port = rig.backend.page.port
+        host = f"127.0.0.1:{port}"
+        with socket.create_connection(("127.0.0.1", port)) as stalled:
+            stalled.sendall(f"GET /ws HTTP/1.1\r\nHost: {host}\r\n{HANDSHAKE.format(host=host)}\r\n".encode())
+            assert stalled.recv(12) == b"HTTP/1.1 101"
+            with connect(rig) as ws:          # the stalled peer never answers the close: it holds 10 s
+                assert received(ws, "hello", timeout=5) and received(ws, "status", timeout=2)
+                ws.send(json.dumps({"type": "keys", "keys": ["ArrowUp"]}))
+                assert eventually(lambda: rig.backend.operator.held == {"up"}, timeout=2)

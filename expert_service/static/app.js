@@ -3,16 +3,22 @@
 const $ = (id) => document.getElementById(id);
 const LAMBDA_NEVER = 1e29;
 const HEARTBEAT_MS = 50;
+const STALE_MS = 1000;  // the server sends a status every 100 ms: a page without one for this long is stale
 const state = { hello: null, status: null, view: null, scenes: {}, frame: null, held: new Set(), ws: null,
-                lastOffer: null, audio: null };
+                lastOffer: null, audio: null, lastStatus: 0 };
+
+function showConn(text, kind) {
+  $("conn").textContent = text;
+  $("conn").className = `pill ${kind}`;
+  document.body.dataset.conn = kind;
+}
 
 function connect() {
   const ws = new WebSocket(`ws://${location.host}/ws${location.search}`);
   ws.binaryType = "blob";
   state.ws = ws;
-  ws.onopen = () => { $("conn").textContent = "connected"; $("conn").className = "pill"; sendKeys(); };
-  ws.onclose = () => { $("conn").textContent = "disconnected"; $("conn").className = "pill off";
-                       setTimeout(connect, 1000); };
+  ws.onopen = () => { state.lastStatus = performance.now(); showConn("connected", "live"); sendKeys(); };
+  ws.onclose = () => { showConn("disconnected", "off"); setTimeout(connect, 1000); };
   ws.onmessage = (event) => {
     if (typeof event.data !== "string") { showFrame(event.data); return; }
     const msg = JSON.parse(event.data);
@@ -41,6 +47,11 @@ window.addEventListener("blur", () => { state.held.clear(); sendKeys(); });
 document.addEventListener("visibilitychange", () => { if (document.hidden) { state.held.clear(); sendKeys(); } });
 window.addEventListener("click", unlockAudio);
 setInterval(sendKeys, HEARTBEAT_MS);
+setInterval(() => {
+  const silent = performance.now() - state.lastStatus;
+  if (state.ws && state.ws.readyState === WebSocket.OPEN && silent > STALE_MS)
+    showConn(`stale: nothing from the server for ${(silent / 1000).toFixed(1)} s`, "stale");
+}, 250);
 
 function unlockAudio() {
   if (!state.audio) state.audio = new (window.AudioContext || window.webkitAudioContext)();
@@ -80,6 +91,8 @@ const fmtLam = (lam) => (lam >= LAMBDA_NEVER ? "∞" : fmt(lam, 3));
 
 function onStatus(msg) {
   state.status = msg;
+  state.lastStatus = performance.now();
+  if ($("conn").classList.contains("stale")) showConn("connected", "live");
   const flying = msg.flying >= 0, head = msg.queue.length ? msg.queue[0] : null;
   const control = $("control");
   if (flying) {
