@@ -4,8 +4,8 @@ Browsers cannot speak Zenoh, so the page talks JSON over a WebSocket to this ser
 asyncio loop on its own thread. Bound to anything but loopback, the page and the WebSocket require
 the random token printed at start (``?token=...``); the WebSocket also requires an Origin of this
 very server, so another site open in the same browser cannot connect, and every request must name
-this server in its Host (so a site that rebinds its name to this address cannot either). One page is live at a time: a
-new connection replaces the previous one.
+this server in its Host (so a site that rebinds its name to this address cannot either). One page is
+live at a time: a new connection replaces the previous one, which is closed with :data:`REPLACED`.
 
 Server → page: ``hello`` once, ``status`` ~10 times a second and after every input, ``panel`` every
 second, ``view`` whenever the watched actor moved (followed by a binary JPEG when ``frame`` is true).
@@ -43,6 +43,9 @@ STATUS_EVERY_S = 0.1
 PANEL_EVERY_S = 1.0
 MAX_PAGE_MESSAGE = 16 * 1024
 LOOPBACK_NAMES = {"localhost", "127.0.0.1", "[::1]"}
+REPLACED = 4001
+"""The close code of a page another page replaced: it says so and waits for the person, instead of
+reconnecting (two tabs would otherwise take over from each other forever)."""
 
 
 class Hub(Protocol):
@@ -185,7 +188,7 @@ class OperatorPage:
         whatever it still sends is ignored."""
         replaced, self._live = self._live, ws
         if replaced is not None:
-            closing = asyncio.create_task(replaced.close(1000, "another page took over"))
+            closing = asyncio.create_task(replaced.close(REPLACED, "another page took over"))
             self._closing.add(closing)
             closing.add_done_callback(self._closing.discard)
         log.info("operator page connected from %s", ws.remote_address)

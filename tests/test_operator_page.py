@@ -163,3 +163,19 @@ def test_the_page_says_when_its_data_is_stale_and_recovers(endpoint, run_id, tmp
         page.wait_for_selector("#conn.stale", timeout=10_000)
         assert "stale" in page.inner_text("#conn")
         page.wait_for_selector("#conn.live", timeout=10_000)
+
+
+def test_a_replaced_page_says_so_and_waits_for_the_person_instead_of_fighting(endpoint, run_id, tmp_path):
+    with operator_rig(endpoint, run_id, tmp_path) as rig, chromium(tmp_path / "profile") as browser:
+        first = open_page(browser, rig.url)
+        second = open_page(browser, rig.url)
+        first.wait_for_selector("#replaced.on")
+        assert "Another page took over" in first.inner_text("#replaced")
+        time.sleep(3.0)                      # a page that reconnected by itself would have taken over again
+        assert first.locator("#replaced.on").count() == 1 and first.inner_text("#conn") == "replaced"
+        assert second.locator("#conn.live").count() == 1 and second.locator("#replaced.on").count() == 0
+        first.click("#take-back")
+        first.wait_for_selector("#conn.live")
+        second.wait_for_selector("#replaced.on")
+        time.sleep(2.0)
+        assert first.locator("#conn.live").count() == 1 and second.inner_text("#conn") == "replaced"

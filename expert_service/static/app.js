@@ -3,6 +3,7 @@
 const $ = (id) => document.getElementById(id);
 const LAMBDA_NEVER = 1e29;
 const HEARTBEAT_MS = 50;
+const REPLACED = 4001;  // closed because another page took over: wait for the person, never fight it
 const STALE_MS = 1000;  // the server sends a status every 100 ms: a page without one for this long is stale
 const state = { hello: null, status: null, view: null, scenes: {}, frame: null, held: new Set(), ws: null,
                 lastOffer: null, audio: null, lastStatus: 0 };
@@ -13,12 +14,27 @@ function showConn(text, kind) {
   document.body.dataset.conn = kind;
 }
 
+function takeBack() {
+  $("replaced").classList.remove("on");
+  connect();
+}
+$("take-back").addEventListener("click", takeBack);
+
 function connect() {
   const ws = new WebSocket(`ws://${location.host}/ws${location.search}`);
   ws.binaryType = "blob";
   state.ws = ws;
   ws.onopen = () => { state.lastStatus = performance.now(); showConn("connected", "live"); sendKeys(); };
-  ws.onclose = () => { showConn("disconnected", "off"); setTimeout(connect, 1000); };
+  ws.onclose = (event) => {
+    if (state.ws !== ws) return;
+    if (event.code === REPLACED) {
+      showConn("replaced", "replaced");
+      $("replaced").classList.add("on");
+      return;
+    }
+    showConn("disconnected", "off");
+    setTimeout(connect, 1000);
+  };
   ws.onmessage = (event) => {
     if (typeof event.data !== "string") { showFrame(event.data); return; }
     const msg = JSON.parse(event.data);
