@@ -68,7 +68,7 @@ class HumanBackend:
         self.state_publisher = session.declare_publisher(keys.operator_state)
         self.inboxes = [Inbox(ActorView, self._on_view, key_of=lambda v: keys.view(v.actor_id)),
                         Inbox(EpisodeSummary, self.live.on_episode, key_of=lambda e: keys.episodes(e.actor_id)),
-                        Inbox(Metrics, self.live.on_metrics)]
+                        Inbox(Metrics, self._on_metrics)]
         self.subscribers = [session.declare_subscriber(key, inbox) for key, inbox in
                             zip((keys.views_all, keys.episodes_all, keys.metrics_all), self.inboxes)]
         host, _, port = o.http.rpartition(":")
@@ -87,6 +87,11 @@ class HumanBackend:
         self._show(request.actor_id, request.episode, request.step,
                    {"obs": request.obs.tolist(), "b": request.b, "lam": request.lam})
         return answer
+
+    def _on_metrics(self, metrics: Metrics) -> None:
+        self.live.on_metrics(metrics)
+        if metrics.role == "actor" and metrics.id.isdigit() and int(metrics.id) <= WATCH.hi:
+            self.operator.actor_seen(int(metrics.id))
 
     def _on_view(self, view: ActorView) -> None:
         with self._lock:
@@ -118,9 +123,7 @@ class HumanBackend:
                 "min_hold_s": self.operator.min_hold_s, "pace_hz": self.operator.pace_hz}
 
     def status(self) -> dict:
-        with self._lock:
-            actors = sorted(self.views)
-        return {**self.operator.snapshot(), "actors": actors}
+        return self.operator.snapshot()
 
     def panel(self) -> dict:
         return {**self.live.snapshot(), **self.operator.stats()}

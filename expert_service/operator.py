@@ -12,6 +12,8 @@ Transport-free (times come from ``clock``); :mod:`expert_service.human` wires it
   offer arrives takes it at once, so the actor keeps asking and steps at
   ``pace_hz``. Control returns when b < λ once ``min_hold_s`` has passed, when the person presses
   Space, or at once when the page's heartbeat is older than the lease (never a stuck key).
+- The page watches an actor from the start: the first actor known, then the last that asked (or the
+  one the person chose), so Space always has an actor to claim.
 - Space on the watched actor claims it at will (a claim ends only by Space or the lease). An actor the
   person released, or lost by the lease, goes to the fallback for ``min_hold_s`` before it is offered
   again.
@@ -77,6 +79,7 @@ class Operator:
         self.flying_since = 0.0
         self.released: dict[int, float] = {}
         self.watch_choice = -1
+        self.known: set[int] = set()
         self.key_changed: float | None = None
         self.transit_s = 0.0
         self.human_answers = 0
@@ -109,6 +112,11 @@ class Operator:
     def page_watch(self, actor_id: int) -> None:
         with self._lock:
             self.watch_choice = actor_id
+
+    def actor_seen(self, actor_id: int) -> None:
+        """An actor of the run is there (its metrics came): one the page can watch from the start."""
+        with self._lock:
+            self.known.add(actor_id)
 
     def page_gone(self) -> None:
         with self._lock:
@@ -160,10 +168,16 @@ class Operator:
         self.flying, self.claimed = -1, False
 
     def _watch(self) -> int:
+        """The actor flown, else the head of the queue, else the one the page chose or the last that asked
+        (whichever came later), else the first actor known: Space always has an actor to take."""
         if self.flying >= 0:
             return self.flying
         head = self._head()
-        return head.request.actor_id if head is not None else self.watch_choice
+        if head is not None:
+            return head.request.actor_id
+        if self.watch_choice >= 0:
+            return self.watch_choice
+        return min(self.known, default=-1)
 
     def state(self) -> tuple[int, int, bool]:
         """(watch, claim, present) as the actors are told them."""
@@ -179,6 +193,7 @@ class Operator:
             now = self.clock()
             self._expire(now)
             actor = request.actor_id
+            self.known.add(actor)
             if actor == self.flying:
                 return self._fly_step(request, now)
             if request.kind == "watch" or (request.held and request.b < request.lam):
@@ -188,6 +203,7 @@ class Operator:
             offer = self.offers.get(actor)
             if offer is None or (offer.request.episode, offer.request.step) != (request.episode, request.step):
                 offer = self.offers[actor] = Offer(request, now, now)
+                self.watch_choice = actor
             offer.request, offer.last = request, now
             if now - offer.first >= self.offer_timeout_s:
                 del self.offers[actor]
@@ -229,6 +245,7 @@ class Operator:
             offers = sorted(self.offers.values(), key=lambda o: (-o.priority, o.first))
             return {
                 "present": self.page_there(now), "watch": self._watch(), "flying": self.flying,
+                "actors": sorted(self.known),
                 "claimed": self.claimed, "action": self.keymap.action(self.held),
                 "held_s": now - self.flying_since if self.flying >= 0 else 0.0,
                 "queue": [{"actor": o.request.actor_id, "b": o.request.b, "lam": o.request.lam,

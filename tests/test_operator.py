@@ -115,9 +115,9 @@ def test_a_stale_heartbeat_hands_control_back_at_once_and_drops_the_keys():
     clock.t += 0.2                                             # > lease, no heartbeat
     answer = op.answer(request(step=1, held=True))
     assert (answer.source, answer.intervene) == ("heuristic", True)
-    assert op.held == frozenset() and op.ends["lease"] == 1 and op.state() == (-1, -1, True)
+    assert op.held == frozenset() and op.ends["lease"] == 1 and op.state() == (0, -1, True)
     clock.t += 1.0                                             # silent for PAGE_GONE_S: no page any more
-    assert op.state() == (-1, -1, False)
+    assert op.state() == (0, -1, False)
 
 
 def test_without_a_page_nothing_waits():
@@ -237,3 +237,22 @@ def test_the_panel_counts_a_resent_episode_summary_once():
         panel.on_episode(summary)
     assert panel.snapshot()["episodes"] == 3 and panel.snapshot()["wins"] == 3
     assert panel.snapshot()["expert_share"] == 0.25
+
+
+def test_the_page_watches_the_first_actor_then_the_last_that_asked_so_space_has_one_to_take():
+    clock = Clock()
+    op = operator(clock)
+    op.page_input([])
+    assert op.state()[0] == -1
+    op.actor_seen(2)
+    op.actor_seen(0)
+    assert op.state()[0] == 0                                   # the first actor, before anyone asked
+    assert op.answer(request(actor=2)).wait
+    clock.t += 0.6                                              # its offer went stale: actor 2 moved on
+    op.page_input([])
+    assert op.snapshot()["queue"] == [] and op.state()[0] == 2  # the last that asked
+    op.page_watch(0)
+    assert op.state()[0] == 0                                   # the person's choice, until another asks
+    clock.t += 0.05
+    op.page_input([" "])
+    assert op.state() == (0, 0, True) and op.snapshot()["actors"] == [0, 2]

@@ -16,7 +16,9 @@ import websockets.exceptions
 import websockets.sync.client
 from operator_rig import operator_rig
 
+from protocol.codec import encode
 from protocol.guard import DEATHS, THREAD_DIED_EXIT
+from protocol.messages import Metrics
 from protocol.operator import OperatorState
 from protocol.transport import Inbox
 
@@ -175,3 +177,14 @@ def test_a_peer_that_never_reads_does_not_hold_up_the_page_that_replaces_it(endp
                 assert received(ws, "hello", timeout=5) and received(ws, "status", timeout=2)
                 ws.send(json.dumps({"type": "keys", "keys": ["ArrowUp"]}))
                 assert eventually(lambda: rig.backend.operator.held == {"up"}, timeout=2)
+
+
+def test_an_actor_that_reports_metrics_is_watched_and_space_claims_it(endpoint, run_id, tmp_path):
+    with operator_rig(endpoint, run_id, tmp_path) as rig:
+        states = states_on_the_bus(rig)
+        rig.sessions[-1].put(rig.keys.metrics("actor", 3), encode(Metrics(role="actor", id="3", values={})))
+        with connect(rig) as ws:
+            received(ws, "hello")
+            assert eventually(lambda: received(ws, "status")["watch"] == 3)
+            ws.send(json.dumps({"type": "keys", "keys": [" "]}))
+            assert eventually(lambda: states and states[-1].claim == 3)

@@ -134,6 +134,7 @@ function onStatus(msg) {
     state.lastOffer = id;
   } else state.lastOffer = null;
   alert.dataset.actor = offered ? head.actor : "";
+  $("space-hint").innerHTML = spaceHint(msg, offered ? head : null);
   $("queue-count").textContent = msg.queue.length ? `(${msg.queue.length})` : "";
   $("queue").innerHTML = msg.queue.map((q) =>
     `<li data-actor="${q.actor}" data-priority="${q.b - q.lam}">actor ${q.actor} · b−λ ${fmt(q.b - Math.min(q.lam, 1e6), 3)} · ` +
@@ -143,6 +144,15 @@ function onStatus(msg) {
     `<button data-actor="${a}" class="${a === msg.watch ? "watched" : ""}">actor ${a}</button>`).join("");
   for (const row of $("keymap").rows) row.classList.toggle("active", flying && Number(row.dataset.action) === msg.action);
   document.body.dataset.flying = String(msg.flying);
+}
+
+function spaceHint(msg, head) {
+  if (msg.flying >= 0)
+    return `<kbd>Space</kbd> gives actor ${msg.flying} back to the agent` +
+      (msg.claimed ? "" : "; it also goes back by itself once the agent is sure again");
+  if (head) return `an arrow key (or <kbd>Space</kbd>) takes actor ${head.actor}, which asked for you`;
+  if (msg.watch >= 0) return `<kbd>Space</kbd> takes actor ${msg.watch} now; you fly it until you press Space again`;
+  return "no actor has reported yet: Space does nothing until one does";
 }
 
 $("actors").addEventListener("click", (e) => {
