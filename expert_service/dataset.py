@@ -58,8 +58,8 @@ class AnswerRecorder:
         self.count = 0
 
     def record(self, request: InterventionRequest, answer: Answer, wall_time: float) -> None:
-        """One answer: the state, who acted (``answer.source``; a person is "human") and how long the
-        actor waited for it."""
+        """One answer: the state, who answered (``answer.source``: a person is "human", a fallback program
+        its name, and "agent" when the agent's own action stands) and how long the actor waited for it."""
         self._file.write(msgpack.packb([request.actor_id, request.episode, request.step,
                                         request.obs.astype(np.float32).tobytes(), request.agent_action,
                                         request.b, answer.action, answer.intervene, wall_time,

@@ -197,7 +197,7 @@ class Operator:
             if actor == self.flying:
                 return self._fly_step(request, now)
             if request.kind == "watch" or (request.held and request.b < request.lam):
-                return Answer(request.agent_action, False, "human")
+                return Answer(request.agent_action, False, "agent")
             if not self.page_there(now) or self.released.get(actor, -np.inf) > now:
                 return self._fall_back(request, 0.0)
             offer = self.offers.get(actor)
@@ -218,7 +218,7 @@ class Operator:
         offer = self.offers.pop(request.actor_id, None)
         if not self.claimed and request.b < request.lam and now - self.flying_since >= self.min_hold_s:
             self._land("b < lambda")
-            return Answer(request.agent_action, False, "human")
+            return Answer(request.agent_action, False, "agent")
         latency = now - offer.first if offer is not None else 0.0
         if offer is not None:
             self.wait_latency.append(latency)
@@ -232,7 +232,7 @@ class Operator:
     def _fall_back(self, request: InterventionRequest, waited: float) -> Answer:
         if self.fallback is None:
             self.fallbacks["agent"] += 1
-            return Answer(request.agent_action, False, "human", latency_s=waited)
+            return Answer(request.agent_action, False, "agent", latency_s=waited)
         answer = self.fallback(request)
         self.fallbacks[answer.source] += 1
         return answer._replace(latency_s=waited)

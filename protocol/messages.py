@@ -25,7 +25,6 @@ from protocol.envs import OUTCOMES
 SOURCES = ("agent", "human", "heuristic", "noisy")
 """Who acted in a step; a transition's ``source`` is the index. "human" is a person only; "heuristic" and
 "noisy" are programs (also a human backend's fallback). "expert" is anyone but the agent."""
-EXPERT_SOURCES = SOURCES[1:]
 LAMBDA_NEVER = 1e30
 """λ on the wire when it is infinite (no takeover at any b): the codec carries finite floats only."""
 
@@ -266,8 +265,9 @@ class InterventionReply(Message):
 
     ``intervene`` is False when no expert acts this step (a watch let pass, a person's control ended,
     or a human backend whose fallback is the agent); then the actor's agent acts. ``source`` names who
-    produced ``action`` (one of :data:`EXPERT_SOURCES`: a human backend's fallback says "heuristic" or
-    "noisy"). ``hold``: the expert keeps control, so the actor asks again at its next step with
+    produced ``action`` (one of :data:`SOURCES`: a human backend's fallback says "heuristic" or
+    "noisy", and "agent" when the agent's own action stands, which never intervenes). ``hold``: the
+    expert keeps control, so the actor asks again at its next step with
     ``held=True`` even if b < λ. ``pace_hz`` (0: none): while held, the actor steps no faster than this.
     ``wait``: the request is queued for a person; the actor must not step and asks again after ~20 ms
     (the backend ends the wait with a fallback answer after its offer timeout).
@@ -278,7 +278,7 @@ class InterventionReply(Message):
         "action": Int(0),
         "intervene": Bool(),
         "expert_id": Str(64),
-        "source": Str(16, EXPERT_SOURCES),
+        "source": Str(16, SOURCES),
         "hold": Bool(),
         "pace_hz": Float(),
         "wait": Bool(),
@@ -294,6 +294,8 @@ class InterventionReply(Message):
     def validate(self) -> None:
         if self.pace_hz < 0:
             raise ProtocolError(f"intervention_reply: pace_hz {self.pace_hz} < 0")
+        if self.source == "agent" and self.intervene:
+            raise ProtocolError("intervention_reply: the agent's own action cannot intervene")
 
 
 @message

@@ -170,7 +170,7 @@ def test_hand_built_valid_message_decodes():
 
 def test_operator_fields_are_checked():
     raw = raw_of(SAMPLES["InterventionReply"]())
-    raw["f"]["source"] = "agent"
+    raw["f"]["source"] = "nobody"
     with pytest.raises(ProtocolError, match="'source'"):
         decode(pack(raw))
     with pytest.raises(ProtocolError, match="pace_hz"):
@@ -578,9 +578,9 @@ def test_every_source_code_round_trips():
     np.testing.assert_array_equal(decode(encode(chunk), m.TransitionChunk).source, np.arange(len(m.SOURCES)))
 
 
-@pytest.mark.parametrize("source", ["agent", "noisy(heuristic)", ""])
-def test_reply_source_is_an_expert_source(source):
-    """The agent never answers an intervention request; a reply names one of the expert sources."""
+@pytest.mark.parametrize("source", ["nobody", "noisy(heuristic)", ""])
+def test_reply_source_is_a_source(source):
+    """A reply names who answered: one of the sources; the agent's own action never intervenes."""
     raw = raw_of(SAMPLES["InterventionReply"]())
     raw["f"]["source"] = source
     with pytest.raises(ProtocolError, match="'source'"):
@@ -588,3 +588,8 @@ def test_reply_source_is_an_expert_source(source):
     for ok in m.SOURCES[1:]:
         raw["f"]["source"] = ok
         assert decode(pack(raw), m.InterventionReply).source == ok
+    raw["f"]["source"], raw["f"]["intervene"] = "agent", True
+    with pytest.raises(ProtocolError, match="agent's own action"):
+        decode(pack(raw))
+    raw["f"]["intervene"] = False
+    assert decode(pack(raw), m.InterventionReply).source == "agent"

@@ -16,6 +16,7 @@ import websockets.exceptions
 import websockets.sync.client
 from operator_rig import operator_rig
 
+from expert_service.dataset import load_dataset
 from protocol.codec import encode
 from protocol.guard import DEATHS, THREAD_DIED_EXIT
 from protocol.messages import Metrics
@@ -188,3 +189,14 @@ def test_an_actor_that_reports_metrics_is_watched_and_space_claims_it(endpoint, 
             assert eventually(lambda: received(ws, "status")["watch"] == 3)
             ws.send(json.dumps({"type": "keys", "keys": [" "]}))
             assert eventually(lambda: states and states[-1].claim == 3)
+
+
+def test_the_recording_says_the_agent_answered_when_the_fallback_is_the_agent(endpoint, run_id, tmp_path):
+    with operator_rig(endpoint, run_id, tmp_path) as rig:       # no page: every request falls back at once
+        actor = rig.actor(0, lambda step: (1.0, 0.5), steps=5)
+        actor.start()
+        actor.join(30)
+        assert actor.error is None and actor.sources() == ["agent"] * 5
+    data = load_dataset(rig.recorder_path)
+    assert list(data.source) == ["agent"] * 5 and not data.intervene.any()
+    assert rig.backend.operator.stats()["fallbacks"] == {"agent": 5}
