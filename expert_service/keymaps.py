@@ -43,9 +43,21 @@ class KeyMap:
 
     def describe(self) -> list[dict]:
         """The map as the page shows it: one row per key set."""
-        rows = [{"keys": "+".join(sorted(keys)), "action": a, "label": self.labels.get(a, str(a))}
+        rows = [{"keys": _row_name(keys), "action": a, "label": self.labels.get(a, str(a))}
                 for keys, a in self.actions.items()]
-        return [{"keys": "(none)", "action": self.noop, "label": self.labels.get(self.noop, str(self.noop))}, *rows]
+        return [{"keys": NO_KEY_ROW, "action": self.noop, "label": self.labels.get(self.noop, str(self.noop))}, *rows]
+
+    def row(self, held: Iterable[str]) -> str:
+        """The row of :meth:`describe` that the held keys select (no key, or a set not in the map: the first)."""
+        keys = frozenset(canonical(k) for k in held) & self.keys
+        return _row_name(keys) if keys in self.actions else NO_KEY_ROW
+
+
+NO_KEY_ROW = "(none)"
+
+
+def _row_name(keys: frozenset[str]) -> str:
+    return "+".join(sorted(keys))
 
 
 def _map(actions: dict[tuple[str, ...], int], noop: int, labels: dict[int, str]) -> KeyMap:

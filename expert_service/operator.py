@@ -246,7 +246,7 @@ class Operator:
             return {
                 "present": self.page_there(now), "watch": self._watch(), "flying": self.flying,
                 "actors": sorted(self.known),
-                "claimed": self.claimed, "action": self.keymap.action(self.held),
+                "claimed": self.claimed, "action": self.keymap.action(self.held), "keys": self.keymap.row(self.held),
                 "held_s": now - self.flying_since if self.flying >= 0 else 0.0,
                 "queue": [{"actor": o.request.actor_id, "b": o.request.b, "lam": o.request.lam,
                            "waited_s": now - o.first, "timeout_s": self.offer_timeout_s} for o in offers],

@@ -10,7 +10,7 @@ from protocol.messages import EpisodeSummary, Metrics
 PLOTTED_EPISODES = 2_000
 RECENT_EPISODES = 50
 LEARNER_VALUES = ("env_steps", "updates", "updates_per_s", "weight_version", "recent_return", "last_eval",
-                  "replay_expert_fraction")
+                  "evaluations", "replay_expert_fraction")
 
 
 class Panel:

@@ -38,7 +38,8 @@ log = logging.getLogger(__name__)
 
 STATIC = Path(__file__).parent / "static"
 CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
-                 ".css": "text/css; charset=utf-8"}
+                 ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml"}
+ALIASES = {"": "index.html", "favicon.ico": "favicon.svg"}
 STATUS_EVERY_S = 0.1
 PANEL_EVERY_S = 1.0
 MAX_PAGE_MESSAGE = 16 * 1024
@@ -173,7 +174,8 @@ class OperatorPage:
                 log.warning("operator page: WebSocket refused (bad token or origin %r)", origin)
                 return _response(http.HTTPStatus.FORBIDDEN, b"forbidden\n", "text/plain")
             return None
-        name = "index.html" if path == "/" else path.lstrip("/")
+        name = path.lstrip("/")
+        name = ALIASES.get(name, name)
         file = STATIC / name
         if name == "index.html" and not self._token_ok(query):
             self.refused += 1

@@ -248,7 +248,8 @@ class Learner:
                 "updates": core.ddqn.updates, **rates, "weight_version": core.version,
                 "replay_expert_fraction": core.replay.expert_fraction, "protocol_errors": self.protocol_errors,
                 "policy_lag": core.policy_lag,
-                "last_eval": progress.evals[-1]["mean_return"] if progress.evals else 0.0, **core.last_stats}
+                "last_eval": progress.evals[-1]["mean_return"] if progress.evals else 0.0,
+                "evaluations": len(progress.evals), **core.last_stats}
 
     # --- loop ---------------------------------------------------------------------------------
 

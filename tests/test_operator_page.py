@@ -16,6 +16,8 @@ from operator_rig import chromium, operator_rig
 from websockets.exceptions import InvalidStatus
 
 from expert_service.dataset import load_dataset
+from protocol.codec import encode
+from protocol.messages import Metrics
 
 pytestmark = pytest.mark.system
 
@@ -179,3 +181,41 @@ def test_a_replaced_page_says_so_and_waits_for_the_person_instead_of_fighting(en
         second.wait_for_selector("#replaced.on")
         time.sleep(2.0)
         assert first.locator("#conn.live").count() == 1 and second.inner_text("#conn") == "replaced"
+
+
+def test_a_first_time_person_sees_plain_words_one_lit_key_row_and_an_alert_they_cannot_miss(endpoint, run_id,
+                                                                                            tmp_path):
+    with operator_rig(endpoint, run_id, tmp_path, ["operator.min_hold_s=30", "operator.offer_timeout_s=30"]) as rig, \
+            chromium(tmp_path / "profile") as browser:
+        page = browser.new_page()
+        failed = []
+        page.on("response", lambda r: r.status >= 400 and failed.append(r.url))
+        page.goto(rig.url)
+        page.wait_for_selector("#conn.live")
+        rig.sessions[-1].put(rig.keys.metrics("learner", 0), encode(Metrics(role="learner", id="0", values={
+            "env_steps": 10.0, "last_eval": 0.0, "evaluations": 0.0})))
+        page.wait_for_function("document.getElementById('stats').innerText.includes('none yet')")
+        assert "lease" in page.inner_text("#lease-text") and "stuck" in page.inner_text("#lease-text")
+        assert "how unsure the agent is" in page.inner_text(".meter")
+        assert page.locator("#queue li").count() == 0 and page.is_visible("#queue-empty")
+        actor = rig.actor(0, ASKS_ONCE, steps=100_000)
+        actor.start()
+        page.wait_for_selector("#alert.on")
+        box, viewport = page.locator("#alert").bounding_box(), page.viewport_size
+        assert box["y"] == 0 and box["width"] == viewport["width"] and box["height"] >= 60
+        assert "asks for you" in page.title() and not page.is_visible("#queue-empty")
+        lit = "[...document.querySelectorAll('#keymap tr.active')].map((r) => r.dataset.keys)"
+        page.keyboard.down("ArrowLeft")
+        page.wait_for_function(f"{lit}.length > 0")
+        assert page.evaluate(lit) == ["left"]
+        page.keyboard.down("ArrowUp")
+        page.wait_for_function(f"{lit}[0] === 'left+up'")
+        assert page.evaluate(lit) == ["left+up"]
+        page.keyboard.up("ArrowLeft")
+        page.keyboard.up("ArrowUp")
+        page.wait_for_function(f"{lit}[0] === '(none)'")
+        assert page.evaluate(lit) == ["(none)"]
+        actor.stop.set()
+        page.reload()
+        page.wait_for_selector("#conn.live")
+    assert failed == []

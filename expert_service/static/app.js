@@ -91,9 +91,11 @@ function beep() {
 
 function onHello(msg) {
   state.hello = msg;
-  $("env").textContent = `${msg.env_id} · ${msg.n_actions} actions · paced at ${msg.pace_hz} Hz · lease ${msg.lease_ms} ms`;
+  $("env").textContent = `${msg.env_id} · ${msg.n_actions} actions · an actor you fly moves ${msg.pace_hz} steps a second`;
+  $("lease-text").textContent = `This page tells the server it is here about 20 times a second. If it goes quiet for ` +
+    `${msg.lease_ms} ms (the lease), or is closed, the agent takes the actor back at once: a key can never stay stuck.`;
   $("keymap").innerHTML = msg.keymap.map((row) =>
-    `<tr data-action="${row.action}"><td>${row.keys.split("+").map(keyLabel).join(" + ")}</td>` +
+    `<tr data-action="${row.action}" data-keys="${row.keys}"><td>${row.keys.split("+").map(keyLabel).join(" + ")}</td>` +
     `<td>${row.action}</td><td>${row.label}</td></tr>`).join("");
 }
 
@@ -126,8 +128,9 @@ function onStatus(msg) {
   const offered = !flying && head !== null;
   alert.classList.toggle("on", offered);
   if (offered) {
-    $("alert-title").textContent = `Actor ${head.actor} needs you`;
-    $("alert-text").textContent = `b ${fmt(head.b, 3)} ≥ λ ${fmtLam(head.lam)} — press an action key (or Space) to take control`;
+    $("alert-title").textContent = `Actor ${head.actor} asks for you`;
+    $("alert-text").textContent = `the agent is unsure (b ${fmt(head.b, 3)} ≥ λ ${fmtLam(head.lam)}): ` +
+      "press an arrow key (or Space) to fly it";
     $("alert-bar").style.width = `${Math.max(0, 100 * (1 - head.waited_s / head.timeout_s))}%`;
     const id = `${head.actor}`;
     if (state.lastOffer !== id) beep();
@@ -138,11 +141,13 @@ function onStatus(msg) {
   $("queue-count").textContent = msg.queue.length ? `(${msg.queue.length})` : "";
   $("queue").innerHTML = msg.queue.map((q) =>
     `<li data-actor="${q.actor}" data-priority="${q.b - q.lam}">actor ${q.actor} · b−λ ${fmt(q.b - Math.min(q.lam, 1e6), 3)} · ` +
-    `waited ${fmt(q.waited_s, 1)} s</li>`).join("")
-    || '<li class="muted">none</li>';
+    `waited ${fmt(q.waited_s, 1)} s</li>`).join("");
+  $("queue-empty").hidden = msg.queue.length > 0;
+  document.title = offered ? `(!) actor ${head.actor} asks for you · udwer` : "udwer operator";
+  document.body.classList.toggle("asked", offered);
   $("actors").innerHTML = msg.actors.map((a) =>
     `<button data-actor="${a}" class="${a === msg.watch ? "watched" : ""}">actor ${a}</button>`).join("");
-  for (const row of $("keymap").rows) row.classList.toggle("active", flying && Number(row.dataset.action) === msg.action);
+  for (const row of $("keymap").rows) row.classList.toggle("active", flying && row.dataset.keys === msg.keys);
   document.body.dataset.flying = String(msg.flying);
 }
 
@@ -249,7 +254,7 @@ function onPanel(msg) {
     ["episodes", `${msg.episodes} (${msg.wins} won)`], ["env steps", learner.env_steps ?? "–"],
     ["expert share", pct(msg.expert_share)], ["last 50 episodes", pct(msg.recent_expert_share)],
     ["human answers", msg.human_answers], ["takeovers", msg.takeovers], ["fallbacks", fb],
-    ["greedy eval", fmt(learner.last_eval, 1)],
+    ["greedy eval", learner.evaluations ? fmt(learner.last_eval, 1) : "none yet"],
     ["wait p50 / p99", lat(msg.wait)], ["key → env p50 / p99", lat(msg.key_to_env)],
     ["learner updates", learner.updates ?? "–"], ["weights", learner.weight_version ?? "–"],
   ];
