@@ -1,7 +1,9 @@
-"""The operator page in headless Chromium flying one LunarLander actor: latencies, and docs/operator.png.
+"""The operator page in headless Chromium flying one LunarLander actor: latencies, and the page's screenshots.
 
 Not a test: prints the request → answer wait and key → env latency (p50/p99) of a 2 s flight with
-ArrowUp held for the first second, and saves a screenshot taken mid-flight.
+ArrowUp held for the first second, the heartbeat's gaps, the flight's pauses for a silent page and its
+ends by the lease, and saves three screenshots in docs/: the page asking (operator-asking.png), flying
+(operator-flying.png) and replaced by a second page (operator-replaced.png).
 Run: .venv/bin/python benchmarks/operator_page.py
 """
 
@@ -22,6 +24,7 @@ from operator_rig import chromium, operator_rig  # noqa: E402
 from deploy.launcher import free_endpoint  # noqa: E402
 
 log = logging.getLogger("operator_page")
+DOCS = ROOT / "docs"
 
 
 def main() -> None:
@@ -29,8 +32,7 @@ def main() -> None:
     log.setLevel(logging.INFO)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        # a screenshot stalls the page's timers, so the lease is long enough to survive it
-        overrides = ["operator.lease_ms=3000", "operator.min_hold_s=2.0", "operator.offer_timeout_s=30"]
+        overrides = ["operator.min_hold_s=2.0", "operator.offer_timeout_s=30"]
         with operator_rig(free_endpoint(), f"bench-{uuid.uuid4().hex[:8]}", tmp, overrides) as rig, \
                 chromium(tmp / "profile") as browser:
             page = browser.new_page()
@@ -40,19 +42,28 @@ def main() -> None:
             actor.start()
             page.wait_for_selector("#alert.on")
             time.sleep(0.5)
+            page.screenshot(path=str(DOCS / "operator-asking.png"))
             page.keyboard.down("ArrowUp")
+            page.wait_for_function("document.body.dataset.flying !== '-1'")
             time.sleep(0.8)
-            page.screenshot(path=str(ROOT / "docs" / "operator.png"))
+            page.screenshot(path=str(DOCS / "operator-flying.png"))
             time.sleep(0.2)
             page.keyboard.up("ArrowUp")
             deadline = time.monotonic() + 20
             while time.monotonic() < deadline and rig.backend.operator.flying >= 0:
                 time.sleep(0.05)
             stats = rig.backend.operator.stats()
+            second = browser.new_page()
+            second.goto(rig.url)
+            page.wait_for_selector("#replaced.on")
+            page.bring_to_front()
+            page.screenshot(path=str(DOCS / "operator-replaced.png"))
         log.info("human steps %d, takeovers %d", stats["human_answers"], stats["takeovers"])
         for name in ("wait", "key_to_env", "heartbeat_gap"):
             log.info("%s: %s", name, {k: round(v, 2) for k, v in stats[name].items()})
-        log.info("screenshot: %s", ROOT / "docs" / "operator.png")
+        log.info("flight: ends %s, %d by the lease while the page was live, %d pauses for a silent page",
+                 stats["ends"], stats["lease_ends_live"], stats["lease_lapses"])
+        log.info("screenshots: %s", ", ".join(str(DOCS / f"operator-{n}.png") for n in ("asking", "flying", "replaced")))
 
 
 if __name__ == "__main__":

@@ -13,22 +13,27 @@ from protocol.guard import THREAD_DIED_EXIT
 
 def expert_summary(run_dir: Path) -> dict:
     """What the expert services say about themselves at exit (``expert/<id>.stats.json``): answers, a
-    person's answers, fallbacks by source, the response latency (request → answer, a person's wait)
-    and the key → env latency, p50/p99 in ms (latencies of expert "0", the one a local run starts)."""
-    experts = {p.name.removesuffix(".stats.json"): json.loads(p.read_text())
-               for p in sorted((run_dir / "expert").glob("*.stats.json"))}
-    fallbacks: dict[str, int] = {}
-    for values in experts.values():
-        for key, n in values.items():
-            if key.startswith("fallback_"):
-                fallbacks[key.removeprefix("fallback_")] = fallbacks.get(key.removeprefix("fallback_"), 0) + int(n)
-    first = experts.get("0", {})
+    person's answers, fallbacks by source, the person's flights (taken, ended by each rule, ended by the
+    lease while the page was live, paused while the page was silent), what the page refused, the
+    response latency (request → answer, a person's wait) and the key → env latency, p50/p99 in ms
+    (latencies of expert "0", the one a local run starts)."""
+    by_id = {p.name.removesuffix(".stats.json"): json.loads(p.read_text())
+             for p in sorted((run_dir / "expert").glob("*.stats.json"))}
+    experts = list(by_id.values())
+    total = lambda key: sum(int(v.get(key, 0)) for v in experts)  # noqa: E731
+
+    def by_name(prefix: str) -> dict[str, int]:
+        names = sorted({k.removeprefix(prefix) for v in experts for k in v if k.startswith(prefix)})
+        return {name: total(prefix + name) for name in names}
+
+    first = by_id.get("0", {})
     latency = {name: {q: first[f"{name}_{q}_ms"] for q in ("p50", "p99") if f"{name}_{q}_ms" in first}
                for name in ("wait", "key_to_env")}
-    total = lambda key: sum(int(v.get(key, 0)) for v in experts.values())  # noqa: E731
-    return {"answers": total("answers"), "human_answers": total("human_answers"),
-            "page_refused": total("page_refused"), "page_dropped": total("page_dropped"),
-            "fallbacks": fallbacks, "response_latency_ms": latency["wait"], "key_to_env_ms": latency["key_to_env"]}
+    return {"answers": total("answers"), "human_answers": total("human_answers"), "fallbacks": by_name("fallback_"),
+            "takeovers": total("takeovers"), "ends": by_name("ended_"), "lease_ends_live": total("lease_ends_live"),
+            "lease_lapses": total("lease_lapses"), "page_refused": total("page_refused"),
+            "page_dropped": total("page_dropped"), "response_latency_ms": latency["wait"],
+            "key_to_env_ms": latency["key_to_env"]}
 
 
 def ended_cleanly(process: dict) -> bool:
@@ -104,6 +109,10 @@ def operator_rows(summary: dict) -> list[tuple[str, str]]:
         e = summary["expert"]
         rows += [("human answers", f"{e['human_answers']:,}"),
                  ("fallbacks", ", ".join(f"{k} {v:,}" for k, v in e["fallbacks"].items()) or "none"),
+                 ("flights", f"{e['takeovers']:,}, ended by " + (", ".join(f"{k} {v:,}" for k, v in e["ends"].items())
+                                                                 or "-")
+                  + f"; {e['lease_ends_live']:,} by the lease while the page was live, "
+                    f"{e['lease_lapses']:,} paused for a silent page"),
                  ("page refused", f"{e['page_refused']:,} connections, {e['page_dropped']:,} messages dropped"),
                  ("response latency", _percentiles(e["response_latency_ms"])),
                  ("key to env", _percentiles(e["key_to_env_ms"]))]

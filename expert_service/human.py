@@ -15,7 +15,7 @@ import zenoh
 
 from expert_service.backends import Answer, make_expert
 from expert_service.keymaps import keymap_for
-from expert_service.operator import Operator
+from expert_service.operator import PAGE_GONE_S, Operator
 from expert_service.panel import Panel
 from expert_service.web import OperatorPage
 from protocol.codec import ProtocolError, encode
@@ -30,7 +30,7 @@ from protocol.transport import Inbox
 log = logging.getLogger(__name__)
 
 STATE_POLL_S = 0.02
-END_NAMES = {"b < lambda": "b_below_lambda", "released": "released", "lease": "lease"}
+END_NAMES = {"b < lambda": "b_below_lambda", "released": "released", "hidden": "hidden", "lease": "lease"}
 """Why a person's control ended, as a metric's name: ``ended_<name>``."""
 MAX_KEYS = 16
 """The most keys a page's ``keys`` message may name (a person holds a few; a longer list is refused)."""
@@ -120,7 +120,7 @@ class HumanBackend:
     def hello(self) -> dict:
         return {"env_id": self.env_id, "n_actions": self.n_actions, "keymap": self.keymap.describe(),
                 "operator_id": self.operator_id, "lease_ms": self.operator.lease_s * 1000.0,
-                "min_hold_s": self.operator.min_hold_s, "pace_hz": self.operator.pace_hz}
+                "min_hold_s": self.operator.min_hold_s, "pace_hz": self.operator.pace_hz, "page_gone_s": PAGE_GONE_S}
 
     def status(self) -> dict:
         return self.operator.snapshot()
@@ -144,11 +144,11 @@ class HumanBackend:
     def page_message(self, message: dict, transit_s: float) -> bool:
         kind = message.get("type")
         if kind == "keys":
-            keys = message.get("keys")
-            if not (isinstance(keys, list) and len(keys) <= MAX_KEYS
+            keys, visible = message.get("keys"), message.get("visible", True)
+            if not (isinstance(keys, list) and len(keys) <= MAX_KEYS and isinstance(visible, bool)
                     and all(isinstance(k, str) and len(k) <= MAX_KEY_NAME for k in keys)):
                 return False
-            self.operator.page_input(keys, transit_s)
+            self.operator.page_input(keys, transit_s, visible)
         elif kind == "watch":
             try:
                 actor = WATCH.check("watch", message.get("actor"))
@@ -181,6 +181,7 @@ class HumanBackend:
     def metrics(self) -> dict[str, float]:
         stats = self.operator.stats()
         values = {"human_answers": stats["human_answers"], "takeovers": stats["takeovers"],
+                  "lease_ends_live": stats["lease_ends_live"], "lease_lapses": stats["lease_lapses"],
                   "page_refused": self.page.refused, "page_dropped": self.page.dropped}
         values.update({f"fallback_{k}": v for k, v in stats["fallbacks"].items()})
         values.update({f"ended_{END_NAMES[k]}": v for k, v in stats["ends"].items()})

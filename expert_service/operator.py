@@ -11,7 +11,12 @@ Transport-free (times come from ``clock``); :mod:`expert_service.human` wires it
   env's no-op, recorded as the person's) with ``hold``; a person already holding a mapped key when an
   offer arrives takes it at once, so the actor keeps asking and steps at
   ``pace_hz``. Control returns when b < λ once ``min_hold_s`` has passed, when the person presses
-  Space, or at once when the page's heartbeat is older than the lease (never a stuck key).
+  Space, when the page is hidden, or at once when the page closes.
+- The lease: a page silent for longer than ``lease_s`` loses its keys at once (never a stuck key) and
+  the flown actor *waits* for it (``wait`` replies, the env does not step): a browser's timer that
+  slips on a loaded machine pauses the flight instead of ending it. Silent for PAGE_GONE_S, the page is
+  frozen or gone and the flight ends by the lease; if that page is then heard from again, the end is
+  counted as one *while the page was live* (``lease_ends_live``), the figure to keep near zero.
 - The page watches an actor from the start: the first actor known, then the last that asked (or the
   one the person chose), so Space always has an actor to claim.
 - Space on the watched actor claims it at will (a claim ends only by Space or the lease). An actor the
@@ -86,17 +91,35 @@ class Operator:
         self.takeovers = 0
         self.fallbacks: Counter[str] = Counter()
         self.ends: Counter[str] = Counter()
+        self.hidden = False
+        self.lapsed = False
+        self.lapses = 0
+        self.lease_end_unseen = False
+        self.lease_ends_live = 0
         self.wait_latency: deque[float] = deque(maxlen=10_000)
         self.key_latency: deque[float] = deque(maxlen=10_000)
         self.beat_gaps: deque[float] = deque(maxlen=10_000)
 
     # ------------------------------------------------------------------ the page
-    def page_input(self, keys: Iterable[str], transit_s: float = 0.0) -> None:
+    def page_input(self, keys: Iterable[str], transit_s: float = 0.0, visible: bool = True) -> None:
         """The set of keys held now (also the heartbeat). ``transit_s``: the page → here delay, added
-        to the key → env latency."""
+        to the key → env latency. A page that is not ``visible`` (a hidden tab) holds no key, flies
+        nothing and takes no offer: its person is not looking."""
         with self._lock:
             now = self.clock()
             self._expire(now)
+            if self.lease_end_unseen:
+                self.lease_ends_live += 1
+                self.lease_end_unseen = False
+                log.warning("a flight ended by the lease while the page was still there (%d so far)",
+                            self.lease_ends_live)
+            self.lapsed = False
+            self.hidden = not visible
+            if self.hidden:
+                keys = ()
+                if self.flying >= 0:
+                    self.released[self.flying] = now + self.min_hold_s
+                    self._land("hidden")
             held = frozenset(canonical(k) for k in keys)
             pressed = held - self.held
             if self.keymap.action(held) != self.keymap.action(self.held):
@@ -119,23 +142,27 @@ class Operator:
             self.known.add(actor_id)
 
     def page_gone(self) -> None:
+        """The page's connection closed: a flight ends at once (by the lease), and not while live."""
         with self._lock:
             self.beat = None
             self._expire(self.clock())
+            self.lease_end_unseen = False
 
     def present(self, now: float) -> bool:
-        """A page is there and its heartbeat is within the lease: a person can hold control."""
+        """A page is there and its heartbeat is within the lease: its keys act."""
         return self.beat is not None and now - self.beat <= self.lease_s
 
     def page_there(self, now: float) -> bool:
-        return self.beat is not None and now - self.beat <= max(self.lease_s, PAGE_GONE_S)
+        """A visible page was heard from within PAGE_GONE_S: requests wait for the person, a flight goes on."""
+        return self.beat is not None and not self.hidden and now - self.beat <= max(self.lease_s, PAGE_GONE_S)
 
     def _expire(self, now: float) -> None:
         if not self.present(now):
             self.held = frozenset()
-            if self.flying >= 0:
-                self.released[self.flying] = now + self.min_hold_s
-                self._land("lease")
+        if self.flying >= 0 and not self.page_there(now):
+            self.released[self.flying] = now + self.min_hold_s
+            self._land("lease")
+            self.lease_end_unseen = self.beat is not None
         for actor, offer in list(self.offers.items()):
             if now - offer.last > STALE_OFFER_S:
                 del self.offers[actor]
@@ -219,6 +246,10 @@ class Operator:
         if not self.claimed and request.b < request.lam and now - self.flying_since >= self.min_hold_s:
             self._land("b < lambda")
             return Answer(request.agent_action, False, "agent")
+        if not self.present(now):
+            self.lapses += not self.lapsed
+            self.lapsed = True
+            return Answer(request.agent_action, False, "human", wait=True)
         latency = now - offer.first if offer is not None else 0.0
         if offer is not None:
             self.wait_latency.append(latency)
@@ -247,6 +278,7 @@ class Operator:
                 "present": self.page_there(now), "watch": self._watch(), "flying": self.flying,
                 "actors": sorted(self.known),
                 "claimed": self.claimed, "action": self.keymap.action(self.held), "keys": self.keymap.row(self.held),
+                "hidden": self.hidden,
                 "held_s": now - self.flying_since if self.flying >= 0 else 0.0,
                 "queue": [{"actor": o.request.actor_id, "b": o.request.b, "lam": o.request.lam,
                            "waited_s": now - o.first, "timeout_s": self.offer_timeout_s} for o in offers],
@@ -257,5 +289,6 @@ class Operator:
         with self._lock:
             return {"human_answers": self.human_answers, "takeovers": self.takeovers,
                     "fallbacks": dict(self.fallbacks), "ends": dict(self.ends),
+                    "lease_ends_live": self.lease_ends_live, "lease_lapses": self.lapses,
                     "wait": percentiles_ms(self.wait_latency), "key_to_env": percentiles_ms(self.key_latency),
                     "heartbeat_gap": percentiles_ms(self.beat_gaps)}

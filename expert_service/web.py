@@ -9,8 +9,9 @@ live at a time: a new connection replaces the previous one, which is closed with
 
 Server → page: ``hello`` once, ``status`` ~10 times a second and after every input, ``panel`` every
 second, ``view`` whenever the watched actor moved (followed by a binary JPEG when ``frame`` is true).
-Page → server: ``{"type": "keys", "keys": [...]}`` on every key change and every 50 ms (the
-heartbeat), ``{"type": "watch", "actor": n}``.
+Page → server: ``{"type": "keys", "keys": [...], "visible": bool}`` on every key change, every 50 ms and
+on every message it receives, at most every 20 ms (the heartbeat: a timer alone slips on a loaded
+machine), ``{"type": "watch", "actor": n}``.
 """
 
 from __future__ import annotations

@@ -175,7 +175,9 @@ class OperatorSection(Section):
     offer_timeout_s: float = setting(3.0, "how long a request waits for the person before the fallback answers it")
     fallback: str = setting("agent", f"who answers a request the person does not take: {', '.join(FALLBACKS)} "
                             "(the agent's own action, or a program configured as in [expert])")
-    lease_ms: float = setting(150.0, "the page's heartbeat lease: no input this long and the person's control ends")
+    lease_ms: float = setting(150.0, "the page's heartbeat lease: no input this long and the person's keys stop "
+                              "acting and the flown actor waits for the page (after 1 s of silence, or at once "
+                              "when the page closes, the agent takes it back)")
     min_hold_s: float = setting(1.0, "a person who took a request keeps control at least this long before b < lambda "
                                 "hands it back")
     pace_hz: float = setting(0.0, "steps per second of an actor a person flies (0: the env's render_fps)")

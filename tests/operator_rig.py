@@ -36,16 +36,12 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
 """Headless Chromium as a person's foreground tab: a page not in front has its timers (the heartbeat)
 throttled to once a second."""
 AGENT_ACTION = 1
-TEST_LEASE_MS = 1000
-"""The page's lease in these tests: on a shared 2-core machine Chromium's 50 ms heartbeat timer slipped
-past 150 ms mid-flight, and past 500 ms at load 7; the lease rule itself is unit-tested on a manual clock
-(test_operator.py)."""
 
 
 class Rig:
     def __init__(self, endpoint: str, run_id: str, run_dir: Path, overrides: list[str]) -> None:
         self.endpoint, self.keys, self.run_dir = endpoint, Keys(run_id), run_dir
-        self.cfg = load_config(None, ['operator.http="127.0.0.1:0"', f"operator.lease_ms={TEST_LEASE_MS}", *overrides])
+        self.cfg = load_config(None, ['operator.http="127.0.0.1:0"', *overrides])
         self.sessions: list[zenoh.Session] = []
         self.router = self.client(mode="router")
         self.deaths: list[str] = []

@@ -107,17 +107,57 @@ def test_no_key_while_flying_is_the_persons_no_op_and_control_returns_after_the_
     assert op.flying == -1 and op.ends["b < lambda"] == 1
 
 
-def test_a_stale_heartbeat_hands_control_back_at_once_and_drops_the_keys():
+def test_a_heartbeat_that_slips_past_the_lease_drops_the_keys_and_pauses_the_flight_without_ending_it():
     clock = Clock()
     op = operator(clock, fallback=HeuristicExpert("LunarLander-v3").answer)
     op.page_input(["ArrowUp"])
     assert op.answer(request()).source == "human"
-    clock.t += 0.2                                             # > lease, no heartbeat
+    clock.t += 0.4                                             # > lease, no heartbeat: a timer slipped
+    paused = op.answer(request(step=1, held=True))
+    assert paused.wait and not paused.intervene and op.held == frozenset()   # no key acts, the actor waits
+    assert op.answer(request(step=1, held=True)).wait
+    clock.t += 0.01
+    op.page_input(["ArrowUp"])                                 # the page again: the flight goes on
+    answer = op.answer(request(step=1, held=True))
+    assert (answer.source, answer.action, answer.hold) == ("human", 2, True)
+    assert op.ends == {} and op.stats()["lease_lapses"] == 1 and op.stats()["lease_ends_live"] == 0
+
+
+def test_a_frozen_page_loses_the_actor_and_if_it_comes_back_the_end_counts_as_one_while_live():
+    clock = Clock()
+    op = operator(clock, fallback=HeuristicExpert("LunarLander-v3").answer)
+    op.page_input(["ArrowUp"])
+    assert op.answer(request()).source == "human"
+    clock.t += 1.1                                             # silent past PAGE_GONE_S: frozen (or gone)
     answer = op.answer(request(step=1, held=True))
     assert (answer.source, answer.intervene) == ("heuristic", True)
-    assert op.held == frozenset() and op.ends["lease"] == 1 and op.state() == (0, -1, True)
-    clock.t += 1.0                                             # silent for PAGE_GONE_S: no page any more
-    assert op.state() == (0, -1, False)
+    assert op.ends == {"lease": 1} and op.state() == (0, -1, False) and op.stats()["lease_ends_live"] == 0
+    op.page_input([])                                          # it was still there: a live page lost its flight
+    assert op.stats()["lease_ends_live"] == 1 and op.state() == (0, -1, True)
+
+
+def test_a_closed_page_ends_the_flight_at_once_and_not_as_one_while_live():
+    clock = Clock()
+    op = operator(clock, fallback=HeuristicExpert("LunarLander-v3").answer)
+    op.page_input(["ArrowUp"])
+    assert op.answer(request()).source == "human"
+    op.page_gone()
+    assert op.ends == {"lease": 1} and op.held == frozenset() and op.flying == -1
+    assert op.answer(request(step=1, held=True)).source == "heuristic"
+    op.page_input([])                                          # a new page
+    assert op.stats()["lease_ends_live"] == 0
+
+
+def test_a_hidden_page_gives_the_actor_back_and_takes_no_offer():
+    clock = Clock()
+    op = operator(clock, fallback=HeuristicExpert("LunarLander-v3").answer)
+    op.page_input(["ArrowUp"])
+    assert op.answer(request()).source == "human"
+    op.page_input(["ArrowUp"], visible=False)
+    assert op.ends == {"hidden": 1} and op.held == frozenset() and op.snapshot()["hidden"]
+    assert op.answer(request(actor=1)).source == "heuristic"   # nobody is looking: nothing waits
+    op.page_input([])
+    assert op.answer(request(actor=2)).wait
 
 
 def test_without_a_page_nothing_waits():

@@ -125,7 +125,8 @@ def test_closing_the_page_mid_flight_hands_control_back(endpoint, run_id, tmp_pa
         wait_until(lambda: actor.sources()[-1:] == ["agent"], what="control back to the agent")
         back = next(t for t, d in reversed(actor.decisions) if d.source == "human")
         log.info(f"last human step {1000 * (back - closed):.0f} ms after the page closed")
-        assert rig.backend.operator.ends["lease"] == 1 and rig.backend.operator.flying == -1
+        ends = rig.backend.operator.ends        # a closing tab is hidden first, then its socket goes
+        assert sum(ends.values()) == 1 and set(ends) <= {"hidden", "lease"} and rig.backend.operator.flying == -1
         assert all(d.source == "agent" for t, d in actor.decisions if t > back)
 
 
@@ -219,3 +220,43 @@ def test_a_first_time_person_sees_plain_words_one_lit_key_row_and_an_alert_they_
         page.reload()
         page.wait_for_selector("#conn.live")
     assert failed == []
+
+
+def test_a_frozen_page_loses_its_flight_and_one_that_wakes_up_is_counted_as_live(endpoint, run_id, tmp_path):
+    with operator_rig(endpoint, run_id, tmp_path, ["operator.min_hold_s=30", "operator.offer_timeout_s=30"]) as rig, \
+            chromium(tmp_path / "profile") as browser:
+        page = open_page(browser, rig.url)
+        actor = rig.actor(0, ASKS_ONCE, steps=100_000)
+        actor.start()
+        page.wait_for_selector("#alert.on")
+        page.keyboard.down("ArrowUp")
+        wait_until(lambda: actor.sources().count("human") >= 10, what="10 human steps")
+        page.evaluate("""() => setTimeout(() => {                 // the tab's script hangs for 3 s
+            const start = performance.now();
+            while (performance.now() - start < 3000) {}
+        }, 0)""")
+        wait_until(lambda: rig.backend.operator.flying == -1, what="the frozen page loses the actor")
+        assert rig.backend.operator.ends == {"lease": 1} and rig.backend.operator.held == frozenset()
+        wait_until(lambda: actor.sources()[-1] == "agent", what="the agent flies")
+        wait_until(lambda: rig.backend.operator.stats()["lease_ends_live"] == 1, what="the page heard again")
+        page.keyboard.up("ArrowUp")
+
+
+def test_hiding_the_tab_gives_the_actor_back_at_once(endpoint, run_id, tmp_path):
+    with operator_rig(endpoint, run_id, tmp_path, ["operator.min_hold_s=30", "operator.offer_timeout_s=30"]) as rig, \
+            chromium(tmp_path / "profile") as browser:
+        page = open_page(browser, rig.url)
+        actor = rig.actor(0, ASKS_ONCE, steps=100_000)
+        actor.start()
+        page.wait_for_selector("#alert.on")
+        page.keyboard.down("ArrowUp")
+        wait_until(lambda: actor.sources().count("human") >= 10, what="10 human steps")
+        page.evaluate("""() => {
+            Object.defineProperty(document, "hidden", {value: true, configurable: true});
+            Object.defineProperty(document, "visibilityState", {value: "hidden", configurable: true});
+            document.dispatchEvent(new Event("visibilitychange"));
+        }""")
+        wait_until(lambda: rig.backend.operator.flying == -1, what="the hidden page gives the actor back")
+        assert rig.backend.operator.ends == {"hidden": 1}
+        page.wait_for_selector("#control:text('hidden')")
+        page.keyboard.up("ArrowUp")

@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 from conftest import SMALL_RUN, leftover_children, reap_group, start_udwer
-from operator_rig import TEST_LEASE_MS, chromium
+from operator_rig import chromium
 
 from expert_service.dataset import load_dataset
 from learner.guidance_data import read_guidance
@@ -24,9 +24,9 @@ from protocol.messages import SOURCES
 pytestmark = pytest.mark.system
 
 HUMAN = SOURCES.index("human")
-OPERATOR = ['operator.fallback="heuristic"', "operator.offer_timeout_s=1.0", f"operator.lease_ms={TEST_LEASE_MS}",
-            "operator.min_hold_s=3.0", "control.query_timeout_s=2.0"]
-"""A hold of 3 s, longer than the lease: the flight the closing page leaves ends by the lease, not by b < λ
+OPERATOR = ['operator.fallback="heuristic"', "operator.offer_timeout_s=1.0", "operator.min_hold_s=3.0",
+            "control.query_timeout_s=2.0"]
+"""The default lease; a hold of 3 s: the flight the closing page leaves ends by the lease, not by b < λ
 (with a 0.5 s hold the faster learner's agent was certain enough to end it first)."""
 
 log = logging.getLogger(__name__)
@@ -99,11 +99,14 @@ def test_a_person_at_the_page_guides_a_real_run(tmp_path, endpoint, run_id):
     assert re.fullmatch(r"2{5,}0*2+0*", actions), actions
 
     stats = json.loads((run_dir / "expert" / "0.stats.json").read_text())
-    # Each takeover ended by a rule: by b < λ after the first flight, and by the lease when the page closed.
-    # On a loaded machine a heartbeat can slip past the lease mid-flight, and ArrowUp still held then takes
-    # over again; that flight may end by b < λ too. Never by a release: the page never sent one.
+    # Each takeover ended by a rule: by b < λ after the first flight, and when the page closed by its hiding
+    # (a closing tab is hidden first) or by the lease (its socket went).
+    # A heartbeat that slips past the lease on a loaded machine pauses a flight (counted in lease_lapses);
+    # one silent for a whole second would end it by the lease and count in lease_ends_live (reported, not
+    # asserted: it is the load's). Never by a release: the page never sent one.
     ends = {k: v for k, v in stats.items() if k.startswith("ended_")}
-    assert stats["ended_b_below_lambda"] >= 1 and stats["ended_lease"] >= 1 and ends.get("ended_released", 0) == 0
+    assert stats["ended_b_below_lambda"] >= 1 and ends.get("ended_released", 0) == 0
+    assert ends.get("ended_lease", 0) + ends.get("ended_hidden", 0) >= 1
     assert stats["takeovers"] == sum(ends.values()) >= 2
 
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -111,4 +114,6 @@ def test_a_person_at_the_page_guides_a_real_run(tmp_path, endpoint, run_id):
     assert summary["steps_by_source"]["human"] == e["human_answers"] == int(flown.sum()) == len(human_rows)
     assert e["fallbacks"]["heuristic"] >= 1 and summary["steps_by_source"]["heuristic"] == e["fallbacks"]["heuristic"]
     assert summary["guidance"]["rows"] == summary["expert_steps"] and e["response_latency_ms"]["p99"] > 0
-    assert "human answers" in out and "fallbacks" in out
+    assert e["takeovers"] == stats["takeovers"] and e["ends"] == {k.removeprefix("ended_"): v for k, v in ends.items()}
+    assert e["lease_ends_live"] == stats["lease_ends_live"] and e["lease_lapses"] == stats["lease_lapses"]
+    assert "human answers" in out and "fallbacks" in out and "while the page was live" in out

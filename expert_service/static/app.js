@@ -3,10 +3,11 @@
 const $ = (id) => document.getElementById(id);
 const LAMBDA_NEVER = 1e29;
 const HEARTBEAT_MS = 50;
+const ECHO_MS = 20;
 const REPLACED = 4001;  // closed because another page took over: wait for the person, never fight it
 const STALE_MS = 1000;  // the server sends a status every 100 ms: a page without one for this long is stale
 const state = { hello: null, status: null, view: null, scenes: {}, frame: null, held: new Set(), ws: null,
-                lastOffer: null, audio: null, lastStatus: 0 };
+                lastOffer: null, audio: null, lastStatus: 0, lastSent: 0 };
 
 function showConn(text, kind) {
   $("conn").textContent = text;
@@ -36,6 +37,7 @@ function connect() {
     setTimeout(connect, 1000);
   };
   ws.onmessage = (event) => {
+    heartbeatOnMessage();
     if (typeof event.data !== "string") { showFrame(event.data); return; }
     const msg = JSON.parse(event.data);
     if (msg.type === "hello") onHello(msg);
@@ -46,8 +48,15 @@ function connect() {
 }
 
 function sendKeys() {
-  if (state.ws && state.ws.readyState === WebSocket.OPEN)
-    state.ws.send(JSON.stringify({ type: "keys", keys: [...state.held] }));
+  if (state.ws && state.ws.readyState === WebSocket.OPEN) {
+    state.ws.send(JSON.stringify({ type: "keys", keys: [...state.held], visible: !document.hidden }));
+    state.lastSent = performance.now();
+  }
+}
+
+// The heartbeat also rides on every message received: a timer alone slips on a loaded machine.
+function heartbeatOnMessage() {
+  if (performance.now() - state.lastSent >= ECHO_MS) sendKeys();
 }
 
 const CAPTURED = new Set(["ArrowUp", "ArrowDown", "ArrowLeft", "ArrowRight", " "]);
@@ -60,7 +69,7 @@ window.addEventListener("keydown", (e) => {
 });
 window.addEventListener("keyup", (e) => { state.held.delete(e.key); sendKeys(); });
 window.addEventListener("blur", () => { state.held.clear(); sendKeys(); });
-document.addEventListener("visibilitychange", () => { if (document.hidden) { state.held.clear(); sendKeys(); } });
+document.addEventListener("visibilitychange", () => { if (document.hidden) state.held.clear(); sendKeys(); });
 window.addEventListener("click", unlockAudio);
 setInterval(sendKeys, HEARTBEAT_MS);
 setInterval(() => {
@@ -93,7 +102,8 @@ function onHello(msg) {
   state.hello = msg;
   $("env").textContent = `${msg.env_id} · ${msg.n_actions} actions · an actor you fly moves ${msg.pace_hz} steps a second`;
   $("lease-text").textContent = `This page tells the server it is here about 20 times a second. If it goes quiet for ` +
-    `${msg.lease_ms} ms (the lease), or is closed, the agent takes the actor back at once: a key can never stay stuck.`;
+    `${msg.lease_ms} ms (the lease), your keys stop acting and the actor you fly waits for it; quiet for ` +
+    `${msg.page_gone_s} s, closed or hidden, and the agent takes the actor back. So a key can never stay stuck.`;
   $("keymap").innerHTML = msg.keymap.map((row) =>
     `<tr data-action="${row.action}" data-keys="${row.keys}"><td>${row.keys.split("+").map(keyLabel).join(" + ")}</td>` +
     `<td>${row.action}</td><td>${row.label}</td></tr>`).join("");
@@ -121,7 +131,8 @@ function onStatus(msg) {
     control.textContent = `actor ${head.actor} asks for you`;
   } else {
     control.className = "control agent";
-    control.textContent = msg.present ? "agent flies" : "agent flies (page not live)";
+    control.textContent = msg.present ? "agent flies" : msg.hidden ? "agent flies (this tab is hidden)"
+      : "agent flies (page not live)";
   }
   $("scene").classList.toggle("human", flying);
   const alert = $("alert");
