@@ -5,6 +5,7 @@ A missing /usr/bin/chromium fails these tests: CI installs it (.ci/run).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import threading
@@ -111,15 +112,22 @@ def test_two_actors_asking_at_once_are_queued_most_uncertain_first(endpoint, run
         assert calm.sources()[0] in ("human", "agent") and worried.sources()[0] == "human"
 
 
-def test_closing_the_page_mid_flight_hands_control_back(endpoint, run_id, tmp_path):
-    with operator_rig(endpoint, run_id, tmp_path, ["operator.min_hold_s=30"]) as rig, \
+@contextlib.contextmanager
+def in_flight(endpoint, run_id, tmp_path, steps: int):
+    """A page whose person took an asking actor with ArrowUp held, ``steps`` steps into the flight."""
+    with operator_rig(endpoint, run_id, tmp_path, ["operator.min_hold_s=30", "operator.offer_timeout_s=30"]) as rig, \
             chromium(tmp_path / "profile") as browser:
         page = open_page(browser, rig.url)
         actor = rig.actor(0, ASKS_ONCE, steps=100_000)
         actor.start()
         page.wait_for_selector("#alert.on")
         page.keyboard.down("ArrowUp")
-        wait_until(lambda: actor.sources().count("human") >= 25, what="25 human steps")
+        wait_until(lambda: actor.sources().count("human") >= steps, what=f"{steps} human steps")
+        yield rig, page, actor
+
+
+def test_closing_the_page_mid_flight_hands_control_back(endpoint, run_id, tmp_path):
+    with in_flight(endpoint, run_id, tmp_path, steps=25) as (rig, page, actor):
         closed = time.monotonic()
         page.close()
         wait_until(lambda: actor.sources()[-1:] == ["agent"], what="control back to the agent")
@@ -223,14 +231,7 @@ def test_a_first_time_person_sees_plain_words_one_lit_key_row_and_an_alert_they_
 
 
 def test_a_frozen_page_loses_its_flight_and_one_that_wakes_up_is_counted_as_live(endpoint, run_id, tmp_path):
-    with operator_rig(endpoint, run_id, tmp_path, ["operator.min_hold_s=30", "operator.offer_timeout_s=30"]) as rig, \
-            chromium(tmp_path / "profile") as browser:
-        page = open_page(browser, rig.url)
-        actor = rig.actor(0, ASKS_ONCE, steps=100_000)
-        actor.start()
-        page.wait_for_selector("#alert.on")
-        page.keyboard.down("ArrowUp")
-        wait_until(lambda: actor.sources().count("human") >= 10, what="10 human steps")
+    with in_flight(endpoint, run_id, tmp_path, steps=10) as (rig, page, actor):
         page.evaluate("""() => setTimeout(() => {                 // the tab's script hangs for 3 s
             const start = performance.now();
             while (performance.now() - start < 3000) {}
@@ -243,14 +244,7 @@ def test_a_frozen_page_loses_its_flight_and_one_that_wakes_up_is_counted_as_live
 
 
 def test_hiding_the_tab_gives_the_actor_back_at_once(endpoint, run_id, tmp_path):
-    with operator_rig(endpoint, run_id, tmp_path, ["operator.min_hold_s=30", "operator.offer_timeout_s=30"]) as rig, \
-            chromium(tmp_path / "profile") as browser:
-        page = open_page(browser, rig.url)
-        actor = rig.actor(0, ASKS_ONCE, steps=100_000)
-        actor.start()
-        page.wait_for_selector("#alert.on")
-        page.keyboard.down("ArrowUp")
-        wait_until(lambda: actor.sources().count("human") >= 10, what="10 human steps")
+    with in_flight(endpoint, run_id, tmp_path, steps=10) as (rig, page, actor):
         page.evaluate("""() => {
             Object.defineProperty(document, "hidden", {value: true, configurable: true});
             Object.defineProperty(document, "visibilityState", {value: "hidden", configurable: true});
