@@ -5,7 +5,8 @@ asyncio loop on its own thread. Bound to anything but loopback, the page and the
 the random token printed at start (``?token=...``); the WebSocket also requires an Origin of this
 very server, so another site open in the same browser cannot connect, and every request must name
 this server in its Host (so a site that rebinds its name to this address cannot either). One page is
-live at a time: a new connection replaces the previous one, which is closed with :data:`REPLACED`.
+live at a time: a connection becomes the page with its first valid message and replaces the previous
+one, which is closed with :data:`REPLACED`; until then it gets only ``hello``.
 
 Server → page: ``hello`` once, ``status`` ~10 times a second and after every input, ``panel`` every
 second, ``view`` whenever the watched actor moved (followed by a binary JPEG when ``frame`` is true).
@@ -23,6 +24,7 @@ import json
 import logging
 import secrets
 import threading
+import weakref
 from pathlib import Path
 from typing import Protocol
 from urllib.parse import parse_qs
@@ -99,6 +101,7 @@ class OperatorPage:
         self._wake: asyncio.Event | None = None
         self._live: ServerConnection | None = None
         self._closing: set[asyncio.Task] = set()
+        self._retired: weakref.WeakSet[ServerConnection] = weakref.WeakSet()
         self._input = False
         self._thread = guarded_thread("operator-page", self._run, on_death)
 
@@ -186,19 +189,17 @@ class OperatorPage:
         return _response(http.HTTPStatus.OK, file.read_bytes(), CONTENT_TYPES[file.suffix])
 
     async def _handler(self, ws: ServerConnection) -> None:
-        """The live page's connection. A new one replaces it at once: the old one is closed in the
-        background (a peer that never reads would hold its close handshake for the close timeout) and
-        whatever it still sends is ignored."""
-        replaced, self._live = self._live, ws
-        if replaced is not None:
-            closing = asyncio.create_task(replaced.close(REPLACED, "another page took over"))
-            self._closing.add(closing)
-            closing.add_done_callback(self._closing.discard)
-        log.info("operator page connected from %s", ws.remote_address)
+        """One connection. It becomes the live page with its first message the hub accepts, so a client
+        that only sends garbage, or nothing at all, never displaces the page. The page it replaces is
+        closed in the background (a peer that never reads would hold its close handshake for the close
+        timeout), and what that one still sends is ignored."""
+        log.info("operator page: connection from %s", ws.remote_address)
         sender = asyncio.create_task(self._send(ws))
         try:
             async for raw in ws:
-                if ws is self._live and self._receive(raw, ws.latency / 2):
+                if ws not in self._retired and self._receive(raw, ws.latency / 2):
+                    if ws is not self._live:
+                        self._take_over(ws)
                     self._input = True
                     self._wake.set()
         except ConnectionClosed as closed:
@@ -210,6 +211,15 @@ class OperatorPage:
                 self._live = None
                 self.hub.page_gone()
                 log.info("operator page disconnected")
+
+    def _take_over(self, ws: ServerConnection) -> None:
+        replaced, self._live = self._live, ws
+        log.info("operator page live from %s", ws.remote_address)
+        if replaced is not None:
+            self._retired.add(replaced)
+            closing = asyncio.create_task(replaced.close(REPLACED, "another page took over"))
+            self._closing.add(closing)
+            closing.add_done_callback(self._closing.discard)
 
     def _receive(self, raw: str | bytes, transit_s: float) -> bool:
         """One message of the page; anything but a JSON object the hub accepts is counted and dropped."""
@@ -238,6 +248,8 @@ class OperatorPage:
                 except TimeoutError:
                     pass
                 self._wake.clear()
+                if ws is not self._live:
+                    continue
                 update = self.hub.view(version, scene)
                 if update is not None:
                     version, view, frame = update

@@ -23,6 +23,8 @@ from protocol.messages import Metrics
 from protocol.operator import OperatorState
 from protocol.transport import Inbox
 
+NO_KEYS = json.dumps({"type": "keys", "keys": []})
+
 
 def origin(rig) -> str:
     return rig.url.split("?")[0].rstrip("/")
@@ -100,7 +102,9 @@ def test_an_over_size_frame_is_counted_and_closes_only_its_connection(endpoint, 
         assert closed.value.rcvd.code == 1009
         assert eventually(lambda: rig.backend.page.dropped == 1)
         with connect(rig) as ws:
-            assert received(ws, "hello") and received(ws, "status")
+            assert received(ws, "hello")
+            ws.send(NO_KEYS)
+            assert received(ws, "status")
 
 
 def test_killing_the_operator_state_thread_fails_the_role(endpoint, run_id, tmp_path, monkeypatch):
@@ -167,16 +171,26 @@ def test_deeply_nested_json_is_counted_and_dropped_and_the_connection_stays(endp
         assert rig.backend.page.dropped == 2 and rig.deaths == []
 
 
-def test_a_peer_that_never_reads_does_not_hold_up_the_page_that_replaces_it(endpoint, run_id, tmp_path):
+def masked_text_frame(text: str) -> bytes:
+    """One client → server WebSocket text frame (RFC 6455: a client masks its frames), short payload."""
+    payload, mask = text.encode(), b"\x01\x02\x03\x04"
+    assert len(payload) < 126
+    return bytes([0x81, 0x80 | len(payload)]) + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+
+
+def test_a_live_peer_that_stops_reading_does_not_hold_up_the_page_that_replaces_it(endpoint, run_id, tmp_path):
     with operator_rig(endpoint, run_id, tmp_path) as rig:
         port = rig.backend.page.port
         host = f"127.0.0.1:{port}"
         with socket.create_connection(("127.0.0.1", port)) as stalled:
             stalled.sendall(f"GET /ws HTTP/1.1\r\nHost: {host}\r\n{HANDSHAKE.format(host=host)}\r\n".encode())
             assert stalled.recv(12) == b"HTTP/1.1 101"
+            stalled.sendall(masked_text_frame(NO_KEYS))                  # it is the page now, and never reads
+            assert eventually(lambda: rig.backend.operator.beat is not None)
             with connect(rig) as ws:          # the stalled peer never answers the close: it holds 10 s
-                assert received(ws, "hello", timeout=5) and received(ws, "status", timeout=2)
+                assert received(ws, "hello", timeout=5)
                 ws.send(json.dumps({"type": "keys", "keys": ["ArrowUp"]}))
+                assert received(ws, "status", timeout=2)
                 assert eventually(lambda: rig.backend.operator.held == {"up"}, timeout=2)
 
 
@@ -186,6 +200,7 @@ def test_an_actor_that_reports_metrics_is_watched_and_space_claims_it(endpoint, 
         rig.sessions[-1].put(rig.keys.metrics("actor", 3), encode(Metrics(role="actor", id="3", values={})))
         with connect(rig) as ws:
             received(ws, "hello")
+            ws.send(NO_KEYS)
             assert eventually(lambda: received(ws, "status")["watch"] == 3)
             ws.send(json.dumps({"type": "keys", "keys": [" "]}))
             assert eventually(lambda: states and states[-1].claim == 3)
@@ -200,3 +215,20 @@ def test_the_recording_says_the_agent_answered_when_the_fallback_is_the_agent(en
     data = load_dataset(rig.recorder_path)
     assert list(data.source) == ["agent"] * 5 and not data.intervene.any()
     assert rig.backend.operator.stats()["fallbacks"] == {"agent": 5}
+
+
+def test_a_client_that_sends_only_garbage_never_displaces_the_page(endpoint, run_id, tmp_path):
+    with operator_rig(endpoint, run_id, tmp_path) as rig:
+        with connect(rig) as page:
+            received(page, "hello")
+            page.send(NO_KEYS)
+            assert received(page, "status")
+            with connect(rig) as hostile:
+                received(hostile, "hello")
+                for message in ("not json", b"\x00\x01", json.dumps({"type": "watch", "actor": True})):
+                    hostile.send(message)
+                assert eventually(lambda: rig.backend.page.dropped == 3)
+                assert received(page, "status")
+                with pytest.raises(TimeoutError):
+                    while True:
+                        assert json.loads(hostile.recv(timeout=1.0))["type"] != "status"
