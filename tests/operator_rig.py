@@ -8,6 +8,8 @@ agent asks for help.
 from __future__ import annotations
 
 import contextlib
+import json
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -154,3 +156,34 @@ def chromium(user_data_dir: Path) -> Iterator:
             yield context
         finally:
             context.close()
+
+
+NO_KEYS = json.dumps({"type": "keys", "keys": []})
+"""The page's heartbeat with no key held: the first message that makes a connection the live page."""
+HANDSHAKE = ("Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+             "Sec-WebSocket-Version: 13\r\nOrigin: http://{host}\r\n")
+"""The headers of a WebSocket handshake, for requests written byte by byte."""
+
+
+def raw_status(port: int, path: str, host: str, extra: str = "") -> int:
+    """The HTTP status of one request to the page's server, sent byte by byte: any Host and headers."""
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+        sock.sendall(f"GET {path} HTTP/1.1\r\nHost: {host}\r\n{extra}\r\n".encode())
+        return int(sock.recv(4096).split(b" ", 2)[1])
+
+
+@contextlib.contextmanager
+def stalled_peer(port: int) -> Iterator[socket.socket]:
+    """A WebSocket client that completes its handshake and then never reads."""
+    host = f"127.0.0.1:{port}"
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+        sock.sendall(f"GET /ws HTTP/1.1\r\nHost: {host}\r\n{HANDSHAKE.format(host=host)}\r\n".encode())
+        assert sock.recv(12) == b"HTTP/1.1 101"
+        yield sock
+
+
+def masked_text_frame(text: str) -> bytes:
+    """One client → server WebSocket text frame (RFC 6455: a client masks its frames), short payload."""
+    payload, mask = text.encode(), b"\x01\x02\x03\x04"
+    assert len(payload) < 126
+    return bytes([0x81, 0x80 | len(payload)]) + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(payload))

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -14,7 +13,7 @@ import time
 import pytest
 import websockets.exceptions
 import websockets.sync.client
-from operator_rig import operator_rig
+from operator_rig import HANDSHAKE, NO_KEYS, masked_text_frame, operator_rig, raw_status, stalled_peer
 
 from expert_service.dataset import load_dataset
 from protocol.codec import encode
@@ -22,8 +21,6 @@ from protocol.guard import DEATHS, THREAD_DIED_EXIT
 from protocol.messages import Metrics
 from protocol.operator import OperatorState
 from protocol.transport import Inbox
-
-NO_KEYS = json.dumps({"type": "keys", "keys": []})
 
 
 def origin(rig) -> str:
@@ -132,28 +129,16 @@ def test_a_dead_guarded_thread_ends_its_process_with_the_thread_died_code():
     assert "thread worker died" in done.stderr and "ZeroDivisionError" in done.stderr
 
 
-def raw_status(rig, path: str, host: str, extra: str = "") -> int:
-    """The HTTP status of one request sent byte by byte, with any Host and headers a page could not set."""
-    port = rig.backend.page.port
-    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
-        sock.sendall(f"GET {path} HTTP/1.1\r\nHost: {host}\r\n{extra}\r\n".encode())
-        return int(sock.recv(4096).split(b" ", 2)[1])
-
-
-HANDSHAKE = ("Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
-             "Sec-WebSocket-Version: 13\r\nOrigin: http://{host}\r\n")
-
-
 def test_a_page_or_websocket_for_another_host_name_is_refused(endpoint, run_id, tmp_path):
     """DNS rebinding: a site whose name now resolves to 127.0.0.1 sends its own name as Host and as Origin."""
     with operator_rig(endpoint, run_id, tmp_path) as rig:
         port = rig.backend.page.port
         for host in (f"evil.example:{port}", f"127.0.0.1.evil.example:{port}", f"127.0.0.1:{port + 1}", ""):
-            assert raw_status(rig, "/", host) == 403
-            assert raw_status(rig, "/ws", host, HANDSHAKE.format(host=host)) == 403
+            assert raw_status(port, "/", host) == 403
+            assert raw_status(port, "/ws", host, HANDSHAKE.format(host=host)) == 403
         for host in (f"127.0.0.1:{port}", f"localhost:{port}", f"LOCALHOST:{port}"):
-            assert raw_status(rig, "/", host) == 200
-            assert raw_status(rig, "/ws", host, HANDSHAKE.format(host=host)) == 101
+            assert raw_status(port, "/", host) == 200
+            assert raw_status(port, "/ws", host, HANDSHAKE.format(host=host)) == 101
         assert rig.backend.page.refused == 8
 
 
@@ -171,20 +156,9 @@ def test_deeply_nested_json_is_counted_and_dropped_and_the_connection_stays(endp
         assert rig.backend.page.dropped == 2 and rig.deaths == []
 
 
-def masked_text_frame(text: str) -> bytes:
-    """One client → server WebSocket text frame (RFC 6455: a client masks its frames), short payload."""
-    payload, mask = text.encode(), b"\x01\x02\x03\x04"
-    assert len(payload) < 126
-    return bytes([0x81, 0x80 | len(payload)]) + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
-
-
 def test_a_live_peer_that_stops_reading_does_not_hold_up_the_page_that_replaces_it(endpoint, run_id, tmp_path):
     with operator_rig(endpoint, run_id, tmp_path) as rig:
-        port = rig.backend.page.port
-        host = f"127.0.0.1:{port}"
-        with socket.create_connection(("127.0.0.1", port)) as stalled:
-            stalled.sendall(f"GET /ws HTTP/1.1\r\nHost: {host}\r\n{HANDSHAKE.format(host=host)}\r\n".encode())
-            assert stalled.recv(12) == b"HTTP/1.1 101"
+        with stalled_peer(rig.backend.page.port) as stalled:
             stalled.sendall(masked_text_frame(NO_KEYS))                  # it is the page now, and never reads
             assert eventually(lambda: rig.backend.operator.beat is not None)
             with connect(rig) as ws:          # the stalled peer never answers the close: it holds 10 s
