@@ -4,9 +4,11 @@ Not a test. A script plays the person: it reads the observation the page draws (
 ``state.view.obs`` in the page), asks gymnasium's heuristic pilot what to do, and holds the keys of that
 action (ArrowUp main engine, ArrowLeft / ArrowRight side engines, ArrowDown for engines off), as a
 person at the keyboard would. An offer is taken by pressing the pilot's key, ArrowDown when it says
-"no-op". The run stops when the greedy agent solves LunarLander (or at the step budget); the
-benchmark prints env steps, human steps, the key → env latency p50/p99 and the fallbacks from the
-run's summary, and saves docs/operator.png taken mid-flight.
+"no-op". The run uses the operator's defaults (the env's 50 Hz pace, the 150 ms lease) unless ``--set``
+says otherwise, and stops when the greedy agent solves LunarLander (or at the step budget); the benchmark
+prints, from the run's summary: env steps to solve, the person's steps, the flights (taken, ended by each
+rule, ended by the lease while the page was live, paused for a silent page), the fallbacks, the key → env
+latency p50/p99, the machine's load, and saves docs/operator.png taken mid-flight.
 
 Run: .venv/bin/python benchmarks/operator_solve.py [--actors N] [--steps N] [--set section.key=value ...]
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import socket
 import subprocess
 import sys
@@ -41,11 +44,6 @@ KEYS = {0: {"ArrowDown"}, 1: {"ArrowLeft"}, 2: {"ArrowUp"}, 3: {"ArrowRight"}}
 """The keys a person holds for each LunarLander action (the page's key map; ArrowDown takes an offer or
 holds control with the engines off)."""
 SCREENSHOT_AFTER_S = 20.0
-PACE_HZ = 20.0
-"""The flown actor's pace. A look at the page and a key change through Playwright take 30-250 ms here when
-the learner and the page share two cores, 2-12 steps at LunarLander's 50 Hz; the heuristic pilot acting that
-late loses most landings (mean return 264 acting on the current observation, 179 three steps late, 40 five
-steps late), so the script flies at 20 Hz, as a person would choose a slower pace (``operator.pace_hz``)."""
 NEXT_VIEW = """([episode, step]) => new Promise((resolve) => {
   const started = performance.now();
   const look = () => {
@@ -139,7 +137,8 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "run"
-        sets = ["operator.lease_ms=500", f"operator.pace_hz={PACE_HZ}", *args.overrides]
+        sets = args.overrides
+        load_before = os.getloadavg()
         argv = [sys.executable, "-m", "deploy.cli", "run", "--expert", "human", "--http", f"127.0.0.1:{free_port()}",
                 "--actors", str(args.actors), "--steps", str(args.steps), "--seed", str(args.seed),
                 "--listen", free_endpoint(), "--run-id", f"solve-{uuid.uuid4().hex[:8]}", "--run-dir", str(run_dir),
@@ -165,11 +164,13 @@ def main() -> None:
         print(text[text.rfind("\nstatus "):])
     e = summary["expert"]
     result = {"status": summary["status"], "solved_at_env_steps": summary["solved_at_env_steps"],
-              "env_steps": summary["env_steps"], "steps_by_source": summary["steps_by_source"],
+              "env_steps": summary["env_steps"], "person_steps": summary["steps_by_source"].get("human", 0),
+              "steps_by_source": summary["steps_by_source"], "flights": e["takeovers"], "flight_ends": e["ends"],
+              "lease_ends_while_live": e["lease_ends_live"], "lease_pauses": e["lease_lapses"],
               "human_answers": e["human_answers"], "fallbacks": e["fallbacks"], "key_changes": changes,
               "key_to_env_ms": e["key_to_env_ms"], "response_latency_ms": e["response_latency_ms"],
               "final_eval": summary["final_eval"], "wall_seconds": round(time.monotonic() - start, 1),
-              "decision_lag": lag}
+              "decision_lag": lag, "load_avg_1_5_15": {"before": load_before, "after": os.getloadavg()}}
     print(json.dumps(result, indent=2))
 
 

@@ -12,9 +12,9 @@ import time
 import pytest
 import websockets.sync.client
 import zenoh
-from conftest import SMALL_RUN, leftover_children, reap_group, start_udwer
+from conftest import leftover_children, reap_group
 from operator_rig import HANDSHAKE, NO_KEYS, chromium, masked_text_frame, raw_status, stalled_peer
-from test_operator_run import fly, free_port, wait_for_file
+from test_operator_run import fly, free_port, start_human_run, wait_for_file
 from websockets.exceptions import ConnectionClosed
 
 from protocol.keys import Keys
@@ -54,10 +54,7 @@ def send_the_mix(port: int) -> None:
 
 def test_the_page_holds_against_a_bad_message_mix_during_a_real_run(tmp_path, endpoint, run_id):
     run_dir, port = tmp_path / "run", free_port()
-    overrides = [arg for item in OPERATOR for arg in ("--set", item)]
-    proc = start_udwer(["run", "--expert", "human", "--http", f"127.0.0.1:{port}", "--actors", "1",
-                        "--steps", "6000", "--listen", endpoint, "--run-id", run_id, "--run-dir", str(run_dir),
-                        "--no-progress", *SMALL_RUN, *overrides])
+    proc = start_human_run(run_dir, endpoint, run_id, port, actors=1, steps=6000, operator=OPERATOR)
     try:
         url = wait_for_file(run_dir / "expert" / "0.url", proc)
         states: list[tuple[float, OperatorState]] = []

@@ -56,12 +56,17 @@ def fly(page, seconds: float) -> None:
     time.sleep(seconds)
 
 
+def start_human_run(run_dir, endpoint: str, run_id: str, port: int, actors: int, steps: int, operator: list[str]):
+    """``udwer run --expert human`` serving its page on ``port``, a small run of ``steps`` env steps."""
+    overrides = [arg for item in operator for arg in ("--set", item)]
+    return start_udwer(["run", "--expert", "human", "--http", f"127.0.0.1:{port}", "--actors", str(actors),
+                        "--steps", str(steps), "--listen", endpoint, "--run-id", run_id, "--run-dir", str(run_dir),
+                        "--no-progress", *SMALL_RUN, *overrides])
+
+
 def test_a_person_at_the_page_guides_a_real_run(tmp_path, endpoint, run_id):
     run_dir = tmp_path / "run"
-    overrides = [arg for item in OPERATOR for arg in ("--set", item)]
-    proc = start_udwer(["run", "--expert", "human", "--http", f"127.0.0.1:{free_port()}", "--actors", "2",
-                        "--steps", "8000", "--listen", endpoint, "--run-id", run_id, "--run-dir", str(run_dir),
-                        "--no-progress", *SMALL_RUN, *overrides])
+    proc = start_human_run(run_dir, endpoint, run_id, free_port(), actors=2, steps=8000, operator=OPERATOR)
     try:
         url = wait_for_file(run_dir / "expert" / "0.url", proc)
         with chromium(tmp_path / "profile") as browser:
