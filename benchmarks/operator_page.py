@@ -1,9 +1,10 @@
 """The operator page in headless Chromium flying one LunarLander actor: latencies, and the page's screenshots.
 
-Not a test: prints the request → answer wait and key → env latency (p50/p99) of a 2 s flight with
-ArrowUp held for the first second, the heartbeat's gaps, the flight's pauses for a silent page and its
-ends by the lease, and saves three screenshots in docs/: the page asking (operator-asking.png), flying
-(operator-flying.png) and replaced by a second page (operator-replaced.png).
+Not a test: prints the request → answer wait and key → env latency (p50/p99) of a flight with ArrowUp
+held for 0.3 s, then no key, released by Space after about 2 s, the heartbeat's gaps, the flight's
+pauses for a silent page and its ends by the lease, and saves three screenshots in docs/: the page
+asking (operator-asking.png), flying (operator-flying.png) and replaced by a second page
+(operator-replaced.png).
 Run: .venv/bin/python benchmarks/operator_page.py
 """
 
@@ -32,7 +33,7 @@ def main() -> None:
     log.setLevel(logging.INFO)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        overrides = ["operator.min_hold_s=2.0", "operator.offer_timeout_s=30"]
+        overrides = ["operator.min_hold_s=30", "operator.offer_timeout_s=30"]
         with operator_rig(free_endpoint(), f"bench-{uuid.uuid4().hex[:8]}", tmp, overrides) as rig, \
                 chromium(tmp / "profile") as browser:
             page = browser.new_page()
@@ -45,13 +46,13 @@ def main() -> None:
             page.screenshot(path=str(DOCS / "operator-asking.png"))
             page.keyboard.down("ArrowUp")
             page.wait_for_function("document.body.dataset.flying !== '-1'")
-            time.sleep(0.8)
-            page.screenshot(path=str(DOCS / "operator-flying.png"))
-            time.sleep(0.2)
+            time.sleep(0.3)
             page.keyboard.up("ArrowUp")
-            deadline = time.monotonic() + 20
-            while time.monotonic() < deadline and rig.backend.operator.flying >= 0:
-                time.sleep(0.05)
+            time.sleep(0.7)
+            page.screenshot(path=str(DOCS / "operator-flying.png"))
+            time.sleep(0.5)
+            page.keyboard.press(" ")
+            page.wait_for_function("document.body.dataset.flying === '-1'")
             stats = rig.backend.operator.stats()
             second = browser.new_page()
             second.goto(rig.url)
