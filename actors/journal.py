@@ -49,6 +49,7 @@ class ActorProgress(NamedTuple):
     steps: int
     episodes: int
     expert_steps: int
+    handovers: int
     expert_budget_used: int
     episode_length: int
     aborted: int
@@ -99,13 +100,15 @@ class Journal:
         contents = read_records(self.path)
         if contents.problem is not None:
             log.warning("%s (the torn tail was never sent)", contents.problem)
+        rows: list[Transition]
         progress, delivery, rows, unacked, summaries = None, Delivery(0, 0, 0), [], {}, {}
         for kind, payload in contents.records:
             if kind == ROWS:
                 rows.extend(Transition(*record) for record in np.frombuffer(payload, self.dtype))
             elif kind == STATE:
                 values = STATE_RECORD.unpack(payload)
-                progress, delivery = ActorProgress(*values[:6]), Delivery(*values[6:])
+                cut = len(ActorProgress._fields)
+                progress, delivery = ActorProgress(*values[:cut]), Delivery(*values[cut:])
             elif kind == CHUNK:
                 seq, taken = CHUNK_HEAD.unpack_from(payload)
                 del rows[:taken]
@@ -153,6 +156,7 @@ class Journal:
                 delivery: Delivery) -> None:
         """Rewrite the journal as the unacknowledged chunks and summaries, the counters now and the rows
         not yet chunked."""
+        assert self.progress is not None, "compact follows a step"
         self.writer.close()
         pieces = [frame(CHUNK, CHUNK_HEAD.pack(seq, 0) + payload) for seq, payload in sorted(unacked.items())]
         pieces += [frame(SUMMARY, SUMMARY_HEAD.pack(seq) + payload) for seq, payload in sorted(summaries.items())]

@@ -26,6 +26,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -43,16 +44,16 @@ from expert_service.backends import HeuristicExpert
 from expert_service.service import ExpertService
 from learner.ddqn import DDQN, ReferenceDDQN
 from learner.replay import ReplayBuffer
-from learner.sampling import ExpertShareSampler
 from learner.threads import usable_cores
-from learner.weighting import UdwerWeighting
+from protocol.bus import Inbox
 from protocol.codec import decode, encode
 from protocol.config import Config, load_config
 from protocol.envs import facts, make_env
 from protocol.keys import Keys
 from protocol.messages import Credits, InterventionRequest, PolicyWeights, TransitionChunk
+from protocol.methods import without_expert
 from protocol.records import read_json_lines
-from protocol.transport import Inbox, session_config, wait_alive
+from protocol.transport import ZenohBus, session_config, wait_alive
 
 log = logging.getLogger(__name__)
 
@@ -96,9 +97,9 @@ def percentiles_ms(seconds: list[float]) -> dict[str, float]:
 # --- learner ------------------------------------------------------------------------------------
 
 def full_replay(size: int, rng: np.random.Generator) -> ReplayBuffer:
-    """A buffer of ``size`` LunarLander-shaped rows, ``EXPERT_ROWS``/1M of them the expert's, with
-    the ``udwer`` weighting and sampler."""
-    replay = ReplayBuffer(size, OBS_DIM, UdwerWeighting(0.5, 2.0, 0.3), ExpertShareSampler(size, 0.3))
+    """A buffer of ``size`` LunarLander-shaped rows, ``EXPERT_ROWS``/1M of them the expert's, with the
+    default method's weighting and sampler at their default knobs."""
+    replay = ReplayBuffer.for_run(load_config(overrides=[f"learner.buffer_size={size}"]), OBS_DIM)
     rows = min(size, 50_000)
     for seq in range(size // rows):
         replay.add(transition_chunk(rows, seq, rng))
@@ -129,7 +130,10 @@ def bench_ingest(replay: ReplayBuffer, rows: int, sz: Sizes, out: dict) -> None:
     out["chunk_rows"], out["chunk_bytes"] = rows, len(payload)
 
 
-def make_ddqn(cls: type, cfg: Config) -> DDQN | ReferenceDDQN:
+Update = TypeVar("Update", DDQN, ReferenceDDQN)
+
+
+def make_ddqn(cls: type[Update], cfg: Config) -> Update:
     return cls.from_config(cfg, OBS_DIM, N_ACTIONS)
 
 
@@ -275,13 +279,14 @@ def bench_transport(sz: Sizes, out: dict) -> None:
     with zenoh.open(session_config("router", listen=[endpoint])), \
             zenoh.open(session_config("client", connect=[endpoint])) as server, \
             zenoh.open(session_config("client", connect=[endpoint])) as client_side:
-        service = ExpertService(server, keys, HeuristicExpert(ENV_ID), "0", None)
+        server_bus, client_bus = ZenohBus(server), ZenohBus(client_side)
+        service = ExpertService(server_bus, keys, HeuristicExpert(ENV_ID), "0", None)
         raw = server.declare_queryable(raw_key, lambda q: (q.reply(raw_key, b"x"), q.drop()))
         raw_token = server.liveliness().declare_token(f"{raw_key}/alive")
         try:
             wait_alive(client_side, keys.alive("expert", "0"))
             wait_alive(client_side, f"{raw_key}/alive")
-            client = ExpertClient(client_side, keys.expert_act, 2.0, N_ACTIONS)
+            client = ExpertClient(client_bus, keys.expert_act, 2.0, N_ACTIONS)
             request = InterventionRequest(actor_id=0, episode=0, step=0, obs=obs, agent_action=0, b=1.0, lam=0.5,
                                           held=False, n_actions=N_ACTIONS)
             raw_querier = client_side.declare_querier(raw_key, timeout=2.0)
@@ -292,13 +297,14 @@ def bench_transport(sz: Sizes, out: dict) -> None:
                     round_trips(lambda: list(raw_querier.get(payload=b"x")), sz.round_trips))
             finally:
                 raw_querier.undeclare()
-                client.close()
             bench_weights(server, client_side, keys, sz, out)
             bench_credit_put(server, client_side, keys, sz, out)
         finally:
             raw_token.undeclare()
             raw.undeclare()
             service.close()
+            server_bus.close()
+            client_bus.close()
 
 
 def bench_weights(publisher_side: zenoh.Session, subscriber_side: zenoh.Session, keys: Keys, sz: Sizes,
@@ -384,7 +390,7 @@ def actor_steps_per_s(env_id: str, steps: int, envs: int) -> float:
     pass of M MC-dropout rows per lane (``step_ready``), each lane's ``ActorCore`` (b, ε, n-step rows),
     its outbox's chunking and encoding, and a Zenoh put per chunk, with BLAS on one thread as in an
     actor process; env steps of all lanes per second."""
-    cfg = load_config(None, [f'run.env_id="{env_id}"', 'run.algo="ddqn"', f"actor.envs={envs}",
+    cfg = load_config(None, [f'run.env_id="{env_id}"', f'run.algo="{without_expert()[0]}"', f"actor.envs={envs}",
                              f"run.steps={100 * steps * envs}"])
     probe = make_env(env_id)
     obs_dim, n_actions, _ = facts(probe)

@@ -7,7 +7,7 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
-from protocol import lunar_lander
+from expert_service.lunar_lander import heuristic_pilot, in_danger
 from protocol.messages import InterventionReply, InterventionRequest
 
 
@@ -83,7 +83,7 @@ class HeuristicExpert(ProgramExpert):
     name = "heuristic"
 
     def __init__(self, env_id: str) -> None:
-        self._pilot = lunar_lander.heuristic_pilot(env_id)
+        self._pilot = heuristic_pilot(env_id)
 
     def act(self, request: InterventionRequest) -> int:
         return self._pilot(request.obs)
@@ -107,7 +107,7 @@ class NoisyExpert(ProgramExpert):
         self.history: dict[int, tuple[int, deque]] = {}
 
     def act(self, request: InterventionRequest) -> int:
-        episode, states = self.history.get(request.actor_id, (None, None))
+        episode, states = self.history.get(request.actor_id, (-1, deque()))
         if episode != request.episode:
             states = deque(maxlen=self.delay_steps + 1)
             self.history[request.actor_id] = (request.episode, states)
@@ -130,10 +130,10 @@ def takes_over(request: InterventionRequest, expert_action: int) -> bool:
     """
     if request.kind == "takeover":
         return True
-    return expert_action != request.agent_action and lunar_lander.in_danger(request.obs)
+    return expert_action != request.agent_action and in_danger(request.obs)
 
 
-def make_expert(backend: str, env_id: str, delay_steps: int, wrong_rate: float, seed: int) -> Expert:
+def make_expert(backend: str, env_id: str, delay_steps: int, wrong_rate: float, seed: int) -> ProgramExpert:
     if backend == "heuristic":
         return HeuristicExpert(env_id)
     if backend == "noisy":

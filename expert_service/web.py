@@ -194,6 +194,7 @@ class OperatorPage:
         closed in the background (a peer that never reads would hold its close handshake for the close
         timeout), and what that one still sends is ignored."""
         log.info("operator page: connection from %s", ws.remote_address)
+        assert self._wake is not None, "the server's loop is running"
         sender = asyncio.create_task(self._send(ws))
         try:
             async for raw in ws:
@@ -238,6 +239,7 @@ class OperatorPage:
 
     async def _send(self, ws: ServerConnection) -> None:
         loop = asyncio.get_running_loop()
+        assert self._wake is not None, "the server's loop is running"
         version, scene = -1, (-1, -1)
         next_status = next_panel = 0.0
         try:

@@ -15,7 +15,7 @@ Who sends what (keys in :mod:`protocol.keys`):
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
@@ -60,15 +60,65 @@ tuple). ``b``, ``source`` (index into :data:`SOURCES`) and ``agent_action`` (wha
 either way) belong to step t. Rank-2 columns hold one observation vector per row.
 """
 
-Transition = NamedTuple("Transition", [(name, Any) for name in TRANSITION_COLUMNS])
-Transition.__doc__ = "One row of a TransitionChunk, with the fields of :data:`TRANSITION_COLUMNS`."
+
+def check_columns(cls: type, fields: tuple[str, ...]) -> None:
+    """Raise TypeError unless ``fields`` are :data:`TRANSITION_COLUMNS` in order: the typed classes that spell
+    the columns out (so an editor and the type checker see them) follow the one definition."""
+    if fields != tuple(TRANSITION_COLUMNS):
+        raise TypeError(f"{cls.__name__}: fields {fields} are not TRANSITION_COLUMNS {tuple(TRANSITION_COLUMNS)}")
 
 
-class _Transitions(Message):
+class Transition(NamedTuple):
+    """One row of a TransitionChunk, with the fields of :data:`TRANSITION_COLUMNS`."""
+
+    obs: np.ndarray
+    action: int
+    reward: float
+    next_obs: np.ndarray
+    terminated: bool
+    truncated: bool
+    discount: float
+    b: float
+    source: int
+    agent_action: int
+    policy_version: int
+    episode: int
+
+
+check_columns(Transition, Transition._fields)
+
+
+@dataclasses.dataclass
+class Columns:
+    """Rows of transitions, one array per column of :data:`TRANSITION_COLUMNS`: what a chunk carries and a
+    sampled batch holds."""
+
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    discount: np.ndarray
+    b: np.ndarray
+    source: np.ndarray
+    agent_action: np.ndarray
+    policy_version: np.ndarray
+    episode: np.ndarray
+
+
+check_columns(Columns, tuple(f.name for f in dataclasses.fields(Columns)))
+
+
+@message
+@dataclasses.dataclass
+class TransitionChunk(Columns, Message):
     """Consecutive transitions of one actor, numbered by ``seq`` from 0 (columns: :data:`TRANSITION_COLUMNS`)."""
 
     TYPE = "transitions"
     SCHEMA = {"actor_id": Int(0, 1 << 20), "seq": Int(0), **TRANSITION_COLUMNS}
+    actor_id: int
+    seq: int
 
     def __len__(self) -> int:
         return int(self.action.shape[0])
@@ -93,17 +143,12 @@ class _Transitions(Message):
             raise ProtocolError(f"transitions: source outside 0..{len(SOURCES) - 1}")
 
 
-TransitionChunk = message(dataclasses.make_dataclass(
-    "TransitionChunk", [("actor_id", int), ("seq", int), *((name, np.ndarray) for name in TRANSITION_COLUMNS)],
-    bases=(_Transitions,)))
-
-
 def chunk_of(actor_id: int, seq: int, rows: list[Transition], obs_dim: int) -> TransitionChunk:
     """The chunk holding ``rows``, each column in its schema dtype."""
-    columns = Transition(*zip(*rows))
+    columns = dict(zip(TRANSITION_COLUMNS, zip(*rows)))
     arrays = {}
     for name, spec in TRANSITION_COLUMNS.items():
-        array = np.asarray(getattr(columns, name), spec.dtype)
+        array = np.asarray(columns[name], spec.dtype)
         arrays[name] = array.reshape(-1, obs_dim) if spec.ndim == 2 else array
     return TransitionChunk(actor_id=actor_id, seq=seq, **arrays)
 
@@ -114,7 +159,8 @@ class EpisodeSummary(Message):
     """One finished training episode of an actor, resent until acknowledged (``Credits.acked_episodes``).
 
     ``seq`` numbers the actor's summaries without gaps (its episodes minus those aborted before this one),
-    so the learner can acknowledge them by one count and drop a resent one as a duplicate."""
+    so the learner can acknowledge them by one count and drop a resent one as a duplicate.
+    ``handovers``: the episode's separate runs of consecutive expert steps (a person's context switches)."""
 
     TYPE = "episode"
     SCHEMA = {
@@ -124,6 +170,7 @@ class EpisodeSummary(Message):
         "ret": Float(),
         "length": Int(1),
         "expert_steps": Int(0),
+        "handovers": Int(0),
         "outcome": Str(16, OUTCOMES),
         "env_steps": Int(0),
         "policy_version": Int(0),
@@ -134,6 +181,7 @@ class EpisodeSummary(Message):
     ret: float
     length: int
     expert_steps: int
+    handovers: int
     outcome: str
     env_steps: int
     policy_version: int
@@ -141,6 +189,9 @@ class EpisodeSummary(Message):
     def validate(self) -> None:
         if self.expert_steps > self.length:
             raise ProtocolError("episode: expert_steps exceeds length")
+        if self.handovers > self.expert_steps or (self.handovers == 0) != (self.expert_steps == 0):
+            raise ProtocolError("episode: handovers must be at least 1 and at most expert_steps when the expert "
+                                "acted, 0 otherwise")
 
 
 @message
@@ -148,7 +199,7 @@ class EpisodeSummary(Message):
 class ActorStatus(Message):
     """An actor's running totals over all its incarnations; ``done`` marks its last message, sent after
     every chunk is acked. ``aborted`` counts episodes cut short by a crash of the actor (they have no
-    outcome and no summary)."""
+    outcome and no summary). ``handovers``: separate runs of consecutive expert steps within an episode."""
 
     TYPE = "actor_status"
     SCHEMA = {
@@ -159,6 +210,7 @@ class ActorStatus(Message):
         "transitions_sent": Int(0),
         "resent_chunks": Int(0),
         "expert_steps": Int(0),
+        "handovers": Int(0),
         "expert_timeouts": Int(0),
         "weight_versions": Int(0),
         "aborted": Int(0),
@@ -171,6 +223,7 @@ class ActorStatus(Message):
     transitions_sent: int
     resent_chunks: int
     expert_steps: int
+    handovers: int
     expert_timeouts: int
     weight_versions: int
     aborted: int

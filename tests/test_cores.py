@@ -11,14 +11,15 @@ import pytest
 import torch
 
 from actors.core import ActorCore, Decision
+from actors.outcomes import outcome_rule
+from expert_service.lunar_lander import heuristic_pilot
 from learner.core import LearnerCore
 from learner.network import QNetwork
 from learner.replay import Batch, ReplayBuffer
 from learner.weighting import UniformWeighting
-from protocol import lunar_lander
 from protocol.codec import decode, encode
 from protocol.config import load_config
-from protocol.envs import make_env, outcome_rule
+from protocol.envs import make_env
 from protocol.messages import (
     SOURCES,
     TRANSITION_COLUMNS,
@@ -58,13 +59,13 @@ def chunk(seq: int, n: int = 16, actor_id: int = 0, obs_dim: int = OBS_DIM) -> T
 def test_every_view_of_a_transition_has_every_column():
     names = set(TRANSITION_COLUMNS)
     assert Transition._fields == tuple(TRANSITION_COLUMNS)
-    assert [f.name for f in dataclasses.fields(TransitionChunk)] == ["actor_id", "seq", *TRANSITION_COLUMNS]
+    assert [f.name for f in dataclasses.fields(TransitionChunk)] == [*TRANSITION_COLUMNS, "actor_id", "seq"]
     replay = ReplayBuffer(8, OBS_DIM, UniformWeighting())
     assert set(replay.columns) >= names
     for name, spec in TRANSITION_COLUMNS.items():
         assert replay.columns[name].dtype == np.dtype(spec.dtype)
         assert replay.columns[name].ndim == spec.ndim
-    assert set(Batch._fields) >= names | {"expert", "weight", "index"}
+    assert {f.name for f in dataclasses.fields(Batch)} >= names | {"expert", "weight", "index"}
 
 
 def test_every_column_survives_the_way_from_actor_to_batch():
@@ -297,7 +298,7 @@ def play_episode(core: ActorCore, env, seed: int):
 def test_observe_emits_each_step_once_with_its_source_and_the_episode_summary():
     """LunarLander, the heuristic pilot taking over for the first 60 steps, then the agent."""
     env = make_env("LunarLander-v3")
-    pilot = lunar_lander.heuristic_pilot("LunarLander-v3")
+    pilot = heuristic_pilot("LunarLander-v3")
 
     def ask(request: InterventionRequest) -> InterventionReply:
         return InterventionReply(action=pilot(request.obs), intervene=True, expert_id="pilot", source="heuristic")

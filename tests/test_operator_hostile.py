@@ -17,9 +17,10 @@ from operator_rig import HANDSHAKE, NO_KEYS, chromium, masked_text_frame, raw_st
 from test_operator_run import fly, free_port, start_human_run, wait_for_file
 from websockets.exceptions import ConnectionClosed
 
+from protocol.bus import Inbox
 from protocol.keys import Keys
 from protocol.operator import OperatorState
-from protocol.transport import Inbox, session_config
+from protocol.transport import session_config
 
 pytestmark = pytest.mark.system
 

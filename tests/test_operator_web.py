@@ -16,11 +16,11 @@ import websockets.sync.client
 from operator_rig import HANDSHAKE, NO_KEYS, masked_text_frame, operator_rig, raw_status, stalled_peer
 
 from expert_service.dataset import load_dataset
+from protocol.bus import Inbox
 from protocol.codec import encode
 from protocol.guard import DEATHS, THREAD_DIED_EXIT
 from protocol.messages import Metrics
 from protocol.operator import OperatorState
-from protocol.transport import Inbox
 
 
 def origin(rig) -> str:
