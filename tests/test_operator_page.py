@@ -240,6 +240,7 @@ def test_a_frozen_page_loses_its_flight_and_one_that_wakes_up_is_counted_as_live
         assert rig.backend.operator.ends == {"lease": 1} and rig.backend.operator.held == frozenset()
         wait_until(lambda: actor.sources()[-1] == "agent", what="the agent flies")
         wait_until(lambda: rig.backend.operator.stats()["lease_ends_live"] == 1, what="the page heard again")
+        page.wait_for_selector("#stats [data-key=lease_ends_live] dd:text-is('1')")     # the page says so too
         page.keyboard.up("ArrowUp")
 
 

@@ -265,11 +265,14 @@ function onPanel(msg) {
     ["episodes", `${msg.episodes} (${msg.wins} won)`], ["env steps", learner.env_steps ?? "–"],
     ["expert share", pct(msg.expert_share)], ["last 50 episodes", pct(msg.recent_expert_share)],
     ["human answers", msg.human_answers], ["takeovers", msg.takeovers], ["fallbacks", fb],
+    ["flights lost by the lease", msg.lease_ends_live, "lease_ends_live"],
+    ["flights paused (page silent)", msg.lease_lapses, "lease_lapses"],
     ["greedy eval", learner.evaluations ? fmt(learner.last_eval, 1) : "none yet"],
     ["wait p50 / p99", lat(msg.wait)], ["key → env p50 / p99", lat(msg.key_to_env)],
     ["learner updates", learner.updates ?? "–"], ["weights", learner.weight_version ?? "–"],
   ];
-  $("stats").innerHTML = items.map(([k, v]) => `<div><dt>${k}</dt><dd>${v}</dd></div>`).join("");
+  $("stats").innerHTML = items.map(([k, v, key]) =>
+    `<div${key ? ` data-key="${key}"` : ""}><dt>${k}</dt><dd>${v}</dd></div>`).join("");
   plot(msg.returns);
 }
 
