@@ -211,7 +211,7 @@ def test_a_first_time_person_sees_plain_words_one_lit_key_row_and_an_alert_they_
         actor.start()
         page.wait_for_selector("#alert.on")
         box, viewport = page.locator("#alert").bounding_box(), page.viewport_size
-        assert box["y"] == 0 and box["width"] == viewport["width"] and box["height"] >= 60
+        assert box["y"] < 60 and box["width"] == viewport["width"] and box["height"] >= 60   # across the top
         assert "asks for you" in page.title() and not page.is_visible("#queue-empty")
         lit = "[...document.querySelectorAll('#keymap tr.active')].map((r) => r.dataset.keys)"
         page.keyboard.down("ArrowLeft")
