@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+from board_events import read_board, values
 from conftest import SMALL_RUN, leftover_children, reap_group, start_udwer
 from operator_rig import chromium
 
@@ -122,3 +123,8 @@ def test_a_person_at_the_page_guides_a_real_run(tmp_path, endpoint, run_id):
     assert e["takeovers"] == stats["takeovers"] and e["ends"] == {k.removeprefix("ended_"): v for k, v in ends.items()}
     assert e["lease_ends_live"] == stats["lease_ends_live"] and e["lease_lapses"] == stats["lease_lapses"]
     assert "human answers" in out and "fallbacks" in out and "while the page was live" in out
+
+    board = read_board(run_dir / "tb")["expert-0"]                      # TensorBoard saw the person too
+    assert 1 <= max(values(board["operator/human_answers"])) <= e["human_answers"]
+    assert 1 <= max(values(board["operator/takeovers"])) <= stats["takeovers"]
+    assert max(values(board["fallbacks/heuristic"])) >= 1 and max(values(board["latency/wait_p99_ms"])) > 0
