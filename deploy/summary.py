@@ -9,26 +9,33 @@ from pathlib import Path
 from protocol import cost
 from protocol.config import Config
 from protocol.envs import OUTCOMES, env_facts
+from protocol.guard import THREAD_DIED_EXIT
 from protocol.records import read_json_lines
 
 
 def expert_summary(run_dir: Path) -> dict:
     """What the expert services say about themselves at exit (``expert/<id>.stats.json``): answers, a
-    person's answers, fallbacks by source, the response latency (request → answer, a person's wait)
-    and the key → env latency, p50/p99 in ms (latencies of expert "0", the one a local run starts)."""
-    experts = {p.name.removesuffix(".stats.json"): json.loads(p.read_text())
-               for p in sorted((run_dir / "expert").glob("*.stats.json"))}
-    fallbacks: dict[str, int] = {}
-    for values in experts.values():
-        for key, n in values.items():
-            if key.startswith("fallback_"):
-                fallbacks[key.removeprefix("fallback_")] = fallbacks.get(key.removeprefix("fallback_"), 0) + int(n)
-    first = experts.get("0", {})
+    person's answers, fallbacks by source, the person's flights (taken, ended by each rule, ended by the
+    lease while the page was live, paused while the page was silent), what the page refused, the
+    response latency (request → answer, a person's wait) and the key → env latency, p50/p99 in ms
+    (latencies of expert "0", the one a local run starts)."""
+    by_id = {p.name.removesuffix(".stats.json"): json.loads(p.read_text())
+             for p in sorted((run_dir / "expert").glob("*.stats.json"))}
+    experts = list(by_id.values())
+    total = lambda key: sum(int(v.get(key, 0)) for v in experts)  # noqa: E731
+
+    def by_name(prefix: str) -> dict[str, int]:
+        names = sorted({k.removeprefix(prefix) for v in experts for k in v if k.startswith(prefix)})
+        return {name: total(prefix + name) for name in names}
+
+    first = by_id.get("0", {})
     latency = {name: {q: first[f"{name}_{q}_ms"] for q in ("p50", "p99") if f"{name}_{q}_ms" in first}
                for name in ("wait", "key_to_env")}
-    return {"answers": sum(int(v.get("answers", 0)) for v in experts.values()),
-            "human_answers": sum(int(v.get("human_answers", 0)) for v in experts.values()),
-            "fallbacks": fallbacks, "response_latency_ms": latency["wait"], "key_to_env_ms": latency["key_to_env"]}
+    return {"answers": total("answers"), "human_answers": total("human_answers"), "fallbacks": by_name("fallback_"),
+            "takeovers": total("takeovers"), "ends": by_name("ended_"), "lease_ends_live": total("lease_ends_live"),
+            "lease_lapses": total("lease_lapses"), "page_refused": total("page_refused"),
+            "page_dropped": total("page_dropped"), "response_latency_ms": latency["wait"],
+            "key_to_env_ms": latency["key_to_env"]}
 
 
 def human_cost(cfg: Config, stats: dict, expert: dict, episodes: list[dict], render_fps: float) -> dict:
@@ -105,6 +112,8 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "aborted": stats.get("aborted", 0),
         "redone_updates": stats.get("redone_updates", 0),
         "restarts": sum(p["restarts"] for part in parts for p in part["processes"]),
+        "thread_deaths": sum(c["exit_code"] == THREAD_DIED_EXIT for part in parts for p in part["processes"]
+                             for c in p["crashes"]),
         "recovery_problems": stats.get("recovery_problems", []),
         "protocol_errors": stats.get("learner_protocol_errors", 0) + role_errors + launcher_errors,
         "weight_version": stats.get("weight_version", 0),
@@ -155,6 +164,11 @@ def operator_rows(summary: dict) -> list[tuple[str, str]]:
         e = summary["expert"]
         rows += [("human answers", f"{e['human_answers']:,}"),
                  ("fallbacks", ", ".join(f"{k} {v:,}" for k, v in e["fallbacks"].items()) or "none"),
+                 ("flights", f"{e['takeovers']:,}, ended by " + (", ".join(f"{k} {v:,}" for k, v in e["ends"].items())
+                                                                 or "-")
+                  + f"; {e['lease_ends_live']:,} by the lease while the page was live, "
+                    f"{e['lease_lapses']:,} paused for a silent page"),
+                 ("page refused", f"{e['page_refused']:,} connections, {e['page_dropped']:,} messages dropped"),
                  ("response latency", _percentiles(e["response_latency_ms"])),
                  ("key to env", _percentiles(e["key_to_env_ms"]))]
     if summary.get("preloaded_expert_rows"):
@@ -179,7 +193,8 @@ def format_table(summary: dict) -> str:
         *operator_rows(summary),
         ("transitions", f"sent {t['sent']:,}  stored {t['stored']:,}  lost {t['lost']}  duplicated "
                         + ("not measured (counted at the run's end)" if t["duplicated"] is None else str(t["duplicated"]))),
-        ("faults", f"restarts {summary['restarts']}  aborted episodes {summary['aborted']}  "
+        ("faults", f"restarts {summary['restarts']}  thread deaths {summary['thread_deaths']}  "
+                   f"aborted episodes {summary['aborted']}  "
                    f"redone updates {summary['redone_updates']:,}  parts {len(summary['parts'])}"),
         ("learner updates", f"{summary['learner_updates']:,}  (weight version {summary['weight_version']})"),
         ("protocol errors", str(summary["protocol_errors"])),

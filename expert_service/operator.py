@@ -11,7 +11,14 @@ Transport-free (times come from ``clock``); :mod:`expert_service.human` wires it
   env's no-op, recorded as the person's) with ``hold``; a person already holding a mapped key when an
   offer arrives takes it at once, so the actor keeps asking and steps at
   ``pace_hz``. Control returns when b < λ once ``min_hold_s`` has passed, when the person presses
-  Space, or at once when the page's heartbeat is older than the lease (never a stuck key).
+  Space, when the page is hidden, or at once when the page closes.
+- The lease: a page silent for longer than ``lease_s`` loses its keys at once (never a stuck key) and
+  the flown actor *waits* for it (``wait`` replies, the env does not step): a browser's timer that
+  slips on a loaded machine pauses the flight instead of ending it. Silent for PAGE_GONE_S, the page is
+  frozen or gone and the flight ends by the lease; if that page is then heard from again, the end is
+  counted as one *while the page was live* (``lease_ends_live``), the figure to keep near zero.
+- The page watches an actor from the start: the first actor known, then the last that asked (or the
+  one the person chose), so Space always has an actor to claim.
 - Space on the watched actor claims it at will (a claim ends only by Space or the lease). An actor the
   person released, or lost by the lease, goes to the fallback for ``min_hold_s`` before it is offered
   again.
@@ -77,23 +84,42 @@ class Operator:
         self.flying_since = 0.0
         self.released: dict[int, float] = {}
         self.watch_choice = -1
+        self.known: set[int] = set()
         self.key_changed: float | None = None
         self.transit_s = 0.0
         self.human_answers = 0
         self.takeovers = 0
         self.fallbacks: Counter[str] = Counter()
         self.ends: Counter[str] = Counter()
+        self.hidden = False
+        self.lapsed = False
+        self.lapses = 0
+        self.lease_end_unseen = False
+        self.lease_ends_live = 0
         self.wait_latency: deque[float] = deque(maxlen=10_000)
         self.key_latency: deque[float] = deque(maxlen=10_000)
         self.beat_gaps: deque[float] = deque(maxlen=10_000)
 
     # ------------------------------------------------------------------ the page
-    def page_input(self, keys: Iterable[str], transit_s: float = 0.0) -> None:
+    def page_input(self, keys: Iterable[str], transit_s: float = 0.0, visible: bool = True) -> None:
         """The set of keys held now (also the heartbeat). ``transit_s``: the page → here delay, added
-        to the key → env latency."""
+        to the key → env latency. A page that is not ``visible`` (a hidden tab) holds no key, flies
+        nothing and takes no offer: its person is not looking."""
         with self._lock:
             now = self.clock()
             self._expire(now)
+            if self.lease_end_unseen:
+                self.lease_ends_live += 1
+                self.lease_end_unseen = False
+                log.warning("a flight ended by the lease while the page was still there (%d so far)",
+                            self.lease_ends_live)
+            self.lapsed = False
+            self.hidden = not visible
+            if self.hidden:
+                keys = ()
+                if self.flying >= 0:
+                    self.released[self.flying] = now + self.min_hold_s
+                    self._land("hidden")
             held = frozenset(canonical(k) for k in keys)
             pressed = held - self.held
             if self.keymap.action(held) != self.keymap.action(self.held):
@@ -110,24 +136,33 @@ class Operator:
         with self._lock:
             self.watch_choice = actor_id
 
+    def actor_seen(self, actor_id: int) -> None:
+        """An actor of the run is there (its metrics came): one the page can watch from the start."""
+        with self._lock:
+            self.known.add(actor_id)
+
     def page_gone(self) -> None:
+        """The page's connection closed: a flight ends at once (by the lease), and not while live."""
         with self._lock:
             self.beat = None
             self._expire(self.clock())
+            self.lease_end_unseen = False
 
     def present(self, now: float) -> bool:
-        """A page is there and its heartbeat is within the lease: a person can hold control."""
+        """A page is there and its heartbeat is within the lease: its keys act."""
         return self.beat is not None and now - self.beat <= self.lease_s
 
     def page_there(self, now: float) -> bool:
-        return self.beat is not None and now - self.beat <= max(self.lease_s, PAGE_GONE_S)
+        """A visible page was heard from within PAGE_GONE_S: requests wait for the person, a flight goes on."""
+        return self.beat is not None and not self.hidden and now - self.beat <= max(self.lease_s, PAGE_GONE_S)
 
     def _expire(self, now: float) -> None:
         if not self.present(now):
             self.held = frozenset()
-            if self.flying >= 0:
-                self.released[self.flying] = now + self.min_hold_s
-                self._land("lease")
+        if self.flying >= 0 and not self.page_there(now):
+            self.released[self.flying] = now + self.min_hold_s
+            self._land("lease")
+            self.lease_end_unseen = self.beat is not None
         for actor, offer in list(self.offers.items()):
             if now - offer.last > STALE_OFFER_S:
                 del self.offers[actor]
@@ -160,10 +195,16 @@ class Operator:
         self.flying, self.claimed = -1, False
 
     def _watch(self) -> int:
+        """The actor flown, else the head of the queue, else the one the page chose or the last that asked
+        (whichever came later), else the first actor known: Space always has an actor to take."""
         if self.flying >= 0:
             return self.flying
         head = self._head()
-        return head.request.actor_id if head is not None else self.watch_choice
+        if head is not None:
+            return head.request.actor_id
+        if self.watch_choice >= 0:
+            return self.watch_choice
+        return min(self.known, default=-1)
 
     def state(self) -> tuple[int, int, bool]:
         """(watch, claim, present) as the actors are told them."""
@@ -179,15 +220,17 @@ class Operator:
             now = self.clock()
             self._expire(now)
             actor = request.actor_id
+            self.known.add(actor)
             if actor == self.flying:
                 return self._fly_step(request, now)
             if request.kind == "watch" or (request.held and request.b < request.lam):
-                return Answer(request.agent_action, False, "human")
+                return Answer(request.agent_action, False, "agent")
             if not self.page_there(now) or self.released.get(actor, -np.inf) > now:
                 return self._fall_back(request, 0.0)
             offer = self.offers.get(actor)
             if offer is None or (offer.request.episode, offer.request.step) != (request.episode, request.step):
                 offer = self.offers[actor] = Offer(request, now, now)
+                self.watch_choice = actor
             offer.request, offer.last = request, now
             if now - offer.first >= self.offer_timeout_s:
                 del self.offers[actor]
@@ -202,7 +245,11 @@ class Operator:
         offer = self.offers.pop(request.actor_id, None)
         if not self.claimed and request.b < request.lam and now - self.flying_since >= self.min_hold_s:
             self._land("b < lambda")
-            return Answer(request.agent_action, False, "human")
+            return Answer(request.agent_action, False, "agent")
+        if not self.present(now):
+            self.lapses += not self.lapsed
+            self.lapsed = True
+            return Answer(request.agent_action, False, "human", wait=True)
         latency = now - offer.first if offer is not None else 0.0
         if offer is not None:
             self.wait_latency.append(latency)
@@ -216,7 +263,7 @@ class Operator:
     def _fall_back(self, request: InterventionRequest, waited: float) -> Answer:
         if self.fallback is None:
             self.fallbacks["agent"] += 1
-            return Answer(request.agent_action, False, "human", latency_s=waited)
+            return Answer(request.agent_action, False, "agent", latency_s=waited)
         answer = self.fallback(request)
         self.fallbacks[answer.source] += 1
         return answer._replace(latency_s=waited)
@@ -229,7 +276,9 @@ class Operator:
             offers = sorted(self.offers.values(), key=lambda o: (-o.priority, o.first))
             return {
                 "present": self.page_there(now), "watch": self._watch(), "flying": self.flying,
-                "claimed": self.claimed, "action": self.keymap.action(self.held),
+                "actors": sorted(self.known),
+                "claimed": self.claimed, "action": self.keymap.action(self.held), "keys": self.keymap.row(self.held),
+                "hidden": self.hidden,
                 "held_s": now - self.flying_since if self.flying >= 0 else 0.0,
                 "queue": [{"actor": o.request.actor_id, "b": o.request.b, "lam": o.request.lam,
                            "waited_s": now - o.first, "timeout_s": self.offer_timeout_s} for o in offers],
@@ -240,5 +289,6 @@ class Operator:
         with self._lock:
             return {"human_answers": self.human_answers, "takeovers": self.takeovers,
                     "fallbacks": dict(self.fallbacks), "ends": dict(self.ends),
+                    "lease_ends_live": self.lease_ends_live, "lease_lapses": self.lapses,
                     "wait": percentiles_ms(self.wait_latency), "key_to_env": percentiles_ms(self.key_latency),
                     "heartbeat_gap": percentiles_ms(self.beat_gaps)}

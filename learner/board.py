@@ -17,7 +17,9 @@ of the whole run); its wall time is when it was written.
   ``episode/expert_share``, ``episode/handovers`` (runs of consecutive expert steps) and
   ``episode/<outcome>`` (1 if the episode ended so, else 0: smoothed, the outcome's rate).
 - ``expert-<id>``: ``expert/answers`` and ``expert/interventions``; a person's backend adds
-  ``operator/human_answers``, ``operator/takeovers``, ``fallbacks/<source>``, ``control_ended/<why>``
+  ``operator/human_answers``, ``operator/takeovers``, ``operator/lease_ends_live`` (flights a live page
+  lost by the lease), ``operator/lease_lapses``, ``operator/page_refused``, ``operator/page_dropped``,
+  ``fallbacks/<source>``, ``control_ended/<why>``
   and ``latency/<name>_<percentile>_ms`` (request → answer, key → env, heartbeat gaps).
 
 The writes come from the learner's loop and from Zenoh's threads (the roles' metrics): one lock

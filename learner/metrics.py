@@ -40,4 +40,5 @@ def learner_metrics(core: LearnerCore, progress: Progress, protocol_errors: int,
             "replay_expert_fraction": core.replay.expert_fraction,
             "replay_fill": core.replay.size / core.replay.capacity, "protocol_errors": protocol_errors,
             "policy_lag": core.policy_lag,
-            "last_eval": progress.evals[-1]["mean_return"] if progress.evals else 0.0, **core.last_stats}
+            "last_eval": progress.evals[-1]["mean_return"] if progress.evals else 0.0,
+            "evaluations": len(progress.evals), **core.last_stats}
