@@ -33,12 +33,12 @@ import logging
 import math
 import re
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
 from tensorboard.summary import Writer
 
+from protocol.bus import Clock, WallClock
 from protocol.envs import OUTCOMES
 from protocol.messages import SOURCES, EpisodeSummary, Metrics, TransitionChunk
 
@@ -100,14 +100,15 @@ class RunBoard:
     """The TensorBoard writers of one run's parts (:data:`RUN`, ``actor-<id>``, ``expert-<id>``), created as
     each part first reports."""
 
-    def __init__(self, root: Path) -> None:
-        self.root = root
+    def __init__(self, root: Path, clock: Clock | None = None) -> None:
+        """``clock``: the points' wall times and the flushes' cadence (default the machine's)."""
+        self.root, self.clock = root, clock or WallClock()
         self.writers: dict[str, Writer] = {}
         self.env_steps: int | None = None
         self.lock = threading.Lock()
         self.steps_seen: dict[int, StepsSeen] = {}
         self.refused: set[tuple[str, str]] = set()
-        self.flushed = time.monotonic()
+        self.flushed = self.clock.now()
 
     def _scalars(self, part: str, values: dict[str, float], step: int) -> None:
         """Write ``values`` (tag → value) to ``part``'s run; non-finite values (λ = ∞) are left out."""
@@ -115,7 +116,7 @@ class RunBoard:
             writer = self.writers.get(part)
             if writer is None:
                 writer = self.writers[part] = Writer(str(self.root / part) if part else str(self.root))
-            wall = time.time()
+            wall = self.clock.wall()
             for tag, value in values.items():
                 if math.isfinite(value) and abs(value) < 1e30:
                     writer.add_scalar(tag, value, step, wall_time=wall)
@@ -128,7 +129,7 @@ class RunBoard:
         for actor_id, seen in self.steps_seen.items():
             self._scalars(f"actor-{actor_id}", seen.scalars(), self.env_steps)
         self.steps_seen.clear()
-        if time.monotonic() - self.flushed >= FLUSH_EVERY_S:
+        if self.clock.now() - self.flushed >= FLUSH_EVERY_S:
             self.flush()
 
     def chunk(self, chunk: TransitionChunk) -> None:
@@ -169,7 +170,7 @@ class RunBoard:
         with self.lock:
             for writer in self.writers.values():
                 writer.flush()
-            self.flushed = time.monotonic()
+            self.flushed = self.clock.now()
 
     def close(self) -> None:
         with self.lock:
