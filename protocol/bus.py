@@ -16,9 +16,12 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Iterable, Iterator
-from typing import Protocol
+from typing import TYPE_CHECKING, Generic, Protocol
 
-from protocol.codec import Message, ProtocolError, decode
+from protocol.codec import M, ProtocolError, decode
+
+if TYPE_CHECKING:
+    import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +97,9 @@ class Role(Protocol):
     def step(self) -> float | None:
         """Do what is due now; the seconds until the next thing is due unless a message comes (None: done)."""
 
+    def close(self) -> None:
+        """Release what the role holds (its files, what it declared on its bus)."""
+
 
 def run_steps(role: Role, bus: Bus) -> None:
     """A role's ``run()``: step until done, waiting between steps for what the step asked or a message."""
@@ -102,7 +108,7 @@ def run_steps(role: Role, bus: Bus) -> None:
             bus.wait(pause)
 
 
-def decoded_replies(replies: Iterable[bytes], expected: type[Message]) -> Iterator[Message | ProtocolError]:
+def decoded_replies(replies: Iterable[bytes], expected: type[M]) -> Iterator[M | ProtocolError]:
     """Each reply of a query decoded as ``expected``, or the :class:`ProtocolError` saying why it is not one."""
     for reply in replies:
         try:
@@ -111,7 +117,7 @@ def decoded_replies(replies: Iterable[bytes], expected: type[Message]) -> Iterat
             yield exc
 
 
-class Inbox:
+class Inbox(Generic[M]):
     """Decodes payloads of one message type into a callback, counting protocol errors.
 
     A :meth:`Bus.subscribe` handler (``inbox.on``), or a Zenoh subscriber callback (``inbox`` itself, for
@@ -120,15 +126,15 @@ class Inbox:
     actor id). With ``raw`` the callback also gets the payload's bytes (to store them as they came).
     """
 
-    def __init__(self, expected: type[Message], handler: Callable[..., None],
-                 key_of: Callable[[Message], str] | None = None, raw: bool = False) -> None:
+    def __init__(self, expected: type[M], handler: Callable[..., None],
+                 key_of: Callable[[M], str] | None = None, raw: bool = False) -> None:
         self.expected = expected
         self.handler = handler
         self.key_of = key_of
         self.raw = raw
         self.errors = 0
 
-    def __call__(self, sample) -> None:
+    def __call__(self, sample: zenoh.Sample) -> None:
         self.on(str(sample.key_expr), sample.payload.to_bytes())
 
     def on(self, key: str, payload: bytes) -> None:
@@ -140,7 +146,7 @@ class Inbox:
         else:
             self.handler(msg)
 
-    def decode(self, key: str, payload: bytes) -> Message | None:
+    def decode(self, key: str, payload: bytes) -> M | None:
         """The message ``payload`` carries; None, logged and counted, if it is bad."""
         try:
             msg = decode(payload, self.expected)

@@ -16,10 +16,12 @@ place (a killed process: only what it made durable survives).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import heapq
 import itertools
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -68,7 +70,7 @@ class NetworkFaults:
 
 
 class _Entity:
-    def __init__(self, bus: MemoryBus, kind: str, key: str, handler=None) -> None:
+    def __init__(self, bus: MemoryBus, kind: str, key: str, handler: Callable[[str, Any], Any] | None = None) -> None:
         self.bus, self.kind, self.key, self.handler = bus, kind, key, handler
         self.seen: set[str] = set()
         bus.entities.append(self)
@@ -142,8 +144,9 @@ class MemoryNetwork:
     def schedule(self, at: float, action: Callable[[], None]) -> None:
         heapq.heappush(self.events, (at, next(self.order), action))
 
-    def _deliver(self, bus: MemoryBus, sub: _Entity, key: str, payload) -> Callable[[], None]:
+    def _deliver(self, bus: MemoryBus, sub: _Entity, key: str, payload: bytes | bool) -> Callable[[], None]:
         def arrive() -> None:
+            assert sub.handler is not None, f"a {sub.kind} has its handler"
             if sub in bus.entities:
                 bus.woken = True
                 sub.handler(key, payload)
@@ -176,6 +179,7 @@ class MemoryNetwork:
         for bus in list(self.endpoints):
             for queryable in bus._of("queryable"):
                 if key_matches(queryable.key, key) and self.reachable(sender, bus) and self._copies():
+                    assert queryable.handler is not None, "a queryable has its answer"
                     try:
                         replies.append(queryable.handler(key, payload))
                     except Refused:
@@ -223,7 +227,7 @@ class Slot:
     name: str
     start: Callable[[MemoryBus], Role]
     role: Role | None = None
-    bus: MemoryBus | None = None
+    bus: MemoryBus = dataclasses.field(init=False)
     wake_at: float = 0.0
     done: bool = False
     restarts: int = 0
@@ -246,7 +250,7 @@ class Fault:
 class Simulation:
     """Steps the roles of one job on a :class:`MemoryNetwork` until ``finished()``."""
 
-    def __init__(self, network: MemoryNetwork, faults: list[Fault] = ()) -> None:
+    def __init__(self, network: MemoryNetwork, faults: Sequence[Fault] = ()) -> None:
         self.network, self.clock = network, network.clock
         self.slots: list[Slot] = []
         self.faults = list(faults)
@@ -266,6 +270,7 @@ class Simulation:
     def _kill(self, slot: Slot) -> None:
         """Like SIGKILL: the endpoint vanishes, the role's files are closed, nothing else of it survives."""
         log.info("simulation: %s killed at %.2f s", slot.name, self.clock.now())
+        assert slot.role is not None, f"{slot.name} is killed while it is down"
         slot.killed_at.append(self.clock.now())
         slot.bus.close()
         slot.role.close()
@@ -285,13 +290,13 @@ class Simulation:
             if fault.kind == "stop":
                 slot = self.slot(fault.role)
                 self._kill(slot)
-                self.pending.append((end, lambda slot=slot: self._restart(slot)))
+                self.pending.append((end, functools.partial(self._restart, slot)))
             elif fault.kind == "router":
                 self.network.set_router(up=False)
                 self.pending.append((end, lambda: self.network.set_router(up=True)))
             elif fault.kind == "partition":
                 self.network.set_cut_off(fault.role, cut=True)
-                self.pending.append((end, lambda name=fault.role: self.network.set_cut_off(name, cut=False)))
+                self.pending.append((end, functools.partial(self.network.set_cut_off, fault.role, cut=False)))
             else:
                 raise ValueError(f"unknown fault {fault.kind!r}")
         for due in [p for p in self.pending if p[0] <= self.clock.now()]:
@@ -310,6 +315,7 @@ class Simulation:
                      and (s.bus.woken or s.wake_at <= self.clock.now())]
             for slot in ready:
                 slot.bus.woken = False
+                assert slot.role is not None
                 pause = slot.role.step()
                 if pause is None:
                     slot.done = True
@@ -318,7 +324,7 @@ class Simulation:
             if ready:
                 continue
             times = [s.wake_at for s in self.slots if s.role is not None and not s.done]
-            times += [t for t, _ in self.pending] + ([self.network.next_event] if self.network.events else [])
+            times += [t for t, _ in self.pending] + [t for t in [self.network.next_event] if t is not None]
             if not times or min(times) > max_virtual_s:
                 return False
             self.clock.advance_to(min(times))

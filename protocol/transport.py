@@ -97,7 +97,7 @@ def wait_alive(session: zenoh.Session, key: str, count: int = 1, timeout: float 
 class _Declared:
     """A Zenoh entity a :class:`ZenohBus` declared; closing it undeclares it."""
 
-    def __init__(self, bus: ZenohBus, entity) -> None:
+    def __init__(self, bus: ZenohBus, entity: zenoh.Subscriber[None] | zenoh.Queryable[None] | zenoh.LivelinessToken) -> None:
         self.bus, self.entity = bus, entity
         bus.declared.append(self)
 
@@ -183,6 +183,7 @@ class ZenohBus:
     def close(self) -> None:
         for entity in reversed(self.declared):
             entity.close()
-        for entity in [*self.queriers.values(), *self.publishers.values()]:
-            entity.undeclare()
+        senders: list[zenoh.Querier | zenoh.Publisher] = [*self.queriers.values(), *self.publishers.values()]
+        for sender in senders:
+            sender.undeclare()
         self.queriers, self.publishers = {}, {}
