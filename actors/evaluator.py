@@ -113,7 +113,9 @@ class EvaluationActor:
             weights, self.full_due = self.full_due, None
             self._evaluate(weights, e.episodes)
             return 0.0
-        weights = self.node.inbound.take_weights(-1)
+        latest = self.node.inbound.take_weights(-1)
+        assert latest is not None, "the weights fetched at start are held"
+        weights = latest
         if weights.final:
             self.final_sent = self._evaluate(weights, e.episodes) is not None
             return 0.0

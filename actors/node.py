@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from typing import Any
 
 from actors.inbound import Inbound
 from protocol.bus import Bus, Inbox, decoded_replies
@@ -25,12 +26,13 @@ class ActorNode:
         self.bus = bus
         self.keys = keys
         self.inbound = Inbound(actor_ids)
-        self.inboxes = [Inbox(PolicyWeights, self.inbound.on_weights), Inbox(Control, self.inbound.on_control)]
+        self.inboxes: list[Inbox[Any]] = [Inbox(PolicyWeights, self.inbound.on_weights), Inbox(Control, self.inbound.on_control)]
         self.handles = [bus.subscribe(keys.weights, self.inboxes[0].on), bus.subscribe(keys.control, self.inboxes[1].on)]
         for actor_id in actor_ids:
             self.inboxes.append(Inbox(Credits, self.inbound.on_credits))
             self.handles.append(bus.subscribe(keys.credits(actor_id), self.inboxes[-1].on))
-        for ident in actor_ids or ["eval"]:
+        idents: Sequence[int | str] = actor_ids or ["eval"]
+        for ident in idents:
             self.handles.append(bus.announce(keys.alive(role, ident)))
         self.fetch_errors = 0
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import io
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 import gymnasium as gym
 import numpy as np
@@ -67,7 +67,7 @@ class OperatorLink:
     """One actor's side of the operator page; ``publish`` is called by the actor loop after every step."""
 
     def __init__(self, bus: Bus, keys: Keys, actor_id: int, env: gym.Env, env_id: str,
-                 clock: Callable[[], float], listeners: list[Callable[[OperatorState], None]] = ()) -> None:
+                 clock: Callable[[], float], listeners: Iterable[Callable[[OperatorState], None]] = ()) -> None:
         self.bus, self.actor_id, self.env, self.clock = bus, actor_id, env, clock
         self.key = keys.view(actor_id)
         self.listeners = list(listeners)
@@ -100,7 +100,7 @@ class OperatorLink:
         if not new_scene and now - self.last_sent < self.min_gap:
             return False
         scene = lunar_lander_scene(self.env) if self.drawn and new_scene else {}
-        frame = b"" if self.drawn else jpeg(self.env.render())
+        frame = b"" if self.drawn else jpeg(np.asarray(self.env.render()))
         self.bus.put(self.key, encode(ActorView(
             actor_id=self.actor_id, episode=episode, step=step, obs=np.asarray(obs, np.float32), b=float(b),
             lam=wire_lambda(lam), source=source, action=int(action), reward=float(reward), ret=float(ret),

@@ -21,6 +21,10 @@ from protocol.messages import EpisodeSummary, Transition, chunk_of
 from protocol.resend import Resender
 
 
+def _no_summaries(payload: bytes) -> None:
+    raise RuntimeError("an episode summary for an outbox given no send_summary")
+
+
 class Outbox:
     def __init__(self, actor_id: int, obs_dim: int, chunk_size: int, send: Callable[[bytes], None],
                  resend_after_s: float, journal: Journal | None = None,
@@ -35,7 +39,7 @@ class Outbox:
         self.next_seq = 0
         clock = clock or WallClock()
         self.chunks = Resender(send, resend_after_s, clock)
-        self.summaries = Resender(send_summary, resend_after_s, clock)
+        self.summaries = Resender(send_summary or _no_summaries, resend_after_s, clock)
         self.transitions_sent = 0
         self.resent_chunks = 0
         self.resent_summaries = 0

@@ -22,6 +22,8 @@ import logging
 import threading
 from pathlib import Path
 
+import numpy as np
+
 from actors.core import ActorCore
 from actors.expert_client import ExpertClient
 from actors.journal import Journal
@@ -78,7 +80,7 @@ class TrainingActor:
         self.started = self.last_seen = self.next_check = self.next_report = self.clock.now()
         self.drain_deadline = 0.0
         self.interrupted = False
-        self.masks = None
+        self.masks: np.random.Generator | None = None
 
     def _lane(self, actor_id: int, journal_dir: Path | None) -> Lane:
         cfg, bus, keys, clock = self.cfg, self.bus, self.keys, self.clock
@@ -89,7 +91,7 @@ class TrainingActor:
                   if cfg.method.uses_expert else None)
         core = ActorCore(cfg, actor_id, obs_dim, n_actions, expert.ask if expert else None, clock.now, clock.sleep)
         link = (OperatorLink(bus, keys, actor_id, env, cfg.run.env_id, clock.now,
-                             [core.guidance.on_operator_state]) if human else None)
+                             [core.guidance.on_operator_state] if core.guidance is not None else []) if human else None)
         journal = Journal(journal_dir / f"actor-{actor_id}.journal", obs_dim) if journal_dir else None
         chunk_key, episode_key = keys.transitions(actor_id), keys.episodes(actor_id)
         outbox = Outbox(actor_id, obs_dim, cfg.transport.chunk_size, lambda payload: bus.put(chunk_key, payload),
@@ -164,6 +166,7 @@ class TrainingActor:
             self._finish()
             return 0.0
         self._apply_weights()
+        assert self.masks is not None, "drawn at the start"
         stepped = step_ready(active, self.masks, self._may_step)
         for lane in set(active).difference(stepped):
             lane.outbox.flush()
