@@ -275,7 +275,7 @@ def learner_state(core: LearnerCore, redone_updates: int) -> dict:
     return {"core": core.state_dict(), "redone_updates": redone_updates}
 
 
-def recover(core, durable: DurableStore) -> tuple[bool, int, list[str]]:
+def recover(core: LearnerCore, durable: DurableStore) -> tuple[bool, int, list[str]]:
     """Rebuild ``core`` from the newest good checkpoint and the log after it (nothing on a fresh run):
     (whether there was anything, the updates redone by recoveries in all, the problems met)."""
     recovery = durable.recover()
@@ -289,7 +289,7 @@ def recover(core, durable: DurableStore) -> tuple[bool, int, list[str]]:
     return recovered, redone, recovery.problems
 
 
-def rebuild(core, recovery: Recovery) -> tuple[int, int]:
+def rebuild(core: LearnerCore, recovery: Recovery) -> tuple[int, int]:
     """Bring ``core`` (freshly built from the run's config) to the acknowledged state: the checkpoint,
     then every logged chunk through ``ingest``, in the order they were first ingested. The weight
     version goes past any version logged. Returns (updates this recovery must redo, redone in all)."""

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from learner.board import RunBoard
 from learner.durable import DurableStore, learner_state, recover, write_checkpoint
@@ -17,9 +18,12 @@ from protocol.config import Config
 from protocol.messages import PolicyWeights, TransitionChunk
 from protocol.records import JsonLines
 
+if TYPE_CHECKING:
+    from learner.core import LearnerCore
+
 
 class RunFiles:
-    def __init__(self, cfg: Config, run_dir: Path, core, clock: Clock) -> None:
+    def __init__(self, cfg: Config, run_dir: Path, core: LearnerCore, clock: Clock) -> None:
         run_dir.mkdir(parents=True, exist_ok=True)
         self.run_dir, self.clock = run_dir, clock
         self.durable = DurableStore(run_dir / "checkpoints", cfg.learner.log_sync)
@@ -52,12 +56,12 @@ class RunFiles:
         self.metrics_log.write({"wall_time": self.clock.wall(), **values})
         self.board.learner(values)
 
-    def checkpoint(self, core, background: bool = False) -> None:
+    def checkpoint(self, core: LearnerCore, background: bool = False) -> None:
         """A checkpoint of the whole core; ``background`` while training (the loop goes on meanwhile)."""
         self.durable.sync()
         self.durable.checkpoint(learner_state(core, self.redone_updates), background)
 
-    def final(self, core) -> None:
+    def final(self, core: LearnerCore) -> None:
         write_checkpoint(self.run_dir / "checkpoints" / "final.ckpt", core.ddqn.state_dict())
         self.checkpoint(core)
 
@@ -71,6 +75,7 @@ class RunFiles:
                 "recovery_problems": self.recovery_problems}
 
     def close(self) -> None:
-        for log_file in (self.books, self.metrics_log, self.board, *([self.guidance] if self.guidance else [])):
+        log_files: list[RunLog | JsonLines | RunBoard | GuidanceWriter] = [self.books, self.metrics_log, self.board]
+        for log_file in log_files + ([self.guidance] if self.guidance else []):
             log_file.close()
         self.durable.close()

@@ -11,9 +11,10 @@ import dataclasses
 import queue
 import threading
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from protocol.bus import Bus, Inbox
+from protocol.codec import Message
 from protocol.keys import Keys
 from protocol.messages import ActorStatus, EpisodeSummary, EvalResult, Metrics, TransitionChunk
 
@@ -43,7 +44,7 @@ class LearnerInbox:
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self.slots = threading.BoundedSemaphore(chunk_slots)
         self.dropped_chunks = 0
-        self.inboxes = [Inbox(TransitionChunk, self.offer, lambda m: keys.transitions(m.actor_id), raw=True),
+        self.inboxes: list[Inbox[Any]] = [Inbox(TransitionChunk, self.offer, lambda m: keys.transitions(m.actor_id), raw=True),
                         Inbox(EpisodeSummary, self.put, lambda m: keys.episodes(m.actor_id)),
                         Inbox(ActorStatus, self.put, lambda m: keys.actor_status(m.actor_id)),
                         Inbox(EvalResult, self.put), Inbox(Metrics, role_metrics)]
@@ -62,7 +63,7 @@ class LearnerInbox:
             return
         self.queue.put(Arrival(chunk, payload))
 
-    def put(self, msg) -> None:
+    def put(self, msg: Message) -> None:
         self.queue.put(msg)
 
     def presence(self, key: str, alive: bool) -> None:

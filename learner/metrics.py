@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING
 
 from learner.progress import Progress
 from protocol.bus import Clock
+
+if TYPE_CHECKING:
+    from learner.core import LearnerCore
 
 
 class Window:
@@ -26,7 +30,8 @@ class Window:
                 "cpu_share": (time.process_time() - self.cpu) / span}
 
 
-def learner_metrics(core, progress: Progress, protocol_errors: int, rates: dict[str, float] | None) -> dict[str, float]:
+def learner_metrics(core: LearnerCore, progress: Progress, protocol_errors: int,
+                    rates: dict[str, float] | None) -> dict[str, float]:
     """What the learner reports each interval (``rates``: :meth:`Window.close`'s, None at the run's end)."""
     inserted = core.replay.inserted
     return {"env_steps": inserted, "episodes": progress.episodes, "expert_steps": core.expert_steps,

@@ -18,5 +18,6 @@ def build(kind: str, registry: dict[str, Factory[Part]], sections: dict[str, str
     ``learner.buffer_size``; ValueError naming the known ones for a name not registered."""
     if name not in registry:
         raise ValueError(f"no {kind} {name!r} (known: {', '.join(registry)})")
-    section: Section | None = getattr(cfg, sections[name]) if sections[name] else None
+    field = sections[name]
+    section: Section | None = getattr(cfg, field) if field else None
     return registry[name](section, cfg.learner.buffer_size)

@@ -13,10 +13,15 @@ run is over, and the run's figures at the end.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import TYPE_CHECKING
 
 from protocol.config import TransportSection
 from protocol.messages import ActorStatus
 from protocol.resend import Resender
+
+if TYPE_CHECKING:
+    from learner.core import LearnerCore
+    from learner.durable import DurableStore
 
 
 class Roster:
@@ -107,7 +112,7 @@ class Ending:
         return min(due, self.final.next_due() or due)
 
 
-def run_stats(core, roster: Roster, books: dict, durable, extra: dict, final: bool) -> dict:
+def run_stats(core: LearnerCore, roster: Roster, books: dict, durable: DurableStore, extra: dict, final: bool) -> dict:
     """The run's figures. ``lost``: env steps an actor took whose transitions were never stored (a crashed
     actor's n-step window; anything unacknowledged at the end). ``duplicated``: rows stored twice, counted
     in the replay itself, only at the end (``final``; null before: not measured); ``resends_dropped``:

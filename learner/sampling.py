@@ -9,6 +9,7 @@ depends on it (``draws_after_each_update``).
 
 from __future__ import annotations
 
+from abc import abstractmethod
 from typing import TYPE_CHECKING, ClassVar, Protocol
 
 import numpy as np
@@ -51,7 +52,12 @@ def uniform_draw(size: int, batch: int, count: int, rng: np.random.Generator) ->
 class _Base:
     """One batch is ``sample_many``'s first; an update changes nothing (a prioritised sampler overrides both)."""
 
-    draws_after_each_update = False
+    draws_after_each_update: ClassVar[bool] = False
+
+    @abstractmethod
+    def sample_many(self, size: int, batch: int, count: int, rng: np.random.Generator,
+                    step: int) -> tuple[np.ndarray, np.ndarray]:
+        """As :meth:`Sampler.sample_many`."""
 
     def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
         idx, importance = self.sample_many(size, batch, 1, rng, step)

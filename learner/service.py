@@ -63,7 +63,7 @@ class Learner:
         self.next_credit = self.next_metrics = self.clock.now()
         self.window = Window(self.clock, self.core.ddqn.updates)
 
-    def handle(self, msg) -> None:
+    def handle(self, msg: object) -> None:
         if isinstance(msg, Arrival):
             try:
                 stored = self.core.ingest(msg.chunk)
@@ -90,7 +90,7 @@ class Learner:
             self.evaluator_alive = msg.alive
             if self.ending is not None:
                 self.ending.on_evaluator(msg.alive, self.clock.now())
-        elif isinstance(msg, Presence):
+        elif isinstance(msg, Presence) and msg.actor_id is not None:
             self.roster.on_presence(msg.actor_id, msg.alive, self.clock.now())
 
     def publish_weights(self) -> None:
@@ -134,7 +134,10 @@ class Learner:
         now = self.clock.now()
         if self.ending is not None:
             reason = "stopped" if self.stop.is_set() else self.ending.over(now, self.books.progress.final_eval is not None)
-            return self.ending.pause(now) if reason is None else self.conclude(reason)
+            if reason is None:
+                return self.ending.pause(now)
+            self.conclude(reason)
+            return None
         busy = self._train()
         if now >= self.next_credit:
             self.grant_credits()

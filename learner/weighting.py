@@ -79,7 +79,9 @@ class Eq5Weighting(_Sums):
     so Σ ω = 1. Σ_{D_m} b⁻¹ is kept incrementally; b is floored at 1e-8 so b⁻¹ stays finite.
     """
 
-    term = staticmethod(np.reciprocal)
+    @staticmethod
+    def term(b: np.ndarray) -> np.ndarray:
+        return np.reciprocal(b)
 
     def weights(self, b: np.ndarray, expert: np.ndarray) -> np.ndarray:
         machine = self.term(floored(b)) / max(self.machine_sum, B_FLOOR) * self.n_m
@@ -105,7 +107,9 @@ class UdwerWeighting(_Sums):
     expectation, and exactly so when the batch is the whole buffer.
     """
 
-    term = staticmethod(np.log)
+    @staticmethod
+    def term(b: np.ndarray) -> np.ndarray:
+        return np.log(b)
 
     def __init__(self, alpha: float, clip: float, expert_share: float) -> None:
         super().__init__()
