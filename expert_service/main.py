@@ -9,7 +9,7 @@ from pathlib import Path
 
 import zenoh
 
-from expert_service.backends import make_expert
+from expert_service.backends import Backend, make_expert
 from expert_service.dataset import AnswerRecorder
 from expert_service.service import ExpertService
 from protocol.bus import Bus
@@ -32,7 +32,7 @@ def program_expert(cfg: Config, bus: Bus, keys: Keys, expert_id: str, run_dir: P
     return _service(cfg, bus, keys, backend, expert_id, run_dir, stop)
 
 
-def _service(cfg: Config, bus: Bus, keys: Keys, backend, expert_id: str, run_dir: Path | None,
+def _service(cfg: Config, bus: Bus, keys: Keys, backend: Backend, expert_id: str, run_dir: Path | None,
              stop: threading.Event) -> ExpertService:
     recorder = AnswerRecorder(run_dir / "expert" / f"{expert_id}.msgpack") if run_dir else None
     stats = run_dir / "expert" / f"{expert_id}.stats.json" if run_dir else None

@@ -33,10 +33,14 @@ class ExpertService:
         self.protocol_errors = 0
         self._lock = threading.Lock()
         self.shutdown = threading.Event()
-        self.control = Inbox(Control, lambda msg: msg.command == "shutdown" and self.shutdown.set())
+        self.control = Inbox(Control, self._on_control)
         self.handles = [bus.serve(keys.expert_act, self._answer), bus.subscribe(keys.control, self.control.on),
                         bus.announce(keys.alive("expert", expert_id))]
         self.next_metrics = bus.clock.now()
+
+    def _on_control(self, msg: Control) -> None:
+        if msg.command == "shutdown":
+            self.shutdown.set()
 
     def _answer(self, _key: str, payload: bytes) -> bytes:
         try:
