@@ -16,10 +16,12 @@ duplicates messages, and with roles killed and restarted at chosen points (``tes
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import threading
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
@@ -32,7 +34,7 @@ from deploy.summary import build_summary, format_table
 from deploy.supervise import part_record, write_launch
 from expert_service.main import program_expert
 from learner.service import Learner
-from protocol.bus import Inbox
+from protocol.bus import Inbox, Role
 from protocol.config import Config, ConfigError
 from protocol.keys import Keys
 from protocol.memory_bus import Fault, MemoryBus, MemoryNetwork, NetworkFaults, Simulation, Slot, VirtualClock
@@ -82,7 +84,7 @@ class MemoryRun:
     """One job on the in-memory bus; :meth:`run` returns its summary."""
 
     def __init__(self, cfg: Config, run_id: str, run_dir: Path, overwrite: bool = False,
-                 network: NetworkFaults = NO_FAULTS, faults: list[Fault] = (), stop: threading.Event | None = None,
+                 network: NetworkFaults = NO_FAULTS, faults: Sequence[Fault] = (), stop: threading.Event | None = None,
                  network_seed: int | None = None) -> None:
         check_simulable(cfg)
         self.cfg, self.run_id, self.run_dir = repeatable(cfg), run_id, run_dir
@@ -96,7 +98,7 @@ class MemoryRun:
         self.roles: list[SimulatedRole] = []
         self.latest_metrics: dict[tuple[str, str], dict[str, float]] = {}
 
-    def _add(self, role: str, ident: str, start) -> Slot:
+    def _add(self, role: str, ident: str, start: Callable[[MemoryBus], Role]) -> Slot:
         slot = self.sim.add(f"{role}-{ident}", start)
         self.roles.append(SimulatedRole(slot, role, ident))
         return slot
@@ -113,7 +115,9 @@ class MemoryRun:
     @property
     def learner(self) -> Learner | None:
         """The learner's current incarnation (None while a fault has it down)."""
-        return self.sim.slot("learner-0").role
+        role = self.sim.slot("learner-0").role
+        assert role is None or isinstance(role, Learner), "the learner's slot runs a Learner"
+        return role
 
     def run(self) -> dict:
         cfg, keys, run_dir, stop = self.cfg, self.keys, self.run_dir, self.stop
@@ -128,7 +132,8 @@ class MemoryRun:
                     self._add("expert", "0", lambda bus: program_expert(cfg, bus, keys, "0", run_dir, stop))
                 self._add("evaluator", "eval", lambda bus: EvaluationActor(cfg, bus, keys, stop, journal))
                 for i in range(cfg.run.actors):
-                    self._add("actor", str(i), lambda bus, i=i: TrainingActor(cfg, bus, keys, i, stop, journal))
+                    self._add("actor", str(i), functools.partial(TrainingActor, cfg, keys=keys, process=i, stop=stop,
+                                                                   journal_dir=journal))
                 ended = self.sim.run(lambda: all(s.done for s in self.sim.slots), MAX_VIRTUAL_S)
         finally:
             self.sim.close()

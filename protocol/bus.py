@@ -63,7 +63,9 @@ class Refused(Exception):
 class Bus(Protocol):
     """One role's endpoint on the network."""
 
-    clock: Clock
+    @property
+    def clock(self) -> Clock:
+        """The role's time: the machine's, or a simulation's virtual clock."""
 
     def put(self, key: str, payload: bytes) -> None:
         """Send to every subscriber of ``key``; lost without a word if nobody is reachable now."""
