@@ -22,7 +22,7 @@ from protocol.resend import Resender
 
 
 def _no_summaries(payload: bytes) -> None:
-    raise RuntimeError("an episode summary for an outbox given no send_summary")
+    raise ValueError("this outbox was made without send_summary: it sends no episode summaries")
 
 
 class Outbox:

@@ -91,7 +91,7 @@ class TrainingActor:
                   if cfg.method.uses_expert else None)
         core = ActorCore(cfg, actor_id, obs_dim, n_actions, expert.ask if expert else None, clock.now, clock.sleep)
         link = (OperatorLink(bus, keys, actor_id, env, cfg.run.env_id, clock.now,
-                             [core.guidance.on_operator_state] if core.guidance is not None else []) if human else None)
+                             [core.guidance.on_operator_state] if core.guidance else []) if human else None)
         journal = Journal(journal_dir / f"actor-{actor_id}.journal", obs_dim) if journal_dir else None
         chunk_key, episode_key = keys.transitions(actor_id), keys.episodes(actor_id)
         outbox = Outbox(actor_id, obs_dim, cfg.transport.chunk_size, lambda payload: bus.put(chunk_key, payload),
@@ -166,7 +166,7 @@ class TrainingActor:
             self._finish()
             return 0.0
         self._apply_weights()
-        assert self.masks is not None, "drawn at the start"
+        assert self.masks is not None, "set when the actor started"
         stepped = step_ready(active, self.masks, self._may_step)
         for lane in set(active).difference(stepped):
             lane.outbox.flush()

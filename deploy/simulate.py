@@ -116,8 +116,7 @@ class MemoryRun:
     def learner(self) -> Learner | None:
         """The learner's current incarnation (None while a fault has it down)."""
         role = self.sim.slot("learner-0").role
-        assert role is None or isinstance(role, Learner), "the learner's slot runs a Learner"
-        return role
+        return role if isinstance(role, Learner) else None
 
     def run(self) -> dict:
         cfg, keys, run_dir, stop = self.cfg, self.keys, self.run_dir, self.stop
@@ -132,8 +131,7 @@ class MemoryRun:
                     self._add("expert", "0", lambda bus: program_expert(cfg, bus, keys, "0", run_dir, stop))
                 self._add("evaluator", "eval", lambda bus: EvaluationActor(cfg, bus, keys, stop, journal))
                 for i in range(cfg.run.actors):
-                    self._add("actor", str(i), functools.partial(TrainingActor, cfg, keys=keys, process=i, stop=stop,
-                                                                   journal_dir=journal))
+                    self._add("actor", str(i), functools.partial(self._actor, i))
                 ended = self.sim.run(lambda: all(s.done for s in self.sim.slots), MAX_VIRTUAL_S)
         finally:
             self.sim.close()
@@ -153,6 +151,9 @@ class MemoryRun:
         summary["network"] = {"dropped": self.network.dropped, "duplicated": self.network.duplicated}
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
+
+    def _actor(self, process: int, bus: MemoryBus) -> TrainingActor:
+        return TrainingActor(self.cfg, bus, self.keys, process, self.stop, self.run_dir / "journal")
 
     def network_observer(self) -> MemoryBus:
         """An endpoint of the launcher's own: the roles' latest metrics, for the summary."""

@@ -33,10 +33,10 @@ class RunFiles:
         self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
         self.guidance = GuidanceWriter(run_dir / "guidance.msgpack") if cfg.method.uses_expert else None
 
-    def stored(self, chunk: TransitionChunk, payload: bytes, inserted: int) -> None:
+    def stored(self, chunk: TransitionChunk, payload: bytes) -> None:
         """A chunk the core has just stored: into the log (acknowledged once synced), the board, the guidance."""
         self.durable.log_chunk(payload)
-        self.board.chunk(chunk, inserted)
+        self.board.chunk(chunk)
         if self.guidance is not None:
             self.guidance.add(chunk)
 
@@ -75,7 +75,9 @@ class RunFiles:
                 "recovery_problems": self.recovery_problems}
 
     def close(self) -> None:
-        log_files: list[RunLog | JsonLines | RunBoard | GuidanceWriter] = [self.books, self.metrics_log, self.board]
-        for log_file in log_files + ([self.guidance] if self.guidance else []):
-            log_file.close()
+        self.books.close()
+        self.metrics_log.close()
+        self.board.close()
+        if self.guidance is not None:
+            self.guidance.close()
         self.durable.close()

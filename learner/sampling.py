@@ -9,7 +9,6 @@ depends on it (``draws_after_each_update``).
 
 from __future__ import annotations
 
-from abc import abstractmethod
 from typing import TYPE_CHECKING, ClassVar, Protocol
 
 import numpy as np
@@ -54,12 +53,7 @@ class _Base:
 
     draws_after_each_update: ClassVar[bool] = False
 
-    @abstractmethod
-    def sample_many(self, size: int, batch: int, count: int, rng: np.random.Generator,
-                    step: int) -> tuple[np.ndarray, np.ndarray]:
-        """As :meth:`Sampler.sample_many`."""
-
-    def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self: Sampler, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
         idx, importance = self.sample_many(size, batch, 1, rng, step)
         return idx[0], importance[0]
 

@@ -16,12 +16,11 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Iterable, Iterator
-from typing import TYPE_CHECKING, Generic, Protocol
+from typing import Any, Generic, Protocol, TypeVar
 
-from protocol.codec import M, ProtocolError, decode
+from protocol.codec import Message, ProtocolError, decode
 
-if TYPE_CHECKING:
-    import zenoh
+M = TypeVar("M", bound=Message)
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +64,7 @@ class Bus(Protocol):
 
     @property
     def clock(self) -> Clock:
-        """The role's time: the machine's, or a simulation's virtual clock."""
+        """The time every role on this bus reads."""
 
     def put(self, key: str, payload: bytes) -> None:
         """Send to every subscriber of ``key``; lost without a word if nobody is reachable now."""
@@ -100,7 +99,7 @@ class Role(Protocol):
         """Do what is due now; the seconds until the next thing is due unless a message comes (None: done)."""
 
     def close(self) -> None:
-        """Release what the role holds (its files, what it declared on its bus)."""
+        """Release what the role holds (its entities on the bus, its files)."""
 
 
 def run_steps(role: Role, bus: Bus) -> None:
@@ -136,7 +135,7 @@ class Inbox(Generic[M]):
         self.raw = raw
         self.errors = 0
 
-    def __call__(self, sample: zenoh.Sample) -> None:
+    def __call__(self, sample: Any) -> None:
         self.on(str(sample.key_expr), sample.payload.to_bytes())
 
     def on(self, key: str, payload: bytes) -> None:

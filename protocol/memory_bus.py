@@ -70,7 +70,7 @@ class NetworkFaults:
 
 
 class _Entity:
-    def __init__(self, bus: MemoryBus, kind: str, key: str, handler: Callable[[str, Any], Any] | None = None) -> None:
+    def __init__(self, bus: MemoryBus, kind: str, key: str, handler: Any = None) -> None:
         self.bus, self.kind, self.key, self.handler = bus, kind, key, handler
         self.seen: set[str] = set()
         bus.entities.append(self)
@@ -146,7 +146,6 @@ class MemoryNetwork:
 
     def _deliver(self, bus: MemoryBus, sub: _Entity, key: str, payload: bytes | bool) -> Callable[[], None]:
         def arrive() -> None:
-            assert sub.handler is not None, f"a {sub.kind} has its handler"
             if sub in bus.entities:
                 bus.woken = True
                 sub.handler(key, payload)
@@ -179,7 +178,6 @@ class MemoryNetwork:
         for bus in list(self.endpoints):
             for queryable in bus._of("queryable"):
                 if key_matches(queryable.key, key) and self.reachable(sender, bus) and self._copies():
-                    assert queryable.handler is not None, "a queryable has its answer"
                     try:
                         replies.append(queryable.handler(key, payload))
                     except Refused:
@@ -227,7 +225,7 @@ class Slot:
     name: str
     start: Callable[[MemoryBus], Role]
     role: Role | None = None
-    bus: MemoryBus = dataclasses.field(init=False)
+    bus: MemoryBus | None = None
     wake_at: float = 0.0
     done: bool = False
     restarts: int = 0
@@ -270,10 +268,14 @@ class Simulation:
     def _kill(self, slot: Slot) -> None:
         """Like SIGKILL: the endpoint vanishes, the role's files are closed, nothing else of it survives."""
         log.info("simulation: %s killed at %.2f s", slot.name, self.clock.now())
-        assert slot.role is not None, f"{slot.name} is killed while it is down"
         slot.killed_at.append(self.clock.now())
-        slot.bus.close()
-        slot.role.close()
+        self._stop(slot)
+
+    @staticmethod
+    def _stop(slot: Slot) -> None:
+        if slot.role is not None and slot.bus is not None:
+            slot.bus.close()
+            slot.role.close()
         slot.role = None
 
     def _restart(self, slot: Slot) -> None:
@@ -311,12 +313,11 @@ class Simulation:
         while not finished():
             self._inject()
             self.network.deliver_due()
-            ready = [s for s in self.slots if s.role is not None and not s.done
+            ready = [(s, s.role, s.bus) for s in self.slots if s.role is not None and s.bus is not None and not s.done
                      and (s.bus.woken or s.wake_at <= self.clock.now())]
-            for slot in ready:
-                slot.bus.woken = False
-                assert slot.role is not None
-                pause = slot.role.step()
+            for slot, role, bus in ready:
+                bus.woken = False
+                pause = role.step()
                 if pause is None:
                     slot.done = True
                 else:
@@ -324,7 +325,7 @@ class Simulation:
             if ready:
                 continue
             times = [s.wake_at for s in self.slots if s.role is not None and not s.done]
-            times += [t for t, _ in self.pending] + [t for t in [self.network.next_event] if t is not None]
+            times += [t for t, _ in self.pending] + [t for t in (self.network.next_event,) if t is not None]
             if not times or min(times) > max_virtual_s:
                 return False
             self.clock.advance_to(min(times))
@@ -332,7 +333,4 @@ class Simulation:
 
     def close(self) -> None:
         for slot in self.slots:
-            if slot.role is not None:
-                slot.bus.close()
-                slot.role.close()
-                slot.role = None
+            self._stop(slot)
