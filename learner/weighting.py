@@ -10,7 +10,6 @@ the expert's: entries whose stored ``source`` is not the agent, which is eq. 5's
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -42,7 +41,7 @@ class _Sums:
     """n_m and n_h, and where a weighting names a ``term``, Σ_{D_m} term(b) (``machine_sum``), each kept
     incrementally as entries are written and overwritten."""
 
-    term: Callable[[np.ndarray], np.ndarray] | None = None
+    term: np.ufunc | None = None
 
     def __init__(self) -> None:
         self.n_m = 0
@@ -79,7 +78,7 @@ class Eq5Weighting(_Sums):
     so Σ ω = 1. Σ_{D_m} b⁻¹ is kept incrementally; b is floored at 1e-8 so b⁻¹ stays finite.
     """
 
-    term = staticmethod(np.reciprocal)
+    term = np.reciprocal
 
     def weights(self, b: np.ndarray, expert: np.ndarray) -> np.ndarray:
         machine = self.term(floored(b)) / max(self.machine_sum, B_FLOOR) * self.n_m
@@ -105,7 +104,7 @@ class UdwerWeighting(_Sums):
     expectation, and exactly so when the batch is the whole buffer.
     """
 
-    term = staticmethod(np.log)
+    term = np.log
 
     def __init__(self, alpha: float, clip: float, expert_share: float) -> None:
         super().__init__()
