@@ -33,10 +33,10 @@ class RunFiles:
         self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
         self.guidance = GuidanceWriter(run_dir / "guidance.msgpack") if cfg.method.uses_expert else None
 
-    def stored(self, chunk: TransitionChunk, payload: bytes, inserted: int) -> None:
+    def stored(self, chunk: TransitionChunk, payload: bytes) -> None:
         """A chunk the core has just stored: into the log (acknowledged once synced), the board, the guidance."""
         self.durable.log_chunk(payload)
-        self.board.chunk(chunk, inserted)
+        self.board.chunk(chunk)
         if self.guidance is not None:
             self.guidance.add(chunk)
 

@@ -53,7 +53,7 @@ class _Base:
 
     draws_after_each_update: ClassVar[bool] = False
 
-    def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self: Sampler, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
         idx, importance = self.sample_many(size, batch, 1, rng, step)
         return idx[0], importance[0]
 

@@ -71,7 +71,7 @@ class Learner:
                 log.warning("dropped: %s", exc)
                 return
             if stored:
-                self.files.stored(msg.chunk, msg.payload, self.core.replay.inserted)
+                self.files.stored(msg.chunk, msg.payload)
         elif isinstance(msg, EpisodeSummary):
             try:
                 if self.books.episode(msg, self.core.replay.inserted):
