@@ -150,7 +150,7 @@ class Learner:
             self._publish_metrics(self.window.close(self.core.ddqn.updates))
             self.window = Window(self.clock, self.core.ddqn.updates)
             self.next_metrics = now + self.cfg.transport.metrics_every_s
-        if self.roster.finished(now):
+        if not busy and self.roster.finished(now):         # the updates due first: a demonstration's training
             self.core.conclude()
             self.broadcast_stop("finished")
             self.ending = Ending(self.cfg.transport, now, self.evaluator_alive, self.final)

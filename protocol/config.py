@@ -135,6 +135,12 @@ class ControlSection(Section):
                                        "seconds of a person's flying as \"<number>s\" (e.g. \"20s\"), counted at "
                                        "the run's pace: operator.pace_hz, else the env's render_fps")
     query_timeout_s: float = setting(0.5, "an expert silent this long leaves the step to the agent")
+    demo_steps: int = setting(0, "the expert flies each actor's first demo_steps / actors env steps, whole episodes "
+                              "from the run's start (a demonstration; part of expert_budget), before b >= lambda decides")
+    until_agree: bool = setting(False, "an expert that took over (b >= lambda) keeps control, asked at every step "
+                                "whatever b is, until the agent proposes the action the expert takes")
+    agree_window: int = setting(0, "adaptive: the target share is scaled by 1 - a, a the share of the last "
+                                "agree_window expert steps at which the agent proposed the expert's action (0: off)")
 
     def applies(self, cfg: Config) -> bool:
         return cfg.method.uses_expert
@@ -143,7 +149,8 @@ class ControlSection(Section):
         return {"mode": _one_of(("fixed", "adaptive"), self.mode), "threshold": _at_least(0, self.threshold),
                 "rate_start": _in(0, 1, self.rate_start), "rate_end": _in(0, 1, self.rate_end),
                 "rate_decay_steps": _at_least(0, self.rate_decay_steps), "window": _at_least(10, self.window),
-                "expert_budget": cost.budget_problem(self.expert_budget), "query_timeout_s": _positive(self.query_timeout_s)}
+                "expert_budget": cost.budget_problem(self.expert_budget), "query_timeout_s": _positive(self.query_timeout_s),
+                "agree_window": _in(0, 100_000, self.agree_window), "demo_steps": _at_least(0, self.demo_steps)}
 
 
 @dataclasses.dataclass
@@ -214,6 +221,9 @@ class LearnerSection(Section):
     batch_size: int = setting(128, "transitions per update")
     buffer_size: int = setting(1_000_000, "replay capacity in transitions (a ring: the oldest are overwritten)")
     learning_starts: int = setting(1_000, "transitions stored before the first update")
+    pretrain_updates: int = setting(0, "updates run at once when the replay first holds learning_starts rows (DQfD's "
+                                    "pre-training on a demonstration: control.demo_steps, or --guidance), beside the "
+                                    "replay ratio's")
     target_update_every: int = setting(250, "updates between copies of the online network into the target")
     updates_per_insert: float = setting(1.0, "replay ratio: updates per stored transition (the rate limiter)")
     tolerance: int = setting(500, "transitions the actors may run ahead of the replay ratio")
@@ -235,6 +245,7 @@ class LearnerSection(Section):
             "n_step": _in(1, 100, self.n_step), "batch_size": _at_least(1, self.batch_size),
             "buffer_size": _at_least(self.batch_size, self.buffer_size),
             "learning_starts": _at_least(self.batch_size, self.learning_starts),
+            "pretrain_updates": _at_least(0, self.pretrain_updates),
             "target_update_every": _at_least(1, self.target_update_every),
             "updates_per_insert": _positive(self.updates_per_insert),
             "tolerance": "" if self.updates_per_insert <= 0
@@ -266,7 +277,8 @@ class UdwerSection(Section):
 
     alpha: float = setting(0.5, "machine rows weigh (b / geometric-mean b)^-alpha")
     clip: float = setting(2.0, "machine weights are clipped to [1/clip, clip]")
-    expert_share: float = setting(0.3, "at least this share of every batch (and its weight) is expert rows")
+    expert_share: float = setting(0.5, "at least this share of every batch (and its weight) is expert rows (RLPD's "
+                                  "half-expert batches; 0.3 before issue 20's paired-seed measurement)")
 
     def check(self) -> dict[str, str]:
         return {"alpha": _in(0, 2, self.alpha), "clip": _at_least(1, self.clip),
@@ -287,6 +299,18 @@ class PhilSection(Section):
         return {"alpha": _in(0, 1, self.alpha), "beta": _in(0, 1, self.beta),
                 "beta_steps": _at_least(0, self.beta_steps), "eps": _positive(self.eps),
                 "adv_clip": _positive(self.adv_clip)}
+
+
+@dataclasses.dataclass
+class BcSection(Section):
+    """The ``bc`` baseline: a demonstration, then imitation of it, and no other step of the env."""
+
+    steps: int = setting(1_000, "expert steps the demonstration flies: whole episodes from the run's start, the last "
+                         "one cut at this count (shared by the actors; at most run.steps)")
+    updates: int = setting(3_000, "gradient steps of the imitation once the whole demonstration is in the replay")
+
+    def check(self) -> dict[str, str]:
+        return {"steps": _at_least(1, self.steps), "updates": _at_least(1, self.updates)}
 
 
 @dataclasses.dataclass
@@ -332,6 +356,7 @@ class Config:
     imitation: ImitationSection = dataclasses.field(default_factory=ImitationSection)
     udwer: UdwerSection = dataclasses.field(default_factory=UdwerSection)
     phil: PhilSection = dataclasses.field(default_factory=PhilSection)
+    bc: BcSection = dataclasses.field(default_factory=BcSection)
     eval: EvalSection = dataclasses.field(default_factory=EvalSection)
     transport: TransportSection = dataclasses.field(default_factory=TransportSection)
     operator: OperatorSection = dataclasses.field(default_factory=OperatorSection)
@@ -348,6 +373,28 @@ class Config:
     def logical_actors(self) -> int:
         """Training actors as the learner counts them: every env of every actor process."""
         return self.run.actors * self.actor.envs
+
+    @property
+    def step_budget(self) -> int:
+        """Env steps over all training actors: ``run.steps``, at most the demonstration of a method that
+        only flies one (``bc``)."""
+        return min(self.run.steps, self.bc.steps) if self.method.query == "demo" else self.run.steps
+
+    @property
+    def demonstration(self) -> tuple[int, int]:
+        """(env steps the expert flies from the run's start, updates run at once when they are all in):
+        ``[bc]`` for a method that only flies a demonstration, else ``control.demo_steps`` and
+        ``learner.pretrain_updates`` (DQfD)."""
+        if self.method.query == "demo":
+            return self.step_budget, self.bc.updates
+        return self.control.demo_steps, self.learner.pretrain_updates
+
+    @property
+    def learning_starts(self) -> int:
+        """Rows stored before the first update: ``learner.learning_starts``, and not before a demonstration
+        is all in (``bc``'s, however short, is the whole run: learning starts right after it)."""
+        demo_steps = self.demonstration[0]
+        return demo_steps if self.method.query == "demo" else max(self.learner.learning_starts, demo_steps)
 
     def flying_pace(self, render_fps: float) -> float:
         """Steps per second a person flies this run at (the unit of a budget given in seconds)."""
