@@ -26,6 +26,7 @@ from numpy.typing import ArrayLike
 
 from deploy import stats
 from protocol.methods import METHODS
+from protocol.records import read_json_lines
 
 if TYPE_CHECKING:
     from deploy.report import Run
@@ -77,6 +78,37 @@ def flown_to_solve(run: Run) -> Value:
     return Value(cost["run"]["flown"] if cost.get("run") else run.summary.get("expert_steps", 0), censored=True)
 
 
+def eval_curve(run: Run) -> tuple[np.ndarray, np.ndarray] | None:
+    """Each of the run's evaluations (screens and full ones, in env-step order) as the expert steps flown
+    in the training episodes the learner had received by its env steps, and its mean greedy return."""
+    evals = sorted(read_json_lines(run.path / "evals.jsonl")[0], key=lambda e: (e["env_steps"], e.get("final", False)))
+    if not evals:
+        return None
+    return flown_at(run, [e["env_steps"] for e in evals]), np.array([e["mean_return"] for e in evals], np.float64)
+
+
+def value_at(curve: tuple[np.ndarray, np.ndarray], grid: np.ndarray) -> np.ndarray:
+    """The return of the last evaluation with at most ``grid[i]`` steps flown (NaN before the first): what
+    the run's agent did for that many steps of a person's flying; past the run's last step flown, its last
+    evaluation (the agent asked for no more)."""
+    flown, returns = curve
+    last = np.searchsorted(flown, grid, side="right") - 1
+    return np.where(last >= 0, returns[np.maximum(last, 0)], np.nan)
+
+
+FLOWN_BUDGETS = (500, 1_000, 2_500)
+"""Expert steps flown at which the methods' greedy returns are compared (issue 20's budgets)."""
+
+
+def return_within(budget: int) -> Callable[[Run], Value | None]:
+    """The greedy return of a run's last evaluation within ``budget`` steps flown; None if it had none."""
+    def measure(run: Run) -> Value | None:
+        curve = eval_curve(run)
+        value = np.nan if curve is None else float(value_at(curve, np.array([budget]))[0])
+        return None if np.isnan(value) else Value(value)
+    return measure
+
+
 def final_return(run: Run) -> Value | None:
     final = run.summary.get("final_eval")
     return Value(final["mean_return"]) if final else None
@@ -103,6 +135,8 @@ class Metric:
 METRICS = (
     Metric("env_steps_to_solve", "env steps to solve", False, steps_to_solve, 0),
     Metric("flown_to_solve", "expert steps flown to solve", False, flown_to_solve, 0),
+    *(Metric(f"return_within_{n}_flown", f"greedy return within {n:,} expert steps flown (the last evaluation by "
+             f"then; a run not evaluated by then has none)", True, return_within(n), 1) for n in FLOWN_BUDGETS),
     Metric("final_return", "final greedy return (mean over the final evaluation's episodes)", True, final_return, 1),
     Metric("final_successes", "final greedy successes (% of the final evaluation's episodes; LunarLander: landed)",
            True, final_successes, 1),
@@ -237,6 +271,8 @@ def statistics_lines(result: dict) -> list[str]:
              "runs there are, so below about 5 it is too narrow.",
              "- **≥**: a run that did not solve counts as the env steps, or the expert steps flown, it used: a "
              "lower bound. An IQM marked ≥ depends on such a run and would rise had it solved later.",
+             "- **Within N expert steps flown**: a run's last evaluation by the time N steps were flown (its "
+             "final one if it flew fewer); a run not evaluated by then has no value, and runs counts those that do.",
              "- **Pairs**: the same seeds of two methods, seed by seed; a seed where it is unknown which did "
              "better (both unsolved, or the unsolved one's bound already the better value) counts as a tie. "
              "Wilcoxon signed-rank, two-sided, tied seeds dropped; in brackets the smallest p its untied seeds "

@@ -2,13 +2,12 @@
 per method (the IQM across seeds) in its 95 % stratified-bootstrap band (``deploy.stats``).
 
 Each evaluation in a run's ``evals.jsonl`` is a point: the expert steps flown in the training episodes
-the learner had received by the evaluation's env steps (``comparison.flown_at``, as the report counts
-expert steps to solve) and the evaluation's mean greedy return (a screen of a few episodes or a full
-evaluation). A seed's curve at ``x`` is the return of its last evaluation with at most ``x`` steps flown:
-what that run's agent did for ``x`` steps of a person's flying; past the seed's last step flown it holds
-its last evaluation (the agent asked for no more). A method's line runs from where every seed has an
-evaluation to the most any of its seeds flew, and a dot marks each seed's final evaluation. A method
-that asks no expert flies nothing: a dashed level at its final greedy IQM, in its band.
+the learner had received by the evaluation's env steps and the evaluation's mean greedy return (a
+screen of a few episodes or a full evaluation); a seed's curve at ``x`` is the return of its last
+evaluation with at most ``x`` steps flown (``comparison.eval_curve`` and ``value_at``). A method's line
+runs from where every seed has an evaluation to the most any of its seeds flew, and a dot marks each
+seed's final evaluation. A method that asks no expert flies nothing: a dashed level at its final greedy
+IQM, in its band.
 """
 
 from __future__ import annotations
@@ -23,8 +22,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from deploy import stats  # noqa: E402
-from deploy.comparison import env_of, final_return, flown_at, uses_expert  # noqa: E402
-from protocol.records import read_json_lines  # noqa: E402
+from deploy.comparison import env_of, eval_curve, final_return, uses_expert, value_at  # noqa: E402
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -36,21 +34,6 @@ GRID = 200
 BAND_REPS = 2_000
 """Bootstrap resamples per point of a band (the tables' intervals take ``stats.REPS``)."""
 FIGURE = "return_by_flown.png"
-
-
-def eval_curve(run: Run) -> tuple[np.ndarray, np.ndarray] | None:
-    """Steps flown by each of the run's evaluations and their mean greedy returns, in env-step order."""
-    evals = sorted(read_json_lines(run.path / "evals.jsonl")[0], key=lambda e: (e["env_steps"], e.get("final", False)))
-    if not evals:
-        return None
-    return flown_at(run, [e["env_steps"] for e in evals]), np.array([e["mean_return"] for e in evals], np.float64)
-
-
-def value_at(curve: tuple[np.ndarray, np.ndarray], grid: np.ndarray) -> np.ndarray:
-    """The return of the last evaluation with at most ``grid[i]`` steps flown; NaN before the first."""
-    flown, returns = curve
-    last = np.searchsorted(flown, grid, side="right") - 1
-    return np.where(last >= 0, returns[np.maximum(last, 0)], np.nan)
 
 
 def iqm_band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

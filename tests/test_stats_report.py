@@ -12,8 +12,8 @@ from matplotlib.figure import Figure
 
 from deploy import stats
 from deploy.cli import main
-from deploy.comparison import STATISTICS_JSON, STATISTICS_MD, Value, order_known, write_statistics
-from deploy.headline import FIGURE, eval_curve, plot_method, value_at
+from deploy.comparison import STATISTICS_JSON, STATISTICS_MD, Value, eval_curve, order_known, value_at, write_statistics
+from deploy.headline import FIGURE, plot_method
 from deploy.report import by_algo, find_runs, write_report
 from deploy.summary import build_summary
 from learner.run_log import RunLog
@@ -139,6 +139,18 @@ def test_final_return_and_landings_come_from_the_final_evaluation(study):
     assert pairs[("udwer", "ddqn")]["ttest_p"] < 0.05 and pairs[("udwer", "ddqn")]["holm_p"] == pytest.approx(0.375)
     landings, _ = metric(study, "final_successes")
     assert landings["udwer"]["values"] == [95, 92, 90, 60] and landings["udwer"]["iqm"] == 91.0
+
+
+def test_the_greedy_return_within_each_budget_flown_is_the_last_evaluation_by_then(study):
+    within_500, _ = metric(study, "return_within_500_flown")
+    # udwer flies 50 steps an episode: 500 by 5,000 env steps, where seed 0's solving evaluation (210)
+    # comes after the screen (20); uniform, 100 an episode, reaches 500 flown at 2,500 env steps (10).
+    assert within_500["udwer"]["values"] == [210, 20, 20, 20] and within_500["uniform"]["values"] == [10] * 4
+    assert within_500["ddqn"]["values"] == [-100, -50, 0, 20]       # flies nothing: all its evaluations count
+    within_2500, pairs = metric(study, "return_within_2500_flown")
+    assert within_2500["udwer"]["values"] == [250, 240, 230, 150]   # it never flew more than 2,000: its final
+    assert within_2500["uniform"]["values"] == [50, 210, 50, 50]    # 2,500 flown at 12,500: seed 1's solve
+    assert pairs[("udwer", "uniform")]["a_better"] == 4
 
 
 def test_the_report_tables_show_iqm_interval_per_seed_and_every_pairs_p_values(study):
