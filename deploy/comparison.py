@@ -239,6 +239,8 @@ def _verdict(pair: dict) -> str:
 
 def metric_lines(metric: dict) -> list[str]:
     digits, direction = metric["digits"], "higher" if metric["higher_is_better"] else "lower"
+    if not metric["methods"]:
+        return [f"#### {metric['title']} ({direction} is better)", "", "No run has a value.", ""]
     censored = any(any(m["censored"]) for m in metric["methods"])
     lines = [f"#### {metric['title']} ({direction} is better)", "",
              f"| method | runs | IQM [95 % CI] | median | per seed{' (≥: not solved, a lower bound)' if censored else ''} |",

@@ -177,6 +177,8 @@ def test_six_seeds_all_one_way_are_significant_and_fewer_never_are(tmp_path):
         write_run(tmp_path, "udwer", seed, 50, 5000, 250 + seed, 95)
         write_run(tmp_path, "uniform", seed, 100, 10000, 200 + 2 * seed, 90)
     write_statistics(by_algo(find_runs([tmp_path])), tmp_path)
+    within_500, _ = metric(tmp_path, "return_within_500_flown")
+    assert within_500["udwer"]["values"] == [210] * 6 and within_500["uniform"]["values"] == [10] * 6
     _, pairs = metric(tmp_path, "final_return")
     pair = pairs[("udwer", "uniform")]
     assert pair["wilcoxon_p"] == pytest.approx(1 / 32) and pair["holm_p"] == pytest.approx(1 / 32)
@@ -189,12 +191,15 @@ def test_six_seeds_all_one_way_are_significant_and_fewer_never_are(tmp_path):
 
 
 def test_an_unfinished_run_is_left_out_of_the_statistics_and_named(tmp_path):
-    write_run(tmp_path, "udwer", 0, 50, 5000, 250, 95)
-    write_run(tmp_path, "udwer", 1, 50, 7500, 240, 90, status_ok=False)
+    write_run(tmp_path, "udwer", 0, 200, 5000, 250, 95)
+    write_run(tmp_path, "udwer", 1, 200, 7500, 240, 90, status_ok=False)
     write_statistics(by_algo(find_runs([tmp_path])), tmp_path)
     methods, _ = metric(tmp_path, "env_steps_to_solve")
     assert methods["udwer"]["seeds"] == [0]
-    assert "Left out, not finished: udwer-LunarLander-v3-s1." in (tmp_path / STATISTICS_MD).read_text()
+    section = (tmp_path / STATISTICS_MD).read_text()
+    assert "Left out, not finished: udwer-LunarLander-v3-s1." in section
+    # 200 steps flown an episode: 1,000 by the first screen, so nothing within 500.
+    assert section.split("#### greedy return within 500", 1)[1].split("####", 1)[0].endswith("\n\nNo run has a value.\n\n")
 
 
 def test_runs_of_different_envs_are_never_pooled(tmp_path):
