@@ -14,6 +14,7 @@ import logging
 import threading
 from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -34,9 +35,34 @@ WAIT_S = 0.1
 RETRY_S = 0.5
 
 
+class Episode(NamedTuple):
+    """One greedy episode: its return, outcome and length in steps."""
+
+    ret: float
+    outcome: str
+    length: int
+
+
+def greedy_episode(env: gym.Env, policy: NumpyQNetwork, seed: int, outcome: Callable[[bool, bool, float], str],
+                   on_step: Callable[[int], None] = lambda t: None) -> Episode:
+    """One episode of the greedy agent (argmax of Q with dropout off) from ``env.reset(seed=seed)``;
+    ``on_step(t)`` is called at the reset (t = 0) and after each step t (an env made with
+    ``render_mode="rgb_array"`` may render its frame there)."""
+    obs, _ = env.reset(seed=seed)
+    on_step(0)
+    done, total, t = False, 0.0, 0
+    while not done:
+        obs, reward, terminated, truncated, _ = env.step(int(np.argmax(policy.q_values(obs))))
+        total += float(reward)
+        t += 1
+        on_step(t)
+        done = terminated or truncated
+    return Episode(total, outcome(terminated, truncated, float(reward)), t)
+
+
 def play_greedy(env: gym.Env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: Callable[[bool, bool, float], str],
                 abort: Callable[[], bool] = lambda: False) -> tuple[np.ndarray, dict[str, float]]:
-    """Returns and outcome counts of ``episodes`` greedy episodes, the first reset seeded by ``seed``.
+    """Returns and outcome counts of ``episodes`` greedy episodes, episode i from the reset seed ``seed + i``.
 
     If ``abort()`` turns true between episodes, only the episodes played so far are returned."""
     returns = np.zeros(episodes, np.float32)
@@ -44,14 +70,9 @@ def play_greedy(env: gym.Env, policy: NumpyQNetwork, episodes: int, seed: int, o
     for i in range(episodes):
         if abort():
             return returns[:i], counts
-        obs, _ = env.reset(seed=seed + i)
-        done, total = False, 0.0
-        while not done:
-            obs, reward, terminated, truncated, _ = env.step(int(np.argmax(policy.q_values(obs))))
-            total += float(reward)
-            done = terminated or truncated
-        returns[i] = total
-        counts[outcome(terminated, truncated, float(reward))] += 1
+        episode = greedy_episode(env, policy, seed + i, outcome)
+        returns[i] = episode.ret
+        counts[episode.outcome] += 1
     return returns, counts
 
 
@@ -113,19 +134,20 @@ class EvaluationActor:
             weights, self.full_due = self.full_due, None
             self._evaluate(weights, e.episodes)
             return 0.0
-        weights = self.node.inbound.take_weights(-1)
-        if weights.final:
-            self.final_sent = self._evaluate(weights, e.episodes) is not None
+        latest = self.node.inbound.take_weights(-1)
+        assert latest is not None, "fetched before the first step"
+        if latest.final:
+            self.final_sent = self._evaluate(latest, e.episodes) is not None
             return 0.0
-        if weights.env_steps < self.next_at:
+        if latest.env_steps < self.next_at:
             return WAIT_S
-        self.next_at = (weights.env_steps // e.every_steps + 1) * e.every_steps
+        self.next_at = (latest.env_steps // e.every_steps + 1) * e.every_steps
         if e.screen_episodes and e.screen_episodes < e.episodes:
-            screen = self._evaluate(weights, e.screen_episodes)
+            screen = self._evaluate(latest, e.screen_episodes)
             if screen is not None and self.threshold is not None and float(screen.returns.mean()) >= self.threshold:
-                self.full_due = weights
+                self.full_due = latest
         else:
-            self._evaluate(weights, e.episodes)
+            self._evaluate(latest, e.episodes)
         return 0.0
 
     def _fetch(self) -> float:

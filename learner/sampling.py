@@ -51,9 +51,9 @@ def uniform_draw(size: int, batch: int, count: int, rng: np.random.Generator) ->
 class _Base:
     """One batch is ``sample_many``'s first; an update changes nothing (a prioritised sampler overrides both)."""
 
-    draws_after_each_update = False
+    draws_after_each_update: ClassVar[bool] = False
 
-    def sample(self, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self: Sampler, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
         idx, importance = self.sample_many(size, batch, 1, rng, step)
         return idx[0], importance[0]
 
