@@ -29,7 +29,8 @@ def write_run(study, algo, seed, flown_per_episode, solved_at, final_return, fin
     """40 training episodes of 500 steps, each logged as the learner received it (``learner_env_steps``
     500, 1000, ...), with ``flown_per_episode`` expert steps in 5 handovers; a 10-episode screen every
     2,500 env steps returning 10 × its index (100 at 25,000); at ``solved_at`` a full 100-episode
-    evaluation of 210 (solving); the final evaluation at the budget."""
+    evaluation of 210 (solving); the final evaluation at the budget. The run log is handed no weights, so
+    it keeps no ``solved.ckpt`` and the report plays no agent of these runs."""
     run_dir = study / f"{algo}-{env}-s{seed}"
     run_dir.mkdir(parents=True)
     cfg = load_config(None, [f"run.steps={BUDGET}", f'run.algo="{algo}"', f"run.seed={seed}", f'run.env_id="{env}"'])
@@ -43,7 +44,6 @@ def write_run(study, algo, seed, flown_per_episode, solved_at, final_return, fin
     version = 0
     for steps in range(EVERY, BUDGET + 1, EVERY):
         version += 1
-        books.remember(version, [np.zeros(1, np.float32)])
         books.evaluation(EvalResult(weight_version=version, env_steps=steps, returns=np.full(10, steps / 250, np.float32),
                                     outcomes={"success": 10.0}, final=False))
         if steps == solved_at:
