@@ -186,13 +186,6 @@ def _resume(args: argparse.Namespace) -> int:
     return run(cfg, launch["run_id"], run_dir, args.listen, progress=not args.no_progress, resume=True)
 
 
-def _print_report(report: Path) -> None:
-    """The statistics a report's directory holds, then the report's path."""
-    from deploy.comparison import STATISTICS_MD
-
-    print((report.parent / STATISTICS_MD).read_text() + str(report))
-
-
 def _play(args: argparse.Namespace) -> int:
     from deploy.play import play
     from learner.durable import CheckpointError
@@ -208,6 +201,13 @@ def _play(args: argparse.Namespace) -> int:
     print(f"mean return {sum(returns) / len(returns):.3f} over {len(returns)} episodes; {played.frames} frames "
           f"in {played.out}")
     return 0
+
+
+def _print_report(report: Path) -> None:
+    """The statistics a report's directory holds, then the report's path."""
+    from deploy.comparison import STATISTICS_MD
+
+    print((report.parent / STATISTICS_MD).read_text() + str(report))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,13 +3,16 @@
 Browsers cannot speak Zenoh, so the page talks JSON over a WebSocket to this server, which runs an
 asyncio loop on its own thread. Bound to anything but loopback, the page and the WebSocket require
 the random token printed at start (``?token=...``); the WebSocket also requires an Origin of this
-very server, so another site open in the same browser cannot connect. One page is live at a time: a
-new connection replaces the previous one.
+very server, so another site open in the same browser cannot connect, and every request must name
+this server in its Host (so a site that rebinds its name to this address cannot either). One page is
+live at a time: a connection becomes the page with its first valid message and replaces the previous
+one, which is closed with :data:`REPLACED`; until then it gets only ``hello``.
 
 Server → page: ``hello`` once, ``status`` ~10 times a second and after every input, ``panel`` every
 second, ``view`` whenever the watched actor moved (followed by a binary JPEG when ``frame`` is true).
-Page → server: ``{"type": "keys", "keys": [...]}`` on every key change and every 50 ms (the
-heartbeat), ``{"type": "watch", "actor": n}``.
+Page → server: ``{"type": "keys", "keys": [...], "visible": bool}`` on every key change, every 50 ms and
+on every message it receives, at most every 20 ms (the heartbeat: a timer alone slips on a loaded
+machine), ``{"type": "watch", "actor": n}``.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import json
 import logging
 import secrets
 import threading
+import weakref
 from pathlib import Path
 from typing import Protocol
 from urllib.parse import parse_qs
@@ -28,16 +32,24 @@ from urllib.parse import parse_qs
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
+from websockets.frames import CloseCode
 from websockets.http11 import Request, Response
+
+from protocol.guard import OnDeath, exit_role, guarded_thread
 
 log = logging.getLogger(__name__)
 
 STATIC = Path(__file__).parent / "static"
 CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
-                 ".css": "text/css; charset=utf-8"}
+                 ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml"}
+ALIASES = {"": "index.html", "favicon.ico": "favicon.svg"}
 STATUS_EVERY_S = 0.1
 PANEL_EVERY_S = 1.0
 MAX_PAGE_MESSAGE = 16 * 1024
+LOOPBACK_NAMES = {"localhost", "127.0.0.1", "[::1]"}
+REPLACED = 4001
+"""The close code of a page another page replaced: it says so and waits for the person, instead of
+reconnecting (two tabs would otherwise take over from each other forever)."""
 
 
 class Hub(Protocol):
@@ -53,7 +65,8 @@ class Hub(Protocol):
         """The watched actor's view if newer than version ``after``: (version, json, jpeg or b"");
         the json carries the scene only if it is not ``scene_sent`` (actor, episode)."""
 
-    def page_message(self, message: dict, transit_s: float) -> None: ...
+    def page_message(self, message: dict, transit_s: float) -> bool:
+        """Apply one message of the page; False if it is not a message the page sends (nothing changed)."""
 
     def page_gone(self) -> None: ...
 
@@ -76,18 +89,21 @@ def _response(status: http.HTTPStatus, body: bytes, content_type: str) -> Respon
 class OperatorPage:
     """Serves ``static/`` and the WebSocket at ``/ws`` on ``host:port`` (port 0: any free port)."""
 
-    def __init__(self, host: str, port: int, hub: Hub) -> None:
+    def __init__(self, host: str, port: int, hub: Hub, on_death: OnDeath = exit_role) -> None:
         self.host, self.port, self.hub = host, port, hub
         self.token = None if is_loopback(host) else secrets.token_urlsafe(18)
         self.refused = 0
+        self.dropped = 0
         self._ready = threading.Event()
         self._error: BaseException | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._wake: asyncio.Event | None = None
         self._live: ServerConnection | None = None
+        self._closing: set[asyncio.Task] = set()
+        self._retired: weakref.WeakSet[ServerConnection] = weakref.WeakSet()
         self._input = False
-        self._thread = threading.Thread(target=self._run, name="operator-page", daemon=True)
+        self._thread = guarded_thread("operator-page", self._run, on_death)
 
     @property
     def url(self) -> str:
@@ -103,18 +119,22 @@ class OperatorPage:
 
     def notify(self) -> None:
         """Something new to show (any thread): wake the page's sender."""
-        if self._loop is not None and self._wake is not None:
+        if self._loop is not None and self._wake is not None and self._thread.is_alive():
             self._loop.call_soon_threadsafe(self._wake.set)
 
     def close(self) -> None:
-        if self._loop is not None and self._stop is not None:
+        if self._loop is not None and self._stop is not None and self._thread.is_alive():
             self._loop.call_soon_threadsafe(self._stop.set)
         self._thread.join(5.0)
 
     def _run(self) -> None:
+        """The server's loop; a failure to start is raised by start() in the caller's thread, any later
+        one ends this (guarded) thread."""
         try:
             asyncio.run(self._main())
-        except BaseException as exc:  # reported to start(), which raises it in the caller's thread
+        except BaseException as exc:
+            if self._ready.is_set():
+                raise
             self._error = exc
             self._ready.set()
 
@@ -131,8 +151,26 @@ class OperatorPage:
         given = parse_qs(query).get("token", [""])[0]
         return self.token is None or secrets.compare_digest(given, self.token)
 
+    def _host_ok(self, host: str | None) -> bool:
+        """The request's Host names this server: one of the names of a loopback address it is bound
+        to, or the address itself (so a site that rebinds its own name to 127.0.0.1 is refused); any
+        name when bound to every interface, where the token guards the page instead."""
+        name, _, port = (host or "").rpartition(":")
+        if port != str(self.port):
+            return False
+        if self.host in ("0.0.0.0", "::"):
+            return True
+        names = {self.host.lower(), f"[{self.host.lower()}]"}
+        if is_loopback(self.host):
+            names |= LOOPBACK_NAMES
+        return name.lower() in names
+
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
         path, _, query = request.path.partition("?")
+        if not self._host_ok(request.headers.get("Host")):
+            self.refused += 1
+            log.warning("operator page: refused a request for host %r", request.headers.get("Host"))
+            return _response(http.HTTPStatus.FORBIDDEN, b"this server does not serve that host name\n", "text/plain")
         if path == "/ws":
             origin, host = request.headers.get("Origin"), request.headers.get("Host")
             if not self._token_ok(query) or origin != f"http://{host}":
@@ -140,7 +178,8 @@ class OperatorPage:
                 log.warning("operator page: WebSocket refused (bad token or origin %r)", origin)
                 return _response(http.HTTPStatus.FORBIDDEN, b"forbidden\n", "text/plain")
             return None
-        name = "index.html" if path == "/" else path.lstrip("/")
+        name = path.lstrip("/")
+        name = ALIASES.get(name, name)
         file = STATIC / name
         if name == "index.html" and not self._token_ok(query):
             self.refused += 1
@@ -150,30 +189,53 @@ class OperatorPage:
         return _response(http.HTTPStatus.OK, file.read_bytes(), CONTENT_TYPES[file.suffix])
 
     async def _handler(self, ws: ServerConnection) -> None:
-        if self._live is not None:
-            await self._live.close(1000, "another page took over")
-        self._live = ws
+        """One connection. It becomes the live page with its first message the hub accepts, so a client
+        that only sends garbage, or nothing at all, never displaces the page. The page it replaces is
+        closed in the background (a peer that never reads would hold its close handshake for the close
+        timeout), and what that one still sends is ignored."""
+        log.info("operator page: connection from %s", ws.remote_address)
         assert self._wake is not None, "the server's loop is running"
-        log.info("operator page connected from %s", ws.remote_address)
         sender = asyncio.create_task(self._send(ws))
         try:
             async for raw in ws:
-                try:
-                    message = json.loads(raw)
-                except ValueError:
-                    continue
-                if isinstance(message, dict):
-                    self.hub.page_message(message, ws.latency / 2)
+                if ws not in self._retired and self._receive(raw, ws.latency / 2):
+                    if ws is not self._live:
+                        self._take_over(ws)
                     self._input = True
                     self._wake.set()
-        except ConnectionClosed:
-            pass
+        except ConnectionClosed as closed:
+            if closed.sent is not None and closed.sent.code == CloseCode.MESSAGE_TOO_BIG:
+                self._drop("an over-size message")
         finally:
             sender.cancel()
             if self._live is ws:
                 self._live = None
                 self.hub.page_gone()
                 log.info("operator page disconnected")
+
+    def _take_over(self, ws: ServerConnection) -> None:
+        replaced, self._live = self._live, ws
+        log.info("operator page live from %s", ws.remote_address)
+        if replaced is not None:
+            self._retired.add(replaced)
+            closing = asyncio.create_task(replaced.close(REPLACED, "another page took over"))
+            self._closing.add(closing)
+            closing.add_done_callback(self._closing.discard)
+
+    def _receive(self, raw: str | bytes, transit_s: float) -> bool:
+        """One message of the page; anything but a JSON object the hub accepts is counted and dropped."""
+        try:
+            message = json.loads(raw) if isinstance(raw, str) else None
+        except (ValueError, RecursionError):
+            message = None
+        if isinstance(message, dict) and self.hub.page_message(message, transit_s):
+            return True
+        self._drop("a malformed message")
+        return False
+
+    def _drop(self, what: str) -> None:
+        self.dropped += 1
+        log.warning("operator page: dropped %s (%d so far)", what, self.dropped)
 
     async def _send(self, ws: ServerConnection) -> None:
         loop = asyncio.get_running_loop()
@@ -188,6 +250,8 @@ class OperatorPage:
                 except TimeoutError:
                     pass
                 self._wake.clear()
+                if ws is not self._live:
+                    continue
                 update = self.hub.view(version, scene)
                 if update is not None:
                     version, view, frame = update

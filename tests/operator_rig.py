@@ -8,6 +8,8 @@ agent asks for help.
 from __future__ import annotations
 
 import contextlib
+import json
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -36,19 +38,17 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
 """Headless Chromium as a person's foreground tab: a page not in front has its timers (the heartbeat)
 throttled to once a second."""
 AGENT_ACTION = 1
-TEST_LEASE_MS = 1000
-"""The page's lease in these tests: on a shared 2-core machine Chromium's 50 ms heartbeat timer slipped
-past 150 ms mid-flight, and past 500 ms at load 7; the lease rule itself is unit-tested on a manual clock
-(test_operator.py)."""
 
 
 class Rig:
     def __init__(self, endpoint: str, run_id: str, run_dir: Path, overrides: list[str]) -> None:
         self.endpoint, self.keys, self.run_dir = endpoint, Keys(run_id), run_dir
-        self.cfg = load_config(None, ['operator.http="127.0.0.1:0"', f"operator.lease_ms={TEST_LEASE_MS}", *overrides])
+        self.cfg = load_config(None, ['operator.http="127.0.0.1:0"', *overrides])
         self.sessions: list[zenoh.Session] = []
         self.router = self.client(mode="router")
-        self.backend = HumanBackend(self.cfg, self.client(), self.keys, "0", seed=0)
+        self.deaths: list[str] = []
+        """What each thread of the backend that died said (in a role, the expert would exit)."""
+        self.backend = HumanBackend(self.cfg, self.client(), self.keys, "0", seed=0, on_death=self.deaths.append)
         self.recorder_path = run_dir / "expert" / "0.msgpack"
         self.buses = [ZenohBus(self.sessions[-1])]
         self.service = ExpertService(self.buses[0], self.keys, self.backend, "0", AnswerRecorder(self.recorder_path))
@@ -161,3 +161,34 @@ def chromium(user_data_dir: Path) -> Iterator:
             yield context
         finally:
             context.close()
+
+
+NO_KEYS = json.dumps({"type": "keys", "keys": []})
+"""The page's heartbeat with no key held: the first message that makes a connection the live page."""
+HANDSHAKE = ("Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+             "Sec-WebSocket-Version: 13\r\nOrigin: http://{host}\r\n")
+"""The headers of a WebSocket handshake, for requests written byte by byte."""
+
+
+def raw_status(port: int, path: str, host: str, extra: str = "") -> int:
+    """The HTTP status of one request to the page's server, sent byte by byte: any Host and headers."""
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+        sock.sendall(f"GET {path} HTTP/1.1\r\nHost: {host}\r\n{extra}\r\n".encode())
+        return int(sock.recv(4096).split(b" ", 2)[1])
+
+
+@contextlib.contextmanager
+def stalled_peer(port: int) -> Iterator[socket.socket]:
+    """A WebSocket client that completes its handshake and then never reads."""
+    host = f"127.0.0.1:{port}"
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+        sock.sendall(f"GET /ws HTTP/1.1\r\nHost: {host}\r\n{HANDSHAKE.format(host=host)}\r\n".encode())
+        assert sock.recv(12) == b"HTTP/1.1 101"
+        yield sock
+
+
+def masked_text_frame(text: str) -> bytes:
+    """One client → server WebSocket text frame (RFC 6455: a client masks its frames), short payload."""
+    payload, mask = text.encode(), b"\x01\x02\x03\x04"
+    assert len(payload) < 126
+    return bytes([0x81, 0x80 | len(payload)]) + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(payload))

@@ -3,17 +3,41 @@
 const $ = (id) => document.getElementById(id);
 const LAMBDA_NEVER = 1e29;
 const HEARTBEAT_MS = 50;
+const ECHO_MS = 20;
+const REPLACED = 4001;  // closed because another page took over: wait for the person, never fight it
+const STALE_MS = 1000;  // the server sends a status every 100 ms: a page without one for this long is stale
 const state = { hello: null, status: null, view: null, scenes: {}, frame: null, held: new Set(), ws: null,
-                lastOffer: null, audio: null };
+                lastOffer: null, audio: null, lastStatus: 0, lastSent: 0 };
+
+function showConn(text, kind) {
+  $("conn").textContent = text;
+  $("conn").className = `pill ${kind}`;
+  document.body.dataset.conn = kind;
+}
+
+function takeBack() {
+  $("replaced").classList.remove("on");
+  connect();
+}
+$("take-back").addEventListener("click", takeBack);
 
 function connect() {
   const ws = new WebSocket(`ws://${location.host}/ws${location.search}`);
   ws.binaryType = "blob";
   state.ws = ws;
-  ws.onopen = () => { $("conn").textContent = "connected"; $("conn").className = "pill"; sendKeys(); };
-  ws.onclose = () => { $("conn").textContent = "disconnected"; $("conn").className = "pill off";
-                       setTimeout(connect, 1000); };
+  ws.onopen = () => { state.lastStatus = performance.now(); showConn("connected", "live"); sendKeys(); };
+  ws.onclose = (event) => {
+    if (state.ws !== ws) return;
+    if (event.code === REPLACED) {
+      showConn("replaced", "replaced");
+      $("replaced").classList.add("on");
+      return;
+    }
+    showConn("disconnected", "off");
+    setTimeout(connect, 1000);
+  };
   ws.onmessage = (event) => {
+    heartbeatOnMessage();
     if (typeof event.data !== "string") { showFrame(event.data); return; }
     const msg = JSON.parse(event.data);
     if (msg.type === "hello") onHello(msg);
@@ -24,8 +48,15 @@ function connect() {
 }
 
 function sendKeys() {
-  if (state.ws && state.ws.readyState === WebSocket.OPEN)
-    state.ws.send(JSON.stringify({ type: "keys", keys: [...state.held] }));
+  if (state.ws && state.ws.readyState === WebSocket.OPEN) {
+    state.ws.send(JSON.stringify({ type: "keys", keys: [...state.held], visible: !document.hidden }));
+    state.lastSent = performance.now();
+  }
+}
+
+// The heartbeat also rides on every message received: a timer alone slips on a loaded machine.
+function heartbeatOnMessage() {
+  if (performance.now() - state.lastSent >= ECHO_MS) sendKeys();
 }
 
 const CAPTURED = new Set(["ArrowUp", "ArrowDown", "ArrowLeft", "ArrowRight", " "]);
@@ -38,9 +69,14 @@ window.addEventListener("keydown", (e) => {
 });
 window.addEventListener("keyup", (e) => { state.held.delete(e.key); sendKeys(); });
 window.addEventListener("blur", () => { state.held.clear(); sendKeys(); });
-document.addEventListener("visibilitychange", () => { if (document.hidden) { state.held.clear(); sendKeys(); } });
+document.addEventListener("visibilitychange", () => { if (document.hidden) state.held.clear(); sendKeys(); });
 window.addEventListener("click", unlockAudio);
 setInterval(sendKeys, HEARTBEAT_MS);
+setInterval(() => {
+  const silent = performance.now() - state.lastStatus;
+  if (state.ws && state.ws.readyState === WebSocket.OPEN && silent > STALE_MS)
+    showConn(`stale: nothing from the server for ${(silent / 1000).toFixed(1)} s`, "stale");
+}, 250);
 
 function unlockAudio() {
   if (!state.audio) state.audio = new (window.AudioContext || window.webkitAudioContext)();
@@ -64,9 +100,12 @@ function beep() {
 
 function onHello(msg) {
   state.hello = msg;
-  $("env").textContent = `${msg.env_id} · ${msg.n_actions} actions · paced at ${msg.pace_hz} Hz · lease ${msg.lease_ms} ms`;
+  $("env").textContent = `${msg.env_id} · ${msg.n_actions} actions · an actor you fly moves ${msg.pace_hz} steps a second`;
+  $("lease-text").textContent = `This page tells the server it is here about 20 times a second. If it goes quiet for ` +
+    `${msg.lease_ms} ms (the lease), your keys stop acting and the actor you fly waits for it; quiet for ` +
+    `${msg.page_gone_s} s, closed or hidden, and the agent takes the actor back. So a key can never stay stuck.`;
   $("keymap").innerHTML = msg.keymap.map((row) =>
-    `<tr data-action="${row.action}"><td>${row.keys.split("+").map(keyLabel).join(" + ")}</td>` +
+    `<tr data-action="${row.action}" data-keys="${row.keys}"><td>${row.keys.split("+").map(keyLabel).join(" + ")}</td>` +
     `<td>${row.action}</td><td>${row.label}</td></tr>`).join("");
 }
 
@@ -80,6 +119,8 @@ const fmtLam = (lam) => (lam >= LAMBDA_NEVER ? "∞" : fmt(lam, 3));
 
 function onStatus(msg) {
   state.status = msg;
+  state.lastStatus = performance.now();
+  if ($("conn").classList.contains("stale")) showConn("connected", "live");
   const flying = msg.flying >= 0, head = msg.queue.length ? msg.queue[0] : null;
   const control = $("control");
   if (flying) {
@@ -90,30 +131,44 @@ function onStatus(msg) {
     control.textContent = `actor ${head.actor} asks for you`;
   } else {
     control.className = "control agent";
-    control.textContent = msg.present ? "agent flies" : "agent flies (page not live)";
+    control.textContent = msg.present ? "agent flies" : msg.hidden ? "agent flies (this tab is hidden)"
+      : "agent flies (page not live)";
   }
   $("scene").classList.toggle("human", flying);
   const alert = $("alert");
   const offered = !flying && head !== null;
   alert.classList.toggle("on", offered);
   if (offered) {
-    $("alert-title").textContent = `Actor ${head.actor} needs you`;
-    $("alert-text").textContent = `b ${fmt(head.b, 3)} ≥ λ ${fmtLam(head.lam)} — press an action key (or Space) to take control`;
+    $("alert-title").textContent = `Actor ${head.actor} asks for you`;
+    $("alert-text").textContent = `the agent is unsure (b ${fmt(head.b, 3)} ≥ λ ${fmtLam(head.lam)}): ` +
+      "press an arrow key (or Space) to fly it";
     $("alert-bar").style.width = `${Math.max(0, 100 * (1 - head.waited_s / head.timeout_s))}%`;
     const id = `${head.actor}`;
     if (state.lastOffer !== id) beep();
     state.lastOffer = id;
   } else state.lastOffer = null;
   alert.dataset.actor = offered ? head.actor : "";
+  $("space-hint").innerHTML = spaceHint(msg, offered ? head : null);
   $("queue-count").textContent = msg.queue.length ? `(${msg.queue.length})` : "";
   $("queue").innerHTML = msg.queue.map((q) =>
     `<li data-actor="${q.actor}" data-priority="${q.b - q.lam}">actor ${q.actor} · b−λ ${fmt(q.b - Math.min(q.lam, 1e6), 3)} · ` +
-    `waited ${fmt(q.waited_s, 1)} s</li>`).join("")
-    || '<li class="muted">none</li>';
+    `waited ${fmt(q.waited_s, 1)} s</li>`).join("");
+  $("queue-empty").hidden = msg.queue.length > 0;
+  document.title = offered ? `(!) actor ${head.actor} asks for you · udwer` : "udwer operator";
+  document.body.classList.toggle("asked", offered);
   $("actors").innerHTML = msg.actors.map((a) =>
     `<button data-actor="${a}" class="${a === msg.watch ? "watched" : ""}">actor ${a}</button>`).join("");
-  for (const row of $("keymap").rows) row.classList.toggle("active", flying && Number(row.dataset.action) === msg.action);
+  for (const row of $("keymap").rows) row.classList.toggle("active", flying && row.dataset.keys === msg.keys);
   document.body.dataset.flying = String(msg.flying);
+}
+
+function spaceHint(msg, head) {
+  if (msg.flying >= 0)
+    return `<kbd>Space</kbd> gives actor ${msg.flying} back to the agent` +
+      (msg.claimed ? "" : "; it also goes back by itself once the agent is sure again");
+  if (head) return `an arrow key (or <kbd>Space</kbd>) takes actor ${head.actor}, which asked for you`;
+  if (msg.watch >= 0) return `<kbd>Space</kbd> takes actor ${msg.watch} now; you fly it until you press Space again`;
+  return "no actor has reported yet: Space does nothing until one does";
 }
 
 $("actors").addEventListener("click", (e) => {
@@ -210,11 +265,14 @@ function onPanel(msg) {
     ["episodes", `${msg.episodes} (${msg.wins} won)`], ["env steps", learner.env_steps ?? "–"],
     ["expert share", pct(msg.expert_share)], ["last 50 episodes", pct(msg.recent_expert_share)],
     ["human answers", msg.human_answers], ["takeovers", msg.takeovers], ["fallbacks", fb],
-    ["greedy eval", fmt(learner.last_eval, 1)],
+    ["flights lost by the lease", msg.lease_ends_live, "lease_ends_live"],
+    ["flights paused (page silent)", msg.lease_lapses, "lease_lapses"],
+    ["greedy eval", learner.evaluations ? fmt(learner.last_eval, 1) : "none yet"],
     ["wait p50 / p99", lat(msg.wait)], ["key → env p50 / p99", lat(msg.key_to_env)],
     ["learner updates", learner.updates ?? "–"], ["weights", learner.weight_version ?? "–"],
   ];
-  $("stats").innerHTML = items.map(([k, v]) => `<div><dt>${k}</dt><dd>${v}</dd></div>`).join("");
+  $("stats").innerHTML = items.map(([k, v, key]) =>
+    `<div${key ? ` data-key="${key}"` : ""}><dt>${k}</dt><dd>${v}</dd></div>`).join("");
   plot(msg.returns);
 }
 
