@@ -12,8 +12,8 @@ from matplotlib.figure import Figure
 
 from deploy import stats
 from deploy.cli import main
-from deploy.comparison import STATISTICS_JSON, STATISTICS_MD, Value, order_known, write_statistics
-from deploy.headline import FIGURE, eval_curve, plot_method, value_at
+from deploy.comparison import STATISTICS_JSON, STATISTICS_MD, Value, eval_curve, order_known, value_at, write_statistics
+from deploy.headline import FIGURE, plot_method
 from deploy.report import by_algo, find_runs, write_report
 from deploy.summary import build_summary
 from learner.run_log import RunLog
@@ -29,7 +29,8 @@ def write_run(study, algo, seed, flown_per_episode, solved_at, final_return, fin
     """40 training episodes of 500 steps, each logged as the learner received it (``learner_env_steps``
     500, 1000, ...), with ``flown_per_episode`` expert steps in 5 handovers; a 10-episode screen every
     2,500 env steps returning 10 × its index (100 at 25,000); at ``solved_at`` a full 100-episode
-    evaluation of 210 (solving); the final evaluation at the budget."""
+    evaluation of 210 (solving); the final evaluation at the budget. The run log is handed no weights, so
+    it keeps no ``solved.ckpt`` and the report plays no agent of these runs."""
     run_dir = study / f"{algo}-{env}-s{seed}"
     run_dir.mkdir(parents=True)
     cfg = load_config(None, [f"run.steps={BUDGET}", f'run.algo="{algo}"', f"run.seed={seed}", f'run.env_id="{env}"'])
@@ -43,7 +44,6 @@ def write_run(study, algo, seed, flown_per_episode, solved_at, final_return, fin
     version = 0
     for steps in range(EVERY, BUDGET + 1, EVERY):
         version += 1
-        books.remember(version, [np.zeros(1, np.float32)])
         books.evaluation(EvalResult(weight_version=version, env_steps=steps, returns=np.full(10, steps / 250, np.float32),
                                     outcomes={"success": 10.0}, final=False))
         if steps == solved_at:
@@ -141,6 +141,18 @@ def test_final_return_and_landings_come_from_the_final_evaluation(study):
     assert landings["udwer"]["values"] == [95, 92, 90, 60] and landings["udwer"]["iqm"] == 91.0
 
 
+def test_the_greedy_return_within_each_budget_flown_is_the_last_evaluation_by_then(study):
+    within_500, _ = metric(study, "return_within_500_flown")
+    # udwer flies 50 steps an episode: 500 by 5,000 env steps, where seed 0's solving evaluation (210)
+    # comes after the screen (20); uniform, 100 an episode, reaches 500 flown at 2,500 env steps (10).
+    assert within_500["udwer"]["values"] == [210, 20, 20, 20] and within_500["uniform"]["values"] == [10] * 4
+    assert within_500["ddqn"]["values"] == [-100, -50, 0, 20]       # flies nothing: all its evaluations count
+    within_2500, pairs = metric(study, "return_within_2500_flown")
+    assert within_2500["udwer"]["values"] == [250, 240, 230, 150]   # it never flew more than 2,000: its final
+    assert within_2500["uniform"]["values"] == [50, 210, 50, 50]    # 2,500 flown at 12,500: seed 1's solve
+    assert pairs[("udwer", "uniform")]["a_better"] == 4
+
+
 def test_the_report_tables_show_iqm_interval_per_seed_and_every_pairs_p_values(study):
     report = (study / "report.md").read_text()
     section = report.split("## Statistics across seeds", 1)[1]
@@ -165,6 +177,8 @@ def test_six_seeds_all_one_way_are_significant_and_fewer_never_are(tmp_path):
         write_run(tmp_path, "udwer", seed, 50, 5000, 250 + seed, 95)
         write_run(tmp_path, "uniform", seed, 100, 10000, 200 + 2 * seed, 90)
     write_statistics(by_algo(find_runs([tmp_path])), tmp_path)
+    within_500, _ = metric(tmp_path, "return_within_500_flown")
+    assert within_500["udwer"]["values"] == [210] * 6 and within_500["uniform"]["values"] == [10] * 6
     _, pairs = metric(tmp_path, "final_return")
     pair = pairs[("udwer", "uniform")]
     assert pair["wilcoxon_p"] == pytest.approx(1 / 32) and pair["holm_p"] == pytest.approx(1 / 32)
@@ -177,12 +191,15 @@ def test_six_seeds_all_one_way_are_significant_and_fewer_never_are(tmp_path):
 
 
 def test_an_unfinished_run_is_left_out_of_the_statistics_and_named(tmp_path):
-    write_run(tmp_path, "udwer", 0, 50, 5000, 250, 95)
-    write_run(tmp_path, "udwer", 1, 50, 7500, 240, 90, status_ok=False)
+    write_run(tmp_path, "udwer", 0, 200, 5000, 250, 95)
+    write_run(tmp_path, "udwer", 1, 200, 7500, 240, 90, status_ok=False)
     write_statistics(by_algo(find_runs([tmp_path])), tmp_path)
     methods, _ = metric(tmp_path, "env_steps_to_solve")
     assert methods["udwer"]["seeds"] == [0]
-    assert "Left out, not finished: udwer-LunarLander-v3-s1." in (tmp_path / STATISTICS_MD).read_text()
+    section = (tmp_path / STATISTICS_MD).read_text()
+    assert "Left out, not finished: udwer-LunarLander-v3-s1." in section
+    # 200 steps flown an episode: 1,000 by the first screen, so nothing within 500.
+    assert section.split("#### greedy return within 500", 1)[1].split("####", 1)[0].endswith("\n\nNo run has a value.\n\n")
 
 
 def test_runs_of_different_envs_are_never_pooled(tmp_path):
