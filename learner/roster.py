@@ -30,14 +30,18 @@ class Roster:
         self.grace_s = grace_s
         self.status: dict[int, ActorStatus] = {}
         self.departed: dict[int, float] = {}
+        self.evaluator_alive = False
 
     def on_status(self, msg: ActorStatus) -> None:
         if msg.actor_id in self.actors:
             self.status[msg.actor_id] = msg
 
-    def on_presence(self, actor_id: int, alive: bool, now: float) -> None:
-        """Actor ``actor_id``'s token appeared or went away (exit, crash, or a router outage)."""
-        if alive:
+    def on_presence(self, actor_id: int | None, alive: bool, now: float) -> None:
+        """Actor ``actor_id``'s token (None: the evaluator's) appeared or went away (exit, crash, or a
+        router outage)."""
+        if actor_id is None:
+            self.evaluator_alive = alive
+        elif alive:
             self.departed.pop(actor_id, None)
         else:
             self.departed.setdefault(actor_id, now)

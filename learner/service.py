@@ -56,7 +56,7 @@ class Learner:
         self.inbox = LearnerInbox(bus, keys, cfg.transport.inbox_size, self.files.board.role_metrics)
         self.handles = [bus.serve(keys.weights_latest, lambda _key, _payload: self.weights_payload)]
         self.final = Resender(lambda payload: bus.put(keys.weights, payload), FINAL_RESEND_S, self.clock)
-        self.evaluator_alive, self.stop_sent, self.finished = False, False, False
+        self.stop_sent, self.finished = False, False
         self.ending: Ending | None = None
         self.publish_weights()
         self.handles.append(bus.announce(keys.alive("learner", 0)))
@@ -87,14 +87,8 @@ class Learner:
                 self.broadcast_stop("solved")
             self.bus.put(self.keys.eval_acks, encode(EvalAck(*msg.identity, duplicate=not logged)))
         elif isinstance(msg, Presence):
-            self.on_presence(msg)
-
-    def on_presence(self, msg: Presence) -> None:
-        if msg.actor_id is not None:
             self.roster.on_presence(msg.actor_id, msg.alive, self.clock.now())
-        else:
-            self.evaluator_alive = msg.alive
-            if self.ending is not None:
+            if msg.actor_id is None and self.ending is not None:
                 self.ending.on_evaluator(msg.alive, self.clock.now())
 
     def publish_weights(self) -> None:
@@ -153,7 +147,7 @@ class Learner:
         if self.roster.finished(now):
             self.core.conclude()
             self.broadcast_stop("finished")
-            self.ending = Ending(self.cfg.transport, now, self.evaluator_alive, self.final)
+            self.ending = Ending(self.cfg.transport, now, self.roster.evaluator_alive, self.final)
             self.publish_weights()
             return 0.0
         return 0.0 if busy else IDLE_S

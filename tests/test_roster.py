@@ -32,6 +32,14 @@ def test_an_actor_is_done_when_it_says_so_or_after_the_grace_it_has_been_gone():
     assert roster.finished(100.0) and roster.running(100.0) == [0, 1]
 
 
+def test_the_evaluator_s_token_is_kept_apart_from_the_actors():
+    roster = Roster([0], grace_s=15.0)
+    roster.on_presence(None, alive=True, now=0.0)
+    assert roster.evaluator_alive and roster.departed == {} and not roster.finished(100.0)
+    roster.on_presence(None, alive=False, now=1.0)
+    assert not roster.evaluator_alive and roster.running(100.0) == [0]
+
+
 def test_a_recovered_learner_counts_every_actor_as_gone_until_it_is_seen():
     roster = Roster([0, 1], grace_s=15.0)
     roster.all_departed(5.0)
