@@ -26,7 +26,7 @@ from protocol.config import Config
 from protocol.envs import env_facts
 from protocol.messages import SOURCES, Credits, PolicyWeights, TransitionChunk
 
-OBJECTIVES = {"td": DDQN, "imitation": ImitationPolicy}
+OBJECTIVES: dict[str, type[DDQN] | type[ImitationPolicy]] = {"td": DDQN, "imitation": ImitationPolicy}
 """The update of each ``protocol.methods.OBJECTIVES`` name; each has ``from_config``, ``update``, ``updates``,
 ``online`` and its state."""
 log = logging.getLogger(__name__)

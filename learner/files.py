@@ -28,7 +28,7 @@ class RunFiles:
         self.run_dir, self.clock = run_dir, clock
         self.durable = DurableStore(run_dir / "checkpoints", cfg.learner.log_sync)
         self.recovered, self.redone_updates, self.recovery_problems = recover(core, self.durable)
-        self.board = RunBoard(run_dir / "tb")
+        self.board = RunBoard(run_dir / "tb", clock)
         self.books = RunLog(cfg, run_dir, core.ledgers, clock, self.board)
         self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
         self.guidance = GuidanceWriter(run_dir / "guidance.msgpack") if cfg.method.uses_expert else None
