@@ -19,12 +19,19 @@ class ControlTransfer:
     Q does, so a quantile of past b lags behind; the adaptive mode therefore also holds the expert
     back while its share of the last ``window`` steps is above r_t. Once ``budget`` expert steps are
     used, the agent keeps control.
+
+    With ``agree_window`` > 0 the adaptive target asks less once the agent agrees with the expert:
+    r_t is scaled by max(1 − a, 0.1), where a counts the agent's proposals that were the expert's action
+    among the last ``agree_window`` expert steps, over ``agree_window`` (:meth:`record_agreement`; steps
+    not seen yet count as disagreement, so a few lucky agreements cannot stop the asking). The floor keeps
+    the expert asked, so that a is still measured.
     """
 
     REFRESH_EVERY = 32
+    AGREED_FLOOR = 0.1
 
     def __init__(self, mode: str, threshold: float, rate_start: float, rate_end: float,
-                 rate_decay_steps: int, window: int, budget: int) -> None:
+                 rate_decay_steps: int, window: int, budget: int, agree_window: int = 0) -> None:
         if mode not in ("fixed", "adaptive"):
             raise ValueError(f"unknown control mode {mode!r}")
         self.mode = mode
@@ -37,9 +44,21 @@ class ControlTransfer:
         self.used = 0
         self.last_lambda = 0.0
         self._since_refresh = self.REFRESH_EVERY
+        self.agreed: deque[bool] = deque(maxlen=max(agree_window, 1))
+        self.agree_window = agree_window
 
     def target_rate(self, t: int) -> float:
-        return linear_schedule(self.rate_start, self.rate_end, self.rate_decay_steps, t)
+        rate = linear_schedule(self.rate_start, self.rate_end, self.rate_decay_steps, t)
+        return rate * max(1.0 - self.agreement, self.AGREED_FLOOR) if self.agree_window else rate
+
+    @property
+    def agreement(self) -> float:
+        """The agent's proposals that were the expert's action, of the last ``agree_window`` expert steps."""
+        return sum(self.agreed) / self.agree_window if self.agree_window else 0.0
+
+    def record_agreement(self, agreed: bool) -> None:
+        """At an expert step: whether the agent's proposal was the expert's action."""
+        self.agreed.append(agreed)
 
     def current_lambda(self, t: int) -> float:
         if self.mode == "fixed":

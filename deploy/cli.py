@@ -203,6 +203,13 @@ def _play(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_report(report: Path) -> None:
+    """The statistics a report's directory holds, then the report's path."""
+    from deploy.comparison import STATISTICS_MD
+
+    print((report.parent / STATISTICS_MD).read_text() + str(report))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -220,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
             from deploy.report import write_report
 
             try:
-                print(write_report([Path(p) for p in args.paths], Path(args.out or args.paths[0])))
+                _print_report(write_report([Path(p) for p in args.paths], Path(args.out or args.paths[0])))
             except FileNotFoundError as exc:
                 print(f"udwer report: {exc}", file=sys.stderr)
                 return 2
@@ -246,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
                                args.bus)
             if report is None:
                 return 130
-            print(report)
+            _print_report(report)
             return 0
         flags = {"run": RUN_FLAGS, "config": RUN_FLAGS, "expert": EXPERT_FLAGS}.get(args.command, {})
         overrides = _flag_overrides(args, flags)

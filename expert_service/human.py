@@ -16,13 +16,14 @@ import zenoh
 
 from expert_service.backends import Answer, make_expert
 from expert_service.keymaps import keymap_for
-from expert_service.operator import Operator
+from expert_service.operator import PAGE_GONE_S, Operator
 from expert_service.panel import Panel
 from expert_service.web import OperatorPage
 from protocol.bus import Inbox
-from protocol.codec import encode
+from protocol.codec import ProtocolError, encode
 from protocol.config import Config
 from protocol.envs import env_facts
+from protocol.guard import OnDeath, exit_role, guarded_thread
 from protocol.keys import Keys
 from protocol.messages import EpisodeSummary, InterventionRequest, Metrics
 from protocol.operator import ActorView, OperatorState
@@ -30,8 +31,13 @@ from protocol.operator import ActorView, OperatorState
 log = logging.getLogger(__name__)
 
 STATE_POLL_S = 0.02
-END_NAMES = {"b < lambda": "b_below_lambda", "released": "released", "lease": "lease"}
+END_NAMES = {"b < lambda": "b_below_lambda", "released": "released", "hidden": "hidden", "lease": "lease"}
 """Why a person's control ended, as a metric's name: ``ended_<name>``."""
+MAX_KEYS = 16
+"""The most keys a page's ``keys`` message may name (a person holds a few; a longer list is refused)."""
+MAX_KEY_NAME = 32
+WATCH = OperatorState.SCHEMA["watch"]
+"""The page's ``watch`` is checked as the OperatorState that carries it to the actors will be."""
 
 
 class HumanBackend:
@@ -40,7 +46,9 @@ class HumanBackend:
     name = "human"
 
     def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, operator_id: str, seed: int,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, on_death: OnDeath = exit_role) -> None:
+        """``on_death``: what the death of the state publisher or the page's server does (by default the
+        expert exits; see :mod:`protocol.guard`)."""
         o = cfg.operator
         self.env_id, self.operator_id, self.state_every_s = cfg.run.env_id, operator_id, o.state_every_s
         env = env_facts(cfg.run.env_id)
@@ -62,13 +70,13 @@ class HumanBackend:
         self.inboxes: list[Inbox[Any]]
         self.inboxes = [Inbox(ActorView, self._on_view, key_of=lambda v: keys.view(v.actor_id)),
                         Inbox(EpisodeSummary, self.live.on_episode, key_of=lambda e: keys.episodes(e.actor_id)),
-                        Inbox(Metrics, self.live.on_metrics)]
+                        Inbox(Metrics, self._on_metrics)]
         self.subscribers = [session.declare_subscriber(key, inbox) for key, inbox in
                             zip((keys.views_all, keys.episodes_all, keys.metrics_all), self.inboxes)]
         host, _, port = o.http.rpartition(":")
-        self.page = OperatorPage(host.strip("[]"), int(port), self)
+        self.page = OperatorPage(host.strip("[]"), int(port), self, on_death)
         self._stop = threading.Event()
-        self._publisher_thread = threading.Thread(target=self._publish_state, name="operator-state", daemon=True)
+        self._publisher_thread = guarded_thread("operator-state", self._publish_state, on_death)
 
     def start(self) -> str:
         url = self.page.start()
@@ -81,6 +89,11 @@ class HumanBackend:
         self._show(request.actor_id, request.episode, request.step,
                    {"obs": request.obs.tolist(), "b": request.b, "lam": request.lam})
         return answer
+
+    def _on_metrics(self, metrics: Metrics) -> None:
+        self.live.on_metrics(metrics)
+        if metrics.role == "actor" and metrics.id.isdigit() and int(metrics.id) <= WATCH.hi:
+            self.operator.actor_seen(int(metrics.id))
 
     def _on_view(self, view: ActorView) -> None:
         with self._lock:
@@ -109,12 +122,10 @@ class HumanBackend:
     def hello(self) -> dict:
         return {"env_id": self.env_id, "n_actions": self.n_actions, "keymap": self.keymap.describe(),
                 "operator_id": self.operator_id, "lease_ms": self.operator.lease_s * 1000.0,
-                "min_hold_s": self.operator.min_hold_s, "pace_hz": self.operator.pace_hz}
+                "min_hold_s": self.operator.min_hold_s, "pace_hz": self.operator.pace_hz, "page_gone_s": PAGE_GONE_S}
 
     def status(self) -> dict:
-        with self._lock:
-            actors = sorted(self.views)
-        return {**self.operator.snapshot(), "actors": actors}
+        return self.operator.snapshot()
 
     def panel(self) -> dict:
         return {**self.live.snapshot(), **self.operator.stats()}
@@ -132,13 +143,24 @@ class HumanBackend:
             view["scene"] = scene
         return version, view, frame
 
-    def page_message(self, message: dict, transit_s: float) -> None:
-        if message.get("type") == "keys" and isinstance(message.get("keys"), list):
-            self.operator.page_input([k for k in message["keys"][:16] if isinstance(k, str) and len(k) <= 32],
-                                     transit_s)
-        elif message.get("type") == "watch" and isinstance(message.get("actor"), int):
-            self.operator.page_watch(message["actor"])
+    def page_message(self, message: dict, transit_s: float) -> bool:
+        kind = message.get("type")
+        if kind == "keys":
+            keys, visible = message.get("keys"), message.get("visible", True)
+            if not (isinstance(keys, list) and len(keys) <= MAX_KEYS and isinstance(visible, bool)
+                    and all(isinstance(k, str) and len(k) <= MAX_KEY_NAME for k in keys)):
+                return False
+            self.operator.page_input(keys, transit_s, visible)
+        elif kind == "watch":
+            try:
+                actor = WATCH.check("watch", message.get("actor"))
+            except ProtocolError:
+                return False
+            self.operator.page_watch(actor)
+        else:
+            return False
         self.page.notify()
+        return True
 
     def page_gone(self) -> None:
         self.operator.page_gone()
@@ -161,7 +183,8 @@ class HumanBackend:
     def metrics(self) -> dict[str, float]:
         stats = self.operator.stats()
         values = {"human_answers": stats["human_answers"], "takeovers": stats["takeovers"],
-                  "page_refused": self.page.refused}
+                  "lease_ends_live": stats["lease_ends_live"], "lease_lapses": stats["lease_lapses"],
+                  "page_refused": self.page.refused, "page_dropped": self.page.dropped}
         values.update({f"fallback_{k}": v for k, v in stats["fallbacks"].items()})
         values.update({f"ended_{END_NAMES[k]}": v for k, v in stats["ends"].items()})
         for name in ("wait", "key_to_env", "heartbeat_gap"):
@@ -170,7 +193,8 @@ class HumanBackend:
 
     @property
     def protocol_errors(self) -> int:
-        return sum(i.errors for i in self.inboxes)
+        """Bad messages from the bus and from the page."""
+        return sum(i.errors for i in self.inboxes) + self.page.dropped
 
     def close(self) -> None:
         self._stop.set()

@@ -18,6 +18,7 @@ import torch
 from learner.accounting import ActorLedger
 from learner.ddqn import DDQN
 from learner.guidance_data import read_guidance
+from learner.imitation import ImitationPolicy
 from learner.rate_limiter import RateLimiter
 from learner.replay import AGENT, ReplayBuffer
 from learner.state import load_object_state, object_state
@@ -25,25 +26,34 @@ from protocol.config import Config
 from protocol.envs import env_facts
 from protocol.messages import SOURCES, Credits, PolicyWeights, TransitionChunk
 
+OBJECTIVES: dict[str, type[DDQN] | type[ImitationPolicy]] = {"td": DDQN, "imitation": ImitationPolicy}
+"""The update of each ``protocol.methods.OBJECTIVES`` name; each has ``from_config``, ``update``, ``updates``,
+``online`` and its state."""
 log = logging.getLogger(__name__)
 
 
 class LearnerCore:
-    """DDQN, replay, rate limiter and per-actor ledgers of one run, importable and testable without Zenoh."""
+    """DDQN (or the imitation policy: ``self.ddqn`` is the method's objective), replay, rate limiter and
+    per-actor ledgers of one run, importable and testable without Zenoh.
+
+    A run with a demonstration (``Config.demonstration``) starts learning once the replay holds all of
+    it: the pre-training updates are due at once then, and the replay ratio counts from there."""
 
     def __init__(self, cfg: Config, obs_dim: int, n_actions: int) -> None:
         self.cfg, self.obs_dim, self.n_actions = cfg, obs_dim, n_actions
         self.method = cfg.method
         L = cfg.learner
-        self.ddqn = DDQN.from_config(cfg, obs_dim, n_actions)
+        self.ddqn = OBJECTIVES[self.method.objective].from_config(cfg, obs_dim, n_actions)
         self.replay = ReplayBuffer.for_run(cfg, obs_dim)
-        self.limiter = RateLimiter(L.updates_per_insert, L.learning_starts, L.tolerance)
+        self.pretrain_updates, self.learning_starts = cfg.demonstration[1], cfg.learning_starts
+        self.limiter = RateLimiter(L.updates_per_insert, self.learning_starts, L.tolerance)
         self.rng = np.random.default_rng(cfg.run.seed)
         self.ledgers = {i: ActorLedger() for i in range(cfg.logical_actors)}
         self.version = 0
         self.final = False
         self.steps_by_source: Counter[str] = Counter()
         self.preloaded_expert_rows = 0
+        self.pretrained = 0
         self.content_errors = 0
         self.policy_lag = 0.0
         self.last_stats: dict[str, float] = {}
@@ -100,8 +110,16 @@ class LearnerCore:
 
     # --- work ---------------------------------------------------------------------------------
 
+    def _pretrain_left(self) -> int:
+        """Pre-training updates still to run (DQfD's, or ``bc``'s whole training): due at once when the
+        replay first holds the rows learning starts at (the demonstration, or preloaded guidance)."""
+        started = self.pretrained > 0 or self.replay.size >= self.learning_starts
+        return self.pretrain_updates - self.pretrained if started else 0
+
     def updates_due(self) -> int:
-        return self.limiter.updates_due(self.replay.inserted, self.ddqn.updates)
+        """Pre-training left, then what the rate limiter allows: it counts only the updates after the
+        pre-training, so the replay ratio of the run's own steps is the configured one."""
+        return self._pretrain_left() + self.limiter.updates_due(self.replay.inserted, self.ddqn.updates - self.pretrained)
 
     def train(self, updates: int | None = None) -> int:
         """Run up to ``updates`` updates (None: all that are due), never beyond what the rate limiter
@@ -111,8 +129,9 @@ class LearnerCore:
         pass), one by one where the sampler's draws depend on each update. Every
         ``learner.weights_every`` updates the weight version goes up: new weights are due."""
         L = self.cfg.learner
-        due = self.updates_due()
+        due, pretrain = self.updates_due(), self._pretrain_left()
         ran = due if updates is None else min(updates, due)
+        self.pretrained += min(ran, pretrain)
         sampler = self.replay.sampler
         per_draw = 1 if sampler.draws_after_each_update else max(ran, 1)
         for start in range(ran):
@@ -150,7 +169,7 @@ class LearnerCore:
         """Share the rate limiter's slack among the ``running`` actors; each may also run the n − 1 steps
         whose transitions wait in its n-step window (not stored yet, never flushed while it waits).
         ``episodes_logged``: per actor, how many of its episode summaries are logged, contiguous."""
-        slack = max(0, self.limiter.insert_allowance(self.ddqn.updates) - self.replay.inserted)
+        slack = max(0, self.limiter.insert_allowance(self.ddqn.updates - self.pretrained) - self.replay.inserted)
         share = -(-slack // max(len(running), 1))
         window = self.cfg.learner.n_step - 1
         return [Credits(actor_id=i, allowed_steps=ledger.stored + share + window, acked_seq=ledger.contiguous,
@@ -172,7 +191,7 @@ class LearnerCore:
                 "ledgers": {i: object_state(ledger) for i, ledger in self.ledgers.items()},
                 "rng": self.rng.bit_generator.state, "version": self.version,
                 "steps_by_source": dict(self.steps_by_source), "content_errors": self.content_errors,
-                "preloaded_expert_rows": self.preloaded_expert_rows}
+                "preloaded_expert_rows": self.preloaded_expert_rows, "pretrained": self.pretrained}
 
     def load_state_dict(self, state: dict) -> None:
         self.ddqn.load_state_dict(state["networks"])
@@ -185,3 +204,4 @@ class LearnerCore:
         self.steps_by_source = Counter(state["steps_by_source"])
         self.content_errors = state["content_errors"]
         self.preloaded_expert_rows = state["preloaded_expert_rows"]
+        self.pretrained = state["pretrained"]

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from actors.evaluator import play_greedy
 from actors.outcomes import outcome_rule
@@ -58,3 +59,34 @@ def test_play_greedy_counts_outcomes_by_the_env_rule():
                                   outcome_rule(cfg.run.env_id))
     assert counts["success"] + counts["failure"] == 5 and counts["timeout"] == counts["terminated"] == 0
     assert counts["success"] == int((returns >= 500).sum())
+
+
+def imitation_run(tmp_path, algo: str, steps: int, *overrides: str) -> dict:
+    """A job of an imitation baseline on the memory bus, its final greedy evaluation 10 episodes."""
+    cfg = load_config(None, [f"run.algo={algo}", "network.hidden=[64, 64]", "run.seed=0", "learner.lr=1e-3",
+                             f"run.steps={steps}", "run.stop_when_solved=false", "eval.every_steps=100000",
+                             "eval.episodes=10", "eval.screen_episodes=0", *overrides])
+    summary = MemoryRun(cfg, algo, tmp_path / algo).run()
+    assert summary["status"] == "ok"
+    return summary
+
+
+@pytest.mark.parametrize("algo", ["thrifty", "hgdagger"])
+def test_an_imitation_baseline_learns_lunar_lander_from_the_experts_rows_alone(tmp_path, algo):
+    """2,500 env steps, one update per two: the final greedy policy (10 episodes) averages above 0 (random
+    play about −180; measured on this seed: hgdagger 49, the memory bus repeating it exactly) from imitation
+    alone (no TD, no margin)."""
+    summary = imitation_run(tmp_path, algo, 2500, "learner.updates_per_insert=0.5")
+    assert 0 < summary["expert_steps"] < 2500 and summary["learner_updates"] >= 750
+    assert summary["final_eval"]["mean_return"] > 0, summary["final_eval"]
+
+
+def test_bc_clones_a_demonstration_of_whole_expert_episodes_and_takes_no_other_step(tmp_path):
+    """1,000 steps of the heuristic pilot in whole episodes from the start (the last one cut), then 1,500
+    updates at once before the final evaluation: the clone averages above 50 (measured in process: 150)."""
+    summary = imitation_run(tmp_path, "bc", 150_000, "bc.steps=1000", "bc.updates=1500")
+    assert summary["env_steps"] == summary["expert_steps"] == 1000 and summary["learner_updates"] == 1500
+    cost = summary["human_cost"]
+    assert cost["gate"] == "demo" and cost["run"]["handovers"] == summary["handovers"] == summary["episodes"] + 1
+    assert cost["run"]["attended"] == 1000 + 50 * summary["handovers"]
+    assert summary["final_eval"]["mean_return"] > 50, summary["final_eval"]

@@ -5,8 +5,10 @@ Chromium is the one tests/browser.py finds (``make test`` installs one where the
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import threading
 import time
 
 import pytest
@@ -15,6 +17,8 @@ from operator_rig import chromium, operator_rig
 from websockets.exceptions import InvalidStatus
 
 from expert_service.dataset import load_dataset
+from protocol.codec import encode
+from protocol.messages import Metrics
 
 pytestmark = pytest.mark.system
 
@@ -108,21 +112,29 @@ def test_two_actors_asking_at_once_are_queued_most_uncertain_first(endpoint, run
         assert calm.sources()[0] in ("human", "agent") and worried.sources()[0] == "human"
 
 
-def test_closing_the_page_mid_flight_hands_control_back(endpoint, run_id, tmp_path):
-    with operator_rig(endpoint, run_id, tmp_path, ["operator.min_hold_s=30"]) as rig, \
+@contextlib.contextmanager
+def in_flight(endpoint, run_id, tmp_path, steps: int):
+    """A page whose person took an asking actor with ArrowUp held, ``steps`` steps into the flight."""
+    with operator_rig(endpoint, run_id, tmp_path, ["operator.min_hold_s=30", "operator.offer_timeout_s=30"]) as rig, \
             chromium(tmp_path / "profile") as browser:
         page = open_page(browser, rig.url)
         actor = rig.actor(0, ASKS_ONCE, steps=100_000)
         actor.start()
         page.wait_for_selector("#alert.on")
         page.keyboard.down("ArrowUp")
-        wait_until(lambda: actor.sources().count("human") >= 25, what="25 human steps")
+        wait_until(lambda: actor.sources().count("human") >= steps, what=f"{steps} human steps")
+        yield rig, page, actor
+
+
+def test_closing_the_page_mid_flight_hands_control_back(endpoint, run_id, tmp_path):
+    with in_flight(endpoint, run_id, tmp_path, steps=25) as (rig, page, actor):
         closed = time.monotonic()
         page.close()
         wait_until(lambda: actor.sources()[-1:] == ["agent"], what="control back to the agent")
         back = next(t for t, d in reversed(actor.decisions) if d.source == "human")
         log.info(f"last human step {1000 * (back - closed):.0f} ms after the page closed")
-        assert rig.backend.operator.ends["lease"] == 1 and rig.backend.operator.flying == -1
+        ends = rig.backend.operator.ends        # a closing tab is hidden first, then its socket goes
+        assert sum(ends.values()) == 1 and set(ends) <= {"hidden", "lease"} and rig.backend.operator.flying == -1
         assert all(d.source == "agent" for t, d in actor.decisions if t > back)
 
 
@@ -145,3 +157,101 @@ def test_the_websocket_needs_the_token_off_loopback(endpoint, run_id, tmp_path):
         with websockets.sync.client.connect(f"{ws_url}?token={token}", origin=base.rstrip("/")) as ws:
             assert json.loads(ws.recv())["type"] == "hello"
         assert rig.backend.page.refused == 4
+
+
+def test_the_page_says_when_its_data_is_stale_and_recovers(endpoint, run_id, tmp_path, monkeypatch):
+    with operator_rig(endpoint, run_id, tmp_path) as rig, chromium(tmp_path / "profile") as browser:
+        page = open_page(browser, rig.url)
+        status, frozen = rig.backend.status, threading.Event()
+
+        def freezes_the_server_once():
+            if not frozen.is_set():
+                frozen.set()
+                time.sleep(3.0)                # on the server's loop: nothing goes out meanwhile
+            return status()
+
+        monkeypatch.setattr(rig.backend, "status", freezes_the_server_once)
+        page.wait_for_selector("#conn.stale", timeout=10_000)
+        assert "stale" in page.inner_text("#conn")
+        page.wait_for_selector("#conn.live", timeout=10_000)
+
+
+def test_a_replaced_page_says_so_and_waits_for_the_person_instead_of_fighting(endpoint, run_id, tmp_path):
+    with operator_rig(endpoint, run_id, tmp_path) as rig, chromium(tmp_path / "profile") as browser:
+        first = open_page(browser, rig.url)
+        second = open_page(browser, rig.url)
+        first.wait_for_selector("#replaced.on")
+        assert "Another page took over" in first.inner_text("#replaced")
+        time.sleep(3.0)                      # a page that reconnected by itself would have taken over again
+        assert first.locator("#replaced.on").count() == 1 and first.inner_text("#conn") == "replaced"
+        assert second.locator("#conn.live").count() == 1 and second.locator("#replaced.on").count() == 0
+        first.click("#take-back")
+        first.wait_for_selector("#conn.live")
+        second.wait_for_selector("#replaced.on")
+        time.sleep(2.0)
+        assert first.locator("#conn.live").count() == 1 and second.inner_text("#conn") == "replaced"
+
+
+def test_a_first_time_person_sees_plain_words_one_lit_key_row_and_an_alert_they_cannot_miss(endpoint, run_id,
+                                                                                            tmp_path):
+    with operator_rig(endpoint, run_id, tmp_path, ["operator.min_hold_s=30", "operator.offer_timeout_s=30"]) as rig, \
+            chromium(tmp_path / "profile") as browser:
+        page = browser.new_page()
+        failed = []
+        page.on("response", lambda r: r.status >= 400 and failed.append(r.url))
+        page.goto(rig.url)
+        page.wait_for_selector("#conn.live")
+        rig.sessions[-1].put(rig.keys.metrics("learner", 0), encode(Metrics(role="learner", id="0", values={
+            "env_steps": 10.0, "last_eval": 0.0, "evaluations": 0.0})))
+        page.wait_for_function("document.getElementById('stats').innerText.includes('none yet')")
+        assert "lease" in page.inner_text("#lease-text") and "stuck" in page.inner_text("#lease-text")
+        assert "how unsure the agent is" in page.inner_text(".meter")
+        assert page.locator("#queue li").count() == 0 and page.is_visible("#queue-empty")
+        actor = rig.actor(0, ASKS_ONCE, steps=100_000)
+        actor.start()
+        page.wait_for_selector("#alert.on")
+        box, viewport = page.locator("#alert").bounding_box(), page.viewport_size
+        assert box["y"] < 60 and box["width"] == viewport["width"] and box["height"] >= 60   # across the top
+        assert "asks for you" in page.title() and not page.is_visible("#queue-empty")
+        lit = "[...document.querySelectorAll('#keymap tr.active')].map((r) => r.dataset.keys)"
+        page.keyboard.down("ArrowLeft")
+        page.wait_for_function(f"{lit}.length > 0")
+        assert page.evaluate(lit) == ["left"]
+        page.keyboard.down("ArrowUp")
+        page.wait_for_function(f"{lit}[0] === 'left+up'")
+        assert page.evaluate(lit) == ["left+up"]
+        page.keyboard.up("ArrowLeft")
+        page.keyboard.up("ArrowUp")
+        page.wait_for_function(f"{lit}[0] === '(none)'")
+        assert page.evaluate(lit) == ["(none)"]
+        actor.stop.set()
+        page.reload()
+        page.wait_for_selector("#conn.live")
+    assert failed == []
+
+
+def test_a_frozen_page_loses_its_flight_and_one_that_wakes_up_is_counted_as_live(endpoint, run_id, tmp_path):
+    with in_flight(endpoint, run_id, tmp_path, steps=10) as (rig, page, actor):
+        page.evaluate("""() => setTimeout(() => {                 // the tab's script hangs for 3 s
+            const start = performance.now();
+            while (performance.now() - start < 3000) {}
+        }, 0)""")
+        wait_until(lambda: rig.backend.operator.flying == -1, what="the frozen page loses the actor")
+        assert rig.backend.operator.ends == {"lease": 1} and rig.backend.operator.held == frozenset()
+        wait_until(lambda: actor.sources()[-1] == "agent", what="the agent flies")
+        wait_until(lambda: rig.backend.operator.stats()["lease_ends_live"] == 1, what="the page heard again")
+        page.wait_for_selector("#stats [data-key=lease_ends_live] dd:text-is('1')")     # the page says so too
+        page.keyboard.up("ArrowUp")
+
+
+def test_hiding_the_tab_gives_the_actor_back_at_once(endpoint, run_id, tmp_path):
+    with in_flight(endpoint, run_id, tmp_path, steps=10) as (rig, page, actor):
+        page.evaluate("""() => {
+            Object.defineProperty(document, "hidden", {value: true, configurable: true});
+            Object.defineProperty(document, "visibilityState", {value: "hidden", configurable: true});
+            document.dispatchEvent(new Event("visibilitychange"));
+        }""")
+        wait_until(lambda: rig.backend.operator.flying == -1, what="the hidden page gives the actor back")
+        assert rig.backend.operator.ends == {"hidden": 1}
+        page.wait_for_selector("#control:text('hidden')")
+        page.keyboard.up("ArrowUp")
