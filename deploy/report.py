@@ -179,7 +179,10 @@ def fig5_guidance(groups: dict[str, list[Run]], out: Path) -> Path:
     ax.set(xlabel="training episode", ylabel=f"expert share of steps (%), last {RATE_WINDOW} episodes",
            title="Human guidance cost during training")
     ax.grid(alpha=0.3)
-    ax.legend()
+    if ax.get_legend_handles_labels()[1]:
+        ax.legend()
+    else:
+        ax.text(0.5, 0.5, "no method with an expert", transform=ax.transAxes, ha="center")
     return save_figure(fig, out / "fig5_guidance.png")
 
 
