@@ -63,7 +63,8 @@ def session_config(
     config_file: str | None = None,
 ) -> zenoh.Config:
     """A Zenoh config: from ``config_file`` if given, then mode/endpoints, multicast scouting off and Zenoh's
-    shared-memory transport off.
+    shared-memory transport off. A router or peer also skips ``scouting/delay`` (Zenoh's default holds its
+    ``open`` 500 ms for scouted peers, and with multicast off there are none).
 
     With shared memory on (eclipse-zenoh's default), a process that puts a message above 3 kB to a local peer
     copies it into a 16 MB pool of its own, and every receiver and the router map that pool, locked, until
@@ -74,6 +75,8 @@ def session_config(
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if mode != "client":
+        conf.insert_json5("scouting/delay", "0")
     conf.insert_json5("transport/shared_memory/enabled", "false")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))

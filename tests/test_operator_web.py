@@ -59,7 +59,7 @@ def eventually(condition, timeout: float = 10.0) -> bool:
 
 @pytest.mark.parametrize("actor", [-5, 10**30, 2**63, True, 1.0, "0", None])
 def test_a_bad_watch_is_dropped_and_the_operator_state_keeps_flowing(endpoint, run_id, tmp_path, actor):
-    with operator_rig(endpoint, run_id, tmp_path) as rig:
+    with operator_rig(endpoint, run_id, tmp_path, ["operator.state_every_s=0.1"]) as rig:
         states = states_on_the_bus(rig)
         with connect(rig) as ws:
             received(ws, "hello")
@@ -68,7 +68,7 @@ def test_a_bad_watch_is_dropped_and_the_operator_state_keeps_flowing(endpoint, r
             assert received(ws, "status")
             assert eventually(lambda: rig.backend.operator.watch_choice == 3)
             seen = len(states)
-            assert eventually(lambda: len(states) >= seen + 2)       # re-published every 0.5 s, still
+            assert eventually(lambda: len(states) >= seen + 2)       # re-published every 0.1 s, still
         assert rig.backend.page.dropped == 1 and rig.backend.protocol_errors == 1
         assert rig.backend.metrics()["page_dropped"] == 1
         assert rig.deaths == [] and all(-1 <= s.watch <= 1 << 20 for s in states)
