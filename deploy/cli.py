@@ -261,6 +261,9 @@ def main(argv: list[str] | None = None) -> int:
             if overrides or args.config or args.run_dir or args.run_id or args.overwrite:
                 raise ConfigError("--resume continues a run with its own config, run id and directory: "
                                   "pass none of --config, --set, --run-dir, --run-id, --overwrite or a run flag")
+            if args.bus == "memory":
+                raise ConfigError("--resume continues a run over Zenoh, as separate processes; a run on the memory "
+                                  "bus repeats exactly from its start, so run its command again instead")
             return _resume(args)
         cfg = load_config(args.config, overrides)
     except ConfigError as exc:

@@ -269,7 +269,7 @@ def statistics_lines(result: dict) -> list[str]:
              "- **IQM**: the interquartile mean of the runs, the mean of those left once the best and the worst "
              "quarter (⌊n/4⌋ runs each) are cut; below 4 runs, the mean.",
              f"- **[95 % CI]**: the percentile interval of the IQM over {result['reps']:,} bootstrap resamples of "
-             "the runs, stratified by env, seeded (the same runs give the same interval); it only resamples the "
+             "the seeds, seeded (the same runs give the same interval); it only resamples the "
              "runs there are, so below about 5 it is too narrow.",
              "- **≥**: a run that did not solve counts as the env steps, or the expert steps flown, it used: a "
              "lower bound. An IQM marked ≥ depends on such a run and would rise had it solved later.",

@@ -204,7 +204,7 @@ def watch_solved(groups: dict[str, list[Run]], out: Path) -> list[Watched]:
     cannot be read is logged and passed over."""
     watched = []
     for algo, runs in groups.items():
-        for run in runs:
+        for run in sorted(runs, key=lambda r: r.seed):
             if not (run.path / "checkpoints" / "solved.ckpt").exists():
                 continue
             try:

@@ -42,6 +42,8 @@ class _Sums:
     incrementally as entries are written and overwritten."""
 
     term: np.ufunc | None = None
+    term_positive = False
+    """Every term is > 0 (b⁻¹), so float round-off in the removals must not take the sum below 0."""
 
     def __init__(self) -> None:
         self.n_m = 0
@@ -60,6 +62,8 @@ class _Sums:
         self.n_m += sign * (len(expert) - n_h)
         if self.term is not None:
             self.machine_sum += sign * float(np.sum(self.term(floored(b[~expert]))))
+            if self.term_positive:
+                self.machine_sum = max(self.machine_sum, 0.0)
 
 
 class UniformWeighting(_Sums):
@@ -79,6 +83,7 @@ class Eq5Weighting(_Sums):
     """
 
     term = np.reciprocal
+    term_positive = True
 
     def weights(self, b: np.ndarray, expert: np.ndarray) -> np.ndarray:
         machine = self.term(floored(b)) / max(self.machine_sum, B_FLOOR) * self.n_m

@@ -939,3 +939,16 @@ def test_answer_recorder_and_load_dataset_round_trip(tmp_path):
 def test_load_dataset_empty_directory(tmp_path):
     ds = load_dataset(tmp_path)
     assert len(ds) == 0
+
+
+def test_eq5s_sum_of_inverse_b_never_goes_below_zero_as_rows_are_overwritten():
+    """Σ b⁻¹ is kept by additions and subtractions of terms up to 1e8: round-off must not leave it negative
+    (weights divided by a negative sum would flip sign) once only small terms, or none, remain."""
+    w = Eq5Weighting()
+    rows = [np.array([1.633548572701849, 1e-8, 2e-8]), np.full(3, 0.07683529485787406)]   # left -3.8e-9 unclamped
+    agent = np.zeros(3, bool)
+    for b in rows:
+        w.insert(b, agent)
+    for b in rows:
+        w.remove(b, agent)
+    assert w.n_m == 0 and w.machine_sum >= 0.0

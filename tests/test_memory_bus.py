@@ -7,6 +7,7 @@ import hashlib
 
 import pytest
 
+from deploy.cli import main
 from deploy.simulate import MemoryRun, check_simulable
 from protocol.bus import Refused, key_matches
 from protocol.config import ConfigError, load_config
@@ -112,6 +113,11 @@ def test_a_faulty_network_delays_drops_duplicates_and_reorders_the_same_way_for_
 def test_a_person_as_the_expert_is_refused_on_the_memory_bus():
     with pytest.raises(ConfigError, match="human"):
         check_simulable(load_config(None, ['expert.backend="human"']))
+
+
+def test_resuming_on_the_memory_bus_is_refused_with_what_to_do_instead(tmp_path, capsys):
+    assert main(["run", "--resume", str(tmp_path), "--bus", "memory"]) == 2
+    assert "run its command again" in capsys.readouterr().err
 
 
 SHORT = ["network.hidden=[32, 32]", "run.steps=1500", "learner.learning_starts=300", "run.stop_when_solved=false",
