@@ -134,13 +134,15 @@ def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost
     """With ``ahead``, the actor may run that far ahead of the updates, so it goes on while the learner is
     down and episodes may end then: their summaries go nowhere and must be resent. Whether one ends inside
     the outage depends on timing (the resend itself is covered by tests/test_journal.py), so what is
-    checked is the outcome: every finished episode logged exactly once."""
+    checked is the outcome: every finished episode logged exactly once. 8,000 steps: on an idle machine the
+    actor steps ~1,000 a second and the kill lands up to ~2.5 s after 1,500 (the learner's metrics interval
+    and this poll), and with 3,000 the actor had once finished before the kill."""
     extra = ["--set", f"learner.tolerance={ahead}"] if ahead else []
-    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "learner", 1500, 3000, 1, *extra)
+    code, out, summary, run_dir = kill_mid_run(tmp_path, endpoint, run_id, "learner", 1500, 8000, 1, *extra)
     assert code == 0, out
     assert summary["status"] == "ok" and record_of(summary, "learner")["restarts"] == 1
     t = summary["transitions"]
-    assert t["stored"] == t["sent"] == summary["env_steps"] == summary["actor_env_steps"] == 3000
+    assert t["stored"] == t["sent"] == summary["env_steps"] == summary["actor_env_steps"] == 8000
     assert t["lost"] == 0 and t["duplicated"] == 0 and t["gaps"] == 0
     recovered = re.search(r"recovered: (\d+) updates from the checkpoint, (\d+) chunks from the log, (\d+) env steps "
                           r"stored; (\d+) updates to redo", (run_dir / "logs" / "learner-0.log").read_text())
