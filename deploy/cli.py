@@ -235,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "play":
             return _play(args)
         if args.command == "study":
-            from deploy.study import parse_seeds, run_study
+            from deploy.study import StudyFailed, parse_seeds, run_study
 
             algos = args.algos.split(",")
             unknown = sorted(set(algos) - set(ALGOS))
@@ -249,8 +249,12 @@ def main(argv: list[str] | None = None) -> int:
                 from deploy.simulate import check_simulable
 
                 check_simulable(base)
-            report = run_study(algos, parse_seeds(args.seeds), Path(args.out), args.config, [*args.overrides, *extra],
-                               args.bus)
+            try:
+                report = run_study(algos, parse_seeds(args.seeds), Path(args.out), args.config,
+                                   [*args.overrides, *extra], args.bus)
+            except StudyFailed as exc:
+                print(f"udwer study: {exc}", file=sys.stderr)
+                return 1
             if report is None:
                 return 130
             _print_report(report)

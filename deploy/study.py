@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import uuid
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
 from pathlib import Path
 
 from tqdm import tqdm
@@ -76,6 +76,10 @@ def report_run(run_dir: Path, result: dict) -> bool:
     return True
 
 
+class StudyFailed(RuntimeError):
+    """Some runs of a study raised; the report of the others is written."""
+
+
 def run_study(algos: list[str], seeds: list[int], out: Path, config: str | None, overrides: list[str],
               bus: str = "zenoh") -> Path | None:
     """Run what is not finished yet (a run with an ``ok`` summary is kept), then write the report.
@@ -90,7 +94,14 @@ def run_study(algos: list[str], seeds: list[int], out: Path, config: str | None,
     with tqdm(total=len(seeds) * len(algos), initial=len(seeds) * len(algos) - len(jobs), unit="run",
               desc="udwer study") as bar:
         if bus == "memory":
-            return write_report([out], out) if _in_parallel(jobs, out, config, overrides, bar) else None
+            failed: list[str] = []
+            if not _in_parallel(jobs, out, config, overrides, bar, failed):
+                return None
+            report = write_report([out], out)
+            if failed:
+                raise StudyFailed(f"{len(failed)} run(s) failed ({', '.join(failed)}; their logs say why); "
+                                  f"the report {report} covers the others")
+            return report
         for algo, seed in jobs:
             run_dir = out / f"{algo}-s{seed}"
             bar.set_postfix(run=run_dir.name)
@@ -102,14 +113,38 @@ def run_study(algos: list[str], seeds: list[int], out: Path, config: str | None,
     return write_report([out], out)
 
 
-def _in_parallel(jobs: list[tuple[str, int]], out: Path, config: str | None, overrides: list[str], bar: tqdm) -> bool:
-    """Every job on the in-memory bus, one worker process per usable core; False if one was interrupted."""
-    complete = True
+def _in_parallel(jobs: list[tuple[str, int]], out: Path, config: str | None, overrides: list[str], bar: tqdm,
+                 failed: list[str]) -> bool:
+    """Every job on the in-memory bus, one worker process per usable core; False if the study was stopped.
+
+    SIGINT or SIGTERM stops it: the runs not started yet are cancelled, the running ones end as
+    interrupted (each worker watches the signal too). A run that raises is logged and named in
+    ``failed``, and the others go on, so the report still covers them."""
+    from protocol.transport import stop_on_signals
+
+    stop = stop_on_signals()
+    complete, cancelled = True, False
     spawn = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(usable_cores(), max(len(jobs), 1)), mp_context=spawn) as pool:
         futures = {pool.submit(memory_job, algo, seed, out, config, overrides): out / f"{algo}-s{seed}"
                    for algo, seed in jobs}
-        for future in as_completed(futures):
-            complete = report_run(futures[future], future.result()) and complete
-            bar.update()
-    return complete
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            for future in done:
+                run_dir = futures[future]
+                try:
+                    result = future.result()
+                except CancelledError:
+                    continue
+                except Exception:
+                    log.exception("%s failed; the study goes on without it", run_dir.name)
+                    failed.append(run_dir.name)
+                else:
+                    complete = report_run(run_dir, result) and complete
+                bar.update()
+            if stop.is_set() and not cancelled:
+                log.warning("study stopped (signal %s); run the same command again to resume", stop.signal)
+                pool.shutdown(wait=False, cancel_futures=True)
+                cancelled = True
+    return complete and not cancelled

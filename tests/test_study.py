@@ -119,3 +119,19 @@ def test_a_study_on_the_memory_bus_runs_its_pairs_in_parallel_and_repeats(tmp_pa
         logged.append({algo: [(out / f"{algo}-s0" / f).read_bytes() for f in ("evals.jsonl", "episodes.jsonl")]
                        for algo in ("udwer", "ddqn")})
     assert logged[0] == logged[1]
+
+
+def test_a_memory_study_run_that_fails_is_named_and_the_others_still_finish_and_are_reported(tmp_path):
+    """phil cannot run on CartPole (its danger test knows LunarLander only): that run raises in its worker,
+    the ddqn run beside it finishes, the report covers it, and the study exits 1 naming the failed run."""
+    out = tmp_path / "study"
+    args = ["study", "--bus", "memory", "--algos", "phil,ddqn", "--seeds", "0", "--steps", "600", "--out", str(out),
+            "--set", 'run.env_id="CartPole-v1"', "--set", 'run.algo="ddqn"', *SMALL_RUN]
+    result, _, leftover = run_udwer(args, out, timeout=600)
+    assert result.returncode == 1, result.stdout
+    assert "phil-s0 failed; the study goes on without it" in result.stdout
+    assert "udwer study: 1 run(s) failed (phil-s0" in result.stdout
+    summary = json.loads((out / "ddqn-s0" / "summary.json").read_text())
+    assert summary["status"] == "ok" and summary["env_steps"] == 600
+    assert (out / "report.md").exists() and leftover == []
+
