@@ -90,7 +90,7 @@ class ActorCore:
         return np.random.default_rng((self.cfg.actor_seed(self.actor_id), steps))
 
     def set_weights(self, weights: PolicyWeights) -> None:
-        self.set_policy(NumpyQNetwork(weights.params, weights.dropout), weights.version)
+        self.set_policy(NumpyQNetwork.from_weights(weights), weights.version)
 
     def set_policy(self, policy: NumpyQNetwork, version: int) -> None:
         """Act with ``policy`` (weights of ``version``), which the envs of one process share."""

@@ -98,7 +98,7 @@ class EvaluationActor:
 
     def _evaluate(self, weights: PolicyWeights, episodes: int) -> EvalResult | None:
         """Play one evaluation and send it; None if shut down before it was complete."""
-        policy = NumpyQNetwork(weights.params, weights.dropout)
+        policy = NumpyQNetwork.from_weights(weights)
         if (policy.obs_dim, policy.n_actions) != facts(self.env)[:2]:
             raise ValueError(f"weights for {policy.obs_dim}→{policy.n_actions} do not fit {self.cfg.run.env_id}")
         log.info("eval v%d @%d env steps: playing %d episodes", weights.version, weights.env_steps, episodes)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from protocol.messages import LAYER_NORM_EPS, Layer, PolicyWeights, network_layers
+
 
 def one_blas_thread() -> threadpool_limits:
     """numpy's BLAS on one thread, for an actor process (a context manager). The batched pass of
@@ -19,31 +21,45 @@ MASK_LEVELS = 1 << 16
 
 
 class NumpyQNetwork:
-    """``Linear → ReLU → Dropout`` per hidden layer, then a linear head, as ``learner.network``.
+    """Per hidden layer ``Linear → [LayerNorm →] ReLU → Dropout``, then a linear head, as ``learner.network``.
 
-    ``params`` is ``[W1, b1, W2, b2, ...]`` with ``W`` shaped ``(in, out)``.
+    ``params`` is laid out as :class:`protocol.messages.PolicyWeights` carries it (``W`` shaped
+    ``(in, out)``); weights of any other layout raise ProtocolError naming the layer.
     """
 
-    def __init__(self, params: list[np.ndarray], dropout: float) -> None:
-        self.layers = [
-            (np.asarray(params[i], np.float32), np.asarray(params[i + 1], np.float32))
-            for i in range(0, len(params), 2)
-        ]
+    def __init__(self, params: list[np.ndarray], dropout: float, layer_norm: bool = False) -> None:
+        self.layers = network_layers([np.asarray(p, np.float32) for p in params], layer_norm)
         self.dropout = dropout
-        self.obs_dim = self.layers[0][0].shape[0]
-        self.n_actions = self.layers[-1][0].shape[1]
+        self.obs_dim = self.layers[0].w.shape[0]
+        self.n_actions = self.layers[-1].w.shape[1]
         self.keep_below = round((1.0 - dropout) * MASK_LEVELS)
         self.keep = self.keep_below / MASK_LEVELS
-        self.widths = [w.shape[1] for w, _ in self.layers[:-1]]
-        self.mc_weights = [self.layers[0][0], *(w / np.float32(self.keep) for w, _ in self.layers[1:])]
+        self.widths = [layer.w.shape[1] for layer in self.layers[:-1]]
+        self.mc_weights = [self.layers[0].w, *(layer.w / np.float32(self.keep) for layer in self.layers[1:])]
+
+    @classmethod
+    def from_weights(cls, weights: PolicyWeights) -> NumpyQNetwork:
+        """The network a weights message describes."""
+        return cls(weights.params, weights.dropout, weights.layer_norm)
+
+    def _hidden(self, x: np.ndarray, w: np.ndarray, layer: Layer) -> np.ndarray:
+        """ReLU of the hidden layer's affine map of ``x`` by ``w`` (its own W or the MC pass's scaled
+        one), normalised first where the layer has a LayerNorm."""
+        z = x @ w + layer.b
+        if layer.gain is not None:
+            z -= z.mean(axis=1, keepdims=True)
+            z *= 1.0 / np.sqrt(np.mean(z * z, axis=1, keepdims=True) + np.float32(LAYER_NORM_EPS))
+            z *= layer.gain
+            z += layer.shift
+        return np.maximum(z, 0.0, out=z)
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """Q(s, ·) with dropout off; ``obs`` is ``(d,)`` or ``(n, d)``."""
         x = np.atleast_2d(obs).astype(np.float32)
-        for w, b in self.layers[:-1]:
-            x = np.maximum(x @ w + b, 0.0)
-        w, b = self.layers[-1]
-        return (x @ w + b).reshape((-1, self.n_actions) if np.ndim(obs) == 2 else (self.n_actions,))
+        for layer in self.layers[:-1]:
+            x = self._hidden(x, layer.w, layer)
+        head = self.layers[-1]
+        return (x @ head.w + head.b).reshape((-1, self.n_actions) if np.ndim(obs) == 2 else (self.n_actions,))
 
     def mc_q_values_batch(self, obs: np.ndarray, passes: int,
                           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -52,7 +68,8 @@ class NumpyQNetwork:
 
         A unit is kept iff a 16-bit draw is below ``keep_below``, so with probability q = keep_below/2¹⁶
         (within 2⁻¹⁷ of 1 − dropout), and scaled by 1/q, so the mean mask is exactly 1; the 1/q is folded
-        into the next layer's weights, and row 0 is multiplied by q instead of masked. The draws of all
+        into the next layer's weights, and row 0 is multiplied by q instead of masked (a LayerNorm acts on
+        z = x @ W + b, which the fold leaves as it is). The draws of all
         layers come from one call, observation by observation (an even count of 16-bit words each), so
         the result equals N calls of one observation each on the same ``rng``, in order.
         """
@@ -66,9 +83,9 @@ class NumpyQNetwork:
         scale = scale.reshape(n * rows, total)
         x = np.repeat(obs[:, None, :], rows, axis=1).reshape(n * rows, -1)
         start = 0
-        for w, (_, b), width in zip(self.mc_weights, self.layers, self.widths):
-            x = np.maximum(x @ w + b, 0.0)
+        for w, layer, width in zip(self.mc_weights, self.layers, self.widths):
+            x = self._hidden(x, w, layer)
             x *= scale[:, start:start + width]
             start += width
-        out = (x @ self.mc_weights[-1] + self.layers[-1][1]).reshape(n, rows, self.n_actions)
+        out = (x @ self.mc_weights[-1] + self.layers[-1].b).reshape(n, rows, self.n_actions)
         return out[:, 0], out[:, 1:]

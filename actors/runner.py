@@ -102,7 +102,7 @@ class TrainingActor:
     def _apply_weights(self) -> None:
         weights = self.node.inbound.take_weights(self.version)
         if weights is not None and weights.version != self.version:
-            policy = NumpyQNetwork(weights.params, weights.dropout)
+            policy = NumpyQNetwork.from_weights(weights)
             for lane in self.lanes:
                 lane.core.set_policy(policy, weights.version)
             self.version = weights.version

@@ -315,7 +315,7 @@ def bench_weights(publisher_side: zenoh.Session, subscriber_side: zenoh.Session,
     arrived: list[float] = []
 
     def apply(msg: PolicyWeights) -> None:
-        NumpyQNetwork(msg.params, msg.dropout)
+        NumpyQNetwork.from_weights(msg)
         arrived.append(time.perf_counter())
         applied.set()
 
@@ -395,7 +395,8 @@ def actor_steps_per_s(env_id: str, steps: int, envs: int) -> float:
     probe = make_env(env_id)
     obs_dim, n_actions, _ = facts(probe)
     probe.close()
-    policy = NumpyQNetwork(DDQN.from_config(cfg, obs_dim, n_actions).online.export(), cfg.network.dropout)
+    policy = NumpyQNetwork(DDQN.from_config(cfg, obs_dim, n_actions).online.export(), cfg.network.dropout,
+                           cfg.network.layer_norm)
     keys = Keys(f"bench-{os.getpid()}")
     endpoint = free_endpoint()
     with one_blas_thread(), zenoh.open(session_config("router", listen=[endpoint])), \

@@ -43,7 +43,8 @@ def run_config(run_dir: Path) -> Config:
 def load_policy(run_dir: Path, cfg: Config, weights: str, obs_dim: int, n_actions: int) -> NumpyQNetwork:
     """The greedy agent of ``checkpoints/solved.ckpt`` (the weights whose evaluation solved the task) or
     ``checkpoints/final.ckpt`` (the learner's last weights), for an env of ``obs_dim`` → ``n_actions``;
-    FileNotFoundError saying which is missing, ValueError if the weights do not fit."""
+    FileNotFoundError saying which is missing, ValueError if the weights do not fit. A solved checkpoint
+    without ``layer_norm`` was written before the network could have one."""
     if weights not in WEIGHTS:
         raise ValueError(f"--weights {weights!r}: expected one of {', '.join(WEIGHTS)}")
     path = run_dir / "checkpoints" / f"{weights}.ckpt"
@@ -53,15 +54,15 @@ def load_policy(run_dir: Path, cfg: Config, weights: str, obs_dim: int, n_action
         raise FileNotFoundError(f"{path} does not exist ({why}); --weights {other} plays the other weights")
     state = read_checkpoint(path)
     if weights == "solved":
-        policy = NumpyQNetwork(state["params"], state["dropout"])
+        policy = NumpyQNetwork(state["params"], state["dropout"], bool(state.get("layer_norm", False)))
     else:
-        net = QNetwork(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout)
+        net = QNetwork(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, cfg.network.layer_norm)
         try:
             net.load_state_dict(state["online"])
         except RuntimeError as exc:
             raise ValueError(f"{path}: the weights do not fit {cfg.run.env_id} with network.hidden "
-                             f"{cfg.network.hidden}: {exc}") from exc
-        policy = NumpyQNetwork(net.export(), cfg.network.dropout)
+                             f"{cfg.network.hidden}, network.layer_norm {cfg.network.layer_norm}: {exc}") from exc
+        policy = NumpyQNetwork(net.export(), cfg.network.dropout, cfg.network.layer_norm)
     if (policy.obs_dim, policy.n_actions) != (obs_dim, n_actions):
         raise ValueError(f"{path}: weights for {policy.obs_dim}→{policy.n_actions} do not fit {cfg.run.env_id}")
     return policy

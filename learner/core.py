@@ -151,7 +151,8 @@ class LearnerCore:
     def weights(self) -> PolicyWeights:
         """The weights of the current version (final once :meth:`conclude` was called)."""
         return PolicyWeights(version=self.version, env_steps=self.replay.inserted, updates=self.ddqn.updates,
-                             dropout=self.cfg.network.dropout, params=self.ddqn.online.export(), final=self.final)
+                             dropout=self.cfg.network.dropout, params=self.ddqn.online.export(), final=self.final,
+                             layer_norm=self.cfg.network.layer_norm)
 
     def conclude(self) -> None:
         """Training is over: the weights as they are become the final version, one past every version

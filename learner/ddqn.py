@@ -56,10 +56,10 @@ class _DDQNBase:
     def __init__(self, obs_dim: int, n_actions: int, hidden: list[int], dropout: float, lr: float,
                  loss: str, grad_clip: float, target_update_every: int, seed: int,
                  margin: float = 0.8, margin_weight: float = 0.0, lr_end: float | None = None,
-                 lr_decay_updates: int = 0) -> None:
+                 lr_decay_updates: int = 0, layer_norm: bool = False) -> None:
         torch.manual_seed(seed)
         self.seed, self.dropout = seed, dropout
-        self.online = QNetwork(obs_dim, n_actions, hidden, dropout)
+        self.online = QNetwork(obs_dim, n_actions, hidden, dropout, layer_norm)
         self.target = copy.deepcopy(self.online).eval()
         self.huber = loss == "huber"
         self.grad_clip = grad_clip
@@ -75,7 +75,8 @@ class _DDQNBase:
         return cls(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, L.lr, L.loss, L.grad_clip,
                    L.target_update_every, cfg.run.seed, margin=cfg.imitation.margin,
                    margin_weight=cfg.imitation.weight if cfg.method.imitation else 0.0,
-                   lr_end=L.lr * L.lr_end_ratio, lr_decay_updates=L.lr_decay_updates)
+                   lr_end=L.lr * L.lr_end_ratio, lr_decay_updates=L.lr_decay_updates,
+                   layer_norm=cfg.network.layer_norm)
 
     def learning_rate(self) -> float:
         """``lr`` falling linearly to ``lr_end`` over the first ``lr_decay_updates`` updates, then flat."""
@@ -176,9 +177,10 @@ class DDQN(_DDQNBase):
         self.online_flat = self.layout.params
         self.target_flat = BlockLayout(self.target).params
         self.optimizer = FlatAdam(self.layout, self.grad_clip)
-        self.fast_online = FastQ(self.layout.blocks(self.online_flat), self.masks.scale)
-        self.fast_target = FastQ(self.layout.blocks(self.target_flat), self.masks.scale)
+        self.fast_online = FastQ(self.layout.blocks(self.online_flat), self.layout.norms(self.online_flat), self.masks.scale)
+        self.fast_target = FastQ(self.layout.blocks(self.target_flat), self.layout.norms(self.target_flat), self.masks.scale)
         self.grads = self.layout.blocks(self.optimizer.grad)
+        self.norm_grads = self.layout.norms(self.optimizer.grad)
         self._row_index: dict[int, np.ndarray] = {}
         self._grad_q_buffers: dict[int, np.ndarray] = {}
 
@@ -223,7 +225,7 @@ class DDQN(_DDQNBase):
             grad_q.ravel()[taken] -= expert_weight
             grad_q.ravel()[best] += expert_weight
         agent_q = q_all.ravel()[at + batch.agent_action]
-        self.fast_online.backward(torch.from_numpy(grad_q), self.grads)
+        self.fast_online.backward(torch.from_numpy(grad_q), self.grads, self.norm_grads)
         stats.update(loss=loss, q_mean=float(q.sum()) / rows)
         return stats, y, q, agent_q
 

@@ -1,6 +1,6 @@
 """The Q-network's training step written out by hand on preallocated buffers: dropout masks, forward,
 backward into one flat gradient, grad-norm clipping and Adam over one flat parameter tensor laid out so
-that each layer, bias included, is one row-major GEMM.
+that each layer, bias included, is one row-major GEMM (a LayerNorm's gain and shift beside its layer's).
 
 Autograd, ``nn.Dropout``, ``clip_grad_norm_`` and ``torch.optim.Adam`` dispatch about 60 small ops and
 as many Python calls per update; at batch 128 that overhead costs more than the matmuls. The maths is
@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 from torch import nn
+
+from protocol.messages import LAYER_NORM_EPS
 
 MASK_LEVELS = 1 << 16
 
@@ -55,34 +57,55 @@ class DropoutMasks:
 
 
 class BlockLayout:
-    """Every ``nn.Linear`` of a network in one flat tensor, layer i as a block A_i = [W_iᵀ; b_i] of shape
-    (in + 1, out): x·W_iᵀ + b_i = [x, 1]·A_i, one GEMM with the bias inside, both operands row-major.
+    """Every parameter of a network in one flat tensor, module by module. An ``nn.Linear`` i is a block
+    A_i = [W_iᵀ; b_i] of shape (in + 1, out): x·W_iᵀ + b_i = [x, 1]·A_i, one GEMM with the bias inside,
+    both operands row-major. An ``nn.LayerNorm`` is a block N = [gain; shift] of shape (2, width), after
+    the A of its layer.
 
-    The module's parameters become views of the blocks (weight = A[:in].T, bias = A[in]), so torch code,
-    ``state_dict`` and the export still see ordinary Linear layers. :meth:`canonical` gives any tensor of
-    this layout in the order ``module.parameters()`` concatenates (what checkpoints store).
+    The module's parameters become views of the blocks (weight = A[:in].T, bias = A[in]; a LayerNorm's
+    weight = N[0], bias = N[1]), so torch code, ``state_dict`` and the export still see ordinary
+    modules. :meth:`canonical` gives any tensor of this layout in the order ``module.parameters()``
+    concatenates (what checkpoints store).
     """
 
     def __init__(self, module: nn.Module) -> None:
-        linears = [m for m in module.modules() if isinstance(m, nn.Linear)]
-        if any(m.bias is None for m in linears) or sum(p.numel() for p in module.parameters()) != sum(
-                m.weight.numel() + m.bias.numel() for m in linears):
-            raise ValueError("BlockLayout holds Linear layers with a bias, and no other parameters")
-        self.shapes = [(m.in_features + 1, m.out_features) for m in linears]
+        held = [m for m in module.modules() if isinstance(m, (nn.Linear, nn.LayerNorm))]
+        if any(m.bias is None or m.weight is None or m.weight.ndim != 1 for m in held if isinstance(m, nn.LayerNorm)) \
+                or any(m.bias is None for m in held) \
+                or sum(p.numel() for p in module.parameters()) != sum(m.weight.numel() + m.bias.numel() for m in held):
+            raise ValueError("BlockLayout holds Linear layers with a bias and LayerNorms over one dimension with a "
+                             "gain and a shift, and no other parameters")
+        self.is_linear = [isinstance(m, nn.Linear) for m in held]
+        self.shapes = [(m.in_features + 1, m.out_features) if isinstance(m, nn.Linear) else (2, m.weight.numel())
+                       for m in held]
         self.ends = np.cumsum([rows * cols for rows, cols in self.shapes]).tolist()
         self.params = torch.empty(self.ends[-1])
-        for m, block in zip(linears, self.blocks(self.params)):
-            block[:-1].copy_(m.weight.detach().T)
-            block[-1].copy_(m.bias.detach())
-            m.weight.data, m.bias.data = block[:-1].T, block[-1]
+        for m, block in zip(held, self._all(self.params)):
+            weight, bias = self._views(block, isinstance(m, nn.Linear))
+            weight.copy_(m.weight.detach())
+            bias.copy_(m.bias.detach())
+            m.weight.data, m.bias.data = weight, bias
 
-    def blocks(self, flat: torch.Tensor) -> list[torch.Tensor]:
-        """The (in + 1, out) blocks of ``flat``, a tensor of this layout."""
+    def _all(self, flat: torch.Tensor) -> list[torch.Tensor]:
         return [flat[end - rows * cols: end].view(rows, cols) for (rows, cols), end in zip(self.shapes, self.ends)]
 
+    @staticmethod
+    def _views(block: torch.Tensor, linear: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """A block as its module's (weight, bias)."""
+        return (block[:-1].T, block[-1]) if linear else (block[0], block[1])
+
+    def blocks(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        """The (in + 1, out) blocks of the Linear layers in ``flat``, a tensor of this layout."""
+        return [block for block, linear in zip(self._all(flat), self.is_linear) if linear]
+
+    def norms(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        """The (2, width) blocks [gain; shift] of the LayerNorms in ``flat`` (none without LayerNorm)."""
+        return [block for block, linear in zip(self._all(flat), self.is_linear) if not linear]
+
     def _parts(self, flat: torch.Tensor) -> list[torch.Tensor]:
-        """Views of ``flat`` as the module's parameters, in ``module.parameters()`` order: W_1, b_1, W_2, b_2, ..."""
-        return [part for block in self.blocks(flat) for part in (block[:-1].T, block[-1])]
+        """Views of ``flat`` as the module's parameters, in ``module.parameters()`` order: W_1, b_1, W_2, b_2, ...
+        (each LayerNorm's gain and shift after its layer's W and b)."""
+        return [part for block, linear in zip(self._all(flat), self.is_linear) for part in self._views(block, linear)]
 
     def canonical(self, flat: torch.Tensor) -> torch.Tensor:
         """``flat`` as W_1 (out, in), b_1, W_2, b_2, ... each row-major, concatenated: a new tensor."""
@@ -97,18 +120,23 @@ class BlockLayout:
 
 
 class FastQ:
-    """Forward and backward of ``QNetwork`` (Linear → ReLU → Dropout per hidden layer, linear head) on
-    the blocks of a :class:`BlockLayout`.
+    """Forward and backward of ``QNetwork`` (Linear → [LayerNorm →] ReLU → Dropout per hidden layer, linear
+    head) on the blocks of a :class:`BlockLayout`: ``blocks`` the Linear layers', ``norms`` the LayerNorms'
+    (empty: no LayerNorm).
 
     Each layer's input lives in a preallocated (rows, in + 1) buffer whose last column is the constant
-    that multiplies the bias row. A hidden activation is stored unscaled, a = ReLU(z)·keep, and the
+    that multiplies the bias row. A hidden activation is stored unscaled, a = ReLU(y)·keep, and the
     dropout scale 1/q rides on the next GEMM's ``alpha``; that layer's constant column is q, so the
-    bias comes out unscaled. a > 0 exactly where the unit passed both the ReLU and the mask, which is
+    bias comes out unscaled. y is the GEMM's output z, or with LayerNorm y = gain·ẑ + shift with
+    ẑ = (z − mean(z))·rstd, rstd = 1/sqrt(var(z) + ε) over the layer's units (z, its mean and rstd are
+    kept for the backward). a > 0 exactly where the unit passed both the ReLU and the mask, which is
     where the backward lets the gradient through.
     """
 
-    def __init__(self, blocks: list[torch.Tensor], scale: float) -> None:
-        self.blocks = blocks
+    def __init__(self, blocks: list[torch.Tensor], norms: list[torch.Tensor], scale: float) -> None:
+        if norms and len(norms) != len(blocks) - 1:
+            raise ValueError(f"{len(norms)} LayerNorms for {len(blocks) - 1} hidden layers")
+        self.blocks, self.norms = blocks, norms
         self.weights = [block[:-1].T for block in blocks]
         self.scale = scale
         self._buffers: dict[tuple[bool, int], _Buffers] = {}
@@ -116,20 +144,28 @@ class FastQ:
     def _prepared(self, train: bool, rows: int) -> _Buffers:
         key = (train, rows)
         if key not in self._buffers:
-            self._buffers[key] = _Buffers(self.blocks, rows, 1.0 / self.scale if train else None)
+            self._buffers[key] = _Buffers(self.blocks, bool(self.norms), rows, 1.0 / self.scale if train else None)
         return self._buffers[key]
 
     def _forward(self, obs: torch.Tensor, keep: list[torch.Tensor] | None) -> torch.Tensor:
         bufs = self._prepared(keep is not None, obs.shape[0])
         bufs.obs.copy_(obs)
         alpha = 1.0
-        for i, (block, x, z) in enumerate(zip(self.blocks, bufs.inputs, bufs.outputs)):
-            torch.addmm(z, x, block, beta=0.0, alpha=alpha, out=z)
-            if i < len(self.blocks) - 1:
-                z.relu_()
-                if keep is not None:
-                    z.mul_(keep[i])
-                    alpha = self.scale
+        for i, (block, x, y) in enumerate(zip(self.blocks, bufs.inputs, bufs.outputs)):
+            if i == len(self.blocks) - 1:
+                torch.addmm(y, x, block, beta=0.0, alpha=alpha, out=y)
+                break
+            if self.norms:
+                z, norm = bufs.pre_norm[i], self.norms[i]
+                torch.addmm(z, x, block, beta=0.0, alpha=alpha, out=z)
+                torch.ops.aten.native_layer_norm.out(z, [z.shape[1]], norm[0], norm[1], LAYER_NORM_EPS,
+                                                     out0=y, out1=bufs.mean[i], out2=bufs.rstd[i])
+            else:
+                torch.addmm(y, x, block, beta=0.0, alpha=alpha, out=y)
+            y.relu_()
+            if keep is not None:
+                y.mul_(keep[i])
+                alpha = self.scale
         return bufs.outputs[-1]
 
     def q_values(self, obs: torch.Tensor) -> torch.Tensor:
@@ -140,11 +176,15 @@ class FastQ:
         """Q(s, ·) with dropout on (0/1 masks ``keep``); the result is overwritten by the next call."""
         return self._forward(obs, keep)
 
-    def backward(self, grad_q: torch.Tensor, grads: list[torch.Tensor]) -> None:
-        """∂L/∂A_i into ``grads`` (the blocks of the flat gradient) from ∂L/∂Q of the last :meth:`train_forward`.
+    def backward(self, grad_q: torch.Tensor, grads: list[torch.Tensor], norm_grads: list[torch.Tensor]) -> None:
+        """∂L/∂A_i into ``grads`` and ∂L/∂N_i into ``norm_grads`` (the blocks of the flat gradient) from
+        ∂L/∂Q of the last :meth:`train_forward`.
 
         ∂L/∂A_i = α_i·X_iᵀ·G_i gives the weights' and the bias's gradient in one GEMM (the constant column
-        times α_i is 1); G_(i−1) = α_i·G_i·W_i masked where X_i > 0.
+        times α_i is 1); ∂L/∂y_(i−1) = α_i·G_i·W_i masked where X_i > 0. Without LayerNorm that is
+        G_(i−1); with it, for g = ∂L/∂y: ∂L/∂gain = Σ_rows g·ẑ, ∂L/∂shift = Σ_rows g, and with h = g·gain,
+        G_(i−1) = rstd·(h − mean(h) − ẑ·mean(h·ẑ)), means over the layer's units (aten's LayerNorm backward
+        kernel, on the z, mean and rstd the forward kept).
         """
         bufs = self._prepared(True, grad_q.shape[0])
         g = grad_q
@@ -156,22 +196,34 @@ class FastQ:
                 assert grad_in is not None, "every block but the first has input gradients"
                 g = torch.addmm(grad_in, g, self.weights[i], beta=0.0, alpha=alpha, out=grad_in)
                 torch.ops.aten.threshold_backward.grad_input(g, bufs.outputs[i - 1], 0.0, grad_input=g)
+                if self.norms:
+                    j = i - 1
+                    z, norm, grad_norm = bufs.pre_norm[j], self.norms[j], norm_grads[j]
+                    g = torch.ops.aten.native_layer_norm_backward.out(
+                        g, z, [z.shape[1]], bufs.mean[j], bufs.rstd[j], norm[0], norm[1], [True, True, True],
+                        out0=bufs.pre_norm_grads[j], out1=grad_norm[0], out2=grad_norm[1])[0]
 
 
 class _Buffers:
     """One batch size's preallocated tensors: each layer's (rows, in + 1) input X_i with its constant
-    column set, the view of X_(i+1) a layer writes (the last layer: the Q-values); for training also X_iᵀ
-    and ∂L/∂X_i of each layer but the first (index i; None at 0)."""
+    column set, the view of X_(i+1) a layer writes (the last layer: the Q-values); with LayerNorm each
+    hidden layer's GEMM output z and its (rows, 1) mean and rstd; for training also X_iᵀ and ∂L/∂X_i of
+    each layer but the first (index i; None at 0), and with LayerNorm ∂L/∂z of each hidden layer."""
 
-    def __init__(self, blocks: list[torch.Tensor], rows: int, hidden_constant: float | None) -> None:
+    def __init__(self, blocks: list[torch.Tensor], layer_norm: bool, rows: int, hidden_constant: float | None) -> None:
         self.inputs = [torch.empty(rows, block.shape[0]) for block in blocks]
         for i, x in enumerate(self.inputs):
             x[:, -1] = hidden_constant if i and hidden_constant is not None else 1.0
         self.obs = self.inputs[0][:, :-1]
         self.outputs = [x[:, :-1] for x in self.inputs[1:]] + [torch.empty(rows, blocks[-1].shape[1])]
+        widths = [block.shape[1] for block in blocks[:-1]] if layer_norm else []
+        self.pre_norm = [torch.empty(rows, w) for w in widths]
+        self.mean = [torch.empty(rows, 1) for _ in widths]
+        self.rstd = [torch.empty(rows, 1) for _ in widths]
         if hidden_constant is not None:
             self.inputs_t = [x.T for x in self.inputs]
             self.input_grads = [None] + [torch.empty(rows, block.shape[0] - 1) for block in blocks[1:]]
+            self.pre_norm_grads = [torch.empty(rows, w) for w in widths]
 
 
 class FlatAdam:

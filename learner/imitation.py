@@ -25,9 +25,9 @@ class ImitationPolicy:
     learner uses: :meth:`update`, ``updates``, ``online`` (exported as the weights), state."""
 
     def __init__(self, obs_dim: int, n_actions: int, hidden: list[int], dropout: float, lr: float, grad_clip: float,
-                 seed: int, lr_end: float, lr_decay_updates: int) -> None:
+                 seed: int, lr_end: float, lr_decay_updates: int, layer_norm: bool = False) -> None:
         torch.manual_seed(seed)
-        self.online = QNetwork(obs_dim, n_actions, hidden, dropout)
+        self.online = QNetwork(obs_dim, n_actions, hidden, dropout, layer_norm)
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=lr)
         self.lr, self.lr_end, self.lr_decay_updates, self.grad_clip = lr, lr_end, lr_decay_updates, grad_clip
         self.updates = 0
@@ -36,7 +36,7 @@ class ImitationPolicy:
     def from_config(cls, cfg: Config, obs_dim: int, n_actions: int) -> ImitationPolicy:
         L = cfg.learner
         return cls(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, L.lr, L.grad_clip, cfg.run.seed,
-                   L.lr * L.lr_end_ratio, L.lr_decay_updates)
+                   L.lr * L.lr_end_ratio, L.lr_decay_updates, cfg.network.layer_norm)
 
     def learning_rate(self) -> float:
         if not self.lr_decay_updates:

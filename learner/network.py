@@ -1,4 +1,4 @@
-"""The dropout Q-network (MC-dropout, eq. 1) and its export to the wire format actors run in numpy."""
+"""The dropout Q-network (MC-dropout, eq. 1), optionally with LayerNorm, and its export to the wire format actors run in numpy."""
 
 from __future__ import annotations
 
@@ -6,16 +6,21 @@ import numpy as np
 import torch
 from torch import nn
 
+from protocol.messages import LAYER_NORM_EPS
+
 
 class QNetwork(nn.Module):
-    """``Linear → ReLU → Dropout(p)`` per hidden layer, then a linear head giving Q(s, ·)."""
+    """``Linear → ReLU → Dropout(p)`` per hidden layer, with ``layer_norm`` ``Linear → LayerNorm → ReLU →
+    Dropout(p)``, then a linear head giving Q(s, ·)."""
 
-    def __init__(self, obs_dim: int, n_actions: int, hidden: list[int], dropout: float) -> None:
+    def __init__(self, obs_dim: int, n_actions: int, hidden: list[int], dropout: float, layer_norm: bool = False) -> None:
         super().__init__()
+        self.layer_norm = layer_norm
         layers: list[nn.Module] = []
         width = obs_dim
         for h in hidden:
-            layers += [nn.Linear(width, h), nn.ReLU(), nn.Dropout(dropout)]
+            norm = [nn.LayerNorm(h, eps=LAYER_NORM_EPS)] if layer_norm else []
+            layers += [nn.Linear(width, h), *norm, nn.ReLU(), nn.Dropout(dropout)]
             width = h
         layers.append(nn.Linear(width, n_actions))
         self.body = nn.Sequential(*layers)
@@ -24,10 +29,13 @@ class QNetwork(nn.Module):
         return self.body(obs)
 
     def export(self) -> list[np.ndarray]:
-        """``[W1, b1, W2, b2, ...]`` as float32 with W shaped (in, out), the layout of PolicyWeights."""
+        """``[W1, b1, W2, b2, ...]`` (with LayerNorm ``[W1, b1, gain1, shift1, W2, ...]``) as float32 with W
+        shaped (in, out), the layout of PolicyWeights."""
         out = []
         for layer in self.body:
             if isinstance(layer, nn.Linear):
                 out += [layer.weight.detach().T.numpy().astype(np.float32, order="C"),
                         layer.bias.detach().numpy().astype(np.float32)]
+            elif isinstance(layer, nn.LayerNorm):
+                out += [layer.weight.detach().numpy().astype(np.float32), layer.bias.detach().numpy().astype(np.float32)]
         return out

@@ -104,7 +104,8 @@ class RunLog:
             log.warning("weights v%d that solved the task are no longer held; not saved", version)
             return
         self.solved_path.parent.mkdir(parents=True, exist_ok=True)
-        write_checkpoint(self.solved_path, {"params": params, "dropout": self.cfg.network.dropout, "eval": record})
+        write_checkpoint(self.solved_path, {"params": params, "dropout": self.cfg.network.dropout,
+                                            "layer_norm": self.cfg.network.layer_norm, "eval": record})
         self.solved_checkpoint = self.solved_path
 
     def sync(self) -> None:

@@ -104,6 +104,9 @@ class ActorSection(Section):
 class NetworkSection(Section):
     hidden: list[int] = setting([256, 256], "widths of the Q-network's hidden layers")
     dropout: float = setting(0.1, "dropout rate after each hidden layer (trained with it, sampled with it: eq. 1)")
+    layer_norm: bool = setting(False, "LayerNorm between each hidden layer's affine map and its ReLU (RLPD, Ball et al. "
+                               "2023: the head sees bounded features, so Q extrapolates less on states the data "
+                               "barely covers); its gain and shift are trained and travel with the weights")
 
     def check(self) -> dict[str, str]:
         return {"hidden": "" if self.hidden and all(1 <= h <= 4096 for h in self.hidden) else "must be 1..4096 per layer",

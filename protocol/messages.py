@@ -230,10 +230,52 @@ class ActorStatus(Message):
     done: bool
 
 
+LAYER_NORM_EPS = 1e-5
+"""The ε of the hidden layers' LayerNorm (torch's default), in the learner's network and the actors' alike."""
+
+
+class Layer(NamedTuple):
+    """One layer of the Q-network as the weights carry it: z = x @ w + b (w shaped (in, out)); a hidden
+    layer of a network with LayerNorm then normalises z over its units, gain·(z − mean)/sqrt(var + ε) + shift
+    (``gain`` and ``shift`` None without LayerNorm and for the head)."""
+
+    w: np.ndarray
+    b: np.ndarray
+    gain: np.ndarray | None
+    shift: np.ndarray | None
+
+
+def network_layers(params: list[np.ndarray], layer_norm: bool) -> list[Layer]:
+    """The layers of ``params``: ``[W, b]`` per layer, or with ``layer_norm`` ``[W, b, gain, shift]`` per
+    hidden layer and ``[W, b]`` for the head. ProtocolError naming the layer and the shapes for anything else."""
+    per_hidden, kind = (4, "[W, b, gain, shift]") if layer_norm else (2, "[W, b]")
+    hint = (" (weights without LayerNorm, sent as layer_norm = true?)" if layer_norm
+            else " (weights with LayerNorm's gain and shift, sent as layer_norm = false?)")
+    if len(params) < 2 or (len(params) - 2) % per_hidden:
+        raise ProtocolError(f"weights: {len(params)} arrays are not hidden layers of {kind} and a head [W, b]{hint}")
+    layers: list[Layer] = []
+    at = 0
+    while at < len(params):
+        take = 2 if at == len(params) - 2 else per_hidden
+        w, b, *norm = params[at: at + take]
+        i, at = len(layers), at + take
+        if w.ndim != 2 or b.shape != (w.shape[1],):
+            raise ProtocolError(f"weights: layer {i} has W {w.shape} and b {b.shape}{hint if w.ndim != 2 else ''}")
+        if layers and w.shape[0] != layers[-1].w.shape[1]:
+            raise ProtocolError(f"weights: layer {i} input {w.shape[0]} != previous width {layers[-1].w.shape[1]}")
+        if any(p.shape != b.shape for p in norm):
+            raise ProtocolError(f"weights: layer {i}'s LayerNorm gain {norm[0].shape} and shift {norm[1].shape} do not "
+                                f"match its width {w.shape[1]}{hint}")
+        layers.append(Layer(w, b, *(norm or (None, None))))
+    return layers
+
+
 @message
 @dataclasses.dataclass
 class PolicyWeights(Message):
-    """Q-network parameters ``[W1, b1, W2, b2, ...]`` (W as in x @ W), ReLU between layers.
+    """Q-network parameters as :func:`network_layers` reads them: ``[W1, b1, W2, b2, ...]`` (W as in
+    x @ W), ReLU between layers; with ``layer_norm`` each hidden layer's ``[W, b, gain, shift]``, its
+    LayerNorm between the affine map and the ReLU.
 
     ``dropout`` is the rate of the dropout after each hidden layer (MC-dropout, eq. 1). ``final``
     marks the weights at the end of training.
@@ -247,6 +289,7 @@ class PolicyWeights(Message):
         "dropout": Float(),
         "params": ArrayList("float32"),
         "final": Bool(),
+        "layer_norm": Bool(),
     }
     version: int
     env_steps: int
@@ -254,20 +297,12 @@ class PolicyWeights(Message):
     dropout: float
     params: list
     final: bool
+    layer_norm: bool = False
 
     def validate(self) -> None:
         if not 0.0 <= self.dropout < 1.0:
             raise ProtocolError(f"weights: dropout {self.dropout} outside [0, 1)")
-        if len(self.params) < 2 or len(self.params) % 2:
-            raise ProtocolError("weights: params must be pairs of (W, b)")
-        width = None
-        for i in range(0, len(self.params), 2):
-            w, bias = self.params[i], self.params[i + 1]
-            if w.ndim != 2 or bias.shape != (w.shape[1],):
-                raise ProtocolError(f"weights: layer {i // 2} has W {w.shape} and b {bias.shape}")
-            if width is not None and w.shape[0] != width:
-                raise ProtocolError(f"weights: layer {i // 2} input {w.shape[0]} != previous width {width}")
-            width = w.shape[1]
+        network_layers(self.params, self.layer_norm)
 
 
 @message

@@ -534,7 +534,7 @@ def test_policy_weights_layer_chain_mismatch():
 
 def test_policy_weights_other_invalid():
     w = make_weights()
-    with pytest.raises(ProtocolError, match="pairs"):
+    with pytest.raises(ProtocolError, match=r"5 arrays are not hidden layers of \[W, b\] and a head"):
         encode(dataclasses.replace(w, params=w.params[:-1]))
     with pytest.raises(ProtocolError, match="layer 0"):
         encode(dataclasses.replace(w, params=[w.params[1], w.params[1]]))   # W given as rank 1
@@ -547,6 +547,36 @@ def test_policy_weights_other_invalid():
     raw = raw_of(w)
     raw["f"]["params"][0] = array_record(w.params[0].astype(np.float64))
     with pytest.raises(ProtocolError, match="dtype"):
+        decode(pack(raw))
+
+
+def layer_norm_weights() -> m.PolicyWeights:
+    """:func:`make_weights` with a LayerNorm's gain and shift after each hidden layer's W and b."""
+    w = make_weights()
+    rng = np.random.default_rng(2)
+    params = [*w.params[:2], *rng.normal(size=(2, 6)).astype(np.float32), *w.params[2:4],
+              *rng.normal(size=(2, 3)).astype(np.float32), *w.params[4:]]
+    return dataclasses.replace(w, params=params, layer_norm=True)
+
+
+def test_policy_weights_with_layer_norm_travel_and_wrong_layouts_are_named():
+    w = layer_norm_weights()
+    back = decode(encode(w), m.PolicyWeights)
+    assert back.layer_norm and len(back.params) == 10
+    for got, want in zip(back.params, w.params, strict=True):
+        np.testing.assert_array_equal(got, want)
+    with pytest.raises(ProtocolError, match=r"layer 1 has W \(6,\).*sent as layer_norm = false\?"):
+        encode(dataclasses.replace(w, layer_norm=False))
+    with pytest.raises(ProtocolError, match=r"layer 0's LayerNorm gain \(6, 3\).*sent as layer_norm = true\?"):
+        encode(dataclasses.replace(make_weights(), layer_norm=True))
+    short = [*w.params[:3], w.params[3][:5], *w.params[4:]]
+    with pytest.raises(ProtocolError, match=r"layer 0's LayerNorm gain \(6,\) and shift \(5,\) do not match its width 6"):
+        encode(dataclasses.replace(w, params=short))
+    with pytest.raises(ProtocolError, match=r"9 arrays are not hidden layers of \[W, b, gain, shift\]"):
+        encode(dataclasses.replace(w, params=w.params[:-1]))
+    raw = raw_of(w)
+    del raw["f"]["layer_norm"]
+    with pytest.raises(ProtocolError, match="fields"):
         decode(pack(raw))
 
 

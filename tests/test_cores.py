@@ -17,7 +17,7 @@ from learner.core import LearnerCore
 from learner.network import QNetwork
 from learner.replay import Batch, ReplayBuffer
 from learner.weighting import UniformWeighting
-from protocol.codec import decode, encode
+from protocol.codec import ProtocolError, decode, encode
 from protocol.config import load_config
 from protocol.envs import make_env
 from protocol.messages import (
@@ -334,3 +334,22 @@ def test_the_episode_outcome_is_the_env_family_rule(max_steps, outcome):
     assert summary.outcome == outcome
     assert len(out) == summary.length and all(r.source == SOURCES.index("agent") for r in out)
     assert out[-1].terminated is terminated and out[-1].truncated is truncated
+
+
+def test_an_actor_acts_on_the_learners_layer_norm_weights_and_names_weights_that_do_not_fit():
+    cfg = actor_config("udwer", "network.layer_norm=true")
+    learner = LearnerCore(cfg, 8, 4)
+    sent = learner.weights()
+    assert sent.layer_norm and len(sent.params) == 6
+    received = decode(encode(sent), PolicyWeights)
+    core = ActorCore(cfg, 0, 8, 4, Expert())
+    core.set_weights(received)
+    assert core.policy is not None
+    with torch.no_grad():
+        want = learner.ddqn.online.eval()(torch.from_numpy(OBS[None])).numpy()[0]
+    np.testing.assert_allclose(core.policy.q_values(OBS), want, atol=1e-5, rtol=0)
+    assert core.select(OBS).agent_action == int(np.argmax(want))
+    with pytest.raises(ProtocolError, match="layer 1 has W .* sent as layer_norm = false"):
+        core.set_weights(dataclasses.replace(received, layer_norm=False))
+    with pytest.raises(ValueError, match="weights for 8→4, env LunarLander-v3 is 6→4"):
+        ActorCore(cfg, 0, 6, 4, Expert()).set_weights(received)

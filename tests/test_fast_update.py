@@ -29,9 +29,9 @@ def make_batch(rng: np.random.Generator, rows: int, expert_share: float) -> Batc
                  weight=(0.2 + rng.random(rows)).astype(np.float32), index=np.arange(rows))
 
 
-def pair(loss: str, grad_clip: float, seed: int = 3) -> tuple[DDQN, ReferenceDDQN]:
+def pair(loss: str, grad_clip: float, seed: int = 3, layer_norm: bool = False) -> tuple[DDQN, ReferenceDDQN]:
     args = (OBS, ACTIONS, HIDDEN, DROPOUT, 1e-2, loss, grad_clip, 5, seed)
-    kwargs = dict(margin=0.8, margin_weight=0.7, lr_end=2e-3, lr_decay_updates=12)
+    kwargs = dict(margin=0.8, margin_weight=0.7, lr_end=2e-3, lr_decay_updates=12, layer_norm=layer_norm)
     fast = DDQN(*args, **kwargs)
     reference = ReferenceDDQN(*args, masks=DropoutMasks(DROPOUT, HIDDEN, seed), **kwargs)
     return fast, reference
@@ -41,10 +41,14 @@ def flat(values) -> np.ndarray:
     return np.concatenate([v.detach().reshape(-1).numpy() for v in values])
 
 
+LAYER_NORM = pytest.mark.parametrize("layer_norm", [False, True], ids=["plain", "layer_norm"])
+
+
+@LAYER_NORM
 @pytest.mark.parametrize("loss", ["huber", "mse"])
-def test_twenty_updates_equal_the_reference(loss: str) -> None:
+def test_twenty_updates_equal_the_reference(loss: str, layer_norm: bool) -> None:
     grad_clip = 0.1
-    fast, reference = pair(loss, grad_clip)
+    fast, reference = pair(loss, grad_clip, layer_norm=layer_norm)
     rng = np.random.default_rng(11)
     clipped = 0
     for step in range(20):
@@ -64,14 +68,16 @@ def test_twenty_updates_equal_the_reference(loss: str) -> None:
     assert fast.updates == reference.updates == 20
     assert fast.learning_rate() == reference.learning_rate() == pytest.approx(2e-3)
     assert clipped >= 10
-    assert not np.allclose(flat(fast.target.parameters()), flat(pair(loss, grad_clip)[0].target.parameters()))
+    assert not np.allclose(flat(fast.target.parameters()),
+                           flat(pair(loss, grad_clip, layer_norm=layer_norm)[0].target.parameters()))
     for got, want in zip(fast.online.export(), reference.online.export()):
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
 
 
+@LAYER_NORM
 @pytest.mark.parametrize("loss", ["huber", "mse"])
-def test_hand_written_gradient_equals_autograd(loss: str) -> None:
-    fast, reference = pair(loss, grad_clip=1e6)
+def test_hand_written_gradient_equals_autograd(loss: str, layer_norm: bool) -> None:
+    fast, reference = pair(loss, grad_clip=1e6, layer_norm=layer_norm)
     rng = np.random.default_rng(5)
     for _ in range(7):
         batch = make_batch(rng, 48, expert_share=0.4)
@@ -86,6 +92,12 @@ def test_hand_written_gradient_equals_autograd(loss: str) -> None:
     assert stats == pytest.approx(want_stats, rel=1e-5)
     assert np.abs(want).max() > 1e-2
     np.testing.assert_allclose(fast.layout.canonical(fast.optimizer.grad).numpy(), want, rtol=1e-4, atol=1e-6)
+    norms = [m for m in reference.online.body if isinstance(m, torch.nn.LayerNorm)]
+    assert len(norms) == (len(HIDDEN) if layer_norm else 0)
+    for norm, block in zip(norms, fast.layout.norms(fast.optimizer.grad)):
+        assert norm.weight.grad.abs().max() > 1e-3 and norm.bias.grad.abs().max() > 1e-3
+        np.testing.assert_allclose(block.numpy(), torch.stack([norm.weight.grad, norm.bias.grad]).numpy(),
+                                   rtol=1e-4, atol=1e-6)
 
 
 def test_masks_keep_units_at_the_dropout_rate_and_average_one() -> None:
@@ -116,13 +128,14 @@ def test_learner_takes_a_second_thread_only_where_a_whole_core_is_idle() -> None
         load_config(overrides=["learner.threads=-1"])
 
 
-def test_a_checkpoint_restores_the_update_state(tmp_path) -> None:
-    fast, _ = pair("huber", grad_clip=1.0)
+@LAYER_NORM
+def test_a_checkpoint_restores_the_update_state(tmp_path, layer_norm: bool) -> None:
+    fast, _ = pair("huber", grad_clip=1.0, layer_norm=layer_norm)
     rng = np.random.default_rng(8)
     for _ in range(6):
         fast.update(make_batch(rng, 32, expert_share=0.3))
     write_checkpoint(tmp_path / "latest.ckpt", fast.state_dict())
-    restored, _ = pair("huber", grad_clip=1.0, seed=9)
+    restored, _ = pair("huber", grad_clip=1.0, seed=9, layer_norm=layer_norm)
     restored.load_state_dict(read_checkpoint(tmp_path / "latest.ckpt"))
     assert restored.updates == 6
     np.testing.assert_array_equal(restored.online_flat.numpy(), fast.online_flat.numpy())
@@ -130,18 +143,34 @@ def test_a_checkpoint_restores_the_update_state(tmp_path) -> None:
     for key in ("exp_avg", "exp_avg_sq", "step"):
         np.testing.assert_array_equal(restored.optimizer.state_dict()[key].numpy(),
                                       fast.optimizer.state_dict()[key].numpy())
+    for got, want in zip(restored.online.export(), fast.online.export(), strict=True):
+        np.testing.assert_array_equal(got, want)
+    batch = make_batch(rng, 32, expert_share=0.3)
     before = restored.online.export()
-    restored.update(make_batch(rng, 32, expert_share=0.3))
+    restored.update(batch)
     assert not np.array_equal(before[0], restored.online.export()[0])
+    fast.update(batch)
+    np.testing.assert_array_equal(restored.online_flat.numpy(), fast.online_flat.numpy())
+    if layer_norm:
+        assert not np.array_equal(before[2], restored.online.export()[2])
+        other, _ = pair("huber", grad_clip=1.0, layer_norm=False)
+        with pytest.raises(RuntimeError, match="body.1.weight"):
+            other.load_state_dict(read_checkpoint(tmp_path / "latest.ckpt"))
 
 
-def test_block_layout_keeps_the_modules_parameters_and_a_canonical_order() -> None:
-    fast, _ = pair("huber", grad_clip=1.0)
+@LAYER_NORM
+def test_block_layout_keeps_the_modules_parameters_and_a_canonical_order(layer_norm: bool) -> None:
+    fast, _ = pair("huber", grad_clip=1.0, layer_norm=layer_norm)
     layout = fast.layout
     np.testing.assert_array_equal(layout.canonical(layout.params).numpy(), flat(fast.online.parameters()))
     for block, module in zip(layout.blocks(layout.params), [m for m in fast.online.body if isinstance(m, torch.nn.Linear)]):
         assert block.shape == (module.in_features + 1, module.out_features)
         assert module.weight.data_ptr() == block.data_ptr() and module.bias.data_ptr() == block[-1].data_ptr()
+    norms = [m for m in fast.online.body if isinstance(m, torch.nn.LayerNorm)]
+    assert len(norms) == len(layout.norms(layout.params)) == (len(HIDDEN) if layer_norm else 0)
+    for block, module in zip(layout.norms(layout.params), norms):
+        assert block.shape == (2, module.weight.numel())
+        assert module.weight.data_ptr() == block.data_ptr() and module.bias.data_ptr() == block[1].data_ptr()
     scratch = torch.zeros_like(layout.params)
     layout.load_canonical(scratch, layout.canonical(layout.params))
     np.testing.assert_array_equal(scratch.numpy(), layout.params.numpy())

@@ -8,12 +8,16 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from actors.evaluator import play_greedy
 from actors.outcomes import outcome_rule
 from actors.policy import NumpyQNetwork
+from deploy.play import load_policy
 from deploy.simulate import MemoryRun
 from learner.core import LearnerCore
+from learner.durable import read_checkpoint
+from learner.network import QNetwork
 from protocol.config import load_config
 from protocol.envs import make_env
 
@@ -32,12 +36,15 @@ def random_returns(env_id: str, episodes: int, seed: int) -> np.ndarray:
     return out
 
 
-def test_udwer_learns_lunar_lander_in_one_process_on_the_memory_bus(tmp_path):
+@pytest.mark.parametrize("layer_norm", [False, True], ids=["plain", "layer_norm"])
+def test_udwer_learns_lunar_lander_in_one_process_on_the_memory_bus(tmp_path, layer_norm):
     """6,000 env steps with the heuristic expert: the best of three greedy evaluations by the evaluator
     (10 episodes each, a snapshot of DQN swings a lot) is 100 above random play, nothing is lost or
-    duplicated, and the expert's rows reached the replay."""
+    duplicated, and the expert's rows reached the replay. With LayerNorm in the network too, and the
+    final checkpoint then plays as the learner's network."""
     cfg = load_config(None, ["network.hidden=[64, 64]", "run.seed=0", "run.steps=6000", "run.stop_when_solved=false",
-                             "eval.every_steps=2000", "eval.episodes=10", "eval.screen_episodes=0"])
+                             "eval.every_steps=2000", "eval.episodes=10", "eval.screen_episodes=0",
+                             f"network.layer_norm={str(layer_norm).lower()}"])
     summary = MemoryRun(cfg, "learn", tmp_path / "run").run()
     assert summary["status"] == "ok" and summary["bus"] == "memory"
     evals = [json.loads(line) for line in (tmp_path / "run" / "evals.jsonl").read_text().splitlines()]
@@ -50,6 +57,14 @@ def test_udwer_learns_lunar_lander_in_one_process_on_the_memory_bus(tmp_path):
     assert summary["learner_updates"] > 4000
     assert 0 < summary["steps_by_source"]["heuristic"] == summary["expert_steps"] == summary["expert"]["answers"]
     assert summary["episodes"] == summary["episode_summaries"]["finished"] > 0
+    policy = load_policy(tmp_path / "run", cfg, "final", 8, 4)
+    assert len(policy.layers) == 3 and all((layer.gain is not None) is layer_norm for layer in policy.layers[:-1])
+    state = read_checkpoint(tmp_path / "run" / "checkpoints" / "final.ckpt")
+    net = QNetwork(8, 4, [64, 64], cfg.network.dropout, layer_norm)
+    net.load_state_dict(state["online"])
+    obs = np.random.default_rng(0).normal(size=(5, 8)).astype(np.float32)
+    with torch.no_grad():
+        np.testing.assert_allclose(policy.q_values(obs), net.eval()(torch.from_numpy(obs)).numpy(), atol=1e-4, rtol=1e-5)
 
 
 def test_play_greedy_counts_outcomes_by_the_env_rule():

@@ -426,19 +426,21 @@ def test_uniform_incremental_counts_and_weights():
 # =============================================================== (c) numpy policy vs torch network
 
 
-def torch_net(obs_dim, n_actions, hidden, dropout, seed):
+def torch_net(obs_dim, n_actions, hidden, dropout, seed, layer_norm=False):
     torch.manual_seed(seed)
-    net = QNetwork(obs_dim, n_actions, hidden, dropout)
+    net = QNetwork(obs_dim, n_actions, hidden, dropout, layer_norm)
     with torch.no_grad():   # non-trivial biases so a bias-layout bug would show
         for p in net.parameters():
             p.add_(torch.randn_like(p) * 0.1)
     return net.eval()
 
 
+@pytest.mark.parametrize("layer_norm", [False, True], ids=["plain", "layer_norm"])
 @pytest.mark.parametrize("hidden", [[16], [32, 16], [8, 8, 8]])
-def test_numpy_q_values_equal_torch_eval_forward(hidden):
-    net = torch_net(6, 4, hidden, 0.2, seed=len(hidden))
-    np_net = NumpyQNetwork(net.export(), 0.2)
+def test_numpy_q_values_equal_torch_eval_forward(hidden, layer_norm):
+    net = torch_net(6, 4, hidden, 0.2, seed=len(hidden), layer_norm=layer_norm)
+    assert len(net.export()) == 2 + (4 if layer_norm else 2) * len(hidden)
+    np_net = NumpyQNetwork(net.export(), 0.2, layer_norm)
     assert (np_net.obs_dim, np_net.n_actions) == (6, 4)
     obs = np.random.default_rng(0).normal(size=(7, 6)).astype(np.float32)
     with torch.no_grad():
@@ -451,18 +453,43 @@ def test_numpy_q_values_equal_torch_eval_forward(hidden):
     np.testing.assert_allclose(single, ref[2], atol=1e-5, rtol=0)
 
 
-def test_numpy_q_values_use_weights_through_the_wire():
+@pytest.mark.parametrize("layer_norm", [False, True], ids=["plain", "layer_norm"])
+def test_numpy_q_values_use_weights_through_the_wire(layer_norm):
     """export() → PolicyWeights → encode/decode → NumpyQNetwork still equals the torch forward."""
     from protocol.codec import encode
     from protocol.messages import PolicyWeights
 
-    net = torch_net(5, 3, [12, 7], 0.1, seed=4)
+    net = torch_net(5, 3, [12, 7], 0.1, seed=4, layer_norm=layer_norm)
     msg = decode(encode(PolicyWeights(version=1, env_steps=0, updates=0, dropout=0.1, params=net.export(),
-                                      final=False)), PolicyWeights)
+                                      final=False, layer_norm=layer_norm)), PolicyWeights)
+    assert msg.layer_norm is layer_norm
     obs = np.random.default_rng(2).normal(size=(4, 5)).astype(np.float32)
     with torch.no_grad():
         ref = net(torch.from_numpy(obs)).numpy()
-    np.testing.assert_allclose(NumpyQNetwork(msg.params, msg.dropout).q_values(obs), ref, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(NumpyQNetwork.from_weights(msg).q_values(obs), ref, atol=1e-5, rtol=0)
+
+
+def test_mc_passes_with_layer_norm_are_the_torch_network_with_the_same_masks():
+    """The batched MC pass of a LayerNorm network, its masks redrawn from the documented layout of the
+    draws (per observation, M + 1 rows of the hidden widths' 16-bit words, row 0 unmasked), equals the
+    torch network in train mode with those masks scaled by 1/q; row 0 is the eval forward."""
+    hidden, passes, n, dropout = [16, 12], 5, 3, 0.3
+    net = torch_net(6, 4, hidden, dropout, seed=6, layer_norm=True)
+    np_net = NumpyQNetwork(net.export(), dropout, layer_norm=True)
+    obs = np.random.default_rng(3).normal(size=(n, 6)).astype(np.float32)
+    det, mc = np_net.mc_q_values_batch(obs, passes, np.random.default_rng(8))
+    total = sum(hidden)
+    draws = np.frombuffer(np.random.default_rng(8).bytes(2 * n * (passes + 1) * total), np.uint16)
+    keep = (draws.reshape(n, passes + 1, total)[:, 1:] < np_net.keep_below).astype(np.float32).reshape(-1, total)
+    masks = iter([torch.from_numpy(keep[:, :16]), torch.from_numpy(keep[:, 16:])])
+    x = torch.from_numpy(np.repeat(obs, passes, axis=0))
+    with torch.no_grad():
+        for layer in net.body:
+            x = x * next(masks) / np_net.keep if isinstance(layer, nn.Dropout) else layer(x)
+        ref_det = net(torch.from_numpy(obs)).numpy()
+    assert 0.1 < 1 - keep.mean() < 0.5
+    np.testing.assert_allclose(mc.reshape(-1, 4), x.numpy(), atol=1e-5, rtol=0)
+    np.testing.assert_allclose(det, ref_det, atol=1e-5, rtol=0)
 
 
 def mc_q_values(net: NumpyQNetwork, obs: np.ndarray, passes: int, rng: np.random.Generator):
