@@ -179,17 +179,24 @@ def gemm_flop_rate(sizes: list[int], rows: int, budget_s: float) -> float:
     return max(rate(linear_gemms, budget_s), rate(block_gemms, budget_s)) * flop_per_row(sizes) * rows
 
 
+def update_pass(ddqn: DDQN, replay: ReplayBuffer, batch: int, sz: Sizes, rng: np.random.Generator) -> Callable[[], int]:
+    """One sampling call's batches (``sz.draws_per_call``) through the hand-written update, as the learner runs them."""
+
+    def one_pass() -> int:
+        for b in replay.sample_many(batch, sz.draws_per_call, rng, ddqn.updates):
+            ddqn.update(b)
+        return sz.draws_per_call
+
+    return one_pass
+
+
 def learner_rates(cfg: Config, replay: ReplayBuffer, batch: int, sz: Sizes) -> dict[str, float]:
     """Best of alternating rounds: the update (16 batches per sampling call), the autograd one, and the
     FLOP/s of the update's GEMMs alone."""
     sizes = [OBS_DIM, *cfg.network.hidden, N_ACTIONS]
     rng = np.random.default_rng(1)
     fast, old = make_ddqn(DDQN, cfg), make_ddqn(ReferenceDDQN, cfg)
-
-    def fast_pass() -> int:
-        for b in replay.sample_many(batch, sz.draws_per_call, rng, fast.updates):
-            fast.update(b)
-        return sz.draws_per_call
+    fast_pass = update_pass(fast, replay, batch, sz, rng)
 
     def old_pass() -> int:
         old.update(replay.sample(batch, rng, old.updates))
@@ -214,6 +221,7 @@ def bench_learner(sz: Sizes, out: dict) -> None:
     out["learner_flop_per_update"] = {str(b): flop_per_row(sizes) * b for b in BATCHES}
     bench_ingest(replay, cfg.transport.chunk_size, sz, out)
     bench_levers(cfg, replay, sz, out)
+    bench_layer_norm(replay, sz, out)
     for threads in (1, 2):
         if threads > usable_cores():
             continue
@@ -230,6 +238,33 @@ def bench_learner(sz: Sizes, out: dict) -> None:
             out.setdefault(f"learner_flop_ratio{suffix}", {})[str(b)] = rates["new"] / limit
             out.setdefault(f"matmul_gflop_s{suffix}", {})[str(b)] = gemm / 1e9
     torch.set_num_threads(1)
+
+
+def bench_layer_norm(replay: ReplayBuffer, sz: Sizes, out: dict) -> None:
+    """``network.layer_norm`` on beside off, in alternating rounds on one thread: the hand-written update's
+    updates/s per batch size, and µs of an actor process's batched MC pass for 8 envs (BLAS on one thread)."""
+    configs = {"plain": load_config(), "layer_norm": load_config(overrides=["network.layer_norm=true"])}
+    rng = np.random.default_rng(2)
+    for b in BATCHES:
+        passes = {name: update_pass(make_ddqn(DDQN, cfg), replay, b, sz, rng) for name, cfg in configs.items()}
+        best = dict.fromkeys(configs, 0.0)
+        for _ in range(sz.rounds):
+            for name, one_pass in passes.items():
+                best[name] = max(best[name], rate(one_pass, sz.budget_s))
+        out.setdefault("layer_norm_updates_per_s", {})[str(b)] = best
+    obs = rng.normal(size=(8, OBS_DIM)).astype(np.float32)
+
+    def mc_pass(cfg: Config) -> Callable[[], int]:
+        policy = NumpyQNetwork(make_ddqn(DDQN, cfg).online.export(), cfg.network.dropout, cfg.network.layer_norm)
+        return lambda: (policy.mc_q_values_batch(obs, cfg.uncertainty.passes, rng), 1)[1]
+
+    mc_us = dict.fromkeys(configs, float("inf"))
+    with one_blas_thread():
+        mc_passes = {name: mc_pass(cfg) for name, cfg in configs.items()}
+        for _ in range(sz.rounds):
+            for name, one_pass in mc_passes.items():
+                mc_us[name] = min(mc_us[name], 1e6 / rate(one_pass, sz.budget_s))
+    out["layer_norm_mc_pass_us_8_envs"] = mc_us
 
 
 def bench_levers(cfg: Config, replay: ReplayBuffer, sz: Sizes, out: dict) -> None:
@@ -505,6 +540,12 @@ def format_table(r: dict) -> str:
             rows.append(("  autograd update (baseline)", f"{old:,.0f}", "new/old", f"{new / old:.2f}x"))
             rows.append(("  samples/s", f"{r[f'learner_samples_per_s{suffix}'][str(b)]:,.0f}",
                          f"matmul {r[f'matmul_gflop_s{suffix}'][str(b)]:.0f} GFLOP/s", ""))
+    for b, rates in r["layer_norm_updates_per_s"].items():
+        rows.append((f"learner updates/s, batch {b}, network.layer_norm", f"{rates['layer_norm']:,.0f}",
+                     f"without {rates['plain']:,.0f}", f"{rates['layer_norm'] / rates['plain']:.2f}x"))
+    mc = r["layer_norm_mc_pass_us_8_envs"]
+    rows.append(("actor MC pass, 8 envs, network.layer_norm", f"{mc['layer_norm']:.0f} µs", f"without {mc['plain']:.0f} µs",
+                 f"{mc['layer_norm'] / mc['plain']:.2f}x"))
     rtt, raw = r["intervention_rtt_ms"], r["zenoh_query_rtt_ms"]
     rows.append(("intervention round trip p50 / p99 ms", f"{rtt['p50']:.3f} / {rtt['p99']:.3f}",
                  f"zenoh query {raw['p50']:.3f} / {raw['p99']:.3f}", f"{rtt['p50'] / raw['p50']:.2f}x"))

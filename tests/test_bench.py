@@ -43,6 +43,9 @@ def test_quick_bench_reports_every_hot_path() -> None:
     assert result["credit_put_us"] > 0
     assert set(result["levers_us"]) == {"masks_bernoulli", "masks_sfc64_16bit", "clip_and_adam_torch",
                                         "clip_and_adam_flat", "sample_one_batch", "sample_16_per_call"}
+    assert set(result["layer_norm_updates_per_s"]) == {"128", "256", "512"}
+    for rates in [*result["layer_norm_updates_per_s"].values(), result["layer_norm_mc_pass_us_8_envs"]]:
+        assert set(rates) == {"plain", "layer_norm"} and all(v > 0 for v in rates.values())
     assert result["learner_ingest_us_per_chunk"] > 0 and result["chunk_bytes"] > 64 * 8 * 4 * 2
     assert set(result["scaling"]) == {"1", "2", "4"}
     for rates in result["scaling"].values():
