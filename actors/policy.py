@@ -36,6 +36,7 @@ class NumpyQNetwork:
         self.keep = self.keep_below / MASK_LEVELS
         self.widths = [layer.w.shape[1] for layer in self.layers[:-1]]
         self.mc_weights = [self.layers[0].w, *(layer.w / np.float32(self.keep) for layer in self.layers[1:])]
+        self.averaging = {w: np.full(w, 1.0 / w, np.float32) for w in self.widths}
 
     @classmethod
     def from_weights(cls, weights: PolicyWeights) -> NumpyQNetwork:
@@ -44,11 +45,13 @@ class NumpyQNetwork:
 
     def _hidden(self, x: np.ndarray, w: np.ndarray, layer: Layer) -> np.ndarray:
         """ReLU of the hidden layer's affine map of ``x`` by ``w`` (its own W or the MC pass's scaled
-        one), normalised first where the layer has a LayerNorm."""
+        one), normalised first where the layer has a LayerNorm (the means over units as products with a
+        vector of 1/width: BLAS does them faster than numpy's reductions)."""
         z = x @ w + layer.b
         if layer.gain is not None:
-            z -= z.mean(axis=1, keepdims=True)
-            z *= 1.0 / np.sqrt(np.mean(z * z, axis=1, keepdims=True) + np.float32(LAYER_NORM_EPS))
+            averaging = self.averaging[z.shape[1]]
+            z -= (z @ averaging)[:, None]
+            z *= (1.0 / np.sqrt(np.square(z) @ averaging + np.float32(LAYER_NORM_EPS)))[:, None]
             z *= layer.gain
             z += layer.shift
         return np.maximum(z, 0.0, out=z)

@@ -158,11 +158,12 @@ class FastQ:
             if self.norms:
                 z, norm = bufs.pre_norm[i], self.norms[i]
                 torch.addmm(z, x, block, beta=0.0, alpha=alpha, out=z)
-                torch.ops.aten.native_layer_norm.out(z, [z.shape[1]], norm[0], norm[1], LAYER_NORM_EPS,
-                                                     out0=y, out1=bufs.mean[i], out2=bufs.rstd[i])
+                normed, bufs.mean[i], bufs.rstd[i] = torch.native_layer_norm(z, [z.shape[1]], norm[0], norm[1],
+                                                                             LAYER_NORM_EPS)
+                torch.clamp_min(normed, 0.0, out=y)
             else:
                 torch.addmm(y, x, block, beta=0.0, alpha=alpha, out=y)
-            y.relu_()
+                y.relu_()
             if keep is not None:
                 y.mul_(keep[i])
                 alpha = self.scale
@@ -198,17 +199,19 @@ class FastQ:
                 torch.ops.aten.threshold_backward.grad_input(g, bufs.outputs[i - 1], 0.0, grad_input=g)
                 if self.norms:
                     j = i - 1
-                    z, norm, grad_norm = bufs.pre_norm[j], self.norms[j], norm_grads[j]
-                    g = torch.ops.aten.native_layer_norm_backward.out(
-                        g, z, [z.shape[1]], bufs.mean[j], bufs.rstd[j], norm[0], norm[1], [True, True, True],
-                        out0=bufs.pre_norm_grads[j], out1=grad_norm[0], out2=grad_norm[1])[0]
+                    z, norm = bufs.pre_norm[j], self.norms[j]
+                    g, grad_gain, grad_shift = torch.ops.aten.native_layer_norm_backward(
+                        g, z, [z.shape[1]], bufs.mean[j], bufs.rstd[j], norm[0], norm[1], [True, True, True])
+                    norm_grads[j][0].copy_(grad_gain)
+                    norm_grads[j][1].copy_(grad_shift)
 
 
 class _Buffers:
     """One batch size's preallocated tensors: each layer's (rows, in + 1) input X_i with its constant
     column set, the view of X_(i+1) a layer writes (the last layer: the Q-values); with LayerNorm each
-    hidden layer's GEMM output z and its (rows, 1) mean and rstd; for training also X_iᵀ and ∂L/∂X_i of
-    each layer but the first (index i; None at 0), and with LayerNorm ∂L/∂z of each hidden layer."""
+    hidden layer's GEMM output z and the (rows, 1) mean and rstd of the last forward (aten's kernels
+    return new ones: their ``out=`` forms copy, and cost more); for training also X_iᵀ and ∂L/∂X_i of
+    each layer but the first (index i; None at 0)."""
 
     def __init__(self, blocks: list[torch.Tensor], layer_norm: bool, rows: int, hidden_constant: float | None) -> None:
         self.inputs = [torch.empty(rows, block.shape[0]) for block in blocks]
@@ -223,7 +226,6 @@ class _Buffers:
         if hidden_constant is not None:
             self.inputs_t = [x.T for x in self.inputs]
             self.input_grads = [None] + [torch.empty(rows, block.shape[0] - 1) for block in blocks[1:]]
-            self.pre_norm_grads = [torch.empty(rows, w) for w in widths]
 
 
 class FlatAdam:
