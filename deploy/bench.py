@@ -80,11 +80,12 @@ class Sizes:
         self.scaling_actors = (1, 2, 4)
 
 
-def rate(step: Callable[[], int], budget_s: float) -> float:
-    """Calls of ``step`` (each returns how many units it did) per second over at least ``budget_s``."""
+def rate(step: Callable[[], int], budget_s: float, clock: Callable[[], float] = time.perf_counter) -> float:
+    """Calls of ``step`` (each returns how many units it did) per second of ``clock`` over at least
+    ``budget_s`` of it (``time.process_time``: per second of this process's CPU)."""
     step()
-    done, start = 0, time.perf_counter()
-    while (elapsed := time.perf_counter() - start) < budget_s or not done:
+    done, start = 0, clock()
+    while (elapsed := clock() - start) < budget_s or not done:
         done += step()
     return done / elapsed
 
@@ -242,7 +243,9 @@ def bench_learner(sz: Sizes, out: dict) -> None:
 
 def bench_layer_norm(replay: ReplayBuffer, sz: Sizes, out: dict) -> None:
     """``network.layer_norm`` on beside off, in alternating rounds on one thread: the hand-written update's
-    updates/s per batch size, and µs of an actor process's batched MC pass for 8 envs (BLAS on one thread)."""
+    updates per second of CPU per batch size, and CPU µs of an actor process's batched MC pass for 8 envs
+    (BLAS on one thread). CPU time, not wall time: on a loaded machine the time slices the process does
+    not get would blur the ratio."""
     configs = {"plain": load_config(), "layer_norm": load_config(overrides=["network.layer_norm=true"])}
     rng = np.random.default_rng(2)
     for b in BATCHES:
@@ -250,7 +253,7 @@ def bench_layer_norm(replay: ReplayBuffer, sz: Sizes, out: dict) -> None:
         best = dict.fromkeys(configs, 0.0)
         for _ in range(sz.rounds):
             for name, one_pass in passes.items():
-                best[name] = max(best[name], rate(one_pass, sz.budget_s))
+                best[name] = max(best[name], rate(one_pass, sz.budget_s, time.process_time))
         out.setdefault("layer_norm_updates_per_s", {})[str(b)] = best
     obs = rng.normal(size=(8, OBS_DIM)).astype(np.float32)
 
@@ -263,7 +266,7 @@ def bench_layer_norm(replay: ReplayBuffer, sz: Sizes, out: dict) -> None:
         mc_passes = {name: mc_pass(cfg) for name, cfg in configs.items()}
         for _ in range(sz.rounds):
             for name, one_pass in mc_passes.items():
-                mc_us[name] = min(mc_us[name], 1e6 / rate(one_pass, sz.budget_s))
+                mc_us[name] = min(mc_us[name], 1e6 / rate(one_pass, sz.budget_s, time.process_time))
     out["layer_norm_mc_pass_us_8_envs"] = mc_us
 
 
@@ -541,10 +544,10 @@ def format_table(r: dict) -> str:
             rows.append(("  samples/s", f"{r[f'learner_samples_per_s{suffix}'][str(b)]:,.0f}",
                          f"matmul {r[f'matmul_gflop_s{suffix}'][str(b)]:.0f} GFLOP/s", ""))
     for b, rates in r["layer_norm_updates_per_s"].items():
-        rows.append((f"learner updates/s, batch {b}, network.layer_norm", f"{rates['layer_norm']:,.0f}",
+        rows.append((f"learner updates/CPU s, batch {b}, network.layer_norm", f"{rates['layer_norm']:,.0f}",
                      f"without {rates['plain']:,.0f}", f"{rates['layer_norm'] / rates['plain']:.2f}x"))
     mc = r["layer_norm_mc_pass_us_8_envs"]
-    rows.append(("actor MC pass, 8 envs, network.layer_norm", f"{mc['layer_norm']:.0f} µs", f"without {mc['plain']:.0f} µs",
+    rows.append(("actor MC pass, 8 envs, network.layer_norm", f"{mc['layer_norm']:.0f} CPU µs", f"without {mc['plain']:.0f} µs",
                  f"{mc['layer_norm'] / mc['plain']:.2f}x"))
     rtt, raw = r["intervention_rtt_ms"], r["zenoh_query_rtt_ms"]
     rows.append(("intervention round trip p50 / p99 ms", f"{rtt['p50']:.3f} / {rtt['p99']:.3f}",
