@@ -60,6 +60,29 @@ def test_a_checkpoint_holds_tensors_and_plain_data_only(tmp_path, algo):
     assert not list(tmp_path.glob("*.tmp"))
 
 
+def test_a_learner_with_layer_norm_restores_its_networks_and_trains_on_as_before(tmp_path):
+    algo = "udwer"
+    core = learner(algo, "network.layer_norm=true")
+    for seq in range(3):
+        core.ingest(chunk(seq))
+    core.train(10)
+    path = tmp_path / "state.ckpt"
+    write_checkpoint(path, learner_state(core, 0))
+    restored = learner(algo, "network.layer_norm=true")
+    restored.load_state_dict(read_checkpoint(path)["core"])
+    sent, back = core.weights(), restored.weights()
+    assert back.layer_norm and len(back.params) == 2 + 4 * len(core.cfg.network.hidden)
+    for got, want in zip(back.params, sent.params, strict=True):
+        np.testing.assert_array_equal(got, want)
+    core.train(5)
+    restored.train(5)
+    for got, want in zip(restored.weights().params, core.weights().params, strict=True):
+        np.testing.assert_array_equal(got, want)
+    assert not np.array_equal(core.weights().params[2], sent.params[2])
+    with pytest.raises(RuntimeError, match="LayerNorm|body"):
+        learner(algo).load_state_dict(read_checkpoint(path)["core"])
+
+
 @pytest.mark.parametrize("damage,message", [(lambda d: d[: len(d) // 2], "no udwer checkpoint footer"),
                                             (lambda d: d[:100] + bytes([d[100] ^ 1]) + d[101:], "checksum mismatch"),
                                             (lambda d: d[:10], "truncated")])
