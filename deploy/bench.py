@@ -5,6 +5,8 @@ noisy machine (timing lives here, never in tests).
   sampler and weighting on a full buffer, batches drawn 16 per call as the learner does), beside the
   FLOP limit (the same GEMMs run back to back) and beside the autograd update it replaced, measured
   in alternating rounds; again with 2 intra-op threads where the process may use 2 cores;
+- the imitation baselines' update (``bc``, ``thrifty``, ``hgdagger``: cross-entropy on the expert's rows,
+  drawn by their sampler), hand-written beside autograd, at the same batches on one core;
 - per-message costs: the learner's ingest of one transition chunk (strict decode + write into the full
   buffer) and one credit message (encode + put); each piece the hand-written update replaced;
 - transport: an intervention round trip through the real ExpertService and ExpertClient over a
@@ -43,6 +45,7 @@ from deploy.launcher import Launcher, free_endpoint
 from expert_service.backends import HeuristicExpert
 from expert_service.service import ExpertService
 from learner.ddqn import DDQN, ReferenceDDQN
+from learner.imitation import ImitationPolicy, ReferenceImitation
 from learner.replay import ReplayBuffer
 from learner.threads import usable_cores
 from protocol.bus import Inbox
@@ -51,7 +54,7 @@ from protocol.config import Config, load_config
 from protocol.envs import facts, make_env
 from protocol.keys import Keys
 from protocol.messages import Credits, InterventionRequest, PolicyWeights, TransitionChunk
-from protocol.methods import without_expert
+from protocol.methods import DEFAULT, training, without_expert
 from protocol.records import read_json_lines
 from protocol.transport import ZenohBus, session_config, wait_alive
 
@@ -63,6 +66,8 @@ DRAWS_PER_CALL = 16
 EXPERT_ROWS = 7_500
 ENV_ID = "LunarLander-v3"
 OBS_DIM, N_ACTIONS = 8, 4
+IMITATION_ALGO = training("imitation")[0]
+HEADER = ("hot path", "measured", "limit / baseline", "ratio")
 
 
 class Sizes:
@@ -96,10 +101,10 @@ def percentiles_ms(seconds: list[float]) -> dict[str, float]:
 
 # --- learner ------------------------------------------------------------------------------------
 
-def full_replay(size: int, rng: np.random.Generator) -> ReplayBuffer:
+def full_replay(size: int, rng: np.random.Generator, algo: str = DEFAULT) -> ReplayBuffer:
     """A buffer of ``size`` LunarLander-shaped rows, ``EXPERT_ROWS``/1M of them the expert's, with the
-    default method's weighting and sampler at their default knobs."""
-    replay = ReplayBuffer.for_run(load_config(overrides=[f"learner.buffer_size={size}"]), OBS_DIM)
+    weighting and sampler of ``algo`` at their default knobs."""
+    replay = ReplayBuffer.for_run(load_config(overrides=[f"learner.buffer_size={size}", f"run.algo={algo}"]), OBS_DIM)
     rows = min(size, 50_000)
     for seq in range(size // rows):
         replay.add(transition_chunk(rows, seq, rng))
@@ -130,10 +135,10 @@ def bench_ingest(replay: ReplayBuffer, rows: int, sz: Sizes, out: dict) -> None:
     out["chunk_rows"], out["chunk_bytes"] = rows, len(payload)
 
 
-Update = TypeVar("Update", DDQN, ReferenceDDQN)
+Update = TypeVar("Update", DDQN, ReferenceDDQN, ImitationPolicy, ReferenceImitation)
 
 
-def make_ddqn(cls: type[Update], cfg: Config) -> Update:
+def make_update(cls: type[Update], cfg: Config) -> Update:
     return cls.from_config(cfg, OBS_DIM, N_ACTIONS)
 
 
@@ -184,7 +189,7 @@ def learner_rates(cfg: Config, replay: ReplayBuffer, batch: int, sz: Sizes) -> d
     FLOP/s of the update's GEMMs alone."""
     sizes = [OBS_DIM, *cfg.network.hidden, N_ACTIONS]
     rng = np.random.default_rng(1)
-    fast, old = make_ddqn(DDQN, cfg), make_ddqn(ReferenceDDQN, cfg)
+    fast, old = make_update(DDQN, cfg), make_update(ReferenceDDQN, cfg)
 
     def fast_pass() -> int:
         for b in replay.sample_many(batch, sz.draws_per_call, rng, fast.updates):
@@ -214,6 +219,7 @@ def bench_learner(sz: Sizes, out: dict) -> None:
     out["learner_flop_per_update"] = {str(b): flop_per_row(sizes) * b for b in BATCHES}
     bench_ingest(replay, cfg.transport.chunk_size, sz, out)
     bench_levers(cfg, replay, sz, out)
+    bench_imitation(sz, out)
     for threads in (1, 2):
         if threads > usable_cores():
             continue
@@ -232,14 +238,52 @@ def bench_learner(sz: Sizes, out: dict) -> None:
     torch.set_num_threads(1)
 
 
+def imitation_rates(cfg: Config, replay: ReplayBuffer, batch: int, sz: Sizes) -> dict[str, float]:
+    """Best of alternating rounds on one core: the hand-written imitation update (16 batches per sampling
+    call) and the autograd one (``nn.Dropout``'s masks, denormals as torch leaves them: the learner's
+    imitation update before the hand-written one)."""
+    rng = np.random.default_rng(4)
+    fast, old = make_update(ImitationPolicy, cfg), make_update(ReferenceImitation, cfg)
+
+    def fast_pass() -> int:
+        for b in replay.sample_many(batch, sz.draws_per_call, rng):
+            fast.update(b)
+        return sz.draws_per_call
+
+    def old_pass() -> int:
+        old.update(replay.sample(batch, rng))
+        return 1
+
+    best = {"new": 0.0, "old": 0.0}
+    for _ in range(sz.rounds):
+        torch.set_flush_denormal(True)
+        best["new"] = max(best["new"], rate(fast_pass, sz.budget_s))
+        torch.set_flush_denormal(False)
+        best["old"] = max(best["old"], rate(old_pass, sz.budget_s))
+    torch.set_flush_denormal(True)
+    return best
+
+
+def bench_imitation(sz: Sizes, out: dict) -> None:
+    """The imitation baselines' update at each batch size, on batches their sampler draws from the
+    expert's rows of a buffer (its size does not matter to that sampler: at most 100,000 rows)."""
+    cfg = load_config(overrides=[f"run.algo={IMITATION_ALGO}"])
+    replay = full_replay(min(sz.buffer, 100_000), np.random.default_rng(2), IMITATION_ALGO)
+    out["imitation_expert_rows"] = int(replay.expert[: replay.size].sum())
+    for b in BATCHES:
+        rates = imitation_rates(cfg, replay, b, sz)
+        out.setdefault("imitation_updates_per_s", {})[str(b)] = rates["new"]
+        out.setdefault("imitation_updates_per_s_old", {})[str(b)] = rates["old"]
+
+
 def bench_levers(cfg: Config, replay: ReplayBuffer, sz: Sizes, out: dict) -> None:
     """µs per batch of 128 of each piece the hand-written update replaced, beside its replacement."""
     rows = 128
-    fast, old = make_ddqn(DDQN, cfg), make_ddqn(ReferenceDDQN, cfg)
+    fast, old = make_update(DDQN, cfg), make_update(ReferenceDDQN, cfg)
     hidden = [torch.empty(rows, h) for h in cfg.network.hidden]
     for p in old.online.parameters():
         p.grad = torch.randn_like(p)
-    fast.optimizer.grad.normal_()
+    fast.flat.optimizer.grad.normal_()
     rng = np.random.default_rng(5)
 
     def per_call_us(fn: Callable[[], object], units: int = 1) -> float:
@@ -251,9 +295,9 @@ def bench_levers(cfg: Config, replay: ReplayBuffer, sz: Sizes, out: dict) -> Non
 
     out["levers_us"] = {
         "masks_bernoulli": per_call_us(lambda: [h.bernoulli_(1 - cfg.network.dropout) for h in hidden]),
-        "masks_sfc64_16bit": per_call_us(lambda: fast.masks.draw(rows)),
+        "masks_sfc64_16bit": per_call_us(lambda: fast.flat.masks.draw(rows)),
         "clip_and_adam_torch": per_call_us(old_step),
-        "clip_and_adam_flat": per_call_us(lambda: fast.optimizer.step(1e-4)),
+        "clip_and_adam_flat": per_call_us(lambda: fast.flat.optimizer.step(1e-4)),
         "sample_one_batch": per_call_us(lambda: replay.sample(rows, rng)),
         "sample_16_per_call": per_call_us(lambda: replay.sample_many(rows, DRAWS_PER_CALL, rng), DRAWS_PER_CALL),
     }
@@ -310,7 +354,7 @@ def bench_transport(sz: Sizes, out: dict) -> None:
 def bench_weights(publisher_side: zenoh.Session, subscriber_side: zenoh.Session, keys: Keys, sz: Sizes,
                   out: dict) -> None:
     """Put → decoded and turned into the actor's numpy policy in a subscriber, one message at a time."""
-    params = make_ddqn(DDQN, load_config()).online.export()
+    params = make_update(DDQN, load_config()).online.export()
     applied = threading.Event()
     arrived: list[float] = []
 
@@ -492,7 +536,7 @@ def run_bench(quick: bool, workdir: Path) -> dict:
 
 
 def format_table(r: dict) -> str:
-    rows = [("hot path", "measured", "limit / baseline", "ratio")]
+    rows = [HEADER]
     for suffix, label in (("", "1 thread"), ("_2threads", "2 threads")):
         for b in BATCHES:
             if f"learner_updates_per_s{suffix}" not in r:
@@ -504,6 +548,7 @@ def format_table(r: dict) -> str:
             rows.append(("  autograd update (baseline)", f"{old:,.0f}", "new/old", f"{new / old:.2f}x"))
             rows.append(("  samples/s", f"{r[f'learner_samples_per_s{suffix}'][str(b)]:,.0f}",
                          f"matmul {r[f'matmul_gflop_s{suffix}'][str(b)]:.0f} GFLOP/s", ""))
+    rows += imitation_rows(r)
     rtt, raw = r["intervention_rtt_ms"], r["zenoh_query_rtt_ms"]
     rows.append(("intervention round trip p50 / p99 ms", f"{rtt['p50']:.3f} / {rtt['p99']:.3f}",
                  f"zenoh query {raw['p50']:.3f} / {raw['p99']:.3f}", f"{rtt['p50'] / raw['p50']:.2f}x"))
@@ -535,6 +580,20 @@ def format_table(r: dict) -> str:
         rows.append(("  its learner: updates/s, share in updates", f"{d['learner_updates_per_s']:,.0f}",
                      f"{100 * d['learner_train_share']:.0f} % in updates, CPU {100 * d['learner_cpu_share']:.0f} %",
                      ""))
+    return aligned(rows)
+
+
+def imitation_rows(r: dict) -> list[tuple[str, str, str, str]]:
+    rows = []
+    for b in BATCHES:
+        new, old = r["imitation_updates_per_s"][str(b)], r["imitation_updates_per_s_old"][str(b)]
+        rows.append((f"imitation updates/s, batch {b}, 1 thread", f"{new:,.0f}", f"autograd {old:,.0f}",
+                     f"{new / old:.2f}x"))
+    return rows
+
+
+def aligned(rows: list[tuple[str, str, str, str]]) -> str:
+    """The rows as columns padded to their widest cell."""
     widths = [max(len(row[i]) for row in rows) for i in range(4)]
     return "\n".join("  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip() for row in rows)
 

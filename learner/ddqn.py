@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from learner.fastnet import BlockLayout, DropoutMasks, FastQ, FlatAdam
+from learner.fastnet import BlockLayout, DropoutMasks, FastQ, FlatTraining
 from learner.network import QNetwork
 from learner.replay import Batch
 from protocol.config import Config
@@ -106,16 +106,6 @@ class ReferenceDDQN(_DDQNBase):
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=self.lr, fused=True)
         self.loss_fn = nn.functional.smooth_l1_loss if self.huber else nn.functional.mse_loss
 
-    def _train_forward(self, obs: torch.Tensor) -> torch.Tensor:
-        self.online.train()
-        if self.masks is None:
-            return self.online(obs)
-        keep = iter(self.masks.draw(len(obs)))
-        x = obs
-        for layer in self.online.body:
-            x = x * next(keep) * self.masks.scale if isinstance(layer, nn.Dropout) else layer(x)
-        return x
-
     def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float], torch.Tensor, torch.Tensor, torch.Tensor]:
         """(L, stats, y, Q(s_i, a_i), Q(s_i, ·)) of one batch, L differentiable in the online parameters."""
         obs = torch.from_numpy(batch.obs)
@@ -124,7 +114,7 @@ class ReferenceDDQN(_DDQNBase):
         self.online.eval()
         y = double_q_target(self.online, self.target, torch.from_numpy(batch.reward), torch.from_numpy(batch.next_obs),
                             torch.from_numpy(batch.terminated.astype(np.float32)), torch.from_numpy(batch.discount))
-        q_all = self._train_forward(obs)
+        q_all = self.online.train_forward(obs, self.masks)
         q = q_all.gather(1, action[:, None]).squeeze(1)
         loss = (weight * self.loss_fn(q, y, reduction="none")).mean()
         stats = {}
@@ -162,42 +152,33 @@ class DDQN(_DDQNBase):
     policy stops churning once learnt.
 
     The step is :class:`ReferenceDDQN`'s, written out by hand (``learner/fastnet.py``): ∂L/∂Q in
-    closed form, then the network's backward, clipping and Adam on flat tensors. It also turns on
-    flush-to-zero for the process: dead ReLUs leave Adam's moments denormal, which made Adam 8×
-    slower on this CPU.
+    closed form, then the network's backward, clipping and Adam on flat tensors
+    (:class:`learner.fastnet.FlatTraining`).
     """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        torch.set_flush_denormal(True)
-        hidden = [layer.out_features for layer in self.online.body if isinstance(layer, nn.Linear)][:-1]
-        self.masks = DropoutMasks(self.dropout, hidden, self.seed)
-        self.layout = BlockLayout(self.online)
-        self.online_flat = self.layout.params
+        self.flat = FlatTraining(self.online, self.dropout, self.seed, self.grad_clip)
         self.target_flat = BlockLayout(self.target).params
-        self.optimizer = FlatAdam(self.layout, self.grad_clip)
-        self.fast_online = FastQ(self.layout.blocks(self.online_flat), self.masks.scale)
-        self.fast_target = FastQ(self.layout.blocks(self.target_flat), self.masks.scale)
-        self.grads = self.layout.blocks(self.optimizer.grad)
-        self._row_index: dict[int, np.ndarray] = {}
+        self.fast_target = FastQ(self.flat.layout.blocks(self.target_flat), self.flat.masks.scale)
         self._grad_q_buffers: dict[int, np.ndarray] = {}
 
     def gradient(self, batch: Batch) -> tuple[dict[str, float], np.ndarray, np.ndarray, np.ndarray]:
-        """∂L/∂θ of eq. 6 (plus the margin term) into ``self.optimizer.grad``, before clipping.
+        """∂L/∂θ of eq. 6 (plus the margin term) into ``self.flat.optimizer.grad``, before clipping.
 
         Returns (stats, y, Q(s_i, a_i), Q(s_i, agent_action_i)). With δ = Q(s_i, a_i) − y_i and
         c_i = ω_i·N / B, ∂L/∂Q(s_i, a_i) = c_i·ℓ'(δ_i) (Huber: clip(δ, −1, 1); mse: 2δ); the margin
         term adds m·c_i·h_i at argmax_a [Q(s_i, a) + l(a_i, a)] and −m·c_i·h_i at a_i. The networks run
         in torch; this per-row algebra on (B,) and (B, |A|) arrays runs in numpy, where a call costs less.
         """
-        rows = len(batch.action)
-        at = self._row_starts(rows, self.fast_online.blocks[-1].shape[1])
+        rows, flat = len(batch.action), self.flat
+        at = flat.row_starts(rows)
         weight = batch.weight / np.float32(rows)
         next_obs = torch.from_numpy(batch.next_obs)
-        next_action = at + self.fast_online.q_values(next_obs).numpy().argmax(axis=1)
+        next_action = at + flat.net.q_values(next_obs).numpy().argmax(axis=1)
         bootstrap = np.where(batch.terminated, np.float32(0.0), batch.discount)
         y = batch.reward + bootstrap * self.fast_target.q_values(next_obs).numpy().ravel()[next_action]
-        q_all = self.fast_online.train_forward(torch.from_numpy(batch.obs), self.masks.draw(rows)).numpy()
+        q_all = flat.net.train_forward(torch.from_numpy(batch.obs), flat.masks.draw(rows)).numpy()
         taken = at + batch.action
         q = q_all.ravel()[taken]
         delta = q - y
@@ -223,15 +204,9 @@ class DDQN(_DDQNBase):
             grad_q.ravel()[taken] -= expert_weight
             grad_q.ravel()[best] += expert_weight
         agent_q = q_all.ravel()[at + batch.agent_action]
-        self.fast_online.backward(torch.from_numpy(grad_q), self.grads)
+        flat.backward(grad_q)
         stats.update(loss=loss, q_mean=float(q.sum()) / rows)
         return stats, y, q, agent_q
-
-    def _row_starts(self, rows: int, actions: int) -> np.ndarray:
-        """Where each row of a C-ordered (rows, actions) array starts in its ravel."""
-        if rows not in self._row_index:
-            self._row_index[rows] = np.arange(0, rows * actions, actions)
-        return self._row_index[rows]
 
     def _grad_q(self, rows: int, actions: int) -> np.ndarray:
         if rows not in self._grad_q_buffers:
@@ -241,20 +216,19 @@ class DDQN(_DDQNBase):
     def update(self, batch: Batch) -> UpdateResult:
         """One step; returns stats, |δ_i| and Q(s_i, a_i) − Q(s_i, agent_action_i) for priorities."""
         stats, y, q, agent_q = self.gradient(batch)
-        self.optimizer.step(self.learning_rate())
+        self.flat.optimizer.step(self.learning_rate())
         self._count_update()
         return UpdateResult(stats, np.abs(y - q), q - agent_q)
 
     def _sync_target(self) -> None:
-        self.target_flat.copy_(self.online_flat)
+        self.target_flat.copy_(self.flat.params)
 
     def state_dict(self) -> dict:
-        return {"online": self.online.state_dict(), "target": self.target.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "updates": self.updates, "masks": self.masks.state_dict()}
+        return {"online": self.online.state_dict(), "target": self.target.state_dict(), "updates": self.updates,
+                **self.flat.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
-        self.optimizer.load_state_dict(state["optimizer"])
         self.updates = int(state["updates"])
-        self.masks.load_state_dict(state["masks"])
+        self.flat.load_state_dict(state)

@@ -213,3 +213,41 @@ class FlatAdam:
         self.layout.load_canonical(self.exp_avg, state["exp_avg"])
         self.layout.load_canonical(self.exp_avg_sq, state["exp_avg_sq"])
         self.step_count.copy_(state["step"])
+
+
+class FlatTraining:
+    """What a hand-written update of one dropout network needs: its parameters as a :class:`BlockLayout`
+    (``params``), :class:`FastQ` over them (``net``), the :class:`DropoutMasks` of its hidden layers, the
+    flat gradient's blocks (``grads``) and :class:`FlatAdam`.
+
+    It turns on flush-to-zero for the process: dead ReLUs leave Adam's moments denormal, which made Adam
+    8× slower on this CPU.
+    """
+
+    def __init__(self, module: nn.Module, dropout: float, seed: int, grad_clip: float) -> None:
+        torch.set_flush_denormal(True)
+        self.layout = BlockLayout(module)
+        self.params = self.layout.params
+        self.masks = DropoutMasks(dropout, [cols for _, cols in self.layout.shapes[:-1]], seed)
+        self.optimizer = FlatAdam(self.layout, grad_clip)
+        self.net = FastQ(self.layout.blocks(self.params), self.masks.scale)
+        self.grads = self.layout.blocks(self.optimizer.grad)
+        self._row_index: dict[int, np.ndarray] = {}
+
+    def row_starts(self, rows: int) -> np.ndarray:
+        """Where each row of a C-ordered (rows, outputs) array of the network's outputs starts in its ravel."""
+        if rows not in self._row_index:
+            self._row_index[rows] = np.arange(0, rows * self.layout.shapes[-1][1], self.layout.shapes[-1][1])
+        return self._row_index[rows]
+
+    def backward(self, grad_out: np.ndarray) -> None:
+        """∂L/∂θ into ``optimizer.grad`` from ∂L/∂outputs of the last ``net.train_forward``."""
+        self.net.backward(torch.from_numpy(grad_out), self.grads)
+
+    def state_dict(self) -> dict:
+        """Adam's state and the masks' generator (the parameters are the module's, saved with it)."""
+        return {"optimizer": self.optimizer.state_dict(), "masks": self.masks.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.masks.load_state_dict(state["masks"])

@@ -6,6 +6,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from learner.fastnet import DropoutMasks
+
 
 class QNetwork(nn.Module):
     """``Linear → ReLU → Dropout(p)`` per hidden layer, then a linear head giving Q(s, ·)."""
@@ -22,6 +24,18 @@ class QNetwork(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.body(obs)
+
+    def train_forward(self, obs: torch.Tensor, masks: DropoutMasks | None) -> torch.Tensor:
+        """The outputs with dropout on: ``nn.Dropout``'s own draws (``masks`` None), or the next draw of
+        ``masks`` (the draw a hand-written update of the same generator makes, so the two can be compared)."""
+        self.train()
+        if masks is None:
+            return self.body(obs)
+        keep = iter(masks.draw(len(obs)))
+        x = obs
+        for layer in self.body:
+            x = x * next(keep) * masks.scale if isinstance(layer, nn.Dropout) else layer(x)
+        return x
 
     def export(self) -> list[np.ndarray]:
         """``[W1, b1, W2, b2, ...]`` as float32 with W shaped (in, out), the layout of PolicyWeights."""

@@ -113,3 +113,8 @@ def method(name: str) -> Method:
 def without_expert() -> tuple[str, ...]:
     """The methods that ask no expert: what runs on an env no expert knows, or where none is wanted."""
     return tuple(name for name, m in METHODS.items() if not m.uses_expert)
+
+
+def training(objective: str) -> tuple[str, ...]:
+    """The methods whose learner trains ``objective`` (one of :data:`OBJECTIVES`)."""
+    return tuple(name for name, m in METHODS.items() if m.objective == objective)

@@ -29,6 +29,9 @@ def test_quick_bench_reports_every_hot_path() -> None:
         assert all(v > 0 for v in result[key].values()), key
         if result["usable_cores"] >= 2:
             assert set(result[f"{key}_2threads"]) == {"128", "256", "512"}, key
+    for key in ("imitation_updates_per_s", "imitation_updates_per_s_old"):
+        assert set(result[key]) == {"128", "256", "512"} and all(v > 0 for v in result[key].values()), key
+    assert result["imitation_expert_rows"] > 0
     assert result["learner_flop_per_update"]["128"] == 681_984 * 128
     assert result["learner_buffer_rows"] > 0
     for key in ("intervention_rtt_ms", "zenoh_query_rtt_ms", "weights_broadcast_ms", "weights_encode_ms"):

@@ -1,4 +1,5 @@
-"""The hand-written update (learner.ddqn.DDQN) computes the autograd reference's update."""
+"""The hand-written updates (learner.ddqn.DDQN, learner.imitation.ImitationPolicy) compute their autograd
+references' updates."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import torch
 from learner.ddqn import DDQN, ReferenceDDQN
 from learner.durable import read_checkpoint, write_checkpoint
 from learner.fastnet import DropoutMasks
+from learner.imitation import ImitationPolicy, ReferenceImitation
 from learner.replay import Batch
 from learner.threads import learner_threads
 from protocol.config import ConfigError, load_config
@@ -50,7 +52,7 @@ def test_twenty_updates_equal_the_reference(loss: str) -> None:
     for step in range(20):
         batch = make_batch(rng, 32 if step % 3 == 1 else 64, expert_share=0.0 if step % 7 == 3 else 0.3)
         got, want = fast.update(batch), reference.update(batch)
-        clipped += bool(np.isclose(float(torch.linalg.vector_norm(fast.optimizer.grad)), grad_clip, rtol=1e-4))
+        clipped += bool(np.isclose(float(torch.linalg.vector_norm(fast.flat.optimizer.grad)), grad_clip, rtol=1e-4))
         assert got.stats.keys() == want.stats.keys()
         assert ("margin_loss" in got.stats) == bool(batch.expert.any())
         for key, value in want.stats.items():
@@ -85,7 +87,7 @@ def test_hand_written_gradient_equals_autograd(loss: str) -> None:
     want = flat(p.grad for p in reference.online.parameters())
     assert stats == pytest.approx(want_stats, rel=1e-5)
     assert np.abs(want).max() > 1e-2
-    np.testing.assert_allclose(fast.layout.canonical(fast.optimizer.grad).numpy(), want, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(fast.flat.layout.canonical(fast.flat.optimizer.grad).numpy(), want, rtol=1e-4, atol=1e-6)
 
 
 def test_masks_keep_units_at_the_dropout_rate_and_average_one() -> None:
@@ -125,11 +127,11 @@ def test_a_checkpoint_restores_the_update_state(tmp_path) -> None:
     restored, _ = pair("huber", grad_clip=1.0, seed=9)
     restored.load_state_dict(read_checkpoint(tmp_path / "latest.ckpt"))
     assert restored.updates == 6
-    np.testing.assert_array_equal(restored.online_flat.numpy(), fast.online_flat.numpy())
+    np.testing.assert_array_equal(restored.flat.params.numpy(), fast.flat.params.numpy())
     np.testing.assert_array_equal(restored.target_flat.numpy(), fast.target_flat.numpy())
     for key in ("exp_avg", "exp_avg_sq", "step"):
-        np.testing.assert_array_equal(restored.optimizer.state_dict()[key].numpy(),
-                                      fast.optimizer.state_dict()[key].numpy())
+        np.testing.assert_array_equal(restored.flat.optimizer.state_dict()[key].numpy(),
+                                      fast.flat.optimizer.state_dict()[key].numpy())
     before = restored.online.export()
     restored.update(make_batch(rng, 32, expert_share=0.3))
     assert not np.array_equal(before[0], restored.online.export()[0])
@@ -137,7 +139,7 @@ def test_a_checkpoint_restores_the_update_state(tmp_path) -> None:
 
 def test_block_layout_keeps_the_modules_parameters_and_a_canonical_order() -> None:
     fast, _ = pair("huber", grad_clip=1.0)
-    layout = fast.layout
+    layout = fast.flat.layout
     np.testing.assert_array_equal(layout.canonical(layout.params).numpy(), flat(fast.online.parameters()))
     for block, module in zip(layout.blocks(layout.params), [m for m in fast.online.body if isinstance(m, torch.nn.Linear)]):
         assert block.shape == (module.in_features + 1, module.out_features)
@@ -147,3 +149,85 @@ def test_block_layout_keeps_the_modules_parameters_and_a_canonical_order() -> No
     np.testing.assert_array_equal(scratch.numpy(), layout.params.numpy())
     layout.params.mul_(2.0)
     np.testing.assert_allclose(fast.online.export()[0], 2.0 * layout.blocks(scratch)[0][:-1].numpy())
+
+
+def imitation_pair(grad_clip: float, seed: int = 3) -> tuple[ImitationPolicy, ReferenceImitation]:
+    args = (OBS, ACTIONS, HIDDEN, DROPOUT, 1e-2, grad_clip, seed, 2e-3, 12)
+    return ImitationPolicy(*args), ReferenceImitation(*args, masks=DropoutMasks(DROPOUT, HIDDEN, seed))
+
+
+def imitation_batch(rng: np.random.Generator, step: int) -> Batch:
+    """Every kind of batch the learner gives it: all rows the expert's (its sampler's), some, none."""
+    share = (1.0, 0.4, 0.0, 1.0, 0.1)[step % 5]
+    batch = make_batch(rng, 32 if step % 3 == 1 else 64, expert_share=share)
+    batch.obs *= 3.0
+    return batch
+
+
+def test_twenty_imitation_updates_equal_the_reference() -> None:
+    grad_clip = 0.5
+    fast, reference = imitation_pair(grad_clip)
+    rng = np.random.default_rng(21)
+    clipped = skipped = 0
+    for step in range(20):
+        batch = imitation_batch(rng, step)
+        before = flat(fast.online.parameters())
+        got, want = fast.update(batch), reference.update(batch)
+        assert got.stats.keys() == want.stats.keys()
+        for key, value in want.stats.items():
+            assert got.stats[key] == pytest.approx(value, rel=1e-5, abs=1e-6), (step, key)
+        if batch.expert.any():
+            clipped += bool(np.isclose(float(torch.linalg.vector_norm(fast.flat.optimizer.grad)), grad_clip, rtol=1e-4))
+            assert got.stats["imitation_rows"] == batch.expert.sum() and 0 <= got.stats["accuracy"] <= 1
+        else:
+            skipped += 1
+            assert got.stats == {"imitation_rows": 0.0}
+            np.testing.assert_array_equal(flat(fast.online.parameters()), before)
+        np.testing.assert_allclose(flat(fast.online.parameters()), flat(reference.online.parameters()),
+                                   rtol=1e-4, atol=1e-6)
+    assert fast.updates == reference.updates == 20 and skipped == 4
+    assert fast.learning_rate() == reference.learning_rate() == pytest.approx(2e-3)
+    assert clipped >= 5
+    assert not np.allclose(flat(fast.online.parameters()), flat(imitation_pair(grad_clip)[0].online.parameters()))
+    for got, want in zip(fast.online.export(), reference.online.export()):
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("share", [1.0, 0.3])
+def test_hand_written_imitation_gradient_equals_autograd(share: float) -> None:
+    fast, reference = imitation_pair(grad_clip=1e6)
+    rng = np.random.default_rng(6)
+    for step in range(6):
+        batch = imitation_batch(rng, step)
+        fast.update(batch)
+        reference.update(batch)
+    batch = make_batch(rng, 48, expert_share=share)
+    stats = fast.gradient(batch)
+    value, logits, target = reference.loss(batch)
+    reference.online.zero_grad(set_to_none=True)
+    value.backward()
+    want = flat(p.grad for p in reference.online.parameters())
+    assert stats["loss"] == pytest.approx(float(value.detach()), rel=1e-5)
+    assert stats["accuracy"] == pytest.approx(float((logits.argmax(dim=1) == target).float().mean()))
+    assert np.abs(want).max() > 1e-2
+    np.testing.assert_allclose(fast.flat.layout.canonical(fast.flat.optimizer.grad).numpy(), want, rtol=1e-4, atol=1e-6)
+
+
+def test_a_checkpoint_restores_the_imitation_update_state(tmp_path) -> None:
+    fast, _ = imitation_pair(grad_clip=1.0)
+    rng = np.random.default_rng(9)
+    for step in range(6):
+        fast.update(imitation_batch(rng, step))
+    write_checkpoint(tmp_path / "latest.ckpt", fast.state_dict())
+    restored, _ = imitation_pair(grad_clip=1.0, seed=10)
+    restored.load_state_dict(read_checkpoint(tmp_path / "latest.ckpt"))
+    assert restored.updates == 6
+    np.testing.assert_array_equal(restored.flat.params.numpy(), fast.flat.params.numpy())
+    for key in ("exp_avg", "exp_avg_sq", "step"):
+        np.testing.assert_array_equal(restored.flat.optimizer.state_dict()[key].numpy(),
+                                      fast.flat.optimizer.state_dict()[key].numpy())
+    for step in range(6, 9):
+        batch = imitation_batch(rng, step)
+        assert restored.update(batch).stats == fast.update(batch).stats
+        np.testing.assert_array_equal(restored.flat.params.numpy(), fast.flat.params.numpy())
+    assert restored.learning_rate() == fast.learning_rate()

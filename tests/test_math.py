@@ -391,7 +391,7 @@ def test_learning_rate_falls_linearly_then_stays():
     seen = []
     for _ in range(14):
         ddqn.update(buf.sample(16, rng))
-        seen.append(ddqn.optimizer.lr)
+        seen.append(ddqn.flat.optimizer.lr)
     np.testing.assert_allclose(seen[:11], 1e-3 - 8e-5 * np.arange(11), rtol=1e-9)
     np.testing.assert_allclose(seen[11:], 2e-4, rtol=1e-9)
     assert DDQN(3, 4, [8], 0.0, 1e-3, "huber", 10.0, 100, seed=0).learning_rate() == 1e-3
