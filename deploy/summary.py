@@ -118,6 +118,7 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "protocol_errors": stats.get("learner_protocol_errors", 0) + role_errors + launcher_errors,
         "weight_version": stats.get("weight_version", 0),
         "learner_updates": stats.get("learner_updates", 0),
+        "replay": stats.get("replay"),
         "actor_weight_versions": {k: v["weight_versions"] for k, v in stats.get("actors", {}).items()},
         "expert_timeouts": sum(v["expert_timeouts"] for v in stats.get("actors", {}).values()),
         "evals": [{k: e[k] for k in ("env_steps", "mean_return", "std_return", "episodes", "weight_version")}
@@ -178,6 +179,17 @@ def operator_rows(summary: dict) -> list[tuple[str, str]]:
     return rows
 
 
+def replay_rows(summary: dict) -> list[tuple[str, str]]:
+    """The table's row about the replay at the run's end: how full, and whether the expert's rows survived."""
+    r = summary.get("replay")
+    if r is None:
+        return []
+    bound = (f"protected up to {r['protected_expert_rows']:,}" if r["protected_expert_rows"]
+             else "not protected")
+    return [("replay", f"{r['rows']:,} of {r['capacity']:,} rows; the expert's {r['expert_rows']:,} held, "
+                       f"{r['expert_rows_lost']:,} overwritten ({bound})")]
+
+
 def format_table(summary: dict) -> str:
     t, o, final = summary["transitions"], summary["outcomes"], summary["final_eval"]
     rows = [
@@ -197,6 +209,7 @@ def format_table(summary: dict) -> str:
                    f"aborted episodes {summary['aborted']}  "
                    f"redone updates {summary['redone_updates']:,}  parts {len(summary['parts'])}"),
         ("learner updates", f"{summary['learner_updates']:,}  (weight version {summary['weight_version']})"),
+        *replay_rows(summary),
         ("protocol errors", str(summary["protocol_errors"])),
         ("final greedy eval", f"{final['mean_return']:.1f} ± {final['std_return']:.1f} over {final['episodes']} episodes"
          if final else "none"),

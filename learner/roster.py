@@ -120,7 +120,8 @@ def run_stats(core: LearnerCore, roster: Roster, books: dict, durable: DurableSt
     """The run's figures. ``lost``: env steps an actor took whose transitions were never stored (a crashed
     actor's n-step window; anything unacknowledged at the end). ``duplicated``: rows stored twice, counted
     in the replay itself, only at the end (``final``; null before: not measured); ``resends_dropped``:
-    chunks that arrived again and were dropped as duplicates. ``episode_summaries``: the episodes the
+    chunks that arrived again and were dropped as duplicates. ``replay``: the replay's rows, the expert's
+    held and overwritten (:meth:`~learner.replay.ReplayBuffer.figures`). ``episode_summaries``: the episodes the
     actors finished (not aborted), those logged, and resent summaries dropped as already logged;
     ``eval_results`` likewise for the evaluations in ``evals.jsonl``. ``extra``: the shell's own figures
     (guidance, redone updates, recovery problems, protocol errors, inbox drops)."""
@@ -145,7 +146,7 @@ def run_stats(core: LearnerCore, roster: Roster, books: dict, durable: DurableSt
                        "last_seconds": round(durable.checkpoint_seconds, 3)},
         "actors": actors["actors"],
         "learner_protocol_errors": extra["protocol_errors"],
-        "weight_version": core.version, "learner_updates": core.ddqn.updates,
+        "weight_version": core.version, "learner_updates": core.ddqn.updates, "replay": core.replay.figures(),
         **{k: books[k] for k in ("eval_results", "evals", "final_eval", "solved_at_env_steps", "solve_threshold",
                                  "solved_checkpoint")},
     }

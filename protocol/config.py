@@ -219,7 +219,12 @@ class LearnerSection(Section):
     gamma: float = setting(0.99, "discount factor")
     n_step: int = setting(3, "n of the n-step returns formed in the actors")
     batch_size: int = setting(128, "transitions per update")
-    buffer_size: int = setting(1_000_000, "replay capacity in transitions (a ring: the oldest are overwritten)")
+    buffer_size: int = setting(1_000_000, "replay capacity in transitions (a ring: the oldest are overwritten, "
+                               "the expert's last)")
+    protected_expert_share: float = setting(
+        0.5, "the full ring writes over the agent's rows only, passing over the expert's, while these are fewer than "
+        "this share of buffer_size (beyond it, over every row in turn); 0: a plain ring, the expert's rows overwritten "
+        "like any (docs/DECISIONS.md)")
     learning_starts: int = setting(1_000, "transitions stored before the first update")
     pretrain_updates: int = setting(0, "updates run at once when the replay first holds learning_starts rows (DQfD's "
                                     "pre-training on a demonstration: control.demo_steps, or --guidance), beside the "
@@ -244,6 +249,7 @@ class LearnerSection(Section):
             "lr_decay_updates": _at_least(0, self.lr_decay_updates), "gamma": _in(0, 1, self.gamma),
             "n_step": _in(1, 100, self.n_step), "batch_size": _at_least(1, self.batch_size),
             "buffer_size": _at_least(self.batch_size, self.buffer_size),
+            "protected_expert_share": _in(0, 1, self.protected_expert_share, open_hi=True),
             "learning_starts": _at_least(self.batch_size, self.learning_starts),
             "pretrain_updates": _at_least(0, self.pretrain_updates),
             "target_update_every": _at_least(1, self.target_update_every),
