@@ -87,8 +87,8 @@ class ReplayBuffer:
         if not 0 < self.expert_rows < self.protected_expert_rows or self.capacity - self.expert_rows < n:
             pos = (self.cursor + np.arange(n)) % self.capacity
             if self.protected_expert_rows and self.expert_rows and self.expert[pos[pos < self.size]].any():
-                self._say("bound", "replay: the expert's %d rows reach the bound of the protected (%d): the ring "
-                          "writes over them too, in its order", self.expert_rows, self.protected_expert_rows)
+                self._say("bound", "replay: the expert's rows (%d) reached the protected bound (%d); the ring writes "
+                          "over them too while they are as many", self.expert_rows, self.protected_expert_rows)
             return pos
         span = 2 * n
         while True:
@@ -103,7 +103,7 @@ class ReplayBuffer:
             span *= 8
 
     def _say(self, event: str, message: str, *args: object) -> None:
-        """Log ``message`` the first time ``event`` happens in this process."""
+        """Log ``message`` the first time ``event`` happens to this replay."""
         if event not in self._said:
             self._said.add(event)
             log.info(message, *args)

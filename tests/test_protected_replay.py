@@ -3,6 +3,8 @@ agent's rows only, the weightings' sums and the samplers' sets stay exact, a che
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 from test_math import OBS_DIM, make_chunk
@@ -46,7 +48,8 @@ def same_rows(a: np.ndarray, b: np.ndarray) -> bool:
     return a.shape == b.shape and np.array_equal(a[np.lexsort(a.T)], b[np.lexsort(b.T)])
 
 
-def test_the_experts_rows_survive_the_ring_filled_past_capacity_and_are_drawn_at_the_share():
+def test_the_experts_rows_survive_the_ring_filled_past_capacity_and_are_drawn_at_the_share(caplog):
+    caplog.set_level(logging.INFO, logger="learner.replay")
     share = 0.3
     buf = ReplayBuffer(CAPACITY, OBS_DIM, UdwerWeighting(0.5, 2.0, share), ExpertShareSampler(CAPACITY, share),
                        protected_expert_rows=CAPACITY // 2)
@@ -54,6 +57,9 @@ def test_the_experts_rows_survive_the_ring_filled_past_capacity_and_are_drawn_at
     assert buf.size == CAPACITY and buf.inserted == 6 * CAPACITY
     assert buf.expert_rows == 60 and buf.expert_rows_lost == 0
     assert same_rows(held_expert_obs(buf), demo)
+    assert [r.getMessage() for r in caplog.records] == [
+        "replay: the ring is full; it passes over the expert's 60 rows and writes over the agent's (protected up to "
+        "200 expert rows)"]
     rng = np.random.default_rng(1)
     drawn = np.concatenate([batch.index for batch in buf.sample_many(64, 400, rng)])
     assert np.mean(buf.expert[drawn]) == pytest.approx(share, abs=0.01)
@@ -102,11 +108,12 @@ def test_the_weighting_sums_and_the_samplers_sets_equal_a_recomputation_after_ev
     assert buf.expert_rows_lost > 0 and 120 - 16 <= buf.expert_rows <= 120 + 16
 
 
-def test_past_the_bound_the_ring_writes_over_the_experts_rows_too():
+def test_past_the_bound_the_ring_writes_over_the_experts_rows_too(caplog):
     """An expert that flies half the steps: the first 100 expert rows are protected, beyond them the ring
     writes over every row in turn, so the expert's rows hold about the stream's share, and no more."""
     buf = ReplayBuffer(CAPACITY, OBS_DIM, UdwerWeighting(0.5, 2.0, 0.3), ExpertShareSampler(CAPACITY, 0.3),
                        protected_expert_rows=100)
+    caplog.set_level(logging.INFO, logger="learner.replay")
     rng = np.random.default_rng(5)
     written = 0
     for chunk in chunks(rng, 20 * CAPACITY, 0.5):
@@ -115,6 +122,7 @@ def test_past_the_bound_the_ring_writes_over_the_experts_rows_too():
     assert buf.size == CAPACITY and buf.expert_rows == pytest.approx(CAPACITY / 2, abs=CAPACITY / 8)
     assert buf.expert_rows == np.count_nonzero(buf.expert) and buf.expert_rows + buf.expert_rows_lost == written
     assert buf.expert_rows_lost > 5 * CAPACITY
+    assert "the ring writes over them too" in caplog.text
 
 
 def test_the_prioritised_sampler_keeps_the_experts_priorities_as_the_ring_passes_them():
