@@ -74,7 +74,7 @@ class ActorCore:
         n, c = cfg.logical_actors, cfg.control
         self.demo_steps = cfg.demonstration[0] // n
         self.control = ControlTransfer(c.mode, c.threshold, c.rate_start, c.rate_end, c.rate_decay_steps,
-                                       c.window, cfg.expert_budget_steps() // n, c.agree_window)
+                                       c.window, cfg.expert_budget_share(actor_id), c.agree_window)
         self.returns = NStepReturns(cfg.learner.n_step, cfg.learner.gamma)
         self.outcome = outcome_rule(cfg.run.env_id)
         self.policy: NumpyQNetwork | None = None

@@ -407,6 +407,13 @@ class Config:
             return budget
         return cost.budget_steps(budget, self.flying_pace(envs.env_facts(self.run.env_id).render_fps))
 
+    def expert_budget_share(self, actor_id: int) -> int:
+        """Logical actor ``actor_id``'s share of :meth:`expert_budget_steps`, the one it counts its expert
+        steps against: the budget split over every lane, the remainder to the first (the shares add up
+        to the budget)."""
+        n, budget = self.logical_actors, self.expert_budget_steps()
+        return budget // n + (1 if actor_id < budget % n else 0)
+
     def lane_ids(self, process: int) -> range:
         """The logical actor ids actor process ``process`` hosts."""
         return range(process * self.actor.envs, (process + 1) * self.actor.envs)

@@ -11,6 +11,7 @@ import torch
 
 from actors.core import ActorCore
 from deploy.report import by_algo, find_runs, report_markdown
+from deploy.simulate import MemoryRun
 from deploy.summary import cost_rows, human_cost
 from expert_service import lunar_lander
 from learner.network import QNetwork
@@ -65,6 +66,27 @@ def test_the_actor_counts_each_run_of_expert_steps_in_an_episode_as_one_handover
     assert (first.handovers, first.expert_steps) == (4, 21 + first.length - 60)
     assert (second.handovers, second.expert_steps) == (1, 5)
     assert core.handovers == 5 and core.expert_steps == first.expert_steps + second.expert_steps
+
+
+def test_the_expert_budget_is_shared_out_to_the_last_step():
+    cfg = load_config(overrides=["control.expert_budget=1000", "run.actors=1", "actor.envs=3"])
+    shares = [cfg.expert_budget_share(i) for i in range(3)]
+    assert shares == [334, 333, 333] and [ActorCore(cfg, i, 8, 4, None).control.budget for i in range(3)] == shares
+
+
+@pytest.mark.parametrize("algo", ["hgdagger", "phil", "thrifty"])
+def test_the_expert_budget_bounds_the_steps_flown_of_a_watching_method_as_of_one_the_agent_asks(tmp_path, algo):
+    """On the memory bus, three envs share a budget of 61 steps (21, 20, 20): every one is flown, not one
+    more, and the summary says so; the expert answered more requests than it took over (it watched)."""
+    cfg = load_config(None, [f"run.algo={algo}", "network.hidden=[32, 32]", "run.steps=1200", "actor.envs=3",
+                             "run.stop_when_solved=false", "learner.learning_starts=256", "eval.every_steps=100000",
+                             "eval.episodes=1", "eval.screen_episodes=0", "control.expert_budget=61",
+                             "control.rate_start=1.0", "control.rate_end=1.0"])
+    summary = MemoryRun(cfg, algo, tmp_path / algo).run()
+    assert summary["status"] == "ok"
+    h = summary["human_cost"]
+    assert h["run"]["flown"] == summary["expert_steps"] == h["expert_budget"]["steps"] == 61
+    assert summary["expert"]["answers"] > 61 if cfg.method.query == "watch" else summary["expert"]["answers"] == 61
 
 
 def episode_records(summaries, env_steps_when_logged):
