@@ -34,6 +34,10 @@ from protocol.messages import (
 )
 from protocol.schedule import linear_schedule
 
+PERSON = "human"
+"""The source of a step a person chose at the operator page; its steps and handovers are counted apart
+(what the page shows the person they have paid)."""
+
 
 class Decision(NamedTuple):
     """What the actor does in one step: ``action``, taken by ``source`` (one of SOURCES), with the
@@ -81,8 +85,9 @@ class ActorCore:
         self.version = -1
         self.weight_versions, self._stepped_version = 0, -1
         self.steps = self.episodes = self.finished = self.expert_steps = self.handovers = 0
+        self.person_steps = self.person_handovers = 0
         self.ep_return, self.ep_len, self.ep_expert, self.ep_handovers = 0.0, 0, 0, 0
-        self.last_by_expert = self.expert_holds = False
+        self.last_by_expert = self.last_by_person = self.expert_holds = False
 
     def _seeded(self, steps: int) -> np.random.Generator:
         """The actor's generator from its seed and the env steps it has taken: a restarted incarnation
@@ -158,6 +163,10 @@ class ActorCore:
         self.ep_handovers += handover
         self.handovers += handover
         self.last_by_expert = decision.by_expert
+        by_person = decision.source == PERSON
+        self.person_steps += by_person
+        self.person_handovers += by_person and not self.last_by_person
+        self.last_by_person = by_person
         if not (terminated or truncated):
             return rows, None
         summary = EpisodeSummary(actor_id=self.actor_id, seq=self.finished, episode=self.episodes, ret=self.ep_return,
@@ -167,15 +176,16 @@ class ActorCore:
         self.episodes += 1
         self.finished += 1
         self.ep_return, self.ep_len, self.ep_expert, self.ep_handovers = 0.0, 0, 0, 0
-        self.last_by_expert = self.expert_holds = False
+        self.last_by_expert = self.last_by_person = self.expert_holds = False
         return rows, summary
 
     def resume(self, steps: int, episodes: int, finished: int, expert_steps: int, handovers: int,
-               expert_budget_used: int) -> None:
-        """Continue the counters of an earlier incarnation of this actor (schedules, budget, numbering);
-        ``finished``: its episodes that ended (the others were aborted), which numbers its summaries."""
+               expert_budget_used: int, person_steps: int, person_handovers: int) -> None:
+        """Continue the counters of an earlier incarnation of this actor (schedules, budget, numbering,
+        a person's steps and handovers); ``finished``: its episodes that ended (the others were aborted),
+        which numbers its summaries."""
         self.steps, self.episodes, self.finished, self.expert_steps = steps, episodes, finished, expert_steps
-        self.handovers = handovers
+        self.handovers, self.person_steps, self.person_handovers = handovers, person_steps, person_handovers
         self.control.used = expert_budget_used
         self.rng = self._seeded(steps)
 

@@ -53,6 +53,8 @@ class ActorProgress(NamedTuple):
     expert_budget_used: int
     episode_length: int
     aborted: int
+    person_steps: int
+    person_handovers: int
 
 
 class Delivery(NamedTuple):

@@ -59,7 +59,8 @@ class Lane:
         if progress is not None:
             cut = progress.episode_length > 0
             self.core.resume(progress.steps, progress.episodes + cut, progress.episodes - progress.aborted,
-                             progress.expert_steps, progress.handovers, progress.expert_budget_used)
+                             progress.expert_steps, progress.handovers, progress.expert_budget_used,
+                             progress.person_steps, progress.person_handovers)
             self.aborted = progress.aborted + cut
             resumed = (f"actor {self.actor_id} resumes at {progress.steps} env steps, chunk {self.outbox.next_seq} "
                        f"({len(self.outbox.unacked)} unacknowledged, {len(self.outbox.rows)} rows to chunk, "
@@ -71,7 +72,8 @@ class Lane:
     def progress(self, episode_over: bool = False) -> ActorProgress:
         core = self.core
         return ActorProgress(core.steps, core.episodes, core.expert_steps, core.handovers, core.control.used,
-                             0 if episode_over else core.ep_len, self.aborted)
+                             0 if episode_over else core.ep_len, self.aborted, core.person_steps,
+                             core.person_handovers)
 
     def step(self, agent_action: int, b: float) -> EpisodeSummary | None:
         """Decide from this lane's proposal and b of the batched pass, step the env, queue what the step

@@ -12,7 +12,7 @@ person as the expert (``expert.backend = "human"``, one env per process) the lan
 directory, a process restarted after a crash continues each lane from its journal: the dead
 incarnation's counters, chunk numbering and unacknowledged chunks and summaries (``actors/journal.py``);
 the episode each lane was in is counted as aborted. At the end every lane's last rows are chunked and
-resent until acknowledged (at most ``transport.drain_timeout_s``), then its last status goes out.
+resent until acknowledged (at most ``transport.drain_timeout_s``), then its last metrics and status go out.
 """
 
 from __future__ import annotations
@@ -126,17 +126,24 @@ class TrainingActor:
         expert = self.buses[i].expert
         return encode(self.lanes[i].status(done, expert.timeouts if expert else 0))
 
+    def _metrics_payload(self, i: int) -> bytes:
+        """Lane ``i``'s metrics: its counters (with a person's steps and handovers, and its share of the
+        expert budget and what it has used of it, which the operator page shows), λ, the weights it acts
+        with; the process's own protocol errors (weights, control, credits) count once, with its first lane."""
+        lane, bus = self.lanes[i], self.buses[i]
+        core = lane.core
+        return encode(Metrics(role="actor", id=str(lane.actor_id), values={
+            "env_steps": core.steps, "episodes": core.episodes, "expert_steps": core.expert_steps,
+            "handovers": core.handovers, "person_steps": core.person_steps, "person_handovers": core.person_handovers,
+            "expert_budget": core.control.budget, "expert_budget_used": core.control.used,
+            "lambda": min(core.control.last_lambda, 1e30), "weight_version": core.version,
+            "protocol_errors": bus.protocol_errors + (self.node.protocol_errors if i == 0 else 0)}))
+
     def _report(self) -> None:
-        """Each lane's status and metrics; the process's own protocol errors (weights, control, credits)
-        count once, with its first lane."""
-        for i, (lane, bus) in enumerate(zip(self.lanes, self.buses)):
-            core = lane.core
+        """Each lane's status and metrics."""
+        for i, lane in enumerate(self.lanes):
             self.bus.put(self.keys.actor_status(lane.actor_id), self._status_payload(i, done=False))
-            self.bus.put(self.keys.metrics("actor", lane.actor_id), encode(Metrics(
-                role="actor", id=str(lane.actor_id), values={
-                    "env_steps": core.steps, "episodes": core.episodes, "expert_steps": core.expert_steps,
-                    "lambda": min(core.control.last_lambda, 1e30), "weight_version": core.version,
-                    "protocol_errors": bus.protocol_errors + (self.node.protocol_errors if i == 0 else 0)})))
+            self.bus.put(self.keys.metrics("actor", lane.actor_id), self._metrics_payload(i))
 
     def step(self) -> float | None:
         return getattr(self, f"_{self.phase}")()
@@ -212,6 +219,7 @@ class TrainingActor:
                     log.warning("actor %d: %d chunks and %d episode summaries never acknowledged", lane.actor_id,
                                 len(lane.outbox.unacked), len(lane.outbox.summaries.pending))
         for i, lane in enumerate(self.lanes):
+            self.bus.put(self.keys.metrics("actor", lane.actor_id), self._metrics_payload(i))
             self.bus.put(self.keys.actor_status(lane.actor_id), self._status_payload(i, done=not self.interrupted))
             core, outbox = lane.core, lane.outbox
             log.info("actor %d done: %d steps, %d episodes, %d expert steps, %d chunks (%d resent), "

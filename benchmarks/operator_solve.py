@@ -8,7 +8,8 @@ person at the keyboard would. An offer is taken by pressing the pilot's key, Arr
 says otherwise, and stops when the greedy agent solves LunarLander (or at the step budget); the benchmark
 prints, from the run's summary: env steps to solve, the person's steps, the flights (taken, ended by each
 rule, ended by the lease while the page was live, paused for a silent page), the fallbacks, the key → env
-latency p50/p99, the machine's load, and saves docs/operator.png taken mid-flight.
+latency p50/p99, the machine's load, and saves docs/operator.png taken mid-flight and, at the same moment,
+docs/operator-cost.png: the drawn actor with the card of what the person has paid and the budget left.
 
 Run: .venv/bin/python benchmarks/operator_solve.py [--actors N] [--steps N] [--set section.key=value ...]
 """
@@ -75,7 +76,7 @@ def wait_for_url(path: Path, proc: subprocess.Popen, timeout: float = 180.0) -> 
     raise RuntimeError(f"no operator page URL in {path}")
 
 
-def play(page, proc: subprocess.Popen, screenshot: Path) -> int:
+def play(page, proc: subprocess.Popen, screenshot: Path, cost_screenshot: Path) -> int:
     """Fly whatever the page offers until the run ends; returns how many key changes were made.
 
     Paced by the page: each look waits for the watched actor's next step, so a decision is made once per
@@ -103,6 +104,7 @@ def play(page, proc: subprocess.Popen, screenshot: Path) -> int:
         held = want
         if seen["flying"] and not shot and time.monotonic() - started > SCREENSHOT_AFTER_S:
             page.screenshot(path=str(screenshot))
+            page.locator(".stage").screenshot(path=str(cost_screenshot))
             shot = True
     return changes
 
@@ -133,6 +135,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument("--screenshot", default=str(ROOT / "docs" / "operator.png"))
+    parser.add_argument("--cost-screenshot", default=str(ROOT / "docs" / "operator-cost.png"))
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     with tempfile.TemporaryDirectory() as tmp:
@@ -153,7 +156,7 @@ def main() -> None:
                 page = browser.pages[0] if browser.pages else browser.new_page()
                 page.goto(url)
                 page.wait_for_selector("#conn:text('connected')")
-                changes = play(page, proc, Path(args.screenshot))
+                changes = play(page, proc, Path(args.screenshot), Path(args.cost_screenshot))
         finally:
             if proc.poll() is None:
                 proc.terminate()

@@ -49,7 +49,7 @@ def human_cost(cfg: Config, stats: dict, expert: dict, episodes: list[dict], ren
     gate, pace = cfg.method.gate, cfg.flying_pace(render_fps)
     latency = expert["response_latency_ms"]
     measured = cfg.expert.backend == "human" and expert["human_answers"] > 0 and "p50" in latency
-    reaction_s = latency["p50"] / 1000.0 if measured else cost.DEFAULT_REACTION_S
+    reaction_s, reaction_from = cost.reaction_seconds(latency["p50"] if measured else None)
     reaction_steps = reaction_s * pace
     run = cost.cost(gate, stats.get("env_steps", 0), stats.get("expert_steps", 0), stats.get("handovers", 0),
                     reaction_steps)
@@ -61,7 +61,7 @@ def human_cost(cfg: Config, stats: dict, expert: dict, episodes: list[dict], ren
                              sum(e["handovers"] for e in seen), reaction_steps).as_dict(pace)
     budget = cost.budget_steps(cfg.control.expert_budget, pace)
     return {"gate": gate, "pace_hz": pace, "reaction_s": round(reaction_s, 3),
-            "reaction_from": "the page's response latency p50" if measured else "default (no person answered)",
+            "reaction_from": reaction_from,
             "run": run.as_dict(pace), "to_solve": to_solve,
             "expert_budget": {"given": cfg.control.expert_budget, "steps": budget, "seconds": round(budget / pace, 1)}}
 

@@ -18,6 +18,7 @@ from expert_service.backends import Answer, make_expert
 from expert_service.keymaps import keymap_for
 from expert_service.operator import PAGE_GONE_S, Operator
 from expert_service.panel import Panel
+from expert_service.person_cost import PersonCost
 from expert_service.web import OperatorPage
 from protocol.bus import Inbox
 from protocol.codec import ProtocolError, encode
@@ -59,6 +60,7 @@ class HumanBackend:
         self.operator = Operator(self.keymap, fallback, o.offer_timeout_s, o.lease_ms / 1000.0, o.min_hold_s,
                                  o.pace_hz or fps, clock)
         self.live = Panel()
+        self.cost = PersonCost(cfg, fps)
         self._lock = threading.Lock()
         self.views: dict[int, dict] = {}
         self.frames: dict[int, bytes] = {}
@@ -92,8 +94,10 @@ class HumanBackend:
 
     def _on_metrics(self, metrics: Metrics) -> None:
         self.live.on_metrics(metrics)
-        if metrics.role == "actor" and metrics.id.isdigit() and int(metrics.id) <= WATCH.hi:
-            self.operator.actor_seen(int(metrics.id))
+        if metrics.role == "actor":
+            self.cost.on_actor_metrics(metrics.id, metrics.values)
+            if metrics.id.isdigit() and int(metrics.id) <= WATCH.hi:
+                self.operator.actor_seen(int(metrics.id))
 
     def _on_view(self, view: ActorView) -> None:
         with self._lock:
@@ -125,7 +129,13 @@ class HumanBackend:
                 "min_hold_s": self.operator.min_hold_s, "pace_hz": self.operator.pace_hz, "page_gone_s": PAGE_GONE_S}
 
     def status(self) -> dict:
-        return self.operator.snapshot()
+        """The operator's state, with what the person has paid so far and what is left of the expert budget
+        (``PersonCost``; the reaction allowance is their measured response latency once they answered, as
+        ``summary.json`` has it)."""
+        snapshot = self.operator.snapshot()
+        stats = snapshot["stats"]
+        p50 = stats["wait"].get("p50_ms") if stats["human_answers"] > 0 else None
+        return {**snapshot, "cost": self.cost.snapshot(p50)}
 
     def panel(self) -> dict:
         return {**self.live.snapshot(), **self.operator.stats()}
@@ -194,7 +204,7 @@ class HumanBackend:
     @property
     def protocol_errors(self) -> int:
         """Bad messages from the bus and from the page."""
-        return sum(i.errors for i in self.inboxes) + self.page.dropped
+        return sum(i.errors for i in self.inboxes) + self.page.dropped + self.cost.refused
 
     def close(self) -> None:
         self._stop.set()

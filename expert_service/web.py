@@ -8,8 +8,10 @@ this server in its Host (so a site that rebinds its name to this address cannot 
 live at a time: a connection becomes the page with its first valid message and replaces the previous
 one, which is closed with :data:`REPLACED`; until then it gets only ``hello``.
 
-Server → page: ``hello`` once, ``status`` ~10 times a second and after every input, ``panel`` every
-second, ``view`` whenever the watched actor moved (followed by a binary JPEG when ``frame`` is true).
+Server → page: ``hello`` once, ``status`` ~10 times a second, after every input and once more as the
+server stops (with ``cost``: what the person has paid and what is left of the expert budget), ``panel``
+every second and as the server stops, ``view`` whenever the watched actor moved (followed by a binary
+JPEG when ``frame`` is true).
 Page → server: ``{"type": "keys", "keys": [...], "visible": bool}`` on every key change, every 50 ms and
 on every message it receives, at most every 20 ms (the heartbeat: a timer alone slips on a loaded
 machine), ``{"type": "watch", "actor": n}``.
@@ -18,6 +20,7 @@ machine), ``{"type": "watch", "actor": n}``.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import http
 import ipaddress
 import json
@@ -46,6 +49,8 @@ ALIASES = {"": "index.html", "favicon.ico": "favicon.svg"}
 STATUS_EVERY_S = 0.1
 PANEL_EVERY_S = 1.0
 MAX_PAGE_MESSAGE = 16 * 1024
+LAST_WORD_S = 1.0
+"""How long the stopping server tries to give the page its last status and panel."""
 LOOPBACK_NAMES = {"localhost", "127.0.0.1", "[::1]"}
 REPLACED = 4001
 """The close code of a page another page replaced: it says so and waits for the person, instead of
@@ -146,6 +151,17 @@ class OperatorPage:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
             await self._stop.wait()
+            await self._last_word()
+
+    async def _last_word(self) -> None:
+        """The live page's last status and panel as the server stops (the run ended), so that the page keeps
+        the run's final counts: the actors' last metrics came before the end of the run."""
+        if self._live is None:
+            return
+        with contextlib.suppress(ConnectionClosed, TimeoutError):
+            async with asyncio.timeout(LAST_WORD_S):
+                await self._live.send(json.dumps({"type": "status", **self.hub.status()}))
+                await self._live.send(json.dumps({"type": "panel", **self.hub.panel()}))
 
     def _token_ok(self, query: str) -> bool:
         given = parse_qs(query).get("token", [""])[0]

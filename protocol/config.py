@@ -131,7 +131,8 @@ class ControlSection(Section):
     rate_end: float = setting(0.03, "adaptive: target share after rate_decay_steps")
     rate_decay_steps: int = setting(30_000, "adaptive: env steps over which the target share falls linearly")
     window: int = setting(2_000, "adaptive: recent steps whose b and expert share set lambda")
-    expert_budget: int | str = setting(7_500, "expert steps over the whole run, shared equally by the actors; or "
+    expert_budget: int | str = setting(7_500, "expert steps over the whole run, shared by the actors (the remainder to the "
+                                       "first ones); or "
                                        "seconds of a person's flying as \"<number>s\" (e.g. \"20s\"), counted at "
                                        "the run's pace: operator.pace_hz, else the env's render_fps")
     query_timeout_s: float = setting(0.5, "an expert silent this long leaves the step to the agent")

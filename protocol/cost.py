@@ -28,6 +28,19 @@ plan (``demo``: the expert flies a demonstration, whole episodes, as ``bc``'s), 
 DEFAULT_REACTION_S = 1.0
 """A person's reaction allowance per handover when no page measured one (no person flew the run)."""
 
+MEASURED = "the page's response latency p50"
+DEFAULT = "default (no person answered)"
+
+
+def reaction_seconds(person_p50_ms: float | None) -> tuple[float, str]:
+    """A person's reaction allowance per handover in seconds, and where it comes from: the page's measured
+    response latency (request → the person's answer, p50) when a person answered, else
+    :data:`DEFAULT_REACTION_S` (``person_p50_ms`` None)."""
+    if person_p50_ms is None:
+        return DEFAULT_REACTION_S, DEFAULT
+    return person_p50_ms / 1000.0, MEASURED
+
+
 _SECONDS = re.compile(r"^\s*(\d+(?:\.\d*)?|\.\d+)\s*s\s*$")
 
 

@@ -24,14 +24,16 @@ FLOWN_STEPS = ({*range(0, 10), *range(20, 30), 50}, set(range(5)))
 """Per episode, the steps the scripted expert flies: episode 0 also flies from step 60 to its end."""
 
 
-def scripted_actor(*overrides: str) -> ActorCore:
+def scripted_actor(*overrides: str, person: frozenset = frozenset()) -> ActorCore:
     """An actor asked at every step (λ = 0) whose expert takes the steps of ``FLOWN_STEPS``, flying them
-    as the heuristic pilot (so that the episodes end)."""
+    as the heuristic pilot (so that the episodes end); a person (source ``human``) flies the (episode, step)
+    of ``person``, the heuristic the others."""
     pilot = lunar_lander.heuristic_pilot("LunarLander-v3")
 
     def ask(request: InterventionRequest) -> InterventionReply:
         flies = request.step in FLOWN_STEPS[request.episode] or (request.episode == 0 and request.step >= 60)
-        return InterventionReply(action=pilot(request.obs), intervene=flies, expert_id="script", source="heuristic")
+        source = "human" if (request.episode, request.step) in person else "heuristic"
+        return InterventionReply(action=pilot(request.obs), intervene=flies, expert_id="script", source=source)
 
     cfg = load_config(overrides=["network.hidden=[16]", "control.mode=fixed", "control.threshold=0",
                                  "control.expert_budget=100000", *overrides])
@@ -66,6 +68,16 @@ def test_the_actor_counts_each_run_of_expert_steps_in_an_episode_as_one_handover
     assert (first.handovers, first.expert_steps) == (4, 21 + first.length - 60)
     assert (second.handovers, second.expert_steps) == (1, 5)
     assert core.handovers == 5 and core.expert_steps == first.expert_steps + second.expert_steps
+
+
+def test_the_actor_counts_a_persons_steps_and_handovers_apart_from_a_programs():
+    """The person flies steps 5-9 and 20-24 of episode 0 and step 0 of episode 1, the heuristic the other
+    expert steps: the person's runs are 3 handovers (5-9, 20-24, and a new episode's step 0), though the
+    heuristic flew on before and after each of them."""
+    person = frozenset({*((0, t) for t in (*range(5, 10), *range(20, 25))), (1, 0)})
+    core = scripted_actor(person=person)
+    play(core, 2)
+    assert (core.person_steps, core.person_handovers) == (11, 3) and core.handovers == 5
 
 
 def test_the_expert_budget_is_shared_out_to_the_last_step():

@@ -6,11 +6,13 @@ recording and the summary all agree on what the person did."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import re
 import socket
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -65,15 +67,22 @@ def start_human_run(run_dir, endpoint: str, run_id: str, port: int, actors: int,
                         "--no-progress", *SMALL_RUN, *overrides])
 
 
+@contextlib.contextmanager
+def person_page(tmp_path, run_dir, proc) -> Iterator:
+    """The run's operator page, open and connected in headless Chromium."""
+    url = wait_for_file(run_dir / "expert" / "0.url", proc)
+    with chromium(tmp_path / "profile") as browser:
+        page = browser.new_page()
+        page.goto(url)
+        page.wait_for_selector("#conn:text('connected')")
+        yield page
+
+
 def test_a_person_at_the_page_guides_a_real_run(tmp_path, endpoint, run_id):
     run_dir = tmp_path / "run"
     proc = start_human_run(run_dir, endpoint, run_id, free_port(), actors=2, steps=8000, operator=OPERATOR)
     try:
-        url = wait_for_file(run_dir / "expert" / "0.url", proc)
-        with chromium(tmp_path / "profile") as browser:
-            page = browser.new_page()
-            page.goto(url)
-            page.wait_for_selector("#conn:text('connected')")
+        with person_page(tmp_path, run_dir, proc) as page:
             queue = page.wait_for_function("""() => {
                 const items = [...document.querySelectorAll('#queue li[data-actor]')];
                 return items.length === 2 && {alert: document.getElementById('alert').dataset.actor,
@@ -128,3 +137,46 @@ def test_a_person_at_the_page_guides_a_real_run(tmp_path, endpoint, run_id):
     assert 1 <= max(values(board["operator/human_answers"])) <= e["human_answers"]
     assert 1 <= max(values(board["operator/takeovers"])) <= stats["takeovers"]
     assert max(values(board["fallbacks/heuristic"])) >= 1 and max(values(board["latency/wait_p99_ms"])) > 0
+
+
+COST_CARD = "({...document.getElementById('cost').dataset})"
+
+
+def test_the_page_shows_the_person_the_cost_the_run_counts(tmp_path, endpoint, run_id):
+    """A person flies until the expert budget (1 s of flying: 50 steps) is spent. While the run goes on the
+    page's card counts the person's steps as the actor does (the budget left is the share not used), and when
+    the run ends the card shows what the summary counts: steps flown, handovers, steps attended by the
+    summary's rule, and no budget left."""
+    run_dir = tmp_path / "run"
+    operator = ["operator.offer_timeout_s=1.0", "operator.min_hold_s=0.5", "control.query_timeout_s=2.0",
+                'control.expert_budget="1s"']
+    proc = start_human_run(run_dir, endpoint, run_id, free_port(), actors=1, steps=6000, operator=operator)
+    try:
+        with person_page(tmp_path, run_dir, proc) as page:
+            for flight in range(10):
+                page.wait_for_function(f"document.querySelector('#alert.on') || {COST_CARD}.budgetLeft === '0'",
+                                       timeout=60_000)
+                live = page.evaluate(COST_CARD)
+                log.info("before flight %d the page shows %s", flight + 1, live)
+                assert int(live["budgetLeft"]) == max(50 - int(live["flown"]), 0) and live["budgetSteps"] == "50"
+                if live["budgetLeft"] == "0":
+                    break
+                page.keyboard.down("ArrowUp")
+                page.wait_for_function("document.body.dataset.flying !== '-1'", timeout=10_000)
+                time.sleep(0.4)
+                page.keyboard.up("ArrowUp")
+                page.wait_for_function("document.body.dataset.flying === '-1'", timeout=60_000)
+            assert live["budgetLeft"] == "0"
+            out, _ = proc.communicate(timeout=600)
+            shown, text = page.evaluate(COST_CARD), page.inner_text("#cost")
+        assert proc.returncode == 0, out
+    finally:
+        reap_group(proc)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    h = summary["human_cost"]
+    flown = h["run"]["flown"]
+    assert int(shown["flown"]) == flown == summary["steps_by_source"]["human"] >= 50
+    assert int(shown["handovers"]) == h["run"]["handovers"] >= flight >= 1
+    assert int(shown["attended"]) == h["run"]["attended"] > flown and h["reaction_from"] == "the page's response latency p50"
+    assert (shown["budgetSteps"], shown["budgetLeft"], h["expert_budget"]["steps"]) == ("50", "0", 50)
+    assert f"{flown:,} steps" in text and f"{h['run']['attended']:,} steps" in text and "spent: all 50 steps" in text

@@ -116,6 +116,8 @@ function keyLabel(k) {
 
 const fmt = (x, d = 2) => (x === undefined || x === null ? "–" : Number(x).toFixed(d));
 const fmtLam = (lam) => (lam >= LAMBDA_NEVER ? "∞" : fmt(lam, 3));
+const count = (n) => Number(n).toLocaleString("en-US");
+const secs = (s) => `${fmt(s, 1)} s`;
 
 function onStatus(msg) {
   state.status = msg;
@@ -160,6 +162,44 @@ function onStatus(msg) {
     `<button data-actor="${a}" class="${a === msg.watch ? "watched" : ""}">actor ${a}</button>`).join("");
   for (const row of $("keymap").rows) row.classList.toggle("active", flying && row.dataset.keys === msg.keys);
   document.body.dataset.flying = String(msg.flying);
+  showCost(msg.cost);
+}
+
+// What the person has paid (the actors' own counters, by the rule of the run's summary) and the budget left.
+function showCost(c) {
+  const card = $("cost");
+  Object.assign(card.dataset, { flown: c.flown, handovers: c.handovers, attended: c.attended,
+                                budgetLeft: c.budget.left, budgetSteps: c.budget.steps });
+  if (!c.actors_reporting) {
+    for (const id of ["cost-flown", "cost-handovers", "cost-attended"]) $(id).textContent = "–";
+    for (const id of ["cost-flown-s", "cost-mean", "cost-attended-s"]) $(id).textContent = "";
+    $("cost-rule").textContent = "The actors report what you have flown about once a second; none has reported yet.";
+  } else showSpent(c);
+  showBudget(c);
+}
+
+function showSpent(c) {
+  $("cost-flown").textContent = `${count(c.flown)} steps`;
+  $("cost-flown-s").textContent = secs(c.flown_s);
+  $("cost-handovers").textContent = count(c.handovers);
+  $("cost-mean").textContent = c.mean_handover_steps === null ? "" : `${fmt(c.mean_handover_steps, 1)} steps each`;
+  $("cost-attended").textContent = `${count(c.attended)} steps`;
+  $("cost-attended-s").textContent = secs(c.attended_s);
+  const reaction = c.reaction_measured ? "your measured response time" : "1 s until you have answered a request";
+  $("cost-rule").textContent = c.gate === "human"
+    ? `You watch every step of this method (${count(c.env_steps)} so far) and decide when to take over, so every ` +
+      "step counts as watched."
+    : `Steps you had to watch = the steps you flew + ${fmt(c.reaction_s, 2)} s to react at each handover (${reaction}), at ` +
+      `${c.pace_hz} steps a second; the run's summary counts it the same way.`;
+}
+
+function showBudget(c) {
+  const b = c.budget, left = b.steps ? b.left / b.steps : 0;
+  $("budget-bar").style.width = `${100 * left}%`;
+  $("budget-bar").className = b.left === 0 ? "spent" : left < 0.2 ? "low" : "";
+  $("budget-text").textContent = b.left > 0
+    ? `${count(b.left)} of ${count(b.steps)} steps left · ${secs(b.left_s)} of flying at ${c.pace_hz} steps a second`
+    : `spent: all ${count(b.steps)} steps are used, no actor asks for an expert any more (Space still takes one)`;
 }
 
 function spaceHint(msg, head) {

@@ -1,0 +1,74 @@
+"""What the operator page shows a person of their cost: the actors' counters added up by the summary's rule,
+the expert budget left from each actor's own share, and a report no actor of the run could send dropped."""
+
+from __future__ import annotations
+
+import pytest
+
+from deploy.summary import human_cost
+from expert_service.person_cost import PersonCost
+from protocol.config import load_config
+
+
+def report(env_steps: int, person_steps: int, person_handovers: int, share: int, used: int) -> dict[str, float]:
+    return {"env_steps": env_steps, "person_steps": person_steps, "person_handovers": person_handovers,
+            "expert_budget": share, "expert_budget_used": used, "lambda": 0.5}
+
+
+def three_actors(*overrides: str) -> PersonCost:
+    """Three actors share a budget of 100 steps (34, 33, 33), at 50 Hz."""
+    cfg = load_config(overrides=["expert.backend=human", "run.actors=3", "control.expert_budget=100", *overrides])
+    return PersonCost(cfg, render_fps=50.0)
+
+
+def test_the_page_adds_up_the_actors_counters_as_the_summary_counts_them():
+    cost = three_actors()
+    cost.on_actor_metrics("0", report(900, 30, 4, 34, 30))
+    cost.on_actor_metrics("1", report(700, 41, 2, 33, 41))      # a person flew past the share: none left
+    shown = cost.snapshot(person_p50_ms=420.0)
+    summary = human_cost(load_config(overrides=["expert.backend=human", "run.actors=3"]),
+                         {"env_steps": 1600, "expert_steps": 71, "handovers": 6},
+                         {"human_answers": 71, "response_latency_ms": {"p50": 420.0}}, [], render_fps=50.0)
+    assert {k: shown[k] for k in summary["run"]} == summary["run"]
+    assert (shown["attended"], shown["reaction_s"], shown["reaction_from"]) == (71 + round(6 * 0.42 * 50), 0.42,
+                                                                               summary["reaction_from"])
+    assert shown["budget"] == {"steps": 100, "left": 4 + 0 + 33, "left_s": 0.7, "used": 71}
+    assert shown["actors_reporting"] == 2 and cost.refused == 0
+
+
+def test_the_default_reaction_until_the_person_answered_and_every_step_for_a_watching_method():
+    cost = three_actors()
+    cost.on_actor_metrics("2", report(500, 10, 2, 33, 12))
+    shown = cost.snapshot(person_p50_ms=None)
+    assert (shown["attended"], shown["reaction_s"], shown["reaction_measured"]) == (10 + 2 * 50, 1.0, False)
+    watching = three_actors("run.algo=hgdagger")
+    watching.on_actor_metrics("2", report(500, 10, 2, 33, 12))
+    assert watching.snapshot(person_p50_ms=300.0)["attended"] == 500
+
+
+def test_an_older_report_of_an_actor_does_not_replace_a_newer_one():
+    cost = three_actors()
+    cost.on_actor_metrics("0", report(900, 30, 4, 34, 30))
+    cost.on_actor_metrics("0", report(800, 20, 3, 34, 20))
+    assert cost.snapshot(None)["flown"] == 30
+    cost.on_actor_metrics("0", report(950, 31, 4, 34, 31))
+    assert cost.snapshot(None)["flown"] == 31
+
+
+@pytest.mark.parametrize("actor, values", [
+    ("3", report(10, 0, 0, 33, 0)),                        # the run has actors 0-2
+    ("²", report(10, 0, 0, 34, 0)),                        # a digit, not an id
+    ("0", {"env_steps": 10, "person_steps": 0}),            # an older actor, or not an actor
+    ("0", report(10, -1, 0, 34, 0)),
+    ("0", report(10, 2.5, 0, 34, 0)),
+    ("0", report(2**60, 0, 0, 34, 0)),
+    ("0", report(10, 0, 0, 50, 0)),                        # a share the run's config does not give it
+    ("0", report(10, 3, 4, 34, 0)),                        # more handovers than steps
+    ("0", report(10, 11, 1, 34, 11)),                      # more steps flown than taken
+])
+def test_a_report_no_actor_of_the_run_could_send_is_counted_and_dropped(actor, values):
+    cost = three_actors()
+    cost.on_actor_metrics("1", report(100, 5, 1, 33, 5))
+    before = cost.snapshot(None)
+    cost.on_actor_metrics(actor, values)
+    assert cost.refused == 1 and cost.snapshot(None) == before
