@@ -44,7 +44,6 @@ log = logging.getLogger("operator_solve")
 KEYS = {0: {"ArrowDown"}, 1: {"ArrowLeft"}, 2: {"ArrowUp"}, 3: {"ArrowRight"}}
 """The keys a person holds for each LunarLander action (the page's key map; ArrowDown takes an offer or
 holds control with the engines off)."""
-SCREENSHOT_AFTER_S = 20.0
 NEXT_VIEW = """([episode, step]) => new Promise((resolve) => {
   const started = performance.now();
   const look = () => {
@@ -76,7 +75,7 @@ def wait_for_url(path: Path, proc: subprocess.Popen, timeout: float = 180.0) -> 
     raise RuntimeError(f"no operator page URL in {path}")
 
 
-def play(page, proc: subprocess.Popen, screenshot: Path, cost_screenshot: Path) -> int:
+def play(page, proc: subprocess.Popen, screenshot: Path, cost_screenshot: Path, screenshot_after_s: float) -> int:
     """Fly whatever the page offers until the run ends; returns how many key changes were made.
 
     Paced by the page: each look waits for the watched actor's next step, so a decision is made once per
@@ -102,9 +101,11 @@ def play(page, proc: subprocess.Popen, screenshot: Path, cost_screenshot: Path) 
             page.keyboard.down(key)
         changes += want != held
         held = want
-        if seen["flying"] and not shot and time.monotonic() - started > SCREENSHOT_AFTER_S:
+        if seen["flying"] and not shot and time.monotonic() - started > screenshot_after_s:
             page.screenshot(path=str(screenshot))
-            page.locator(".stage").screenshot(path=str(cost_screenshot))
+            scene, card = page.locator("#scene").bounding_box(), page.locator("#cost").bounding_box()
+            page.screenshot(path=str(cost_screenshot), clip={"x": scene["x"], "y": scene["y"], "width": scene["width"],
+                                                             "height": card["y"] + card["height"] - scene["y"]})
             shot = True
     return changes
 
@@ -136,6 +137,8 @@ def main() -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument("--screenshot", default=str(ROOT / "docs" / "operator.png"))
     parser.add_argument("--cost-screenshot", default=str(ROOT / "docs" / "operator-cost.png"))
+    parser.add_argument("--screenshot-after", type=float, default=20.0,
+                        help="seconds after the page opened: the screenshots are taken at the first step flown after them")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     with tempfile.TemporaryDirectory() as tmp:
@@ -156,7 +159,7 @@ def main() -> None:
                 page = browser.pages[0] if browser.pages else browser.new_page()
                 page.goto(url)
                 page.wait_for_selector("#conn:text('connected')")
-                changes = play(page, proc, Path(args.screenshot), Path(args.cost_screenshot))
+                changes = play(page, proc, Path(args.screenshot), Path(args.cost_screenshot), args.screenshot_after)
         finally:
             if proc.poll() is None:
                 proc.terminate()
