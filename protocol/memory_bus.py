@@ -172,17 +172,19 @@ class MemoryNetwork:
                         self.schedule(self.clock.now() + delay, self._deliver(bus, sub, key, payload))
 
     def query(self, sender: MemoryBus, key: str, payload: bytes, timeout: float) -> list[bytes]:
-        """Every reachable queryable answers at once; one that is lost, refused or absent costs the asker
-        its whole ``timeout``, as it would on Zenoh."""
-        replies = []
+        """Every reachable queryable answers at once, a refusal too (an error reply, left out of the
+        answers, as on Zenoh); when none answers (every one lost or absent) the asker waits its whole
+        ``timeout``."""
+        replies, answered = [], False
         for bus in list(self.endpoints):
             for queryable in bus._of("queryable"):
                 if key_matches(queryable.key, key) and self.reachable(sender, bus) and self._copies():
+                    answered = True
                     try:
                         replies.append(queryable.handler(key, payload))
                     except Refused:
                         pass
-        if not replies:
+        if not answered:
             self.clock.sleep(timeout)
         return replies
 

@@ -39,7 +39,7 @@ def test_puts_arrive_in_order_once_delivered_and_wake_the_receiver():
     assert got == [("k/1", b"x"), ("k/2", b"y")] and b.woken
 
 
-def test_a_query_is_answered_by_every_reachable_queryable_and_a_refusal_costs_the_timeout():
+def test_a_query_is_answered_by_every_reachable_queryable_and_a_refusal_at_once():
     net, a, b = network()
 
     def answer(key: str, payload: bytes) -> bytes:
@@ -49,9 +49,9 @@ def test_a_query_is_answered_by_every_reachable_queryable_and_a_refusal_costs_th
 
     b.serve("q", answer)
     assert a.query("q", b"hi", timeout=2.0) == [b"HI"] and net.clock.now() == 0.0
-    assert a.query("q", b"bad", timeout=2.0) == [] and net.clock.now() == 2.0
+    assert a.query("q", b"bad", timeout=2.0) == [] and net.clock.now() == 0.0
     net.set_router(up=False)
-    assert a.query("q", b"hi", timeout=2.0) == [] and net.clock.now() == 4.0
+    assert a.query("q", b"hi", timeout=2.0) == [] and net.clock.now() == 2.0
 
 
 def test_liveliness_is_seen_by_watchers_and_vanishes_in_an_outage_and_with_its_endpoint():
