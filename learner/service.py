@@ -38,7 +38,6 @@ log = logging.getLogger(__name__)
 CREDIT_INTERVAL_S = 0.01
 UPDATES_PER_PASS = 16
 IDLE_S = 0.005
-FINAL_RESEND_S = 2.5
 
 
 class Learner:
@@ -55,7 +54,7 @@ class Learner:
             self.roster.all_departed(self.clock.now())
         self.inbox = LearnerInbox(bus, keys, cfg.transport.inbox_size, self.files.board.role_metrics)
         self.handles = [bus.serve(keys.weights_latest, lambda _key, _payload: self.weights_payload)]
-        self.final = Resender(lambda payload: bus.put(keys.weights, payload), FINAL_RESEND_S, self.clock)
+        self.final = Resender(lambda payload: bus.put(keys.weights, payload), cfg.transport.resend_after_s, self.clock)
         self.stop_sent, self.finished = False, False
         self.ending: Ending | None = None
         self.publish_weights()

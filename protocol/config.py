@@ -327,7 +327,8 @@ class EvalSection(Section):
 @dataclasses.dataclass
 class TransportSection(Section):
     chunk_size: int = setting(64, "transitions per chunk sent to the learner")
-    resend_after_s: float = setting(5.0, "a chunk not acknowledged this long is sent again")
+    resend_after_s: float = setting(5.0, "what must arrive (a chunk, an episode summary, an evaluation, the final "
+                                     "weights) is sent again while not acknowledged this long")
     metrics_every_s: float = setting(1.0, "seconds between metrics messages of each role")
     startup_timeout_s: float = setting(120.0, "how long a role waits for the learner, or the launcher for a role")
     learner_gone_s: float = setting(60.0, "an actor without a learner this long fails")

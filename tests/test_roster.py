@@ -1,15 +1,23 @@
-"""The learner's roster, the end of its run and its figures, without a bus."""
+"""The learner's roster, the end of its run and its figures, without a bus; and the end of the run on one."""
 
 from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
 
 from learner.core import LearnerCore
 from learner.durable import DurableStore
 from learner.roster import Ending, Roster, run_stats
 from learner.run_log import RunLog
+from learner.service import Learner
 from protocol.bus import WallClock
+from protocol.codec import decode, encode
 from protocol.config import load_config
-from protocol.memory_bus import VirtualClock
-from protocol.messages import ActorStatus
+from protocol.keys import Keys
+from protocol.memory_bus import MemoryBus, MemoryNetwork, Simulation, VirtualClock
+from protocol.messages import ActorStatus, PolicyWeights
 from protocol.resend import Resender
 
 
@@ -92,3 +100,21 @@ def test_duplicated_is_counted_at_the_end_and_not_measured_before(tmp_path):
     assert early["transitions"]["duplicated"] is None and final["transitions"]["duplicated"] == 0
     assert early["transitions"]["lost"] == 40 and early["transitions"]["sent"] == 40
     assert early["aborted"] == 1 and early["handovers"] == 2 and early["actors"]["0"]["weight_versions"] == 4
+
+
+def test_the_learner_resends_its_final_weights_every_transport_resend_after_s(tmp_path):
+    """The one resend period of the transport serves the final weights too: with no evaluator to
+    acknowledge them, they go out again every ``transport.resend_after_s`` until the grace is over."""
+    cfg = load_config(None, ["network.hidden=[8]", "transport.resend_after_s=1.0", "transport.departure_grace_s=6"])
+    keys, net = Keys("final"), MemoryNetwork(VirtualClock())
+    sim, sent = Simulation(net), []
+    watcher = MemoryBus(net, "watcher")
+    watcher.subscribe(keys.weights, lambda _key, payload: sent.append(net.clock.now())
+                      if decode(payload, PolicyWeights).final else None)
+    learner = sim.add("learner", lambda bus: Learner(cfg, bus, keys, tmp_path / "run", threading.Event()))
+    watcher.put(keys.actor_status(0), encode(status(0, 0, done=True)))
+    try:
+        assert sim.run(lambda: learner.done, max_virtual_s=60.0)
+    finally:
+        sim.close()
+    assert len(sent) >= 5 and np.diff(sent) == pytest.approx([1.0] * (len(sent) - 1))
