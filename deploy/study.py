@@ -94,8 +94,8 @@ def run_study(algos: list[str], seeds: list[int], out: Path, config: str | None,
     with tqdm(total=len(seeds) * len(algos), initial=len(seeds) * len(algos) - len(jobs), unit="run",
               desc="udwer study") as bar:
         if bus == "memory":
-            failed: list[str] = []
-            if not _in_parallel(jobs, out, config, overrides, bar, failed):
+            failed = _in_parallel(jobs, out, config, overrides, bar)
+            if failed is None:
                 return None
             report = write_report([out], out)
             if failed:
@@ -113,17 +113,18 @@ def run_study(algos: list[str], seeds: list[int], out: Path, config: str | None,
     return write_report([out], out)
 
 
-def _in_parallel(jobs: list[tuple[str, int]], out: Path, config: str | None, overrides: list[str], bar: tqdm,
-                 failed: list[str]) -> bool:
-    """Every job on the in-memory bus, one worker process per usable core; False if the study was stopped.
+def _in_parallel(jobs: list[tuple[str, int]], out: Path, config: str | None, overrides: list[str],
+                 bar: tqdm) -> list[str] | None:
+    """Every job on the in-memory bus, one worker process per usable core; the names of the runs that
+    raised, or None if the study was stopped.
 
     SIGINT or SIGTERM stops it: the runs not started yet are cancelled, the running ones end as
-    interrupted (each worker watches the signal too). A run that raises is logged and named in
-    ``failed``, and the others go on, so the report still covers them."""
+    interrupted (each worker watches the signal too). A run that raises is logged and named, and the
+    others go on, so the report still covers them."""
     from protocol.transport import stop_on_signals
 
     stop = stop_on_signals()
-    complete, cancelled = True, False
+    complete, cancelled, failed = True, False, []
     spawn = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(usable_cores(), max(len(jobs), 1)), mp_context=spawn) as pool:
         futures = {pool.submit(memory_job, algo, seed, out, config, overrides): out / f"{algo}-s{seed}"
@@ -147,4 +148,4 @@ def _in_parallel(jobs: list[tuple[str, int]], out: Path, config: str | None, ove
                 log.warning("study stopped (signal %s); run the same command again to resume", stop.signal)
                 pool.shutdown(wait=False, cancel_futures=True)
                 cancelled = True
-    return complete and not cancelled
+    return failed if complete and not cancelled else None
