@@ -46,7 +46,7 @@ class ImitationPolicy:
     def update(self, batch: Batch) -> UpdateResult:
         """One gradient step on the batch's expert rows (none: no step, counted all the same, so the
         replay ratio stays the configured one)."""
-        rows = len(batch.action)
+        rows, lr = len(batch.action), self.learning_rate()
         self.updates += 1
         zeros = np.zeros(rows, np.float32)
         if not batch.expert.any():
@@ -55,7 +55,7 @@ class ImitationPolicy:
         logits = self.online(torch.from_numpy(batch.obs[batch.expert]))
         target = torch.from_numpy(batch.action[batch.expert])
         loss = nn.functional.cross_entropy(logits, target)
-        autograd_step(self.optimizer, self.online, loss, self.learning_rate(), self.grad_clip)
+        autograd_step(self.optimizer, self.online, loss, lr, self.grad_clip)
         accuracy = float((logits.detach().argmax(dim=1) == target).float().mean())
         return UpdateResult({"loss": float(loss.detach()), "accuracy": accuracy,
                              "imitation_rows": float(batch.expert.sum())}, zeros, zeros)

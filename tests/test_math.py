@@ -18,6 +18,7 @@ from expert_service.backends import Answer, HeuristicExpert, NoisyExpert
 from expert_service.dataset import AnswerRecorder, load_dataset
 from learner.accounting import ActorLedger
 from learner.ddqn import DDQN, double_q_target
+from learner.imitation import ImitationPolicy
 from learner.network import QNetwork
 from learner.rate_limiter import RateLimiter
 from learner.replay import ReplayBuffer
@@ -384,17 +385,23 @@ def test_several_batches_per_call_are_batches_of_the_sampler():
     assert [b.index.shape for b in uniform.sample_many(rows, 3, rng)] == [(rows,)] * 3
 
 
-def test_learning_rate_falls_linearly_then_stays():
-    ddqn = DDQN(3, 4, [8], 0.0, 1e-3, "huber", 10.0, 100, seed=0, lr_end=2e-4, lr_decay_updates=10)
-    buf, _, _ = feed(UniformWeighting(), seed=4)
+@pytest.mark.parametrize("trainer", ["ddqn", "imitation"])
+def test_learning_rate_falls_linearly_then_stays(trainer):
+    """The k-th update (from 0) runs at the schedule's value after k updates, for the DDQN and the
+    imitation policy alike: the first at ``lr``, the 11th and later at ``lr_end``."""
+    if trainer == "ddqn":
+        model = DDQN(OBS_DIM, 4, [8], 0.0, 1e-3, "huber", 10.0, 100, seed=0, lr_end=2e-4, lr_decay_updates=10)
+    else:
+        model = ImitationPolicy(OBS_DIM, 4, [8], 0.0, 1e-3, 10.0, seed=0, lr_end=2e-4, lr_decay_updates=10)
+    buf, _, _ = feed(UniformWeighting(), seed=4, expert_p=1.0)
     rng = np.random.default_rng(0)
     seen = []
     for _ in range(14):
-        ddqn.update(buf.sample(16, rng))
-        seen.append(ddqn.optimizer.lr)
+        model.update(buf.sample(16, rng))
+        seen.append(model.optimizer.lr if isinstance(model, DDQN) else model.optimizer.param_groups[0]["lr"])
     np.testing.assert_allclose(seen[:11], 1e-3 - 8e-5 * np.arange(11), rtol=1e-9)
     np.testing.assert_allclose(seen[11:], 2e-4, rtol=1e-9)
-    assert DDQN(3, 4, [8], 0.0, 1e-3, "huber", 10.0, 100, seed=0).learning_rate() == 1e-3
+    assert DDQN(OBS_DIM, 4, [8], 0.0, 1e-3, "huber", 10.0, 100, seed=0).learning_rate() == 1e-3
 
 
 def test_udwer_no_experts_no_machines_edge_cases():
