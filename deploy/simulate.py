@@ -11,6 +11,9 @@ and the final weights. The run directory holds what a Zenoh run's does (``summar
 A person cannot be simulated: ``expert.backend = "human"`` is refused here. With ``network`` faults and a
 list of :class:`~protocol.memory_bus.Fault` the same job runs on a network that loses, delays and
 duplicates messages, and with roles killed and restarted at chosen points (``tests/test_simulated_faults.py``).
+
+A role's handler or guarded thread that dies fails the run (``protocol/guard.py``): the failure names the
+role and what died, and it counts among ``thread_deaths`` as a process's exit 70 does on Zenoh.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from expert_service.main import program_expert
 from learner.service import Learner
 from protocol.bus import Inbox, Role
 from protocol.config import Config, ConfigError
+from protocol.guard import THREAD_DIED_EXIT
 from protocol.keys import Keys
 from protocol.memory_bus import Fault, MemoryBus, MemoryNetwork, NetworkFaults, Simulation, Slot, VirtualClock
 from protocol.messages import Metrics
@@ -67,17 +71,21 @@ def repeatable(cfg: Config) -> Config:
 
 @dataclasses.dataclass
 class SimulatedRole:
-    """A role's entry in ``processes.json`` and the summary: no pid, restarts as the faults made them."""
+    """A role's entry in ``processes.json`` and the summary: no pid, restarts as the faults made them, a
+    death (``network.deaths``) as a crash with exit 70."""
 
     slot: Slot
     role: str
     ident: str
+    network: MemoryNetwork
 
     def record(self) -> dict:
-        return {"role": self.role, "id": self.ident, "pid": None, "exit_code": 0 if self.slot.done else None,
-                "restarts": self.slot.restarts,
-                "crashes": [{"exit_code": None, "virtual_time": t} for t in self.slot.killed_at], "stopped_by": None,
-                "log": None}
+        died = [t for name, t, _ in self.network.deaths if name == self.slot.name]
+        crashes = [{"exit_code": None, "virtual_time": t} for t in self.slot.killed_at]
+        crashes += [{"exit_code": THREAD_DIED_EXIT, "virtual_time": t} for t in died]
+        exit_code = THREAD_DIED_EXIT if died else 0 if self.slot.done else None
+        return {"role": self.role, "id": self.ident, "pid": None, "exit_code": exit_code,
+                "restarts": self.slot.restarts, "crashes": crashes, "stopped_by": None, "log": None}
 
 
 class MemoryRun:
@@ -100,7 +108,7 @@ class MemoryRun:
 
     def _add(self, role: str, ident: str, start: Callable[[MemoryBus], Role]) -> Slot:
         slot = self.sim.add(f"{role}-{ident}", start)
-        self.roles.append(SimulatedRole(slot, role, ident))
+        self.roles.append(SimulatedRole(slot, role, ident, self.network))
         return slot
 
     def inject(self, kind: str, at_steps: int, down_s: float, role: str = "") -> None:
@@ -138,7 +146,10 @@ class MemoryRun:
             observer.close()
             torch.set_num_threads(threads)
         interrupted = stop.is_set()
-        failure = None if ended or interrupted else f"the simulated run was stuck at {self.clock.now():.0f} s virtual"
+        deaths = self.network.deaths
+        failure = "; ".join(f"{name} failed at {t:.1f} s virtual: {reason}" for name, t, reason in deaths) or None
+        if failure is None and not (ended or interrupted):
+            failure = f"the simulated run was stuck at {self.clock.now():.0f} s virtual"
         status = "interrupted" if interrupted else "failed" if failure else "ended"
         parts = [part_record(start, status, [r.record() for r in self.roles])]
         write_launch(run_dir, self.run_id, parts)

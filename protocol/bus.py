@@ -8,7 +8,8 @@ Zenoh (``protocol/transport.py``) and in-memory (``protocol/memory_bus.py``).
 
 Handlers given to :meth:`Bus.subscribe`, :meth:`Bus.serve` and :meth:`Bus.watch` may run on the bus's own
 thread (Zenoh's), so they only hand their message over (a queue, a counter under a lock, a reply built
-from state the role owns).
+from state the role owns). Both buses run them guarded (``protocol/guard.py``): a handler that raises
+(other than a queryable's :class:`Refused`) is counted and fails its role.
 """
 
 from __future__ import annotations

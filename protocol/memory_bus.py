@@ -11,6 +11,10 @@ duplicates messages, as FoundationDB's simulation does: the whole distributed sy
 failure replayable. The simulation also takes the router down for a while (every message lost, every
 liveliness token gone), cuts one role off (a partition), and stops a role and starts a fresh one in its
 place (a killed process: only what it made durable survives).
+
+A handler a role gives its endpoint, or a guarded thread of a role, that raises fails the role as on
+Zenoh (``protocol/guard.py``), but the job is one process here: the death is logged, counted and
+recorded in :attr:`MemoryNetwork.deaths` with the role's name, and the simulation ends there, failed.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from protocol.bus import Refused, Role, key_matches
+from protocol.guard import guarded
 
 log = logging.getLogger(__name__)
 
@@ -97,11 +102,15 @@ class MemoryBus:
     def put(self, key: str, payload: bytes) -> None:
         self.network.put(self, key, payload)
 
+    def on_death(self, reason: str) -> None:
+        """A handler or a guarded thread of this endpoint's role died: the role, and so the job, fails."""
+        self.network.deaths.append((self.name, self.clock.now(), reason))
+
     def subscribe(self, key: str, handler: Callable[[str, bytes], None]) -> _Entity:
-        return _Entity(self, "sub", key, handler)
+        return _Entity(self, "sub", key, guarded(key, handler, self.on_death, "subscriber"))
 
     def serve(self, key: str, answer: Callable[[str, bytes], bytes]) -> _Entity:
-        return _Entity(self, "queryable", key, answer)
+        return _Entity(self, "queryable", key, guarded(key, answer, self.on_death, "queryable", passes=(Refused,)))
 
     def query(self, key: str, payload: bytes, timeout: float) -> list[bytes]:
         return self.network.query(self, key, payload, timeout)
@@ -113,7 +122,7 @@ class MemoryBus:
         return sum(key_matches(key, token) for token in self.network.visible_tokens(self))
 
     def watch(self, key: str, handler: Callable[[str, bool], None]) -> _Entity:
-        return _Entity(self, "watch", key, handler)
+        return _Entity(self, "watch", key, guarded(key, handler, self.on_death, "watcher"))
 
     def wait(self, timeout: float) -> None:
         raise RuntimeError("a role on the in-memory bus is stepped by its Simulation, it never waits")
@@ -137,6 +146,8 @@ class MemoryNetwork:
         self.router_down = False
         self.cut_off: set[str] = set()
         self.dropped = self.duplicated = 0
+        self.deaths: list[tuple[str, float, str]] = []
+        """(endpoint, virtual time, reason) of every handler or guarded thread that died."""
 
     def reachable(self, a: MemoryBus, b: MemoryBus) -> bool:
         return a is b or not (self.router_down or a.name in self.cut_off or b.name in self.cut_off)
@@ -181,9 +192,11 @@ class MemoryNetwork:
                 if key_matches(queryable.key, key) and self.reachable(sender, bus) and self._copies():
                     answered = True
                     try:
-                        replies.append(queryable.handler(key, payload))
+                        reply = queryable.handler(key, payload)
                     except Refused:
-                        pass
+                        continue
+                    if reply is not None:
+                        replies.append(reply)
         if not answered:
             self.clock.sleep(timeout)
         return replies
@@ -311,19 +324,24 @@ class Simulation:
         return next(s for s in self.slots if s.name == name)
 
     def run(self, finished: Callable[[], bool], max_virtual_s: float) -> bool:
-        """Step until ``finished()``; False if ``max_virtual_s`` of virtual time passed first."""
+        """Step until ``finished()``; False if ``max_virtual_s`` of virtual time passed first, or a role
+        died (``network.deaths`` says which)."""
         while not finished():
             self._inject()
             self.network.deliver_due()
             ready = [(s, s.role, s.bus) for s in self.slots if s.role is not None and s.bus is not None and not s.done
                      and (s.bus.woken or s.wake_at <= self.clock.now())]
             for slot, role, bus in ready:
+                if self.network.deaths:
+                    return False
                 bus.woken = False
                 pause = role.step()
                 if pause is None:
                     slot.done = True
                 else:
                     slot.wake_at = self.clock.now() + pause
+            if self.network.deaths:
+                return False
             if ready:
                 continue
             times = [s.wake_at for s in self.slots if s.role is not None and not s.done]

@@ -18,6 +18,7 @@ from typing import Any
 import zenoh
 
 from protocol.bus import Clock, Refused, WallClock
+from protocol.guard import OnDeath, exit_role, guarded
 
 log = logging.getLogger(__name__)
 
@@ -116,12 +117,14 @@ class ZenohBus:
 
     Every put goes through a publisher declared once per key, blocking under congestion rather than
     dropping (an outage still drops: no route, nothing to block on). ``session`` stays reachable for the
-    parts that exist only on Zenoh (a person's operator page).
+    parts that exist only on Zenoh (a person's operator page). Every handler runs :func:`~protocol.guard.guarded`
+    on Zenoh's thread: one that raises fails the role (``on_death``, by default the process exits).
     """
 
-    def __init__(self, session: zenoh.Session, clock: Clock | None = None) -> None:
+    def __init__(self, session: zenoh.Session, clock: Clock | None = None, on_death: OnDeath = exit_role) -> None:
         self.session = session
         self.clock = clock or WallClock()
+        self.on_death = on_death
         self.declared: list[_Declared] = []
         self.publishers: dict[str, zenoh.Publisher] = {}
         self.queriers: dict[tuple[str, float], zenoh.Querier] = {}
@@ -135,6 +138,8 @@ class ZenohBus:
         publisher.put(payload)
 
     def subscribe(self, key: str, handler: Callable[[str, bytes], None]) -> _Declared:
+        handler = guarded(key, handler, self.on_death, "subscriber")
+
         def on_sample(sample: zenoh.Sample) -> None:
             handler(str(sample.key_expr), sample.payload.to_bytes())
             self.arrived.set()
@@ -142,16 +147,21 @@ class ZenohBus:
         return _Declared(self, self.session.declare_subscriber(key, on_sample))
 
     def serve(self, key: str, answer: Callable[[str, bytes], bytes]) -> _Declared:
+        guarded_answer = guarded(key, answer, self.on_death, "queryable", passes=(Refused,))
+
         def on_query(query: zenoh.Query) -> None:
-            """Reply once, then drop the query at once: Zenoh finalises a query only when it is dropped,
-            and a lingering reference (a logged exception's traceback) would keep the asker waiting."""
+            """Reply once (not at all if the handler died), then drop the query at once: Zenoh finalises a
+            query only when it is dropped, and a lingering reference (a logged exception's traceback)
+            would keep the asker waiting."""
             try:
                 try:
-                    reply = answer(str(query.key_expr), query.payload.to_bytes() if query.payload is not None else b"")
+                    reply = guarded_answer(str(query.key_expr),
+                                           query.payload.to_bytes() if query.payload is not None else b"")
                 except Refused as exc:
                     query.reply_err(str(exc))
                     return
-                query.reply(query.key_expr, reply)
+                if reply is not None:
+                    query.reply(query.key_expr, reply)
             finally:
                 query.drop()
 
@@ -174,6 +184,8 @@ class ZenohBus:
         return sum(1 for r in self.session.liveliness().get(key, timeout=1.0) if r.ok is not None)
 
     def watch(self, key: str, handler: Callable[[str, bool], None]) -> _Declared:
+        handler = guarded(key, handler, self.on_death, "watcher")
+
         def on_token(sample: zenoh.Sample) -> None:
             handler(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
             self.arrived.set()

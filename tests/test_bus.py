@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import threading
 import time
 import types
@@ -22,6 +24,7 @@ from expert_service.service import ExpertService
 from learner.service import Learner
 from protocol.codec import encode
 from protocol.config import load_config
+from protocol.guard import DEATHS, THREAD_DIED_EXIT, OnDeath, exit_role
 from protocol.keys import Keys
 from protocol.messages import EvalResult, InterventionRequest, TransitionChunk
 from protocol.transport import ZenohBus, session_config, wait_alive
@@ -46,9 +49,9 @@ def bus(endpoint):
     sessions = [zenoh.open(session_config("router", listen=[endpoint]))]
     buses: list[ZenohBus] = []
 
-    def client() -> ZenohBus:
+    def client(on_death: OnDeath = exit_role) -> ZenohBus:
         sessions.append(zenoh.open(session_config("client", connect=[endpoint])))
-        buses.append(ZenohBus(sessions[-1]))
+        buses.append(ZenohBus(sessions[-1], on_death=on_death))
         return buses[-1]
 
     yield client
@@ -94,6 +97,36 @@ def test_a_bad_request_gets_an_error_reply_not_a_crash(bus, run_id):
     assert "protocol error" in replies[0].err.payload.to_string()
     assert service.protocol_errors == 1
     service.close()
+
+
+def test_an_expert_whose_backend_raises_fails_its_role_and_the_asker_falls_back(bus, run_id, monkeypatch):
+    """The backend runs on Zenoh's callback thread: its exception is counted and fails the expert's role
+    (``on_death``; by default its process exits 70), and the query is dropped unanswered."""
+    def broken(self, request):
+        raise RuntimeError("backend broke")
+
+    monkeypatch.setattr(HeuristicExpert, "act", broken)
+    keys, deaths = Keys(run_id), []
+    before = DEATHS[keys.expert_act]
+    service = ExpertService(bus(on_death=deaths.append), keys, HeuristicExpert("LunarLander-v3"), "0", None)
+    actor_bus = bus()
+    assert wait_alive(actor_bus.session, keys.alive("expert", "0"), timeout=10)
+    client = ExpertClient(actor_bus, keys.expert_act, timeout_s=2.0, n_actions=4)
+    assert client.ask(InterventionRequest(actor_id=0, episode=0, step=0, obs=OBS, agent_action=2, b=1.0, lam=0.5,
+                                          held=False, n_actions=4)) is None
+    assert deaths == [f"queryable {keys.expert_act} died: RuntimeError: backend broke"]
+    assert DEATHS[keys.expert_act] == before + 1 and service.answers == 0
+    service.close()
+
+
+def test_a_bus_handler_that_raises_ends_its_process_with_the_thread_died_code(endpoint):
+    script = ("import time\nimport zenoh\nfrom protocol.transport import ZenohBus, session_config\n"
+              f"session = zenoh.open(session_config('peer', listen=['{endpoint}']))\n"
+              "bus = ZenohBus(session)\nbus.subscribe('k', lambda key, payload: 1 / 0)\n"
+              "bus.put('k', b'x')\ntime.sleep(30)\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert done.returncode == THREAD_DIED_EXIT, done.stderr
+    assert "subscriber k died" in done.stderr and "ZeroDivisionError" in done.stderr
 
 
 @pytest.mark.system

@@ -9,8 +9,10 @@ import pytest
 
 from deploy.cli import main
 from deploy.simulate import MemoryRun, check_simulable
+from expert_service.backends import HeuristicExpert
 from protocol.bus import Refused, key_matches
 from protocol.config import ConfigError, load_config
+from protocol.guard import DEATHS
 from protocol.memory_bus import MemoryBus, MemoryNetwork, NetworkFaults, VirtualClock
 
 
@@ -52,6 +54,35 @@ def test_a_query_is_answered_by_every_reachable_queryable_and_a_refusal_at_once(
     assert a.query("q", b"bad", timeout=2.0) == [] and net.clock.now() == 0.0
     net.set_router(up=False)
     assert a.query("q", b"hi", timeout=2.0) == [] and net.clock.now() == 2.0
+
+
+def test_a_handler_that_raises_is_counted_and_recorded_as_its_role_s_death():
+    """The rule of protocol/guard.py on the in-memory bus: nothing propagates into whoever delivered or
+    asked; the death is counted and recorded with the endpoint's name, the asker gets no answer at once."""
+    net, a, b = network()
+    before = DEATHS["q"] + DEATHS["k"]
+    b.serve("q", lambda key, payload: 1 / 0)
+    b.subscribe("k", lambda key, payload: [].pop())
+    assert a.query("q", b"hi", timeout=2.0) == [] and net.clock.now() == 0.0
+    a.put("k", b"x")
+    net.deliver_due()
+    assert [(name, reason) for name, _, reason in net.deaths] == [
+        ("b", "queryable q died: ZeroDivisionError: division by zero"),
+        ("b", "subscriber k died: IndexError: pop from empty list")]
+    assert DEATHS["q"] + DEATHS["k"] == before + 2
+
+
+def test_an_expert_whose_backend_raises_fails_the_simulated_run_naming_it(tmp_path, monkeypatch):
+    """On Zenoh the expert's process would exit 70 and be counted among thread_deaths; here the job is one
+    process, so the run fails, saying which role died and why, and counts the death the same way."""
+    def broken(self, request):
+        raise RuntimeError("backend broke")
+
+    monkeypatch.setattr(HeuristicExpert, "act", broken)
+    summary = MemoryRun(load_config(None, SHORT), "broken-expert", tmp_path / "run").run()
+    assert summary["status"] == "failed" and summary["thread_deaths"] == 1
+    assert summary["failure"].startswith("expert-0 failed at ")
+    assert summary["failure"].endswith("queryable udwer/broken-expert/expert/act died: RuntimeError: backend broke")
 
 
 def test_liveliness_is_seen_by_watchers_and_vanishes_in_an_outage_and_with_its_endpoint():
