@@ -15,6 +15,7 @@ from learner.guidance_data import GuidanceWriter
 from learner.run_log import RunLog
 from protocol.bus import Clock
 from protocol.config import Config
+from protocol.guard import OnDeath
 from protocol.messages import PolicyWeights, TransitionChunk
 from protocol.records import JsonLines
 
@@ -23,10 +24,12 @@ if TYPE_CHECKING:
 
 
 class RunFiles:
-    def __init__(self, cfg: Config, run_dir: Path, core: LearnerCore, clock: Clock) -> None:
+    def __init__(self, cfg: Config, run_dir: Path, core: LearnerCore, clock: Clock, on_death: OnDeath) -> None:
+        """``on_death``: what the death of the background checkpoint writer does (the bus's, which fails the
+        role on the bus it runs on)."""
         run_dir.mkdir(parents=True, exist_ok=True)
         self.run_dir, self.clock = run_dir, clock
-        self.durable = DurableStore(run_dir / "checkpoints", cfg.learner.log_sync)
+        self.durable = DurableStore(run_dir / "checkpoints", cfg.learner.log_sync, on_death)
         self.recovered, self.redone_updates, self.recovery_problems = recover(core, self.durable)
         self.board = RunBoard(run_dir / "tb", clock)
         self.books = RunLog(cfg, run_dir, core.ledgers, clock, self.board)

@@ -47,7 +47,7 @@ class Learner:
         torch.set_num_threads(threads)
         log.info("learner uses %d intra-op thread(s) (%s)", threads, why)
         self.core = LearnerCore.for_run(cfg)
-        self.files = RunFiles(cfg, run_dir, self.core, self.clock)
+        self.files = RunFiles(cfg, run_dir, self.core, self.clock, bus.on_death)
         self.books = self.files.books
         self.roster = Roster(self.core.ledgers, cfg.transport.departure_grace_s)
         if self.files.recovered:

@@ -94,6 +94,10 @@ class Bus(Protocol):
     def close(self) -> None:
         """Undeclare everything this endpoint declared."""
 
+    def on_death(self, reason: str) -> None:
+        """A handler or a guarded thread of this endpoint's role died (``protocol/guard.py``): fail the role
+        (on Zenoh its process exits 70; on the in-memory bus the simulated run fails)."""
+
 
 class Role(Protocol):
     def step(self) -> float | None:
