@@ -2,15 +2,19 @@
 
 On the Zenoh bus each run is a multi-process job, one after the other (the roles of one already fill the
 machine). On the in-memory bus (``--bus memory``) each run is one process and repeats exactly, so the
-runs go in parallel, as many as there are usable cores, each logging to its ``logs/run.log``.
+runs go in parallel, as many as there are usable cores, each logging to its ``logs/run.log``. A stop
+(SIGINT or SIGTERM, to the study's process alone or to its whole group as Ctrl-C sends it) ends every
+running run as interrupted: each worker watches the signals and the study's own stop from its start.
 """
 
 from __future__ import annotations
 
 import logging
 import multiprocessing
+import threading
 import uuid
 from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
+from multiprocessing.synchronize import Event
 from pathlib import Path
 
 from tqdm import tqdm
@@ -46,14 +50,34 @@ def run_config(algo: str, seed: int, config: str | None, overrides: list[str]) -
     return load_config(config, ["run.stop_when_solved=false", *overrides, f'run.algo="{algo}"', f"run.seed={seed}"])
 
 
-def memory_job(algo: str, seed: int, out: Path, config: str | None, overrides: list[str]) -> dict:
-    """One (method, seed) on the in-memory bus, in a worker process of its own; its summary."""
-    from deploy.simulate import MemoryRun
+_worker_stop: threading.Event | None = None
+"""A worker's stop: its own SIGINT/SIGTERM, or the study's stop (:func:`start_worker`)."""
+
+
+def start_worker(study_stop: Event) -> None:
+    """A worker's first act: the signals handled (a Ctrl-C reaches every worker of the group), and the
+    study's stop watched, which a signal to the study's process alone sets."""
+    global _worker_stop
     from protocol.transport import stop_on_signals
 
+    stop = _worker_stop = stop_on_signals()
+
+    def forward() -> None:
+        study_stop.wait()
+        stop.set()
+
+    threading.Thread(target=forward, name="study-stop", daemon=True).start()
+
+
+def memory_job(algo: str, seed: int, out: Path, config: str | None, overrides: list[str]) -> dict:
+    """One (method, seed) on the in-memory bus, in a worker process started by :func:`start_worker`; its
+    summary."""
+    from deploy.simulate import MemoryRun
+
+    assert _worker_stop is not None, "start_worker ran in this worker"
     run_dir = out / f"{algo}-s{seed}"
     job = MemoryRun(run_config(algo, seed, config, overrides), f"study-{algo}-s{seed}", run_dir, overwrite=True,
-                    stop=stop_on_signals())
+                    stop=_worker_stop)
     handler = logging.FileHandler(run_dir / "logs" / "run.log")
     handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
     root = logging.getLogger()
@@ -119,14 +143,16 @@ def _in_parallel(jobs: list[tuple[str, int]], out: Path, config: str | None, ove
     raised, or None if the study was stopped.
 
     SIGINT or SIGTERM stops it: the runs not started yet are cancelled, the running ones end as
-    interrupted (each worker watches the signal too). A run that raises is logged and named, and the
+    interrupted (every worker is told). A run that raises is logged and named, and the
     others go on, so the report still covers them."""
     from protocol.transport import stop_on_signals
 
     stop = stop_on_signals()
     complete, cancelled, failed = True, False, []
     spawn = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(usable_cores(), max(len(jobs), 1)), mp_context=spawn) as pool:
+    study_stop = spawn.Event()
+    with ProcessPoolExecutor(max_workers=min(usable_cores(), max(len(jobs), 1)), mp_context=spawn,
+                             initializer=start_worker, initargs=(study_stop,)) as pool:
         futures = {pool.submit(memory_job, algo, seed, out, config, overrides): out / f"{algo}-s{seed}"
                    for algo, seed in jobs}
         pending = set(futures)
@@ -146,6 +172,7 @@ def _in_parallel(jobs: list[tuple[str, int]], out: Path, config: str | None, ove
                 bar.update()
             if stop.is_set() and not cancelled:
                 log.warning("study stopped (signal %s); run the same command again to resume", stop.signal)
+                study_stop.set()
                 pool.shutdown(wait=False, cancel_futures=True)
                 cancelled = True
     return failed if complete and not cancelled else None

@@ -324,9 +324,12 @@ class Simulation:
         return next(s for s in self.slots if s.name == name)
 
     def run(self, finished: Callable[[], bool], max_virtual_s: float) -> bool:
-        """Step until ``finished()``; False if ``max_virtual_s`` of virtual time passed first, or a role
-        died (``network.deaths`` says which)."""
+        """Step until ``finished()``; False if ``max_virtual_s`` of virtual time passed first (looked at on
+        every round: roles that are always ready still let time pass, by their queries' timeouts), or a
+        role died (``network.deaths`` says which)."""
         while not finished():
+            if self.clock.now() > max_virtual_s:
+                return False
             self._inject()
             self.network.deliver_due()
             ready = [(s, s.role, s.bus) for s in self.slots if s.role is not None and s.bus is not None and not s.done

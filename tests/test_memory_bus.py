@@ -13,7 +13,7 @@ from expert_service.backends import HeuristicExpert
 from protocol.bus import Refused, key_matches
 from protocol.config import ConfigError, load_config
 from protocol.guard import DEATHS
-from protocol.memory_bus import MemoryBus, MemoryNetwork, NetworkFaults, VirtualClock
+from protocol.memory_bus import MemoryBus, MemoryNetwork, NetworkFaults, Simulation, VirtualClock
 
 
 def network(faults: NetworkFaults | None = None, seed: int = 0) -> tuple[MemoryNetwork, MemoryBus, MemoryBus]:
@@ -171,3 +171,27 @@ def test_one_config_and_seed_give_the_same_run_bit_for_bit(tmp_path):
         runs[name] = digests(tmp_path / name)
     assert runs["first"] == runs["second"]
     assert all(runs["other"][k] != runs["first"][k] for k in runs["first"])
+
+
+class Busy:
+    """A role that is always ready, and whose every step costs a query's whole timeout (nobody answers)."""
+
+    def __init__(self, bus: MemoryBus) -> None:
+        self.bus, self.steps = bus, 0
+
+    def step(self) -> float:
+        self.steps += 1
+        assert self.steps < 1000, "the simulation never looked at its bound"
+        self.bus.query("nobody", b"", timeout=1.0)
+        return 0.0
+
+    def close(self) -> None:
+        pass
+
+
+def test_the_simulation_s_bound_holds_for_roles_that_are_never_idle():
+    net = MemoryNetwork(VirtualClock())
+    sim = Simulation(net)
+    busy = sim.add("busy", Busy)
+    assert not sim.run(lambda: False, max_virtual_s=10.0)
+    assert net.clock.now() == 11.0 and busy.role.steps == 11

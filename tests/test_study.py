@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import json
 import re
+import signal
+import subprocess
+import time
 
 import numpy as np
 import pytest
-from conftest import SMALL_RUN, run_udwer
+from conftest import SMALL_RUN, reap_group, run_udwer, start_udwer
 from matplotlib.figure import Figure
 
 from deploy.report import by_algo, find_runs, outcome_counts, plot_band, report_markdown
@@ -135,3 +138,30 @@ def test_a_memory_study_run_that_fails_is_named_and_the_others_still_finish_and_
     assert summary["status"] == "ok" and summary["env_steps"] == 600
     assert (out / "report.md").exists() and leftover == []
 
+
+
+def test_a_stop_sent_to_a_memory_study_alone_ends_its_running_runs_as_interrupted(tmp_path):
+    """SIGINT to the study's process only (not its group, as a supervisor or ``kill`` sends it), once its
+    first run has delivered an evaluation (the memory bus's metrics follow virtual time, which hardly
+    moves): the runs in the workers end as interrupted too, instead of playing out their million steps."""
+    out = tmp_path / "study"
+    proc = start_udwer(["study", "--bus", "memory", "--algos", "udwer,ddqn", "--seeds", "0", "--steps", "1000000",
+                        "--out", str(out), *SMALL_RUN])
+    try:
+        log = out / "udwer-s0" / "logs" / "run.log"
+        deadline = time.monotonic() + 300
+        while not (log.exists() and "acknowledged" in log.read_text()) and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert log.exists() and "acknowledged" in log.read_text(), "udwer-s0 never delivered an evaluation"
+        proc.send_signal(signal.SIGINT)
+        try:
+            out_text, _ = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            raise AssertionError("the study was still running 60 s after its SIGINT") from None
+        assert proc.returncode == 130, out_text
+        started = [run for run in ("udwer-s0", "ddqn-s0") if (out / run).exists()]
+        assert "udwer-s0" in started
+        for run in started:
+            assert json.loads((out / run / "summary.json").read_text())["status"] == "interrupted", run
+    finally:
+        reap_group(proc)
