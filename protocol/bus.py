@@ -8,7 +8,8 @@ Zenoh (``protocol/transport.py``) and in-memory (``protocol/memory_bus.py``).
 
 Handlers given to :meth:`Bus.subscribe`, :meth:`Bus.serve` and :meth:`Bus.watch` may run on the bus's own
 thread (Zenoh's), so they only hand their message over (a queue, a counter under a lock, a reply built
-from state the role owns).
+from state the role owns). Both buses run them guarded (``protocol/guard.py``): a handler that raises
+(other than a queryable's :class:`Refused`) is counted and fails its role.
 """
 
 from __future__ import annotations
@@ -92,6 +93,10 @@ class Bus(Protocol):
 
     def close(self) -> None:
         """Undeclare everything this endpoint declared."""
+
+    def on_death(self, reason: str) -> None:
+        """A handler or a guarded thread of this endpoint's role died (``protocol/guard.py``): fail the role
+        (on Zenoh its process exits 70; on the in-memory bus the simulated run fails)."""
 
 
 class Role(Protocol):
