@@ -54,14 +54,14 @@ class _ImitationBase:
     def update(self, batch: Batch) -> UpdateResult:
         """One gradient step on the batch's expert rows (none: no step, counted all the same, so the
         replay ratio stays the configured one)."""
-        zeros = np.zeros(len(batch.action), np.float32)
+        zeros, lr = np.zeros(len(batch.action), np.float32), self.learning_rate()
         self.updates += 1
         experts = int(np.count_nonzero(batch.expert))
         if not experts:
             return UpdateResult({"imitation_rows": 0.0}, zeros, zeros)
-        return UpdateResult({**self._step(batch), "imitation_rows": float(experts)}, zeros, zeros)
+        return UpdateResult({**self._step(batch, lr), "imitation_rows": float(experts)}, zeros, zeros)
 
-    def _step(self, batch: Batch) -> dict[str, float]:
+    def _step(self, batch: Batch, lr: float) -> dict[str, float]:
         """The step on a batch with expert rows; its loss and accuracy (argmax f(s_i) = a_i, dropout on)."""
         raise NotImplementedError
 
@@ -84,9 +84,9 @@ class ReferenceImitation(_ImitationBase):
         target = torch.from_numpy(batch.action)[expert]
         return nn.functional.cross_entropy(logits, target), logits, target
 
-    def _step(self, batch: Batch) -> dict[str, float]:
+    def _step(self, batch: Batch, lr: float) -> dict[str, float]:
         loss, logits, target = self.loss(batch)
-        autograd_step(self.optimizer, self.online, loss, self.learning_rate(), self.grad_clip)
+        autograd_step(self.optimizer, self.online, loss, lr, self.grad_clip)
         return {"loss": float(loss.detach()), "accuracy": float((logits.detach().argmax(dim=1) == target).float().mean())}
 
     def state_dict(self) -> dict:
@@ -127,9 +127,9 @@ class ImitationPolicy(_ImitationBase):
         accuracy = float(weight @ (shifted.argmax(axis=1) == batch.action))
         return {"loss": loss, "accuracy": accuracy}
 
-    def _step(self, batch: Batch) -> dict[str, float]:
+    def _step(self, batch: Batch, lr: float) -> dict[str, float]:
         stats = self.gradient(batch)
-        self.flat.optimizer.step(self.learning_rate())
+        self.flat.optimizer.step(lr)
         return stats
 
     def state_dict(self) -> dict:

@@ -38,7 +38,6 @@ log = logging.getLogger(__name__)
 CREDIT_INTERVAL_S = 0.01
 UPDATES_PER_PASS = 16
 IDLE_S = 0.005
-FINAL_RESEND_S = 2.5
 
 
 class Learner:
@@ -48,14 +47,14 @@ class Learner:
         torch.set_num_threads(threads)
         log.info("learner uses %d intra-op thread(s) (%s)", threads, why)
         self.core = LearnerCore.for_run(cfg)
-        self.files = RunFiles(cfg, run_dir, self.core, self.clock)
+        self.files = RunFiles(cfg, run_dir, self.core, self.clock, bus.on_death)
         self.books = self.files.books
         self.roster = Roster(self.core.ledgers, cfg.transport.departure_grace_s)
         if self.files.recovered:
             self.roster.all_departed(self.clock.now())
         self.inbox = LearnerInbox(bus, keys, cfg.transport.inbox_size, self.files.board.role_metrics)
         self.handles = [bus.serve(keys.weights_latest, lambda _key, _payload: self.weights_payload)]
-        self.final = Resender(lambda payload: bus.put(keys.weights, payload), FINAL_RESEND_S, self.clock)
+        self.final = Resender(lambda payload: bus.put(keys.weights, payload), cfg.transport.resend_after_s, self.clock)
         self.stop_sent, self.finished = False, False
         self.ending: Ending | None = None
         self.publish_weights()

@@ -131,7 +131,8 @@ class ControlSection(Section):
     rate_end: float = setting(0.03, "adaptive: target share after rate_decay_steps")
     rate_decay_steps: int = setting(30_000, "adaptive: env steps over which the target share falls linearly")
     window: int = setting(2_000, "adaptive: recent steps whose b and expert share set lambda")
-    expert_budget: int | str = setting(7_500, "expert steps over the whole run, shared equally by the actors; or "
+    expert_budget: int | str = setting(7_500, "expert steps over the whole run, shared by the actors (the remainder to the "
+                                       "first ones); or "
                                        "seconds of a person's flying as \"<number>s\" (e.g. \"20s\"), counted at "
                                        "the run's pace: operator.pace_hz, else the env's render_fps")
     query_timeout_s: float = setting(0.5, "an expert silent this long leaves the step to the agent")
@@ -333,7 +334,8 @@ class EvalSection(Section):
 @dataclasses.dataclass
 class TransportSection(Section):
     chunk_size: int = setting(64, "transitions per chunk sent to the learner")
-    resend_after_s: float = setting(5.0, "a chunk not acknowledged this long is sent again")
+    resend_after_s: float = setting(5.0, "what must arrive (a chunk, an episode summary, an evaluation, the final "
+                                     "weights) is sent again while not acknowledged this long")
     metrics_every_s: float = setting(1.0, "seconds between metrics messages of each role")
     startup_timeout_s: float = setting(120.0, "how long a role waits for the learner, or the launcher for a role")
     learner_gone_s: float = setting(60.0, "an actor without a learner this long fails")
@@ -412,6 +414,13 @@ class Config:
         if isinstance(budget, int):
             return budget
         return cost.budget_steps(budget, self.flying_pace(envs.env_facts(self.run.env_id).render_fps))
+
+    def expert_budget_share(self, actor_id: int) -> int:
+        """Logical actor ``actor_id``'s share of :meth:`expert_budget_steps`, the one it counts its expert
+        steps against: the budget split over every lane, the remainder to the first (the shares add up
+        to the budget)."""
+        n, budget = self.logical_actors, self.expert_budget_steps()
+        return budget // n + (1 if actor_id < budget % n else 0)
 
     def lane_ids(self, process: int) -> range:
         """The logical actor ids actor process ``process`` hosts."""
