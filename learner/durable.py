@@ -8,8 +8,11 @@ Files in ``<run_dir>/checkpoints/``, numbered by generation g:
   footer ``MAGIC, u64 payload length, sha256(payload)`` catches a truncated or corrupt file. Written
   atomically (temp file, fsync, rename, fsync of the directory); the newest two are kept.
 - ``chunks-<g>.log``: records (``protocol.records``) of the chunks ingested after ``state-<g>``, in
-  ingest order (``CHUNK``: the encoded chunk as it arrived), and of the update count and weight
-  version at each weights broadcast (``PROGRESS``) and at each recovery (``REDONE``).
+  ingest order (``CHUNK``: the encoded chunk as it arrived), of the update count and weight
+  version at each weights broadcast (``PROGRESS``) and at each recovery (``REDONE``), and of each
+  actor's status as it arrived (``STATUS``; the latest of each actor is logged again at the start of
+  every segment, so the segments after any checkpoint hold them all): a learner restarted after the
+  actors finished still has their final counts of what they sent.
 
 A chunk is acknowledged (``Credits.acked_seq``) only after its record is synced, so recovery — the
 newest good checkpoint, then every segment from its generation on replayed through ``ingest`` —
@@ -45,7 +48,7 @@ log = logging.getLogger(__name__)
 
 MAGIC = b"UDWERCK1"
 FOOTER = struct.Struct("<8sQ32s")
-CHUNK, PROGRESS, REDONE = 1, 2, 3
+CHUNK, PROGRESS, REDONE, STATUS = 1, 2, 3, 4
 COUNTS = struct.Struct("<QQ")
 KEEP = 2
 _NAME = re.compile(r"^(state|chunks)-(\d{6})\.(ckpt|log)$")
@@ -131,7 +134,8 @@ def read_checkpoint(path: Path) -> dict:
 class Recovery(NamedTuple):
     """What :meth:`DurableStore.recover` found: the checkpoint's state (None: start fresh), the chunks
     logged after it, the highest update count and weight version logged, the updates already redone
-    by earlier recoveries since that checkpoint, and every problem met (each a readable sentence)."""
+    by earlier recoveries since that checkpoint, every problem met (each a readable sentence), and the
+    actors' statuses logged (encoded, in the order they came)."""
 
     state: dict | None
     chunks: list[bytes]
@@ -139,6 +143,7 @@ class Recovery(NamedTuple):
     logged_version: int
     redone_logged: int
     problems: list[str]
+    statuses: list[bytes]
 
 
 class DurableStore:
@@ -184,7 +189,7 @@ class DurableStore:
                 problems.append(f"{exc}; falling back to the previous checkpoint")
                 log.error("%s; falling back to the previous checkpoint (kept as %s.bad)", exc, path.name)
                 path.replace(path.with_name(path.name + ".bad"))
-        chunks, updates, version, redone = [], 0, 0, 0
+        chunks, statuses, updates, version, redone = [], [], 0, 0, 0
         for gen in self._generations("chunks"):
             if gen < base:
                 continue
@@ -200,10 +205,12 @@ class DurableStore:
                     updates, version = max(updates, u), max(version, v)
                 elif record.kind == REDONE:
                     redone += COUNTS.unpack(record.payload)[0]
+                elif record.kind == STATUS:
+                    statuses.append(record.payload)
         existing = self._generations("state") + self._generations("chunks")
         self.generation = max(existing, default=-1) + 1
         self.log = RecordWriter(self._log_path(self.generation), self.sync_mode)
-        return Recovery(state, chunks, updates, version, redone, problems)
+        return Recovery(state, chunks, updates, version, redone, problems, statuses)
 
     def log_chunk(self, payload: bytes) -> None:
         assert self.log is not None, "recover() opened the log"
@@ -215,6 +222,11 @@ class DurableStore:
         assert self.log is not None, "recover() opened the log"
         self.log.append(PROGRESS, COUNTS.pack(updates, version))
         self.log.sync(durable=False)
+
+    def log_status(self, payload: bytes) -> None:
+        """An actor's status (durable with the next :meth:`sync`)."""
+        assert self.log is not None, "recover() opened the log"
+        self.log.append(STATUS, payload)
 
     def log_redone(self, updates: int) -> None:
         assert self.log is not None, "recover() opened the log"
@@ -279,9 +291,10 @@ def learner_state(core: LearnerCore, redone_updates: int) -> dict:
     return {"core": core.state_dict(), "redone_updates": redone_updates}
 
 
-def recover(core: LearnerCore, durable: DurableStore) -> tuple[bool, int, list[str]]:
+def recover(core: LearnerCore, durable: DurableStore) -> tuple[bool, int, list[str], list[bytes]]:
     """Rebuild ``core`` from the newest good checkpoint and the log after it (nothing on a fresh run):
-    (whether there was anything, the updates redone by recoveries in all, the problems met)."""
+    (whether there was anything, the updates redone by recoveries in all, the problems met, the actors'
+    statuses logged)."""
     recovery = durable.recover()
     recovered = recovery.state is not None or bool(recovery.chunks)
     redo, redone = rebuild(core, recovery)
@@ -290,7 +303,7 @@ def recover(core: LearnerCore, durable: DurableStore) -> tuple[bool, int, list[s
                  "%d updates to redo", core.ddqn.updates, len(recovery.chunks), core.replay.inserted, redo)
     if redo:
         durable.log_redone(redo)
-    return recovered, redone, recovery.problems
+    return recovered, redone, recovery.problems, recovery.statuses
 
 
 def rebuild(core: LearnerCore, recovery: Recovery) -> tuple[int, int]:

@@ -14,9 +14,10 @@ from learner.durable import DurableStore, learner_state, recover, write_checkpoi
 from learner.guidance_data import GuidanceWriter
 from learner.run_log import RunLog
 from protocol.bus import Clock
+from protocol.codec import decode, encode
 from protocol.config import Config
 from protocol.guard import OnDeath
-from protocol.messages import PolicyWeights, TransitionChunk
+from protocol.messages import ActorStatus, PolicyWeights, TransitionChunk
 from protocol.records import JsonLines
 
 if TYPE_CHECKING:
@@ -30,7 +31,9 @@ class RunFiles:
         run_dir.mkdir(parents=True, exist_ok=True)
         self.run_dir, self.clock = run_dir, clock
         self.durable = DurableStore(run_dir / "checkpoints", cfg.learner.log_sync, on_death)
-        self.recovered, self.redone_updates, self.recovery_problems = recover(core, self.durable)
+        self.recovered, self.redone_updates, self.recovery_problems, statuses = recover(core, self.durable)
+        self.statuses = {msg.actor_id: msg for msg in (decode(payload, ActorStatus) for payload in statuses)}
+        """The latest status of each actor, durable in the log (so a restarted learner still has them)."""
         self.board = RunBoard(run_dir / "tb", clock)
         self.books = RunLog(cfg, run_dir, core.ledgers, clock, self.board)
         self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
@@ -42,6 +45,11 @@ class RunFiles:
         self.board.chunk(chunk)
         if self.guidance is not None:
             self.guidance.add(chunk)
+
+    def status(self, msg: ActorStatus) -> None:
+        """An actor's status the roster took: into the log (durable with the next sync)."""
+        self.statuses[msg.actor_id] = msg
+        self.durable.log_status(encode(msg))
 
     def published(self, msg: PolicyWeights) -> None:
         self.durable.log_progress(msg.updates, msg.version)
@@ -63,6 +71,9 @@ class RunFiles:
         """A checkpoint of the whole core; ``background`` while training (the loop goes on meanwhile)."""
         self.durable.sync()
         self.durable.checkpoint(learner_state(core, self.redone_updates), background)
+        for msg in self.statuses.values():
+            self.durable.log_status(encode(msg))
+        self.durable.sync()
 
     def final(self, core: LearnerCore) -> None:
         write_checkpoint(self.run_dir / "checkpoints" / "final.ckpt", core.ddqn.state_dict())

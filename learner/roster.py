@@ -25,16 +25,22 @@ if TYPE_CHECKING:
 
 
 class Roster:
-    def __init__(self, actors: Iterable[int], grace_s: float) -> None:
+    def __init__(self, actors: Iterable[int], grace_s: float, statuses: Iterable[ActorStatus] = ()) -> None:
+        """``statuses``: those a restarted learner found in its log."""
         self.actors = list(actors)
         self.grace_s = grace_s
         self.status: dict[int, ActorStatus] = {}
         self.departed: dict[int, float] = {}
         self.evaluator_alive = False
+        for msg in statuses:
+            self.on_status(msg)
 
-    def on_status(self, msg: ActorStatus) -> None:
-        if msg.actor_id in self.actors:
-            self.status[msg.actor_id] = msg
+    def on_status(self, msg: ActorStatus) -> bool:
+        """Take an actor's latest status; False (ignored) for an actor not of this run."""
+        if msg.actor_id not in self.actors:
+            return False
+        self.status[msg.actor_id] = msg
+        return True
 
     def on_presence(self, actor_id: int | None, alive: bool, now: float) -> None:
         """Actor ``actor_id``'s token (None: the evaluator's) appeared or went away (exit, crash, or a

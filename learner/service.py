@@ -49,7 +49,7 @@ class Learner:
         self.core = LearnerCore.for_run(cfg)
         self.files = RunFiles(cfg, run_dir, self.core, self.clock, bus.on_death)
         self.books = self.files.books
-        self.roster = Roster(self.core.ledgers, cfg.transport.departure_grace_s)
+        self.roster = Roster(self.core.ledgers, cfg.transport.departure_grace_s, self.files.statuses.values())
         if self.files.recovered:
             self.roster.all_departed(self.clock.now())
         self.inbox = LearnerInbox(bus, keys, cfg.transport.inbox_size, self.files.board.role_metrics)
@@ -79,7 +79,8 @@ class Learner:
                 self.core.content_errors += 1
                 log.warning("dropped: %s", exc)
         elif isinstance(msg, ActorStatus):
-            self.roster.on_status(msg)
+            if self.roster.on_status(msg):
+                self.files.status(msg)
         elif isinstance(msg, EvalResult):
             logged, solved = self.books.evaluation(msg)
             if solved and self.cfg.run.stop_when_solved:

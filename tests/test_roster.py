@@ -9,6 +9,7 @@ import pytest
 
 from learner.core import LearnerCore
 from learner.durable import DurableStore
+from learner.files import RunFiles
 from learner.roster import Ending, Roster, run_stats
 from learner.run_log import RunLog
 from learner.service import Learner
@@ -118,3 +119,26 @@ def test_the_learner_resends_its_final_weights_every_transport_resend_after_s(tm
     finally:
         sim.close()
     assert len(sent) >= 5 and np.diff(sent) == pytest.approx([1.0] * (len(sent) - 1))
+
+
+def test_the_actors_statuses_survive_a_restart_of_the_learner_across_checkpoints(tmp_path):
+    """Each actor's latest status is in the log, carried into every segment a checkpoint starts, so a
+    learner restarted after the actors ended (they will not speak again) still has their counts."""
+    cfg = load_config(None, ["network.hidden=[8]", "learner.buffer_size=256", "run.actors=2"])
+    core = LearnerCore(cfg, 8, 4)
+    files = RunFiles(cfg, tmp_path, core, WallClock(), on_death=pytest.fail)
+    try:
+        files.status(status(0, 40, done=True))
+        files.checkpoint(core)
+        files.status(status(1, 30, done=False))
+        for _ in range(3):
+            files.checkpoint(core)
+        files.status(status(1, 50, done=True))
+    finally:
+        files.close()
+    again = RunFiles(cfg, tmp_path, LearnerCore(cfg, 8, 4), WallClock(), on_death=pytest.fail)
+    again.close()
+    assert sorted(p.name for p in (tmp_path / "checkpoints").glob("chunks-*"))[0] != "chunks-000000.log"
+    roster = Roster(core.ledgers, 15.0, again.statuses.values())
+    assert {i: (s.env_steps, s.done) for i, s in roster.status.items()} == {0: (40, True), 1: (50, True)}
+    assert roster.finished(0.0) and roster.figures({0: 40, 1: 50})["sent"] == 90

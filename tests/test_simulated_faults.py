@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Callable
 
 import pytest
 
 from deploy.simulate import MemoryRun
 from protocol.config import load_config
-from protocol.memory_bus import NetworkFaults
+from protocol.memory_bus import Fault, NetworkFaults
 
 pytestmark = pytest.mark.simulation
 
@@ -23,14 +24,17 @@ BOOKS = ("lost", "duplicated", "resends_dropped", "gaps", "resent_chunks", "stor
 
 
 def run_twice(tmp_path, steps: int, faults: list[tuple], extra: list[str] = (),
-              network: NetworkFaults | None = None) -> dict:
-    """Run the scenario twice on seed 0; assert both runs keep the same books; the first's summary."""
+              network: NetworkFaults | None = None, fault: Callable[[MemoryRun], Fault] | None = None) -> dict:
+    """Run the scenario twice on seed 0; assert both runs keep the same books; the first's summary.
+    ``faults``: (kind, at env steps, down_s, role); ``fault``: one more, made for the job."""
     books = []
     for name in ("first", "second"):
         cfg = load_config(None, [*SIM_RUN, f"run.steps={steps}", *extra])
         job = MemoryRun(cfg, name, tmp_path / name, network=network or NetworkFaults())
         for kind, at_steps, down_s, role in faults:
             job.inject(kind, at_steps, down_s, role)
+        if fault is not None:
+            job.sim.faults.append(fault(job))
         summary = job.run()
         assert summary["status"] == "ok", summary["failure"]
         books.append(figures(summary, tmp_path / name))
@@ -80,6 +84,33 @@ def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost
     assert t["lost"] == 0 and t["duplicated"] == 0 and t["gaps"] == 0
     assert summary["recovery_problems"] == [] and summary["protocol_errors"] == 0
     assert summary["final_eval"]["episodes"] == 3
+    assert_each_finished_episode_logged_once(tmp_path / "first", summary)
+
+
+def kill_learner_once_the_actors_finished(job: MemoryRun) -> Fault:
+    """The learner killed (3 s down) once every training actor has ended and the learner has each one's
+    final status: nothing of the actors is left to resend."""
+    def due() -> bool:
+        learner = job.learner
+        actors = [slot for slot in job.sim.slots if slot.name.startswith("actor-")]
+        return (learner is not None and all(slot.done for slot in actors)
+                and all(s.done for s in learner.roster.status.values())
+                and len(learner.roster.status) == job.cfg.logical_actors)
+
+    return Fault("stop", due, 3.0, "learner-0")
+
+
+def test_a_learner_killed_after_the_actors_finished_still_has_their_books(tmp_path):
+    """The actors are gone and will never speak again; the restarted learner counts what they sent from
+    their final statuses in its log: sent == stored, nothing lost or doubled."""
+    summary = run_twice(tmp_path, 3000, [], ["run.actors=2"], fault=kill_learner_once_the_actors_finished)
+    assert role(summary, "learner")["restarts"] == 1
+    t = summary["transitions"]
+    assert t["sent"] == t["stored"] == summary["env_steps"] == summary["actor_env_steps"] == 3000
+    assert t["lost"] == 0 and t["duplicated"] == 0 and t["gaps"] == 0
+    stats = json.loads((tmp_path / "first" / "learner_stats.json").read_text())
+    assert [actor["done"] for actor in stats["actors"].values()] == [True, True]
+    assert summary["recovery_problems"] == [] and summary["final_eval"]["episodes"] == 3
     assert_each_finished_episode_logged_once(tmp_path / "first", summary)
 
 
