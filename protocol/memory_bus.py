@@ -261,7 +261,8 @@ class Fault:
 
 
 class Simulation:
-    """Steps the roles of one job on a :class:`MemoryNetwork` until ``finished()``."""
+    """Steps the roles of one job on a :class:`MemoryNetwork` until ``finished()``. A role whose step says
+    it is done is closed at once, as its process would exit: its liveliness tokens go with it."""
 
     def __init__(self, network: MemoryNetwork, faults: Sequence[Fault] = ()) -> None:
         self.network, self.clock = network, network.clock
@@ -341,6 +342,7 @@ class Simulation:
                 pause = role.step()
                 if pause is None:
                     slot.done = True
+                    self._stop(slot)
                 else:
                     slot.wake_at = self.clock.now() + pause
             if self.network.deaths:

@@ -195,3 +195,26 @@ def test_the_simulation_s_bound_holds_for_roles_that_are_never_idle():
     busy = sim.add("busy", Busy)
     assert not sim.run(lambda: False, max_virtual_s=10.0)
     assert net.clock.now() == 11.0 and busy.role.steps == 11
+
+
+class Once:
+    """A role that announces itself and is done at its first step."""
+
+    def __init__(self, bus: MemoryBus) -> None:
+        bus.announce("alive/once")
+
+    def step(self) -> None:
+        return None
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_role_that_is_done_is_gone_as_its_process_would_be():
+    """Its liveliness token goes with it (a learner waiting on ended actors saw them alive for ever)."""
+    net = MemoryNetwork(VirtualClock())
+    sim, watcher = Simulation(net), MemoryBus(net, "watcher")
+    sim.add("once", Once)
+    assert watcher.alive("alive/*") == 1
+    assert sim.run(lambda: sim.slot("once").done, max_virtual_s=10.0)
+    assert watcher.alive("alive/*") == 0
