@@ -49,7 +49,7 @@ def human_cost(cfg: Config, stats: dict, expert: dict, episodes: list[dict], ren
     gate, pace = cfg.method.gate, cfg.flying_pace(render_fps)
     latency = expert["response_latency_ms"]
     measured = cfg.expert.backend == "human" and expert["human_answers"] > 0 and "p50" in latency
-    reaction_s = latency["p50"] / 1000.0 if measured else cost.DEFAULT_REACTION_S
+    reaction_s, reaction_from = cost.reaction_seconds(latency["p50"] if measured else None)
     reaction_steps = reaction_s * pace
     run = cost.cost(gate, stats.get("env_steps", 0), stats.get("expert_steps", 0), stats.get("handovers", 0),
                     reaction_steps)
@@ -61,7 +61,7 @@ def human_cost(cfg: Config, stats: dict, expert: dict, episodes: list[dict], ren
                              sum(e["handovers"] for e in seen), reaction_steps).as_dict(pace)
     budget = cost.budget_steps(cfg.control.expert_budget, pace)
     return {"gate": gate, "pace_hz": pace, "reaction_s": round(reaction_s, 3),
-            "reaction_from": "the page's response latency p50" if measured else "default (no person answered)",
+            "reaction_from": reaction_from,
             "run": run.as_dict(pace), "to_solve": to_solve,
             "expert_budget": {"given": cfg.control.expert_budget, "steps": budget, "seconds": round(budget / pace, 1)}}
 
@@ -118,6 +118,7 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "protocol_errors": stats.get("learner_protocol_errors", 0) + role_errors + launcher_errors,
         "weight_version": stats.get("weight_version", 0),
         "learner_updates": stats.get("learner_updates", 0),
+        "replay": stats.get("replay"),
         "actor_weight_versions": {k: v["weight_versions"] for k, v in stats.get("actors", {}).items()},
         "expert_timeouts": sum(v["expert_timeouts"] for v in stats.get("actors", {}).values()),
         "evals": [{k: e[k] for k in ("env_steps", "mean_return", "std_return", "episodes", "weight_version")}
@@ -178,6 +179,17 @@ def operator_rows(summary: dict) -> list[tuple[str, str]]:
     return rows
 
 
+def replay_rows(summary: dict) -> list[tuple[str, str]]:
+    """The table's row about the replay at the run's end: how full, and whether the expert's rows survived."""
+    r = summary.get("replay")
+    if r is None:
+        return []
+    bound = (f"protected up to {r['protected_expert_rows']:,}" if r["protected_expert_rows"]
+             else "not protected")
+    return [("replay", f"{r['rows']:,} of {r['capacity']:,} rows; the expert's {r['expert_rows']:,} held, "
+                       f"{r['expert_rows_lost']:,} overwritten ({bound})")]
+
+
 def format_table(summary: dict) -> str:
     t, o, final = summary["transitions"], summary["outcomes"], summary["final_eval"]
     rows = [
@@ -197,6 +209,7 @@ def format_table(summary: dict) -> str:
                    f"aborted episodes {summary['aborted']}  "
                    f"redone updates {summary['redone_updates']:,}  parts {len(summary['parts'])}"),
         ("learner updates", f"{summary['learner_updates']:,}  (weight version {summary['weight_version']})"),
+        *replay_rows(summary),
         ("protocol errors", str(summary["protocol_errors"])),
         ("final greedy eval", f"{final['mean_return']:.1f} ± {final['std_return']:.1f} over {final['episodes']} episodes"
          if final else "none"),
