@@ -6,6 +6,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from learner.fastnet import DropoutMasks
 from protocol.messages import LAYER_NORM_EPS
 
 
@@ -27,6 +28,18 @@ class QNetwork(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.body(obs)
+
+    def train_forward(self, obs: torch.Tensor, masks: DropoutMasks | None) -> torch.Tensor:
+        """The outputs with dropout on: ``nn.Dropout``'s own draws (``masks`` None), or the next draw of
+        ``masks`` (the draw a hand-written update of the same generator makes, so the two can be compared)."""
+        self.train()
+        if masks is None:
+            return self.body(obs)
+        keep = iter(masks.draw(len(obs)))
+        x = obs
+        for layer in self.body:
+            x = x * next(keep) * masks.scale if isinstance(layer, nn.Dropout) else layer(x)
+        return x
 
     def export(self) -> list[np.ndarray]:
         """``[W1, b1, W2, b2, ...]`` (with LayerNorm ``[W1, b1, gain1, shift1, W2, ...]``) as float32 with W

@@ -25,16 +25,22 @@ if TYPE_CHECKING:
 
 
 class Roster:
-    def __init__(self, actors: Iterable[int], grace_s: float) -> None:
+    def __init__(self, actors: Iterable[int], grace_s: float, statuses: Iterable[ActorStatus] = ()) -> None:
+        """``statuses``: those a restarted learner found in its log."""
         self.actors = list(actors)
         self.grace_s = grace_s
         self.status: dict[int, ActorStatus] = {}
         self.departed: dict[int, float] = {}
         self.evaluator_alive = False
+        for msg in statuses:
+            self.on_status(msg)
 
-    def on_status(self, msg: ActorStatus) -> None:
-        if msg.actor_id in self.actors:
-            self.status[msg.actor_id] = msg
+    def on_status(self, msg: ActorStatus) -> bool:
+        """Take an actor's latest status; False (ignored) for an actor not of this run."""
+        if msg.actor_id not in self.actors:
+            return False
+        self.status[msg.actor_id] = msg
+        return True
 
     def on_presence(self, actor_id: int | None, alive: bool, now: float) -> None:
         """Actor ``actor_id``'s token (None: the evaluator's) appeared or went away (exit, crash, or a
@@ -120,7 +126,8 @@ def run_stats(core: LearnerCore, roster: Roster, books: dict, durable: DurableSt
     """The run's figures. ``lost``: env steps an actor took whose transitions were never stored (a crashed
     actor's n-step window; anything unacknowledged at the end). ``duplicated``: rows stored twice, counted
     in the replay itself, only at the end (``final``; null before: not measured); ``resends_dropped``:
-    chunks that arrived again and were dropped as duplicates. ``episode_summaries``: the episodes the
+    chunks that arrived again and were dropped as duplicates. ``replay``: the replay's rows, the expert's
+    held and overwritten (:meth:`~learner.replay.ReplayBuffer.figures`). ``episode_summaries``: the episodes the
     actors finished (not aborted), those logged, and resent summaries dropped as already logged;
     ``eval_results`` likewise for the evaluations in ``evals.jsonl``. ``extra``: the shell's own figures
     (guidance, redone updates, recovery problems, protocol errors, inbox drops)."""
@@ -145,7 +152,7 @@ def run_stats(core: LearnerCore, roster: Roster, books: dict, durable: DurableSt
                        "last_seconds": round(durable.checkpoint_seconds, 3)},
         "actors": actors["actors"],
         "learner_protocol_errors": extra["protocol_errors"],
-        "weight_version": core.version, "learner_updates": core.ddqn.updates,
+        "weight_version": core.version, "learner_updates": core.ddqn.updates, "replay": core.replay.figures(),
         **{k: books[k] for k in ("eval_results", "evals", "final_eval", "solved_at_env_steps", "solve_threshold",
                                  "solved_checkpoint")},
     }

@@ -1,15 +1,24 @@
-"""The learner's roster, the end of its run and its figures, without a bus."""
+"""The learner's roster, the end of its run and its figures, without a bus; and the end of the run on one."""
 
 from __future__ import annotations
 
+import threading
+
+import numpy as np
+import pytest
+
 from learner.core import LearnerCore
 from learner.durable import DurableStore
+from learner.files import RunFiles
 from learner.roster import Ending, Roster, run_stats
 from learner.run_log import RunLog
+from learner.service import Learner
 from protocol.bus import WallClock
+from protocol.codec import decode, encode
 from protocol.config import load_config
-from protocol.memory_bus import VirtualClock
-from protocol.messages import ActorStatus
+from protocol.keys import Keys
+from protocol.memory_bus import MemoryBus, MemoryNetwork, Simulation, VirtualClock
+from protocol.messages import ActorStatus, PolicyWeights
 from protocol.resend import Resender
 
 
@@ -92,3 +101,44 @@ def test_duplicated_is_counted_at_the_end_and_not_measured_before(tmp_path):
     assert early["transitions"]["duplicated"] is None and final["transitions"]["duplicated"] == 0
     assert early["transitions"]["lost"] == 40 and early["transitions"]["sent"] == 40
     assert early["aborted"] == 1 and early["handovers"] == 2 and early["actors"]["0"]["weight_versions"] == 4
+
+
+def test_the_learner_resends_its_final_weights_every_transport_resend_after_s(tmp_path):
+    """The one resend period of the transport serves the final weights too: with no evaluator to
+    acknowledge them, they go out again every ``transport.resend_after_s`` until the grace is over."""
+    cfg = load_config(None, ["network.hidden=[8]", "transport.resend_after_s=1.0", "transport.departure_grace_s=6"])
+    keys, net = Keys("final"), MemoryNetwork(VirtualClock())
+    sim, sent = Simulation(net), []
+    watcher = MemoryBus(net, "watcher")
+    watcher.subscribe(keys.weights, lambda _key, payload: sent.append(net.clock.now())
+                      if decode(payload, PolicyWeights).final else None)
+    learner = sim.add("learner", lambda bus: Learner(cfg, bus, keys, tmp_path / "run", threading.Event()))
+    watcher.put(keys.actor_status(0), encode(status(0, 0, done=True)))
+    try:
+        assert sim.run(lambda: learner.done, max_virtual_s=60.0)
+    finally:
+        sim.close()
+    assert len(sent) >= 5 and np.diff(sent) == pytest.approx([1.0] * (len(sent) - 1))
+
+
+def test_the_actors_statuses_survive_a_restart_of_the_learner_across_checkpoints(tmp_path):
+    """Each actor's latest status is in the log, carried into every segment a checkpoint starts, so a
+    learner restarted after the actors ended (they will not speak again) still has their counts."""
+    cfg = load_config(None, ["network.hidden=[8]", "learner.buffer_size=256", "run.actors=2"])
+    core = LearnerCore(cfg, 8, 4)
+    files = RunFiles(cfg, tmp_path, core, WallClock(), on_death=pytest.fail)
+    try:
+        files.status(status(0, 40, done=True))
+        files.checkpoint(core)
+        files.status(status(1, 30, done=False))
+        for _ in range(3):
+            files.checkpoint(core)
+        files.status(status(1, 50, done=True))
+    finally:
+        files.close()
+    again = RunFiles(cfg, tmp_path, LearnerCore(cfg, 8, 4), WallClock(), on_death=pytest.fail)
+    again.close()
+    assert sorted(p.name for p in (tmp_path / "checkpoints").glob("chunks-*"))[0] != "chunks-000000.log"
+    roster = Roster(core.ledgers, 15.0, again.statuses.values())
+    assert {i: (s.env_steps, s.done) for i, s in roster.status.items()} == {0: (40, True), 1: (50, True)}
+    assert roster.finished(0.0) and roster.figures({0: 40, 1: 50})["sent"] == 90
