@@ -9,11 +9,15 @@ and full evaluations, solved at the first full one at or above the threshold, wh
 ``--keep-going`` it runs on to ``--steps``: the greedy return of its final evaluation on a fixed
 budget). Each seed appends one JSON line to ``--out`` (default ``runs/levers/<name>.jsonl``): env steps,
 expert steps flown, handovers and attended steps at the solve (``summary.json``'s ``human_cost``; over
-the run if it did not solve, or with ``--keep-going``), the final evaluation, the wall time; its run
-directory is ``runs/levers/<name>/s<seed>``. A seed already in the file is skipped.
+the run if it did not solve, or with ``--keep-going``), the final evaluation, the wall time, the
+learner's trust in the expert (``summary.json``'s ``expert_trust``) and, of the training episodes after
+the first ``UNTOUCHED_AFTER`` (``episodes.jsonl``), those with no expert step and the share of them that
+landed (issue 20's target 5); its run directory is ``runs/levers/<name>/s<seed>``. A seed already in the
+file is skipped.
 
 ``compare`` pairs the seeds two files share and prints per seed and as medians: env steps and steps
-flown to solve (an unsolved seed counts as the step budget), the handovers, and the paired difference
+flown to solve (an unsolved seed counts as the step budget), the handovers, the untouched episodes'
+landings and the trust, and the paired difference
 with its spread, and the exact two-sided p-value of a paired sign-flip permutation test of the mean
 difference (with 5 seeds the smallest possible is 2/32 = 0.0625). Prints; asserts nothing.
 """
@@ -34,15 +38,28 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from deploy.simulate import MemoryRun  # noqa: E402
 from deploy.study import parse_seeds  # noqa: E402
 from protocol.config import load_config  # noqa: E402
+from protocol.records import read_json_lines  # noqa: E402
 
 log = logging.getLogger("levers")
+UNTOUCHED_AFTER = 200
+"""Issue 20's target 5 counts the episodes the expert did not touch from this many episodes on."""
+
+
+def untouched(run_dir: Path) -> dict:
+    """Of the training episodes after the first ``UNTOUCHED_AFTER`` (in the order the learner logged them),
+    those without an expert step and the share of them that landed (None: no such episode)."""
+    late = read_json_lines(run_dir / "episodes.jsonl")[0][UNTOUCHED_AFTER:]
+    alone = [e for e in late if e["expert_steps"] == 0]
+    landed = sum(e["outcome"] == "success" for e in alone)
+    return {"episodes": len(late), "untouched": len(alone), "landed": landed / len(alone) if alone else None}
 
 
 def one_seed(name: str, overrides: list[str], seed: int, steps: int, keep_going: bool) -> dict:
     cfg = load_config(None, [f"run.steps={steps}", *overrides, f"run.seed={seed}",
                              f"run.stop_when_solved={str(not keep_going).lower()}"])
     started = time.monotonic()
-    summary = MemoryRun(cfg, f"{name}-s{seed}", Path("runs/levers") / name / f"s{seed}", overwrite=True).run()
+    run_dir = Path("runs/levers") / name / f"s{seed}"
+    summary = MemoryRun(cfg, f"{name}-s{seed}", run_dir, overwrite=True).run()
     cost = summary["human_cost"]
     at = cost["run"] if keep_going or cost["to_solve"] is None else cost["to_solve"]
     final = summary["final_eval"] or {}
@@ -50,7 +67,8 @@ def one_seed(name: str, overrides: list[str], seed: int, steps: int, keep_going:
             "flown": at["flown"], "handovers": at["handovers"], "attended": at["attended"],
             "final": {"mean": final.get("mean_return"), "std": final.get("std_return"),
                       "landed": final.get("outcomes", {}).get("success")},
-            "evals": summary["evals"], "wall_seconds": round(time.monotonic() - started, 1)}
+            "evals": summary["evals"], "wall_seconds": round(time.monotonic() - started, 1),
+            "trust": summary["expert_trust"], "untouched_after": untouched(run_dir)}
 
 
 def run_command(args: argparse.Namespace) -> None:
@@ -89,6 +107,11 @@ def compare_command(args: argparse.Namespace) -> None:
         print(f"{s} | {solved(a[s])} → {solved(b[s])} | {a[s]['flown']} → {b[s]['flown']} | "
               f"{a[s]['handovers']} → {b[s]['handovers']} | {a[s]['attended']} → {b[s]['attended']} | "
               f"{a[s]['final']['mean']} ({a[s]['final']['landed']}) → {b[s]['final']['mean']} ({b[s]['final']['landed']})")
+    for s in seeds:
+        late = [r.get("untouched_after") or {} for r in (a[s], b[s])]
+        trust = [(r.get("trust") or {}).get("pass_share") for r in (a[s], b[s])]
+        print(f"{s} | untouched after episode {UNTOUCHED_AFTER}: {late[0].get('untouched')} landed {late[0].get('landed')}"
+              f" → {late[1].get('untouched')} landed {late[1].get('landed')} | Q-filter pass share {trust[0]} → {trust[1]}")
     for key, get in (("env steps to solve", solved), ("flown", lambda r: r["flown"]),
                      ("handovers", lambda r: r["handovers"]), ("attended", lambda r: r["attended"]),
                      ("final greedy", lambda r: r["final"]["mean"])):

@@ -118,6 +118,7 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "protocol_errors": stats.get("learner_protocol_errors", 0) + role_errors + launcher_errors,
         "weight_version": stats.get("weight_version", 0),
         "learner_updates": stats.get("learner_updates", 0),
+        "expert_trust": stats.get("expert_trust"),
         "actor_weight_versions": {k: v["weight_versions"] for k, v in stats.get("actors", {}).items()},
         "expert_timeouts": sum(v["expert_timeouts"] for v in stats.get("actors", {}).values()),
         "evals": [{k: e[k] for k in ("env_steps", "mean_return", "std_return", "episodes", "weight_version")}

@@ -20,8 +20,9 @@ from learner.ddqn import DDQN
 from learner.guidance_data import read_guidance
 from learner.imitation import ImitationPolicy
 from learner.rate_limiter import RateLimiter
-from learner.replay import AGENT, ReplayBuffer
+from learner.replay import AGENT, Batch, ReplayBuffer
 from learner.state import load_object_state, object_state
+from learner.trust import ExpertTrust
 from protocol.config import Config
 from protocol.envs import env_facts
 from protocol.messages import SOURCES, Credits, PolicyWeights, TransitionChunk
@@ -57,6 +58,7 @@ class LearnerCore:
         self.content_errors = 0
         self.policy_lag = 0.0
         self.last_stats: dict[str, float] = {}
+        self.trust = ExpertTrust(cfg.imitation.trust_horizon)
 
     # --- in -----------------------------------------------------------------------------------
 
@@ -141,10 +143,21 @@ class LearnerCore:
             batch = next(batches)
             result = self.ddqn.update(batch)
             sampler.after_update(batch, result)
-            self.last_stats = {**result.stats, "td_error": float(result.td_abs.mean())}
+            self._weigh_trust(batch, result.stats)
+            self.last_stats = {**result.stats, "td_error": float(result.td_abs.mean()), "expert_trust": self.trust.value}
             if self.ddqn.updates % L.weights_every == 0:
                 self.version += 1
         return ran
+
+    def _weigh_trust(self, batch: Batch, stats: dict[str, float]) -> None:
+        """The update's Q-filter verdicts into the trust; with ``imitation.q_filter`` the replay's expert
+        share follows it."""
+        if "expert_pass" not in stats:
+            return
+        rows = int(np.count_nonzero(batch.expert))
+        self.trust.observe(round(stats["expert_pass"] * rows), rows)
+        if self.cfg.imitation.q_filter:
+            self.replay.trust_expert(self.trust.value)
 
     # --- out ----------------------------------------------------------------------------------
 
@@ -191,7 +204,8 @@ class LearnerCore:
                 "ledgers": {i: object_state(ledger) for i, ledger in self.ledgers.items()},
                 "rng": self.rng.bit_generator.state, "version": self.version,
                 "steps_by_source": dict(self.steps_by_source), "content_errors": self.content_errors,
-                "preloaded_expert_rows": self.preloaded_expert_rows, "pretrained": self.pretrained}
+                "preloaded_expert_rows": self.preloaded_expert_rows, "pretrained": self.pretrained,
+                "trust": object_state(self.trust)}
 
     def load_state_dict(self, state: dict) -> None:
         self.ddqn.load_state_dict(state["networks"])
@@ -205,3 +219,4 @@ class LearnerCore:
         self.content_errors = state["content_errors"]
         self.preloaded_expert_rows = state["preloaded_expert_rows"]
         self.pretrained = state["pretrained"]
+        load_object_state(self.trust, state["trust"])

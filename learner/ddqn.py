@@ -33,6 +33,12 @@ def large_margin_loss(q_all: torch.Tensor, expert_action: torch.Tensor, margin: 
     return (q_all + margins).max(dim=1).values - q_all.gather(1, expert_action[:, None]).squeeze(1)
 
 
+def q_filter_pass(q_all: np.ndarray, q_expert: np.ndarray, tolerance: float) -> np.ndarray:
+    """The Q-filter's verdict per row: Q(s, a_E) ≥ max_a Q(s, a) − τ, the critic does not rate its own best
+    action above the expert's by more than the tolerance τ."""
+    return q_expert >= q_all.max(axis=1) - np.float32(tolerance)
+
+
 def autograd_step(optimizer: torch.optim.Optimizer, module: nn.Module, loss: torch.Tensor, lr: float,
                   grad_clip: float) -> None:
     """One optimiser step on ``loss`` at learning rate ``lr``, the gradient's global norm clipped at ``grad_clip``."""
@@ -56,7 +62,7 @@ class _DDQNBase:
     def __init__(self, obs_dim: int, n_actions: int, hidden: list[int], dropout: float, lr: float,
                  loss: str, grad_clip: float, target_update_every: int, seed: int,
                  margin: float = 0.8, margin_weight: float = 0.0, lr_end: float | None = None,
-                 lr_decay_updates: int = 0) -> None:
+                 lr_decay_updates: int = 0, q_filter: bool = False, filter_tolerance: float = 0.8) -> None:
         torch.manual_seed(seed)
         self.seed, self.dropout = seed, dropout
         self.online = QNetwork(obs_dim, n_actions, hidden, dropout)
@@ -65,6 +71,7 @@ class _DDQNBase:
         self.grad_clip = grad_clip
         self.target_update_every = target_update_every
         self.margin, self.margin_weight = margin, margin_weight
+        self.q_filter, self.filter_tolerance = q_filter, filter_tolerance
         self.lr, self.lr_end, self.lr_decay_updates = lr, lr if lr_end is None else lr_end, lr_decay_updates
         self.updates = 0
 
@@ -75,7 +82,8 @@ class _DDQNBase:
         return cls(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, L.lr, L.loss, L.grad_clip,
                    L.target_update_every, cfg.run.seed, margin=cfg.imitation.margin,
                    margin_weight=cfg.imitation.weight if cfg.method.imitation else 0.0,
-                   lr_end=L.lr * L.lr_end_ratio, lr_decay_updates=L.lr_decay_updates)
+                   lr_end=L.lr * L.lr_end_ratio, lr_decay_updates=L.lr_decay_updates,
+                   q_filter=cfg.imitation.q_filter, filter_tolerance=cfg.imitation.filter_tolerance)
 
     def learning_rate(self) -> float:
         """``lr`` falling linearly to ``lr_end`` over the first ``lr_decay_updates`` updates, then flat."""
@@ -128,11 +136,17 @@ class ReferenceDDQN(_DDQNBase):
         q = q_all.gather(1, action[:, None]).squeeze(1)
         loss = (weight * self.loss_fn(q, y, reduction="none")).mean()
         stats = {}
-        if self.margin_weight > 0 and batch.expert.any():
+        if batch.expert.any():
             expert = torch.from_numpy(batch.expert)
-            imitation = (weight[expert] * large_margin_loss(q_all[expert], action[expert], self.margin)).sum() / len(q)
-            loss = loss + self.margin_weight * imitation
-            stats["margin_loss"] = float(imitation.detach())
+            passed = expert & torch.from_numpy(q_filter_pass(q_all.detach().numpy(), q.detach().numpy(),
+                                                             self.filter_tolerance))
+            stats["expert_pass"] = float(passed.sum()) / float(expert.sum())
+            if self.margin_weight > 0:
+                imitated = passed if self.q_filter else expert
+                imitation = (weight[imitated] * large_margin_loss(q_all[imitated], action[imitated],
+                                                                  self.margin)).sum() / len(q)
+                loss = loss + self.margin_weight * imitation
+                stats["margin_loss"] = float(imitation.detach())
         stats.update(loss=float(loss.detach()), q_mean=float(q.detach().mean()))
         return loss, stats, y, q, q_all
 
@@ -157,7 +171,9 @@ class DDQN(_DDQNBase):
     the Huber loss (``huber``, DQN's usual choice). Q(s_i, a_i) is computed with dropout on (the
     network is trained as the MC-dropout model it is sampled as); targets with dropout off. With
     ``margin_weight`` > 0 the expert rows add ``margin_weight`` times the weighted large-margin
-    loss, averaged over the batch: eq. 6 plus the imitation term of DQfD. The learning rate decays
+    loss, averaged over the batch: eq. 6 plus the imitation term of DQfD. With ``q_filter`` that term
+    applies only to the expert rows that pass the Q-filter (:func:`q_filter_pass`); the share that pass
+    is measured on every batch either way (``expert_pass``). The learning rate decays
     linearly from ``lr`` to ``lr_end`` over ``lr_decay_updates`` updates (0: constant), so the
     policy stops churning once learnt.
 
@@ -187,7 +203,8 @@ class DDQN(_DDQNBase):
 
         Returns (stats, y, Q(s_i, a_i), Q(s_i, agent_action_i)). With δ = Q(s_i, a_i) − y_i and
         c_i = ω_i·N / B, ∂L/∂Q(s_i, a_i) = c_i·ℓ'(δ_i) (Huber: clip(δ, −1, 1); mse: 2δ); the margin
-        term adds m·c_i·h_i at argmax_a [Q(s_i, a) + l(a_i, a)] and −m·c_i·h_i at a_i. The networks run
+        term adds m·c_i·h_i at argmax_a [Q(s_i, a) + l(a_i, a)] and −m·c_i·h_i at a_i, h_i the expert flag
+        (times the Q-filter's verdict on the dropout-on Q(s_i, ·) with ``q_filter``). The networks run
         in torch; this per-row algebra on (B,) and (B, |A|) arrays runs in numpy, where a call costs less.
         """
         rows = len(batch.action)
@@ -211,8 +228,11 @@ class DDQN(_DDQNBase):
         grad_q.fill(0.0)
         grad_q.ravel()[taken] = weight * slope
         stats = {}
+        if batch.expert.any():
+            passed = batch.expert & q_filter_pass(q_all, q, self.filter_tolerance)
+            stats["expert_pass"] = float(np.count_nonzero(passed)) / float(np.count_nonzero(batch.expert))
         if self.margin_weight > 0 and batch.expert.any():
-            expert_weight = weight * batch.expert
+            expert_weight = weight * (passed if self.q_filter else batch.expert)
             shifted = q_all + np.float32(self.margin)
             shifted.ravel()[taken] = q
             best = at + shifted.argmax(axis=1)

@@ -101,6 +101,11 @@ class ReplayBuffer:
         method = cfg.method
         return cls(cfg.learner.buffer_size, obs_dim, make_weighting(method.weighting, cfg), make_sampler(method.sampler, cfg))
 
+    def trust_expert(self, trust: float) -> None:
+        """The learner's trust in the expert (``learner.trust.ExpertTrust``) now scales the expert share that
+        the weighting and the sampler give the expert's rows."""
+        self.weighting.expert_trust = self.sampler.expert_trust = trust
+
     @property
     def expert_fraction(self) -> float:
         return float(self.expert[: self.size].mean()) if self.size else 0.0

@@ -24,6 +24,9 @@ if TYPE_CHECKING:
 
 
 class Sampler(Protocol):
+    expert_trust: float
+    """The learner's trust in the expert, 0-1 (``ReplayBuffer.trust_expert``); a sampler with an expert
+    share draws that share times the trust from the expert's rows."""
     draws_after_each_update: ClassVar[bool]
     """True: each update changes the draws (priorities), so the learner draws a pass's batches one at a
     time, each after the last update; False: a pass's batches are drawn in one call."""
@@ -53,6 +56,9 @@ class _Base:
 
     draws_after_each_update: ClassVar[bool] = False
 
+    def __init__(self) -> None:
+        self.expert_trust = 1.0
+
     def sample(self: Sampler, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
         idx, importance = self.sample_many(size, batch, 1, rng, step)
         return idx[0], importance[0]
@@ -71,7 +77,8 @@ class UniformSampler(_Base):
 
 
 class ExpertShareSampler(_Base):
-    """Uniform within D_h and within D_m, with a share s = max(h, n_h/N) of each batch drawn from D_h.
+    """Uniform within D_h and within D_m, with a share s = max(h·T, n_h/N) of each batch drawn from D_h, T
+    the trust in the expert (``expert_trust``).
 
     UDWER's weighting gives the expert rows at least a share h of the loss (``UdwerWeighting``).
     Under uniform sampling that share rides on the few expert rows a batch happens to draw, each
@@ -83,6 +90,7 @@ class ExpertShareSampler(_Base):
     """
 
     def __init__(self, capacity: int, expert_share: float) -> None:
+        super().__init__()
         self.expert_share = expert_share
         self.slot = np.full(capacity, -1, np.int64)
         self.members = np.zeros(capacity, np.int64)
@@ -107,7 +115,7 @@ class ExpertShareSampler(_Base):
     def sample_many(self, size: int, batch: int, count: int, rng: np.random.Generator,
                     step: int) -> tuple[np.ndarray, np.ndarray]:
         """Batch j holds k_j = ⌊s·B + u_j⌋ rows from D_h first, then B − k_j rows from D_m."""
-        n_h, share = self.n_h, self.expert_share
+        n_h, share = self.n_h, self.expert_share * self.expert_trust
         if n_h == 0 or n_h >= share * size:
             return uniform_draw(size, batch, count, rng)
         k = (share * batch + rng.random(count)).astype(np.int64)
@@ -190,6 +198,7 @@ class PrioritizedSampler(_Base):
     draws_after_each_update = True
 
     def __init__(self, capacity: int, alpha: float, beta: float, beta_steps: int, eps: float, adv_clip: float) -> None:
+        super().__init__()
         self.tree = SumTree(capacity)
         self.alpha, self.beta, self.beta_steps, self.eps, self.adv_clip = alpha, beta, beta_steps, eps, adv_clip
         self.max_priority = 1.0

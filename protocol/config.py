@@ -263,12 +263,20 @@ class ImitationSection(Section):
 
     margin: float = setting(0.8, "margin l(a_E, a) for actions other than the expert's")
     weight: float = setting(1.0, "scale of the imitation term beside the TD loss (0: off)")
+    q_filter: bool = setting(False, "the Q-filter (Nair et al. 2018): the term applies to an expert row only where "
+                             "Q(s, a_E) >= max_a Q(s, a) - filter_tolerance, and udwer's expert_share is scaled by the "
+                             "trust, the running share of expert rows that pass (measured and logged either way)")
+    filter_tolerance: float = setting(0.8, "how far below the critic's best action the expert's may be rated and "
+                                      "still pass the Q-filter")
+    trust_horizon: int = setting(1_000, "updates over which the trust (share of expert rows passing) is averaged")
 
     def applies(self, cfg: Config) -> bool:
         return cfg.method.imitation
 
     def check(self) -> dict[str, str]:
-        return {"margin": _at_least(0, self.margin), "weight": _at_least(0, self.weight)}
+        return {"margin": _at_least(0, self.margin), "weight": _at_least(0, self.weight),
+                "filter_tolerance": _at_least(0, self.filter_tolerance),
+                "trust_horizon": _at_least(1, self.trust_horizon)}
 
 
 @dataclasses.dataclass

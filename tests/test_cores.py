@@ -16,6 +16,7 @@ from expert_service.lunar_lander import heuristic_pilot
 from learner.core import LearnerCore
 from learner.network import QNetwork
 from learner.replay import Batch, ReplayBuffer
+from learner.state import object_state
 from learner.weighting import UniformWeighting
 from protocol.codec import decode, encode
 from protocol.config import load_config
@@ -141,6 +142,24 @@ def test_a_restored_learner_continues_exactly(algo):
     batch_b = restored.replay.sample(16, restored.rng)
     np.testing.assert_array_equal(batch_a.index, batch_b.index)
     np.testing.assert_array_equal(batch_a.weight, batch_b.weight)
+
+
+@pytest.mark.parametrize("q_filter", [False, True])
+def test_the_learner_measures_its_trust_and_steers_by_it_only_with_the_q_filter(q_filter):
+    core = learner("udwer", f"imitation.q_filter={str(q_filter).lower()}", "imitation.filter_tolerance=0",
+                   "imitation.trust_horizon=5")
+    for seq in range(6):
+        assert core.ingest(chunk(seq))
+    assert core.train(30) == 30
+    assert 0 < core.trust.passed < core.trust.rows
+    assert core.trust.value < 1.0
+    assert core.last_stats["expert_trust"] == core.trust.value and "expert_pass" in core.last_stats
+    steered = core.trust.value if q_filter else 1.0
+    assert core.replay.sampler.expert_trust == core.replay.weighting.expert_trust == steered
+    restored = learner("udwer", f"imitation.q_filter={str(q_filter).lower()}")
+    restored.load_state_dict(copy.deepcopy(core.state_dict()))
+    assert object_state(restored.trust) == object_state(core.trust)
+    assert restored.replay.sampler.expert_trust == steered
 
 
 def test_a_duplicate_chunk_is_not_stored_again():

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
-from learner.ddqn import DDQN, ReferenceDDQN
+from learner.ddqn import DDQN, ReferenceDDQN, q_filter_pass
 from learner.durable import read_checkpoint, write_checkpoint
 from learner.fastnet import DropoutMasks
 from learner.replay import Batch
@@ -29,9 +31,16 @@ def make_batch(rng: np.random.Generator, rows: int, expert_share: float) -> Batc
                  weight=(0.2 + rng.random(rows)).astype(np.float32), index=np.arange(rows))
 
 
-def pair(loss: str, grad_clip: float, seed: int = 3) -> tuple[DDQN, ReferenceDDQN]:
+FILTERS = [(False, 0.8), (True, 0.05)]
+"""(q_filter, filter_tolerance): the term on every expert row, and on those the Q-filter passes (0.05: on
+these small random Q-values some rows fail)."""
+
+
+def pair(loss: str, grad_clip: float, seed: int = 3, q_filter: bool = False,
+         tolerance: float = 0.8) -> tuple[DDQN, ReferenceDDQN]:
     args = (OBS, ACTIONS, HIDDEN, DROPOUT, 1e-2, loss, grad_clip, 5, seed)
-    kwargs = dict(margin=0.8, margin_weight=0.7, lr_end=2e-3, lr_decay_updates=12)
+    kwargs = dict(margin=0.8, margin_weight=0.7, lr_end=2e-3, lr_decay_updates=12, q_filter=q_filter,
+                  filter_tolerance=tolerance)
     fast = DDQN(*args, **kwargs)
     reference = ReferenceDDQN(*args, masks=DropoutMasks(DROPOUT, HIDDEN, seed), **kwargs)
     return fast, reference
@@ -41,18 +50,20 @@ def flat(values) -> np.ndarray:
     return np.concatenate([v.detach().reshape(-1).numpy() for v in values])
 
 
+@pytest.mark.parametrize("q_filter,tolerance", FILTERS)
 @pytest.mark.parametrize("loss", ["huber", "mse"])
-def test_twenty_updates_equal_the_reference(loss: str) -> None:
+def test_twenty_updates_equal_the_reference(loss: str, q_filter: bool, tolerance: float) -> None:
     grad_clip = 0.1
-    fast, reference = pair(loss, grad_clip)
+    fast, reference = pair(loss, grad_clip, q_filter=q_filter, tolerance=tolerance)
     rng = np.random.default_rng(11)
-    clipped = 0
+    clipped, partly_passed = 0, 0
     for step in range(20):
         batch = make_batch(rng, 32 if step % 3 == 1 else 64, expert_share=0.0 if step % 7 == 3 else 0.3)
         got, want = fast.update(batch), reference.update(batch)
         clipped += bool(np.isclose(float(torch.linalg.vector_norm(fast.optimizer.grad)), grad_clip, rtol=1e-4))
         assert got.stats.keys() == want.stats.keys()
-        assert ("margin_loss" in got.stats) == bool(batch.expert.any())
+        assert ("margin_loss" in got.stats) == ("expert_pass" in got.stats) == bool(batch.expert.any())
+        partly_passed += 0 < got.stats.get("expert_pass", 0) < 1
         for key, value in want.stats.items():
             assert got.stats[key] == pytest.approx(value, rel=1e-4, abs=1e-5), (step, key)
         np.testing.assert_allclose(got.td_abs, want.td_abs, rtol=1e-4, atol=1e-5)
@@ -64,14 +75,17 @@ def test_twenty_updates_equal_the_reference(loss: str) -> None:
     assert fast.updates == reference.updates == 20
     assert fast.learning_rate() == reference.learning_rate() == pytest.approx(2e-3)
     assert clipped >= 10
+    if q_filter:
+        assert partly_passed >= 5
     assert not np.allclose(flat(fast.target.parameters()), flat(pair(loss, grad_clip)[0].target.parameters()))
     for got, want in zip(fast.online.export(), reference.online.export()):
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.parametrize("q_filter,tolerance", FILTERS)
 @pytest.mark.parametrize("loss", ["huber", "mse"])
-def test_hand_written_gradient_equals_autograd(loss: str) -> None:
-    fast, reference = pair(loss, grad_clip=1e6)
+def test_hand_written_gradient_equals_autograd(loss: str, q_filter: bool, tolerance: float) -> None:
+    fast, reference = pair(loss, grad_clip=1e6, q_filter=q_filter, tolerance=tolerance)
     rng = np.random.default_rng(5)
     for _ in range(7):
         batch = make_batch(rng, 48, expert_share=0.4)
@@ -86,6 +100,35 @@ def test_hand_written_gradient_equals_autograd(loss: str) -> None:
     assert stats == pytest.approx(want_stats, rel=1e-5)
     assert np.abs(want).max() > 1e-2
     np.testing.assert_allclose(fast.layout.canonical(fast.optimizer.grad).numpy(), want, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("loss", ["huber", "mse"])
+def test_the_q_filter_drops_the_imitation_term_exactly_on_the_rows_it_fails(loss: str) -> None:
+    """With the filter, the gradient is that of the unfiltered update on a batch whose only expert rows are
+    those where Q(s, a_E) ≥ max_a Q(s, a) − τ under the update's own dropout masks."""
+    tolerance = 0.05
+    filtered, reference = pair(loss, grad_clip=1e6, q_filter=True, tolerance=tolerance)
+    unfiltered, _ = pair(loss, grad_clip=1e6)
+    batch = make_batch(np.random.default_rng(4), 64, expert_share=0.6)
+    _, _, _, q, q_all = reference.loss(batch)
+    passed = batch.expert & q_filter_pass(q_all.detach().numpy(), q.detach().numpy(), tolerance)
+    assert 0 < passed.sum() < batch.expert.sum()
+    stats, _, _, _ = filtered.gradient(batch)
+    assert stats["expert_pass"] == pytest.approx(passed.sum() / batch.expert.sum())
+    want_stats, _, _, _ = unfiltered.gradient(dataclasses.replace(batch, expert=passed))
+    assert stats["margin_loss"] == pytest.approx(want_stats["margin_loss"], rel=1e-5)
+    np.testing.assert_allclose(filtered.optimizer.grad.numpy(), unfiltered.optimizer.grad.numpy(), rtol=1e-5, atol=1e-7)
+    unfiltered_all, _ = pair(loss, grad_clip=1e6)
+    unfiltered_all.gradient(batch)
+    assert not np.allclose(unfiltered_all.optimizer.grad.numpy(), filtered.optimizer.grad.numpy(), atol=1e-5)
+
+
+def test_the_q_filter_passes_the_expert_within_the_tolerance_of_the_best_action() -> None:
+    q_all = np.array([[1.0, 2.0, 0.5], [3.0, 1.0, 2.9], [0.0, 0.0, 0.0]], np.float32)
+    q_expert = q_all[[0, 1, 2], [0, 2, 1]]
+    np.testing.assert_array_equal(q_filter_pass(q_all, q_expert, 0.5), [False, True, True])
+    np.testing.assert_array_equal(q_filter_pass(q_all, q_expert, 1.0), [True, True, True])
+    np.testing.assert_array_equal(q_filter_pass(q_all, q_expert, 0.0), [False, False, True])
 
 
 def test_masks_keep_units_at_the_dropout_rate_and_average_one() -> None:

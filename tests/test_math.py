@@ -22,6 +22,7 @@ from learner.network import QNetwork
 from learner.rate_limiter import RateLimiter
 from learner.replay import ReplayBuffer
 from learner.sampling import ExpertShareSampler, PrioritizedSampler, UniformSampler, make_sampler
+from learner.trust import ExpertTrust
 from learner.weighting import Eq5Weighting, UdwerWeighting, UniformWeighting, make_weighting
 from protocol.codec import decode
 from protocol.config import Config
@@ -346,6 +347,37 @@ def test_expert_share_sampler_gives_every_batch_the_share_with_the_same_expected
     assert np.mean(uniform_shares == 0) > 0.05          # uniform batches often hold no expert row
     assert shares.std() < uniform_shares.std() / 5
     assert means.std() < uniform_means.std()
+
+
+def test_trust_scales_the_expert_share_of_every_batch_and_its_weight():
+    """With trust T the udwer batches draw h·T of their rows from D_h, and the loss weights still average
+    as eq. 6's do under the weighting of share h·T."""
+    share, trust = 0.5, 0.4
+    buf, _, _ = feed(UdwerWeighting(0.5, 2.0, share), capacity=400, n_chunks=200, seed=2, expert_p=0.03,
+                     sampler=ExpertShareSampler(400, share))
+    buf.trust_expert(trust)
+    assert buf.weighting.expert_trust == buf.sampler.expert_trust == trust
+    h = buf.expert[: buf.size]
+    b = buf.columns["b"][: buf.size].astype(np.float64)
+    exact = np.mean(brute_udwer(b.astype(np.float32), h, 0.5, 2.0, share * trust) * b)
+    shares, means = batch_expert_shares(buf)
+    assert np.all(np.abs(shares - share * trust) < 0.05)
+    assert means.mean() == pytest.approx(exact, rel=0.05)
+    ws = buf.weighting.weights(b.astype(np.float32), h).astype(np.float64)
+    assert ws[h].sum() / ws.sum() == pytest.approx(share * trust, rel=1e-5)
+
+
+def test_trust_is_a_running_share_of_the_expert_rows_that_pass():
+    trust = ExpertTrust(horizon=10)
+    assert trust.value == 1.0 and trust.figures()["pass_share"] is None
+    trust.observe(0, 0)
+    assert trust.value == 1.0 and trust.rows == 0
+    trust.observe(3, 4)
+    assert trust.value == pytest.approx(1.0 + (0.75 - 1.0) / 10)
+    for _ in range(200):
+        trust.observe(1, 5)
+    assert trust.value == pytest.approx(0.2, abs=1e-6)
+    assert trust.figures() == {"value": trust.value, "passed": 203, "rows": 1004, "pass_share": 203 / 1004}
 
 
 def test_expert_share_sampler_is_uniform_once_the_expert_share_is_large():
