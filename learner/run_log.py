@@ -60,14 +60,14 @@ class RunLog:
         self.solved_checkpoint = self.solved_path if self.progress.solved_at is not None and self.solved_path.exists() \
             else None
 
-    def episode(self, msg: EpisodeSummary, env_steps: int) -> bool:
-        """Log a new summary (``env_steps``: the learner's count when it came) and count it; a resent one
-        already logged is dropped. True once the episode budget is used up. ValueError for an actor
-        not in the run."""
+    def episode(self, msg: EpisodeSummary, env_steps: int, expert_trust: float | None = None) -> bool:
+        """Log a new summary (``env_steps``, ``expert_trust``: the learner's count and its trust in the
+        expert, ``learner.trust.ExpertTrust``, when it came) and count it; a resent one already logged is
+        dropped. True once the episode budget is used up. ValueError for an actor not in the run."""
         if not self.ledgers.accept(msg.actor_id, msg.seq):
             return False
         self.episodes.write({**{k: getattr(msg, k) for k in msg.SCHEMA}, "learner_env_steps": env_steps,
-                             "wall_time": self.clock.wall()})
+                             "expert_trust": expert_trust, "wall_time": self.clock.wall()})
         if self.board is not None:
             self.board.episode(msg, env_steps)
         return self.progress.on_episode(msg)

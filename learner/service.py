@@ -74,7 +74,7 @@ class Learner:
                 self.files.stored(msg.chunk, msg.payload)
         elif isinstance(msg, EpisodeSummary):
             try:
-                if self.books.episode(msg, self.core.replay.inserted):
+                if self.books.episode(msg, self.core.replay.inserted, self.core.trust.value):
                     self.broadcast_stop("episode budget")
             except ValueError as exc:
                 self.core.content_errors += 1
