@@ -237,6 +237,16 @@ def test_a_tolerance_that_would_deadlock_actor_and_learner_is_rejected():
     assert load_config(None, ["learner.n_step=3", "learner.updates_per_insert=0.25", "learner.tolerance=8"])
 
 
+@pytest.mark.parametrize("bad, field", [("imitation.filter_tolerance=-0.1", r"imitation\.filter_tolerance = -0\.1"),
+                                        ("imitation.trust_horizon=0", r"imitation\.trust_horizon = 0"),
+                                        ("imitation.q_filter=1", r"imitation\.q_filter")])
+def test_the_q_filter_settings_are_checked(bad, field):
+    with pytest.raises(ConfigError, match=field):
+        load_config(None, [bad])
+    cfg = load_config(None, ["imitation.q_filter=true", "imitation.filter_tolerance=0"])
+    assert cfg.imitation.q_filter and cfg.imitation.filter_tolerance == 0
+
+
 def test_buffer_smaller_than_a_chunk_is_rejected():
     with pytest.raises(ConfigError, match=r"learner\.buffer_size"):
         load_config(None, ["learner.buffer_size=200", "learner.batch_size=32", "learner.learning_starts=100",
