@@ -131,7 +131,8 @@ class ControlSection(Section):
     rate_end: float = setting(0.03, "adaptive: target share after rate_decay_steps")
     rate_decay_steps: int = setting(30_000, "adaptive: env steps over which the target share falls linearly")
     window: int = setting(2_000, "adaptive: recent steps whose b and expert share set lambda")
-    expert_budget: int | str = setting(7_500, "expert steps over the whole run, shared equally by the actors; or "
+    expert_budget: int | str = setting(7_500, "expert steps over the whole run, shared by the actors (the remainder to the "
+                                       "first ones); or "
                                        "seconds of a person's flying as \"<number>s\" (e.g. \"20s\"), counted at "
                                        "the run's pace: operator.pace_hz, else the env's render_fps")
     query_timeout_s: float = setting(0.5, "an expert silent this long leaves the step to the agent")
@@ -219,7 +220,12 @@ class LearnerSection(Section):
     gamma: float = setting(0.99, "discount factor")
     n_step: int = setting(3, "n of the n-step returns formed in the actors")
     batch_size: int = setting(128, "transitions per update")
-    buffer_size: int = setting(1_000_000, "replay capacity in transitions (a ring: the oldest are overwritten)")
+    buffer_size: int = setting(1_000_000, "replay capacity in transitions (a ring: the oldest are overwritten, "
+                               "the expert's last)")
+    protected_expert_share: float = setting(
+        0.5, "the full ring writes over the agent's rows only, passing over the expert's, while these are fewer than "
+        "this share of buffer_size (beyond it, over every row in turn); 0: a plain ring, the expert's rows overwritten "
+        "like any (docs/DECISIONS.md)")
     learning_starts: int = setting(1_000, "transitions stored before the first update")
     pretrain_updates: int = setting(0, "updates run at once when the replay first holds learning_starts rows (DQfD's "
                                     "pre-training on a demonstration: control.demo_steps, or --guidance), beside the "
@@ -244,6 +250,7 @@ class LearnerSection(Section):
             "lr_decay_updates": _at_least(0, self.lr_decay_updates), "gamma": _in(0, 1, self.gamma),
             "n_step": _in(1, 100, self.n_step), "batch_size": _at_least(1, self.batch_size),
             "buffer_size": _at_least(self.batch_size, self.buffer_size),
+            "protected_expert_share": _in(0, 1, self.protected_expert_share, open_hi=True),
             "learning_starts": _at_least(self.batch_size, self.learning_starts),
             "pretrain_updates": _at_least(0, self.pretrain_updates),
             "target_update_every": _at_least(1, self.target_update_every),
@@ -335,7 +342,8 @@ class EvalSection(Section):
 @dataclasses.dataclass
 class TransportSection(Section):
     chunk_size: int = setting(64, "transitions per chunk sent to the learner")
-    resend_after_s: float = setting(5.0, "a chunk not acknowledged this long is sent again")
+    resend_after_s: float = setting(5.0, "what must arrive (a chunk, an episode summary, an evaluation, the final "
+                                     "weights) is sent again while not acknowledged this long")
     metrics_every_s: float = setting(1.0, "seconds between metrics messages of each role")
     startup_timeout_s: float = setting(120.0, "how long a role waits for the learner, or the launcher for a role")
     learner_gone_s: float = setting(60.0, "an actor without a learner this long fails")
@@ -414,6 +422,13 @@ class Config:
         if isinstance(budget, int):
             return budget
         return cost.budget_steps(budget, self.flying_pace(envs.env_facts(self.run.env_id).render_fps))
+
+    def expert_budget_share(self, actor_id: int) -> int:
+        """Logical actor ``actor_id``'s share of :meth:`expert_budget_steps`, the one it counts its expert
+        steps against: the budget split over every lane, the remainder to the first (the shares add up
+        to the budget)."""
+        n, budget = self.logical_actors, self.expert_budget_steps()
+        return budget // n + (1 if actor_id < budget % n else 0)
 
     def lane_ids(self, process: int) -> range:
         """The logical actor ids actor process ``process`` hosts."""

@@ -11,6 +11,7 @@ import torch
 
 from actors.core import ActorCore
 from deploy.report import by_algo, find_runs, report_markdown
+from deploy.simulate import MemoryRun
 from deploy.summary import cost_rows, human_cost
 from expert_service import lunar_lander
 from learner.network import QNetwork
@@ -23,14 +24,16 @@ FLOWN_STEPS = ({*range(0, 10), *range(20, 30), 50}, set(range(5)))
 """Per episode, the steps the scripted expert flies: episode 0 also flies from step 60 to its end."""
 
 
-def scripted_actor(*overrides: str) -> ActorCore:
+def scripted_actor(*overrides: str, person: frozenset = frozenset()) -> ActorCore:
     """An actor asked at every step (λ = 0) whose expert takes the steps of ``FLOWN_STEPS``, flying them
-    as the heuristic pilot (so that the episodes end)."""
+    as the heuristic pilot (so that the episodes end); a person (source ``human``) flies the (episode, step)
+    of ``person``, the heuristic the others."""
     pilot = lunar_lander.heuristic_pilot("LunarLander-v3")
 
     def ask(request: InterventionRequest) -> InterventionReply:
         flies = request.step in FLOWN_STEPS[request.episode] or (request.episode == 0 and request.step >= 60)
-        return InterventionReply(action=pilot(request.obs), intervene=flies, expert_id="script", source="heuristic")
+        source = "human" if (request.episode, request.step) in person else "heuristic"
+        return InterventionReply(action=pilot(request.obs), intervene=flies, expert_id="script", source=source)
 
     cfg = load_config(overrides=["network.hidden=[16]", "control.mode=fixed", "control.threshold=0",
                                  "control.expert_budget=100000", *overrides])
@@ -65,6 +68,37 @@ def test_the_actor_counts_each_run_of_expert_steps_in_an_episode_as_one_handover
     assert (first.handovers, first.expert_steps) == (4, 21 + first.length - 60)
     assert (second.handovers, second.expert_steps) == (1, 5)
     assert core.handovers == 5 and core.expert_steps == first.expert_steps + second.expert_steps
+
+
+def test_the_actor_counts_a_persons_steps_and_handovers_apart_from_a_programs():
+    """The person flies steps 5-9 and 20-24 of episode 0 and step 0 of episode 1, the heuristic the other
+    expert steps: the person's runs are 3 handovers (5-9, 20-24, and a new episode's step 0), though the
+    heuristic flew on before and after each of them."""
+    person = frozenset({*((0, t) for t in (*range(5, 10), *range(20, 25))), (1, 0)})
+    core = scripted_actor(person=person)
+    play(core, 2)
+    assert (core.person_steps, core.person_handovers) == (11, 3) and core.handovers == 5
+
+
+def test_the_expert_budget_is_shared_out_to_the_last_step():
+    cfg = load_config(overrides=["control.expert_budget=1000", "run.actors=1", "actor.envs=3"])
+    shares = [cfg.expert_budget_share(i) for i in range(3)]
+    assert shares == [334, 333, 333] and [ActorCore(cfg, i, 8, 4, None).control.budget for i in range(3)] == shares
+
+
+@pytest.mark.parametrize("algo", ["hgdagger", "phil", "thrifty"])
+def test_the_expert_budget_bounds_the_steps_flown_of_a_watching_method_as_of_one_the_agent_asks(tmp_path, algo):
+    """On the memory bus, three envs share a budget of 61 steps (21, 20, 20): every one is flown, not one
+    more, and the summary says so; the expert answered more requests than it took over (it watched)."""
+    cfg = load_config(None, [f"run.algo={algo}", "network.hidden=[32, 32]", "run.steps=1200", "actor.envs=3",
+                             "run.stop_when_solved=false", "learner.learning_starts=256", "eval.every_steps=100000",
+                             "eval.episodes=1", "eval.screen_episodes=0", "control.expert_budget=61",
+                             "control.rate_start=1.0", "control.rate_end=1.0"])
+    summary = MemoryRun(cfg, algo, tmp_path / algo).run()
+    assert summary["status"] == "ok"
+    h = summary["human_cost"]
+    assert h["run"]["flown"] == summary["expert_steps"] == h["expert_budget"]["steps"] == 61
+    assert summary["expert"]["answers"] > 61 if cfg.method.query == "watch" else summary["expert"]["answers"] == 61
 
 
 def episode_records(summaries, env_steps_when_logged):

@@ -9,9 +9,11 @@ import pytest
 
 from deploy.cli import main
 from deploy.simulate import MemoryRun, check_simulable
+from expert_service.backends import HeuristicExpert
 from protocol.bus import Refused, key_matches
 from protocol.config import ConfigError, load_config
-from protocol.memory_bus import MemoryBus, MemoryNetwork, NetworkFaults, VirtualClock
+from protocol.guard import DEATHS
+from protocol.memory_bus import MemoryBus, MemoryNetwork, NetworkFaults, Simulation, VirtualClock
 
 
 def network(faults: NetworkFaults | None = None, seed: int = 0) -> tuple[MemoryNetwork, MemoryBus, MemoryBus]:
@@ -39,7 +41,7 @@ def test_puts_arrive_in_order_once_delivered_and_wake_the_receiver():
     assert got == [("k/1", b"x"), ("k/2", b"y")] and b.woken
 
 
-def test_a_query_is_answered_by_every_reachable_queryable_and_a_refusal_costs_the_timeout():
+def test_a_query_is_answered_by_every_reachable_queryable_and_a_refusal_at_once():
     net, a, b = network()
 
     def answer(key: str, payload: bytes) -> bytes:
@@ -49,9 +51,38 @@ def test_a_query_is_answered_by_every_reachable_queryable_and_a_refusal_costs_th
 
     b.serve("q", answer)
     assert a.query("q", b"hi", timeout=2.0) == [b"HI"] and net.clock.now() == 0.0
-    assert a.query("q", b"bad", timeout=2.0) == [] and net.clock.now() == 2.0
+    assert a.query("q", b"bad", timeout=2.0) == [] and net.clock.now() == 0.0
     net.set_router(up=False)
-    assert a.query("q", b"hi", timeout=2.0) == [] and net.clock.now() == 4.0
+    assert a.query("q", b"hi", timeout=2.0) == [] and net.clock.now() == 2.0
+
+
+def test_a_handler_that_raises_is_counted_and_recorded_as_its_role_s_death():
+    """The rule of protocol/guard.py on the in-memory bus: nothing propagates into whoever delivered or
+    asked; the death is counted and recorded with the endpoint's name, the asker gets no answer at once."""
+    net, a, b = network()
+    before = DEATHS["q"] + DEATHS["k"]
+    b.serve("q", lambda key, payload: 1 / 0)
+    b.subscribe("k", lambda key, payload: [].pop())
+    assert a.query("q", b"hi", timeout=2.0) == [] and net.clock.now() == 0.0
+    a.put("k", b"x")
+    net.deliver_due()
+    assert [(name, reason) for name, _, reason in net.deaths] == [
+        ("b", "queryable q died: ZeroDivisionError: division by zero"),
+        ("b", "subscriber k died: IndexError: pop from empty list")]
+    assert DEATHS["q"] + DEATHS["k"] == before + 2
+
+
+def test_an_expert_whose_backend_raises_fails_the_simulated_run_naming_it(tmp_path, monkeypatch):
+    """On Zenoh the expert's process would exit 70 and be counted among thread_deaths; here the job is one
+    process, so the run fails, saying which role died and why, and counts the death the same way."""
+    def broken(self, request):
+        raise RuntimeError("backend broke")
+
+    monkeypatch.setattr(HeuristicExpert, "act", broken)
+    summary = MemoryRun(load_config(None, SHORT), "broken-expert", tmp_path / "run").run()
+    assert summary["status"] == "failed" and summary["thread_deaths"] == 1
+    assert summary["failure"].startswith("expert-0 failed at ")
+    assert summary["failure"].endswith("queryable udwer/broken-expert/expert/act died: RuntimeError: backend broke")
 
 
 def test_liveliness_is_seen_by_watchers_and_vanishes_in_an_outage_and_with_its_endpoint():
@@ -140,3 +171,27 @@ def test_one_config_and_seed_give_the_same_run_bit_for_bit(tmp_path):
         runs[name] = digests(tmp_path / name)
     assert runs["first"] == runs["second"]
     assert all(runs["other"][k] != runs["first"][k] for k in runs["first"])
+
+
+class Busy:
+    """A role that is always ready, and whose every step costs a query's whole timeout (nobody answers)."""
+
+    def __init__(self, bus: MemoryBus) -> None:
+        self.bus, self.steps = bus, 0
+
+    def step(self) -> float:
+        self.steps += 1
+        assert self.steps < 1000, "the simulation never looked at its bound"
+        self.bus.query("nobody", b"", timeout=1.0)
+        return 0.0
+
+    def close(self) -> None:
+        pass
+
+
+def test_the_simulation_s_bound_holds_for_roles_that_are_never_idle():
+    net = MemoryNetwork(VirtualClock())
+    sim = Simulation(net)
+    busy = sim.add("busy", Busy)
+    assert not sim.run(lambda: False, max_virtual_s=10.0)
+    assert net.clock.now() == 11.0 and busy.role.steps == 11
