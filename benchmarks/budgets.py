@@ -1,13 +1,15 @@
 """The budget comparison of issue 20 in one table: per expert budget, every method's final greedy return and
 landings (IQM [95 % CI] across seeds) and how ``udwer`` compares with each, paired on the same seeds.
 
-    .venv/bin/python benchmarks/budgets.py runs/budget500 runs/budget1000 runs/budget2500 [--against udwer]
+    .venv/bin/python benchmarks/budgets.py runs/budget500 runs/budget1000 runs/budget2500 [--against udwer] [--plot FILE]
 
 Each argument is a study directory (``udwer study --out DIR``) whose runs all had one budget: the table
 reads ``control.expert_budget`` (``bc.steps`` for ``bc``) from the runs' summaries, and refuses a
 directory whose runs disagree. ``udwer report DIR`` (run by the study at its end) must have written
 ``DIR/statistics.json``; the numbers are that file's, so this table and each study's report agree. Prints
-markdown; asserts nothing.
+markdown; asserts nothing. ``--plot`` also draws the final greedy return against the budget, one line per
+method that ran at every budget (its IQM, the 95 % interval as a band): the picture of what each step a
+person flies buys.
 """
 
 from __future__ import annotations
@@ -71,15 +73,50 @@ def table(studies: list[Path], ours: str) -> list[str]:
     return lines
 
 
+def plot(studies: list[Path], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    per_budget = {budget_of(s): {m["algo"]: m for m in metric(json.loads((s / STATISTICS_JSON).read_text()),
+                                                               "final_return")["methods"]} for s in studies}
+    budgets = sorted(per_budget)
+    everywhere = [a for a in per_budget[budgets[0]] if all(a in per_budget[b] for b in budgets)]
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    for algo in everywhere:
+        ms = [per_budget[b][algo] for b in budgets]
+        seeds = sorted({len(m["values"]) for m in ms})
+        line, = ax.plot(budgets, [m["iqm"] for m in ms], marker="o",
+                        label=f"{algo} ({'-'.join(map(str, seeds))} seeds)")
+        ax.fill_between(budgets, [m["ci"][0] for m in ms], [m["ci"][1] for m in ms], color=line.get_color(), alpha=0.15)
+    ax.axhline(200, color="grey", linestyle=":", linewidth=1, label="solved (200)")
+    ax.set_xscale("log")
+    ax.set_xticks(budgets, [f"{b:,}" for b in budgets])
+    ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
+    ax.set_xlabel("expert budget: steps flown (log scale)")
+    ax.set_ylabel("final greedy return (IQM over seeds)")
+    ax.set_title("What a person's flying buys: final greedy return against the expert budget\n"
+                 "line: IQM across seeds; band: its 95 % stratified-bootstrap interval")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("studies", nargs="+", type=Path, help="study directories, one budget each")
     parser.add_argument("--against", default="udwer", help="the method the others are paired against")
+    parser.add_argument("--plot", type=Path, help="also draw the final greedy return against the budget (PNG)")
     args = parser.parse_args()
     for study in args.studies:
         if not (study / STATISTICS_JSON).exists():
             raise SystemExit(f"{study}: no {STATISTICS_JSON}; run `udwer report {study}` first")
     print("\n".join(table(args.studies, args.against)))
+    if args.plot:
+        plot(args.studies, args.plot)
 
 
 if __name__ == "__main__":

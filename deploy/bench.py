@@ -508,18 +508,24 @@ def actor_steps_per_s(env_id: str, steps: int, envs: int) -> float:
     return taken / elapsed
 
 
-def steady_rates(run_dir: Path, learning_starts: int) -> dict[str, float]:
-    """Env steps/s and learner updates/s from the learner's metrics, from learning start to the last record."""
+def steady_rates(run_dir: Path, learning_starts: int, summary: dict) -> dict[str, float]:
+    """Env steps/s and learner updates/s from the learner's metrics, from learning start to the last record;
+    over the whole run from the summary's totals when the records do not span any progress (a short run on a
+    loaded machine may log once a second for less than two seconds of training)."""
     records = read_json_lines(run_dir / "metrics.jsonl")[0]
     live = [r for r in records if r["env_steps"] >= learning_starts and r["updates_per_s"] > 0]
     if len(live) < 2:
         live = records
+    shares = {"learner_train_share": float(np.mean([r.get("train_share", 0.0) for r in live] or [0.0])),
+              "learner_cpu_share": float(np.mean([r.get("cpu_share", 0.0) for r in live] or [0.0]))}
+    if len(live) < 2 or live[-1]["env_steps"] == live[0]["env_steps"]:
+        wall = max(summary["wall_seconds"], 1e-6)
+        return {"env_steps_per_s": summary["env_steps"] / wall,
+                "learner_updates_per_s": summary["learner_updates"] / wall, **shares}
     first, last = live[0], live[-1]
     span = max(last["wall_time"] - first["wall_time"], 1e-6)
     return {"env_steps_per_s": (last["env_steps"] - first["env_steps"]) / span,
-            "learner_updates_per_s": (last["updates"] - first["updates"]) / span,
-            "learner_train_share": float(np.mean([r.get("train_share", 0.0) for r in live])),
-            "learner_cpu_share": float(np.mean([r.get("cpu_share", 0.0) for r in live]))}
+            "learner_updates_per_s": (last["updates"] - first["updates"]) / span, **shares}
 
 
 def launch(cfg: Config, workdir: Path, name: str) -> tuple[dict, Path]:
@@ -538,7 +544,7 @@ def bench_scaling(sz: Sizes, workdir: Path, out: dict) -> None:
                                      f"eval.every_steps={10 * sz.scaling_steps}",
                                      f"learner.learning_starts={sz.learning_starts}"])
         summary, run_dir = launch(cfg, workdir, f"scaling-{actors}")
-        out["scaling"][str(actors)] = {**steady_rates(run_dir, cfg.learner.learning_starts),
+        out["scaling"][str(actors)] = {**steady_rates(run_dir, cfg.learner.learning_starts, summary),
                                        "wall_s": summary["wall_seconds"]}
 
 
@@ -548,7 +554,7 @@ def bench_solve(workdir: Path, out: dict) -> None:
     out["time_to_solve_s"] = records[-1]["wall_time"] - records[0]["wall_time"]
     out["default_wall_s"] = summary["wall_seconds"]
     out["solved_at_env_steps"] = summary["solved_at_env_steps"]
-    out["default_rates"] = steady_rates(run_dir, load_config().learner.learning_starts)
+    out["default_rates"] = steady_rates(run_dir, load_config().learner.learning_starts, summary)
 
 
 # --- report -------------------------------------------------------------------------------------

@@ -54,37 +54,41 @@ def send_the_mix(port: int) -> None:
 
 
 def test_the_page_holds_against_a_bad_message_mix_during_a_real_run(tmp_path, endpoint, run_id):
+    """The browser is up before the run starts: the fallback answers at once while no page is live, and a
+    loaded machine's Chromium start had let a shorter run end before the page could load."""
     run_dir, port = tmp_path / "run", free_port()
-    proc = start_human_run(run_dir, endpoint, run_id, port, actors=1, steps=6000, operator=OPERATOR)
-    try:
-        url = wait_for_file(run_dir / "expert" / "0.url", proc)
-        states: list[tuple[float, OperatorState]] = []
-        with zenoh.open(session_config("client", connect=[endpoint])) as bus, chromium(tmp_path / "profile") as browser:
-            bus.declare_subscriber(Keys(run_id).operator_state,
-                                   Inbox(OperatorState, lambda s: states.append((time.monotonic(), s))))
-            page = browser.new_page()
-            page.goto(url)
-            page.wait_for_selector("#conn.live", timeout=60_000)
-            with stalled_peer(port):                                    # never reads, never sends
-                send_the_mix(port)
-            mixed = time.monotonic()
-            page.wait_for_timeout(1500)
-            assert page.locator("#conn.live").count() == 1               # the page was never displaced
-            assert [s for t, s in states if t > mixed + 1.0 and s.present], "no operator state after the mix"
+    with chromium(tmp_path / "profile") as browser:
+        proc = start_human_run(run_dir, endpoint, run_id, port, actors=1, steps=20_000, operator=OPERATOR)
+        try:
+            url = wait_for_file(run_dir / "expert" / "0.url", proc)
+            states: list[tuple[float, OperatorState]] = []
+            with zenoh.open(session_config("client", connect=[endpoint])) as bus:
+                bus.declare_subscriber(Keys(run_id).operator_state,
+                                       Inbox(OperatorState, lambda s: states.append((time.monotonic(), s))))
+                page = browser.new_page()
+                page.goto(url)
+                page.wait_for_selector("#conn.live", timeout=60_000)
+                with stalled_peer(port):                                    # never reads, never sends
+                    send_the_mix(port)
+                mixed = time.monotonic()
+                page.wait_for_timeout(1500)
+                assert page.locator("#conn.live").count() == 1               # the page was never displaced
+                assert [s for t, s in states if t > mixed + 1.0 and s.present], "no operator state after the mix"
 
-            with stalled_peer(port) as stalled:                          # takes the page over, then stalls
-                stalled.sendall(masked_text_frame(NO_KEYS))
-                page.wait_for_selector("#replaced.on", timeout=10_000)
-                page.click("#take-back")
-                page.wait_for_selector("#conn.live", timeout=5_000)     # at once, not after the stalled close
-                fly(page, 0.5)
-                page.keyboard.up("ArrowUp")
-                page.wait_for_function("document.body.dataset.flying === '-1'", timeout=60_000)
-        out, _ = proc.communicate(timeout=600)
-        assert proc.returncode == 0, out
-        assert leftover_children(run_dir) == []
-    finally:
-        reap_group(proc)
+                with stalled_peer(port) as stalled:                          # takes the page over, then stalls
+                    stalled.sendall(masked_text_frame(NO_KEYS))
+                    page.wait_for_selector("#replaced.on", timeout=10_000)
+                    page.click("#take-back")
+                    page.wait_for_selector("#conn.live", timeout=5_000)     # at once, not after the stalled close
+                    fly(page, 0.5)
+                    page.keyboard.up("ArrowUp")
+                    page.wait_for_function("document.body.dataset.flying === '-1'", timeout=60_000)
+                page.close()
+            out, _ = proc.communicate(timeout=600)
+            assert proc.returncode == 0, out
+            assert leftover_children(run_dir) == []
+        finally:
+            reap_group(proc)
 
     summary = json.loads((run_dir / "summary.json").read_text())
     e = summary["expert"]
