@@ -34,6 +34,19 @@ def budget_of(study: Path) -> int:
     return int(budgets.pop())
 
 
+def load(studies: list[Path]) -> dict[int, dict]:
+    """Each study's ``statistics.json`` by its budget, in budget order; two studies of one budget are refused."""
+    by_budget: dict[int, dict] = {}
+    for study in studies:
+        if not (study / STATISTICS_JSON).exists():
+            raise SystemExit(f"{study}: no {STATISTICS_JSON}; run `udwer report {study}` first")
+        budget = budget_of(study)
+        if budget in by_budget:
+            raise SystemExit(f"{study}: a second study of budget {budget:,}")
+        by_budget[budget] = json.loads((study / STATISTICS_JSON).read_text())
+    return dict(sorted(by_budget.items()))
+
+
 def metric(stats: dict, key: str) -> dict:
     envs = stats["envs"]
     if len(envs) != 1:
@@ -58,30 +71,28 @@ def pair_cell(pairs: list[dict], ours: str, other: str) -> str:
     return "-"
 
 
-def table(studies: list[Path], ours: str) -> list[str]:
+def table(by_budget: dict[int, dict], ours: str) -> list[str]:
     lines = [f"| budget (steps flown) | method | seeds | final greedy return, IQM [95 % CI] | landed of 100, IQM [95 % CI] | "
              f"{ours} − method: seeds {ours} better / tie / worse, median difference, Holm-adjusted Wilcoxon p |",
              "|---|---|---|---|---|---|"]
-    for study in sorted(studies, key=budget_of):
-        stats = json.loads((study / STATISTICS_JSON).read_text())
+    for budget, stats in by_budget.items():
         returns, landed = metric(stats, "final_return"), metric(stats, "final_successes")
         by_algo = {m["algo"]: m for m in landed["methods"]}
         for m in returns["methods"]:
             pair = "" if m["algo"] == ours else pair_cell(returns["pairs"], ours, m["algo"])
-            lines.append(f"| {budget_of(study):,} | {m['algo']} | {len(m['values'])} | {cell(m, 1)} | "
+            lines.append(f"| {budget:,} | {m['algo']} | {len(m['values'])} | {cell(m, 1)} | "
                          f"{cell(by_algo.get(m['algo']), 1)} | {pair} |")
     return lines
 
 
-def plot(studies: list[Path], out: Path) -> None:
+def plot(by_budget: dict[int, dict], out: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    per_budget = {budget_of(s): {m["algo"]: m for m in metric(json.loads((s / STATISTICS_JSON).read_text()),
-                                                               "final_return")["methods"]} for s in studies}
-    budgets = sorted(per_budget)
+    per_budget = {b: {m["algo"]: m for m in metric(stats, "final_return")["methods"]} for b, stats in by_budget.items()}
+    budgets = list(per_budget)
     everywhere = [a for a in per_budget[budgets[0]] if all(a in per_budget[b] for b in budgets)]
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     for algo in everywhere:
@@ -111,12 +122,10 @@ def main() -> None:
     parser.add_argument("--against", default="udwer", help="the method the others are paired against")
     parser.add_argument("--plot", type=Path, help="also draw the final greedy return against the budget (PNG)")
     args = parser.parse_args()
-    for study in args.studies:
-        if not (study / STATISTICS_JSON).exists():
-            raise SystemExit(f"{study}: no {STATISTICS_JSON}; run `udwer report {study}` first")
-    print("\n".join(table(args.studies, args.against)))
+    by_budget = load(args.studies)
+    print("\n".join(table(by_budget, args.against)))
     if args.plot:
-        plot(args.studies, args.plot)
+        plot(by_budget, args.plot)
 
 
 if __name__ == "__main__":
