@@ -134,7 +134,7 @@ class ControlSection(Section):
     rate_end: float = setting(0.03, "adaptive: target share after rate_decay_steps")
     rate_decay_steps: int = setting(30_000, "adaptive: env steps over which the target share falls linearly")
     window: int = setting(2_000, "adaptive: recent steps whose b and expert share set lambda")
-    expert_budget: int | str = setting(7_500, "expert steps over the whole run, shared by the actors (the remainder to the "
+    expert_budget: int | str = setting(1_000, "expert steps over the whole run, shared by the actors (the remainder to the "
                                        "first ones); or "
                                        "seconds of a person's flying as \"<number>s\" (e.g. \"20s\"), counted at "
                                        "the run's pace: operator.pace_hz, else the env's render_fps")
@@ -234,7 +234,7 @@ class LearnerSection(Section):
                                     "pre-training on a demonstration: control.demo_steps, or --guidance), beside the "
                                     "replay ratio's")
     target_update_every: int = setting(250, "updates between copies of the online network into the target")
-    updates_per_insert: float = setting(1.0, "replay ratio: updates per stored transition (the rate limiter)")
+    updates_per_insert: float = setting(2.0, "replay ratio: updates per stored transition (the rate limiter)")
     tolerance: int = setting(500, "transitions the actors may run ahead of the replay ratio")
     weights_every: int = setting(50, "updates between weight broadcasts")
     loss: str = setting("huber", "per-sample TD loss of eq. 6: 'huber' or 'mse' (the paper)")

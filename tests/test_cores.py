@@ -197,9 +197,10 @@ def test_training_never_runs_ahead_of_the_replay_ratio():
     assert core.updates_due() == 0 and core.train(100) == 0 and core.ddqn.updates == 0   # before warm-up
     for seq in range(1, 4):
         core.ingest(chunk(seq))
-    assert core.updates_due() == 64 - 32
-    assert core.train(100) == 32
-    assert core.ddqn.updates == 32 and core.version == 32 // 5 and core.updates_due() == 0
+    due = round(core.cfg.learner.updates_per_insert * (64 - 32))
+    assert due > 0 and core.updates_due() == due
+    assert core.train(100) == due
+    assert core.ddqn.updates == due and core.version == due // 5 and core.updates_due() == 0
 
 
 # =============================================================== (c) ActorCore

@@ -109,9 +109,10 @@ def test_pretraining_runs_at_once_when_the_replay_first_holds_learning_starts_ro
     pre.train()
     for core in (plain, pre):
         core.ingest(chunk(2))
-    assert plain.updates_due() == pre.updates_due() == 16        # then the same replay ratio for both
+    due = round(plain.cfg.learner.updates_per_insert * 16)
+    assert plain.updates_due() == pre.updates_due() == due       # then the same replay ratio for both
     assert plain.credits([0], {})[0].allowed_steps == pre.credits([0], {})[0].allowed_steps
     pre.train()
     restored = learner("learner.pretrain_updates=50")
     restored.load_state_dict(pre.state_dict())
-    assert restored.pretrained == 50 and restored.ddqn.updates == 66 and restored.updates_due() == 0
+    assert restored.pretrained == 50 and restored.ddqn.updates == 50 + due and restored.updates_due() == 0
