@@ -41,12 +41,14 @@ PERSON = "human"
 
 class Decision(NamedTuple):
     """What the actor does in one step: ``action``, taken by ``source`` (one of SOURCES), with the
-    agent's uncertainty ``b`` and the action the agent proposed either way."""
+    agent's uncertainty ``b`` and the action the agent proposed either way; ``watched``: an expert was
+    shown the step (asked about it), whoever then acted."""
 
     action: int
     b: float
     source: str
     agent_action: int
+    watched: bool
 
     @property
     def by_expert(self) -> bool:
@@ -84,9 +86,9 @@ class ActorCore:
         self.policy: NumpyQNetwork | None = None
         self.version = -1
         self.weight_versions, self._stepped_version = 0, -1
-        self.steps = self.episodes = self.finished = self.expert_steps = self.handovers = 0
+        self.steps = self.episodes = self.finished = self.expert_steps = self.handovers = self.watched = 0
         self.person_steps = self.person_handovers = 0
-        self.ep_return, self.ep_len, self.ep_expert, self.ep_handovers = 0.0, 0, 0, 0
+        self.ep_return, self.ep_len, self.ep_expert, self.ep_handovers, self.ep_watched = 0.0, 0, 0, 0, 0
         self.last_by_expert = self.last_by_person = self.expert_holds = False
 
     def _seeded(self, steps: int) -> np.random.Generator:
@@ -119,7 +121,7 @@ class ActorCore:
     def decide(self, obs: np.ndarray, agent_action: int, b: float) -> Decision:
         """The step's decision given the agent's proposal and its b (:func:`agent_proposals`): eq. 3,
         then ε on the agent's steps."""
-        t = self.global_step
+        t, asking = self.global_step, False
         if self.guidance is not None:
             asks = self.control.budget_left if self.query == "watch" else self.control.expert_acts(b, t)
             asks = asks or ((self.expert_holds or self.steps < self.demo_steps) and self.control.budget_left)
@@ -129,11 +131,11 @@ class ActorCore:
             self.expert_holds = reply is not None and self.cfg.control.until_agree and reply.action != agent_action
             if reply is not None:
                 self.control.record_agreement(reply.action == agent_action)
-                return Decision(reply.action, b, reply.source, agent_action)
+                return Decision(reply.action, b, reply.source, agent_action, True)
         e = self.cfg.exploration
         if self.rng.random() < linear_schedule(e.eps_start, e.eps_end, e.eps_decay_steps, t):
-            return Decision(int(self.rng.integers(self.n_actions)), b, "agent", agent_action)
-        return Decision(agent_action, b, "agent", agent_action)
+            return Decision(int(self.rng.integers(self.n_actions)), b, "agent", agent_action, asking)
+        return Decision(agent_action, b, "agent", agent_action, asking)
 
     @property
     def lam(self) -> float:
@@ -163,6 +165,8 @@ class ActorCore:
         self.ep_handovers += handover
         self.handovers += handover
         self.last_by_expert = decision.by_expert
+        self.ep_watched += decision.watched
+        self.watched += decision.watched
         by_person = decision.source == PERSON
         self.person_steps += by_person
         self.person_handovers += by_person and not self.last_by_person
@@ -171,21 +175,22 @@ class ActorCore:
             return rows, None
         summary = EpisodeSummary(actor_id=self.actor_id, seq=self.finished, episode=self.episodes, ret=self.ep_return,
                                  length=self.ep_len, expert_steps=self.ep_expert, handovers=self.ep_handovers,
-                                 outcome=self.outcome(terminated, truncated, reward), env_steps=self.steps,
-                                 policy_version=self.version)
+                                 watched=self.ep_watched, outcome=self.outcome(terminated, truncated, reward),
+                                 env_steps=self.steps, policy_version=self.version)
         self.episodes += 1
         self.finished += 1
-        self.ep_return, self.ep_len, self.ep_expert, self.ep_handovers = 0.0, 0, 0, 0
+        self.ep_return, self.ep_len, self.ep_expert, self.ep_handovers, self.ep_watched = 0.0, 0, 0, 0, 0
         self.last_by_expert = self.last_by_person = self.expert_holds = False
         return rows, summary
 
-    def resume(self, steps: int, episodes: int, finished: int, expert_steps: int, handovers: int,
+    def resume(self, steps: int, episodes: int, finished: int, expert_steps: int, handovers: int, watched: int,
                expert_budget_used: int, person_steps: int, person_handovers: int) -> None:
         """Continue the counters of an earlier incarnation of this actor (schedules, budget, numbering,
-        a person's steps and handovers); ``finished``: its episodes that ended (the others were aborted),
-        which numbers its summaries."""
+        the steps an expert watched, a person's steps and handovers); ``finished``: its episodes that ended
+        (the others were aborted), which numbers its summaries."""
         self.steps, self.episodes, self.finished, self.expert_steps = steps, episodes, finished, expert_steps
-        self.handovers, self.person_steps, self.person_handovers = handovers, person_steps, person_handovers
+        self.handovers, self.watched = handovers, watched
+        self.person_steps, self.person_handovers = person_steps, person_handovers
         self.control.used = expert_budget_used
         self.rng = self._seeded(steps)
 

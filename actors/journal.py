@@ -50,6 +50,7 @@ class ActorProgress(NamedTuple):
     episodes: int
     expert_steps: int
     handovers: int
+    watched: int
     expert_budget_used: int
     episode_length: int
     aborted: int

@@ -59,7 +59,7 @@ class Lane:
         if progress is not None:
             cut = progress.episode_length > 0
             self.core.resume(progress.steps, progress.episodes + cut, progress.episodes - progress.aborted,
-                             progress.expert_steps, progress.handovers, progress.expert_budget_used,
+                             progress.expert_steps, progress.handovers, progress.watched, progress.expert_budget_used,
                              progress.person_steps, progress.person_handovers)
             self.aborted = progress.aborted + cut
             resumed = (f"actor {self.actor_id} resumes at {progress.steps} env steps, chunk {self.outbox.next_seq} "
@@ -71,8 +71,8 @@ class Lane:
 
     def progress(self, episode_over: bool = False) -> ActorProgress:
         core = self.core
-        return ActorProgress(core.steps, core.episodes, core.expert_steps, core.handovers, core.control.used,
-                             0 if episode_over else core.ep_len, self.aborted, core.person_steps,
+        return ActorProgress(core.steps, core.episodes, core.expert_steps, core.handovers, core.watched,
+                             core.control.used, 0 if episode_over else core.ep_len, self.aborted, core.person_steps,
                              core.person_handovers)
 
     def step(self, agent_action: int, b: float) -> EpisodeSummary | None:
@@ -104,7 +104,7 @@ class Lane:
         return ActorStatus(actor_id=self.actor_id, env_steps=core.steps, episodes=core.episodes,
                            chunks_sent=outbox.chunks_sent, transitions_sent=outbox.transitions_sent,
                            resent_chunks=outbox.resent_chunks, expert_steps=core.expert_steps,
-                           handovers=core.handovers,
+                           handovers=core.handovers, watched=core.watched,
                            expert_timeouts=expert_timeouts, weight_versions=core.weight_versions,
                            aborted=self.aborted, done=done)
 

@@ -127,14 +127,15 @@ class TrainingActor:
         return encode(self.lanes[i].status(done, expert.timeouts if expert else 0))
 
     def _metrics_payload(self, i: int) -> bytes:
-        """Lane ``i``'s metrics: its counters (with a person's steps and handovers, and its share of the
-        expert budget and what it has used of it, which the operator page shows), λ, the weights it acts
-        with; the process's own protocol errors (weights, control, credits) count once, with its first lane."""
+        """Lane ``i``'s metrics: its counters (with the steps an expert watched, a person's steps and handovers,
+        and its share of the expert budget and what it has used of it, which the operator page shows), λ, the
+        weights it acts with; the process's own protocol errors (weights, control, credits) count once, with its first lane."""
         lane, bus = self.lanes[i], self.buses[i]
         core = lane.core
         return encode(Metrics(role="actor", id=str(lane.actor_id), values={
             "env_steps": core.steps, "episodes": core.episodes, "expert_steps": core.expert_steps,
-            "handovers": core.handovers, "person_steps": core.person_steps, "person_handovers": core.person_handovers,
+            "handovers": core.handovers, "watched": core.watched, "person_steps": core.person_steps,
+            "person_handovers": core.person_handovers,
             "expert_budget": core.control.budget, "expert_budget_used": core.control.used,
             "lambda": min(core.control.last_lambda, 1e30), "weight_version": core.version,
             "protocol_errors": bus.protocol_errors + (self.node.protocol_errors if i == 0 else 0)}))

@@ -40,9 +40,10 @@ def expert_summary(run_dir: Path) -> dict:
 
 def human_cost(cfg: Config, stats: dict, expert: dict, episodes: list[dict], render_fps: float) -> dict:
     """What the run cost a person (``protocol.cost``), over the whole run and up to the solve, at the pace
-    a person flies it. Over the run: the learner's stored expert steps and the actors' handovers (an
-    episode the run's end cut short included). To the solve: the training episodes the learner had
-    received by the solving evaluation's env steps (as the report counts expert steps to solve).
+    a person flies it. Over the run: the learner's stored expert steps and the actors' handovers and steps
+    an expert watched (an episode the run's end cut short included). To the solve: the training episodes
+    the learner had received by the solving evaluation's env steps (as the report counts expert steps to
+    solve).
 
     The reaction allowance per handover of a robot-gated method is the page's measured response latency
     (request → a person's answer, p50) when a person answered, else ``cost.DEFAULT_REACTION_S``."""
@@ -52,13 +53,13 @@ def human_cost(cfg: Config, stats: dict, expert: dict, episodes: list[dict], ren
     reaction_s, reaction_from = cost.reaction_seconds(latency["p50"] if measured else None)
     reaction_steps = reaction_s * pace
     run = cost.cost(gate, stats.get("env_steps", 0), stats.get("expert_steps", 0), stats.get("handovers", 0),
-                    reaction_steps)
+                    reaction_steps, watched=stats.get("watched", 0))
     solved_at = stats.get("solved_at_env_steps")
     to_solve = None
     if solved_at is not None:
         seen = [e for e in episodes if e["learner_env_steps"] <= solved_at]
-        to_solve = cost.cost(gate, solved_at, sum(e["expert_steps"] for e in seen),
-                             sum(e["handovers"] for e in seen), reaction_steps).as_dict(pace)
+        to_solve = cost.cost(gate, solved_at, sum(e["expert_steps"] for e in seen), sum(e["handovers"] for e in seen),
+                             reaction_steps, watched=sum(e["watched"] for e in seen)).as_dict(pace)
     budget = cost.budget_steps(cfg.control.expert_budget, pace)
     return {"gate": gate, "pace_hz": pace, "reaction_s": round(reaction_s, 3),
             "reaction_from": reaction_from,
@@ -99,6 +100,7 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "steps_by_source": stats.get("steps_by_source", {}),
         "expert": expert,
         "handovers": stats.get("handovers", 0),
+        "watched": stats.get("watched", 0),
         "human_cost": human_cost(cfg, stats, expert, episodes, env_facts(cfg.run.env_id).render_fps),
         "preloaded_expert_rows": stats.get("preloaded_expert_rows", 0),
         "guidance": stats.get("guidance"),
@@ -150,7 +152,8 @@ def cost_rows(summary: dict) -> list[tuple[str, str]]:
     if h is None or h["gate"] == "none":
         return []
     rule = (f"flown + {h['reaction_s']:g} s reaction per handover, {h['reaction_from']}" if h["gate"] in ("robot", "demo")
-            else "every env step (the expert watches and decides)")
+            else "the steps the expert watched (it watches and decides at every step while an actor's budget share "
+                 "lasts, at none after)")
     budget = h["expert_budget"]
     return [("person's cost", _cost_text(h["run"])),
             ("  to solve", _cost_text(h["to_solve"]) if h["to_solve"] else "not solved"),

@@ -3,9 +3,10 @@
 The source is the training actors' own counters, which every actor sends in its metrics (every
 ``transport.metrics_every_s`` and once more when it ends; ``actors/runner.py``): its env steps, the
 steps a person chose and their handovers (runs of consecutive person's steps within an episode,
-``actors/core.py``), its share of ``control.expert_budget`` and the expert steps it has counted
-against that share (a person's and a fallback program's alike: both spend the budget). Attended
-steps follow :mod:`protocol.cost`, the rule of ``summary.json``. Each actor's counters are checked as
+``actors/core.py``), the steps an expert watched (was asked about), its share of
+``control.expert_budget`` and the expert steps it has counted against that share (a person's and a
+fallback program's alike: both spend the budget). Attended steps follow :mod:`protocol.cost`, the rule
+of ``summary.json``. Each actor's counters are checked as
 they arrive: a report that is not one an actor of this run could send is counted and dropped.
 """
 
@@ -20,7 +21,7 @@ from protocol.config import Config
 
 log = logging.getLogger(__name__)
 
-COUNTERS = ("env_steps", "person_steps", "person_handovers", "expert_budget", "expert_budget_used")
+COUNTERS = ("env_steps", "watched", "person_steps", "person_handovers", "expert_budget", "expert_budget_used")
 """The values of an actor's metrics this reads, each a count."""
 MAX_COUNT = 2**53
 ACTOR_ID = re.compile(r"[0-9]{1,7}")
@@ -51,6 +52,8 @@ class PersonCost:
             return f"a budget share of {v['expert_budget']} steps where the run's config gives it {self.shares[int(actor)]}"
         if not v["person_handovers"] <= v["person_steps"] <= v["env_steps"] or v["expert_budget_used"] > v["env_steps"]:
             return "more handovers than steps, or more steps flown than taken"
+        if not v["expert_budget_used"] <= v["watched"] <= v["env_steps"]:
+            return "fewer steps watched than flown, or more than taken"
         return ""
 
     def on_actor_metrics(self, actor: str, values: dict[str, float]) -> None:
@@ -76,7 +79,7 @@ class PersonCost:
             counts = [self.counts.get(i) for i in range(len(self.shares))]
         total = {k: sum(c[k] for c in counts if c) for k in COUNTERS}
         spent = cost.cost(self.gate, total["env_steps"], total["person_steps"], total["person_handovers"],
-                          reaction_s * self.pace)
+                          reaction_s * self.pace, watched=total["watched"])
         left = sum(max(share - (c["expert_budget_used"] if c else 0), 0) for share, c in zip(self.shares, counts))
         return {**spent.as_dict(self.pace), "gate": self.gate, "pace_hz": self.pace, "reaction_s": round(reaction_s, 3),
                 "reaction_from": reaction_from, "reaction_measured": person_p50_ms is not None,

@@ -79,6 +79,7 @@ class Roster:
             "actor_env_steps": sum(s.env_steps for s in status),
             "aborted": sum(s.aborted for s in status),
             "handovers": sum(s.handovers for s in status),
+            "watched": sum(s.watched for s in status),
             "actors": {str(i): {"done": (s := self.status.get(i)) is not None and s.done,
                                 "departed": i in self.departed,
                                 "weight_versions": s.weight_versions if s else 0,
@@ -123,16 +124,16 @@ class Ending:
 
 
 def run_stats(core: LearnerCore, roster: Roster, books: dict, durable: DurableStore, extra: dict, final: bool) -> dict:
-    """The run's figures. ``lost``: env steps an actor took whose transitions were never stored (a crashed
-    actor's n-step window; anything unacknowledged at the end). ``duplicated``: rows stored twice, counted
-    in the replay itself, only at the end (``final``; null before: not measured); ``resends_dropped``:
-    chunks that arrived again and were dropped as duplicates. ``replay``: the replay's rows, the expert's
+    """The run's figures. ``lost``: env steps an actor took whose transitions were never stored (a crashed actor's
+    n-step window; anything unacknowledged at the end). ``duplicated``: rows stored twice, counted in the replay
+    itself, only at the end (``final``; null before: not measured); ``resends_dropped``: chunks that arrived again
+    and were dropped as duplicates. ``handovers``, ``watched``: the actors' own totals (the steps an expert
+    watched: ``EpisodeSummary.watched``), episodes cut short included. ``replay``: the replay's rows, the expert's
     held and overwritten (:meth:`~learner.replay.ReplayBuffer.figures`). ``episode_summaries``: the episodes the
-    actors finished (not aborted), those logged, and resent summaries dropped as already logged;
-    ``eval_results`` likewise for the evaluations in ``evals.jsonl``. ``extra``: the shell's own figures
-    (guidance, redone updates, recovery problems, protocol errors, inbox drops). ``expert_trust``: the
-    trust in the expert now, the Q-filter's verdicts of the run and whether the trust steered the updates
-    (``learner.trust.ExpertTrust``)."""
+    actors finished (not aborted), those logged, and resent summaries dropped as already logged; ``eval_results``
+    likewise for the evaluations in ``evals.jsonl``. ``extra``: the shell's own figures (guidance, redone updates,
+    recovery problems, protocol errors, inbox drops). ``expert_trust``: the trust in the expert now, the
+    Q-filter's verdicts of the run and whether the trust steered the updates (``learner.trust.ExpertTrust``)."""
     ledgers = core.ledgers
     actors = roster.figures({i: ledger.stored for i, ledger in ledgers.items()})
     return {
@@ -149,6 +150,7 @@ def run_stats(core: LearnerCore, roster: Roster, books: dict, durable: DurableSt
         "episode_summaries": {"finished": actors["finished_episodes"], "logged": books["episodes"],
                               "resends_dropped": books["episode_resends_dropped"]},
         "actor_env_steps": actors["actor_env_steps"], "aborted": actors["aborted"], "handovers": actors["handovers"],
+        "watched": actors["watched"],
         "redone_updates": extra["redone_updates"], "recovery_problems": extra["recovery_problems"],
         "checkpoint": {"written": durable.checkpoints_written, "last_bytes": durable.checkpoint_bytes,
                        "last_seconds": round(durable.checkpoint_seconds, 3)},

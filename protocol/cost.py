@@ -10,10 +10,12 @@ that every one of them counts a person's time the same way.
   costs the steps flown plus a reaction allowance per handover: ``reaction_s`` × the pace, where
   ``reaction_s`` is the page's measured response latency when a person flew the run, and
   :data:`DEFAULT_REACTION_S` otherwise; never more than the env steps there were (handovers closer
-  together than the allowance overlap: the person watched throughout). A human-gated method (the expert watches every step and
-  decides) costs every env step. A demonstration costs the steps flown and a reaction at each of its
-  episodes' start (each is a handover; the env waits for the person, so nothing overlaps). A method
-  without an expert costs nothing.
+  together than the allowance overlap: the person watched throughout). A human-gated method (the expert
+  watches every step and decides) costs the steps the expert watched, as the actors counted them
+  (``EpisodeSummary.watched``): every env step while an actor's share of the expert budget lasts, none
+  after (nobody watches any more), never more than the env steps there were. A demonstration costs the
+  steps flown and a reaction at each of its episodes' start (each is a handover; the env waits for the
+  person, so nothing overlaps). A method without an expert costs nothing.
 """
 
 from __future__ import annotations
@@ -87,12 +89,13 @@ class Cost:
                 "attended_s": round(self.attended / pace_hz, 1)}
 
 
-def cost(gate: str, env_steps: int, flown: int, handovers: int, reaction_steps: float) -> Cost:
-    """The cost of ``env_steps`` steps of which the expert flew ``flown`` in ``handovers`` handovers, a
-    person reacting in ``reaction_steps`` steps per handover (rounded to whole steps in the total, and
-    robot-gated, at most ``env_steps``)."""
+def cost(gate: str, env_steps: int, flown: int, handovers: int, reaction_steps: float, *, watched: int) -> Cost:
+    """The cost of ``env_steps`` steps of which the expert watched ``watched`` and flew ``flown`` in
+    ``handovers`` handovers, a person reacting in ``reaction_steps`` steps per handover (rounded to whole
+    steps in the total, and robot-gated, at most ``env_steps``); human-gated, the steps watched, at most
+    ``env_steps``."""
     if gate not in GATES:
         raise ValueError(f"unknown gate {gate!r} (known: {', '.join(GATES)})")
     asked = flown + round(handovers * reaction_steps)
-    attended = {"robot": min(asked, env_steps), "demo": asked, "human": env_steps, "none": 0}[gate]
+    attended = {"robot": min(asked, env_steps), "demo": asked, "human": min(watched, env_steps), "none": 0}[gate]
     return Cost(env_steps, flown, handovers, attended)

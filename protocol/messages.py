@@ -160,7 +160,11 @@ class EpisodeSummary(Message):
 
     ``seq`` numbers the actor's summaries without gaps (its episodes minus those aborted before this one),
     so the learner can acknowledge them by one count and drop a resent one as a duplicate.
-    ``handovers``: the episode's separate runs of consecutive expert steps (a person's context switches)."""
+    ``handovers``: the episode's separate runs of consecutive expert steps (a person's context switches).
+    ``watched``: the episode's steps an expert was shown, asked about by the actor (every step of a watching
+    method while the actor's share of the expert budget lasts; else the steps the agent handed over, a
+    demonstration's, or those a person held): what a human-gated method costs a person. Every expert step
+    is one of them, so ``expert_steps <= watched <= length``."""
 
     TYPE = "episode"
     SCHEMA = {
@@ -171,6 +175,7 @@ class EpisodeSummary(Message):
         "length": Int(1),
         "expert_steps": Int(0),
         "handovers": Int(0),
+        "watched": Int(0),
         "outcome": Str(16, OUTCOMES),
         "env_steps": Int(0),
         "policy_version": Int(0),
@@ -182,6 +187,7 @@ class EpisodeSummary(Message):
     length: int
     expert_steps: int
     handovers: int
+    watched: int
     outcome: str
     env_steps: int
     policy_version: int
@@ -189,6 +195,9 @@ class EpisodeSummary(Message):
     def validate(self) -> None:
         if self.expert_steps > self.length:
             raise ProtocolError("episode: expert_steps exceeds length")
+        if not self.expert_steps <= self.watched <= self.length:
+            raise ProtocolError("episode: watched must be at least expert_steps (the expert was asked at each of "
+                                "its steps) and at most length")
         if self.handovers > self.expert_steps or (self.handovers == 0) != (self.expert_steps == 0):
             raise ProtocolError("episode: handovers must be at least 1 and at most expert_steps when the expert "
                                 "acted, 0 otherwise")
@@ -199,7 +208,9 @@ class EpisodeSummary(Message):
 class ActorStatus(Message):
     """An actor's running totals over all its incarnations; ``done`` marks its last message, sent after
     every chunk is acked. ``aborted`` counts episodes cut short by a crash of the actor (they have no
-    outcome and no summary). ``handovers``: separate runs of consecutive expert steps within an episode."""
+    outcome and no summary). ``handovers``: separate runs of consecutive expert steps within an episode;
+    ``watched``: the steps an expert was shown (:class:`EpisodeSummary`), at least ``expert_steps`` and at
+    most ``env_steps``."""
 
     TYPE = "actor_status"
     SCHEMA = {
@@ -211,6 +222,7 @@ class ActorStatus(Message):
         "resent_chunks": Int(0),
         "expert_steps": Int(0),
         "handovers": Int(0),
+        "watched": Int(0),
         "expert_timeouts": Int(0),
         "weight_versions": Int(0),
         "aborted": Int(0),
@@ -224,10 +236,15 @@ class ActorStatus(Message):
     resent_chunks: int
     expert_steps: int
     handovers: int
+    watched: int
     expert_timeouts: int
     weight_versions: int
     aborted: int
     done: bool
+
+    def validate(self) -> None:
+        if not self.expert_steps <= self.watched <= self.env_steps:
+            raise ProtocolError("actor_status: watched must be at least expert_steps and at most env_steps")
 
 
 LAYER_NORM_EPS = 1e-5

@@ -22,7 +22,7 @@ def chunk(actor: int, b: list[float], source: list[int]) -> TransitionChunk:
 
 
 def episode(actor: int, seq: int, ret: float, outcome: str) -> EpisodeSummary:
-    return EpisodeSummary(actor_id=actor, seq=seq, episode=seq, ret=ret, length=200, expert_steps=50, handovers=2,
+    return EpisodeSummary(actor_id=actor, seq=seq, episode=seq, ret=ret, length=200, expert_steps=50, handovers=2, watched=50,
                           outcome=outcome, env_steps=200 * (seq + 1), policy_version=1)
 
 

@@ -69,10 +69,10 @@ def make_weights() -> m.PolicyWeights:
 SAMPLES = {
     "TransitionChunk": make_chunk,
     "EpisodeSummary": lambda: m.EpisodeSummary(actor_id=1, seq=3, episode=4, ret=-123.25, length=250, expert_steps=17,
-                                               handovers=4, outcome="failure", env_steps=9000, policy_version=33),
+                                               handovers=4, watched=180, outcome="failure", env_steps=9000, policy_version=33),
     "ActorStatus": lambda: m.ActorStatus(actor_id=3, env_steps=100, episodes=2, chunks_sent=5, transitions_sent=320,
-                                         resent_chunks=1, expert_steps=9, handovers=3, expert_timeouts=2, weight_versions=4,
-                                         aborted=1, done=True),
+                                         resent_chunks=1, expert_steps=9, handovers=3, watched=40, expert_timeouts=2,
+                                         weight_versions=4, aborted=1, done=True),
     "PolicyWeights": make_weights,
     "InterventionRequest": lambda: m.InterventionRequest(
         actor_id=0, episode=2, step=41, obs=np.linspace(-1, 1, OBS_DIM, dtype=np.float32), agent_action=3,
@@ -200,6 +200,30 @@ def test_an_episode_summary_with_impossible_handovers_is_refused(expert_steps, h
     raw["f"].update(expert_steps=expert_steps, handovers=handovers)
     with pytest.raises(ProtocolError, match="handovers"):
         decode(pack(raw))
+
+
+@pytest.mark.parametrize("expert_steps, watched", [(17, 16), (17, 251), (0, 251)])
+def test_an_episode_summary_with_impossible_watched_steps_is_refused(expert_steps, watched):
+    """Every expert step was one the expert was shown: fewer watched than flown, or more than the episode
+    had, is no summary an actor sends."""
+    handovers = 1 if expert_steps else 0
+    with pytest.raises(ProtocolError, match="watched"):
+        encode(dataclasses.replace(SAMPLES["EpisodeSummary"](), expert_steps=expert_steps, handovers=handovers,
+                                   watched=watched))
+    raw = raw_of(SAMPLES["EpisodeSummary"]())
+    raw["f"].update(expert_steps=expert_steps, handovers=handovers, watched=watched)
+    with pytest.raises(ProtocolError, match="watched"):
+        decode(pack(raw))
+
+
+@pytest.mark.parametrize("expert_steps, watched", [(9, 8), (9, 101)])
+def test_an_actor_status_with_impossible_watched_steps_is_refused(expert_steps, watched):
+    raw = raw_of(SAMPLES["ActorStatus"]())
+    raw["f"].update(expert_steps=expert_steps, watched=watched)
+    with pytest.raises(ProtocolError, match="watched"):
+        decode(pack(raw))
+    raw["f"].update(watched=expert_steps)
+    assert decode(pack(raw)).watched == expert_steps
 
 
 def test_chunk_len_and_single_row_round_trip():

@@ -245,7 +245,7 @@ def test_a_takeover_at_b_at_least_lambda_acts_as_the_expert_replied():
     expert = Expert(action=2, source="noisy")
     core = actor(actor_config("udwer", "uncertainty.tau_inv=0.5", "control.threshold=0.5"), expert, zero=True)
     decision = core.select(OBS)
-    assert decision == Decision(action=2, b=0.5, source="noisy", agent_action=0)
+    assert decision == Decision(action=2, b=0.5, source="noisy", agent_action=0, watched=True)
     assert decision.by_expert
     (request,) = expert.requests
     assert (request.kind, request.actor_id, request.episode, request.step, request.agent_action, request.b,

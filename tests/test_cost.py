@@ -1,5 +1,5 @@
-"""A person's cost: handovers counted by the actor, flown / handovers / attended over the run and to the
-solve as the summary reports them, and an expert budget given in seconds of flying."""
+"""A person's cost: handovers and steps watched counted by the actor, flown / handovers / attended over the
+run and to the solve as the summary reports them, and an expert budget given in seconds of flying."""
 
 from __future__ import annotations
 
@@ -80,6 +80,28 @@ def test_the_actor_counts_a_persons_steps_and_handovers_apart_from_a_programs():
     assert (core.person_steps, core.person_handovers) == (11, 3) and core.handovers == 5
 
 
+@pytest.mark.parametrize("budget, watched", [(15, 25), (100_000, None)])
+def test_a_watching_expert_is_counted_as_watching_each_step_until_the_actors_budget_share_is_spent(budget, watched):
+    """phil's expert is shown every step and takes those of ``FLOWN_STEPS``: with a budget of 15 it has flown
+    steps 0-9 and 20-24 of episode 0 when the share is spent, so steps 0-24 were watched and none after; with a
+    budget it never spends, every step of both episodes."""
+    core = scripted_actor("run.algo=phil", f"control.expert_budget={budget}")
+    first, second = play(core, 2)
+    if watched is None:
+        assert (first.watched, second.watched) == (first.length, second.length) and core.watched == core.steps
+    else:
+        assert (first.watched, first.expert_steps, first.handovers) == (watched, 15, 2)
+        assert (second.watched, second.expert_steps) == (0, 0) and core.watched == watched < core.steps
+
+
+def test_an_actor_the_agent_hands_over_counts_the_steps_it_asked_about_as_watched():
+    """udwer asks at b >= λ (λ = 0: every step); the scripted expert takes only some: every asked step was
+    one the expert saw, though robot-gated the person's cost is not counted from it."""
+    core = scripted_actor()
+    first, _ = play(core, 2)
+    assert first.watched == first.length and core.watched == core.steps > core.expert_steps
+
+
 def test_the_expert_budget_is_shared_out_to_the_last_step():
     cfg = load_config(overrides=["control.expert_budget=1000", "run.actors=1", "actor.envs=3"])
     shares = [cfg.expert_budget_share(i) for i in range(3)]
@@ -95,14 +117,40 @@ def test_the_expert_budget_bounds_the_steps_flown_of_a_watching_method_as_of_one
                              "eval.episodes=1", "eval.screen_episodes=0", "control.expert_budget=61",
                              "control.rate_start=1.0", "control.rate_end=1.0"])
     summary = MemoryRun(cfg, algo, tmp_path / algo).run()
-    assert summary["status"] == "ok"
+    assert summary["status"] == "ok" and summary["expert_timeouts"] == 0
     h = summary["human_cost"]
     assert h["run"]["flown"] == summary["expert_steps"] == h["expert_budget"]["steps"] == 61
     assert summary["expert"]["answers"] > 61 if cfg.method.query == "watch" else summary["expert"]["answers"] == 61
+    assert summary["watched"] == summary["expert"]["answers"]
+
+
+@pytest.mark.parametrize("budget", [61, 7_500])
+def test_a_watching_method_costs_the_steps_its_expert_watched_over_the_bus(tmp_path, budget):
+    """On the memory bus, phil on three envs: each env's actor asks its expert at every step until its share of
+    the budget is spent, and the cost counts those steps, each one the expert answered: with 61 steps of budget
+    far fewer than the 1,200 env steps, over the run and to the solve alike; with 7,500, never spent, every env
+    step. The episodes' counts cross the bus into episodes.jsonl and add up to at most the actors' totals."""
+    cfg = load_config(None, ["run.algo=phil", "network.hidden=[32, 32]", "run.steps=1200", "actor.envs=3",
+                             "run.stop_when_solved=false", "learner.learning_starts=256", "eval.every_steps=100000",
+                             "eval.episodes=1", "eval.screen_episodes=0", f"control.expert_budget={budget}"])
+    summary = MemoryRun(cfg, "phil", tmp_path / "phil").run()
+    assert summary["status"] == "ok" and summary["expert_timeouts"] == 0
+    run = summary["human_cost"]["run"]
+    assert run["attended"] == summary["watched"] == summary["expert"]["answers"]
+    assert run["attended_s"] == round(run["attended"] / 50, 1)
+    episodes = [json.loads(line) for line in (tmp_path / "phil" / "episodes.jsonl").read_text().splitlines()]
+    assert episodes and all(e["expert_steps"] <= e["watched"] <= e["length"] for e in episodes)
+    assert sum(e["watched"] for e in episodes) <= summary["watched"]
+    if budget == 61:
+        assert run["flown"] == 61 < run["attended"] < summary["env_steps"] == 1200
+        assert episodes[-1]["watched"] == 0
+    else:
+        assert run["attended"] == summary["env_steps"] == 1200 and run["flown"] < 1200
+        assert all(e["watched"] == e["length"] for e in episodes)
 
 
 def episode_records(summaries, env_steps_when_logged):
-    return [{"expert_steps": s.expert_steps, "handovers": s.handovers, "learner_env_steps": at}
+    return [{"expert_steps": s.expert_steps, "handovers": s.handovers, "watched": s.watched, "learner_env_steps": at}
             for s, at in zip(summaries, env_steps_when_logged)]
 
 
@@ -112,7 +160,7 @@ def test_the_summary_counts_flown_handovers_and_attended_over_the_run_and_to_the
     episodes = episode_records([first, second], [first.length, first.length + second.length + 600])
     flown = first.expert_steps + second.expert_steps
     env_steps = first.length + second.length + 1000      # the run went on past the two episodes
-    stats = {"env_steps": env_steps, "expert_steps": flown, "handovers": core.handovers,
+    stats = {"env_steps": env_steps, "expert_steps": flown, "handovers": core.handovers, "watched": core.watched,
              "solved_at_env_steps": first.length + 500}
     no_person = {"human_answers": 0, "response_latency_ms": {}}
     h = human_cost(core.cfg, stats, no_person, episodes, render_fps=50.0)
@@ -137,14 +185,21 @@ def test_the_summary_counts_flown_handovers_and_attended_over_the_run_and_to_the
     assert dict(cost_rows({"human_cost": h}))["  to solve"] == "not solved"
 
 
-def test_a_human_gated_method_costs_every_env_step_and_one_without_an_expert_nothing():
-    stats = {"env_steps": 3000, "expert_steps": 120, "handovers": 9, "solved_at_env_steps": 2000}
-    episodes = [{"expert_steps": 100, "handovers": 7, "learner_env_steps": 1900}]
+def test_a_human_gated_method_costs_the_steps_watched_and_one_without_an_expert_nothing():
+    """phil's actors watched 2,400 of the run's 3,000 env steps (then their budget shares were spent), 1,500
+    of them in the episodes received by the solve at 2,000."""
+    stats = {"env_steps": 3000, "expert_steps": 120, "handovers": 9, "watched": 2400, "solved_at_env_steps": 2000}
+    episodes = [{"expert_steps": 100, "handovers": 7, "watched": 1500, "learner_env_steps": 1900},
+                {"expert_steps": 20, "handovers": 2, "watched": 900, "learner_env_steps": 2900}]
     none = {"human_answers": 0, "response_latency_ms": {}}
     h = human_cost(load_config(overrides=["run.algo=phil"]), stats, none, episodes, 50.0)
-    assert h["gate"] == "human" and (h["run"]["attended"], h["run"]["attended_s"]) == (3000, 60.0)
-    assert (h["to_solve"]["attended"], h["to_solve"]["flown"], h["to_solve"]["handovers"]) == (2000, 100, 7)
-    h = human_cost(load_config(overrides=["run.algo=ddqn"]), {**stats, "expert_steps": 0, "handovers": 0}, none, [], 50.0)
+    assert h["gate"] == "human" and (h["run"]["attended"], h["run"]["attended_s"]) == (2400, 48.0)
+    assert (h["to_solve"]["attended"], h["to_solve"]["flown"], h["to_solve"]["handovers"]) == (1500, 100, 7)
+    assert "the steps the expert watched" in dict(cost_rows({"human_cost": h}))["  attended is"]
+    never_spent = human_cost(load_config(overrides=["run.algo=hgdagger"]), {**stats, "watched": 3000}, none, [], 50.0)
+    assert never_spent["run"]["attended"] == 3000
+    h = human_cost(load_config(overrides=["run.algo=ddqn"]), {**stats, "expert_steps": 0, "handovers": 0, "watched": 0},
+                   none, [], 50.0)
     assert h["run"]["attended"] == 0 and cost_rows({"human_cost": h}) == []
 
 
@@ -173,11 +228,13 @@ def test_a_bad_expert_budget_is_refused_naming_field_value_and_source(tmp_path, 
 
 
 def test_cost_rounds_the_reaction_allowance_to_whole_steps_and_knows_its_gates():
-    assert cost.cost("robot", 1000, 100, 3, 12.4).attended == 137
-    assert cost.cost("robot", 1000, 200, 150, 50.0).attended == 1000     # the allowances overlap: watched throughout
-    assert cost.cost("robot", 1000, 0, 0, 50.0).mean_handover is None
+    assert cost.cost("robot", 1000, 100, 3, 12.4, watched=103).attended == 137
+    assert cost.cost("robot", 1000, 200, 150, 50.0, watched=200).attended == 1000     # the allowances overlap
+    assert cost.cost("robot", 1000, 0, 0, 50.0, watched=0).mean_handover is None
+    assert cost.cost("human", 1000, 40, 6, 50.0, watched=300).attended == 300     # the budget spent at step 300
+    assert cost.cost("human", 1000, 40, 6, 50.0, watched=1200).attended == 1000   # transitions lost: the steps there were
     with pytest.raises(ValueError, match="unknown gate"):
-        cost.cost("both", 1, 1, 1, 1.0)
+        cost.cost("both", 1, 1, 1, 1.0, watched=1)
     assert np.isclose(cost.budget_steps("0.5s", 50.0), 25)
 
 
@@ -209,6 +266,7 @@ def test_the_report_shows_each_methods_cost_to_the_solve_per_seed_and_over_the_r
 
 def test_a_demonstration_costs_its_steps_and_a_reaction_per_episode_without_the_cap():
     """bc's person flies 1,000 steps in 4 episodes: attended 1,000 + 4 × 50 steps, more than the run's steps."""
-    h = human_cost(load_config(overrides=["run.algo=bc"]), {"env_steps": 1000, "expert_steps": 1000, "handovers": 4},
+    h = human_cost(load_config(overrides=["run.algo=bc"]),
+                   {"env_steps": 1000, "expert_steps": 1000, "handovers": 4, "watched": 1000},
                    {"human_answers": 0, "response_latency_ms": {}}, [], 50.0)
     assert h["gate"] == "demo" and (h["run"]["attended"], h["run"]["attended_s"]) == (1200, 24.0)

@@ -22,9 +22,9 @@ def outbox(path, sent: list[bytes]) -> Outbox:
 def run_steps(box: Outbox, transitions, start_step: int) -> None:
     for i, row in enumerate(transitions):
         step = start_step + i + 1
-        box.add([row], ActorProgress(steps=step, episodes=step // 10, expert_steps=step // 3,
-                                     handovers=step // 7, expert_budget_used=step // 3, episode_length=step % 10, aborted=0,
-                                     person_steps=step // 4, person_handovers=step // 9))
+        box.add([row], ActorProgress(steps=step, episodes=step // 10, expert_steps=step // 3, handovers=step // 7,
+                                     watched=step // 2, expert_budget_used=step // 3, episode_length=step % 10,
+                                     aborted=0, person_steps=step // 4, person_handovers=step // 9))
 
 
 def assert_rows_equal(got, want) -> None:
@@ -50,7 +50,7 @@ def test_a_restarted_outbox_continues_where_the_dead_one_stopped(tmp_path, monke
     again_sent: list[bytes] = []
     second = outbox(path, again_sent)
     progress = second.restore()
-    assert progress == ActorProgress(45, 4, 15, 6, 15, 5, 0, 11, 5)
+    assert progress == ActorProgress(45, 4, 15, 6, 22, 15, 5, 0, 11, 5)
     assert second.next_seq == 5 and second.transitions_sent == 40
     assert sorted(second.unacked) == [1, 2, 3, 4]
     assert [second.unacked[s][1] for s in (1, 2, 3, 4)] == sent[1:5]
@@ -78,7 +78,7 @@ def test_a_torn_journal_tail_is_dropped(tmp_path):
 
 
 def summary(seq: int) -> EpisodeSummary:
-    return EpisodeSummary(actor_id=0, seq=seq, episode=seq + 1, ret=-1.5 * seq, length=10, expert_steps=2, handovers=1,
+    return EpisodeSummary(actor_id=0, seq=seq, episode=seq + 1, ret=-1.5 * seq, length=10, expert_steps=2, handovers=1, watched=2,
                           outcome="timeout", env_steps=10 * (seq + 1), policy_version=3)
 
 

@@ -98,7 +98,7 @@ def test_a_resumed_lane_draws_new_numbers_not_the_dead_incarnations():
     def draws(resume_at: int | None) -> np.ndarray:
         core = ActorCore(cfg, 2, 8, 4, None)
         if resume_at is not None:
-            core.resume(resume_at, 3, 3, 0, 0, 0, 0, 0)
+            core.resume(resume_at, 3, 3, 0, 0, 0, 0, 0, 0)
         return core.rng.random(5)
 
     fresh, resumed, again = draws(None), draws(1200), draws(1200)

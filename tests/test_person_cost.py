@@ -10,9 +10,12 @@ from expert_service.person_cost import PersonCost
 from protocol.config import load_config
 
 
-def report(env_steps: int, person_steps: int, person_handovers: int, share: int, used: int) -> dict[str, float]:
-    return {"env_steps": env_steps, "person_steps": person_steps, "person_handovers": person_handovers,
-            "expert_budget": share, "expert_budget_used": used, "lambda": 0.5}
+def report(env_steps: int, person_steps: int, person_handovers: int, share: int, used: int,
+           watched: int | None = None) -> dict[str, float]:
+    """An actor's metrics; ``watched`` (default: the steps flown, as the agent asked for each) the steps its
+    expert was shown."""
+    return {"env_steps": env_steps, "watched": used if watched is None else watched, "person_steps": person_steps,
+            "person_handovers": person_handovers, "expert_budget": share, "expert_budget_used": used, "lambda": 0.5}
 
 
 def three_actors(*overrides: str) -> PersonCost:
@@ -27,7 +30,7 @@ def test_the_page_adds_up_the_actors_counters_as_the_summary_counts_them():
     cost.on_actor_metrics("1", report(700, 41, 2, 33, 41))      # a person flew past the share: none left
     shown = cost.snapshot(person_p50_ms=420.0)
     summary = human_cost(load_config(overrides=["expert.backend=human", "run.actors=3"]),
-                         {"env_steps": 1600, "expert_steps": 71, "handovers": 6},
+                         {"env_steps": 1600, "expert_steps": 71, "handovers": 6, "watched": 71},
                          {"human_answers": 71, "response_latency_ms": {"p50": 420.0}}, [], render_fps=50.0)
     assert {k: shown[k] for k in summary["run"]} == summary["run"]
     assert (shown["attended"], shown["reaction_s"], shown["reaction_from"]) == (71 + round(6 * 0.42 * 50), 0.42,
@@ -36,14 +39,21 @@ def test_the_page_adds_up_the_actors_counters_as_the_summary_counts_them():
     assert shown["actors_reporting"] == 2 and cost.refused == 0
 
 
-def test_the_default_reaction_until_the_person_answered_and_every_step_for_a_watching_method():
+def test_the_default_reaction_until_the_person_answered_and_the_steps_watched_for_a_watching_method():
+    """hgdagger: actor 2 was watched at its first 140 steps, until its share (33) was spent; actor 0 is still
+    watched at each of its 90 steps. The person attended 230 of the 590 steps, as the summary counts them."""
     cost = three_actors()
     cost.on_actor_metrics("2", report(500, 10, 2, 33, 12))
     shown = cost.snapshot(person_p50_ms=None)
     assert (shown["attended"], shown["reaction_s"], shown["reaction_measured"]) == (10 + 2 * 50, 1.0, False)
     watching = three_actors("run.algo=hgdagger")
-    watching.on_actor_metrics("2", report(500, 10, 2, 33, 12))
-    assert watching.snapshot(person_p50_ms=300.0)["attended"] == 500
+    watching.on_actor_metrics("2", report(500, 10, 2, 33, 33, watched=140))
+    watching.on_actor_metrics("0", report(90, 4, 1, 34, 20, watched=90))
+    shown = watching.snapshot(person_p50_ms=300.0)
+    summary = human_cost(load_config(overrides=["run.algo=hgdagger", "run.actors=3"]),
+                         {"env_steps": 590, "expert_steps": 14, "handovers": 3, "watched": 230},
+                         {"human_answers": 14, "response_latency_ms": {"p50": 300.0}}, [], render_fps=50.0)
+    assert shown["attended"] == summary["run"]["attended"] == 230 and shown["env_steps"] == 590
 
 
 def test_an_older_report_of_an_actor_does_not_replace_a_newer_one():
@@ -65,6 +75,9 @@ def test_an_older_report_of_an_actor_does_not_replace_a_newer_one():
     ("0", report(10, 0, 0, 50, 0)),                        # a share the run's config does not give it
     ("0", report(10, 3, 4, 34, 0)),                        # more handovers than steps
     ("0", report(10, 11, 1, 34, 11)),                      # more steps flown than taken
+    ("0", report(10, 3, 1, 34, 5, watched=4)),             # fewer steps watched than flown
+    ("0", report(10, 3, 1, 34, 5, watched=11)),            # more steps watched than taken
+    ("0", {k: v for k, v in report(10, 0, 0, 34, 0).items() if k != "watched"}),   # an actor of before the count
 ])
 def test_a_report_no_actor_of_the_run_could_send_is_counted_and_dropped(actor, values):
     cost = three_actors()

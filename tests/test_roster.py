@@ -24,8 +24,8 @@ from protocol.resend import Resender
 
 def status(actor_id: int, steps: int, done: bool) -> ActorStatus:
     return ActorStatus(actor_id=actor_id, env_steps=steps, episodes=3, chunks_sent=2, transitions_sent=steps,
-                       resent_chunks=1, expert_steps=5, handovers=2, expert_timeouts=0, weight_versions=4, aborted=1,
-                       done=done)
+                       resent_chunks=1, expert_steps=5, handovers=2, watched=9, expert_timeouts=0, weight_versions=4,
+                       aborted=1, done=done)
 
 
 def test_an_actor_is_done_when_it_says_so_or_after_the_grace_it_has_been_gone():
@@ -113,7 +113,7 @@ def test_the_learner_resends_its_final_weights_every_transport_resend_after_s(tm
     watcher.subscribe(keys.weights, lambda _key, payload: sent.append(net.clock.now())
                       if decode(payload, PolicyWeights).final else None)
     learner = sim.add("learner", lambda bus: Learner(cfg, bus, keys, tmp_path / "run", threading.Event()))
-    watcher.put(keys.actor_status(0), encode(status(0, 0, done=True)))
+    watcher.put(keys.actor_status(0), encode(status(0, 10, done=True)))
     try:
         assert sim.run(lambda: learner.done, max_virtual_s=60.0)
     finally:

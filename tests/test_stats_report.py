@@ -38,6 +38,7 @@ def write_run(study, algo, seed, flown_per_episode, solved_at, final_return, fin
     for i in range(BUDGET // EPISODE):
         books.episode(EpisodeSummary(actor_id=0, seq=i, episode=i, ret=0.0, length=EPISODE,
                                      expert_steps=flown_per_episode, handovers=5 if flown_per_episode else 0,
+                                     watched=flown_per_episode,
                                      outcome="success", env_steps=EPISODE * (i + 1), policy_version=i),
                       EPISODE * (i + 1))
     books.sync()

@@ -187,8 +187,8 @@ function showSpent(c) {
   $("cost-attended-s").textContent = secs(c.attended_s);
   const reaction = c.reaction_measured ? "your measured response time" : "1 s until you have answered a request";
   $("cost-rule").textContent = c.gate === "human"
-    ? `You watch every step of this method (${count(c.env_steps)} so far) and decide when to take over, so every ` +
-      "step counts as watched."
+    ? `You watch every step of this method while the expert budget lasts and decide when to take over: ` +
+      `${count(c.attended)} of the ${count(c.env_steps)} steps so far; once an actor's share is spent, nobody watches it.`
     : `Steps you had to watch = the steps you flew + ${fmt(c.reaction_s, 2)} s to react at each handover (${reaction}), at ` +
       `${c.pace_hz} steps a second; the run's summary counts it the same way.`;
 }
