@@ -114,6 +114,23 @@ def test_a_learner_killed_after_the_actors_finished_still_has_their_books(tmp_pa
     assert_each_finished_episode_logged_once(tmp_path / "first", summary)
 
 
+def test_the_steps_a_watching_expert_watched_survive_a_killed_actor_and_a_killed_learner(tmp_path):
+    """phil on two actors with 400 steps of budget (200 each, spent part-way through the run): actor 0 is
+    killed while its expert still watches it, the learner once the actors have finished. The restarted actor
+    counts on from its journal and the learner takes the actors' totals from its log: the person's cost is
+    each step the expert was shown, the expert's answers, once, far fewer than the env steps."""
+    summary = run_twice(tmp_path, 3000, [("stop", 300, 2.0, "actor-0")],
+                        ["run.actors=2", 'run.algo="phil"', "control.expert_budget=400"],
+                        fault=kill_learner_once_the_actors_finished)
+    assert role(summary, "actor")["restarts"] == 1 and role(summary, "learner")["restarts"] == 1
+    assert summary["expert_timeouts"] == 0 and summary["aborted"] == 1
+    run = summary["human_cost"]["run"]
+    assert run["attended"] == summary["watched"] == summary["expert"]["answers"]
+    assert summary["expert_steps"] <= 400 < run["attended"] < summary["actor_env_steps"] == 3000
+    episodes = [json.loads(line) for line in (tmp_path / "first" / "episodes.jsonl").read_text().splitlines()]
+    assert sum(e["watched"] for e in episodes) < summary["watched"]      # the aborted episode's steps too
+
+
 def test_a_killed_expert_is_restarted_and_asked_again(tmp_path):
     summary = run_twice(tmp_path, 3000, [("stop", 600, 5.0, "expert-0")])
     assert role(summary, "expert")["restarts"] == 1
