@@ -49,8 +49,8 @@ class Method:
     :param objective: what the learner trains, one of :data:`OBJECTIVES`.
     :param gate: who decides that the expert acts, which sets what a person pays (``protocol.cost``):
         ``robot`` (the agent asks: the steps flown and a reaction per handover), ``human`` (the expert
-        watches every step: every env step), ``demo`` (a person flies a demonstration: the steps flown and
-        a reaction at each episode's start) or ``none`` (no expert).
+        watches every step while the budget lasts: the steps it watched), ``demo`` (a person flies a
+        demonstration: the steps flown and a reaction at each episode's start) or ``none`` (no expert).
     :param summary: one line for the command line's help and the report.
     """
 
