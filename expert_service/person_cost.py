@@ -6,8 +6,8 @@ steps a person chose and their handovers (runs of consecutive person's steps wit
 ``actors/core.py``), the steps an expert watched (was asked about), its share of
 ``control.expert_budget`` and the expert steps it has counted against that share (a person's and a
 fallback program's alike: both spend the budget). Attended steps follow :mod:`protocol.cost`, the rule
-of ``summary.json``. Each actor's counters are checked as
-they arrive: a report that is not one an actor of this run could send is counted and dropped.
+of ``summary.json``. Each actor's counters are checked as they arrive: a report that is not one an actor
+of this run could send is counted and dropped.
 """
 
 from __future__ import annotations

@@ -124,16 +124,18 @@ class Ending:
 
 
 def run_stats(core: LearnerCore, roster: Roster, books: dict, durable: DurableStore, extra: dict, final: bool) -> dict:
-    """The run's figures. ``lost``: env steps an actor took whose transitions were never stored (a crashed actor's
-    n-step window; anything unacknowledged at the end). ``duplicated``: rows stored twice, counted in the replay
-    itself, only at the end (``final``; null before: not measured); ``resends_dropped``: chunks that arrived again
-    and were dropped as duplicates. ``handovers``, ``watched``: the actors' own totals (the steps an expert
-    watched: ``EpisodeSummary.watched``), episodes cut short included. ``replay``: the replay's rows, the expert's
-    held and overwritten (:meth:`~learner.replay.ReplayBuffer.figures`). ``episode_summaries``: the episodes the
-    actors finished (not aborted), those logged, and resent summaries dropped as already logged; ``eval_results``
-    likewise for the evaluations in ``evals.jsonl``. ``extra``: the shell's own figures (guidance, redone updates,
-    recovery problems, protocol errors, inbox drops). ``expert_trust``: the trust in the expert now, the
-    Q-filter's verdicts of the run and whether the trust steered the updates (``learner.trust.ExpertTrust``)."""
+    """The run's figures. ``lost``: env steps an actor took whose transitions were never stored (a crashed
+    actor's n-step window; anything unacknowledged at the end). ``duplicated``: rows stored twice, counted
+    in the replay itself, only at the end (``final``; null before: not measured); ``resends_dropped``:
+    chunks that arrived again and were dropped as duplicates. ``handovers``, ``watched``: the actors' own
+    totals (the steps an expert watched: ``EpisodeSummary.watched``), episodes cut short included.
+    ``replay``: the replay's rows, the expert's held and overwritten
+    (:meth:`~learner.replay.ReplayBuffer.figures`). ``episode_summaries``: the episodes the
+    actors finished (not aborted), those logged, and resent summaries dropped as already logged;
+    ``eval_results`` likewise for the evaluations in ``evals.jsonl``. ``extra``: the shell's own figures
+    (guidance, redone updates, recovery problems, protocol errors, inbox drops). ``expert_trust``: the
+    trust in the expert now, the Q-filter's verdicts of the run and whether the trust steered the updates
+    (``learner.trust.ExpertTrust``)."""
     ledgers = core.ledgers
     actors = roster.figures({i: ledger.stored for i, ledger in ledgers.items()})
     return {
