@@ -16,11 +16,13 @@ from protocol.messages import Control, Credits, PolicyWeights
 @dataclasses.dataclass
 class Grant:
     """One logical actor's latest credits: it may take steps up to ``allowed_steps``; its chunks below
-    ``acked_seq`` and episode summaries below ``acked_episodes`` are stored."""
+    ``acked_seq`` and episode summaries below ``acked_episodes`` are stored; ``final_status``: its final
+    status is logged."""
 
     allowed_steps: int = 0
     acked_seq: int = 0
     acked_episodes: int = 0
+    final_status: bool = False
 
 
 class Inbound:
@@ -45,6 +47,7 @@ class Inbound:
             grant.allowed_steps = max(grant.allowed_steps, msg.allowed_steps)
             grant.acked_seq = max(grant.acked_seq, msg.acked_seq)
             grant.acked_episodes = max(grant.acked_episodes, msg.acked_episodes)
+            grant.final_status = grant.final_status or msg.final_status
 
     def may_step(self, actor_id: int, steps: int) -> bool:
         """Whether logical actor ``actor_id``, having taken ``steps``, may take the next."""

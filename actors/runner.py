@@ -12,12 +12,15 @@ person as the expert (``expert.backend = "human"``, one env per process) the lan
 directory, a process restarted after a crash continues each lane from its journal: the dead
 incarnation's counters, chunk numbering and unacknowledged chunks and summaries (``actors/journal.py``);
 the episode each lane was in is counted as aborted. At the end every lane's last rows are chunked and
-resent until acknowledged (at most ``transport.drain_timeout_s``), then its last metrics and status go out.
+resent until acknowledged, then its last metrics go out and its final status (``done``), which is resent
+until the learner has logged it (``Credits.final_status``): the learner counts what the lane sent from it.
+Both waits together last at most ``transport.drain_timeout_s``. An interrupted actor sends its status once.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import threading
 from pathlib import Path
@@ -38,6 +41,7 @@ from protocol.config import Config
 from protocol.envs import facts, make_env
 from protocol.keys import Keys
 from protocol.messages import Metrics
+from protocol.resend import Resender
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +84,7 @@ class TrainingActor:
         self.started = self.last_seen = self.next_check = self.next_report = self.clock.now()
         self.drain_deadline = 0.0
         self.interrupted = False
+        self.finals: list[Resender] = []
         self.masks: np.random.Generator | None = None
 
     def _lane(self, actor_id: int, journal_dir: Path | None) -> Lane:
@@ -206,7 +211,8 @@ class TrainingActor:
         self.phase = "draining"
 
     def _draining(self) -> float | None:
-        """Resend until the learner has acknowledged every lane's chunks and summaries; then the last status."""
+        """Resend until the learner has acknowledged every lane's chunks and summaries; then the last
+        metrics and status."""
         self._acknowledge()
         sent = {lane.actor_id: (lane.outbox.chunks_sent, lane.core.finished) for lane in self.lanes}
         if self.node.inbound.acked(sent):
@@ -220,7 +226,30 @@ class TrainingActor:
                                 len(lane.outbox.unacked), len(lane.outbox.summaries.pending))
         for i, lane in enumerate(self.lanes):
             self.bus.put(self.keys.metrics("actor", lane.actor_id), self._metrics_payload(i))
-            self.bus.put(self.keys.actor_status(lane.actor_id), self._status_payload(i, done=not self.interrupted))
+            if self.interrupted:
+                self.bus.put(self.keys.actor_status(lane.actor_id), self._status_payload(i, done=False))
+            else:
+                self.finals.append(Resender(functools.partial(self.bus.put, self.keys.actor_status(lane.actor_id)),
+                                            self.cfg.transport.resend_after_s, self.clock))
+                self.finals[-1].put(0, self._status_payload(i, done=True))
+        self.phase = "closing"
+        return self._closing()
+
+    def _closing(self) -> float | None:
+        """Resend each lane's final status until the learner has logged it (``Credits.final_status``), within
+        what is left of ``transport.drain_timeout_s`` and while the learner has not shut the run down."""
+        for lane, final in zip(self.lanes, self.finals):
+            if self.node.inbound.grants[lane.actor_id].final_status:
+                final.ack(1)
+        waiting = [(lane, final) for lane, final in zip(self.lanes, self.finals) if final.pending]
+        ended = self.stop.is_set() or self.node.inbound.shutdown.is_set()
+        if waiting and self.clock.now() < self.drain_deadline and not ended:
+            for _, final in waiting:
+                final.resend_due()
+            return min([WAIT_S, *(final.next_due() or 0.0 for _, final in waiting)])
+        for lane, _ in waiting:
+            log.warning("actor %d: its final status was never acknowledged", lane.actor_id)
+        for lane in self.lanes:
             core, outbox = lane.core, lane.outbox
             log.info("actor %d done: %d steps, %d episodes, %d expert steps, %d chunks (%d resent), "
                      "%d episode summaries resent by this incarnation", lane.actor_id, core.steps, core.episodes,

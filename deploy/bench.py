@@ -441,7 +441,8 @@ def bench_credit_put(learner_side: zenoh.Session, actor_side: zenoh.Session, key
             pub.put(b"probe")
 
         def put() -> int:
-            pub.put(encode(Credits(actor_id=0, allowed_steps=1_000, acked_seq=10, acked_episodes=0)))
+            pub.put(encode(Credits(actor_id=0, allowed_steps=1_000, acked_seq=10, acked_episodes=0,
+                                       final_status=False)))
             return 1
 
         out["credit_put_us"] = 1e6 / rate(put, sz.budget_s)

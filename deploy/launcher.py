@@ -28,7 +28,7 @@ import zenoh
 from tqdm import tqdm
 
 from deploy.summary import build_summary, format_table
-from deploy.supervise import backoff, part_record, read_launch, restart_decision, write_launch
+from deploy.supervise import STRAGGLER_GRACE_S, backoff, part_record, read_launch, restart_decision, write_launch
 from protocol.bus import Inbox
 from protocol.codec import encode
 from protocol.config import Config, save_config
@@ -269,7 +269,7 @@ class Launcher:
                         eval=f"{m['last_eval']:.0f}", refresh=False)
         bar.refresh()
 
-    def _stop_all(self, grace: float = 60.0) -> None:
+    def _stop_all(self, grace: float = STRAGGLER_GRACE_S) -> None:
         """Wait for the roles to exit on their own (they got ``stop``), then SIGTERM, then SIGKILL.
 
         Interrupted, the roles get SIGTERM at once (the learner checkpoints on it) and SIGKILL after

@@ -22,6 +22,7 @@ import dataclasses
 import functools
 import json
 import logging
+import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -34,7 +35,7 @@ from actors.policy import one_blas_thread
 from actors.runner import TrainingActor
 from deploy.launcher import RunDirInUse, prepare_run_dir
 from deploy.summary import build_summary, format_table
-from deploy.supervise import part_record, write_launch
+from deploy.supervise import STRAGGLER_GRACE_S, part_record, write_launch
 from expert_service.main import program_expert
 from learner.service import Learner
 from protocol.bus import Inbox, Role
@@ -83,9 +84,11 @@ class SimulatedRole:
         died = [t for name, t, _ in self.network.deaths if name == self.slot.name]
         crashes = [{"exit_code": None, "virtual_time": t} for t in self.slot.killed_at]
         crashes += [{"exit_code": THREAD_DIED_EXIT, "virtual_time": t} for t in died]
-        exit_code = THREAD_DIED_EXIT if died else 0 if self.slot.done else None
+        exit_code = (THREAD_DIED_EXIT if died else 128 + signal.SIGTERM if self.slot.terminated
+                     else 0 if self.slot.done else None)
         return {"role": self.role, "id": self.ident, "pid": None, "exit_code": exit_code,
-                "restarts": self.slot.restarts, "crashes": crashes, "stopped_by": None, "log": None}
+                "restarts": self.slot.restarts, "crashes": crashes,
+                "stopped_by": "SIGTERM" if self.slot.terminated else None, "log": None}
 
 
 class MemoryRun:
@@ -105,6 +108,7 @@ class MemoryRun:
         self.sim = Simulation(self.network, list(faults))
         self.roles: list[SimulatedRole] = []
         self.latest_metrics: dict[tuple[str, str], dict[str, float]] = {}
+        self.stragglers_due: float | None = None
 
     def _add(self, role: str, ident: str, start: Callable[[MemoryBus], Role]) -> Slot:
         slot = self.sim.add(f"{role}-{ident}", start)
@@ -140,7 +144,7 @@ class MemoryRun:
                 self._add("evaluator", "eval", lambda bus: EvaluationActor(cfg, bus, keys, stop, journal))
                 for i in range(cfg.run.actors):
                     self._add("actor", str(i), functools.partial(self._actor, i))
-                ended = self.sim.run(lambda: all(s.done for s in self.sim.slots), MAX_VIRTUAL_S)
+                ended = self.sim.run(self._finished, MAX_VIRTUAL_S)
         finally:
             self.sim.close()
             observer.close()
@@ -162,6 +166,14 @@ class MemoryRun:
         summary["network"] = {"dropped": self.network.dropped, "duplicated": self.network.duplicated}
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
+
+    def _finished(self) -> bool:
+        """Every role done; once the learner is, the others have ``STRAGGLER_GRACE_S`` (virtual) to follow,
+        then the rest are ended, as the launcher ends them."""
+        if self.sim.slot("learner-0").done and self.stragglers_due is None:
+            self.stragglers_due = self.clock.now() + STRAGGLER_GRACE_S
+            self.sim.pending.append((self.stragglers_due, self.sim.terminate_stragglers))
+        return all(s.done for s in self.sim.slots)
 
     def _actor(self, process: int, bus: MemoryBus) -> TrainingActor:
         return TrainingActor(self.cfg, bus, self.keys, process, self.stop, self.run_dir / "journal")

@@ -24,6 +24,9 @@ MAX_RESTARTS = 3
 RESTART_WINDOW_S = 600.0
 BACKOFF_S = 1.0
 MAX_BACKOFF_S = 8.0
+STRAGGLER_GRACE_S = 60.0
+"""How long the roles may take to exit on their own once the learner has finished (one that missed its
+``shutdown``, a single put, lingers); the launcher then ends them with SIGTERM."""
 LAUNCH_FILE = "launch.json"
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import logging
 from collections import Counter
+from collections.abc import Container
 
 import numpy as np
 import torch
@@ -179,15 +180,17 @@ class LearnerCore:
         its log) and its checkpoint's: an actor never sees one version number twice."""
         self.version = max(self.version, logged_version) + 1
 
-    def credits(self, running: list[int], episodes_logged: dict[int, int]) -> list[Credits]:
+    def credits(self, running: list[int], episodes_logged: dict[int, int],
+                final_logged: Container[int] = ()) -> list[Credits]:
         """Share the rate limiter's slack among the ``running`` actors; each may also run the n − 1 steps
         whose transitions wait in its n-step window (not stored yet, never flushed while it waits).
-        ``episodes_logged``: per actor, how many of its episode summaries are logged, contiguous."""
+        ``episodes_logged``: per actor, how many of its episode summaries are logged, contiguous;
+        ``final_logged``: the actors whose final status is logged."""
         slack = max(0, self.limiter.insert_allowance(self.ddqn.updates - self.pretrained) - self.replay.inserted)
         share = -(-slack // max(len(running), 1))
         window = self.cfg.learner.n_step - 1
         return [Credits(actor_id=i, allowed_steps=ledger.stored + share + window, acked_seq=ledger.contiguous,
-                        acked_episodes=episodes_logged.get(i, 0))
+                        acked_episodes=episodes_logged.get(i, 0), final_status=i in final_logged)
                 for i, ledger in self.ledgers.items()]
 
     @property

@@ -61,6 +61,10 @@ class Roster:
         gone = now - self.departed.get(actor_id, now) >= self.grace_s
         return status is not None and status.done or gone
 
+    def final_logged(self) -> set[int]:
+        """The actors whose final status (``done``) the roster holds: ``Credits.final_status``."""
+        return {i for i, status in self.status.items() if status.done}
+
     def running(self, now: float) -> list[int]:
         """The actors still running (every actor when none is: the credits of a run that ends)."""
         return [i for i in self.actors if not self.done(i, now)] or list(self.actors)

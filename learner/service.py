@@ -4,7 +4,8 @@ One :meth:`Learner.step`: hand every received message to its handler (a new chun
 durable log, an episode summary or an evaluation to the RunLog, an evaluation acknowledged once synced),
 run up to ``UPDATES_PER_PASS`` updates, publish weights when the core has a new version, checkpoint every
 ``learner.checkpoint_every`` updates; every ``CREDIT_INTERVAL_S`` sync the log and ``episodes.jsonl`` and
-grant credits (which acknowledge only what is durable); publish metrics on their cadence. Once the
+grant credits (which acknowledge only what is durable), and at once after an actor's final status came
+(``Credits.final_status``, whether training is over or not); publish metrics on their cadence. Once the
 :class:`~learner.roster.Roster` says every actor is done, the final weights go out, resent until the final
 evaluation is logged (:class:`~learner.roster.Ending`), then ``shutdown``, the stats and a checkpoint. On
 ``stop`` (SIGINT/SIGTERM) the learner checkpoints and ends without finishing, so ``udwer run --resume``
@@ -55,7 +56,7 @@ class Learner:
         self.inbox = LearnerInbox(bus, keys, cfg.transport.inbox_size, self.files.board.role_metrics)
         self.handles = [bus.serve(keys.weights_latest, lambda _key, _payload: self.weights_payload)]
         self.final = Resender(lambda payload: bus.put(keys.weights, payload), cfg.transport.resend_after_s, self.clock)
-        self.stop_sent, self.finished = False, False
+        self.stop_sent, self.finished, self.final_status_due = False, False, False
         self.ending: Ending | None = None
         self.publish_weights()
         self.handles.append(bus.announce(keys.alive("learner", 0)))
@@ -81,6 +82,7 @@ class Learner:
         elif isinstance(msg, ActorStatus):
             if self.roster.on_status(msg):
                 self.files.status(msg)
+                self.final_status_due = self.final_status_due or msg.done
         elif isinstance(msg, EvalResult):
             logged, solved = self.books.evaluation(msg)
             if solved and self.cfg.run.stop_when_solved:
@@ -101,10 +103,12 @@ class Learner:
             self.bus.put(self.keys.weights, self.weights_payload)
 
     def grant_credits(self) -> None:
-        """Sync the log and ``episodes.jsonl`` first: a chunk or a summary is acknowledged (and a chunk's
-        expert rows join the guidance dataset) only once it is durable."""
+        """Sync the log and ``episodes.jsonl`` first: a chunk, a summary or a final status is acknowledged
+        (and a chunk's expert rows join the guidance dataset) only once it is durable."""
         self.files.sync()
-        for credits in self.core.credits(self.roster.running(self.clock.now()), self.books.acked()):
+        self.final_status_due = False
+        for credits in self.core.credits(self.roster.running(self.clock.now()), self.books.acked(),
+                                         self.roster.final_logged()):
             self.bus.put(self.keys.credits(credits.actor_id), encode(credits))
 
     def broadcast_stop(self, reason: str) -> None:
@@ -130,6 +134,8 @@ class Learner:
             return None
         self.inbox.drain(self.handle)
         now = self.clock.now()
+        if self.final_status_due:
+            self.grant_credits()
         if self.ending is not None:
             reason = "stopped" if self.stop.is_set() else self.ending.over(now, self.books.progress.final_eval is not None)
             if reason is None:

@@ -8,9 +8,11 @@ config and seed give the same run, bit for bit.
 
 With :class:`NetworkFaults` the network, from its own seed, delays (and so reorders), drops and
 duplicates messages, as FoundationDB's simulation does: the whole distributed system in one thread, every
-failure replayable. The simulation also takes the router down for a while (every message lost, every
-liveliness token gone), cuts one role off (a partition), and stops a role and starts a fresh one in its
-place (a killed process: only what it made durable survives).
+failure replayable; :attr:`MemoryNetwork.losses` drop chosen messages. The simulation also takes the
+router down for a while (every message lost, every liveliness token gone), cuts one role off (a
+partition), and stops a role and starts a fresh one in its place (a killed process: only what it made
+durable survives). Once the learner is done, a role that has not ended within the launcher's grace is
+ended as the launcher ends it (:meth:`Simulation.terminate_stragglers`).
 
 A handler a role gives its endpoint, or a guarded thread of a role, that raises fails the role as on
 Zenoh (``protocol/guard.py``), but the job is one process here: the death is logged, counted and
@@ -146,6 +148,9 @@ class MemoryNetwork:
         self.router_down = False
         self.cut_off: set[str] = set()
         self.dropped = self.duplicated = 0
+        self.losses: list[Callable[[str, bytes], bool]] = []
+        """Chosen losses: a put for which one of these says True (given its key and payload) reaches no one,
+        counted in ``dropped`` (a test loses exactly the message it means to)."""
         self.deaths: list[tuple[str, float, str]] = []
         """(endpoint, virtual time, reason) of every handler or guarded thread that died."""
 
@@ -175,6 +180,9 @@ class MemoryNetwork:
         return 1
 
     def put(self, sender: MemoryBus, key: str, payload: bytes) -> None:
+        if any(lose(key, payload) for lose in self.losses):
+            self.dropped += 1
+            return
         for bus in list(self.endpoints):
             for sub in bus._of("sub"):
                 if key_matches(sub.key, key) and self.reachable(sender, bus):
@@ -245,6 +253,8 @@ class Slot:
     done: bool = False
     restarts: int = 0
     killed_at: list[float] = dataclasses.field(default_factory=list)
+    terminated: bool = False
+    """Ended from outside at the job's end (the launcher's SIGTERM to a straggler), not by its own step."""
 
 
 @dataclasses.dataclass
@@ -321,6 +331,14 @@ class Simulation:
             self.pending.remove(due)
             due[1]()
 
+    def terminate_stragglers(self) -> None:
+        """End every role still running, as the launcher's SIGTERM ends the stragglers at the job's end."""
+        for slot in self.slots:
+            if slot.role is not None and not slot.done:
+                log.info("simulation: %s terminated at %.2f s", slot.name, self.clock.now())
+                slot.done = slot.terminated = True
+                self._stop(slot)
+
     def slot(self, name: str) -> Slot:
         return next(s for s in self.slots if s.name == name)
 
@@ -352,7 +370,7 @@ class Simulation:
             times = [s.wake_at for s in self.slots if s.role is not None and not s.done]
             times += [t for t, _ in self.pending] + [t for t in (self.network.next_event,) if t is not None]
             if not times or min(times) > max_virtual_s:
-                return False
+                return finished()
             self.clock.advance_to(min(times))
         return True
 

@@ -197,9 +197,12 @@ class EpisodeSummary(Message):
 @message
 @dataclasses.dataclass
 class ActorStatus(Message):
-    """An actor's running totals over all its incarnations; ``done`` marks its last message, sent after
-    every chunk is acked. ``aborted`` counts episodes cut short by a crash of the actor (they have no
-    outcome and no summary). ``handovers``: separate runs of consecutive expert steps within an episode."""
+    """An actor's running totals over all its incarnations, put every ``transport.metrics_every_s``.
+    ``done`` marks its last one, sent after every chunk and summary is acknowledged and then resent every
+    ``transport.resend_after_s`` until ``Credits.final_status`` says the learner logged it: the learner's
+    count of what the actor sent (``transitions_sent``) is the one in its final status. ``aborted``
+    counts episodes cut short by a crash of the actor (they have no outcome and no summary).
+    ``handovers``: separate runs of consecutive expert steps within an episode."""
 
     TYPE = "actor_status"
     SCHEMA = {
@@ -393,16 +396,19 @@ class Credits(Message):
 
     The actor may have taken at most ``allowed_steps`` env steps in total; every chunk with
     ``seq < acked_seq`` has been stored and need not be resent, and every episode summary with
-    ``seq < acked_episodes`` has been logged. All only grow, so a lost Credits message is repaired by
-    the next one.
+    ``seq < acked_episodes`` has been logged. ``final_status``: the actor's last :class:`ActorStatus`
+    (``done``) is in the learner's log and durable, so the actor may stop resending it and exit. All only
+    grow, so a lost Credits message is repaired by the next one (or by the reply to the next resend).
     """
 
     TYPE = "credits"
-    SCHEMA = {"actor_id": Int(0), "allowed_steps": Int(0), "acked_seq": Int(0), "acked_episodes": Int(0)}
+    SCHEMA = {"actor_id": Int(0), "allowed_steps": Int(0), "acked_seq": Int(0), "acked_episodes": Int(0),
+              "final_status": Bool()}
     actor_id: int
     allowed_steps: int
     acked_seq: int
     acked_episodes: int
+    final_status: bool
 
 
 @message

@@ -83,7 +83,8 @@ SAMPLES = {
                                       b=0.5, lam=0.25, source="human", action=2, reward=-1.5, ret=-20.25, n_actions=4,
                                       frame=b"\xff\xd8jpeg", scene={"helipad_x1": 8.0, "helipad_x2": 12.0}),
     "OperatorState": lambda: op.OperatorState(operator_id="0", watch=2, claim=-1, present=True),
-    "Credits": lambda: m.Credits(actor_id=5, allowed_steps=12345, acked_seq=17, acked_episodes=2),
+    "Credits": lambda: m.Credits(actor_id=5, allowed_steps=12345, acked_seq=17, acked_episodes=2,
+                                 final_status=True),
     "Control": lambda: m.Control(command="stop", reason="budget reached"),
     "EvalResult": lambda: m.EvalResult(weight_version=8, env_steps=50000,
                                        returns=np.array([210.5, -30.0, 250.25], np.float32),
@@ -143,7 +144,7 @@ def test_round_trip(name):
 def test_wire_envelope_form():
     raw = raw_of(SAMPLES["Credits"]())
     assert raw == {"v": PROTOCOL_VERSION, "t": "credits", "f": {"actor_id": 5, "allowed_steps": 12345, "acked_seq": 17,
-                                                                 "acked_episodes": 2}}
+                                                                 "acked_episodes": 2, "final_status": True}}
     raw = raw_of(make_chunk())
     assert raw["f"]["obs"]["dtype"] == "<f4"
     assert raw["f"]["obs"]["shape"] == [N_ROWS, OBS_DIM]
@@ -256,7 +257,7 @@ def test_extra_field(name):
     [1, "credits", {}],
     {"v": PROTOCOL_VERSION, "t": "credits"},
     {"v": PROTOCOL_VERSION, "t": "credits",
-     "f": {"actor_id": 5, "allowed_steps": 1, "acked_seq": 0, "acked_episodes": 0}, "x": 0},
+     "f": {"actor_id": 5, "allowed_steps": 1, "acked_seq": 0, "acked_episodes": 0, "final_status": False}, "x": 0},
     {"v": PROTOCOL_VERSION, "t": "credits", "f": [5, 1, 0]},
     "credits",
 ])

@@ -11,8 +11,10 @@ from collections.abc import Callable
 import pytest
 
 from deploy.simulate import MemoryRun
+from protocol.codec import decode
 from protocol.config import load_config
 from protocol.memory_bus import Fault, NetworkFaults
+from protocol.messages import ActorStatus
 
 pytestmark = pytest.mark.simulation
 
@@ -23,10 +25,15 @@ SIM_RUN = ["network.hidden=[32, 32]", "learner.learning_starts=256", "learner.ba
 BOOKS = ("lost", "duplicated", "resends_dropped", "gaps", "resent_chunks", "stored", "sent")
 
 
+Loss = Callable[[str, bytes], bool]
+
+
 def run_twice(tmp_path, steps: int, faults: list[tuple], extra: list[str] = (),
-              network: NetworkFaults | None = None, fault: Callable[[MemoryRun], Fault] | None = None) -> dict:
+              network: NetworkFaults | None = None, fault: Callable[[MemoryRun], Fault] | None = None,
+              loss: Callable[[MemoryRun], Loss] | None = None) -> dict:
     """Run the scenario twice on seed 0; assert both runs keep the same books; the first's summary.
-    ``faults``: (kind, at env steps, down_s, role); ``fault``: one more, made for the job."""
+    ``faults``: (kind, at env steps, down_s, role); ``fault``: one more, made for the job; ``loss``: a
+    chosen loss (:attr:`~protocol.memory_bus.MemoryNetwork.losses`), made for the job."""
     books = []
     for name in ("first", "second"):
         cfg = load_config(None, [*SIM_RUN, f"run.steps={steps}", *extra])
@@ -35,6 +42,8 @@ def run_twice(tmp_path, steps: int, faults: list[tuple], extra: list[str] = (),
             job.inject(kind, at_steps, down_s, role)
         if fault is not None:
             job.sim.faults.append(fault(job))
+        if loss is not None:
+            job.network.losses.append(loss(job))
         summary = job.run()
         assert summary["status"] == "ok", summary["failure"]
         books.append(figures(summary, tmp_path / name))
@@ -112,6 +121,33 @@ def test_a_learner_killed_after_the_actors_finished_still_has_their_books(tmp_pa
     assert [actor["done"] for actor in stats["actors"].values()] == [True, True]
     assert summary["recovery_problems"] == [] and summary["final_eval"]["episodes"] == 3
     assert_each_finished_episode_logged_once(tmp_path / "first", summary)
+
+
+def lose_actor_0_s_first_final_status(job: MemoryRun) -> Loss:
+    """Actor 0's first status with ``done`` is lost, as a put is while the router is away."""
+    lost: list[bytes] = []
+
+    def lose(key: str, payload: bytes) -> bool:
+        if key != job.keys.actor_status(0) or lost or not decode(payload, ActorStatus).done:
+            return False
+        lost.append(payload)
+        return True
+
+    return lose
+
+
+def test_a_lost_final_status_is_resent_until_the_learner_logged_it(tmp_path, caplog):
+    """The learner counts what an actor sent from its final status; lost once, it is resent until
+    ``Credits.final_status`` (before, the learner waited out the departure grace and counted an older
+    status: sent < stored, the actor not done)."""
+    summary = run_twice(tmp_path, 3000, [], ["run.actors=2"], loss=lose_actor_0_s_first_final_status)
+    assert summary["network"]["dropped"] == 1
+    t = summary["transitions"]
+    assert t["sent"] == t["stored"] == summary["env_steps"] == summary["actor_env_steps"] == 3000
+    assert t["lost"] == 0 and t["duplicated"] == 0 and t["gaps"] == 0
+    stats = json.loads((tmp_path / "first" / "learner_stats.json").read_text())
+    assert [actor["done"] for actor in stats["actors"].values()] == [True, True]
+    assert "final status was never acknowledged" not in caplog.text
 
 
 def test_a_killed_expert_is_restarted_and_asked_again(tmp_path):
