@@ -16,6 +16,9 @@ noisy machine (timing lives here, never in tests).
   (lanes deciding from one batched MC-dropout pass);
 - scaling: short real runs through ``deploy.launcher`` with 1, 2 and 4 actors;
 - the default job's time to solve (not with ``--quick``).
+
+The bench's own Zenoh callbacks run :func:`~protocol.guard.guarded` like every role's: one that raises is
+logged with its traceback and ends the bench with exit 70, not a silent wait for figures that never come.
 """
 
 from __future__ import annotations
@@ -52,11 +55,12 @@ from protocol.bus import Inbox
 from protocol.codec import decode, encode
 from protocol.config import Config, load_config
 from protocol.envs import facts, make_env
+from protocol.guard import exit_role, guarded
 from protocol.keys import Keys
 from protocol.messages import Credits, InterventionRequest, PolicyWeights, TransitionChunk
 from protocol.methods import DEFAULT, training, without_expert
 from protocol.records import read_json_lines
-from protocol.transport import ZenohBus, session_config, wait_alive
+from protocol.transport import ZenohBus, guarded_subscriber, session_config, wait_alive
 
 log = logging.getLogger(__name__)
 
@@ -363,7 +367,8 @@ def bench_transport(sz: Sizes, out: dict) -> None:
             zenoh.open(session_config("client", connect=[endpoint])) as client_side:
         server_bus, client_bus = ZenohBus(server), ZenohBus(client_side)
         service = ExpertService(server_bus, keys, HeuristicExpert(ENV_ID), "0", None)
-        raw = server.declare_queryable(raw_key, lambda q: (q.reply(raw_key, b"x"), q.drop()))
+        raw = server.declare_queryable(raw_key, guarded(raw_key, lambda q: (q.reply(raw_key, b"x"), q.drop()),
+                                                        exit_role, "queryable"))
         raw_token = server.liveliness().declare_token(f"{raw_key}/alive")
         try:
             wait_alive(client_side, keys.alive("expert", "0"))
@@ -401,7 +406,7 @@ def bench_weights(publisher_side: zenoh.Session, subscriber_side: zenoh.Session,
         arrived.append(time.perf_counter())
         applied.set()
 
-    sub = subscriber_side.declare_subscriber(keys.weights, Inbox(PolicyWeights, apply))
+    sub = guarded_subscriber(subscriber_side, keys.weights, Inbox(PolicyWeights, apply).on)
     pub = publisher_side.declare_publisher(keys.weights, congestion_control=zenoh.CongestionControl.BLOCK)
     try:
         payload = encode(PolicyWeights(version=0, env_steps=0, updates=0, dropout=0.1, params=params, final=False))
@@ -433,7 +438,7 @@ def bench_credit_put(learner_side: zenoh.Session, actor_side: zenoh.Session, key
     """The learner's cost of one credit message (encode + put to a subscribed actor): it sends one per
     actor every ``CREDIT_INTERVAL_S``."""
     received = threading.Semaphore(0)
-    sub = actor_side.declare_subscriber(keys.credits(0), lambda _: received.release())
+    sub = guarded_subscriber(actor_side, keys.credits(0), lambda _key, _payload: received.release())
     pub = learner_side.declare_publisher(keys.credits(0))
     try:
         deadline = time.monotonic() + 10.0

@@ -35,7 +35,7 @@ from protocol.config import Config, save_config
 from protocol.guard import THREAD_DIED_EXIT
 from protocol.keys import Keys
 from protocol.messages import Control, Metrics
-from protocol.transport import session_config, set_from_signal_handler, wait_alive
+from protocol.transport import guarded_subscriber, session_config, set_from_signal_handler, wait_alive
 
 log = logging.getLogger(__name__)
 
@@ -131,6 +131,7 @@ class Launcher:
         self.interrupted = threading.Event()
         self.latest_metrics: dict[tuple[str, str], dict[str, float]] = {}
         self.failure: str | None = None
+        self.handler_death: str | None = None
         self.config_path = run_dir / "config.json"
         self.journal_dir = run_dir / "journal"
         self.parts: list[dict] = read_launch(run_dir)["parts"] if resume else []
@@ -156,6 +157,16 @@ class Launcher:
     def _on_metrics(self, msg: Metrics) -> None:
         self.latest_metrics[(msg.role, msg.id)] = msg.values
 
+    def _subscribe_metrics(self, session: zenoh.Session, inbox: Inbox[Metrics]) -> zenoh.Subscriber:
+        """Every role's metrics into ``inbox``, guarded: a handler that raises fails the run (:meth:`_handler_died`)."""
+        return guarded_subscriber(session, self.keys.metrics_all, inbox.on, self._handler_died)
+
+    def _handler_died(self, reason: str) -> None:
+        """A handler of the launcher's own subscriber died on Zenoh's thread (logged and counted by the
+        guard): the supervision ends the run as failed, naming it, and stops every role."""
+        if self.handler_death is None:
+            self.handler_death = reason
+
     def run(self) -> dict:
         if endpoint_in_use(self.listen):
             raise RuntimeError(f"{self.listen} is already in use; pass --listen with a free endpoint")
@@ -167,7 +178,7 @@ class Launcher:
             wait_listening(self.listen, router)
             with zenoh.open(session_config("client", connect=[self.listen])) as session:
                 inbox = Inbox(Metrics, self._on_metrics)
-                sub = session.declare_subscriber(self.keys.metrics_all, inbox)
+                sub = self._subscribe_metrics(session, inbox)
                 try:
                     try:
                         self._start_roles(session)
@@ -223,6 +234,9 @@ class Launcher:
         try:
             while not self.interrupted.is_set():
                 self._update_bar(bar)
+                if self.handler_death is not None:
+                    self.failure = f"the launcher's {self.handler_death}"
+                    return
                 if learner.poll() == 0:
                     return
                 for child in self.children:

@@ -28,6 +28,7 @@ from protocol.guard import OnDeath, exit_role, guarded_thread
 from protocol.keys import Keys
 from protocol.messages import EpisodeSummary, InterventionRequest, Metrics
 from protocol.operator import ActorView, OperatorState
+from protocol.transport import guarded_subscriber
 
 log = logging.getLogger(__name__)
 
@@ -48,8 +49,8 @@ class HumanBackend:
 
     def __init__(self, cfg: Config, session: zenoh.Session, keys: Keys, operator_id: str, seed: int,
                  clock: Callable[[], float] = time.monotonic, on_death: OnDeath = exit_role) -> None:
-        """``on_death``: what the death of the state publisher or the page's server does (by default the
-        expert exits; see :mod:`protocol.guard`)."""
+        """``on_death``: what the death of the state publisher, the page's server or a subscriber's handler
+        does (by default the expert exits; see :mod:`protocol.guard`)."""
         o = cfg.operator
         self.env_id, self.operator_id, self.state_every_s = cfg.run.env_id, operator_id, o.state_every_s
         env = env_facts(cfg.run.env_id)
@@ -73,7 +74,7 @@ class HumanBackend:
         self.inboxes = [Inbox(ActorView, self._on_view, key_of=lambda v: keys.view(v.actor_id)),
                         Inbox(EpisodeSummary, self.live.on_episode, key_of=lambda e: keys.episodes(e.actor_id)),
                         Inbox(Metrics, self._on_metrics)]
-        self.subscribers = [session.declare_subscriber(key, inbox) for key, inbox in
+        self.subscribers = [guarded_subscriber(session, key, inbox.on, on_death) for key, inbox in
                             zip((keys.views_all, keys.episodes_all, keys.metrics_all), self.inboxes)]
         host, _, port = o.http.rpartition(":")
         self.page = OperatorPage(host.strip("[]"), int(port), self, on_death)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Iterable, Iterator
-from typing import Any, Generic, Protocol, TypeVar
+from typing import Generic, Protocol, TypeVar
 
 from protocol.codec import Message, ProtocolError, decode
 
@@ -126,10 +126,11 @@ def decoded_replies(replies: Iterable[bytes], expected: type[M]) -> Iterator[M |
 class Inbox(Generic[M]):
     """Decodes payloads of one message type into a callback, counting protocol errors.
 
-    A :meth:`Bus.subscribe` handler (``inbox.on``), or a Zenoh subscriber callback (``inbox`` itself, for
-    the operator's own Zenoh entities); it may run on the bus's thread, so the callback must only hand the
-    message over. ``key_of`` gives the key a message must have come on (an actor cannot speak for another
-    actor id). With ``raw`` the callback also gets the payload's bytes (to store them as they came).
+    ``inbox.on`` is a :meth:`Bus.subscribe` handler, or a :func:`~protocol.transport.guarded_subscriber`'s
+    (the Zenoh entities of the operator page, the launcher and the bench); it may run on the bus's thread,
+    so the callback must only hand the message over. ``key_of`` gives the key a message must have come on
+    (an actor cannot speak for another actor id). With ``raw`` the callback also gets the payload's bytes
+    (to store them as they came).
     """
 
     def __init__(self, expected: type[M], handler: Callable[..., None],
@@ -139,9 +140,6 @@ class Inbox(Generic[M]):
         self.key_of = key_of
         self.raw = raw
         self.errors = 0
-
-    def __call__(self, sample: Any) -> None:
-        self.on(str(sample.key_expr), sample.payload.to_bytes())
 
     def on(self, key: str, payload: bytes) -> None:
         msg = self.decode(key, payload)

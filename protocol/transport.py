@@ -99,6 +99,21 @@ def wait_alive(session: zenoh.Session, key: str, count: int = 1, timeout: float 
     return False
 
 
+def guarded_subscriber(session: zenoh.Session, key: str, handler: Callable[[str, bytes], None],
+                       on_death: OnDeath = exit_role, then: Callable[[], None] | None = None) -> zenoh.Subscriber:
+    """A Zenoh subscriber on ``key`` whose ``handler(key, payload)`` runs :func:`~protocol.guard.guarded` on
+    Zenoh's thread, then ``then()``: one that raises is logged, counted and fails its process (``on_death``)
+    instead of dying silently there. Every subscriber of every process is declared through here."""
+    guarded_handler = guarded(key, handler, on_death, "subscriber")
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        guarded_handler(str(sample.key_expr), sample.payload.to_bytes())
+        if then is not None:
+            then()
+
+    return session.declare_subscriber(key, on_sample)
+
+
 class _Declared:
     """A Zenoh entity a :class:`ZenohBus` declared; closing it undeclares it."""
 
@@ -138,13 +153,7 @@ class ZenohBus:
         publisher.put(payload)
 
     def subscribe(self, key: str, handler: Callable[[str, bytes], None]) -> _Declared:
-        handler = guarded(key, handler, self.on_death, "subscriber")
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            handler(str(sample.key_expr), sample.payload.to_bytes())
-            self.arrived.set()
-
-        return _Declared(self, self.session.declare_subscriber(key, on_sample))
+        return _Declared(self, guarded_subscriber(self.session, key, handler, self.on_death, self.arrived.set))
 
     def serve(self, key: str, answer: Callable[[str, bytes], bytes]) -> _Declared:
         guarded_answer = guarded(key, answer, self.on_death, "queryable", passes=(Refused,))

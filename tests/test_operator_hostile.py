@@ -20,7 +20,7 @@ from websockets.exceptions import ConnectionClosed
 from protocol.bus import Inbox
 from protocol.keys import Keys
 from protocol.operator import OperatorState
-from protocol.transport import session_config
+from protocol.transport import guarded_subscriber, session_config
 
 pytestmark = pytest.mark.system
 
@@ -63,8 +63,8 @@ def test_the_page_holds_against_a_bad_message_mix_during_a_real_run(tmp_path, en
             url = wait_for_file(run_dir / "expert" / "0.url", proc)
             states: list[tuple[float, OperatorState]] = []
             with zenoh.open(session_config("client", connect=[endpoint])) as bus:
-                bus.declare_subscriber(Keys(run_id).operator_state,
-                                       Inbox(OperatorState, lambda s: states.append((time.monotonic(), s))))
+                guarded_subscriber(bus, Keys(run_id).operator_state,
+                                   Inbox(OperatorState, lambda s: states.append((time.monotonic(), s))).on)
                 page = browser.new_page()
                 page.goto(url)
                 page.wait_for_selector("#conn.live", timeout=60_000)

@@ -21,6 +21,7 @@ from protocol.codec import encode
 from protocol.guard import DEATHS, THREAD_DIED_EXIT
 from protocol.messages import Metrics
 from protocol.operator import OperatorState
+from protocol.transport import guarded_subscriber
 
 
 def origin(rig) -> str:
@@ -44,7 +45,7 @@ def received(ws, kind: str, timeout: float = 5.0) -> dict:
 
 def states_on_the_bus(rig) -> list[OperatorState]:
     states: list[OperatorState] = []
-    rig.sessions[-1].declare_subscriber(rig.keys.operator_state, Inbox(OperatorState, states.append))
+    guarded_subscriber(rig.sessions[-1], rig.keys.operator_state, Inbox(OperatorState, states.append).on)
     return states
 
 
@@ -111,6 +112,19 @@ def test_killing_the_operator_state_thread_fails_the_role(endpoint, run_id, tmp_
         assert eventually(lambda: rig.deaths)
         assert rig.deaths == ["thread operator-state died: ZeroDivisionError: division by zero"]
         assert DEATHS["operator-state"] == before + 1
+
+
+def test_a_subscriber_handler_that_raises_fails_the_role(endpoint, run_id, tmp_path, monkeypatch):
+    """The backend's own subscribers (the actors' views, episodes and metrics) run guarded on Zenoh's thread:
+    a raise there is counted and fails the expert, it does not die silently and leave the page stale."""
+    with operator_rig(endpoint, run_id, tmp_path) as rig:
+        key = rig.keys.metrics_all
+        before = DEATHS[key]
+        monkeypatch.setattr(rig.backend.cost, "on_actor_metrics", lambda *_: 1 / 0)
+        rig.sessions[-1].put(rig.keys.metrics("actor", 0), encode(Metrics(role="actor", id="0", values={})))
+        assert eventually(lambda: rig.deaths)
+        assert rig.deaths == [f"subscriber {key} died: ZeroDivisionError: division by zero"]
+        assert DEATHS[key] == before + 1
 
 
 def test_killing_the_page_server_thread_fails_the_role(endpoint, run_id, tmp_path):
