@@ -9,7 +9,8 @@ formed rows. Only the steps still in the
 n-step window when the process died never became transitions: they are lost, and counted (the learner
 reports env steps taken minus transitions stored).
 
-Records (``protocol.records``) in ``<dir>/actor-<id>.journal``:
+Records (``protocol.records``, after the format record of :data:`JOURNAL_FORMAT`: a journal of another
+layout is refused by name) in ``<dir>/actor-<id>.journal``:
 
 - ``ROWS``: the transitions formed in one step, as raw rows of :func:`row_dtype`;
 - ``STATE``: the actor's counters after that step (:class:`Counters`);
@@ -32,7 +33,7 @@ from typing import NamedTuple
 import numpy as np
 
 from protocol.messages import TRANSITION_COLUMNS, Transition
-from protocol.records import RecordWriter, frame, read_records, replace_atomically
+from protocol.records import FileFormat, RecordWriter, frame, read_records, replace_atomically
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +42,9 @@ CHUNK_HEAD = struct.Struct("<QI")
 SUMMARY_HEAD = struct.Struct("<Q")
 ACK_RECORD = struct.Struct("<QQ")
 COMPACT_BYTES = 16 << 20
+JOURNAL_FORMAT = FileFormat("udwer actor journal", 1)
+"""The journal's format (``protocol.records``): bump ``version`` whenever a record changes (a ``STATE``
+record's fields, a row's columns)."""
 
 
 class ActorProgress(NamedTuple):
@@ -92,14 +96,14 @@ class Journal:
     def __init__(self, path: Path, obs_dim: int) -> None:
         self.path, self.dtype = path, row_dtype(obs_dim)
         self.restored = self._read()
-        self.writer = RecordWriter(path, "fsync")
+        self.writer = RecordWriter(path, JOURNAL_FORMAT, "fsync")
         self.progress = self.restored.progress if self.restored else None
 
     def _rows(self, rows: list[Transition]) -> bytes:
         return np.array([tuple(r) for r in rows], self.dtype).tobytes()
 
     def _read(self) -> Restored | None:
-        contents = read_records(self.path)
+        contents = read_records(self.path, JOURNAL_FORMAT)
         if contents.problem is not None:
             log.warning("%s (the torn tail was never sent)", contents.problem)
         rows: list[Transition]
@@ -160,13 +164,14 @@ class Journal:
         not yet chunked."""
         assert self.progress is not None, "compact follows a step"
         self.writer.close()
-        pieces = [frame(CHUNK, CHUNK_HEAD.pack(seq, 0) + payload) for seq, payload in sorted(unacked.items())]
+        pieces = [JOURNAL_FORMAT.frame()]
+        pieces += [frame(CHUNK, CHUNK_HEAD.pack(seq, 0) + payload) for seq, payload in sorted(unacked.items())]
         pieces += [frame(SUMMARY, SUMMARY_HEAD.pack(seq) + payload) for seq, payload in sorted(summaries.items())]
         pieces.append(frame(STATE, STATE_RECORD.pack(*self.progress, *delivery)))
         if rows:
             pieces.append(frame(ROWS, self._rows(rows)))
         replace_atomically(self.path, lambda out: out.writelines(pieces))
-        self.writer = RecordWriter(self.path, "fsync")
+        self.writer = RecordWriter(self.path, JOURNAL_FORMAT, "fsync")
 
     def close(self) -> None:
         self.writer.close()

@@ -52,7 +52,7 @@ def load_policy(run_dir: Path, cfg: Config, weights: str, obs_dim: int, n_action
         why, other = ("the run never solved the task", "final") if weights == "solved" else ("the run has not finished",
                                                                                              "solved")
         raise FileNotFoundError(f"{path} does not exist ({why}); --weights {other} plays the other weights")
-    state = read_checkpoint(path)
+    state = read_checkpoint(path, unversioned=True)
     if weights == "solved":
         policy = NumpyQNetwork(state["params"], state["dropout"], bool(state.get("layer_norm", False)))
     else:

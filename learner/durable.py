@@ -5,9 +5,11 @@ Files in ``<run_dir>/checkpoints/``, numbered by generation g:
 - ``state-<g>.ckpt``: the learner's state when log segment g began (it holds every chunk of the
   segments before g). The payload is a ``torch.save`` of tensors and plain data only — numpy arrays
   become ``{"__numpy__": tensor}`` — so it loads with ``torch.load(weights_only=True)``, no pickle; a
-  footer ``MAGIC, u64 payload length, sha256(payload)`` catches a truncated or corrupt file. Written
-  atomically (temp file, fsync, rename, fsync of the directory); the newest two are kept.
-- ``chunks-<g>.log``: records (``protocol.records``) of the chunks ingested after ``state-<g>``, in
+  footer ``MAGIC, u64 payload length, sha256(payload)`` catches a truncated or corrupt file, and its
+  ``format_version`` (:data:`CHECKPOINT_FORMAT`) a file of another udwer's layout, refused by name rather
+  than read wrong. Written atomically (temp file, fsync, rename, fsync of the directory); the newest two
+  are kept.
+- ``chunks-<g>.log``: records (``protocol.records``, format :data:`LOG_FORMAT`) of the chunks ingested after ``state-<g>``, in
   ingest order (``CHUNK``: the encoded chunk as it arrived), of the update count and weight
   version at each weights broadcast (``PROGRESS``) and at each recovery (``REDONE``), and of each
   actor's status as it arrived (``STATUS``; the latest of each actor is logged again at the start of
@@ -18,7 +20,8 @@ A chunk is acknowledged (``Credits.acked_seq``) only after its record is synced,
 newest good checkpoint, then every segment from its generation on replayed through ``ingest`` —
 rebuilds exactly the replay that was acknowledged. A bad checkpoint is reported and the previous one
 used: the segments from its generation are kept, so the same replay comes back, with more updates to
-redo.
+redo. A checkpoint or segment of another format stops the recovery (``FormatError``): an older one would
+be of the same format, and a replay rebuilt without it would be a wrong one.
 """
 
 from __future__ import annotations
@@ -39,17 +42,23 @@ import torch
 from protocol.codec import decode
 from protocol.guard import OnDeath, exit_role, guarded_thread
 from protocol.messages import TransitionChunk
-from protocol.records import RecordWriter, read_records, replace_atomically
+from protocol.records import FileFormat, RecordWriter, check_version, read_records, replace_atomically
 
 if TYPE_CHECKING:
     from learner.core import LearnerCore
 
 log = logging.getLogger(__name__)
 
+CHECKPOINT_FORMAT = 1
+"""The version of what a checkpoint holds (the core's state, the networks', the solved weights), in its field
+:data:`FORMAT_FIELD`: bump it whenever a field of any of them is added, removed or changes meaning."""
+FORMAT_FIELD = "format_version"
 MAGIC = b"UDWERCK1"
 FOOTER = struct.Struct("<8sQ32s")
 CHUNK, PROGRESS, REDONE, STATUS = 1, 2, 3, 4
 COUNTS = struct.Struct("<QQ")
+LOG_FORMAT = FileFormat("udwer chunk log", 1)
+"""The log segments' format (``protocol.records``): bump ``version`` whenever a record changes."""
 KEEP = 2
 _NAME = re.compile(r"^(state|chunks)-(\d{6})\.(ckpt|log)$")
 
@@ -98,8 +107,9 @@ class _Hashing:
 
 
 def write_checkpoint(path: Path, state: dict) -> int:
-    """Write ``state`` to ``path`` atomically, with its checksum; returns the file's size in bytes."""
-    storable = to_storable(state)
+    """Write ``state`` to ``path`` atomically, with its format version and checksum; returns the file's size
+    in bytes."""
+    storable = to_storable({FORMAT_FIELD: CHECKPOINT_FORMAT, **state})
     sizes = []
 
     def fill(out: BinaryIO) -> None:
@@ -112,8 +122,11 @@ def write_checkpoint(path: Path, state: dict) -> int:
     return sizes[0]
 
 
-def read_checkpoint(path: Path) -> dict:
-    """The state in ``path``; raises :class:`CheckpointError` naming the file and what is wrong."""
+def read_checkpoint(path: Path, unversioned: bool = False) -> dict:
+    """The state in ``path``; raises :class:`CheckpointError` naming the file and what is wrong (truncated,
+    corrupt), and :class:`~protocol.records.FormatError` naming the file, :data:`FORMAT_FIELD`, its value
+    and the one expected for a checkpoint of another format. ``unversioned``: also take a file written
+    before checkpoints had a format version (weights to play, whose layout has not changed since)."""
     data = path.read_bytes()
     if len(data) < FOOTER.size:
         raise CheckpointError(f"{path}: truncated ({len(data)} bytes, no footer)")
@@ -126,9 +139,15 @@ def read_checkpoint(path: Path) -> dict:
     if hashlib.sha256(payload).digest() != digest:
         raise CheckpointError(f"{path}: checksum mismatch (the file is corrupt)")
     try:
-        return from_storable(torch.load(io.BytesIO(payload), weights_only=True))
+        state = from_storable(torch.load(io.BytesIO(payload), weights_only=True))
     except Exception as exc:  # torch raises several types for a payload it cannot read
         raise CheckpointError(f"{path}: checksum good but torch.load failed: {exc}") from exc
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: holds a {type(state).__name__}, not a udwer checkpoint")
+    version = state.pop(FORMAT_FIELD, None)
+    if not (unversioned and version is None):
+        check_version(path, FORMAT_FIELD, version, CHECKPOINT_FORMAT)
+    return state
 
 
 class Recovery(NamedTuple):
@@ -193,7 +212,7 @@ class DurableStore:
         for gen in self._generations("chunks"):
             if gen < base:
                 continue
-            contents = read_records(self._log_path(gen))
+            contents = read_records(self._log_path(gen), LOG_FORMAT)
             if contents.problem is not None:
                 problems.append(contents.problem)
                 log.warning("%s (a torn last record was never acknowledged)", contents.problem)
@@ -209,7 +228,7 @@ class DurableStore:
                     statuses.append(record.payload)
         existing = self._generations("state") + self._generations("chunks")
         self.generation = max(existing, default=-1) + 1
-        self.log = RecordWriter(self._log_path(self.generation), self.sync_mode)
+        self.log = RecordWriter(self._log_path(self.generation), LOG_FORMAT, self.sync_mode)
         return Recovery(state, chunks, updates, version, redone, problems, statuses)
 
     def log_chunk(self, payload: bytes) -> None:
@@ -250,7 +269,7 @@ class DurableStore:
         assert self.log is not None, "recover() opened the log"
         self.log.close()
         self.generation += 1
-        self.log = RecordWriter(self._log_path(self.generation), self.sync_mode)
+        self.log = RecordWriter(self._log_path(self.generation), LOG_FORMAT, self.sync_mode)
         if background:
             generation = self.generation
             self._writer = guarded_thread("checkpoint-writer", lambda: self._write(generation, state), self.on_death)

@@ -17,9 +17,11 @@ from pathlib import Path
 from learner.replay import AGENT
 from protocol.codec import ProtocolError, decode, encode
 from protocol.messages import TRANSITION_COLUMNS, TransitionChunk
-from protocol.records import RecordWriter, read_records
+from protocol.records import FileFormat, RecordWriter, read_records
 
 GUIDANCE = 1
+GUIDANCE_FORMAT = FileFormat("udwer guidance dataset", 1)
+"""The dataset's format (``protocol.records``); its chunks also carry the codec's protocol version."""
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +44,7 @@ class GuidanceWriter:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self._writer = RecordWriter(path, "flush")
+        self._writer = RecordWriter(path, GUIDANCE_FORMAT, "flush")
         self._pending: list[TransitionChunk] = []
         self.rows = 0
 
@@ -69,7 +71,7 @@ def read_guidance(paths: Iterable[str | Path]) -> list[TransitionChunk]:
     a torn or corrupt tail (a learner killed mid-write) is dropped with a warning."""
     chunks = []
     for path in paths:
-        contents = read_records(Path(path))
+        contents = read_records(Path(path), GUIDANCE_FORMAT)
         if contents.problem is not None and not contents.records:
             raise ProtocolError(f"not a guidance dataset: {contents.problem}")
         if contents.problem is not None:

@@ -6,6 +6,12 @@ the CRC over them. A process killed mid-write leaves a torn last record: :func:`
 the first record that is short or fails its checksum and says so, and :class:`RecordWriter` cuts such a
 tail off before appending (whatever it held was never acknowledged to anyone).
 
+Every record file begins with a ``FORMAT`` record (kind 0): its :class:`FileFormat`, the kind of file
+and the version of its records' layout, bumped whenever a record changes. A file of another kind or
+version, or one written before files carried a format, is refused with :class:`FormatError` naming the
+file, what it holds and what was expected: its records would be misread, or fail with a bare error deep
+in whoever reads them.
+
 Durability: ``sync="fsync"`` makes :meth:`RecordWriter.sync` call ``os.fsync`` (survives a power cut);
 ``"flush"`` only hands the bytes to the OS with ``os.write`` (survives any crash of the process, the
 kill -9 of a whole process group included, but not of the machine).
@@ -26,6 +32,46 @@ log = logging.getLogger(__name__)
 
 HEADER = struct.Struct("<II")
 SYNC_MODES = ("fsync", "flush")
+FORMAT = 0
+
+
+class FormatError(ValueError):
+    """A file of another format (another kind of file, another version, or none: an older udwer's)."""
+
+
+def check_version(path: Path, field: str, found: object, expected: object) -> None:
+    """Raise :class:`FormatError` naming ``path``, ``field``, the value ``found`` (None: missing) and the one
+    ``expected``, unless they are equal."""
+    if found == expected:
+        return
+    if found is None:
+        raise FormatError(f"{path}: field {field!r} missing (written by an older udwer, or not a udwer file); "
+                          f"expected {field} {expected!r}")
+    raise FormatError(f"{path}: field {field!r} is {found!r}, expected {expected!r} (written by another udwer, "
+                      "or another kind of file: this one cannot read it)")
+
+
+class FileFormat(NamedTuple):
+    """What a record file holds (``name``) and the version of its records' layout."""
+
+    name: str
+    version: int
+
+    def frame(self) -> bytes:
+        """The file's first record."""
+        return frame(FORMAT, json.dumps({"format": self.name, "version": self.version}).encode())
+
+    def check(self, path: Path, first: Record) -> None:
+        """Raise :class:`FormatError` unless ``first``, the first record of ``path``, is this format's."""
+        found: dict = {}
+        if first.kind == FORMAT:
+            try:
+                found = json.loads(first.payload)
+            except ValueError as exc:
+                raise FormatError(f"{path}: unreadable format record {first.payload[:64]!r} ({exc}); expected "
+                                  f"format {self.name!r}") from exc
+        check_version(path, "format", found.get("format") if isinstance(found, dict) else None, self.name)
+        check_version(path, "version", found.get("version"), self.version)
 
 
 class Record(NamedTuple):
@@ -46,8 +92,18 @@ def frame(kind: int, payload: bytes) -> bytes:
     return HEADER.pack(len(body), zlib.crc32(body)) + body
 
 
-def read_records(path: Path) -> Contents:
-    """Every whole record of ``path`` up to the first torn or corrupt one (an absent file has none)."""
+def read_records(path: Path, fmt: FileFormat) -> Contents:
+    """Every whole record of ``path`` after its format record, up to the first torn or corrupt one (an
+    absent or empty file has none, nor has one whose format record itself is torn: it was never synced
+    past it). Raises :class:`FormatError` for a file not of format ``fmt``."""
+    contents = _read_frames(path)
+    if not contents.records and not contents.good_bytes:
+        return contents
+    fmt.check(path, contents.records[0])
+    return contents._replace(records=contents.records[1:])
+
+
+def _read_frames(path: Path) -> Contents:
     if not path.exists():
         return Contents([], 0, None)
     data = path.read_bytes()
@@ -69,13 +125,14 @@ def read_records(path: Path) -> Contents:
 
 
 class RecordWriter:
-    """Appends records to ``path``; :meth:`sync` makes every record appended so far durable."""
+    """Appends records to ``path``, a file of format ``fmt`` (a new file begins with its format record);
+    :meth:`sync` makes every record appended so far durable."""
 
-    def __init__(self, path: Path, sync: str = "fsync") -> None:
+    def __init__(self, path: Path, fmt: FileFormat, sync: str = "fsync") -> None:
         if sync not in SYNC_MODES:
             raise ValueError(f"sync mode {sync!r}, expected one of {SYNC_MODES}")
         path.parent.mkdir(parents=True, exist_ok=True)
-        contents = read_records(path)
+        contents = read_records(path, fmt)
         if contents.problem is not None:
             log.warning("%s; cutting the file to its %d good bytes", contents.problem, contents.good_bytes)
         self.path, self.mode = path, sync
@@ -83,7 +140,7 @@ class RecordWriter:
         os.ftruncate(self._fd, contents.good_bytes)
         os.lseek(self._fd, 0, os.SEEK_END)
         self.size = contents.good_bytes
-        self._pending: list[bytes] = []
+        self._pending: list[bytes] = [] if contents.good_bytes else [fmt.frame()]
         self.syncs = 0
         self._unsynced = False
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import subprocess
@@ -16,15 +17,20 @@ from learner import durable
 from learner.accounting import EpisodeLedgers
 from learner.durable import (
     FOOTER,
+    LOG_FORMAT,
+    MAGIC,
     CheckpointError,
     DurableStore,
     learner_state,
     read_checkpoint,
     rebuild,
+    to_storable,
     write_checkpoint,
 )
 from protocol.codec import encode
-from protocol.records import RecordWriter, frame, read_records
+from protocol.records import FileFormat, FormatError, RecordWriter, frame, read_records
+
+FMT = FileFormat("test log", 1)
 
 
 def replay_columns(core) -> dict[str, np.ndarray]:
@@ -100,29 +106,98 @@ def test_a_damaged_checkpoint_is_named_with_what_is_wrong(tmp_path, damage, mess
 
 def test_a_torn_last_record_is_dropped_and_cut_before_appending(tmp_path):
     path = tmp_path / "log"
-    writer = RecordWriter(path, "flush")
+    writer = RecordWriter(path, FMT, "flush")
     for i in range(3):
         writer.append(1, bytes([i]) * 100)
     writer.close()
     whole = path.read_bytes()
     path.write_bytes(whole + frame(1, b"x" * 50)[:30])
-    contents = read_records(path)
+    contents = read_records(path, FMT)
     assert [r.payload[0] for r in contents.records] == [0, 1, 2]
     assert "torn record" in contents.problem and contents.good_bytes == len(whole)
-    writer = RecordWriter(path, "flush")
+    writer = RecordWriter(path, FMT, "flush")
     writer.append(2, b"after")
     writer.close()
-    contents = read_records(path)
+    contents = read_records(path, FMT)
     assert contents.problem is None
     assert [r.kind for r in contents.records] == [1, 1, 1, 2] and contents.records[-1].payload == b"after"
 
 
 def test_a_corrupt_record_stops_the_log_there(tmp_path):
     path = tmp_path / "log"
-    path.write_bytes(frame(1, b"a" * 10) + frame(1, b"b" * 10)[:-1] + b"B" + frame(1, b"c" * 10))
-    contents = read_records(path)
+    path.write_bytes(FMT.frame() + frame(1, b"a" * 10) + frame(1, b"b" * 10)[:-1] + b"B" + frame(1, b"c" * 10))
+    contents = read_records(path, FMT)
     assert [r.payload for r in contents.records] == [b"a" * 10]
     assert "checksum mismatch" in contents.problem
+
+
+@pytest.mark.parametrize("first,message", [
+    (b"", r"field 'format' missing \(written by an older udwer.*expected format 'test log'"),
+    (FileFormat("another log", 1).frame(), r"field 'format' is 'another log', expected 'test log'"),
+    (FileFormat("test log", 2).frame(), r"field 'version' is 2, expected 1"),
+], ids=["before-formats", "another-kind", "another-version"])
+def test_a_record_file_of_another_format_is_refused_by_name_and_left_as_it_is(tmp_path, first, message):
+    path = tmp_path / "log"
+    path.write_bytes(first + frame(1, b"a" * 10))
+    before = path.read_bytes()
+    for read in (lambda: read_records(path, FMT), lambda: RecordWriter(path, FMT, "flush")):
+        with pytest.raises(FormatError, match=message) as err:
+            read()
+        assert str(err.value).startswith(f"{path}: ")
+    assert path.read_bytes() == before
+
+
+def test_a_new_record_file_begins_with_its_format_and_an_empty_one_gets_it(tmp_path):
+    path = tmp_path / "log"
+    RecordWriter(path, FMT, "flush").close()
+    assert path.read_bytes() == FMT.frame() and read_records(path, FMT).records == []
+    path.write_bytes(FMT.frame()[:5])
+    writer = RecordWriter(path, FMT, "flush")
+    writer.append(1, b"x")
+    writer.close()
+    assert read_records(path, FMT).records == [(1, b"x")]
+
+
+def unversioned_checkpoint(path, state: dict) -> None:
+    """``state`` written as udwer wrote checkpoints before they carried a format version."""
+    buffer = io.BytesIO()
+    torch.save(to_storable(state), buffer)
+    payload = buffer.getvalue()
+    path.write_bytes(payload + FOOTER.pack(MAGIC, len(payload), hashlib.sha256(payload).digest()))
+
+
+def test_a_checkpoint_from_before_format_versions_is_refused_naming_the_field_not_a_bare_key_error(tmp_path):
+    """The old replay had no count of the expert's rows lost: refused by its format, not a KeyError deep in
+    the replay's load; a weights file from then still plays (``unversioned``)."""
+    state = learner_state(learner(), 0)
+    del state["core"]["replay"]["expert_rows_lost"]
+    path = tmp_path / "checkpoints" / "state-000001.ckpt"
+    path.parent.mkdir()
+    unversioned_checkpoint(path, state)
+    with pytest.raises(FormatError, match=r"field 'format_version' missing .* expected format_version 1") as err:
+        read_checkpoint(path)
+    assert str(err.value).startswith(f"{path}: ")
+    with pytest.raises(FormatError, match="format_version"):
+        DurableStore(path.parent).recover()
+    assert path.exists(), "refused, not set aside as damaged (the previous checkpoint is no older format's fix)"
+    assert read_checkpoint(path, unversioned=True)["redone_updates"] == 0
+
+
+def test_a_checkpoint_of_another_format_version_is_refused(tmp_path, monkeypatch):
+    path = tmp_path / "state.ckpt"
+    monkeypatch.setattr(durable, "CHECKPOINT_FORMAT", 7)
+    write_checkpoint(path, learner_state(learner(), 0))
+    monkeypatch.undo()
+    for unversioned in (False, True):
+        with pytest.raises(FormatError, match=f"{path}: field 'format_version' is 7, expected 1"):
+            read_checkpoint(path, unversioned)
+
+
+def test_a_chunk_log_from_before_format_versions_is_refused(tmp_path):
+    path = tmp_path / "chunks-000000.log"
+    path.write_bytes(frame(1, encode(chunk(0))))
+    with pytest.raises(FormatError, match=f"{path}: field 'format' missing.*expected format '{LOG_FORMAT.name}'"):
+        DurableStore(tmp_path).recover()
 
 
 def feed(core, store, seqs) -> None:

@@ -8,11 +8,13 @@ import logging
 import numpy as np
 import pytest
 
+from actors.journal import Journal
 from learner.core import LearnerCore
-from learner.guidance_data import GuidanceWriter, expert_rows, read_guidance
-from protocol.codec import ProtocolError
+from learner.guidance_data import GUIDANCE, GUIDANCE_FORMAT, GuidanceWriter, expert_rows, read_guidance
+from protocol.codec import ProtocolError, encode
 from protocol.config import load_config
 from protocol.messages import SOURCES, TRANSITION_COLUMNS, Transition, chunk_of
+from protocol.records import FormatError, frame
 
 OBS_DIM, N_ACTIONS = 8, 4
 
@@ -64,6 +66,19 @@ def test_a_truncated_dataset_keeps_its_whole_chunks_and_garbage_is_refused(tmp_p
     (tmp_path / "bad.msgpack").write_bytes(b"\xc4\x03abc")
     with pytest.raises(ProtocolError):
         read_guidance([tmp_path / "bad.msgpack"])
+
+
+def test_a_dataset_of_another_format_is_refused_by_name(tmp_path):
+    """An actor's journal given as a dataset, or a dataset written before record files had a format."""
+    journal = tmp_path / "actor-0.journal"
+    Journal(journal, OBS_DIM).close()
+    with pytest.raises(FormatError, match=f"{journal}: field 'format' is 'udwer actor journal', expected "
+                                          f"'{GUIDANCE_FORMAT.name}'"):
+        read_guidance([journal])
+    old = tmp_path / "old.msgpack"
+    old.write_bytes(frame(GUIDANCE, encode(chunk(0, ["human"] * 5))))
+    with pytest.raises(FormatError, match=f"{old}: field 'format' missing"):
+        read_guidance([old])
 
 
 def test_preloaded_rows_are_expert_rows_of_the_replay_but_not_env_steps():

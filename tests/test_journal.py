@@ -9,10 +9,11 @@ import pytest
 from test_cores import OBS_DIM, rows
 
 from actors import journal as journal_module
-from actors.journal import ActorProgress, Journal
+from actors.journal import JOURNAL_FORMAT, ActorProgress, Journal
 from actors.outbox import Outbox
 from protocol.codec import decode
 from protocol.messages import TRANSITION_COLUMNS, EpisodeSummary, TransitionChunk
+from protocol.records import FormatError
 
 
 def outbox(path, sent: list[bytes]) -> Outbox:
@@ -75,6 +76,19 @@ def test_a_torn_journal_tail_is_dropped(tmp_path):
     run_steps(second, rows(4, seed=6), 12)
     second.journal.close()
     assert Journal(path, OBS_DIM).restored.progress.steps == 16
+
+
+def test_a_journal_from_before_format_versions_is_refused_by_name_and_kept(tmp_path):
+    """Its STATE records had two counters fewer: refused by its format, not a bare struct.error."""
+    path = tmp_path / "actor-0.journal"
+    first = outbox(path, [])
+    run_steps(first, rows(3, seed=5), 0)
+    first.journal.close()
+    old = path.read_bytes()[len(JOURNAL_FORMAT.frame()):]
+    path.write_bytes(old)
+    with pytest.raises(FormatError, match=f"{path}: field 'format' missing .*expected format '{JOURNAL_FORMAT.name}'"):
+        Journal(path, OBS_DIM)
+    assert path.read_bytes() == old
 
 
 def summary(seq: int) -> EpisodeSummary:
