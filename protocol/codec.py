@@ -19,7 +19,8 @@ from typing import Any, ClassVar, TypeVar, overload
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 4
+PROTOCOL_VERSION = 5
+"""Bumped whenever a message's schema changes (5: ``Credits.final_status``)."""
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_ARRAY_ELEMENTS = 16 * 1024 * 1024
 

@@ -7,10 +7,11 @@ the first record that is short or fails its checksum and says so, and :class:`Re
 tail off before appending (whatever it held was never acknowledged to anyone).
 
 Every record file begins with a ``FORMAT`` record (kind 0): its :class:`FileFormat`, the kind of file
-and the version of its records' layout, bumped whenever a record changes. A file of another kind or
-version, or one written before files carried a format, is refused with :class:`FormatError` naming the
-file, what it holds and what was expected: its records would be misread, or fail with a bare error deep
-in whoever reads them.
+and the version of its records' layout, bumped whenever a record changes, and the wire protocol of the
+encoded messages its records hold (``protocol.codec.PROTOCOL_VERSION``). A file of another kind, version
+or protocol, or one written before files carried a format, is refused with :class:`FormatError` naming
+the file, the field, its value and the one expected: its records would be misread, or fail with a bare
+error deep in whoever reads them.
 
 Durability: ``sync="fsync"`` makes :meth:`RecordWriter.sync` call ``os.fsync`` (survives a power cut);
 ``"flush"`` only hands the bytes to the OS with ``os.write`` (survives any crash of the process, the
@@ -27,6 +28,8 @@ import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO, NamedTuple
+
+from protocol.codec import PROTOCOL_VERSION
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +62,8 @@ class FileFormat(NamedTuple):
 
     def frame(self) -> bytes:
         """The file's first record."""
-        return frame(FORMAT, json.dumps({"format": self.name, "version": self.version}).encode())
+        return frame(FORMAT, json.dumps({"format": self.name, "version": self.version,
+                                         "protocol": PROTOCOL_VERSION}).encode())
 
     def check(self, path: Path, first: Record) -> None:
         """Raise :class:`FormatError` unless ``first``, the first record of ``path``, is this format's."""
@@ -70,8 +74,11 @@ class FileFormat(NamedTuple):
             except ValueError as exc:
                 raise FormatError(f"{path}: unreadable format record {first.payload[:64]!r} ({exc}); expected "
                                   f"format {self.name!r}") from exc
-        check_version(path, "format", found.get("format") if isinstance(found, dict) else None, self.name)
+        if not isinstance(found, dict):
+            found = {}
+        check_version(path, "format", found.get("format"), self.name)
         check_version(path, "version", found.get("version"), self.version)
+        check_version(path, "protocol", found.get("protocol"), PROTOCOL_VERSION)
 
 
 class Record(NamedTuple):
