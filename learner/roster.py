@@ -24,6 +24,11 @@ if TYPE_CHECKING:
     from learner.durable import DurableStore
 
 
+def progress(status: ActorStatus) -> tuple[int, int, bool]:
+    """How far along an actor's status is: its steps, then what it sent, then whether it is the final one."""
+    return status.env_steps, status.transitions_sent, status.done
+
+
 class Roster:
     def __init__(self, actors: Iterable[int], grace_s: float, statuses: Iterable[ActorStatus] = ()) -> None:
         """``statuses``: those a restarted learner found in its log."""
@@ -36,8 +41,10 @@ class Roster:
             self.on_status(msg)
 
     def on_status(self, msg: ActorStatus) -> bool:
-        """Take an actor's latest status; False (ignored) for an actor not of this run."""
-        if msg.actor_id not in self.actors:
+        """Take an actor's latest status; False (ignored) for an actor not of this run, or for a status behind
+        the one held (a late copy overtaken by a newer one: the counts only grow, and ``done`` comes last)."""
+        held = self.status.get(msg.actor_id)
+        if msg.actor_id not in self.actors or held is not None and progress(msg) < progress(held):
             return False
         self.status[msg.actor_id] = msg
         return True

@@ -41,6 +41,17 @@ def test_an_actor_is_done_when_it_says_so_or_after_the_grace_it_has_been_gone():
     assert roster.finished(100.0) and roster.running(100.0) == [0, 1]
 
 
+def test_a_late_copy_of_an_older_status_does_not_undo_a_newer_one():
+    """Statuses may overtake each other on a network that delays; the roster keeps the furthest along,
+    and a resent final status is taken again (the learner acknowledges each)."""
+    roster = Roster([0], grace_s=15.0)
+    assert roster.on_status(status(0, 100, done=False)) and roster.on_status(status(0, 120, done=True))
+    assert not roster.on_status(status(0, 100, done=False)) and not roster.on_status(status(0, 120, done=False))
+    assert roster.done(0, 0.0) and roster.figures({0: 120})["sent"] == 120 and roster.final_logged() == {0}
+    assert roster.on_status(status(0, 120, done=True))
+    assert roster.on_status(status(0, 130, done=False)) and not roster.done(0, 0.0)
+
+
 def test_the_evaluator_s_token_is_kept_apart_from_the_actors():
     roster = Roster([0], grace_s=15.0)
     roster.on_presence(None, alive=True, now=0.0)
