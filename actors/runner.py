@@ -249,11 +249,13 @@ class TrainingActor:
             return min([WAIT_S, *(final.next_due() or 0.0 for _, final in waiting)])
         for lane, _ in waiting:
             log.warning("actor %d: its final status was never acknowledged", lane.actor_id)
-        for lane in self.lanes:
+        finals_resent = [final.resent for final in self.finals] or [0] * len(self.lanes)
+        for lane, resent in zip(self.lanes, finals_resent):
             core, outbox = lane.core, lane.outbox
             log.info("actor %d done: %d steps, %d episodes, %d expert steps, %d chunks (%d resent), "
-                     "%d episode summaries resent by this incarnation", lane.actor_id, core.steps, core.episodes,
-                     core.expert_steps, outbox.chunks_sent, outbox.resent_chunks, outbox.resent_summaries)
+                     "%d episode summaries and its final status %d times resent by this incarnation", lane.actor_id,
+                     core.steps, core.episodes, core.expert_steps, outbox.chunks_sent, outbox.resent_chunks,
+                     outbox.resent_summaries, resent)
         return None
 
     def run(self) -> None:
