@@ -43,9 +43,8 @@ class Router:
 
 
 def router_config(router_file: Path, listen: list[str]) -> zenoh.Config:
-    conf = zenoh.Config.from_file(str(router_file))
-    conf.insert_json5("listen/endpoints", json.dumps(listen))
-    return conf
+    """The router's config file as ``udwer router`` opens it, listening on ``listen``."""
+    return session_config("router", listen=listen, config_file=str(router_file))
 
 
 @pytest.fixture(params=["secure", "tls"])
@@ -101,16 +100,14 @@ def test_roles_reach_their_keys_and_actors_cannot_forge_weights(router, run_id):
         actor.put(keys.weights, b"forged weights")
         learner.put(keys.weights, b"real weights")
         learner.put(keys.eval_acks, b"logged")
-        replies = [r.ok.payload.to_bytes() for r in actor.get(keys.expert_act, timeout=3.0) if r.ok is not None]
-        time.sleep(1.0)
-        assert (keys.eval_results, b"result") in at_learner and (keys.eval_acks, b"logged") in at_actor
-        assert (keys.transitions(0), b"chunk") in at_learner
-        assert (keys.weights, b"forged weights") not in at_learner
-        assert (keys.weights, b"real weights") in at_actor
-        assert replies == [b"action"]
         expert.put(keys.weights, b"expert forgery")
+        replies = [r.ok.payload.to_bytes() for r in actor.get(keys.expert_act, timeout=3.0) if r.ok is not None]
+        assert eventually(lambda: {(keys.eval_results, b"result"), (keys.transitions(0), b"chunk")} <= set(at_learner)
+                          and {(keys.eval_acks, b"logged"), (keys.weights, b"real weights")} <= set(at_actor))
         time.sleep(0.5)
+        assert (keys.weights, b"forged weights") not in at_learner
         assert (keys.weights, b"expert forgery") not in at_learner + at_actor
+        assert replies == [b"action"]
         for entity in (*subs, queryable):
             entity.undeclare()
     finally:
