@@ -36,12 +36,14 @@ def random_returns(env_id: str, episodes: int, seed: int) -> np.ndarray:
     return out
 
 
-@pytest.mark.parametrize("layer_norm", [False, True], ids=["plain", "layer_norm"])
+@pytest.mark.parametrize("layer_norm", [False, pytest.param(True, marks=pytest.mark.simulation)],
+                         ids=["plain", "layer_norm"])
 def test_udwer_learns_lunar_lander_in_one_process_on_the_memory_bus(tmp_path, layer_norm):
     """6,000 env steps with the heuristic expert: the best of three greedy evaluations by the evaluator
     (10 episodes each, a snapshot of DQN swings a lot) is 100 above random play, nothing is lost or
     duplicated, and the expert's rows reached the replay. With LayerNorm in the network too, and the
-    final checkpoint then plays as the learner's network."""
+    final checkpoint then plays as the learner's network; that second whole job is marked ``simulation``
+    (``make test-fast`` runs the default network's, the LayerNorm blocks have their unit tests)."""
     cfg = load_config(None, ["network.hidden=[64, 64]", "run.seed=0", "run.steps=6000", "run.stop_when_solved=false",
                              "eval.every_steps=2000", "eval.episodes=10", "eval.screen_episodes=0",
                              f"network.layer_norm={str(layer_norm).lower()}"])
