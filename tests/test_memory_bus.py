@@ -151,8 +151,9 @@ def test_resuming_on_the_memory_bus_is_refused_with_what_to_do_instead(tmp_path,
     assert "run its command again" in capsys.readouterr().err
 
 
-SHORT = ["network.hidden=[32, 32]", "run.steps=1500", "learner.learning_starts=300", "run.stop_when_solved=false",
-         "eval.every_steps=500", "eval.episodes=3", "eval.screen_episodes=0"]
+SHORT = ["network.hidden=[32, 32]", "run.steps=800", "learner.learning_starts=200", "learner.batch_size=32",
+         "run.stop_when_solved=false", "eval.every_steps=400", "eval.episodes=3", "eval.screen_episodes=0"]
+"""800 env steps, 600 updates, two evaluations and the final one: each part of a job, in a fraction of a second."""
 
 
 def digests(run_dir) -> dict[str, str]:
@@ -167,7 +168,7 @@ def test_one_config_and_seed_give_the_same_run_bit_for_bit(tmp_path):
     for name, seed in (("first", 0), ("second", 0), ("other", 1)):
         cfg = load_config(None, [*SHORT, f"run.seed={seed}"])
         summary = MemoryRun(cfg, name, tmp_path / name).run()
-        assert summary["status"] == "ok" and summary["transitions"]["stored"] == 1500
+        assert summary["status"] == "ok" and summary["transitions"]["stored"] == 800
         runs[name] = digests(tmp_path / name)
     assert runs["first"] == runs["second"]
     assert all(runs["other"][k] != runs["first"][k] for k in runs["first"])
