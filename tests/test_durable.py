@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import io
-import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import torch
 from test_cores import chunk, counters, learner
 
+from deploy.simulate import MemoryRun
 from learner import durable
 from learner.accounting import EpisodeLedgers
 from learner.durable import (
@@ -24,6 +22,7 @@ from learner.durable import (
     write_checkpoint,
 )
 from protocol.codec import encode
+from protocol.config import load_config
 from protocol.records import RecordWriter, frame, read_records
 
 
@@ -218,13 +217,14 @@ def test_episode_summaries_are_logged_once_and_acknowledged_contiguously_across_
     assert restarted.acked() == {0: 3, 1: 2}
 
 
+def disk_full(path, state):
+    raise OSError(28, "No space left on device")
+
+
 def test_a_checkpoint_writer_that_dies_fails_the_learner(tmp_path, monkeypatch):
     deaths = []
     store = DurableStore(tmp_path, "flush", on_death=deaths.append)
     store.recover()
-
-    def disk_full(path, state):
-        raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(durable, "write_checkpoint", disk_full)
     store.checkpoint(learner_state(learner(), 0), background=True)
@@ -232,32 +232,14 @@ def test_a_checkpoint_writer_that_dies_fails_the_learner(tmp_path, monkeypatch):
     assert deaths == ["thread checkpoint-writer died: OSError: [Errno 28] No space left on device"]
 
 
-FULL_DISK_RUN = """
-import json, sys
-from pathlib import Path
-from learner import durable
-from deploy.simulate import MemoryRun
-from protocol.config import load_config
-
-def disk_full(path, state):
-    raise OSError(28, "No space left on device")
-
-durable.write_checkpoint = disk_full
-cfg = load_config(None, ["network.hidden=[32, 32]", "run.steps=1500", "learner.learning_starts=300",
-                         "learner.checkpoint_every=100", "run.stop_when_solved=false", "eval.episodes=3",
-                         "eval.screen_episodes=0"])
-summary = MemoryRun(cfg, "full-disk", Path(sys.argv[1])).run()
-print(json.dumps({key: summary[key] for key in ("status", "failure", "thread_deaths")}))
-"""
-
-
-def test_on_the_memory_bus_a_dead_checkpoint_writer_fails_the_run_not_the_process(tmp_path):
+def test_on_the_memory_bus_a_dead_checkpoint_writer_fails_the_run_not_the_process(tmp_path, monkeypatch):
     """The whole simulated job is one process (in a study, one worker): the writer's death fails that run,
-    named and counted, where the Zenoh learner's process would exit 70."""
-    done = subprocess.run([sys.executable, "-c", FULL_DISK_RUN, str(tmp_path / "run")], capture_output=True,
-                          text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-2000:]
-    summary = json.loads(done.stdout.splitlines()[-1])
+    named and counted, where the Zenoh learner's process would exit 70 (here it would end pytest)."""
+    monkeypatch.setattr(durable, "write_checkpoint", disk_full)
+    cfg = load_config(None, ["network.hidden=[32, 32]", "run.steps=1500", "learner.learning_starts=300",
+                             "learner.checkpoint_every=100", "run.stop_when_solved=false", "eval.episodes=3",
+                             "eval.screen_episodes=0"])
+    summary = MemoryRun(cfg, "full-disk", tmp_path / "run").run()
     assert summary["status"] == "failed" and summary["thread_deaths"] == 1
     assert summary["failure"].startswith("learner-0 failed at ")
     assert summary["failure"].endswith("thread checkpoint-writer died: OSError: [Errno 28] No space left on device")
