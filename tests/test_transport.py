@@ -20,7 +20,7 @@ with zenoh.open(session_config("client", connect=[sys.argv[1]])) as session:
     publisher = session.declare_publisher(sys.argv[2])
     while True:
         publisher.put(bytes(8000))
-        time.sleep(0.05)
+        time.sleep(0.02)
 """
 
 
