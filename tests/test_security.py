@@ -86,6 +86,30 @@ def eventually(condition: Callable[[], bool], timeout: float = 5.0) -> bool:
     return condition()
 
 
+def routed(session: zenoh.Session, key: str, payload: bytes, *into: list, timeout: float = 10.0) -> bool:
+    """Put ``payload`` on ``key`` until each of ``into`` has it: the router has then taken in those subscribers'
+    declarations, so a message it drops afterwards is dropped by its ACL, not for want of a route."""
+    def arrived() -> bool:
+        return all((key, payload) in received for received in into)
+
+    deadline = time.monotonic() + timeout
+    while not arrived() and time.monotonic() < deadline:
+        session.put(key, payload)
+        time.sleep(0.05)
+    return arrived()
+
+
+def answers(session: zenoh.Session, key: str, timeout: float = 10.0) -> list[bytes]:
+    """The replies to a ``get`` on ``key``, asked again until there are some (a get before the router knows the
+    queryable gets none); the queryable's session declared its subscribers before it, so they are known too."""
+    deadline = time.monotonic() + timeout
+    while True:
+        replies = [r.ok.payload.to_bytes() for r in session.get(key, timeout=3.0) if r.ok is not None]
+        if replies or time.monotonic() > deadline:
+            return replies
+        time.sleep(0.05)
+
+
 def test_roles_reach_their_keys_and_actors_cannot_forge_weights(router, run_id):
     keys = Keys(run_id)
     learner, actor, expert = (role_session(router, r) for r in ("learner", "actor", "expert"))
@@ -94,16 +118,13 @@ def test_roles_reach_their_keys_and_actors_cannot_forge_weights(router, run_id):
         subs = [collect(learner, f"{keys.root}/**", at_learner), collect(actor, keys.weights, at_actor),
                 collect(actor, keys.eval_acks, at_actor)]
         queryable = expert.declare_queryable(keys.expert_act, lambda q: (q.reply(q.key_expr, b"action"), q.drop()))
-        time.sleep(1.0)
-        actor.put(keys.transitions(0), b"chunk")
-        actor.put(keys.eval_results, b"result")
+        replies = answers(actor, keys.expert_act)
+        assert routed(actor, keys.transitions(0), b"chunk", at_learner)
+        assert routed(actor, keys.eval_results, b"result", at_learner)
+        assert routed(learner, keys.weights, b"real weights", at_actor)
+        assert routed(learner, keys.eval_acks, b"logged", at_actor)
         actor.put(keys.weights, b"forged weights")
-        learner.put(keys.weights, b"real weights")
-        learner.put(keys.eval_acks, b"logged")
         expert.put(keys.weights, b"expert forgery")
-        replies = [r.ok.payload.to_bytes() for r in actor.get(keys.expert_act, timeout=3.0) if r.ok is not None]
-        assert eventually(lambda: {(keys.eval_results, b"result"), (keys.transitions(0), b"chunk")} <= set(at_learner)
-                          and {(keys.eval_acks, b"logged"), (keys.weights, b"real weights")} <= set(at_actor))
         time.sleep(0.5)
         assert (keys.weights, b"forged weights") not in at_learner
         assert (keys.weights, b"expert forgery") not in at_learner + at_actor
@@ -132,26 +153,20 @@ def test_the_operator_answers_and_watches_but_cannot_publish_weights_or_transiti
             operator.liveliness().declare_token(keys.alive("expert", "person")),
             operator.liveliness().declare_token(keys.alive("learner", 0)),
         ]
-        time.sleep(1.0)
+        replies = answers(actor, keys.expert_act)
+        assert routed(actor, view, b"frame", at_operator), at_operator
+        assert routed(actor, keys.episodes(0), b"episode", at_operator), at_operator
+        assert routed(learner, keys.metrics("learner", 0), b"from the learner", at_operator), at_operator
+        assert routed(learner, keys.control, b"from the learner", at_operator), at_operator
+        assert routed(learner, keys.weights, b"from the learner", at_actor), at_actor
+        assert routed(operator, state, b"watching actor 0", at_learner, at_actor), (at_learner, at_actor)
+        assert routed(operator, keys.metrics("expert", "person"), b"answers 1", at_learner), at_learner
         for key in (keys.weights, keys.transitions(0), keys.credits(0), keys.eval_results):
             operator.put(key, b"operator forgery")
-        operator.put(state, b"watching actor 0")
-        operator.put(keys.metrics("expert", "person"), b"answers 1")
-        actor.put(view, b"frame")
-        actor.put(keys.episodes(0), b"episode")
         actor.put(keys.transitions(0), b"chunk")
-        for key in (keys.metrics("learner", 0), keys.control, keys.weights, keys.credits(0)):
-            learner.put(key, b"from the learner")
-        replies = [r.ok.payload.to_bytes() for r in actor.get(keys.expert_act, timeout=3.0) if r.ok is not None]
+        learner.put(keys.credits(0), b"from the learner")
         alive = {str(r.ok.key_expr) for r in learner.liveliness().get(f"{keys.root}/alive/**", timeout=2.0)
                  if r.ok is not None}
-
-        seen = {(view, b"frame"), (keys.episodes(0), b"episode"), (keys.metrics("learner", 0), b"from the learner"),
-                (keys.control, b"from the learner")}
-        assert eventually(lambda: seen <= set(at_operator)), at_operator
-        assert eventually(lambda: {(state, b"watching actor 0"), (keys.metrics("expert", "person"), b"answers 1")}
-                          <= set(at_learner)), at_learner
-        assert eventually(lambda: (state, b"watching actor 0") in at_actor), at_actor
         time.sleep(0.5)
         assert replies == [b"person's action"]
         assert alive == {keys.alive("expert", "person")}
@@ -159,7 +174,6 @@ def test_the_operator_answers_and_watches_but_cannot_publish_weights_or_transiti
         hidden = {(keys.weights, b"from the learner"), (keys.credits(0), b"from the learner"),
                   (keys.transitions(0), b"chunk")}
         assert not hidden & set(at_operator)
-        assert (keys.weights, b"from the learner") in at_actor
         for entity in entities:
             entity.undeclare()
     finally:
