@@ -285,16 +285,14 @@ def test_an_evaluation_is_acknowledged_once_logged_and_logged_once(bus, run_id, 
     learner = Learner(cfg, bus(), keys, run_dir, stop)
     sender = ResultSender(bus(), keys, 5.0, pending)
     try:
-        garbage = bus()
-        time.sleep(1.0)
-        garbage.put(keys.eval_results, b"\x93garbage")
+        assert sender.send_pending()
+        assert not delivered(learner, sender) and not pending.exists()
+        assert logged_evals(run_dir) == [screen.identity]
+        bus().put(keys.eval_results, b"\x93garbage")
         deadline = time.monotonic() + 30
         while learner.protocol_errors == 0 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert learner.protocol_errors == 1
-        assert sender.send_pending()
-        assert not delivered(learner, sender) and not pending.exists()
-        assert logged_evals(run_dir) == [screen.identity]
         sender.send(screen)
         assert delivered(learner, sender) and not pending.exists()
         sender.send(evaluation(3, -75.0, 100))
