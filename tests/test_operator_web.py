@@ -205,4 +205,4 @@ def test_a_client_that_sends_only_garbage_never_displaces_the_page(endpoint, run
                 assert received(page, "status")
                 with pytest.raises(TimeoutError):
                     while True:
-                        assert json.loads(hostile.recv(timeout=1.0))["type"] != "status"
+                        assert json.loads(hostile.recv(timeout=0.5))["type"] != "status"
