@@ -319,9 +319,9 @@ def test_an_evaluation_is_asked_again_until_a_learner_answers(bus, run_id, tmp_p
     cfg = load_config(None, ["network.hidden=[16, 16]"])
     keys, stop = Keys(run_id), threading.Event()
     pending = tmp_path / "journal" / "evaluator.pending"
-    sender = ResultSender(bus(), keys, 0.25, pending)
+    sender = ResultSender(bus(), keys, 0.1, pending)
     sender.send(evaluation(1, -100.0, 10))
-    time.sleep(0.75)
+    time.sleep(0.3)
     assert not sender.delivered() and pending.exists()
     learner = Learner(cfg, bus(), keys, tmp_path / "run", stop)
     try:
