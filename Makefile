@@ -1,7 +1,7 @@
 # Two entry points: `make run` (the default UDWER job) and `make test` (lint, type check, Chromium for the
 # browser tests, then every test).
 # `make test-fast` runs the unit and in-process tests only (no `system` or `simulation` marker), in under a
-# minute; `make test-sim` the simulated fault scenarios and the LayerNorm learning run on the in-memory bus.
+# minute; `make test-sim` the simulated fault scenarios and two learning runs (LayerNorm, thrifty) on the in-memory bus.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin

@@ -88,11 +88,12 @@ def imitation_run(tmp_path, algo: str, steps: int, *overrides: str) -> dict:
     return summary
 
 
-@pytest.mark.parametrize("algo", ["thrifty", "hgdagger"])
+@pytest.mark.parametrize("algo", [pytest.param("thrifty", marks=pytest.mark.simulation), "hgdagger"])
 def test_an_imitation_baseline_learns_lunar_lander_from_the_experts_rows_alone(tmp_path, algo):
     """2,500 env steps, one update per two: the final greedy policy (10 episodes) averages above 0 (random
     play about −180; measured on this seed: hgdagger 49, the memory bus repeating it exactly) from imitation
-    alone (no TD, no margin)."""
+    alone (no TD, no margin). thrifty's run is marked ``simulation``: its gate (b >= lambda) is udwer's, whose
+    learning run the fast layer has, and its objective is hgdagger's."""
     summary = imitation_run(tmp_path, algo, 2500, "learner.updates_per_insert=0.5")
     assert 0 < summary["expert_steps"] < 2500 and summary["learner_updates"] >= 750
     assert summary["final_eval"]["mean_return"] > 0, summary["final_eval"]
