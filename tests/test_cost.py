@@ -92,8 +92,9 @@ def test_the_expert_budget_bounds_the_steps_flown_of_a_watching_method_as_of_one
     more, and the summary says so; the expert answered more requests than it took over (it watched)."""
     cfg = load_config(None, [f"run.algo={algo}", "network.hidden=[32, 32]", "run.steps=600", "actor.envs=3",
                              "run.stop_when_solved=false", "learner.learning_starts=128", "learner.batch_size=32",
-                             "eval.every_steps=100000", "eval.episodes=1", "eval.screen_episodes=0",
-                             "control.expert_budget=61", "control.rate_start=1.0", "control.rate_end=1.0"])
+                             "learner.updates_per_insert=1", "eval.every_steps=100000", "eval.episodes=1",
+                             "eval.screen_episodes=0", "control.expert_budget=61", "control.rate_start=1.0",
+                             "control.rate_end=1.0"])
     summary = MemoryRun(cfg, algo, tmp_path / algo).run()
     assert summary["status"] == "ok"
     h = summary["human_cost"]

@@ -152,7 +152,8 @@ def test_resuming_on_the_memory_bus_is_refused_with_what_to_do_instead(tmp_path,
 
 
 SHORT = ["network.hidden=[32, 32]", "run.steps=800", "learner.learning_starts=200", "learner.batch_size=32",
-         "run.stop_when_solved=false", "eval.every_steps=400", "eval.episodes=3", "eval.screen_episodes=0"]
+         "learner.updates_per_insert=1", "run.stop_when_solved=false", "eval.every_steps=400", "eval.episodes=3",
+         "eval.screen_episodes=0"]
 """800 env steps, 600 updates, two evaluations and the final one: each part of a job, in a fraction of a second."""
 
 
