@@ -132,8 +132,9 @@ def test_a_watching_method_costs_the_steps_its_expert_watched_over_the_bus(tmp_p
     far fewer than the 1,200 env steps, over the run and to the solve alike; with 7,500, never spent, every env
     step. The episodes' counts cross the bus into episodes.jsonl and add up to at most the actors' totals."""
     cfg = load_config(None, ["run.algo=phil", "network.hidden=[32, 32]", "run.steps=1200", "actor.envs=3",
-                             "run.stop_when_solved=false", "learner.learning_starts=256", "eval.every_steps=100000",
-                             "eval.episodes=1", "eval.screen_episodes=0", f"control.expert_budget={budget}"])
+                             "run.stop_when_solved=false", "learner.learning_starts=256", "learner.batch_size=32",
+                             "learner.updates_per_insert=1", "eval.every_steps=100000", "eval.episodes=1",
+                             "eval.screen_episodes=0", f"control.expert_budget={budget}"])
     summary = MemoryRun(cfg, "phil", tmp_path / "phil").run()
     assert summary["status"] == "ok" and summary["expert_timeouts"] == 0
     run = summary["human_cost"]["run"]
