@@ -20,6 +20,8 @@ import msgpack
 import numpy as np
 
 PROTOCOL_VERSION = 5
+"""Bumped whenever a message's schema changes (5: ``Credits.final_status``, ``EpisodeSummary.watched``
+and ``ActorStatus.watched``)."""
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_ARRAY_ELEMENTS = 16 * 1024 * 1024
 
