@@ -112,10 +112,11 @@ def test_the_expert_budget_is_shared_out_to_the_last_step():
 def test_the_expert_budget_bounds_the_steps_flown_of_a_watching_method_as_of_one_the_agent_asks(tmp_path, algo):
     """On the memory bus, three envs share a budget of 61 steps (21, 20, 20): every one is flown, not one
     more, and the summary says so; the expert answered more requests than it took over (it watched)."""
-    cfg = load_config(None, [f"run.algo={algo}", "network.hidden=[32, 32]", "run.steps=1200", "actor.envs=3",
-                             "run.stop_when_solved=false", "learner.learning_starts=256", "eval.every_steps=100000",
-                             "eval.episodes=1", "eval.screen_episodes=0", "control.expert_budget=61",
-                             "control.rate_start=1.0", "control.rate_end=1.0"])
+    cfg = load_config(None, [f"run.algo={algo}", "network.hidden=[32, 32]", "run.steps=600", "actor.envs=3",
+                             "run.stop_when_solved=false", "learner.learning_starts=128", "learner.batch_size=32",
+                             "learner.updates_per_insert=1", "eval.every_steps=100000", "eval.episodes=1",
+                             "eval.screen_episodes=0", "control.expert_budget=61", "control.rate_start=1.0",
+                             "control.rate_end=1.0"])
     summary = MemoryRun(cfg, algo, tmp_path / algo).run()
     assert summary["status"] == "ok" and summary["expert_timeouts"] == 0
     h = summary["human_cost"]
@@ -131,8 +132,9 @@ def test_a_watching_method_costs_the_steps_its_expert_watched_over_the_bus(tmp_p
     far fewer than the 1,200 env steps, over the run and to the solve alike; with 7,500, never spent, every env
     step. The episodes' counts cross the bus into episodes.jsonl and add up to at most the actors' totals."""
     cfg = load_config(None, ["run.algo=phil", "network.hidden=[32, 32]", "run.steps=1200", "actor.envs=3",
-                             "run.stop_when_solved=false", "learner.learning_starts=256", "eval.every_steps=100000",
-                             "eval.episodes=1", "eval.screen_episodes=0", f"control.expert_budget={budget}"])
+                             "run.stop_when_solved=false", "learner.learning_starts=256", "learner.batch_size=32",
+                             "learner.updates_per_insert=1", "eval.every_steps=100000", "eval.episodes=1",
+                             "eval.screen_episodes=0", f"control.expert_budget={budget}"])
     summary = MemoryRun(cfg, "phil", tmp_path / "phil").run()
     assert summary["status"] == "ok" and summary["expert_timeouts"] == 0
     run = summary["human_cost"]["run"]

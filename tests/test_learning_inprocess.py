@@ -36,12 +36,14 @@ def random_returns(env_id: str, episodes: int, seed: int) -> np.ndarray:
     return out
 
 
-@pytest.mark.parametrize("layer_norm", [False, True], ids=["plain", "layer_norm"])
+@pytest.mark.parametrize("layer_norm", [False, pytest.param(True, marks=pytest.mark.simulation)],
+                         ids=["plain", "layer_norm"])
 def test_udwer_learns_lunar_lander_in_one_process_on_the_memory_bus(tmp_path, layer_norm):
     """6,000 env steps with the heuristic expert: the best of three greedy evaluations by the evaluator
     (10 episodes each, a snapshot of DQN swings a lot) is 100 above random play, nothing is lost or
     duplicated, and the expert's rows reached the replay. With LayerNorm in the network too, and the
-    final checkpoint then plays as the learner's network."""
+    final checkpoint then plays as the learner's network; that second whole job is marked ``simulation``
+    (``make test-fast`` runs the default network's, the LayerNorm blocks have their unit tests)."""
     cfg = load_config(None, ["network.hidden=[64, 64]", "run.seed=0", "run.steps=6000", "run.stop_when_solved=false",
                              "eval.every_steps=2000", "eval.episodes=10", "eval.screen_episodes=0",
                              f"network.layer_norm={str(layer_norm).lower()}"])
@@ -86,11 +88,12 @@ def imitation_run(tmp_path, algo: str, steps: int, *overrides: str) -> dict:
     return summary
 
 
-@pytest.mark.parametrize("algo", ["thrifty", "hgdagger"])
+@pytest.mark.parametrize("algo", [pytest.param("thrifty", marks=pytest.mark.simulation), "hgdagger"])
 def test_an_imitation_baseline_learns_lunar_lander_from_the_experts_rows_alone(tmp_path, algo):
     """2,500 env steps, one update per two: the final greedy policy (10 episodes) averages above 0 (random
     play about −180; measured on this seed: hgdagger 49, the memory bus repeating it exactly) from imitation
-    alone (no TD, no margin)."""
+    alone (no TD, no margin). thrifty's run is marked ``simulation``: its gate (b >= lambda) is udwer's, whose
+    learning run the fast layer has, and its objective is hgdagger's."""
     summary = imitation_run(tmp_path, algo, 2500, "learner.updates_per_insert=0.5")
     assert 0 < summary["expert_steps"] < 2500 and summary["learner_updates"] >= 750
     assert summary["final_eval"]["mean_return"] > 0, summary["final_eval"]
