@@ -143,7 +143,9 @@ def _in_parallel(jobs: list[tuple[str, int]], out: Path, config: str | None, ove
     raised, or None if the study was stopped.
 
     SIGINT or SIGTERM stops it: the runs not started yet are cancelled, the running ones end as
-    interrupted (every worker is told). A run that raises is logged and named, and the
+    interrupted (every worker is told), and so does a run already handed to a worker's queue, which
+    can no longer be cancelled: the pool is not shut down before those end (shutting it down early
+    left such a run's future pending for ever, and the study waiting on it). A run that raises is logged and named, and the
     others go on, so the report still covers them."""
     from protocol.transport import stop_on_signals
 
@@ -173,6 +175,7 @@ def _in_parallel(jobs: list[tuple[str, int]], out: Path, config: str | None, ove
             if stop.is_set() and not cancelled:
                 log.warning("study stopped (signal %s); run the same command again to resume", stop.signal)
                 study_stop.set()
-                pool.shutdown(wait=False, cancel_futures=True)
+                for future in pending:
+                    future.cancel()
                 cancelled = True
     return failed if complete and not cancelled else None

@@ -143,9 +143,10 @@ def test_a_memory_study_run_that_fails_is_named_and_the_others_still_finish_and_
 def test_a_stop_sent_to_a_memory_study_alone_ends_its_running_runs_as_interrupted(tmp_path):
     """SIGINT to the study's process only (not its group, as a supervisor or ``kill`` sends it), once its
     first run has delivered an evaluation (the memory bus's metrics follow virtual time, which hardly
-    moves): the runs in the workers end as interrupted too, instead of playing out their million steps."""
+    moves): the runs in the workers end as interrupted too, instead of playing out their million steps.
+    Six runs are more than the workers and their queue hold, so some are queued, none lost."""
     out = tmp_path / "study"
-    proc = start_udwer(["study", "--bus", "memory", "--algos", "udwer,ddqn", "--seeds", "0", "--steps", "1000000",
+    proc = start_udwer(["study", "--bus", "memory", "--algos", "udwer,ddqn", "--seeds", "0-2", "--steps", "1000000",
                         "--out", str(out), *SMALL_RUN])
     try:
         log = out / "udwer-s0" / "logs" / "run.log"
@@ -159,7 +160,8 @@ def test_a_stop_sent_to_a_memory_study_alone_ends_its_running_runs_as_interrupte
         except subprocess.TimeoutExpired:
             raise AssertionError("the study was still running 60 s after its SIGINT") from None
         assert proc.returncode == 130, out_text
-        started = [run for run in ("udwer-s0", "ddqn-s0") if (out / run).exists()]
+        started = [f"{algo}-s{seed}" for seed in range(3) for algo in ("udwer", "ddqn")
+                   if (out / f"{algo}-s{seed}").exists()]
         assert "udwer-s0" in started
         for run in started:
             assert json.loads((out / run / "summary.json").read_text())["status"] == "interrupted", run
