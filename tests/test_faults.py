@@ -151,7 +151,8 @@ def test_a_killed_learner_is_rebuilt_from_checkpoint_and_log_and_nothing_is_lost
     assert summary["recovery_problems"] == [] and summary["protocol_errors"] == 0
     assert summary["final_eval"]["episodes"] == 3
     assert_each_finished_episode_logged_once(run_dir, summary)
-    resent = re.search(r"(\d+) episode summaries resent", (run_dir / "logs" / "actor-0.log").read_text())
+    resent = re.search(r"(\d+) episode summaries and its final status \d+ times resent",
+                       (run_dir / "logs" / "actor-0.log").read_text())
     assert resent is not None
     report(f"kill -9 learner ({'actor ahead' if ahead else 'default'}; summaries resent {resent.group(1)})", summary,
            run_dir, "learner")
