@@ -172,7 +172,7 @@ class MemoryRun:
         then the rest are ended, as the launcher ends them."""
         if self.sim.slot("learner-0").done and self.stragglers_due is None:
             self.stragglers_due = self.clock.now() + STRAGGLER_GRACE_S
-            self.sim.pending.append((self.stragglers_due, self.sim.terminate_stragglers))
+            self.sim.call_at(self.stragglers_due, self.sim.terminate_stragglers)
         return all(s.done for s in self.sim.slots)
 
     def _actor(self, process: int, bus: MemoryBus) -> TrainingActor:

@@ -278,7 +278,12 @@ class Simulation:
         self.network, self.clock = network, network.clock
         self.slots: list[Slot] = []
         self.faults = list(faults)
-        self.pending: list[tuple[float, Callable[[], None]]] = []
+        self._due: list[tuple[float, Callable[[], None]]] = []
+
+    def call_at(self, at: float, action: Callable[[], None]) -> None:
+        """Call ``action()`` once the virtual clock reaches ``at`` (at once, on the next round, if it has),
+        before the roles due then are stepped; the clock moves on to ``at`` if nothing else is due earlier."""
+        self._due.append((at, action))
 
     def add(self, name: str, start: Callable[[MemoryBus], Role]) -> Slot:
         """Start role ``name`` now (its ``start`` builds it on a fresh endpoint)."""
@@ -318,17 +323,17 @@ class Simulation:
             if fault.kind == "stop":
                 slot = self.slot(fault.role)
                 self._kill(slot)
-                self.pending.append((end, functools.partial(self._restart, slot)))
+                self.call_at(end, functools.partial(self._restart, slot))
             elif fault.kind == "router":
                 self.network.set_router(up=False)
-                self.pending.append((end, lambda: self.network.set_router(up=True)))
+                self.call_at(end, lambda: self.network.set_router(up=True))
             elif fault.kind == "partition":
                 self.network.set_cut_off(fault.role, cut=True)
-                self.pending.append((end, functools.partial(self.network.set_cut_off, fault.role, cut=False)))
+                self.call_at(end, functools.partial(self.network.set_cut_off, fault.role, cut=False))
             else:
                 raise ValueError(f"unknown fault {fault.kind!r}")
-        for due in [p for p in self.pending if p[0] <= self.clock.now()]:
-            self.pending.remove(due)
+        for due in [p for p in self._due if p[0] <= self.clock.now()]:
+            self._due.remove(due)
             due[1]()
 
     def terminate_stragglers(self) -> None:
@@ -368,7 +373,7 @@ class Simulation:
             if ready:
                 continue
             times = [s.wake_at for s in self.slots if s.role is not None and not s.done]
-            times += [t for t, _ in self.pending] + [t for t in (self.network.next_event,) if t is not None]
+            times += [t for t, _ in self._due] + [t for t in (self.network.next_event,) if t is not None]
             if not times or min(times) > max_virtual_s:
                 return finished()
             self.clock.advance_to(min(times))

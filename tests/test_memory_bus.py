@@ -220,3 +220,31 @@ def test_a_role_that_is_done_is_gone_as_its_process_would_be():
     assert watcher.alive("alive/*") == 1
     assert sim.run(lambda: sim.slot("once").done, max_virtual_s=10.0)
     assert watcher.alive("alive/*") == 0
+
+
+class Sleeper:
+    """A role that steps once and then sleeps for an hour."""
+
+    def __init__(self, bus: MemoryBus) -> None:
+        self.steps = 0
+
+    def step(self) -> float:
+        self.steps += 1
+        return 3600.0
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_call_scheduled_at_a_virtual_time_runs_then_once_and_moves_the_clock_there():
+    """``Simulation.call_at``: with every role asleep the clock goes to the call's time, not past it."""
+    net = MemoryNetwork(VirtualClock())
+    sim = Simulation(net)
+    sleeper = sim.add("sleeper", Sleeper)
+    calls: list[float] = []
+    sim.call_at(2.5, lambda: calls.append(net.clock.now()))
+    sim.call_at(7.0, lambda: calls.append(net.clock.now()))
+    assert sim.run(lambda: len(calls) == 2, max_virtual_s=100.0)
+    assert calls == [2.5, 7.0]
+    assert net.clock.now() == 7.0 and sleeper.role.steps == 1
+
