@@ -6,6 +6,7 @@ Opening it on a run directory that holds a checkpoint or a log rebuilds the core
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -32,8 +33,8 @@ class RunFiles:
         self.run_dir, self.clock = run_dir, clock
         self.durable = DurableStore(run_dir / "checkpoints", cfg.learner.log_sync, on_death)
         self.recovered, self.redone_updates, self.recovery_problems, statuses = recover(core, self.durable)
-        self.statuses = {msg.actor_id: msg for msg in (decode(payload, ActorStatus) for payload in statuses)}
-        """The latest status of each actor, durable in the log (so a restarted learner still has them)."""
+        self.recovered_statuses = [decode(payload, ActorStatus) for payload in statuses]
+        """The actors' statuses the log held, in the order they came (a restarted learner's roster takes them up)."""
         self.board = RunBoard(run_dir / "tb", clock)
         self.books = RunLog(cfg, run_dir, core.ledgers, clock, self.board)
         self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
@@ -48,7 +49,6 @@ class RunFiles:
 
     def status(self, msg: ActorStatus) -> None:
         """An actor's status the roster took: into the log (durable with the next sync)."""
-        self.statuses[msg.actor_id] = msg
         self.durable.log_status(encode(msg))
 
     def published(self, msg: PolicyWeights) -> None:
@@ -67,17 +67,19 @@ class RunFiles:
         self.metrics_log.write({"wall_time": self.clock.wall(), **values})
         self.board.learner(values)
 
-    def checkpoint(self, core: LearnerCore, background: bool = False) -> None:
-        """A checkpoint of the whole core; ``background`` while training (the loop goes on meanwhile)."""
+    def checkpoint(self, core: LearnerCore, statuses: Iterable[ActorStatus], background: bool = False) -> None:
+        """A checkpoint of the whole core, and ``statuses`` (each actor's latest, the roster's) logged again at
+        the start of the new segment, so the segments after any checkpoint hold them all; ``background``
+        while training (the loop goes on meanwhile)."""
         self.durable.sync()
         self.durable.checkpoint(learner_state(core, self.redone_updates), background)
-        for msg in self.statuses.values():
+        for msg in statuses:
             self.durable.log_status(encode(msg))
         self.durable.sync()
 
-    def final(self, core: LearnerCore) -> None:
+    def final(self, core: LearnerCore, statuses: Iterable[ActorStatus]) -> None:
         write_checkpoint(self.run_dir / "checkpoints" / "final.ckpt", core.ddqn.state_dict())
-        self.checkpoint(core)
+        self.checkpoint(core, statuses)
 
     def write_stats(self, stats: dict) -> None:
         (self.run_dir / "learner_stats.json").write_text(json.dumps(stats, indent=2))

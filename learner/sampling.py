@@ -82,10 +82,11 @@ class ExpertShareSampler(_Base):
 
     UDWER's weighting gives the expert rows at least a share h of the loss (``UdwerWeighting``).
     Under uniform sampling that share rides on the few expert rows a batch happens to draw, each
-    weighing h·N/n_h: about 40 with 7,500 expert rows among 1M, and a batch that draws none carries
-    no expert signal at all. Drawing s·B rows from D_h (stochastically rounded) with importance
-    weights 1/(N·P(i)) keeps the loss of eq. 6 the same in expectation, while every batch holds
-    about s·B expert rows whose loss weights the importance weights cancel to 1. When n_h/N ≥ h
+    weighing h·N/n_h: 500 with h = 0.5 and 1,000 expert rows among 1M, where a batch of 128 draws
+    none 88 % of the time (0.999^128) and then carries no expert signal at all. Drawing s·B rows
+    from D_h (stochastically rounded) with importance weights 1/(N·P(i)) keeps the loss of eq. 6 the
+    same in expectation, while every batch holds about s·B expert rows whose loss weights the
+    importance weights cancel to 1. When n_h/N ≥ h
     the target is plain uniform sampling, and that is what it draws.
     """
 

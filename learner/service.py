@@ -50,7 +50,7 @@ class Learner:
         self.core = LearnerCore.for_run(cfg)
         self.files = RunFiles(cfg, run_dir, self.core, self.clock, bus.on_death)
         self.books = self.files.books
-        self.roster = Roster(self.core.ledgers, cfg.transport.departure_grace_s, self.files.statuses.values())
+        self.roster = Roster(self.core.ledgers, cfg.transport.departure_grace_s, self.files.recovered_statuses)
         if self.files.recovered:
             self.roster.all_departed(self.clock.now())
         self.inbox = LearnerInbox(bus, keys, cfg.transport.inbox_size, self.files.board.role_metrics)
@@ -125,7 +125,7 @@ class Learner:
         if self.core.version != version:
             self.publish_weights()
         if self.core.ddqn.updates // every > before // every:
-            self.files.checkpoint(self.core, background=True)
+            self.files.checkpoint(self.core, self.roster.status.values(), background=True)
         return ran == UPDATES_PER_PASS
 
     def step(self) -> float | None:
@@ -170,7 +170,7 @@ class Learner:
         SIGTERM; a checkpoint cut off there leaves the previous one and the log whole."""
         self._publish_metrics()
         self.files.write_stats(self.stats())
-        self.files.checkpoint(self.core)
+        self.files.checkpoint(self.core, self.roster.status.values())
 
     def conclude(self, reason: str) -> None:
         """``shutdown`` to all, then the stats and checkpoints on disk; the learner is done."""
@@ -178,7 +178,7 @@ class Learner:
             log.warning("finishing without a final evaluation: %s", reason)
         self.bus.put(self.keys.control, encode(Control(command="shutdown", reason="finished")))
         self._publish_metrics()
-        self.files.final(self.core)
+        self.files.final(self.core, self.roster.status.values())
         self.files.write_stats(self.stats(final=True))
         self.finished = True
 

@@ -138,18 +138,24 @@ def test_the_actors_statuses_survive_a_restart_of_the_learner_across_checkpoints
     cfg = load_config(None, ["network.hidden=[8]", "learner.buffer_size=256", "run.actors=2"])
     core = LearnerCore(cfg, 8, 4)
     files = RunFiles(cfg, tmp_path, core, WallClock(), on_death=pytest.fail)
+    taken = Roster(core.ledgers, 15.0, files.recovered_statuses)
+
+    def arrives(msg: ActorStatus) -> None:
+        if taken.on_status(msg):
+            files.status(msg)
+
     try:
-        files.status(status(0, 40, done=True))
-        files.checkpoint(core)
-        files.status(status(1, 30, done=False))
+        arrives(status(0, 40, done=True))
+        files.checkpoint(core, taken.status.values())
+        arrives(status(1, 30, done=False))
         for _ in range(3):
-            files.checkpoint(core)
-        files.status(status(1, 50, done=True))
+            files.checkpoint(core, taken.status.values())
+        arrives(status(1, 50, done=True))
     finally:
         files.close()
     again = RunFiles(cfg, tmp_path, LearnerCore(cfg, 8, 4), WallClock(), on_death=pytest.fail)
     again.close()
     assert sorted(p.name for p in (tmp_path / "checkpoints").glob("chunks-*"))[0] != "chunks-000000.log"
-    roster = Roster(core.ledgers, 15.0, again.statuses.values())
+    roster = Roster(core.ledgers, 15.0, again.recovered_statuses)
     assert {i: (s.env_steps, s.done) for i, s in roster.status.items()} == {0: (40, True), 1: (50, True)}
     assert roster.finished(0.0) and roster.figures({0: 40, 1: 50})["sent"] == 90
