@@ -25,8 +25,9 @@ RESTART_WINDOW_S = 600.0
 BACKOFF_S = 1.0
 MAX_BACKOFF_S = 8.0
 STRAGGLER_GRACE_S = 60.0
-"""How long the roles may take to exit on their own once the learner has finished (one that missed its
-``shutdown``, a single put, lingers); the launcher then ends them with SIGTERM."""
+"""How long the roles may take to exit on their own once the learner has finished (it resends ``shutdown``
+until their tokens are gone, for at most ``transport.departure_grace_s``: a role cut off longer lingers);
+the launcher then ends them with SIGTERM."""
 LAUNCH_FILE = "launch.json"
 
 

@@ -7,6 +7,8 @@ run is over, and the run's figures at the end.
 - :class:`Ending`: after that, the final weights go out (resent until acknowledged) and the learner waits
   for the evaluator's final evaluation, for at most ``transport.final_eval_timeout_s``, and not at all
   once the evaluator has been gone for the grace.
+- :class:`Farewell`: then ``shutdown`` to every role, resent until none of them is left (their liveliness
+  tokens gone), for at most ``transport.departure_grace_s``.
 - :func:`run_stats`: ``learner_stats.json``, the figures ``summary.json`` is built from.
 """
 
@@ -132,6 +134,34 @@ class Ending:
         """Until the next reason to look again (a resend, a deadline), if nothing arrives."""
         due = max(0.0, min(self.deadline, self.last_seen + self.grace_s) - now) + 1e-3
         return min(due, self.final.next_due() or due)
+
+
+class Farewell:
+    """The learner's last act: ``shutdown`` (sent once already through ``shutdown``) resent every
+    ``transport.resend_after_s`` while any other role's liveliness token is there, for at most
+    ``transport.departure_grace_s`` (a role cut off longer is treated as gone, as an actor is);
+    :meth:`over` says why it ended. A single put lost (a router away at that moment) left the evaluator and
+    the expert waiting for the launcher's SIGTERM."""
+
+    LOOK_S = 0.5
+    """How often the learner looks at the liveliness tokens meanwhile."""
+
+    def __init__(self, t: TransportSection, now: float, shutdown: Resender) -> None:
+        self.shutdown = shutdown
+        self.deadline = now + t.departure_grace_s
+
+    def over(self, now: float, others_alive: int) -> str | None:
+        """None while ``others_alive`` roles are still there and the bound has not passed; else why it ended."""
+        if others_alive == 0:
+            return "every role has gone"
+        if now >= self.deadline:
+            return f"{others_alive} role(s) still there after transport.departure_grace_s"
+        self.shutdown.resend_due()
+        return None
+
+    def pause(self, now: float) -> float:
+        """Until the next look at the tokens (a role's exit need not wake the learner), resend or deadline."""
+        return min(self.LOOK_S, self.shutdown.next_due() or self.LOOK_S, max(0.0, self.deadline - now))
 
 
 def run_stats(core: LearnerCore, roster: Roster, books: dict, durable: DurableStore, extra: dict, final: bool) -> dict:

@@ -7,7 +7,8 @@ run up to ``UPDATES_PER_PASS`` updates, publish weights when the core has a new 
 grant credits (which acknowledge only what is durable), and at once after an actor's final status came
 (``Credits.final_status``, whether training is over or not); publish metrics on their cadence. Once the
 :class:`~learner.roster.Roster` says every actor is done, the final weights go out, resent until the final
-evaluation is logged (:class:`~learner.roster.Ending`), then ``shutdown``, the stats and a checkpoint. On
+evaluation is logged (:class:`~learner.roster.Ending`), then the stats and a checkpoint, and ``shutdown``,
+resent until every other role's liveliness token is gone (:class:`~learner.roster.Farewell`). On
 ``stop`` (SIGINT/SIGTERM) the learner checkpoints and ends without finishing, so ``udwer run --resume``
 continues; a learner started on a run directory with a checkpoint or a log rebuilds the acknowledged state
 from them first (:mod:`learner.durable`).
@@ -25,7 +26,7 @@ from learner.core import LearnerCore
 from learner.files import RunFiles
 from learner.inbox import Arrival, LearnerInbox, Presence
 from learner.metrics import Window, learner_metrics
-from learner.roster import Ending, Roster, run_stats
+from learner.roster import Ending, Farewell, Roster, run_stats
 from learner.threads import learner_threads
 from protocol.bus import Bus, run_steps
 from protocol.codec import encode
@@ -37,6 +38,8 @@ from protocol.resend import Resender
 log = logging.getLogger(__name__)
 
 CREDIT_INTERVAL_S = 0.01
+SHUT_DOWN = ("actor", "evaluator", "expert")
+"""The roles (their liveliness tokens' role) that end on ``shutdown``."""
 UPDATES_PER_PASS = 16
 IDLE_S = 0.005
 
@@ -58,6 +61,7 @@ class Learner:
         self.final = Resender(lambda payload: bus.put(keys.weights, payload), cfg.transport.resend_after_s, self.clock)
         self.stop_sent, self.finished, self.final_status_due = False, False, False
         self.ending: Ending | None = None
+        self.farewell: Farewell | None = None
         self.publish_weights()
         self.handles.append(bus.announce(keys.alive("learner", 0)))
         self.next_credit = self.next_metrics = self.clock.now()
@@ -129,6 +133,8 @@ class Learner:
         return ran == UPDATES_PER_PASS
 
     def step(self) -> float | None:
+        if self.farewell is not None:
+            return self.say_farewell()
         if self.stop.is_set() and self.ending is None:
             self.suspend()
             return None
@@ -141,7 +147,7 @@ class Learner:
             if reason is None:
                 return self.ending.pause(now)
             self.conclude(reason)
-            return None
+            return self.say_farewell()
         busy = self._train()
         if now >= self.next_credit:
             self.grant_credits()
@@ -173,14 +179,31 @@ class Learner:
         self.files.checkpoint(self.core, self.roster.status.values())
 
     def conclude(self, reason: str) -> None:
-        """``shutdown`` to all, then the stats and checkpoints on disk; the learner is done."""
+        """``shutdown`` to all (resent by :meth:`say_farewell`), then the stats and checkpoints on disk; the
+        learner is done."""
         if self.books.progress.final_eval is None:
             log.warning("finishing without a final evaluation: %s", reason)
-        self.bus.put(self.keys.control, encode(Control(command="shutdown", reason="finished")))
+        shutdown = Resender(lambda payload: self.bus.put(self.keys.control, payload), self.cfg.transport.resend_after_s,
+                            self.clock)
+        shutdown.put(0, encode(Control(command="shutdown", reason="finished")))
         self._publish_metrics()
         self.files.final(self.core, self.roster.status.values())
         self.files.write_stats(self.stats(final=True))
         self.finished = True
+        self.farewell = Farewell(self.cfg.transport, self.clock.now(), shutdown)
+
+    def say_farewell(self) -> float | None:
+        """``shutdown`` resent while another role is still there; None once none is, the bound has passed or a
+        signal came (the run is finished and on disk already)."""
+        assert self.farewell is not None, "conclude() began the farewell"
+        if self.stop.is_set():
+            return None
+        now = self.clock.now()
+        reason = self.farewell.over(now, sum(self.bus.alive(self.keys.alive_all(role)) for role in SHUT_DOWN))
+        if reason is None:
+            return self.farewell.pause(now)
+        log.info("shutdown: %s (sent %d time(s))", reason, 1 + self.farewell.shutdown.resent)
+        return None
 
     def _publish_metrics(self, rates: dict[str, float] | None = None) -> None:
         values = learner_metrics(self.core, self.books.progress, self.protocol_errors, rates)

@@ -10,7 +10,7 @@ import pytest
 from learner.core import LearnerCore
 from learner.durable import DurableStore
 from learner.files import RunFiles
-from learner.roster import Ending, Roster, run_stats
+from learner.roster import Ending, Farewell, Roster, run_stats
 from learner.run_log import RunLog
 from learner.service import Learner
 from protocol.bus import WallClock
@@ -92,6 +92,33 @@ def test_the_wait_ends_when_the_evaluator_is_gone_for_the_grace_or_at_the_deadli
     end, _, _ = ending(alive=True)
     assert end.over(99.9, final_logged=False) is None
     assert end.over(100.0, final_logged=False).startswith("no final evaluation")
+
+
+def farewell() -> tuple[Farewell, list[bytes], VirtualClock]:
+    cfg = load_config(None, ["transport.resend_after_s=2.5", "transport.departure_grace_s=15"])
+    clock, sent = VirtualClock(), []
+    shutdown = Resender(sent.append, cfg.transport.resend_after_s, clock)
+    shutdown.put(0, b"shutdown")
+    return Farewell(cfg.transport, clock.now(), shutdown), sent, clock
+
+
+def test_shutdown_is_resent_while_another_role_is_there_and_no_more_once_none_is():
+    bye, sent, clock = farewell()
+    for t in (1.0, 2.5, 4.0, 5.0):
+        clock.advance_to(t)
+        assert bye.over(clock.now(), others_alive=2) is None
+        assert 0 < bye.pause(clock.now()) <= Farewell.LOOK_S
+    assert sent == [b"shutdown"] * 3
+    assert bye.over(5.2, others_alive=0) == "every role has gone" and sent == [b"shutdown"] * 3
+
+
+def test_the_resends_of_shutdown_end_after_the_departure_grace_with_roles_left():
+    bye, sent, clock = farewell()
+    clock.advance_to(14.9)
+    assert bye.over(clock.now(), others_alive=1) is None
+    clock.advance_to(15.0)
+    assert bye.over(clock.now(), others_alive=1) == "1 role(s) still there after transport.departure_grace_s"
+    assert len(sent) == 2 and bye.pause(clock.now()) == 0.0
 
 
 def test_duplicated_is_counted_at_the_end_and_not_measured_before(tmp_path):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from collections.abc import Callable
 
 import pytest
@@ -14,7 +15,7 @@ from deploy.simulate import MemoryRun
 from protocol.codec import decode
 from protocol.config import load_config
 from protocol.memory_bus import Fault, NetworkFaults
-from protocol.messages import ActorStatus
+from protocol.messages import ActorStatus, Control
 
 pytestmark = pytest.mark.simulation
 
@@ -165,6 +166,31 @@ def test_a_lost_final_status_is_resent_until_the_learner_logged_it(tmp_path, cap
     stats = json.loads((tmp_path / "first" / "learner_stats.json").read_text())
     assert [actor["done"] for actor in stats["actors"].values()] == [True, True]
     assert "final status was never acknowledged" not in caplog.text
+
+
+def lose_the_first_shutdown(job: MemoryRun) -> Loss:
+    """The learner's first ``shutdown`` is lost, as a put is while the router is away."""
+    lost: list[bytes] = []
+
+    def lose(key: str, payload: bytes) -> bool:
+        if key != job.keys.control or lost or decode(payload, Control).command != "shutdown":
+            return False
+        lost.append(payload)
+        return True
+
+    return lose
+
+
+def test_a_lost_shutdown_is_resent_and_every_role_ends_on_its_own(tmp_path, caplog):
+    """The evaluator and the expert end only on ``shutdown``; lost once, it is resent until their tokens are
+    gone, so none is left for the launcher's SIGTERM (before, a single put: both lingered until it)."""
+    caplog.set_level(logging.INFO, logger="learner.service")
+    summary = run_twice(tmp_path, 1500, [], loss=lose_the_first_shutdown)
+    assert summary["network"]["dropped"] == 1
+    ended = {(p["role"], p["id"]): (p["exit_code"], p["stopped_by"]) for p in summary["processes"]}
+    assert ended == {("learner", "0"): (0, None), ("expert", "0"): (0, None), ("evaluator", "eval"): (0, None),
+                     ("actor", "0"): (0, None)}
+    assert "shutdown: every role has gone (sent 2 time(s))" in caplog.text
 
 
 def test_a_killed_expert_is_restarted_and_asked_again(tmp_path):
