@@ -10,7 +10,8 @@ n-step window when the process died never became transitions: they are lost, and
 reports env steps taken minus transitions stored).
 
 Records (``protocol.records``, after the format record of :data:`JOURNAL_FORMAT`: a journal of another
-layout is refused by name) in ``<dir>/actor-<id>.journal``:
+layout is refused by name, also by :func:`check_formats` before a resumed run starts) in
+``<dir>/actor-<id>.journal`` (:func:`journal_path`):
 
 - ``ROWS``: the transitions formed in one step, as raw rows of :func:`row_dtype`;
 - ``STATE``: the actor's counters after that step (:class:`Counters`);
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import struct
+from collections.abc import Iterable
 from pathlib import Path
 from typing import NamedTuple
 
@@ -88,6 +90,18 @@ def row_dtype(obs_dim: int) -> np.dtype:
     """One transition as a fixed-size record, the fields of ``TRANSITION_COLUMNS``."""
     return np.dtype([(name, spec.dtype, (obs_dim,)) if spec.ndim == 2 else (name, spec.dtype)
                      for name, spec in TRANSITION_COLUMNS.items()])
+
+
+def journal_path(directory: Path, actor_id: int) -> Path:
+    """Where logical actor ``actor_id`` keeps its journal in the run's journal directory."""
+    return directory / f"actor-{actor_id}.journal"
+
+
+def check_formats(directory: Path, actor_ids: Iterable[int]) -> None:
+    """Raise :class:`~protocol.records.FormatError` if the journal of one of ``actor_ids`` in ``directory``
+    is of another format (read as a restarted actor reads it; nothing changes)."""
+    for actor_id in actor_ids:
+        read_records(journal_path(directory, actor_id), JOURNAL_FORMAT)
 
 
 class Journal:

@@ -29,7 +29,7 @@ import numpy as np
 
 from actors.core import ActorCore
 from actors.expert_client import ExpertClient
-from actors.journal import Journal
+from actors.journal import Journal, journal_path
 from actors.lanes import Lane, step_ready
 from actors.node import ActorNode
 from actors.operator_link import OperatorLink, operator_render_mode
@@ -97,7 +97,7 @@ class TrainingActor:
         core = ActorCore(cfg, actor_id, obs_dim, n_actions, expert.ask if expert else None, clock.now, clock.sleep)
         link = (OperatorLink(bus, keys, actor_id, env, cfg.run.env_id, clock.now,
                              [core.guidance.on_operator_state] if core.guidance else []) if human else None)
-        journal = Journal(journal_dir / f"actor-{actor_id}.journal", obs_dim) if journal_dir else None
+        journal = Journal(journal_path(journal_dir, actor_id), obs_dim) if journal_dir else None
         chunk_key, episode_key = keys.transitions(actor_id), keys.episodes(actor_id)
         outbox = Outbox(actor_id, obs_dim, cfg.transport.chunk_size, lambda payload: bus.put(chunk_key, payload),
                         cfg.transport.resend_after_s, journal, lambda payload: bus.put(episode_key, payload), clock)

@@ -13,9 +13,11 @@ import sys
 import time
 from pathlib import Path
 
+from deploy.supervise import BAD_INPUT_EXIT
 from protocol.codec import PROTOCOL_VERSION
-from protocol.config import ALGOS, EXPERTS, ConfigError, load_config, to_toml
+from protocol.config import ALGOS, EXPERTS, Config, ConfigError, load_config, to_toml
 from protocol.keys import check_run_id
+from protocol.records import FormatError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 BUSES = ("zenoh", "memory")
@@ -291,6 +293,16 @@ def main(argv: list[str] | None = None) -> int:
         from deploy.launcher import run
 
         return run(cfg, run_id, run_dir, args.listen, progress=not args.no_progress, overwrite=args.overwrite)
+    try:
+        return _role(args, cfg)
+    except FormatError as exc:
+        print(f"udwer {args.command}: {exc}", file=sys.stderr)
+        return BAD_INPUT_EXIT
+
+
+def _role(args: argparse.Namespace, cfg: Config) -> int:
+    """Run the role ``args.command`` names; a file of another format it refuses at start ends it with
+    ``BAD_INPUT_EXIT``, which the launcher does not restart (``deploy/supervise.py``)."""
     connect = args.connect or [DEFAULT_ENDPOINT]
     if args.command == "learner":
         from learner.main import main as learner_main

@@ -6,7 +6,8 @@ learner's metrics, and restarts a crashed process with a backoff and a limit (``
 the router too, on the same endpoint with the same arguments (every role reconnects to it and resends
 what went unacknowledged meanwhile). The run ends when the learner exits 0; stragglers get SIGTERM, then SIGKILL.
 SIGINT/SIGTERM to the launcher ends every child within 5 s (the learner checkpoints first), and
-``udwer run --resume RUN_DIR`` continues such a run.
+``udwer run --resume RUN_DIR`` continues such a run, once a check in a process of its own has found every
+file its roles would read of this udwer's format (:func:`format_refusal`); else it starts none of them.
 """
 
 from __future__ import annotations
@@ -28,7 +29,15 @@ import zenoh
 from tqdm import tqdm
 
 from deploy.summary import build_summary, format_table
-from deploy.supervise import STRAGGLER_GRACE_S, backoff, part_record, read_launch, restart_decision, write_launch
+from deploy.supervise import (
+    BAD_INPUT_EXIT,
+    STRAGGLER_GRACE_S,
+    backoff,
+    part_record,
+    read_launch,
+    restart_decision,
+    write_launch,
+)
 from protocol.bus import Inbox
 from protocol.codec import encode
 from protocol.config import Config, save_config
@@ -119,6 +128,20 @@ def prepare_run_dir(cfg: Config, run_id: str, run_dir: Path, overwrite: bool) ->
     (run_dir / "logs").mkdir(parents=True)
     save_config(cfg, run_dir / "config.json")
     write_launch(run_dir, run_id, [])
+
+
+def format_refusal(config: Path, run_dir: Path, journal_dir: Path) -> str | None:
+    """Why the roles of the run in ``run_dir`` (configured by ``config``, its actors' journals in
+    ``journal_dir``) would refuse a file they read at start (None: they would not): ``deploy/formats.py``,
+    in a process of its own."""
+    done = subprocess.run([sys.executable, "-m", "deploy.formats", str(config), str(run_dir), str(journal_dir)],
+                          capture_output=True, text=True, stdin=subprocess.DEVNULL, check=False)
+    if done.returncode == 0:
+        return None
+    last = (done.stderr.strip().splitlines() or ["(it printed nothing)"])[-1]
+    if done.returncode == BAD_INPUT_EXIT:
+        return last
+    return f"the check of its files' formats failed (exit {done.returncode}): {last}"
 
 
 class Launcher:
@@ -222,7 +245,8 @@ class Launcher:
             if wait_alive(session, key, timeout=0.5):
                 return
             if child.poll() is not None:
-                raise RuntimeError(f"{child.role} {child.ident} exited with code {child.exit_code} at start; "
+                refused = " (it refused a file of another format)" if child.exit_code == BAD_INPUT_EXIT else ""
+                raise RuntimeError(f"{child.role} {child.ident} exited with code {child.exit_code} at start{refused}; "
                                    f"see {child.log_path}")
         if not self.interrupted.is_set():
             raise RuntimeError(f"{child.role} {child.ident} did not come up within {timeout:.0f} s; see {child.log_path}")
@@ -264,7 +288,7 @@ class Launcher:
             return None
         child.crashes.append({"exit_code": child.exit_code, "wall_time": time.time()})
         crash_times = [c["wall_time"] for c in child.crashes]
-        reason = restart_decision(crash_times, time.time())
+        reason = restart_decision(code, crash_times, time.time())
         if reason is not None:
             return f"{child.role} {child.ident} exited with code {child.exit_code} ({reason}); see {child.log_path}"
         delay = backoff(crash_times, time.time(), self.cfg.transport.departure_grace_s)
@@ -319,6 +343,11 @@ def run(cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = T
         launcher = Launcher(cfg, run_id, run_dir, listen, progress, overwrite, resume)
     except (RunDirInUse, FileNotFoundError) as exc:
         log.error("%s", exc)
+        return 2
+    refused = format_refusal(launcher.config_path, run_dir, launcher.journal_dir) if resume else None
+    if refused is not None:
+        log.error("cannot resume %s: %s; no role started (there is no migration: resume it with the udwer that "
+                  "wrote it)", run_dir, refused)
         return 2
     try:
         summary = launcher.run()

@@ -12,6 +12,10 @@ and at most half of ``transport.departure_grace_s``: an actor's liveliness token
 until its new incarnation declares one, and the learner takes an actor gone for the grace for a finished
 one, so the other half is left for the new process to start (and for the router's restart, which drops
 every token meanwhile).
+
+One exit is never restarted: :data:`BAD_INPUT_EXIT`, a role that refused what it was given to start from (a
+checkpoint, chunk log, journal or guidance dataset of another format: ``protocol.records.FormatError``).
+It would refuse the same files at every restart, so the run fails at once, naming the role and its log.
 """
 
 from __future__ import annotations
@@ -29,6 +33,8 @@ STRAGGLER_GRACE_S = 60.0
 until their tokens are gone, for at most ``transport.departure_grace_s``: a role cut off longer lingers);
 the launcher then ends them with SIGTERM."""
 LAUNCH_FILE = "launch.json"
+BAD_INPUT_EXIT = 65
+"""A role's exit code when it refused its input files (sysexits' EX_DATAERR): restarting cannot help."""
 
 
 def recent_crashes(crash_times: list[float], now: float) -> int:
@@ -41,8 +47,11 @@ def backoff(crash_times: list[float], now: float, departure_grace_s: float) -> f
     return min(BACKOFF_S * 2 ** (recent_crashes(crash_times, now) - 1), MAX_BACKOFF_S, departure_grace_s / 2)
 
 
-def restart_decision(crash_times: list[float], now: float) -> str | None:
-    """None if a process that just crashed (its crashes at ``crash_times``) is restarted, else why not."""
+def restart_decision(exit_code: int | None, crash_times: list[float], now: float) -> str | None:
+    """None if a process that just exited with ``exit_code`` (its crashes at ``crash_times``) is restarted,
+    else why not."""
+    if exit_code == BAD_INPUT_EXIT:
+        return "it refused a file of another format: a restart would refuse it again"
     if recent_crashes(crash_times, now) > MAX_RESTARTS:
         return f"more than {MAX_RESTARTS} crashes within {RESTART_WINDOW_S:.0f} s"
     return None

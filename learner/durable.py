@@ -172,7 +172,6 @@ class DurableStore:
         """``on_death``: what a background writer that died does (by default the learner exits; see
         :mod:`protocol.guard`)."""
         self.dir, self.sync_mode, self.on_death = directory, sync, on_death
-        self.dir.mkdir(parents=True, exist_ok=True)
         self.log: RecordWriter | None = None
         self.generation = 0
         self.checkpoint_bytes = 0
@@ -181,6 +180,8 @@ class DurableStore:
         self._writer: threading.Thread | None = None
 
     def _generations(self, kind: str) -> list[int]:
+        if not self.dir.is_dir():
+            return []
         found = (_NAME.match(p.name) for p in self.dir.iterdir())
         return sorted(int(m.group(2)) for m in found if m and m.group(1) == kind)
 
@@ -191,12 +192,23 @@ class DurableStore:
         return self.dir / f"chunks-{gen:06d}.log"
 
     def recover(self) -> Recovery:
-        """Read the newest good checkpoint and the log after it; then open a new log segment.
-
-        A bad checkpoint is renamed ``*.bad`` (kept for inspection, never again counted among the ones
-        to keep), and the temp file of a write that was cut off is deleted."""
+        """Read the newest good checkpoint and the log after it (:meth:`read`, setting a bad checkpoint
+        aside); then open a new log segment. The temp file of a write that was cut off is deleted."""
+        self.dir.mkdir(parents=True, exist_ok=True)
         for tmp in self.dir.glob("*.tmp"):
             tmp.unlink()
+        recovery = self.read(set_aside=True)
+        existing = self._generations("state") + self._generations("chunks")
+        self.generation = max(existing, default=-1) + 1
+        self.log = RecordWriter(self._log_path(self.generation), LOG_FORMAT, self.sync_mode)
+        return recovery
+
+    def read(self, set_aside: bool = False) -> Recovery:
+        """The newest checkpoint that reads and every log segment from its generation on, as recovery takes
+        them; :class:`~protocol.records.FormatError` for one of another format. ``set_aside``: a bad
+        checkpoint is renamed ``*.bad`` (kept for inspection, never again counted among the ones to keep);
+        without it nothing in the directory changes (what ``udwer run --resume`` checks before it starts
+        any role, ``learner.files.RunFiles.check_formats``)."""
         problems: list[str] = []
         state, base = None, 0
         for gen in reversed(self._generations("state")):
@@ -206,8 +218,9 @@ class DurableStore:
                 break
             except CheckpointError as exc:
                 problems.append(f"{exc}; falling back to the previous checkpoint")
-                log.error("%s; falling back to the previous checkpoint (kept as %s.bad)", exc, path.name)
-                path.replace(path.with_name(path.name + ".bad"))
+                if set_aside:
+                    log.error("%s; falling back to the previous checkpoint (kept as %s.bad)", exc, path.name)
+                    path.replace(path.with_name(path.name + ".bad"))
         chunks, statuses, updates, version, redone = [], [], 0, 0, 0
         for gen in self._generations("chunks"):
             if gen < base:
@@ -215,7 +228,8 @@ class DurableStore:
             contents = read_records(self._log_path(gen), LOG_FORMAT)
             if contents.problem is not None:
                 problems.append(contents.problem)
-                log.warning("%s (a torn last record was never acknowledged)", contents.problem)
+                if set_aside:
+                    log.warning("%s (a torn last record was never acknowledged)", contents.problem)
             for record in contents.records:
                 if record.kind == CHUNK:
                     chunks.append(record.payload)
@@ -226,9 +240,6 @@ class DurableStore:
                     redone += COUNTS.unpack(record.payload)[0]
                 elif record.kind == STATUS:
                     statuses.append(record.payload)
-        existing = self._generations("state") + self._generations("chunks")
-        self.generation = max(existing, default=-1) + 1
-        self.log = RecordWriter(self._log_path(self.generation), LOG_FORMAT, self.sync_mode)
         return Recovery(state, chunks, updates, version, redone, problems, statuses)
 
     def log_chunk(self, payload: bytes) -> None:

@@ -1,7 +1,8 @@
 """Everything the learner keeps in its run directory, behind one object: the durable store (checkpoints and
 the chunk log, :mod:`learner.durable`), the :class:`~learner.run_log.RunLog` (episodes, evaluations, the
 solving weights), ``metrics.jsonl``, the TensorBoard board, the guidance dataset and ``learner_stats.json``.
-Opening it on a run directory that holds a checkpoint or a log rebuilds the core's acknowledged state."""
+Opening it on a run directory that holds a checkpoint or a log rebuilds the core's acknowledged state;
+:meth:`RunFiles.check_formats` reads what that would read, and changes nothing."""
 
 from __future__ import annotations
 
@@ -12,33 +13,47 @@ from typing import TYPE_CHECKING
 
 from learner.board import RunBoard
 from learner.durable import DurableStore, learner_state, recover, write_checkpoint
-from learner.guidance_data import GuidanceWriter
+from learner.guidance_data import GUIDANCE_FORMAT, GuidanceWriter, read_guidance
 from learner.run_log import RunLog
 from protocol.bus import Clock
 from protocol.codec import decode, encode
 from protocol.config import Config
 from protocol.guard import OnDeath
 from protocol.messages import ActorStatus, PolicyWeights, TransitionChunk
-from protocol.records import JsonLines
+from protocol.records import JsonLines, read_records
 
 if TYPE_CHECKING:
     from learner.core import LearnerCore
 
+CHECKPOINTS = "checkpoints"
+GUIDANCE_FILE = "guidance.msgpack"
+
 
 class RunFiles:
+    @staticmethod
+    def check_formats(cfg: Config, run_dir: Path) -> None:
+        """Raise :class:`~protocol.records.FormatError` naming the file, the field, its value and the one
+        expected if a file a learner of ``cfg`` starting on ``run_dir`` reads is of another format: the
+        checkpoint and log segments its recovery takes, its guidance dataset, the datasets of
+        ``run.guidance``. Read with the learner's own readers; nothing changes."""
+        DurableStore(run_dir / CHECKPOINTS).read()
+        if cfg.method.uses_expert:
+            read_records(run_dir / GUIDANCE_FILE, GUIDANCE_FORMAT)
+        read_guidance(cfg.run.guidance)
+
     def __init__(self, cfg: Config, run_dir: Path, core: LearnerCore, clock: Clock, on_death: OnDeath) -> None:
         """``on_death``: what the death of the background checkpoint writer does (the bus's, which fails the
         role on the bus it runs on)."""
         run_dir.mkdir(parents=True, exist_ok=True)
         self.run_dir, self.clock = run_dir, clock
-        self.durable = DurableStore(run_dir / "checkpoints", cfg.learner.log_sync, on_death)
+        self.durable = DurableStore(run_dir / CHECKPOINTS, cfg.learner.log_sync, on_death)
         self.recovered, self.redone_updates, self.recovery_problems, statuses = recover(core, self.durable)
         self.recovered_statuses = [decode(payload, ActorStatus) for payload in statuses]
         """The actors' statuses the log held, in the order they came (a restarted learner's roster takes them up)."""
         self.board = RunBoard(run_dir / "tb", clock)
         self.books = RunLog(cfg, run_dir, core.ledgers, clock, self.board)
         self.metrics_log = JsonLines(run_dir / "metrics.jsonl")
-        self.guidance = GuidanceWriter(run_dir / "guidance.msgpack") if cfg.method.uses_expert else None
+        self.guidance = GuidanceWriter(run_dir / GUIDANCE_FILE) if cfg.method.uses_expert else None
 
     def stored(self, chunk: TransitionChunk, payload: bytes) -> None:
         """A chunk the core has just stored: into the log (acknowledged once synced), the board, the guidance."""
@@ -78,7 +93,7 @@ class RunFiles:
         self.durable.sync()
 
     def final(self, core: LearnerCore, statuses: Iterable[ActorStatus]) -> None:
-        write_checkpoint(self.run_dir / "checkpoints" / "final.ckpt", core.ddqn.state_dict())
+        write_checkpoint(self.run_dir / CHECKPOINTS / "final.ckpt", core.ddqn.state_dict())
         self.checkpoint(core, statuses)
 
     def write_stats(self, stats: dict) -> None:

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 
 import numpy as np
 import pytest
 import torch
+from old_files import unversioned_checkpoint
 from test_cores import chunk, counters, learner
 
 from deploy.simulate import MemoryRun
@@ -17,13 +17,11 @@ from learner.accounting import EpisodeLedgers
 from learner.durable import (
     FOOTER,
     LOG_FORMAT,
-    MAGIC,
     CheckpointError,
     DurableStore,
     learner_state,
     read_checkpoint,
     rebuild,
-    to_storable,
     write_checkpoint,
 )
 from protocol.codec import PROTOCOL_VERSION, encode
@@ -158,14 +156,6 @@ def test_a_new_record_file_begins_with_its_format_and_an_empty_one_gets_it(tmp_p
     writer.append(1, b"x")
     writer.close()
     assert read_records(path, FMT).records == [(1, b"x")]
-
-
-def unversioned_checkpoint(path, state: dict) -> None:
-    """``state`` written as udwer wrote checkpoints before they carried a format version."""
-    buffer = io.BytesIO()
-    torch.save(to_storable(state), buffer)
-    payload = buffer.getvalue()
-    path.write_bytes(payload + FOOTER.pack(MAGIC, len(payload), hashlib.sha256(payload).digest()))
 
 
 def test_a_checkpoint_from_before_format_versions_is_refused_naming_the_field_not_a_bare_key_error(tmp_path):

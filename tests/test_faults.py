@@ -13,10 +13,14 @@ import signal
 import time
 
 import pytest
+import zenoh
 from conftest import SMALL_RUN, leftover_children, reap_group, start_udwer, wait_for_env_steps
+from old_files import run_dir_with_an_old
 
+from deploy.supervise import BAD_INPUT_EXIT
 from expert_service.dataset import load_dataset
 from learner.durable import read_checkpoint
+from protocol.transport import session_config
 
 pytestmark = pytest.mark.system
 
@@ -219,6 +223,47 @@ def test_an_interrupted_run_resumes_and_the_summary_covers_both_parts(tmp_path, 
     assert summary["learner_updates"] >= first["learner_updates"]
     assert_each_finished_episode_logged_once(run_dir, summary)
     report("SIGINT + resume" + (" past a corrupt checkpoint" if corrupt else ""), summary, run_dir)
+
+
+@pytest.mark.parametrize("old", ["checkpoint", "journal"])
+def test_a_resume_of_a_run_from_before_the_formats_is_refused_before_any_role_starts(tmp_path, endpoint, old):
+    """Refused with one error naming the file, the field and the version expected, exit 2, no process of the
+    run started (before: every role started, and the role that read the file failed on it; an actor's
+    journal had it restarted up to the launcher's limit)."""
+    run_dir = tmp_path / "run"
+    path = run_dir_with_an_old(old, run_dir)
+    launch_before = (run_dir / "launch.json").read_text()
+    proc = start_udwer(["run", "--resume", str(run_dir), "--listen", endpoint, "--no-progress"])
+    try:
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        reap_group(proc)
+    assert proc.returncode == 2, out
+    field = "format_version" if old == "checkpoint" else "format"
+    (error,) = [line for line in out.splitlines() if "ERROR" in line]
+    assert f"cannot resume {run_dir}: {path}: field '{field}' missing" in error and "no role started" in error
+    assert re.search(f"expected {field} ", error)
+    assert not list((run_dir / "logs").iterdir()) and not (run_dir / "processes.json").exists()
+    assert (run_dir / "launch.json").read_text() == launch_before
+
+
+@pytest.mark.parametrize("role", ["learner", "actor"])
+def test_a_role_started_on_a_file_from_before_the_formats_exits_with_the_code_not_restarted(tmp_path, endpoint,
+                                                                                             role):
+    """The learner on its checkpoint, an actor on its journal: the error on stderr and ``BAD_INPUT_EXIT``
+    (before: a traceback and exit 1, which the launcher restarts)."""
+    run_dir = tmp_path / "run"
+    path = run_dir_with_an_old("checkpoint" if role == "learner" else "journal", run_dir)
+    place = ["--run-dir", str(run_dir)] if role == "learner" else ["--id", "1", "--journal", str(run_dir / "journal")]
+    with zenoh.open(session_config("router", listen=[endpoint])):
+        proc = start_udwer([role, "--connect", endpoint, "--run-id", "old", "--config", str(run_dir / "config.json"),
+                            *place])
+        try:
+            out, _ = proc.communicate(timeout=120)
+        finally:
+            reap_group(proc)
+    assert proc.returncode == BAD_INPUT_EXIT, out
+    assert f"udwer {role}: {path}: field '" in out and "Traceback" not in out
 
 
 def test_sigint_ends_every_process_soon_after_a_final_checkpoint(tmp_path, endpoint, run_id):

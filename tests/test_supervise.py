@@ -5,7 +5,16 @@ from __future__ import annotations
 import pytest
 
 from deploy.summary import ended_cleanly
-from deploy.supervise import BACKOFF_S, MAX_BACKOFF_S, MAX_RESTARTS, RESTART_WINDOW_S, backoff, restart_decision
+from deploy.supervise import (
+    BACKOFF_S,
+    BAD_INPUT_EXIT,
+    MAX_BACKOFF_S,
+    MAX_RESTARTS,
+    RESTART_WINDOW_S,
+    backoff,
+    restart_decision,
+)
+from protocol.guard import THREAD_DIED_EXIT
 
 
 @pytest.mark.parametrize("grace", [0.5, 3.0, 15.0, 60.0])
@@ -26,9 +35,17 @@ def test_the_backoff_doubles_within_the_window_and_starts_over_after_it():
 
 def test_more_than_the_restart_limit_within_the_window_fails_the_run():
     now = 10_000.0
-    assert restart_decision([now] * MAX_RESTARTS, now) is None
-    assert "crashes within" in restart_decision([now] * (MAX_RESTARTS + 1), now)
-    assert restart_decision([now - RESTART_WINDOW_S - 1] * MAX_RESTARTS + [now], now) is None
+    assert restart_decision(1, [now] * MAX_RESTARTS, now) is None
+    assert "crashes within" in restart_decision(1, [now] * (MAX_RESTARTS + 1), now)
+    assert restart_decision(1, [now - RESTART_WINDOW_S - 1] * MAX_RESTARTS + [now], now) is None
+
+
+def test_a_role_that_refused_its_files_is_not_restarted_even_at_its_first_exit():
+    """A file of another format is refused again at every restart: the run fails at once, naming why."""
+    now = 10_000.0
+    assert "another format" in restart_decision(BAD_INPUT_EXIT, [now], now)
+    assert restart_decision(THREAD_DIED_EXIT, [now], now) is None
+    assert restart_decision(128 + 15, [now], now) is None
 
 
 def test_only_exit_0_or_the_launchers_own_sigterm_is_a_clean_end():

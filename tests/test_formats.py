@@ -1,0 +1,56 @@
+"""The check ``udwer run --resume`` runs before it starts any role: every file the roles would read at start
+is of the current format, read with the roles' own readers (``deploy/formats.py``)."""
+
+from __future__ import annotations
+
+import pytest
+from old_files import OLD, run_dir_with_an_old
+
+from deploy.formats import check, main
+from deploy.supervise import BAD_INPUT_EXIT
+from protocol.records import FormatError
+
+FIELD = {"checkpoint": r"field 'format_version' missing .*expected format_version 1",
+         "chunk log": r"field 'format' missing .*expected format 'udwer chunk log'",
+         "journal": r"field 'format' missing .*expected format 'udwer actor journal'",
+         "guidance dataset": r"field 'format' missing .*expected format 'udwer guidance dataset'"}
+
+
+def args(run_dir) -> list:
+    return [run_dir / "config.json", run_dir, run_dir / "journal"]
+
+
+@pytest.mark.parametrize("old", OLD)
+def test_a_file_from_before_the_formats_is_refused_naming_it_the_field_and_the_version_expected(tmp_path, old):
+    path = run_dir_with_an_old(old, tmp_path / "run")
+    before = sorted((p.name, p.stat().st_size) for p in (tmp_path / "run").rglob("*"))
+    with pytest.raises(FormatError, match=FIELD[old]) as err:
+        check(*args(tmp_path / "run"))
+    assert str(err.value).startswith(f"{path}: ")
+    assert sorted((p.name, p.stat().st_size) for p in (tmp_path / "run").rglob("*")) == before
+
+
+def test_a_run_of_the_current_formats_passes_and_so_does_a_run_with_nothing_to_resume(tmp_path):
+    run_dir_with_an_old(None, tmp_path / "run")
+    check(*args(tmp_path / "run"))
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "run" / "config.json").rename(tmp_path / "empty" / "config.json")
+    check(*args(tmp_path / "empty"))
+
+
+def test_a_corrupt_newest_checkpoint_is_passed_over_as_the_learner_passes_it_and_left_where_it_is(tmp_path):
+    """The learner falls back to the previous checkpoint: the check reads that one, and renames nothing."""
+    old = run_dir_with_an_old("checkpoint", tmp_path / "run")
+    newest = old.with_name("state-000002.ckpt")
+    newest.write_bytes(b"cut off")
+    with pytest.raises(FormatError, match=FIELD["checkpoint"]) as err:
+        check(*args(tmp_path / "run"))
+    assert str(err.value).startswith(f"{old}: ") and newest.read_bytes() == b"cut off"
+
+
+def test_the_check_s_process_prints_the_error_and_exits_with_the_code_the_launcher_does_not_restart(tmp_path, capsys):
+    path = run_dir_with_an_old("journal", tmp_path / "run")
+    assert main([str(a) for a in args(tmp_path / "run")]) == BAD_INPUT_EXIT
+    assert capsys.readouterr().err.startswith(f"{path}: field 'format' missing")
+    run_dir_with_an_old(None, tmp_path / "good")
+    assert main([str(a) for a in args(tmp_path / "good")]) == 0
