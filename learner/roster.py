@@ -137,7 +137,7 @@ class Ending:
 
 
 class Farewell:
-    """The learner's last act: ``shutdown`` (sent once already through ``shutdown``) resent every
+    """The learner's last act: ``shutdown`` (put once already through the resender ``shutdown``) resent every
     ``transport.resend_after_s`` while any other role's liveliness token is there, for at most
     ``transport.departure_grace_s`` (a role cut off longer is treated as gone, as an actor is);
     :meth:`over` says why it ended. A single put lost (a router away at that moment) left the evaluator and
@@ -161,7 +161,8 @@ class Farewell:
 
     def pause(self, now: float) -> float:
         """Until the next look at the tokens (a role's exit need not wake the learner), resend or deadline."""
-        return min(self.LOOK_S, self.shutdown.next_due() or self.LOOK_S, max(0.0, self.deadline - now))
+        due = self.shutdown.next_due()
+        return min(self.LOOK_S, self.LOOK_S if due is None else due, max(0.0, self.deadline - now))
 
 
 def run_stats(core: LearnerCore, roster: Roster, books: dict, durable: DurableStore, extra: dict, final: bool) -> dict:

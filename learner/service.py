@@ -7,8 +7,8 @@ run up to ``UPDATES_PER_PASS`` updates, publish weights when the core has a new 
 grant credits (which acknowledge only what is durable), and at once after an actor's final status came
 (``Credits.final_status``, whether training is over or not); publish metrics on their cadence. Once the
 :class:`~learner.roster.Roster` says every actor is done, the final weights go out, resent until the final
-evaluation is logged (:class:`~learner.roster.Ending`), then the stats and a checkpoint, and ``shutdown``,
-resent until every other role's liveliness token is gone (:class:`~learner.roster.Farewell`). On
+evaluation is logged (:class:`~learner.roster.Ending`), then ``shutdown``, the stats and a checkpoint, and
+``shutdown`` again until every other role's liveliness token is gone (:class:`~learner.roster.Farewell`). On
 ``stop`` (SIGINT/SIGTERM) the learner checkpoints and ends without finishing, so ``udwer run --resume``
 continues; a learner started on a run directory with a checkpoint or a log rebuilds the acknowledged state
 from them first (:mod:`learner.durable`).
