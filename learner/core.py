@@ -46,6 +46,7 @@ class LearnerCore:
         self.method = cfg.method
         L = cfg.learner
         self.ddqn = OBJECTIVES[self.method.objective].from_config(cfg, obs_dim, n_actions)
+        self.reference_rows = isinstance(self.ddqn, DDQN) and self.ddqn.churn_weight > 0
         self.replay = ReplayBuffer.for_run(cfg, obs_dim)
         self.pretrain_updates, self.learning_starts = cfg.demonstration[1], cfg.learning_starts
         self.limiter = RateLimiter(L.updates_per_insert, self.learning_starts, L.tolerance)
@@ -129,7 +130,8 @@ class LearnerCore:
         allows; returns how many ran.
 
         The pass's batches are drawn in one sampling call (exact: the buffer does not change within a
-        pass), one by one where the sampler's draws depend on each update. Every
+        pass), one by one where the sampler's draws depend on each update; with ``learner.churn_weight``
+        each with its reference rows. Every
         ``learner.weights_every`` updates the weight version goes up: new weights are due."""
         L = self.cfg.learner
         due, pretrain = self.updates_due(), self._pretrain_left()
@@ -140,7 +142,7 @@ class LearnerCore:
         for start in range(ran):
             if start % per_draw == 0:
                 batches = iter(self.replay.sample_many(L.batch_size, min(per_draw, ran - start), self.rng,
-                                                       self.ddqn.updates))
+                                                       self.ddqn.updates, self.reference_rows))
             batch = next(batches)
             result = self.ddqn.update(batch)
             sampler.after_update(batch, result)

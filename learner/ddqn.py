@@ -39,6 +39,12 @@ def q_filter_pass(q_all: np.ndarray, q_expert: np.ndarray, tolerance: float) -> 
     return q_expert >= q_all.max(axis=1) - np.float32(tolerance)
 
 
+def churn_loss(q: torch.Tensor, q_previous: torch.Tensor) -> torch.Tensor:
+    """CHAIN's value-churn term (Tang & Berseth 2024): mean over the reference rows and every action of
+    (Q_θ(s, a) − Q_θ_prev(s, a))², ``q_previous`` the outputs of the parameters one update back."""
+    return (q - q_previous).square().mean()
+
+
 def autograd_step(optimizer: torch.optim.Optimizer, module: nn.Module, loss: torch.Tensor, lr: float,
                   grad_clip: float) -> None:
     """One optimiser step on ``loss`` at learning rate ``lr``, the gradient's global norm clipped at ``grad_clip``."""
@@ -57,20 +63,27 @@ class UpdateResult(NamedTuple):
 
 
 class _DDQNBase:
-    """What both implementations share: the networks' initialisation, the settings, the lr schedule."""
+    """What both implementations share: the networks' initialisation, the settings, the lr schedule, the
+    target network's schedule.
+
+    The target θ⁻ is a copy of the online θ every ``target_update_every`` updates, or with ``target_tau``
+    τ > 0 moves after every update: θ⁻ ← (1 − τ)·θ⁻ + τ·θ (Polyak averaging, DDPG/SAC/RLPD). With
+    ``churn_weight`` λ > 0 the loss adds λ·L_VCR on the batch's ``reference_obs`` (:func:`churn_loss`,
+    both networks with dropout off), θ_prev the online parameters before the last update, kept as a copy.
+    """
 
     def __init__(self, obs_dim: int, n_actions: int, hidden: list[int], dropout: float, lr: float,
                  loss: str, grad_clip: float, target_update_every: int, seed: int,
                  margin: float = 0.8, margin_weight: float = 0.0, lr_end: float | None = None,
                  lr_decay_updates: int = 0, q_filter: bool = False, filter_tolerance: float = 0.8,
-                 layer_norm: bool = False) -> None:
+                 layer_norm: bool = False, target_tau: float = 0.0, churn_weight: float = 0.0) -> None:
         torch.manual_seed(seed)
         self.seed, self.dropout = seed, dropout
         self.online = QNetwork(obs_dim, n_actions, hidden, dropout, layer_norm)
         self.target = copy.deepcopy(self.online).eval()
         self.huber = loss == "huber"
         self.grad_clip = grad_clip
-        self.target_update_every = target_update_every
+        self.target_update_every, self.target_tau, self.churn_weight = target_update_every, target_tau, churn_weight
         self.margin, self.margin_weight = margin, margin_weight
         self.q_filter, self.filter_tolerance = q_filter, filter_tolerance
         self.lr, self.lr_end, self.lr_decay_updates = lr, lr if lr_end is None else lr_end, lr_decay_updates
@@ -85,20 +98,31 @@ class _DDQNBase:
                    margin_weight=cfg.imitation.weight if cfg.method.imitation else 0.0,
                    lr_end=L.lr * L.lr_end_ratio, lr_decay_updates=L.lr_decay_updates,
                    q_filter=cfg.imitation.q_filter, filter_tolerance=cfg.imitation.filter_tolerance,
-                   layer_norm=cfg.network.layer_norm)
+                   layer_norm=cfg.network.layer_norm, target_tau=L.target_tau, churn_weight=L.churn_weight)
 
     def learning_rate(self) -> float:
         """``lr`` falling linearly to ``lr_end`` over the first ``lr_decay_updates`` updates, then flat."""
         return linear_schedule(self.lr, self.lr_end, self.lr_decay_updates, self.updates) if self.lr_decay_updates else self.lr
 
     def _count_update(self) -> None:
-        """One more update; every ``target_update_every`` updates the target network takes the online one's
-        parameters."""
+        """One more update; the target network moves τ of the way to the online one, or with τ = 0 takes
+        its parameters every ``target_update_every`` updates."""
         self.updates += 1
-        if self.updates % self.target_update_every == 0:
+        if self.target_tau:
+            self._soften_target()
+        elif self.updates % self.target_update_every == 0:
             self._sync_target()
 
+    def _reference(self, batch: Batch) -> np.ndarray:
+        """The batch's reference rows for the churn term (the learner draws them when ``churn_weight`` > 0)."""
+        if batch.reference_obs is None:
+            raise ValueError("churn_weight > 0 needs batches with reference_obs (ReplayBuffer.sample_many(reference=True))")
+        return batch.reference_obs
+
     def _sync_target(self) -> None:
+        raise NotImplementedError
+
+    def _soften_target(self) -> None:
         raise NotImplementedError
 
 
@@ -115,6 +139,7 @@ class ReferenceDDQN(_DDQNBase):
         self.masks = masks
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=self.lr, fused=True)
         self.loss_fn = nn.functional.smooth_l1_loss if self.huber else nn.functional.mse_loss
+        self.previous = copy.deepcopy(self.online).eval()
 
     def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float], torch.Tensor, torch.Tensor, torch.Tensor]:
         """(L, stats, y, Q(s_i, a_i), Q(s_i, ·)) of one batch, L differentiable in the online parameters."""
@@ -124,6 +149,12 @@ class ReferenceDDQN(_DDQNBase):
         self.online.eval()
         y = double_q_target(self.online, self.target, torch.from_numpy(batch.reward), torch.from_numpy(batch.next_obs),
                             torch.from_numpy(batch.terminated.astype(np.float32)), torch.from_numpy(batch.discount))
+        churn = None
+        if self.churn_weight > 0:
+            reference = torch.from_numpy(self._reference(batch))
+            with torch.no_grad():
+                q_previous = self.previous(reference)
+            churn = churn_loss(self.online(reference), q_previous)
         q_all = self.online.train_forward(obs, self.masks)
         q = q_all.gather(1, action[:, None]).squeeze(1)
         loss = (weight * self.loss_fn(q, y, reduction="none")).mean()
@@ -139,12 +170,17 @@ class ReferenceDDQN(_DDQNBase):
                                                                   self.margin)).sum() / len(q)
                 loss = loss + self.margin_weight * imitation
                 stats["margin_loss"] = float(imitation.detach())
+        if churn is not None:
+            loss = loss + self.churn_weight * churn
+            stats["churn_loss"] = float(churn.detach())
         stats.update(loss=float(loss.detach()), q_mean=float(q.detach().mean()))
         return loss, stats, y, q, q_all
 
     def update(self, batch: Batch) -> UpdateResult:
         """One step; returns stats, |δ_i| and Q(s_i, a_i) − Q(s_i, agent_action_i) for priorities."""
         loss, stats, y, q, q_all = self.loss(batch)
+        if self.churn_weight > 0:
+            self.previous.load_state_dict(self.online.state_dict())
         autograd_step(self.optimizer, self.online, loss, self.learning_rate(), self.grad_clip)
         self._count_update()
         with torch.no_grad():
@@ -154,6 +190,11 @@ class ReferenceDDQN(_DDQNBase):
 
     def _sync_target(self) -> None:
         self.target.load_state_dict(self.online.state_dict())
+
+    def _soften_target(self) -> None:
+        with torch.no_grad():
+            for target, online in zip(self.target.parameters(), self.online.parameters(), strict=True):
+                target.lerp_(online, self.target_tau)
 
 
 class DDQN(_DDQNBase):
@@ -178,9 +219,14 @@ class DDQN(_DDQNBase):
         super().__init__(*args, **kwargs)
         self.flat = FlatTraining(self.online, self.dropout, self.seed, self.grad_clip)
         self.target_flat = BlockLayout(self.target).params
-        self.fast_target = FastQ(self.flat.layout.blocks(self.target_flat), self.flat.layout.norms(self.target_flat),
-                                 self.flat.masks.scale)
+        self.fast_target = self._fast_copy(self.target_flat)
+        self.previous_flat = self.flat.params.clone()
+        self.fast_previous = self._fast_copy(self.previous_flat)
         self._grad_q_buffers: dict[int, np.ndarray] = {}
+
+    def _fast_copy(self, params: torch.Tensor) -> FastQ:
+        """The forward of the online network's layout on ``params``, another tensor of it."""
+        return FastQ(self.flat.layout.blocks(params), self.flat.layout.norms(params), self.flat.masks.scale)
 
     def gradient(self, batch: Batch) -> tuple[dict[str, float], np.ndarray, np.ndarray, np.ndarray]:
         """∂L/∂θ of eq. 6 (plus the margin term) into ``self.flat.optimizer.grad``, before clipping.
@@ -190,6 +236,7 @@ class DDQN(_DDQNBase):
         term adds m·c_i·h_i at argmax_a [Q(s_i, a) + l(a_i, a)] and −m·c_i·h_i at a_i, h_i the expert flag
         (times the Q-filter's verdict on the dropout-on Q(s_i, ·) with ``q_filter``). The networks run
         in torch; this per-row algebra on (B,) and (B, |A|) arrays runs in numpy, where a call costs less.
+        With ``churn_weight`` the churn term's gradient is added (:meth:`_churn_gradient`).
         """
         rows, flat = len(batch.action), self.flat
         at = flat.row_starts(rows)
@@ -228,8 +275,22 @@ class DDQN(_DDQNBase):
             grad_q.ravel()[best] += expert_weight
         agent_q = q_all.ravel()[at + batch.agent_action]
         flat.backward(grad_q)
+        if self.churn_weight > 0:
+            churn = self._churn_gradient(self._reference(batch))
+            loss += self.churn_weight * churn
+            stats["churn_loss"] = churn
         stats.update(loss=loss, q_mean=float(q.sum()) / rows)
         return stats, y, q, agent_q
+
+    def _churn_gradient(self, reference: np.ndarray) -> float:
+        """λ·∂L_VCR/∂θ added to the gradient; returns L_VCR. With D = Q_θ(s, ·) − Q_θ_prev(s, ·) on the
+        reference rows (dropout off in both), L_VCR = ΣD²/n over its n = rows·|A| entries and ∂L_VCR/∂D = 2D/n."""
+        obs = torch.from_numpy(reference)
+        previous = self.fast_previous.q_values(obs).numpy()
+        diff = self.flat.net.plain_forward(obs).numpy() - previous
+        self.flat.backward(diff * np.float32(2.0 * self.churn_weight / diff.size), dropout=False, accumulate=True)
+        flat_diff = diff.ravel()
+        return float(flat_diff @ flat_diff) / diff.size
 
     def _grad_q(self, rows: int, actions: int) -> np.ndarray:
         if rows not in self._grad_q_buffers:
@@ -239,6 +300,8 @@ class DDQN(_DDQNBase):
     def update(self, batch: Batch) -> UpdateResult:
         """One step; returns stats, |δ_i| and Q(s_i, a_i) − Q(s_i, agent_action_i) for priorities."""
         stats, y, q, agent_q = self.gradient(batch)
+        if self.churn_weight > 0:
+            self.previous_flat.copy_(self.flat.params)
         self.flat.optimizer.step(self.learning_rate())
         self._count_update()
         return UpdateResult(stats, np.abs(y - q), q - agent_q)
@@ -246,12 +309,20 @@ class DDQN(_DDQNBase):
     def _sync_target(self) -> None:
         self.target_flat.copy_(self.flat.params)
 
+    def _soften_target(self) -> None:
+        self.target_flat.lerp_(self.flat.params, self.target_tau)
+
     def state_dict(self) -> dict:
+        """The networks, the update count, Adam's and the masks' state; with ``churn_weight`` θ_prev too
+        (canonical order)."""
+        previous = {"previous": self.flat.layout.canonical(self.previous_flat)} if self.churn_weight > 0 else {}
         return {"online": self.online.state_dict(), "target": self.target.state_dict(), "updates": self.updates,
-                **self.flat.state_dict()}
+                **self.flat.state_dict(), **previous}
 
     def load_state_dict(self, state: dict) -> None:
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
         self.updates = int(state["updates"])
         self.flat.load_state_dict(state)
+        if self.churn_weight > 0:
+            self.flat.layout.load_canonical(self.previous_flat, state["previous"])

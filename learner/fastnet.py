@@ -139,16 +139,17 @@ class FastQ:
         self.blocks, self.norms = blocks, norms
         self.weights = [block[:-1].T for block in blocks]
         self.scale = scale
-        self._buffers: dict[tuple[bool, int], _Buffers] = {}
+        self._buffers: dict[tuple[bool, bool, int], _Buffers] = {}
 
-    def _prepared(self, train: bool, rows: int) -> _Buffers:
-        key = (train, rows)
+    def _prepared(self, dropout: bool, backward: bool, rows: int) -> _Buffers:
+        key = (dropout, backward, rows)
         if key not in self._buffers:
-            self._buffers[key] = _Buffers(self.blocks, bool(self.norms), rows, 1.0 / self.scale if train else None)
+            self._buffers[key] = _Buffers(self.blocks, bool(self.norms), rows, 1.0 / self.scale if dropout else 1.0,
+                                          backward)
         return self._buffers[key]
 
-    def _forward(self, obs: torch.Tensor, keep: list[torch.Tensor] | None) -> torch.Tensor:
-        bufs = self._prepared(keep is not None, obs.shape[0])
+    def _forward(self, obs: torch.Tensor, keep: list[torch.Tensor] | None, backward: bool) -> torch.Tensor:
+        bufs = self._prepared(keep is not None, backward, obs.shape[0])
         bufs.obs.copy_(obs)
         alpha = 1.0
         for i, (block, x, y) in enumerate(zip(self.blocks, bufs.inputs, bufs.outputs)):
@@ -171,15 +172,22 @@ class FastQ:
 
     def q_values(self, obs: torch.Tensor) -> torch.Tensor:
         """Q(s, ·) with dropout off; the result is overwritten by the next call."""
-        return self._forward(obs, None)
+        return self._forward(obs, None, backward=False)
 
     def train_forward(self, obs: torch.Tensor, keep: list[torch.Tensor]) -> torch.Tensor:
         """Q(s, ·) with dropout on (0/1 masks ``keep``); the result is overwritten by the next call."""
-        return self._forward(obs, keep)
+        return self._forward(obs, keep, backward=True)
 
-    def backward(self, grad_q: torch.Tensor, grads: list[torch.Tensor], norm_grads: list[torch.Tensor]) -> None:
+    def plain_forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Q(s, ·) with dropout off, kept for a :meth:`backward` with ``dropout=False`` (buffers of their own:
+        :meth:`q_values` and :meth:`train_forward` leave it be); overwritten by the next call."""
+        return self._forward(obs, None, backward=True)
+
+    def backward(self, grad_q: torch.Tensor, grads: list[torch.Tensor], norm_grads: list[torch.Tensor],
+                 dropout: bool = True, accumulate: bool = False) -> None:
         """∂L/∂A_i into ``grads`` and ∂L/∂N_i into ``norm_grads`` (the blocks of the flat gradient) from
-        ∂L/∂Q of the last :meth:`train_forward`.
+        ∂L/∂Q of the last :meth:`train_forward` (``dropout``) or :meth:`plain_forward`; ``accumulate`` adds
+        to what they hold instead of overwriting it.
 
         ∂L/∂A_i = α_i·X_iᵀ·G_i gives the weights' and the bias's gradient in one GEMM (the constant column
         times α_i is 1); ∂L/∂y_(i−1) = α_i·G_i·W_i masked where X_i > 0. Without LayerNorm that is
@@ -187,11 +195,11 @@ class FastQ:
         G_(i−1) = rstd·(h − mean(h) − ẑ·mean(h·ẑ)), means over the layer's units (aten's LayerNorm backward
         kernel, on the z, mean and rstd the forward kept).
         """
-        bufs = self._prepared(True, grad_q.shape[0])
-        g = grad_q
+        bufs = self._prepared(dropout, True, grad_q.shape[0])
+        g, beta = grad_q, 1.0 if accumulate else 0.0
         for i in range(len(self.blocks) - 1, -1, -1):
-            alpha = self.scale if i else 1.0
-            torch.addmm(grads[i], bufs.inputs_t[i], g, beta=0.0, alpha=alpha, out=grads[i])
+            alpha = self.scale if i and dropout else 1.0
+            torch.addmm(grads[i], bufs.inputs_t[i], g, beta=beta, alpha=alpha, out=grads[i])
             if i:
                 grad_in = bufs.input_grads[i]
                 assert grad_in is not None, "every block but the first has input gradients"
@@ -202,28 +210,34 @@ class FastQ:
                     z, norm = bufs.pre_norm[j], self.norms[j]
                     g, grad_gain, grad_shift = torch.ops.aten.native_layer_norm_backward(
                         g, z, [z.shape[1]], bufs.mean[j], bufs.rstd[j], norm[0], norm[1], [True, True, True])
-                    norm_grads[j][0].copy_(grad_gain)
-                    norm_grads[j][1].copy_(grad_shift)
+                    if accumulate:
+                        norm_grads[j][0].add_(grad_gain)
+                        norm_grads[j][1].add_(grad_shift)
+                    else:
+                        norm_grads[j][0].copy_(grad_gain)
+                        norm_grads[j][1].copy_(grad_shift)
 
 
 class _Buffers:
     """One batch size's preallocated tensors: each layer's (rows, in + 1) input X_i with its constant
     column set, the view of X_(i+1) a layer writes (the last layer: the Q-values); with LayerNorm each
     hidden layer's GEMM output z and the (rows, 1) mean and rstd of the last forward (aten's kernels
-    return new ones: their ``out=`` forms copy, and cost more); for training also X_iᵀ and ∂L/∂X_i of
-    each layer but the first (index i; None at 0)."""
+    return new ones: their ``out=`` forms copy, and cost more); for a ``backward`` also X_iᵀ and ∂L/∂X_i of
+    each layer but the first (index i; None at 0). ``hidden_constant`` is the hidden layers' constant
+    column: q with dropout, 1 without."""
 
-    def __init__(self, blocks: list[torch.Tensor], layer_norm: bool, rows: int, hidden_constant: float | None) -> None:
+    def __init__(self, blocks: list[torch.Tensor], layer_norm: bool, rows: int, hidden_constant: float,
+                 backward: bool) -> None:
         self.inputs = [torch.empty(rows, block.shape[0]) for block in blocks]
         for i, x in enumerate(self.inputs):
-            x[:, -1] = hidden_constant if i and hidden_constant is not None else 1.0
+            x[:, -1] = hidden_constant if i else 1.0
         self.obs = self.inputs[0][:, :-1]
         self.outputs = [x[:, :-1] for x in self.inputs[1:]] + [torch.empty(rows, blocks[-1].shape[1])]
         widths = [block.shape[1] for block in blocks[:-1]] if layer_norm else []
         self.pre_norm = [torch.empty(rows, w) for w in widths]
         self.mean = [torch.empty(rows, 1) for _ in widths]
         self.rstd = [torch.empty(rows, 1) for _ in widths]
-        if hidden_constant is not None:
+        if backward:
             self.inputs_t = [x.T for x in self.inputs]
             self.input_grads = [None] + [torch.empty(rows, block.shape[0] - 1) for block in blocks[1:]]
 
@@ -296,9 +310,10 @@ class FlatTraining:
             self._row_index[rows] = np.arange(0, rows * self.layout.shapes[-1][1], self.layout.shapes[-1][1])
         return self._row_index[rows]
 
-    def backward(self, grad_out: np.ndarray) -> None:
-        """∂L/∂θ into ``optimizer.grad`` from ∂L/∂outputs of the last ``net.train_forward``."""
-        self.net.backward(torch.from_numpy(grad_out), self.grads, self.norm_grads)
+    def backward(self, grad_out: np.ndarray, dropout: bool = True, accumulate: bool = False) -> None:
+        """∂L/∂θ into ``optimizer.grad`` from ∂L/∂outputs of the last ``net.train_forward`` (``dropout``) or
+        ``net.plain_forward``; ``accumulate``: added to the gradient there."""
+        self.net.backward(torch.from_numpy(grad_out), self.grads, self.norm_grads, dropout, accumulate)
 
     def state_dict(self) -> dict:
         """Adam's state and the masks' generator (the parameters are the module's, saved with it)."""

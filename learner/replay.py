@@ -7,7 +7,7 @@ import logging
 
 import numpy as np
 
-from learner.sampling import Sampler, UniformSampler, make_sampler
+from learner.sampling import Sampler, UniformSampler, make_sampler, uniform_draw
 from learner.state import load_object_state, object_state
 from learner.weighting import Weighting, make_weighting
 from protocol.config import Config
@@ -17,11 +17,13 @@ from protocol.messages import SOURCES, TRANSITION_COLUMNS, Columns, TransitionCh
 @dataclasses.dataclass
 class Batch(Columns):
     """A sampled batch: every transition column, ``expert`` (source is not the agent), the loss weights N·ω_i
-    and the buffer indices."""
+    and the buffer indices; with ``reference_obs`` also the observations of as many rows drawn uniformly
+    apart from it (the churn term's reference batch, ``learner.churn_weight``)."""
 
     expert: np.ndarray
     weight: np.ndarray
     index: np.ndarray
+    reference_obs: np.ndarray | None = None
 
 
 AGENT = SOURCES.index("agent")
@@ -108,18 +110,23 @@ class ReplayBuffer:
             self._said.add(event)
             log.info(message, *args)
 
-    def sample(self, batch_size: int, rng: np.random.Generator, step: int = 0) -> Batch:
-        return self.sample_many(batch_size, 1, rng, step)[0]
+    def sample(self, batch_size: int, rng: np.random.Generator, step: int = 0, reference: bool = False) -> Batch:
+        return self.sample_many(batch_size, 1, rng, step, reference)[0]
 
-    def sample_many(self, batch_size: int, count: int, rng: np.random.Generator, step: int = 0) -> list[Batch]:
+    def sample_many(self, batch_size: int, count: int, rng: np.random.Generator, step: int = 0,
+                    reference: bool = False) -> list[Batch]:
         """``count`` batches drawn in one call (one gather per column); the buffer must not change while
-        they are used, and a prioritised sampler wants ``count`` = 1 (its priorities change per batch)."""
+        they are used, and a prioritised sampler wants ``count`` = 1 (its priorities change per batch).
+        With ``reference`` each batch also gets ``reference_obs``: ``batch_size`` rows drawn uniformly from
+        the held rows, whatever the sampler (after its draw, from the same ``rng``)."""
         idx, importance = self.sampler.sample_many(self.size, batch_size, count, rng, step)
         expert = self.expert[idx]
         b = self.columns["b"][idx]
         weight = self.weighting.weights(b, expert) * importance
         fields = {name: column[idx] for name, column in self.columns.items()}
         fields.update(expert=expert, weight=weight, index=idx)
+        if reference:
+            fields["reference_obs"] = self.columns["obs"][uniform_draw(self.size, batch_size, count, rng)[0]]
         return [Batch(**{name: value[j] for name, value in fields.items()}) for j in range(count)]
 
     def state_dict(self) -> dict:

@@ -233,7 +233,15 @@ class LearnerSection(Section):
     pretrain_updates: int = setting(0, "updates run at once when the replay first holds learning_starts rows (DQfD's "
                                     "pre-training on a demonstration: control.demo_steps, or --guidance), beside the "
                                     "replay ratio's")
-    target_update_every: int = setting(250, "updates between copies of the online network into the target")
+    target_update_every: int = setting(250, "updates between copies of the online network into the target (with "
+                                       "target_tau = 0)")
+    target_tau: float = setting(0.0, "soft target updates: after every update the target moves this share of the way "
+                                "to the online network, theta' <- (1 - tau) theta' + tau theta (DDPG, SAC, RLPD; "
+                                "target_update_every is then not used); 0: off, the hard copy (docs/DECISIONS.md)")
+    churn_weight: float = setting(0.0, "CHAIN's value-churn reduction (Tang & Berseth 2024): the loss adds this times "
+                                  "the mean of (Q(s, a) - Q_prev(s, a))^2 over a second batch_size rows drawn "
+                                  "uniformly from the replay and every action, Q_prev the online network before the "
+                                  "last update, dropout off in both; 0: off (docs/DECISIONS.md)")
     updates_per_insert: float = setting(2.0, "replay ratio: updates per stored transition (the rate limiter)")
     tolerance: int = setting(500, "transitions the actors may run ahead of the replay ratio")
     weights_every: int = setting(50, "updates between weight broadcasts")
@@ -257,6 +265,7 @@ class LearnerSection(Section):
             "learning_starts": _at_least(self.batch_size, self.learning_starts),
             "pretrain_updates": _at_least(0, self.pretrain_updates),
             "target_update_every": _at_least(1, self.target_update_every),
+            "target_tau": _in(0, 1, self.target_tau), "churn_weight": _at_least(0, self.churn_weight),
             "updates_per_insert": _positive(self.updates_per_insert),
             "tolerance": "" if self.updates_per_insert <= 0
             or self.tolerance > math.ceil(1 / self.updates_per_insert) + self.n_step

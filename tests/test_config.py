@@ -216,7 +216,10 @@ def test_override_malformed(item):
 
 
 @pytest.mark.parametrize("item,field", [("learner.lr=-1", "learner.lr"), ("control.window=5", "control.window"),
-                                        ("udwer.expert_share=1.0", "udwer.expert_share")])
+                                        ("udwer.expert_share=1.0", "udwer.expert_share"),
+                                        ("learner.target_tau=1.5", "learner.target_tau"),
+                                        ("learner.target_tau=-0.1", "learner.target_tau"),
+                                        ("learner.churn_weight=-1", "learner.churn_weight")])
 def test_override_out_of_range(item, field):
     with pytest.raises(ConfigError) as err:
         load_config(overrides=[item])

@@ -14,7 +14,9 @@ from actors.core import ActorCore, Decision
 from actors.outcomes import outcome_rule
 from expert_service.lunar_lander import heuristic_pilot
 from learner.core import LearnerCore
+from learner.metrics import learner_metrics
 from learner.network import QNetwork
+from learner.progress import Progress
 from learner.replay import Batch, ReplayBuffer
 from learner.state import object_state
 from learner.weighting import UniformWeighting
@@ -108,9 +110,11 @@ def params(core: LearnerCore) -> list[np.ndarray]:
     return core.weights().params
 
 
-@pytest.mark.parametrize("algo", ["udwer", "phil", "eq5"])
-def test_a_restored_learner_continues_exactly(algo):
-    original = learner(algo)
+@pytest.mark.parametrize("algo,options", [("udwer", ()), ("phil", ()), ("eq5", ()),
+                                          ("udwer", ("learner.target_tau=0.1", "learner.churn_weight=0.5"))],
+                         ids=["udwer", "phil", "eq5", "udwer-soft-target-churn"])
+def test_a_restored_learner_continues_exactly(algo, options):
+    original = learner(algo, *options)
     for seq in range(4):
         assert original.ingest(chunk(seq))
     original.train(20)
@@ -119,7 +123,7 @@ def test_a_restored_learner_continues_exactly(algo):
     torch_rng = torch.get_rng_state()
     expected_weights = params(original)
 
-    restored = learner(algo)
+    restored = learner(algo, *options)
     torch.manual_seed(999)
     restored.load_state_dict(state)
     assert torch.equal(torch.get_rng_state(), torch_rng)
@@ -160,6 +164,39 @@ def test_the_learner_measures_its_trust_and_steers_by_it_only_with_the_q_filter(
     restored.load_state_dict(copy.deepcopy(core.state_dict()))
     assert object_state(restored.trust) == object_state(core.trust)
     assert restored.replay.sampler.expert_trust == steered
+
+
+@pytest.mark.parametrize("algo", ["udwer", "phil"])
+def test_the_churn_term_draws_reference_rows_from_the_replay_and_reports_its_loss(algo):
+    """With ``learner.churn_weight`` every batch brings as many reference rows as it has, and the learner's
+    stats (hence its metrics) carry the term; without, neither."""
+    for weight in (0.0, 0.5):
+        core = learner(algo, f"learner.churn_weight={weight}")
+        for seq in range(4):
+            assert core.ingest(chunk(seq))
+        assert core.train(6) == 6
+        assert ("churn_loss" in core.last_stats) is (weight > 0)
+        assert ("churn_loss" in learner_metrics(core, Progress(None, 10, 0), 0, None)) is (weight > 0)
+        batch = core.replay.sample(16, core.rng, reference=weight > 0)
+        if weight:
+            assert core.last_stats["churn_loss"] > 0
+            assert batch.reference_obs.shape == (16, OBS_DIM)
+        else:
+            assert batch.reference_obs is None
+
+
+def test_the_reference_rows_are_drawn_uniformly_whatever_the_sampler():
+    """Batches of 90 % expert rows (``udwer.expert_share``), reference rows at the replay's expert share."""
+    core = learner("udwer", "udwer.expert_share=0.9")
+    for seq in range(8):
+        assert core.ingest(chunk(seq))
+    row_of = {row.tobytes(): i for i, row in enumerate(core.replay.columns["obs"][: core.replay.size])}
+    assert len(row_of) == core.replay.size == 128
+    batches = core.replay.sample_many(16, 200, np.random.default_rng(3), reference=True)
+    drawn = np.array([row_of[row.tobytes()] for batch in batches for row in batch.reference_obs])
+    assert np.mean([batch.expert.mean() for batch in batches]) > 0.85
+    assert abs(core.replay.expert[drawn].mean() - core.replay.expert_fraction) < 0.03
+    assert np.bincount(drawn, minlength=128).min() > 0
 
 
 def test_a_duplicate_chunk_is_not_stored_again():

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from learner.ddqn import DDQN, ReferenceDDQN, q_filter_pass
+from learner.ddqn import DDQN, ReferenceDDQN, churn_loss, q_filter_pass
 from learner.durable import read_checkpoint, write_checkpoint
 from learner.fastnet import DropoutMasks
 from learner.imitation import ImitationPolicy, ReferenceImitation
@@ -20,17 +20,21 @@ from protocol.config import ConfigError, load_config
 OBS, ACTIONS, HIDDEN, DROPOUT = 8, 4, [32, 24], 0.2
 
 
-def make_batch(rng: np.random.Generator, rows: int, expert_share: float) -> Batch:
+def make_batch(rng: np.random.Generator, rows: int, expert_share: float, reference: bool = False) -> Batch:
+    """A random batch; with ``reference`` also ``rows`` reference observations (the churn term's)."""
     def normal(*shape: int) -> np.ndarray:
         return rng.normal(size=shape).astype(np.float32)
 
     expert = rng.random(rows) < expert_share
-    return Batch(obs=normal(rows, OBS), action=rng.integers(0, ACTIONS, rows), reward=5 * normal(rows),
-                 next_obs=normal(rows, OBS), terminated=rng.random(rows) < 0.2, truncated=np.zeros(rows, bool),
-                 discount=np.full(rows, 0.97, np.float32), b=np.abs(normal(rows)),
-                 source=2 * expert.astype(np.int8), agent_action=rng.integers(0, ACTIONS, rows),
-                 policy_version=np.zeros(rows, np.int64), episode=np.zeros(rows, np.int64), expert=expert,
-                 weight=(0.2 + rng.random(rows)).astype(np.float32), index=np.arange(rows))
+    batch = Batch(obs=normal(rows, OBS), action=rng.integers(0, ACTIONS, rows), reward=5 * normal(rows),
+                  next_obs=normal(rows, OBS), terminated=rng.random(rows) < 0.2, truncated=np.zeros(rows, bool),
+                  discount=np.full(rows, 0.97, np.float32), b=np.abs(normal(rows)),
+                  source=2 * expert.astype(np.int8), agent_action=rng.integers(0, ACTIONS, rows),
+                  policy_version=np.zeros(rows, np.int64), episode=np.zeros(rows, np.int64), expert=expert,
+                  weight=(0.2 + rng.random(rows)).astype(np.float32), index=np.arange(rows))
+    if reference:
+        batch.reference_obs = normal(rows, OBS)
+    return batch
 
 
 FILTERS = [(False, 0.8), (True, 0.05)]
@@ -38,11 +42,16 @@ FILTERS = [(False, 0.8), (True, 0.05)]
 these small random Q-values some rows fail)."""
 
 
-def pair(loss: str, grad_clip: float, seed: int = 3, q_filter: bool = False,
-         tolerance: float = 0.8, layer_norm: bool = False) -> tuple[DDQN, ReferenceDDQN]:
+OPTIONS = {"hard_target": {}, "soft_target": {"target_tau": 0.3}, "churn": {"churn_weight": 0.5},
+           "soft_target_and_churn": {"target_tau": 0.05, "churn_weight": 2.0}}
+"""The target network's schedule and CHAIN's churn term (``learner.target_tau``, ``learner.churn_weight``)."""
+
+
+def pair(loss: str, grad_clip: float, seed: int = 3, q_filter: bool = False, tolerance: float = 0.8,
+         layer_norm: bool = False, target_tau: float = 0.0, churn_weight: float = 0.0) -> tuple[DDQN, ReferenceDDQN]:
     args = (OBS, ACTIONS, HIDDEN, DROPOUT, 1e-2, loss, grad_clip, 5, seed)
     kwargs = dict(margin=0.8, margin_weight=0.7, lr_end=2e-3, lr_decay_updates=12, q_filter=q_filter,
-                  filter_tolerance=tolerance, layer_norm=layer_norm)
+                  filter_tolerance=tolerance, layer_norm=layer_norm, target_tau=target_tau, churn_weight=churn_weight)
     fast = DDQN(*args, **kwargs)
     reference = ReferenceDDQN(*args, masks=DropoutMasks(DROPOUT, HIDDEN, seed), **kwargs)
     return fast, reference
@@ -53,22 +62,30 @@ def flat(values) -> np.ndarray:
 
 
 LAYER_NORM = pytest.mark.parametrize("layer_norm", [False, True], ids=["plain", "layer_norm"])
+EACH_OPTION = pytest.mark.parametrize("options", OPTIONS.values(), ids=OPTIONS.keys())
 
 
 @LAYER_NORM
 @pytest.mark.parametrize("q_filter,tolerance", FILTERS)
 @pytest.mark.parametrize("loss", ["huber", "mse"])
-def test_twenty_updates_equal_the_reference(loss: str, q_filter: bool, tolerance: float, layer_norm: bool) -> None:
+@EACH_OPTION
+def test_twenty_updates_equal_the_reference(loss: str, q_filter: bool, tolerance: float, layer_norm: bool,
+                                            options: dict) -> None:
     grad_clip = 0.1
-    fast, reference = pair(loss, grad_clip, q_filter=q_filter, tolerance=tolerance, layer_norm=layer_norm)
+    fast, reference = pair(loss, grad_clip, q_filter=q_filter, tolerance=tolerance, layer_norm=layer_norm, **options)
+    churn = "churn_weight" in options
     rng = np.random.default_rng(11)
     clipped, partly_passed = 0, 0
     for step in range(20):
-        batch = make_batch(rng, 32 if step % 3 == 1 else 64, expert_share=0.0 if step % 7 == 3 else 0.3)
+        batch = make_batch(rng, 32 if step % 3 == 1 else 64, expert_share=0.0 if step % 7 == 3 else 0.3,
+                           reference=churn)
         got, want = fast.update(batch), reference.update(batch)
         clipped += bool(np.isclose(float(torch.linalg.vector_norm(fast.flat.optimizer.grad)), grad_clip, rtol=1e-4))
         assert got.stats.keys() == want.stats.keys()
         assert ("margin_loss" in got.stats) == ("expert_pass" in got.stats) == bool(batch.expert.any())
+        assert ("churn_loss" in got.stats) is churn
+        if churn and step:
+            assert got.stats["churn_loss"] > 0
         partly_passed += 0 < got.stats.get("expert_pass", 0) < 1
         for key, value in want.stats.items():
             assert got.stats[key] == pytest.approx(value, rel=1e-4, abs=1e-5), (step, key)
@@ -92,14 +109,17 @@ def test_twenty_updates_equal_the_reference(loss: str, q_filter: bool, tolerance
 @LAYER_NORM
 @pytest.mark.parametrize("q_filter,tolerance", FILTERS)
 @pytest.mark.parametrize("loss", ["huber", "mse"])
-def test_hand_written_gradient_equals_autograd(loss: str, q_filter: bool, tolerance: float, layer_norm: bool) -> None:
-    fast, reference = pair(loss, grad_clip=1e6, q_filter=q_filter, tolerance=tolerance, layer_norm=layer_norm)
+@pytest.mark.parametrize("churn_weight", [0.0, 30.0], ids=["td", "td_and_churn"])
+def test_hand_written_gradient_equals_autograd(loss: str, q_filter: bool, tolerance: float, layer_norm: bool,
+                                               churn_weight: float) -> None:
+    fast, reference = pair(loss, grad_clip=1e6, q_filter=q_filter, tolerance=tolerance, layer_norm=layer_norm,
+                           churn_weight=churn_weight)
     rng = np.random.default_rng(5)
     for _ in range(7):
-        batch = make_batch(rng, 48, expert_share=0.4)
+        batch = make_batch(rng, 48, expert_share=0.4, reference=True)
         fast.update(batch)
         reference.update(batch)
-    batch = make_batch(rng, 48, expert_share=0.4)
+    batch = make_batch(rng, 48, expert_share=0.4, reference=True)
     stats, _, _, _ = fast.gradient(batch)
     value, want_stats, _, _, _ = reference.loss(batch)
     reference.online.zero_grad(set_to_none=True)
@@ -107,6 +127,11 @@ def test_hand_written_gradient_equals_autograd(loss: str, q_filter: bool, tolera
     want = flat(p.grad for p in reference.online.parameters())
     assert stats == pytest.approx(want_stats, rel=1e-5)
     assert np.abs(want).max() > 1e-2
+    if churn_weight:
+        reference_obs = torch.from_numpy(batch.reference_obs)
+        term = churn_weight * churn_loss(reference.online.eval()(reference_obs), reference.previous(reference_obs).detach())
+        alone = flat(torch.autograd.grad(term, list(reference.online.parameters())))
+        assert np.linalg.norm(alone) > 0.1 * np.linalg.norm(want)
     np.testing.assert_allclose(fast.flat.layout.canonical(fast.flat.optimizer.grad).numpy(), want, rtol=1e-4, atol=1e-6)
     norms = [m for m in reference.online.body if isinstance(m, torch.nn.LayerNorm)]
     assert len(norms) == (len(HIDDEN) if layer_norm else 0)
@@ -114,6 +139,48 @@ def test_hand_written_gradient_equals_autograd(loss: str, q_filter: bool, tolera
         assert norm.weight.grad.abs().max() > 1e-3 and norm.bias.grad.abs().max() > 1e-3
         np.testing.assert_allclose(block.numpy(), torch.stack([norm.weight.grad, norm.bias.grad]).numpy(),
                                    rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("tau", [0.25, 1.0])
+def test_a_soft_target_moves_tau_of_the_way_to_the_online_network_after_every_update(tau: float) -> None:
+    """θ⁻ ← (1 − τ)·θ⁻ + τ·θ after each update, past ``target_update_every`` (5) too: no hard copy then."""
+    fast, reference = pair("huber", grad_clip=1.0, target_tau=tau)
+    rng = np.random.default_rng(12)
+    for step in range(12):
+        batch = make_batch(rng, 32, expert_share=0.3)
+        for net in (fast, reference):
+            before = flat(net.target.parameters())
+            net.update(batch)
+            online, target = flat(net.online.parameters()), flat(net.target.parameters())
+            np.testing.assert_allclose(target, (1 - tau) * before + tau * online, rtol=1e-6, atol=1e-7)
+            assert np.allclose(target, online, rtol=0, atol=1e-7) is (tau == 1.0), step
+    np.testing.assert_allclose(flat(fast.target.parameters()), flat(reference.target.parameters()), rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_churn_term_holds_the_reference_rows_q_values_closer_in_one_update(seed: int) -> None:
+    """From one state (θ, θ_prev, Adam's moments, the masks' generator), one update on one batch with the
+    churn term moves Q(s, ·) on its reference rows less than without it, both from θ and from θ_prev."""
+    churned, _ = pair("huber", grad_clip=10.0, seed=seed, churn_weight=10.0)
+    rng = np.random.default_rng(seed)
+    for _ in range(6):
+        churned.update(make_batch(rng, 64, expert_share=0.3, reference=True))
+    plain, _ = pair("huber", grad_clip=10.0, seed=seed)
+    plain.load_state_dict(churned.state_dict())
+    batch = make_batch(rng, 64, expert_share=0.3, reference=True)
+    reference_obs = torch.from_numpy(batch.reference_obs)
+    previous = churned.fast_previous.q_values(reference_obs).numpy().copy()
+    now = churned.flat.net.q_values(reference_obs).numpy().copy()
+    assert not np.allclose(previous, now)
+    moved = {}
+    for name, net in (("churned", churned), ("plain", plain)):
+        np.testing.assert_array_equal(net.flat.net.q_values(reference_obs).numpy(), now)
+        net.update(batch)
+        after = net.flat.net.q_values(reference_obs).numpy()
+        moved[name] = (np.abs(after - now).mean(), np.abs(after - previous).mean())
+    assert moved["churned"][0] < moved["plain"][0]
+    assert moved["churned"][1] < moved["plain"][1]
+    assert moved["churned"][0] > 0
 
 
 @pytest.mark.parametrize("loss", ["huber", "mse"])
@@ -174,28 +241,33 @@ def test_learner_takes_a_second_thread_only_where_a_whole_core_is_idle() -> None
 
 
 @LAYER_NORM
-def test_a_checkpoint_restores_the_update_state(tmp_path, layer_norm: bool) -> None:
-    fast, _ = pair("huber", grad_clip=1.0, layer_norm=layer_norm)
+@EACH_OPTION
+def test_a_checkpoint_restores_the_update_state(tmp_path, layer_norm: bool, options: dict) -> None:
+    fast, _ = pair("huber", grad_clip=1.0, layer_norm=layer_norm, **options)
+    churn = "churn_weight" in options
     rng = np.random.default_rng(8)
     for _ in range(6):
-        fast.update(make_batch(rng, 32, expert_share=0.3))
+        fast.update(make_batch(rng, 32, expert_share=0.3, reference=churn))
     write_checkpoint(tmp_path / "latest.ckpt", fast.state_dict())
-    restored, _ = pair("huber", grad_clip=1.0, seed=9, layer_norm=layer_norm)
+    restored, _ = pair("huber", grad_clip=1.0, seed=9, layer_norm=layer_norm, **options)
     restored.load_state_dict(read_checkpoint(tmp_path / "latest.ckpt"))
     assert restored.updates == 6
     np.testing.assert_array_equal(restored.flat.params.numpy(), fast.flat.params.numpy())
     np.testing.assert_array_equal(restored.target_flat.numpy(), fast.target_flat.numpy())
+    if churn:
+        assert not np.array_equal(fast.previous_flat.numpy(), fast.flat.params.numpy())
+        np.testing.assert_array_equal(restored.previous_flat.numpy(), fast.previous_flat.numpy())
     for key in ("exp_avg", "exp_avg_sq", "step"):
         np.testing.assert_array_equal(restored.flat.optimizer.state_dict()[key].numpy(),
                                       fast.flat.optimizer.state_dict()[key].numpy())
     for got, want in zip(restored.online.export(), fast.online.export(), strict=True):
         np.testing.assert_array_equal(got, want)
-    batch = make_batch(rng, 32, expert_share=0.3)
+    batch = make_batch(rng, 32, expert_share=0.3, reference=churn)
     before = restored.online.export()
-    restored.update(batch)
+    assert restored.update(batch).stats == fast.update(batch).stats
     assert not np.array_equal(before[0], restored.online.export()[0])
-    fast.update(batch)
     np.testing.assert_array_equal(restored.flat.params.numpy(), fast.flat.params.numpy())
+    np.testing.assert_array_equal(restored.target_flat.numpy(), fast.target_flat.numpy())
     if layer_norm:
         assert not np.array_equal(before[2], restored.online.export()[2])
         other, _ = pair("huber", grad_clip=1.0, layer_norm=False)

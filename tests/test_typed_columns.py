@@ -20,7 +20,7 @@ def test_a_row_the_columns_a_chunk_and_a_batch_name_the_columns_in_order():
     columns = tuple(TRANSITION_COLUMNS)
     assert Transition._fields == names(Columns) == columns
     assert names(TransitionChunk) == (*columns, "actor_id", "seq")
-    assert names(Batch) == (*columns, "expert", "weight", "index")
+    assert names(Batch) == (*columns, "expert", "weight", "index", "reference_obs")
 
 
 def test_every_column_of_a_chunk_and_a_batch_is_typed_as_an_array():
