@@ -193,7 +193,7 @@ def update_pass(ddqn: DDQN, replay: ReplayBuffer, batch: int, sz: Sizes, rng: np
     """One sampling call's batches (``sz.draws_per_call``) through the hand-written update, as the learner runs them."""
 
     def one_pass() -> int:
-        for b in replay.sample_many(batch, sz.draws_per_call, rng, ddqn.updates):
+        for b in replay.sample_many(batch, sz.draws_per_call, rng, ddqn.updates, ddqn.churn_weight > 0):
             ddqn.update(b)
         return sz.draws_per_call
 
@@ -232,6 +232,7 @@ def bench_learner(sz: Sizes, out: dict) -> None:
     bench_ingest(replay, cfg.transport.chunk_size, sz, out)
     bench_levers(cfg, replay, sz, out)
     bench_layer_norm(replay, sz, out)
+    bench_update_options(replay, sz, out)
     bench_imitation(sz, out)
     for threads in (1, 2):
         if threads > usable_cores():
@@ -258,13 +259,7 @@ def bench_layer_norm(replay: ReplayBuffer, sz: Sizes, out: dict) -> None:
     not get would blur the ratio."""
     configs = {"plain": load_config(), "layer_norm": load_config(overrides=["network.layer_norm=true"])}
     rng = np.random.default_rng(2)
-    for b in BATCHES:
-        passes = {name: update_pass(make_update(DDQN, cfg), replay, b, sz, rng) for name, cfg in configs.items()}
-        best = dict.fromkeys(configs, 0.0)
-        for _ in range(sz.rounds):
-            for name, one_pass in passes.items():
-                best[name] = max(best[name], rate(one_pass, sz.budget_s, time.process_time))
-        out.setdefault("layer_norm_updates_per_s", {})[str(b)] = best
+    out["layer_norm_updates_per_s"] = config_rates(configs, replay, sz, rng)
     obs = rng.normal(size=(8, OBS_DIM)).astype(np.float32)
 
     def mc_pass(cfg: Config) -> Callable[[], int]:
@@ -278,6 +273,43 @@ def bench_layer_norm(replay: ReplayBuffer, sz: Sizes, out: dict) -> None:
             for name, one_pass in mc_passes.items():
                 mc_us[name] = min(mc_us[name], 1e6 / rate(one_pass, sz.budget_s, time.process_time))
     out["layer_norm_mc_pass_us_8_envs"] = mc_us
+
+
+def config_rates(configs: dict[str, Config], replay: ReplayBuffer, sz: Sizes,
+                 rng: np.random.Generator) -> dict[str, dict[str, float]]:
+    """Per batch size, the hand-written update's updates per second of CPU under each of ``configs``, best of
+    rounds alternating between them."""
+    rates = {}
+    for b in BATCHES:
+        passes = {name: update_pass(make_update(DDQN, cfg), replay, b, sz, rng) for name, cfg in configs.items()}
+        best = dict.fromkeys(configs, 0.0)
+        for _ in range(sz.rounds):
+            for name, one_pass in passes.items():
+                best[name] = max(best[name], rate(one_pass, sz.budget_s, time.process_time))
+        rates[str(b)] = best
+    return rates
+
+
+UPDATE_OPTIONS = ("learner.target_tau=0.005", "learner.churn_weight=0.1")
+"""The update's options ``bench_update_options`` measures against the default update (each alone, then both)."""
+
+
+def bench_update_options(replay: ReplayBuffer, sz: Sizes, out: dict) -> None:
+    """Soft target updates and CHAIN's churn term (docs/DECISIONS.md) on beside off, as
+    :func:`bench_layer_norm` measures LayerNorm: updates per CPU second of the hand-written update, one thread."""
+    configs = {"plain": load_config(), **{option: load_config(overrides=[option]) for option in UPDATE_OPTIONS},
+               "both": load_config(overrides=list(UPDATE_OPTIONS))}
+    out["update_options_updates_per_s"] = config_rates(configs, replay, sz, np.random.default_rng(3))
+
+
+def update_option_rows(r: dict) -> list[tuple[str, str, str, str]]:
+    rows = []
+    for b, rates in r["update_options_updates_per_s"].items():
+        for option in (*UPDATE_OPTIONS, "both"):
+            label = " and ".join(UPDATE_OPTIONS) if option == "both" else option
+            rows.append((f"learner updates/CPU s, batch {b}, {label}", f"{rates[option]:,.0f}",
+                         f"without {rates['plain']:,.0f}", f"{rates[option] / rates['plain']:.2f}x"))
+    return rows
 
 
 def imitation_rates(cfg: Config, replay: ReplayBuffer, batch: int, sz: Sizes) -> dict[str, float]:
@@ -605,6 +637,7 @@ def format_table(r: dict) -> str:
     mc = r["layer_norm_mc_pass_us_8_envs"]
     rows.append(("actor MC pass, 8 envs, network.layer_norm", f"{mc['layer_norm']:.0f} CPU µs", f"without {mc['plain']:.0f} µs",
                  f"{mc['layer_norm'] / mc['plain']:.2f}x"))
+    rows += update_option_rows(r)
     rows += imitation_rows(r)
     rtt, raw = r["intervention_rtt_ms"], r["zenoh_query_rtt_ms"]
     rows.append(("intervention round trip p50 / p99 ms", f"{rtt['p50']:.3f} / {rtt['p99']:.3f}",

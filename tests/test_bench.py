@@ -49,6 +49,10 @@ def test_quick_bench_reports_every_hot_path() -> None:
     assert set(result["layer_norm_updates_per_s"]) == {"128", "256", "512"}
     for rates in [*result["layer_norm_updates_per_s"].values(), result["layer_norm_mc_pass_us_8_envs"]]:
         assert set(rates) == {"plain", "layer_norm"} and all(v > 0 for v in rates.values())
+    assert set(result["update_options_updates_per_s"]) == {"128", "256", "512"}
+    for rates in result["update_options_updates_per_s"].values():
+        assert set(rates) == {"plain", "learner.target_tau=0.005", "learner.churn_weight=0.1", "both"}
+        assert all(v > 0 for v in rates.values())
     assert result["learner_ingest_us_per_chunk"] > 0 and result["chunk_bytes"] > 64 * 8 * 4 * 2
     assert set(result["scaling"]) == {"1", "2", "4"}
     for rates in result["scaling"].values():
