@@ -9,28 +9,18 @@ Prints; asserts nothing. One core, best of alternating rounds, batches of 128/25
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
-import torch
-
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from deploy.bench import HEADER, Sizes, aligned, bench_imitation, imitation_rows  # noqa: E402
+from deploy.bench import Sizes, bench_imitation, imitation_rows, part_main  # noqa: E402
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="short rounds (a smoke run)")
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    out: dict = {}
-    bench_imitation(Sizes(args.quick), out)
-    print(aligned([HEADER, *imitation_rows(out)]))
-    print(f"({out['imitation_expert_rows']:,} expert rows in the buffer; torch {torch.__version__})")
-    return 0
+def measure(sizes: Sizes, out: dict) -> str:
+    bench_imitation(sizes, out)
+    return f"{out['imitation_expert_rows']:,} expert rows in the buffer"
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(part_main(__doc__, measure, imitation_rows))

@@ -12,30 +12,20 @@ rounds alternating between the settings, batches of 128/256/512 drawn 16 per cal
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from deploy.bench import HEADER, Sizes, aligned, bench_update_options, full_replay, update_option_rows  # noqa: E402
+from deploy.bench import Sizes, bench_update_options, full_replay, part_main, update_option_rows  # noqa: E402
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="short rounds on a small buffer (a smoke run)")
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    sizes = Sizes(args.quick)
-    out: dict = {}
+def measure(sizes: Sizes, out: dict) -> str:
     bench_update_options(full_replay(sizes.buffer, np.random.default_rng(0)), sizes, out)
-    print(aligned([HEADER, *update_option_rows(out)]))
-    print(f"({sizes.rounds} rounds of {sizes.budget_s} s each; torch {torch.__version__})")
-    return 0
+    return f"{sizes.rounds} rounds of {sizes.budget_s} s each, {sizes.buffer:,} rows in the buffer"
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(part_main(__doc__, measure, update_option_rows))

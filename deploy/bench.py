@@ -7,6 +7,8 @@ noisy machine (timing lives here, never in tests).
   in alternating rounds; again with 2 intra-op threads where the process may use 2 cores;
 - the imitation baselines' update (``bc``, ``thrifty``, ``hgdagger``: cross-entropy on the expert's rows,
   drawn by their sampler), hand-written beside autograd, at the same batches on one core;
+- the update with ``network.layer_norm``, with ``learner.target_tau`` and with ``learner.churn_weight``,
+  each beside the default update, per CPU second on one core;
 - per-message costs: the learner's ingest of one transition chunk (strict decode + write into the full
   buffer) and one credit message (encode + put); each piece the hand-written update replaced;
 - transport: an intervention round trip through the real ExpertService and ExpertClient over a
@@ -23,6 +25,7 @@ logged with its traceback and ends the bench with exit 70, not a silent wait for
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import os
@@ -72,6 +75,8 @@ ENV_ID = "LunarLander-v3"
 OBS_DIM, N_ACTIONS = 8, 4
 IMITATION_ALGO = training("imitation")[0]
 HEADER = ("hot path", "measured", "limit / baseline", "ratio")
+Rows = list[tuple[str, str, str, str]]
+"""Table rows: one cell per column of ``HEADER``."""
 
 
 class Sizes:
@@ -302,7 +307,7 @@ def bench_update_options(replay: ReplayBuffer, sz: Sizes, out: dict) -> None:
     out["update_options_updates_per_s"] = config_rates(configs, replay, sz, np.random.default_rng(3))
 
 
-def update_option_rows(r: dict) -> list[tuple[str, str, str, str]]:
+def update_option_rows(r: dict) -> Rows:
     rows = []
     for b, rates in r["update_options_updates_per_s"].items():
         for option in (*UPDATE_OPTIONS, "both"):
@@ -686,6 +691,20 @@ def aligned(rows: list[tuple[str, str, str, str]]) -> str:
     """The rows as columns padded to their widest cell."""
     widths = [max(len(row[i]) for row in rows) for i in range(4)]
     return "\n".join("  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip() for row in rows)
+
+
+def part_main(doc: str, measure: Callable[[Sizes, dict], str], rows: Callable[[dict], Rows]) -> int:
+    """The command line of a script that runs one part of the bench (``benchmarks/``): ``--quick``, one
+    thread, ``measure``'s figures printed as ``rows`` gives them, then the note ``measure`` returns."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="short rounds on small buffers (a smoke run)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    out: dict = {}
+    note = measure(Sizes(args.quick), out)
+    print(aligned([HEADER, *rows(out)]))
+    print(f"({note}; torch {torch.__version__})")
+    return 0
 
 
 def main(as_json: bool, quick: bool) -> int:
