@@ -237,11 +237,13 @@ class LearnerSection(Section):
                                        "target_tau = 0)")
     target_tau: float = setting(0.0, "soft target updates: after every update the target moves this share of the way "
                                 "to the online network, theta' <- (1 - tau) theta' + tau theta (DDPG, SAC, RLPD; "
-                                "target_update_every is then not used); 0: off, the hard copy (docs/DECISIONS.md)")
+                                "target_update_every is then not used); 0: off, the hard copy (docs/DECISIONS.md). The imitation "
+                                "baselines have no target network")
     churn_weight: float = setting(0.0, "CHAIN's value-churn reduction (Tang & Berseth 2024): the loss adds this times "
                                   "the mean of (Q(s, a) - Q_prev(s, a))^2 over a second batch_size rows drawn "
                                   "uniformly from the replay and every action, Q_prev the online network before the "
-                                  "last update, dropout off in both; 0: off (docs/DECISIONS.md)")
+                                  "last update, dropout off in both; 0: off (docs/DECISIONS.md). The imitation baselines have no "
+                                  "Q-values and ignore it")
     updates_per_insert: float = setting(2.0, "replay ratio: updates per stored transition (the rate limiter)")
     tolerance: int = setting(500, "transitions the actors may run ahead of the replay ratio")
     weights_every: int = setting(50, "updates between weight broadcasts")
