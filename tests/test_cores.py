@@ -185,6 +185,14 @@ def test_the_churn_term_draws_reference_rows_from_the_replay_and_reports_its_los
             assert batch.reference_obs is None
 
 
+def test_an_imitation_baseline_ignores_the_churn_term_and_the_soft_target():
+    core = learner("thrifty", "learner.churn_weight=0.5", "learner.target_tau=0.1")
+    assert not core.reference_rows
+    for seq in range(4):
+        assert core.ingest(chunk(seq))
+    assert core.train(6) == 6 and "churn_loss" not in core.last_stats
+
+
 def test_the_reference_rows_are_drawn_uniformly_whatever_the_sampler():
     """Batches of 90 % expert rows (``udwer.expert_share``), reference rows at the replay's expert share."""
     core = learner("udwer", "udwer.expert_share=0.9")
