@@ -7,8 +7,9 @@ run is over, and the run's figures at the end.
 - :class:`Ending`: after that, the final weights go out (resent until acknowledged) and the learner waits
   for the evaluator's final evaluation, for at most ``transport.final_eval_timeout_s``, and not at all
   once the evaluator has been gone for the grace.
-- :class:`Farewell`: then ``shutdown`` to every role, resent until none of them is left (their liveliness
-  tokens gone), for at most ``transport.departure_grace_s``.
+- :class:`Insist`: a control command resent while any role it is for is left, for at most
+  ``transport.departure_grace_s``: ``stop`` until every training actor is done, then at the end ``shutdown``
+  until no other role's liveliness token is left.
 - :func:`run_stats`: ``learner_stats.json``, the figures ``summary.json`` is built from.
 """
 
@@ -74,12 +75,16 @@ class Roster:
         """The actors whose final status (``done``) the roster holds: ``Credits.final_status``."""
         return {i for i, status in self.status.items() if status.done}
 
+    def remaining(self, now: float) -> list[int]:
+        """The actors not done yet."""
+        return [i for i in self.actors if not self.done(i, now)]
+
     def running(self, now: float) -> list[int]:
         """The actors still running (every actor when none is: the credits of a run that ends)."""
-        return [i for i in self.actors if not self.done(i, now)] or list(self.actors)
+        return self.remaining(now) or list(self.actors)
 
     def finished(self, now: float) -> bool:
-        return all(self.done(i, now) for i in self.actors)
+        return not self.remaining(now)
 
     def figures(self, stored: dict[int, int]) -> dict:
         """What the actors' statuses say, against ``stored`` (rows stored per actor)."""
@@ -136,32 +141,42 @@ class Ending:
         return min(due, self.final.next_due() or due)
 
 
-class Farewell:
-    """The learner's last act: ``shutdown`` (put once already through the resender ``shutdown``) resent every
-    ``transport.resend_after_s`` while any other role's liveliness token is there, for at most
-    ``transport.departure_grace_s`` (a role cut off longer is treated as gone, as an actor is);
-    :meth:`over` says why it ended. A single put lost (a router away at that moment) left the evaluator and
+class Insist:
+    """A control command to the roles that act on it (put once already through the resender ``command``),
+    resent every ``transport.resend_after_s`` while any of them is left, for at most
+    ``transport.departure_grace_s`` (one cut off longer is treated as gone, as an actor is); :meth:`over`
+    says why it ended. ``whom``: those roles, as the reasons name them. The learner's ``stop`` insists until
+    every training actor is done, its ``shutdown`` until no other role's liveliness token is left: a single
+    put lost (a router away at that moment) left the actors running to their step budget, the evaluator and
     the expert waiting for the launcher's SIGTERM."""
 
     LOOK_S = 0.5
-    """How often the learner looks at the liveliness tokens meanwhile."""
+    """How often the learner looks at who is left meanwhile."""
 
-    def __init__(self, t: TransportSection, now: float, shutdown: Resender) -> None:
-        self.shutdown = shutdown
+    def __init__(self, t: TransportSection, now: float, command: Resender, whom: str) -> None:
+        self.command, self.whom = command, whom
         self.deadline = now + t.departure_grace_s
+        self.ended: str | None = None
 
-    def over(self, now: float, others_alive: int) -> str | None:
-        """None while ``others_alive`` roles are still there and the bound has not passed; else why it ended."""
-        if others_alive == 0:
-            return "every role has gone"
-        if now >= self.deadline:
-            return f"{others_alive} role(s) still there after transport.departure_grace_s"
-        self.shutdown.resend_due()
-        return None
+    def over(self, now: float, left: int) -> str | None:
+        """None while ``left`` of those the command is for are still there and the bound has not passed (the
+        command resent when due); else why it ended (then it is never sent again)."""
+        if self.ended is None:
+            if left == 0:
+                self.ended = f"no {self.whom} left"
+            elif now >= self.deadline:
+                self.ended = f"{left} {self.whom} still there after transport.departure_grace_s"
+            else:
+                self.command.resend_due()
+        return self.ended
+
+    @property
+    def sent(self) -> int:
+        return 1 + self.command.resent
 
     def pause(self, now: float) -> float:
-        """Until the next look at the tokens (a role's exit need not wake the learner), resend or deadline."""
-        due = self.shutdown.next_due()
+        """Until the next look at who is left (a role's exit need not wake the learner), resend or deadline."""
+        due = self.command.next_due()
         return min(self.LOOK_S, self.LOOK_S if due is None else due, max(0.0, self.deadline - now))
 
 

@@ -8,10 +8,11 @@ grant credits (which acknowledge only what is durable), and at once after an act
 (``Credits.final_status``, whether training is over or not); publish metrics on their cadence. Once the
 :class:`~learner.roster.Roster` says every actor is done, the final weights go out, resent until the final
 evaluation is logged (:class:`~learner.roster.Ending`), then ``shutdown``, the stats and a checkpoint, and
-``shutdown`` again until every other role's liveliness token is gone (:class:`~learner.roster.Farewell`). On
-``stop`` (SIGINT/SIGTERM) the learner checkpoints and ends without finishing, so ``udwer run --resume``
-continues; a learner started on a run directory with a checkpoint or a log rebuilds the acknowledged state
-from them first (:mod:`learner.durable`).
+``shutdown`` again until every other role's liveliness token is gone. ``Control("stop")`` (the episode
+budget spent, the task solved) is likewise resent until every training actor is done; both are a
+:class:`~learner.roster.Insist`. On a signal (SIGINT/SIGTERM) the learner checkpoints and ends without
+finishing, so ``udwer run --resume`` continues; a learner started on a run directory with a checkpoint or a
+log rebuilds the acknowledged state from them first (:mod:`learner.durable`).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from learner.core import LearnerCore
 from learner.files import RunFiles
 from learner.inbox import Arrival, LearnerInbox, Presence
 from learner.metrics import Window, learner_metrics
-from learner.roster import Ending, Farewell, Roster, run_stats
+from learner.roster import Ending, Insist, Roster, run_stats
 from learner.threads import learner_threads
 from protocol.bus import Bus, run_steps
 from protocol.codec import encode
@@ -59,9 +60,10 @@ class Learner:
         self.inbox = LearnerInbox(bus, keys, cfg.transport.inbox_size, self.files.board.role_metrics)
         self.handles = [bus.serve(keys.weights_latest, lambda _key, _payload: self.weights_payload)]
         self.final = Resender(lambda payload: bus.put(keys.weights, payload), cfg.transport.resend_after_s, self.clock)
-        self.stop_sent, self.finished, self.final_status_due = False, False, False
+        self.finished, self.final_status_due = False, False
         self.ending: Ending | None = None
-        self.farewell: Farewell | None = None
+        self.stopping: Insist | None = None
+        self.farewell: Insist | None = None
         self.publish_weights()
         self.handles.append(bus.announce(keys.alive("learner", 0)))
         self.next_credit = self.next_metrics = self.clock.now()
@@ -115,10 +117,27 @@ class Learner:
                                          self.roster.final_logged()):
             self.bus.put(self.keys.credits(credits.actor_id), encode(credits))
 
+    def insist(self, command: str, reason: str, whom: str) -> Insist:
+        """Put ``Control(command)`` now; the :class:`~learner.roster.Insist` that resends it."""
+        resender = Resender(lambda payload: self.bus.put(self.keys.control, payload), self.cfg.transport.resend_after_s,
+                            self.clock)
+        resender.put(0, encode(Control(command=command, reason=reason)))
+        return Insist(self.cfg.transport, self.clock.now(), resender, whom)
+
     def broadcast_stop(self, reason: str) -> None:
-        if not self.stop_sent:
-            self.bus.put(self.keys.control, encode(Control(command="stop", reason=reason)))
-            self.stop_sent = True
+        """``stop`` to the training actors, once; resent by :meth:`insist_on_stop`."""
+        if self.stopping is None:
+            log.info("stop: %s", reason)
+            self.stopping = self.insist("stop", reason, "training actor(s)")
+
+    def insist_on_stop(self, now: float) -> None:
+        """``stop`` resent while a training actor is not done (:meth:`Roster.done`: its final status came, or it
+        has been gone for the departure grace)."""
+        if self.stopping is None or self.stopping.ended is not None:
+            return
+        reason = self.stopping.over(now, len(self.roster.remaining(now)))
+        if reason is not None:
+            log.info("stop: %s (sent %d time(s))", reason, self.stopping.sent)
 
     def _train(self) -> bool:
         """One pass's updates; True if it ran all it may run per pass (more are probably due)."""
@@ -142,6 +161,7 @@ class Learner:
         now = self.clock.now()
         if self.final_status_due:
             self.grant_credits()
+        self.insist_on_stop(now)
         if self.ending is not None:
             reason = "stopped" if self.stop.is_set() else self.ending.over(now, self.books.progress.final_eval is not None)
             if reason is None:
@@ -183,14 +203,11 @@ class Learner:
         learner is done."""
         if self.books.progress.final_eval is None:
             log.warning("finishing without a final evaluation: %s", reason)
-        shutdown = Resender(lambda payload: self.bus.put(self.keys.control, payload), self.cfg.transport.resend_after_s,
-                            self.clock)
-        shutdown.put(0, encode(Control(command="shutdown", reason="finished")))
+        self.farewell = self.insist("shutdown", "finished", "role(s)")
         self._publish_metrics()
         self.files.final(self.core, self.roster.status.values())
         self.files.write_stats(self.stats(final=True))
         self.finished = True
-        self.farewell = Farewell(self.cfg.transport, self.clock.now(), shutdown)
 
     def say_farewell(self) -> float | None:
         """``shutdown`` resent while another role is still there; None once none is, the bound has passed or a
@@ -202,7 +219,7 @@ class Learner:
         reason = self.farewell.over(now, sum(self.bus.alive(self.keys.alive_all(role)) for role in SHUT_DOWN))
         if reason is None:
             return self.farewell.pause(now)
-        log.info("shutdown: %s (sent %d time(s))", reason, 1 + self.farewell.shutdown.resent)
+        log.info("shutdown: %s (sent %d time(s))", reason, self.farewell.sent)
         return None
 
     def _publish_metrics(self, rates: dict[str, float] | None = None) -> None:

@@ -10,7 +10,7 @@ import pytest
 from learner.core import LearnerCore
 from learner.durable import DurableStore
 from learner.files import RunFiles
-from learner.roster import Ending, Farewell, Roster, run_stats
+from learner.roster import Ending, Insist, Roster, run_stats
 from learner.run_log import RunLog
 from learner.service import Learner
 from protocol.bus import WallClock
@@ -94,30 +94,32 @@ def test_the_wait_ends_when_the_evaluator_is_gone_for_the_grace_or_at_the_deadli
     assert end.over(100.0, final_logged=False).startswith("no final evaluation")
 
 
-def farewell() -> tuple[Farewell, list[bytes], VirtualClock]:
+def farewell() -> tuple[Insist, list[bytes], VirtualClock]:
     cfg = load_config(None, ["transport.resend_after_s=2.5", "transport.departure_grace_s=15"])
     clock, sent = VirtualClock(), []
     shutdown = Resender(sent.append, cfg.transport.resend_after_s, clock)
     shutdown.put(0, b"shutdown")
-    return Farewell(cfg.transport, clock.now(), shutdown), sent, clock
+    return Insist(cfg.transport, clock.now(), shutdown, "role(s)"), sent, clock
 
 
 def test_shutdown_is_resent_while_another_role_is_there_and_no_more_once_none_is():
     bye, sent, clock = farewell()
     for t in (1.0, 2.5, 4.0, 5.0):
         clock.advance_to(t)
-        assert bye.over(clock.now(), others_alive=2) is None
-        assert 0 < bye.pause(clock.now()) <= Farewell.LOOK_S
+        assert bye.over(clock.now(), left=2) is None
+        assert 0 < bye.pause(clock.now()) <= Insist.LOOK_S
     assert sent == [b"shutdown"] * 3
-    assert bye.over(5.2, others_alive=0) == "every role has gone" and sent == [b"shutdown"] * 3
+    assert bye.over(5.2, left=0) == "no role(s) left" and sent == [b"shutdown"] * 3
+    clock.advance_to(9.0)
+    assert bye.over(clock.now(), left=2) == "no role(s) left" and sent == [b"shutdown"] * 3 and bye.sent == 3
 
 
 def test_the_resends_of_shutdown_end_after_the_departure_grace_with_roles_left():
     bye, sent, clock = farewell()
     clock.advance_to(14.9)
-    assert bye.over(clock.now(), others_alive=1) is None
+    assert bye.over(clock.now(), left=1) is None
     clock.advance_to(15.0)
-    assert bye.over(clock.now(), others_alive=1) == "1 role(s) still there after transport.departure_grace_s"
+    assert bye.over(clock.now(), left=1) == "1 role(s) still there after transport.departure_grace_s"
     assert len(sent) == 2 and bye.pause(clock.now()) == 0.0
 
 

@@ -23,6 +23,9 @@ SIM_RUN = ["network.hidden=[32, 32]", "learner.learning_starts=256", "learner.ba
            "learner.weights_every=20", "learner.checkpoint_every=200", "learner.buffer_size=20000",
            "eval.episodes=3", "eval.screen_episodes=0", "eval.every_steps=1000", "run.stop_when_solved=false"]
 
+STOP_STEPS = 12_000
+"""A step budget the run of a lost ``stop`` must not reach."""
+
 BOOKS = ("lost", "duplicated", "resends_dropped", "gaps", "resent_chunks", "stored", "sent")
 
 
@@ -168,29 +171,49 @@ def test_a_lost_final_status_is_resent_until_the_learner_logged_it(tmp_path, cap
     assert "final status was never acknowledged" not in caplog.text
 
 
-def lose_the_first_shutdown(job: MemoryRun) -> Loss:
-    """The learner's first ``shutdown`` is lost, as a put is while the router is away."""
-    lost: list[bytes] = []
+def lose_the_first(command: str) -> Callable[[MemoryRun], Loss]:
+    """The learner's first ``Control(command)`` is lost, as a put is while the router is away."""
+    def for_job(job: MemoryRun) -> Loss:
+        lost: list[bytes] = []
 
-    def lose(key: str, payload: bytes) -> bool:
-        if key != job.keys.control or lost or decode(payload, Control).command != "shutdown":
-            return False
-        lost.append(payload)
-        return True
+        def lose(key: str, payload: bytes) -> bool:
+            if key != job.keys.control or lost or decode(payload, Control).command != command:
+                return False
+            lost.append(payload)
+            return True
 
-    return lose
+        return lose
+
+    return for_job
 
 
 def test_a_lost_shutdown_is_resent_and_every_role_ends_on_its_own(tmp_path, caplog):
     """The evaluator and the expert end only on ``shutdown``; lost once, it is resent until their tokens are
     gone, so none is left for the launcher's SIGTERM (before, a single put: both lingered until it)."""
     caplog.set_level(logging.INFO, logger="learner.service")
-    summary = run_twice(tmp_path, 1500, [], loss=lose_the_first_shutdown)
+    summary = run_twice(tmp_path, 1500, [], loss=lose_the_first("shutdown"))
     assert summary["network"]["dropped"] == 1
     ended = {(p["role"], p["id"]): (p["exit_code"], p["stopped_by"]) for p in summary["processes"]}
     assert ended == {("learner", "0"): (0, None), ("expert", "0"): (0, None), ("evaluator", "eval"): (0, None),
                      ("actor", "0"): (0, None)}
-    assert "shutdown: every role has gone (sent 2 time(s))" in caplog.text
+    assert "shutdown: no role(s) left (sent 2 time(s))" in caplog.text
+
+
+def test_a_lost_stop_is_resent_and_the_actors_end_long_before_their_step_budget(tmp_path, caplog):
+    """The episode budget spent, the learner's ``stop`` ends the training actors; lost once, it is resent
+    until every actor is done, so they end within a resend of the budget (before, a single put: they ran
+    on to ``run.steps``). The virtual clock moves only while every role waits (the whole budget passes in
+    well under a second of it), so the resends come after 0.05 s here, not 5 s."""
+    caplog.set_level(logging.INFO, logger="learner.service")
+    summary = run_twice(tmp_path, STOP_STEPS, [], ["run.actors=2", "run.max_episodes=10", "transport.resend_after_s=0.05"],
+                        loss=lose_the_first("stop"))
+    assert summary["network"]["dropped"] == 1
+    assert 10 <= summary["episodes"] and summary["actor_env_steps"] < STOP_STEPS / 4
+    assert "stop: no training actor(s) left (sent 2 time(s))" in caplog.text
+    t = summary["transitions"]
+    assert t["sent"] == t["stored"] == summary["actor_env_steps"] and t["lost"] == 0 and t["duplicated"] == 0
+    ended = {(p["role"], p["id"]): (p["exit_code"], p["stopped_by"]) for p in summary["processes"]}
+    assert set(ended.values()) == {(0, None)}
 
 
 def test_a_killed_expert_is_restarted_and_asked_again(tmp_path):
