@@ -7,7 +7,9 @@ the router too, on the same endpoint with the same arguments (every role reconne
 what went unacknowledged meanwhile). The run ends when the learner exits 0; stragglers get SIGTERM, then SIGKILL.
 SIGINT/SIGTERM to the launcher ends every child within 5 s (the learner checkpoints first), and
 ``udwer run --resume RUN_DIR`` continues such a run, once a check in a process of its own has found every
-file its roles would read of this udwer's format (:func:`format_refusal`); else it starts none of them.
+file its roles would read of this udwer's format (:func:`format_refusal`); else it starts none of them. A
+fresh run checks the one kind of file its roles read at start that it did not write, the guidance datasets
+of ``run.guidance``, here (:func:`guidance_refusal`), before it makes the run directory.
 """
 
 from __future__ import annotations
@@ -38,12 +40,14 @@ from deploy.supervise import (
     restart_decision,
     write_launch,
 )
+from learner.guidance_data import read_guidance
 from protocol.bus import Inbox
-from protocol.codec import encode
+from protocol.codec import ProtocolError, encode
 from protocol.config import Config, save_config
 from protocol.guard import THREAD_DIED_EXIT
 from protocol.keys import Keys
 from protocol.messages import Control, Metrics
+from protocol.records import FormatError
 from protocol.transport import guarded_subscriber, session_config, set_from_signal_handler, wait_alive
 
 log = logging.getLogger(__name__)
@@ -142,6 +146,17 @@ def format_refusal(config: Path, run_dir: Path, journal_dir: Path) -> str | None
     if done.returncode == BAD_INPUT_EXIT:
         return last
     return f"the check of its files' formats failed (exit {done.returncode}): {last}"
+
+
+def guidance_refusal(cfg: Config) -> str | None:
+    """Why the learner would refuse a dataset of ``run.guidance`` at start (None: it would not), read with its
+    own reader (:func:`~learner.guidance_data.read_guidance`, which needs no torch: the launcher can run it);
+    a resumed run's check (:func:`format_refusal`) reads them with the rest."""
+    try:
+        read_guidance(cfg.run.guidance)
+    except (FormatError, ProtocolError) as exc:
+        return str(exc)
+    return None
 
 
 class Launcher:
@@ -339,6 +354,11 @@ class Launcher:
 
 def run(cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = True, overwrite: bool = False,
         resume: bool = False) -> int:
+    refused = None if resume else guidance_refusal(cfg)
+    if refused is not None:
+        log.error("cannot start a run in %s: %s; no role started (there is no migration: give run.guidance "
+                  "datasets this udwer wrote)", run_dir, refused)
+        return 2
     try:
         launcher = Launcher(cfg, run_id, run_dir, listen, progress, overwrite, resume)
     except (RunDirInUse, FileNotFoundError) as exc:

@@ -247,6 +247,24 @@ def test_a_resume_of_a_run_from_before_the_formats_is_refused_before_any_role_st
     assert (run_dir / "launch.json").read_text() == launch_before
 
 
+def test_a_fresh_run_given_a_guidance_dataset_from_before_the_formats_is_refused_before_any_role_starts(
+        tmp_path, endpoint):
+    """``udwer run --guidance OLD``: one error naming the file and the field, exit 2, no run directory made
+    (before: every role started and the learner exited 65 on the dataset)."""
+    old = run_dir_with_an_old("guidance dataset", tmp_path / "old")
+    run_dir = tmp_path / "run"
+    proc = start_udwer(["run", "--guidance", str(old), "--run-dir", str(run_dir), "--listen", endpoint,
+                        "--no-progress", *SMALL_RUN])
+    try:
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        reap_group(proc)
+    assert proc.returncode == 2, out
+    (error,) = [line for line in out.splitlines() if "ERROR" in line]
+    assert f"cannot start a run in {run_dir}: {old}: field 'format' missing" in error and "no role started" in error
+    assert not run_dir.exists()
+
+
 @pytest.mark.parametrize("role", ["learner", "actor"])
 def test_a_role_started_on_a_file_from_before_the_formats_exits_with_the_code_not_restarted(tmp_path, endpoint,
                                                                                              role):

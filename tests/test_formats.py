@@ -1,13 +1,22 @@
 """The check ``udwer run --resume`` runs before it starts any role: every file the roles would read at start
-is of the current format, read with the roles' own readers (``deploy/formats.py``)."""
+is of the current format, read with the roles' own readers (``deploy/formats.py``); a fresh run's, of the
+guidance datasets it is given (``deploy.launcher.guidance_refusal``)."""
 
 from __future__ import annotations
 
+import json
+import logging
+from pathlib import Path
+
 import pytest
 from old_files import OLD, run_dir_with_an_old
+from test_guidance_data import chunk
 
+from deploy import launcher
 from deploy.formats import check, main
 from deploy.supervise import BAD_INPUT_EXIT
+from learner.guidance_data import GuidanceWriter
+from protocol.config import load_config
 from protocol.records import FormatError
 
 FIELD = {"checkpoint": r"field 'format_version' missing .*expected format_version 1",
@@ -54,3 +63,37 @@ def test_the_check_s_process_prints_the_error_and_exits_with_the_code_the_launch
     assert capsys.readouterr().err.startswith(f"{path}: field 'format' missing")
     run_dir_with_an_old(None, tmp_path / "good")
     assert main([str(a) for a in args(tmp_path / "good")]) == 0
+
+
+def given(*datasets) -> list[str]:
+    return [f"run.guidance={json.dumps([str(path) for path in datasets])}"]
+
+
+def current_dataset(tmp_path) -> Path:
+    """A guidance dataset this udwer wrote: one chunk's expert row."""
+    writer = GuidanceWriter(tmp_path / "current.msgpack")
+    writer.add(chunk(0, ["agent", "human"]))
+    writer.close()
+    return writer.path
+
+
+def test_a_fresh_run_given_an_old_guidance_dataset_is_refused_before_it_makes_its_run_directory(tmp_path, caplog):
+    """Exit 2 with one error naming the file and the field, nothing started, no run directory to clear away
+    (before: every role started and the learner exited 65 on it)."""
+    old = run_dir_with_an_old("guidance dataset", tmp_path / "old")
+    current = current_dataset(tmp_path)
+    cfg = load_config(None, given(current, old))
+    assert launcher.run(cfg, "fresh", tmp_path / "fresh", launcher.free_endpoint(), progress=False) == 2
+    assert not (tmp_path / "fresh").exists()
+    (error,) = [r.getMessage() for r in caplog.records if r.levelno == logging.ERROR]
+    assert error.startswith(f"cannot start a run in {tmp_path / 'fresh'}: {old}: field 'format' missing")
+    assert "no role started" in error and "expected format 'udwer guidance dataset'" in error
+
+
+def test_the_guidance_datasets_of_this_udwer_pass_the_fresh_run_s_check_and_a_corrupt_one_does_not(tmp_path):
+    current = current_dataset(tmp_path)
+    assert launcher.guidance_refusal(load_config(None, given(current))) is None
+    assert launcher.guidance_refusal(load_config(None, [])) is None
+    (tmp_path / "cut.msgpack").write_bytes(b"cut off")
+    refused = launcher.guidance_refusal(load_config(None, given(tmp_path / "cut.msgpack")))
+    assert refused is not None and str(tmp_path / "cut.msgpack") in refused
