@@ -70,7 +70,10 @@ log = logging.getLogger(__name__)
 BATCHES = (128, 256, 512)
 ACTOR_ENVS = (1, 8, 32)
 DRAWS_PER_CALL = 16
-EXPERT_ROWS = 7_500
+DEFAULTS = load_config()
+EXPERT_SHARE = DEFAULTS.expert_budget_steps() / DEFAULTS.learner.buffer_size
+"""The expert's share of the rows of a bench buffer: a default run's, ``control.expert_budget`` expert rows
+among ``learner.buffer_size`` (1,000 of 1M)."""
 ENV_ID = "LunarLander-v3"
 OBS_DIM, N_ACTIONS = 8, 4
 IMITATION_ALGO = training("imitation")[0]
@@ -112,7 +115,7 @@ def percentiles_ms(seconds: list[float]) -> dict[str, float]:
 # --- learner ------------------------------------------------------------------------------------
 
 def full_replay(size: int, rng: np.random.Generator, algo: str = DEFAULT) -> ReplayBuffer:
-    """A buffer of ``size`` LunarLander-shaped rows, ``EXPERT_ROWS``/1M of them the expert's, with the
+    """A buffer of ``size`` LunarLander-shaped rows, ``EXPERT_SHARE`` of them the expert's, with the
     weighting and sampler of ``algo`` at their default knobs."""
     replay = ReplayBuffer.for_run(load_config(overrides=[f"learner.buffer_size={size}", f"run.algo={algo}"]), OBS_DIM)
     rows = min(size, 50_000)
@@ -129,7 +132,7 @@ def transition_chunk(rows: int, seq: int, rng: np.random.Generator) -> Transitio
         actor_id=0, seq=seq, obs=normal(rows, OBS_DIM), action=rng.integers(0, N_ACTIONS, rows), reward=normal(rows),
         next_obs=normal(rows, OBS_DIM), terminated=rng.random(rows) < 0.01, truncated=np.zeros(rows, bool),
         discount=np.full(rows, 0.99**3, np.float32), b=np.abs(normal(rows)) + 1e-3,
-        source=2 * (rng.random(rows) < EXPERT_ROWS / 1_000_000).astype(np.int8), agent_action=rng.integers(0, N_ACTIONS, rows),
+        source=2 * (rng.random(rows) < EXPERT_SHARE).astype(np.int8), agent_action=rng.integers(0, N_ACTIONS, rows),
         policy_version=np.zeros(rows, np.int64), episode=np.zeros(rows, np.int64))
 
 
