@@ -159,6 +159,16 @@ def guidance_refusal(cfg: Config) -> str | None:
     return None
 
 
+def refuses_guidance(cfg: Config, run_dir: Path) -> bool:
+    """Log why a fresh run in ``run_dir`` cannot start on its ``run.guidance`` datasets and return True, before
+    anything is started or made (either bus); False if the learner would take them."""
+    refused = guidance_refusal(cfg)
+    if refused is not None:
+        log.error("cannot start a run in %s: %s; no role started (there is no migration: give run.guidance "
+                  "datasets this udwer wrote)", run_dir, refused)
+    return refused is not None
+
+
 class Launcher:
     def __init__(self, cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = True,
                  overwrite: bool = False, resume: bool = False) -> None:
@@ -354,10 +364,7 @@ class Launcher:
 
 def run(cfg: Config, run_id: str, run_dir: Path, listen: str, progress: bool = True, overwrite: bool = False,
         resume: bool = False) -> int:
-    refused = None if resume else guidance_refusal(cfg)
-    if refused is not None:
-        log.error("cannot start a run in %s: %s; no role started (there is no migration: give run.guidance "
-                  "datasets this udwer wrote)", run_dir, refused)
+    if not resume and refuses_guidance(cfg, run_dir):
         return 2
     try:
         launcher = Launcher(cfg, run_id, run_dir, listen, progress, overwrite, resume)

@@ -33,7 +33,7 @@ import torch
 from actors.evaluator import EvaluationActor
 from actors.policy import one_blas_thread
 from actors.runner import TrainingActor
-from deploy.launcher import RunDirInUse, prepare_run_dir
+from deploy.launcher import RunDirInUse, prepare_run_dir, refuses_guidance
 from deploy.summary import build_summary, format_table
 from deploy.supervise import STRAGGLER_GRACE_S, part_record, write_launch
 from expert_service.main import program_expert
@@ -188,6 +188,8 @@ class MemoryRun:
 
 def run(cfg: Config, run_id: str, run_dir: Path, overwrite: bool = False) -> int:
     """``udwer run --bus memory``; the exit code of ``udwer run`` (0 done, 1 failed, 2 refused, 130 interrupted)."""
+    if refuses_guidance(cfg, run_dir):
+        return 2
     try:
         job = MemoryRun(cfg, run_id, run_dir, overwrite, stop=stop_on_signals())
     except RunDirInUse as exc:

@@ -12,7 +12,7 @@ import pytest
 from old_files import OLD, run_dir_with_an_old
 from test_guidance_data import chunk
 
-from deploy import launcher
+from deploy import launcher, simulate
 from deploy.formats import check, main
 from deploy.supervise import BAD_INPUT_EXIT
 from learner.guidance_data import GuidanceWriter
@@ -77,13 +77,18 @@ def current_dataset(tmp_path) -> Path:
     return writer.path
 
 
-def test_a_fresh_run_given_an_old_guidance_dataset_is_refused_before_it_makes_its_run_directory(tmp_path, caplog):
-    """Exit 2 with one error naming the file and the field, nothing started, no run directory to clear away
-    (before: every role started and the learner exited 65 on it)."""
+BUSES = {"zenoh": lambda cfg, run_dir: launcher.run(cfg, "fresh", run_dir, launcher.free_endpoint(), progress=False),
+         "memory": lambda cfg, run_dir: simulate.run(cfg, "fresh", run_dir)}
+
+
+@pytest.mark.parametrize("bus", BUSES)
+def test_a_fresh_run_given_an_old_guidance_dataset_is_refused_before_it_makes_its_run_directory(tmp_path, caplog, bus):
+    """Exit 2 with one error naming the file and the field, nothing started, no run directory to clear away,
+    on either bus (before: every role started and the learner exited 65 on it)."""
     old = run_dir_with_an_old("guidance dataset", tmp_path / "old")
     current = current_dataset(tmp_path)
     cfg = load_config(None, given(current, old))
-    assert launcher.run(cfg, "fresh", tmp_path / "fresh", launcher.free_endpoint(), progress=False) == 2
+    assert BUSES[bus](cfg, tmp_path / "fresh") == 2
     assert not (tmp_path / "fresh").exists()
     (error,) = [r.getMessage() for r in caplog.records if r.levelno == logging.ERROR]
     assert error.startswith(f"cannot start a run in {tmp_path / 'fresh'}: {old}: field 'format' missing")
