@@ -36,28 +36,34 @@ RETRY_S = 0.5
 
 
 class Episode(NamedTuple):
-    """One greedy episode: its return, outcome and length in steps."""
+    """One episode: its return, outcome and length in steps."""
 
     ret: float
     outcome: str
     length: int
 
 
-def greedy_episode(env: gym.Env, policy: NumpyQNetwork, seed: int, outcome: Callable[[bool, bool, float], str],
-                   on_step: Callable[[int], None] = lambda t: None) -> Episode:
-    """One episode of the greedy agent (argmax of Q with dropout off) from ``env.reset(seed=seed)``;
-    ``on_step(t)`` is called at the reset (t = 0) and after each step t (an env made with
-    ``render_mode="rgb_array"`` may render its frame there)."""
+def play_episode(env: gym.Env, act: Callable[[np.ndarray], int], seed: int, outcome: Callable[[bool, bool, float], str],
+                 on_step: Callable[[int], None] = lambda t: None) -> Episode:
+    """One episode of the policy ``act`` (observation → action) from ``env.reset(seed=seed)``; ``on_step(t)`` is
+    called at the reset (t = 0) and after each step t (an env made with ``render_mode="rgb_array"`` may
+    render its frame there)."""
     obs, _ = env.reset(seed=seed)
     on_step(0)
     done, total, t = False, 0.0, 0
     while not done:
-        obs, reward, terminated, truncated, _ = env.step(int(np.argmax(policy.q_values(obs))))
+        obs, reward, terminated, truncated, _ = env.step(act(obs))
         total += float(reward)
         t += 1
         on_step(t)
         done = terminated or truncated
     return Episode(total, outcome(terminated, truncated, float(reward)), t)
+
+
+def greedy_episode(env: gym.Env, policy: NumpyQNetwork, seed: int, outcome: Callable[[bool, bool, float], str],
+                   on_step: Callable[[int], None] = lambda t: None) -> Episode:
+    """:func:`play_episode` of the greedy agent: argmax of Q with dropout off."""
+    return play_episode(env, lambda obs: int(np.argmax(policy.q_values(obs))), seed, outcome, on_step)
 
 
 def play_greedy(env: gym.Env, policy: NumpyQNetwork, episodes: int, seed: int, outcome: Callable[[bool, bool, float], str],

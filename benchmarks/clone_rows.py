@@ -31,13 +31,15 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from actors.outcomes import outcome_rule  # noqa: E402
+from actors.core import agent_proposals  # noqa: E402
+from actors.evaluator import play_episode  # noqa: E402
+from actors.outcomes import OutcomeRule, outcome_rule  # noqa: E402
 from actors.policy import NumpyQNetwork  # noqa: E402
-from actors.uncertainty import decision_uncertainties  # noqa: E402
 from deploy.play import load_policy  # noqa: E402
 from deploy.stats import iqm  # noqa: E402
 from learner.guidance_data import read_guidance  # noqa: E402
@@ -64,20 +66,11 @@ def clone(cfg: Config, run_dir: Path, obs_dim: int, n_actions: int) -> tuple[Num
     return NumpyQNetwork(policy.online.export(), cfg.network.dropout, cfg.network.layer_norm), replay.size
 
 
-def play(env_id: str, act: Callable[[np.ndarray], int], seed: int, episodes: int) -> tuple[float, int]:
+def play(env: gym.Env, outcome: OutcomeRule, act: Callable[[np.ndarray], int], seed: int,
+         episodes: int) -> tuple[float, int]:
     """Mean return and landings of ``episodes`` episodes of ``act``, episode i from the reset seed ``seed + i``."""
-    env, outcome = make_env(env_id), outcome_rule(env_id)
-    returns, landed = [], 0
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        done, total = False, 0.0
-        while not done:
-            obs, reward, terminated, truncated, _ = env.step(act(obs))
-            total += float(reward)
-            done = terminated or truncated
-        returns.append(total)
-        landed += outcome(terminated, truncated, float(reward)) == "success"
-    return float(np.mean(returns)), landed
+    played = [play_episode(env, act, seed + i, outcome) for i in range(episodes)]
+    return float(np.mean([e.ret for e in played])), sum(e.outcome == "success" for e in played)
 
 
 def one_run(run_dir: Path, episodes: int, quantiles: list[float]) -> dict:
@@ -90,19 +83,18 @@ def one_run(run_dir: Path, episodes: int, quantiles: list[float]) -> dict:
     U = cfg.uncertainty
 
     def greedy_and_b(obs: np.ndarray) -> tuple[int, float]:
-        q0, samples = q.mc_q_values_batch(np.asarray(obs, np.float32)[None], U.passes, rng)
-        action = int(np.argmax(q0[0]))
-        return action, float(decision_uncertainties(samples, np.array([action]), U.scalar, U.tau_inv)[0])
+        actions, b = agent_proposals(*q.mc_q_values_batch(np.asarray(obs, np.float32)[None], U.passes, rng), U)
+        return int(actions[0]), float(b[0])
 
     seen: list[float] = []
-    for i in range(CALIBRATION_EPISODES):
-        obs, _ = env.reset(seed=CALIBRATION_SEED + i)
-        done = False
-        while not done:
-            action, b = greedy_and_b(obs)
-            seen.append(b)
-            obs, _, terminated, truncated, _ = env.step(action)
-            done = terminated or truncated
+
+    def calibrating(obs: np.ndarray) -> int:
+        action, b = greedy_and_b(obs)
+        seen.append(b)
+        return action
+
+    outcome = outcome_rule(cfg.run.env_id)
+    play(env, outcome, calibrating, CALIBRATION_SEED, CALIBRATION_EPISODES)
 
     def gated(lam: float) -> Callable[[np.ndarray], int]:
         def act(obs: np.ndarray) -> int:
@@ -111,10 +103,10 @@ def one_run(run_dir: Path, episodes: int, quantiles: list[float]) -> dict:
         return act
 
     seed = cfg.actor_seed(-1)
-    played = {"q": play(cfg.run.env_id, lambda o: int(np.argmax(q.q_values(o))), seed, episodes),
-              "clone": play(cfg.run.env_id, lambda o: int(np.argmax(cloned.q_values(o))), seed, episodes)}
+    played = {"q": play(env, outcome, lambda o: int(np.argmax(q.q_values(o))), seed, episodes),
+              "clone": play(env, outcome, lambda o: int(np.argmax(cloned.q_values(o))), seed, episodes)}
     for p in quantiles:
-        played[f"gate{round(p * 100)}"] = play(cfg.run.env_id, gated(float(np.quantile(seen, p))), seed, episodes)
+        played[f"gate{round(p * 100)}"] = play(env, outcome, gated(float(np.quantile(seen, p))), seed, episodes)
     return {"run": str(run_dir), "rows": rows, **{k: {"mean": m, "landed": n} for k, (m, n) in played.items()}}
 
 
