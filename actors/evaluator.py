@@ -3,7 +3,10 @@
 Every ``eval.every_steps`` env steps of training it takes the newest weights, plays a short screen
 of ``screen_episodes``; only a screen at or above the solve threshold earns the full
 ``eval.episodes`` run that can declare the task solved (an independent sample, so the screen's
-selection does not bias it). On the final weights it always plays the full evaluation, then exits.
+selection does not bias it). On the final weights it always plays the full evaluation. With
+``eval.deliver = "best"`` that one is a candidate like the others, and the final evaluation plays the
+best of them (:mod:`actors.best_weights`) again on fresh episodes; with ``"final"`` the final weights'
+own is the final evaluation. Then it exits.
 Each result is resent until the learner acknowledges it (:mod:`actors.eval_delivery`), and the next
 evaluation waits for that. Its ``step`` plays one whole evaluation when one is due.
 """
@@ -19,6 +22,7 @@ from typing import NamedTuple
 import gymnasium as gym
 import numpy as np
 
+from actors.best_weights import BestWeights
 from actors.eval_delivery import ResultSender
 from actors.node import ActorNode
 from actors.outcomes import outcome_rule
@@ -85,7 +89,8 @@ def play_greedy(env: gym.Env, policy: NumpyQNetwork, episodes: int, seed: int, o
 class EvaluationActor:
     def __init__(self, cfg: Config, bus: Bus, keys: Keys, stop: threading.Event, journal: Path | None = None) -> None:
         """With ``journal`` (a directory) the result awaiting its acknowledgement is kept in
-        ``evaluator.pending`` there, and a restarted evaluator delivers it first."""
+        ``evaluator.pending`` there, and a restarted evaluator delivers it first; the best weights so far
+        are kept in ``evaluator.best``."""
         self.cfg, self.bus, self.keys, self.stop = cfg, bus, keys, stop
         self.clock = bus.clock
         self.node = ActorNode(bus, keys, "evaluator")
@@ -99,11 +104,15 @@ class EvaluationActor:
         self.started = self.clock.now()
         self.next_at = cfg.eval.every_steps
         self.full_due: PolicyWeights | None = None
+        self.best = BestWeights(journal / "evaluator.best" if journal is not None else None) \
+            if cfg.eval.deliver == "best" else None
+        self.candidate_sent = False
         self.final_sent = False
         self.fetched = False
 
-    def _evaluate(self, weights: PolicyWeights, episodes: int) -> EvalResult | None:
-        """Play one evaluation and send it; None if shut down before it was complete."""
+    def _evaluate(self, weights: PolicyWeights, episodes: int, final: bool) -> EvalResult | None:
+        """Play one evaluation and send it (``final``: as the run's final evaluation); None if shut down
+        before it was complete. A full one that is not final is offered to the best weights."""
         policy = NumpyQNetwork.from_weights(weights)
         if (policy.obs_dim, policy.n_actions) != facts(self.env)[:2]:
             raise ValueError(f"weights for {policy.obs_dim}→{policy.n_actions} do not fit {self.cfg.run.env_id}")
@@ -114,9 +123,11 @@ class EvaluationActor:
         if len(returns) < episodes:
             return None
         result = EvalResult(weight_version=weights.version, env_steps=weights.env_steps, returns=returns,
-                            outcomes=counts, final=weights.final)
+                            outcomes=counts, final=final)
         log.info("eval v%d @%d env steps: %d episodes, mean %.1f ± %.1f%s", weights.version, weights.env_steps,
-                 episodes, returns.mean(), returns.std(), " (final)" if weights.final else "")
+                 episodes, returns.mean(), returns.std(), " (final)" if final else "")
+        if self.best is not None and not final and episodes >= self.cfg.eval.episodes:
+            self.best.offer(weights, float(returns.mean()))
         self.sender.send(result)
         return result
 
@@ -126,7 +137,8 @@ class EvaluationActor:
     def step(self) -> float | None:
         """Deliver the result in flight first; then the evaluation that is due: the full one after a screen
         that reached the threshold, one every ``eval.every_steps`` of training, the full one on the final
-        weights (after whose acknowledgement the evaluator is done)."""
+        weights, and with ``eval.deliver = "best"`` then the best weights' again (after the final
+        evaluation's acknowledgement the evaluator is done)."""
         if self._halted():
             return None
         if not self.fetched:
@@ -138,22 +150,27 @@ class EvaluationActor:
         e = self.cfg.eval
         if self.full_due is not None:
             weights, self.full_due = self.full_due, None
-            self._evaluate(weights, e.episodes)
+            self._evaluate(weights, e.episodes, final=False)
             return 0.0
         latest = self.node.inbound.take_weights(-1)
         assert latest is not None, "fetched before the first step"
         if latest.final:
-            self.final_sent = self._evaluate(latest, e.episodes) is not None
+            if self.best is not None and not self.candidate_sent:
+                self.candidate_sent = self._evaluate(latest, e.episodes, final=False) is not None
+                return 0.0
+            delivered = latest if self.best is None else self.best.weights
+            assert delivered is not None, "the final weights' evaluation was offered"
+            self.final_sent = self._evaluate(delivered, e.episodes, final=True) is not None
             return 0.0
         if latest.env_steps < self.next_at:
             return WAIT_S
         self.next_at = (latest.env_steps // e.every_steps + 1) * e.every_steps
         if e.screen_episodes and e.screen_episodes < e.episodes:
-            screen = self._evaluate(latest, e.screen_episodes)
+            screen = self._evaluate(latest, e.screen_episodes, final=False)
             if screen is not None and self.threshold is not None and float(screen.returns.mean()) >= self.threshold:
                 self.full_due = latest
         else:
-            self._evaluate(latest, e.episodes)
+            self._evaluate(latest, e.episodes, final=False)
         return 0.0
 
     def _fetch(self) -> float:

@@ -110,8 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     play = sub.add_parser("play", help="watch a run's greedy agent: an MP4 or GIF of its episodes, each episode's "
                           "return and outcome")
     play.add_argument("run_dir", metavar="RUN_DIR", help="the run directory (runs/<run-id>)")
-    play.add_argument("--weights", choices=("solved", "final"), default="solved",
-                      help="checkpoints/solved.ckpt (the weights whose evaluation solved the task; default) or "
+    play.add_argument("--weights", choices=("solved", "best", "final"), default="solved",
+                      help="checkpoints/solved.ckpt (the weights whose evaluation solved the task; default), "
+                      "checkpoints/best.ckpt (those of the best evaluation: the policy the run delivers) or "
                       "checkpoints/final.ckpt (the learner's last weights)")
     play.add_argument("--episodes", type=int, default=3, help="episodes to play (default 3)")
     play.add_argument("--out", metavar="FILE", help="the clip, .mp4 or .gif (default RUN_DIR/play-<weights>.mp4)")

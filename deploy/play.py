@@ -25,7 +25,7 @@ from protocol.envs import facts, make_env
 
 log = logging.getLogger(__name__)
 
-WEIGHTS = ("solved", "final")
+WEIGHTS = ("solved", "best", "final")
 FORMATS = (".mp4", ".gif")
 GIF_STRIDE = 2
 """A GIF keeps every second frame at half the size (imageio's GIF writer holds every frame in memory until
@@ -41,19 +41,21 @@ def run_config(run_dir: Path) -> Config:
 
 
 def load_policy(run_dir: Path, cfg: Config, weights: str, obs_dim: int, n_actions: int) -> NumpyQNetwork:
-    """The greedy agent of ``checkpoints/solved.ckpt`` (the weights whose evaluation solved the task) or
-    ``checkpoints/final.ckpt`` (the learner's last weights), for an env of ``obs_dim`` → ``n_actions``;
+    """The greedy agent of ``checkpoints/solved.ckpt`` (the weights whose evaluation solved the task),
+    ``checkpoints/best.ckpt`` (those of the best evaluation, which the run delivers with ``eval.deliver =
+    "best"``) or ``checkpoints/final.ckpt`` (the learner's last weights), for an env of ``obs_dim`` → ``n_actions``;
     FileNotFoundError saying which is missing, ValueError if the weights do not fit. A solved checkpoint
     without ``layer_norm`` was written before the network could have one."""
     if weights not in WEIGHTS:
         raise ValueError(f"--weights {weights!r}: expected one of {', '.join(WEIGHTS)}")
     path = run_dir / "checkpoints" / f"{weights}.ckpt"
     if not path.exists():
-        why, other = ("the run never solved the task", "final") if weights == "solved" else ("the run has not finished",
-                                                                                             "solved")
+        why, other = {"solved": ("the run never solved the task", "final"),
+                      "best": ("the run had no full evaluation, or eval.deliver = 'final'", "final")}.get(
+            weights, ("the run has not finished", "solved"))
         raise FileNotFoundError(f"{path} does not exist ({why}); --weights {other} plays the other weights")
     state = read_checkpoint(path, unversioned=True)
-    if weights == "solved":
+    if weights in ("solved", "best"):
         policy = NumpyQNetwork(state["params"], state["dropout"], bool(state.get("layer_norm", False)))
     else:
         net = QNetwork(obs_dim, n_actions, cfg.network.hidden, cfg.network.dropout, cfg.network.layer_norm)

@@ -127,6 +127,8 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "evals": [{k: e[k] for k in ("env_steps", "mean_return", "std_return", "episodes", "weight_version")}
                   for e in stats.get("evals", [])],
         "final_eval": stats.get("final_eval"),
+        "best_eval": stats.get("best_eval"),
+        "best_checkpoint": stats.get("best_checkpoint"),
         "solved_at_env_steps": stats.get("solved_at_env_steps"),
         "solved_checkpoint": stats.get("solved_checkpoint"),
         "wall_seconds": round(sum(part["wall_seconds"] for part in parts[:-1]) + wall_seconds, 1),
@@ -194,8 +196,22 @@ def replay_rows(summary: dict) -> list[tuple[str, str]]:
                        f"{r['expert_rows_lost']:,} overwritten ({bound})")]
 
 
+def final_row(summary: dict) -> str:
+    """The final evaluation, and which weights it played: with ``eval.deliver = "best"`` those of the best
+    full evaluation, played again on fresh episodes."""
+    final = summary["final_eval"]
+    if not final:
+        return "none"
+    row = f"{final['mean_return']:.1f} ± {final['std_return']:.1f} over {final['episodes']} episodes"
+    if summary["config"]["eval"]["deliver"] == "best":
+        best = summary.get("best_eval") or {}
+        row += (f", the best evaluated weights (v{final['weight_version']} at {final['env_steps']:,} env steps, "
+                f"{best.get('mean_return', float('nan')):.1f} when chosen; {summary.get('best_checkpoint')})")
+    return row
+
+
 def format_table(summary: dict) -> str:
-    t, o, final = summary["transitions"], summary["outcomes"], summary["final_eval"]
+    t, o = summary["transitions"], summary["outcomes"]
     rows = [
         ("status", summary["status"] + (f" ({summary['failure']})" if summary["failure"] else "")),
         ("algorithm", f"{summary['config']['run']['algo']} on {summary['config']['run']['env_id']}"),
@@ -215,8 +231,7 @@ def format_table(summary: dict) -> str:
         ("learner updates", f"{summary['learner_updates']:,}  (weight version {summary['weight_version']})"),
         *replay_rows(summary),
         ("protocol errors", str(summary["protocol_errors"])),
-        ("final greedy eval", f"{final['mean_return']:.1f} ± {final['std_return']:.1f} over {final['episodes']} episodes"
-         if final else "none"),
+        ("final greedy eval", final_row(summary)),
         ("solved at", f"{summary['solved_at_env_steps']:,} env steps (those weights: {summary['solved_checkpoint']})"
          if summary["solved_at_env_steps"] is not None else
          "not solved" + (f" (threshold {summary['solve_threshold']:g})" if summary["solve_threshold"] is not None

@@ -21,7 +21,10 @@ class Progress:
     """Counts episodes and outcomes and judges evaluations against the solve threshold.
 
     Solved: a full evaluation (``eval_episodes`` greedy episodes) whose mean return reaches
-    ``threshold``; with no threshold (the env defines none and the config sets none) never.
+    ``threshold``; with no threshold (the env defines none and the config sets none) never. The best
+    evaluation is the full one, not final, of the highest mean return, the first of equal ones (the
+    evaluator's ``actors.best_weights.BestWeights`` chooses alike: with ``eval.deliver = "best"`` the final
+    evaluation plays its weights again).
     """
 
     def __init__(self, threshold: float | None, eval_episodes: int, max_episodes: int) -> None:
@@ -31,6 +34,7 @@ class Progress:
         self.recent_returns: deque[float] = deque(maxlen=20)
         self.evals: list[dict] = []
         self.final_eval: dict | None = None
+        self.best_eval: dict | None = None
         self.solved_at: int | None = None
 
     def on_episode(self, msg: EpisodeSummary | SimpleNamespace) -> bool:
@@ -42,12 +46,14 @@ class Progress:
 
     def on_eval(self, record: dict) -> bool:
         """Record one evaluation; True if it is the first that solves the task."""
+        full = record["episodes"] >= self.eval_episodes
         if record["final"]:
             self.final_eval = record
         else:
             self.evals.append(record)
-        solved = (self.threshold is not None and record["episodes"] >= self.eval_episodes
-                  and record["mean_return"] >= self.threshold)
+            if full and (self.best_eval is None or record["mean_return"] > self.best_eval["mean_return"]):
+                self.best_eval = record
+        solved = self.threshold is not None and full and record["mean_return"] >= self.threshold
         if solved and self.solved_at is None:
             self.solved_at = record["env_steps"]
             return True

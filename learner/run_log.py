@@ -53,12 +53,15 @@ class RunLog:
         self.eval_resends_dropped = 0
         self.recent_params: OrderedDict[int, list[np.ndarray]] = OrderedDict()
         self.solved_path = run_dir / "checkpoints" / "solved.ckpt"
+        self.best_path = run_dir / "checkpoints" / "best.ckpt"
+        self.deliver_best = cfg.eval.deliver == "best"
         for record in self.episodes.records:
             self.progress.on_episode(types.SimpleNamespace(**record))
         for record in self.evals.records:
             self.progress.on_eval(record)
         self.solved_checkpoint = self.solved_path if self.progress.solved_at is not None and self.solved_path.exists() \
             else None
+        self.best_checkpoint = self.best_path if self.deliver_best and self.best_path.exists() else None
 
     def episode(self, msg: EpisodeSummary, env_steps: int, expert_trust: float | None = None) -> bool:
         """Log a new summary (``env_steps``, ``expert_trust``: the learner's count and its trust in the
@@ -88,7 +91,15 @@ class RunLog:
         if solved:
             log.info("solved at %d env steps (mean %.1f over %d episodes)", self.progress.solved_at,
                      record["mean_return"], record["episodes"])
-            self._save_solved(msg.weight_version, record)
+            if self._save(self.solved_path, msg.weight_version, record):
+                self.solved_checkpoint = self.solved_path
+        if self.deliver_best and self.progress.best_eval is record and self._save(self.best_path, msg.weight_version,
+                                                                                  record):
+            self.best_checkpoint = self.best_path
+        best = self.progress.best_eval
+        if self.deliver_best and msg.final and best is not None and msg.weight_version != best["weight_version"]:
+            log.warning("the final evaluation played v%d, the best evaluated is v%d", msg.weight_version,
+                        best["weight_version"])
         return True, solved
 
     def remember(self, version: int, params: list[np.ndarray]) -> None:
@@ -97,16 +108,17 @@ class RunLog:
         while len(self.recent_params) > RECENT_VERSIONS:
             self.recent_params.popitem(last=False)
 
-    def _save_solved(self, version: int, record: dict) -> None:
-        """Keep the weights that solved the task: training goes on and DQN's greedy policy swings."""
+    def _save(self, path: Path, version: int, record: dict) -> bool:
+        """Keep the weights an evaluation judged (solving, or the best so far): training goes on and DQN's
+        greedy policy swings. False if they are no longer held."""
         params = self.recent_params.get(version)
         if params is None:
-            log.warning("weights v%d that solved the task are no longer held; not saved", version)
-            return
-        self.solved_path.parent.mkdir(parents=True, exist_ok=True)
-        write_checkpoint(self.solved_path, {"params": params, "dropout": self.cfg.network.dropout,
-                                            "layer_norm": self.cfg.network.layer_norm, "eval": record})
-        self.solved_checkpoint = self.solved_path
+            log.warning("weights v%d of the evaluation %s are no longer held; not saved", version, path.name)
+            return False
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_checkpoint(path, {"params": params, "dropout": self.cfg.network.dropout,
+                                "layer_norm": self.cfg.network.layer_norm, "eval": record})
+        return True
 
     def sync(self) -> None:
         """Make the logged episode summaries durable (before :meth:`acked` may be sent)."""
@@ -126,6 +138,8 @@ class RunLog:
             "evals": progress.evals, "final_eval": progress.final_eval, "solved_at_env_steps": progress.solved_at,
             "solve_threshold": progress.threshold,
             "solved_checkpoint": str(self.solved_checkpoint) if self.solved_checkpoint else None,
+            "best_eval": progress.best_eval,
+            "best_checkpoint": str(self.best_checkpoint) if self.best_checkpoint else None,
         }
 
     def close(self) -> None:

@@ -26,6 +26,8 @@ PROGRAMS = ("heuristic", "noisy")
 """The expert backends that are programs (both fly the heuristic pilot, which knows LunarLander only)."""
 EXPERTS = (*PROGRAMS, "human")
 FALLBACKS = ("agent", *PROGRAMS)
+DELIVER = ("best", "final")
+"""What a run delivers (eval.deliver): the best-evaluated weights or the final ones."""
 
 
 class ConfigError(ValueError):
@@ -347,10 +349,15 @@ class EvalSection(Section):
     every_steps: int = setting(2_500, "env steps between greedy evaluations")
     episodes: int = setting(100, "episodes of a full evaluation (the one that can declare the task solved)")
     screen_episodes: int = setting(10, "episodes of the screen that must reach the threshold first (0: none)")
+    deliver: str = setting("best", "the policy a run delivers and its final evaluation plays: 'best', the weights "
+                           "of the highest full evaluation (the final weights' own included), played again on fresh "
+                           "episodes and kept in checkpoints/best.ckpt; 'final', the final weights "
+                           "(docs/DECISIONS.md)")
 
     def check(self) -> dict[str, str]:
         return {"every_steps": _at_least(1, self.every_steps), "episodes": _at_least(1, self.episodes),
-                "screen_episodes": _in(0, self.episodes, self.screen_episodes)}
+                "screen_episodes": _in(0, self.episodes, self.screen_episodes),
+                "deliver": _one_of(DELIVER, self.deliver)}
 
 
 @dataclasses.dataclass

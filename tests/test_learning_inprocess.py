@@ -41,16 +41,29 @@ def random_returns(env_id: str, episodes: int, seed: int) -> np.ndarray:
 def test_udwer_learns_lunar_lander_in_one_process_on_the_memory_bus(tmp_path, layer_norm):
     """6,000 env steps with the heuristic expert: the best of three greedy evaluations by the evaluator
     (10 episodes each, a snapshot of DQN swings a lot) is 100 above random play, nothing is lost or
-    duplicated, and the expert's rows reached the replay. With LayerNorm in the network too, and the
-    final checkpoint then plays as the learner's network; that second whole job is marked ``simulation``
-    (``make test-fast`` runs the default network's, the LayerNorm blocks have their unit tests)."""
+    duplicated, and the expert's rows reached the replay. The final evaluation plays the weights of the
+    best full one (the final weights' own included) again, and those are ``checkpoints/best.ckpt``.
+    With LayerNorm in the network too, and the final checkpoint then plays as the learner's network;
+    that second whole job is marked ``simulation`` (``make test-fast`` runs the default network's, the
+    LayerNorm blocks have their unit tests)."""
     cfg = load_config(None, ["network.hidden=[64, 64]", "run.seed=0", "run.steps=6000", "run.stop_when_solved=false",
                              "eval.every_steps=2000", "eval.episodes=10", "eval.screen_episodes=0",
                              f"network.layer_norm={str(layer_norm).lower()}"])
     summary = MemoryRun(cfg, "learn", tmp_path / "run").run()
     assert summary["status"] == "ok" and summary["bus"] == "memory"
     evals = [json.loads(line) for line in (tmp_path / "run" / "evals.jsonl").read_text().splitlines()]
-    assert [e["env_steps"] for e in evals if not e["final"]] == [2000, 4000, 6000]
+    candidates = [e for e in evals if not e["final"]]
+    assert [e["env_steps"] for e in candidates] == [2000, 4000, 6000, 6000]
+    assert candidates[-1]["weight_version"] == summary["weight_version"]
+    best = max(candidates, key=lambda e: e["mean_return"])
+    final = summary["final_eval"]
+    assert evals[-1] == final and final["weight_version"] == best["weight_version"] == summary["best_eval"]["weight_version"]
+    assert final["env_steps"] == best["env_steps"] and final["episodes"] == 10
+    delivered = read_checkpoint(tmp_path / "run" / "checkpoints" / "best.ckpt")
+    assert delivered["eval"] == summary["best_eval"]
+    replayed, _ = play_greedy(make_env(cfg.run.env_id), load_policy(tmp_path / "run", cfg, "best", 8, 4), 10,
+                              cfg.actor_seed(-1) + 10_000 * len(candidates), outcome_rule(cfg.run.env_id))
+    assert float(replayed.mean()) == pytest.approx(final["mean_return"], abs=1e-3)
     baseline = random_returns(cfg.run.env_id, 10, seed=12345).mean()
     assert baseline < -100
     assert max(e["mean_return"] for e in evals) > baseline + 100, (evals, baseline)

@@ -65,3 +65,37 @@ def test_an_evaluation_is_logged_once_and_the_solving_weights_are_kept(tmp_path)
     assert again.evaluation(evaluation(5, 240.0, 100, final=True)) == (True, False)
     assert again.stats()["final_eval"]["mean_return"] == 240.0
     again.close()
+
+
+def test_the_best_full_evaluation_s_weights_are_kept_and_a_restart_knows_them(tmp_path, caplog):
+    books = RunLog(CFG, tmp_path, [0], WallClock())
+    for version in range(3, 8):
+        books.remember(version, [np.full((8, 4), version, np.float32), np.zeros(4, np.float32)])
+    books.evaluation(evaluation(3, 150.0, 100))
+    books.evaluation(evaluation(4, 250.0, 100))
+    books.evaluation(evaluation(5, 250.0, 100))
+    books.evaluation(evaluation(6, 300.0, 10))
+    books.evaluation(evaluation(7, 120.0, 100))
+    assert books.stats()["best_eval"]["weight_version"] == 4, "the first of equal ones; a screen is no candidate"
+    saved = read_checkpoint(tmp_path / "checkpoints" / "best.ckpt")
+    assert saved["params"][0][0, 0] == 4.0 and saved["eval"]["mean_return"] == 250.0
+    books.close()
+
+    again = RunLog(CFG, tmp_path, [0], WallClock())
+    assert again.stats()["best_eval"]["weight_version"] == 4
+    assert again.stats()["best_checkpoint"].endswith("best.ckpt")
+    with caplog.at_level("WARNING"):
+        again.evaluation(evaluation(4, 231.0, 100, final=True))
+        assert "best evaluated" not in caplog.text
+        again.evaluation(evaluation(7, 119.0, 100, final=True))
+    assert "the final evaluation played v7, the best evaluated is v4" in caplog.text
+    assert again.stats()["final_eval"]["mean_return"] == 119.0 and again.stats()["best_eval"]["mean_return"] == 250.0
+    again.close()
+
+
+def test_with_deliver_final_no_best_weights_are_kept(tmp_path):
+    books = RunLog(load_config(None, ['eval.deliver="final"']), tmp_path, [0], WallClock())
+    books.remember(3, [np.zeros((8, 4), np.float32), np.zeros(4, np.float32)])
+    books.evaluation(evaluation(3, 150.0, 100))
+    assert not (tmp_path / "checkpoints" / "best.ckpt").exists() and books.stats()["best_checkpoint"] is None
+    books.close()

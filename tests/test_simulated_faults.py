@@ -260,10 +260,12 @@ def test_a_network_that_delays_drops_and_duplicates_loses_and_doubles_nothing(tm
 
 def test_a_killed_evaluator_s_successor_delivers_what_it_left_and_each_evaluation_is_logged_once(tmp_path):
     """An evaluation every 250 env steps keeps the evaluator busy; killed mid-run, its successor sends the
-    result it left pending from its journal, and evals.jsonl holds each evaluation once."""
+    result it left pending from its journal, and evals.jsonl holds each evaluation once. The successor
+    knows the best weights its predecessor evaluated: the final evaluation plays those the learner kept."""
     summary = run_twice(tmp_path, 3000, [("stop", 1200, 2.0, "evaluator-eval")], ["eval.every_steps=250"])
     assert role(summary, "evaluator", "eval")["restarts"] == 1
     logged = [(e["weight_version"], e["episodes"], e["final"])
               for e in map(json.loads, (tmp_path / "first" / "evals.jsonl").read_text().splitlines())]
     assert len(logged) == len(set(logged)) == summary["eval_results"]["logged"] and logged[-1][2]
     assert summary["transitions"]["lost"] == 0 and summary["final_eval"]["episodes"] == 3
+    assert summary["final_eval"]["weight_version"] == summary["best_eval"]["weight_version"]
