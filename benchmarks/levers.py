@@ -9,7 +9,8 @@ and full evaluations, solved at the first full one at or above the threshold, wh
 ``--keep-going`` it runs on to ``--steps``: the greedy return of its final evaluation on a fixed
 budget). Each seed appends one JSON line to ``--out`` (default ``runs/levers/<name>.jsonl``): env steps,
 expert steps flown, handovers and attended steps at the solve (``summary.json``'s ``human_cost``; over
-the run if it did not solve, or with ``--keep-going``), the final evaluation, the wall time, the
+the run if it did not solve, or with ``--keep-going``), the final evaluation (with ``eval.deliver =
+"best"`` the delivered weights', and which they are) and the last weights' own, the wall time, the
 learner's trust in the expert (``summary.json``'s ``expert_trust``) and, of the training episodes after
 the first ``UNTOUCHED_AFTER`` (``episodes.jsonl``), those with no expert step and the share of them that
 landed (issue 20's target 5); its run directory is ``runs/levers/<name>/s<seed>``. A seed already in the
@@ -54,6 +55,23 @@ def untouched(run_dir: Path) -> dict:
     return {"episodes": len(late), "untouched": len(alone), "landed": landed / len(alone) if alone else None}
 
 
+def evaluation_figures(record: dict | None) -> dict:
+    record = record or {}
+    return {"mean": record.get("mean_return"), "std": record.get("std_return"),
+            "landed": record.get("outcomes", {}).get("success")}
+
+
+def last_weights_eval(run_dir: Path, summary: dict) -> dict | None:
+    """The full evaluation of the run's last weights: the final one, or with ``eval.deliver = "best"`` the
+    candidate the evaluator played before it."""
+    if summary["config"]["eval"]["deliver"] != "best":
+        return summary["final_eval"]
+    full = summary["config"]["eval"]["episodes"]
+    last = [e for e in read_json_lines(run_dir / "evals.jsonl")[0]
+            if not e["final"] and e["episodes"] >= full and e["weight_version"] == summary["weight_version"]]
+    return last[-1] if last else None
+
+
 def one_seed(name: str, overrides: list[str], seed: int, steps: int, keep_going: bool) -> dict:
     cfg = load_config(None, [f"run.steps={steps}", *overrides, f"run.seed={seed}",
                              f"run.stop_when_solved={str(not keep_going).lower()}"])
@@ -65,8 +83,9 @@ def one_seed(name: str, overrides: list[str], seed: int, steps: int, keep_going:
     final = summary["final_eval"] or {}
     return {"seed": seed, "overrides": overrides, "steps": cfg.step_budget, "solved_at": summary["solved_at_env_steps"],
             "flown": at["flown"], "handovers": at["handovers"], "attended": at["attended"],
-            "final": {"mean": final.get("mean_return"), "std": final.get("std_return"),
-                      "landed": final.get("outcomes", {}).get("success")},
+            "final": evaluation_figures(final), "delivered": {"version": final.get("weight_version"),
+                                                               "env_steps": final.get("env_steps")},
+            "last": evaluation_figures(last_weights_eval(run_dir, summary)),
             "evals": summary["evals"], "wall_seconds": round(time.monotonic() - started, 1),
             "trust": summary["expert_trust"], "untouched_after": untouched(run_dir)}
 
@@ -114,7 +133,8 @@ def compare_command(args: argparse.Namespace) -> None:
               f" → {late[1].get('untouched')} landed {late[1].get('landed')} | Q-filter pass share {trust[0]} → {trust[1]}")
     for key, get in (("env steps to solve", solved), ("flown", lambda r: r["flown"]),
                      ("handovers", lambda r: r["handovers"]), ("attended", lambda r: r["attended"]),
-                     ("final greedy", lambda r: r["final"]["mean"])):
+                     ("final greedy", lambda r: r["final"]["mean"]),
+                     ("last weights' greedy", lambda r: (r.get("last") or r["final"])["mean"])):
         base, other = [get(a[s]) for s in seeds], [get(b[s]) for s in seeds]
         diff = [o - x for x, o in zip(base, other)]
         line = (f"{key}: median {statistics.median(base):,.0f} → {statistics.median(other):,.0f}; paired difference "
