@@ -61,17 +61,6 @@ def evaluation_figures(record: dict | None) -> dict:
             "landed": record.get("outcomes", {}).get("success")}
 
 
-def last_weights_eval(run_dir: Path, summary: dict) -> dict | None:
-    """The full evaluation of the run's last weights: the final one, or with ``eval.deliver = "best"`` the
-    candidate the evaluator played before it."""
-    if summary["config"]["eval"]["deliver"] != "best":
-        return summary["final_eval"]
-    full = summary["config"]["eval"]["episodes"]
-    last = [e for e in read_json_lines(run_dir / "evals.jsonl")[0]
-            if not e["final"] and e["episodes"] >= full and e["weight_version"] == summary["weight_version"]]
-    return last[-1] if last else None
-
-
 def one_seed(name: str, overrides: list[str], seed: int, steps: int, keep_going: bool) -> dict:
     cfg = load_config(None, [f"run.steps={steps}", *overrides, f"run.seed={seed}",
                              f"run.stop_when_solved={str(not keep_going).lower()}"])
@@ -85,7 +74,7 @@ def one_seed(name: str, overrides: list[str], seed: int, steps: int, keep_going:
             "flown": at["flown"], "handovers": at["handovers"], "attended": at["attended"],
             "final": evaluation_figures(final), "delivered": {"version": final.get("weight_version"),
                                                                "env_steps": final.get("env_steps")},
-            "last": evaluation_figures(last_weights_eval(run_dir, summary)),
+            "last": evaluation_figures(summary["last_eval"]),
             "evals": summary["evals"], "wall_seconds": round(time.monotonic() - started, 1),
             "trust": summary["expert_trust"], "untouched_after": untouched(run_dir)}
 

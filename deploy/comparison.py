@@ -114,6 +114,11 @@ def final_return(run: Run) -> Value | None:
     return Value(final["mean_return"]) if final else None
 
 
+def last_return(run: Run) -> Value | None:
+    last = run.summary.get("last_eval")
+    return Value(last["mean_return"]) if last else None
+
+
 def final_successes(run: Run) -> Value | None:
     final = run.summary.get("final_eval")
     if not final or "outcomes" not in final:
@@ -137,7 +142,10 @@ METRICS = (
     Metric("flown_to_solve", "expert steps flown to solve", False, flown_to_solve, 0),
     *(Metric(f"return_within_{n}_flown", f"greedy return within {n:,} expert steps flown (the last evaluation by "
              f"then; a run not evaluated by then has none)", True, return_within(n), 1) for n in FLOWN_BUDGETS),
-    Metric("final_return", "final greedy return (mean over the final evaluation's episodes)", True, final_return, 1),
+    Metric("final_return", "final greedy return (mean over the final evaluation's episodes: the delivered weights, "
+           "eval.deliver)", True, final_return, 1),
+    Metric("last_return", "the last weights' greedy return (their full evaluation; with eval.deliver = 'final' "
+           "the final one)", True, last_return, 1),
     Metric("final_successes", "final greedy successes (% of the final evaluation's episodes; LunarLander: landed)",
            True, final_successes, 1),
 )

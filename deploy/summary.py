@@ -67,6 +67,16 @@ def human_cost(cfg: Config, stats: dict, expert: dict, episodes: list[dict], ren
             "expert_budget": {"given": cfg.control.expert_budget, "steps": budget, "seconds": round(budget / pace, 1)}}
 
 
+def last_weights_eval(cfg: Config, stats: dict) -> dict | None:
+    """The full evaluation of the run's last weights: the final one, or with ``eval.deliver = "best"`` the
+    candidate the evaluator played before it (None: there is none)."""
+    if cfg.eval.deliver != "best":
+        return stats.get("final_eval")
+    last = [e for e in stats.get("evals", []) if e["episodes"] >= cfg.eval.episodes
+            and e["weight_version"] == stats.get("weight_version")]
+    return last[-1] if last else None
+
+
 def ended_cleanly(process: dict) -> bool:
     """Exit 0, or 128 + SIGTERM after the launcher's own SIGTERM at the end (a straggler that stopped when told)."""
     return process["exit_code"] == 0 or (process.get("stopped_by") == "SIGTERM"
@@ -128,6 +138,7 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
                   for e in stats.get("evals", [])],
         "final_eval": stats.get("final_eval"),
         "best_eval": stats.get("best_eval"),
+        "last_eval": last_weights_eval(cfg, stats),
         "best_checkpoint": stats.get("best_checkpoint"),
         "solved_at_env_steps": stats.get("solved_at_env_steps"),
         "solved_checkpoint": stats.get("solved_checkpoint"),
@@ -205,8 +216,10 @@ def final_row(summary: dict) -> str:
     row = f"{final['mean_return']:.1f} ± {final['std_return']:.1f} over {final['episodes']} episodes"
     if summary["config"]["eval"]["deliver"] == "best":
         best = summary.get("best_eval") or {}
+        last = summary.get("last_eval")
         row += (f", the best evaluated weights (v{final['weight_version']} at {final['env_steps']:,} env steps, "
-                f"{best.get('mean_return', float('nan')):.1f} when chosen; {summary.get('best_checkpoint')})")
+                f"{best.get('mean_return', float('nan')):.1f} when chosen; {summary.get('best_checkpoint')}); "
+                + (f"the last weights {last['mean_return']:.1f}" if last else "the last weights not evaluated"))
     return row
 
 

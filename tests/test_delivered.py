@@ -1,0 +1,32 @@
+"""What the summary says of the policy a run delivers (``eval.deliver``): which weights the final
+evaluation played, and the last weights' own evaluation beside it."""
+
+from __future__ import annotations
+
+from deploy.summary import final_row, last_weights_eval
+from protocol.config import load_config
+
+
+def record(version: int, mean: float, episodes: int = 100, final: bool = False) -> dict:
+    return {"weight_version": version, "env_steps": 250 * version, "episodes": episodes, "mean_return": mean,
+            "std_return": 10.0, "outcomes": {"success": episodes}, "final": final}
+
+
+STATS = {"weight_version": 40, "evals": [record(10, 230.0), record(40, 5.0, episodes=10), record(40, 170.0)],
+         "final_eval": record(10, 221.0, final=True), "best_eval": record(10, 230.0)}
+
+
+def test_the_last_weights_are_their_full_candidate_evaluation_or_with_deliver_final_the_final_one():
+    assert last_weights_eval(load_config(), STATS) == record(40, 170.0)
+    assert last_weights_eval(load_config(), {**STATS, "evals": STATS["evals"][:2]}) is None
+    assert last_weights_eval(load_config(None, ['eval.deliver="final"']), STATS) == STATS["final_eval"]
+
+
+def test_the_table_row_names_the_delivered_weights_their_score_when_chosen_and_the_last_weights():
+    summary = {"config": load_config().to_dict(), **STATS, "last_eval": record(40, 170.0),
+               "best_checkpoint": "runs/x/checkpoints/best.ckpt"}
+    assert final_row(summary) == ("221.0 ± 10.0 over 100 episodes, the best evaluated weights (v10 at 2,500 env "
+                                  "steps, 230.0 when chosen; runs/x/checkpoints/best.ckpt); the last weights 170.0")
+    final = {**summary, "config": load_config(None, ['eval.deliver="final"']).to_dict()}
+    assert final_row(final) == "221.0 ± 10.0 over 100 episodes"
+    assert final_row({**summary, "final_eval": None}) == "none"
