@@ -32,7 +32,8 @@ EPISODE_LINE = re.compile(r"episode (\d+) \(seed (\d+)\): return (-?[\d.]+), (\w
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    """A short run whose only evaluation is the final one (so the evaluator played it from its first seed)."""
+    """A short run whose only evaluations are at the end: the final weights' own, from the evaluator's first
+    seed, then the final one, which plays the best of them (here: those weights) again on the next seeds."""
     run_dir = tmp_path_factory.mktemp("watch") / "run"
     result, summary, leftover = run_udwer(
         ["run", "--steps", str(STEPS), "--seed", "2", "--listen", free_endpoint(), "--run-id", "watch-test",
@@ -75,7 +76,7 @@ def test_tensorboard_holds_every_parts_scalars(run):
     assert answers == sorted(answers) and 0 < answers[-1] <= summary["expert_steps"] + 64
 
 
-def test_play_replays_the_final_evaluation(run, tmp_path):
+def test_play_replays_the_evaluations_of_the_final_and_the_delivered_weights(run, tmp_path):
     run_dir, _ = run
     cfg = load_config(str(run_dir / "config.json"))
     out = tmp_path / "agent.gif"
@@ -88,11 +89,20 @@ def test_play_replays_the_final_evaluation(run, tmp_path):
     printed = np.array([float(m[3]) for m in lines])
     assert [int(m[2]) for m in lines] == [cfg.actor_seed(-1) + i for i in range(cfg.eval.episodes)]
 
-    # the evaluation actor's own final evaluation, played in its process from the weights it was sent
-    final = json.loads((run_dir / "evals.jsonl").read_text().splitlines()[-1])
-    assert float(printed.astype(np.float32).mean()) == pytest.approx(final["mean_return"], abs=2e-3)
-    assert float(printed.astype(np.float32).std()) == pytest.approx(final["std_return"], abs=2e-3)
-    assert {o: sum(m[4] == o for m in lines) for o in final["outcomes"]} == final["outcomes"]
+    # the evaluation actor's own evaluation of the final weights, played in its process from the weights it was sent
+    own, final = map(json.loads, (run_dir / "evals.jsonl").read_text().splitlines())
+    assert not own["final"] and final["final"] and own["weight_version"] == final["weight_version"]
+    assert float(printed.astype(np.float32).mean()) == pytest.approx(own["mean_return"], abs=2e-3)
+    assert float(printed.astype(np.float32).std()) == pytest.approx(own["std_return"], abs=2e-3)
+    assert {o: sum(m[4] == o for m in lines) for o in own["outcomes"]} == own["outcomes"]
+
+    # the delivered weights (checkpoints/best.ckpt) on the evaluator's second block of seeds: the final evaluation
+    delivered = subprocess.run([sys.executable, "-m", "deploy.cli", "play", str(run_dir), "--weights", "best",
+                                "--episodes", str(cfg.eval.episodes), "--seed", str(cfg.actor_seed(-1) + 10_000),
+                                "--out", str(tmp_path / "best.gif")], capture_output=True, text=True, timeout=120)
+    assert delivered.returncode == 0, delivered.stderr
+    replayed = [float(EPISODE_LINE.fullmatch(line)[3]) for line in delivered.stdout.splitlines()[:-1]]
+    assert float(np.array(replayed, np.float32).mean()) == pytest.approx(final["mean_return"], abs=2e-3)
 
     # and the evaluator's code on the learner's final checkpoint, episode by episode
     online = read_checkpoint(run_dir / "checkpoints" / "final.ckpt")["online"]
