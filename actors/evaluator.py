@@ -32,6 +32,7 @@ from protocol.config import Config
 from protocol.envs import OUTCOMES, facts, make_env, solve_threshold
 from protocol.keys import Keys
 from protocol.messages import EvalResult, PolicyWeights
+from protocol.records import replace_atomically
 
 log = logging.getLogger(__name__)
 
@@ -86,19 +87,41 @@ def play_greedy(env: gym.Env, policy: NumpyQNetwork, episodes: int, seed: int, o
     return returns, counts
 
 
+class SeedBlocks:
+    """The reset seeds of each evaluation: the i-th starts at ``seed + 10,000·i``, i counting every evaluation
+    this evaluator and, with a ``path`` (kept there), its predecessors began, so no two evaluations of a run
+    play the same episodes (the final one's must be episodes no choice of the best weights saw)."""
+
+    def __init__(self, seed: int, path: Path | None) -> None:
+        self.seed, self.path, self.taken = seed, path, 0
+        if path is not None and path.exists():
+            text = path.read_text().strip()
+            if text.isdigit():
+                self.taken = int(text)
+            else:
+                log.error("%s holds %r, not a count of evaluations; counting from 0", path, text[:40])
+
+    def take(self) -> int:
+        """The first reset seed of the next evaluation."""
+        first = self.seed + 10_000 * self.taken
+        self.taken += 1
+        if self.path is not None:
+            replace_atomically(self.path, lambda out: out.write(str(self.taken).encode()))
+        return first
+
+
 class EvaluationActor:
     def __init__(self, cfg: Config, bus: Bus, keys: Keys, stop: threading.Event, journal: Path | None = None) -> None:
         """With ``journal`` (a directory) the result awaiting its acknowledgement is kept in
         ``evaluator.pending`` there, and a restarted evaluator delivers it first; the best weights so far
-        are kept in ``evaluator.best``."""
+        are kept in ``evaluator.best``, the count of evaluations begun in ``evaluator.count``."""
         self.cfg, self.bus, self.keys, self.stop = cfg, bus, keys, stop
         self.clock = bus.clock
         self.node = ActorNode(bus, keys, "evaluator")
         self.sender = ResultSender(bus, keys, cfg.transport.resend_after_s,
                                    journal / "evaluator.pending" if journal is not None else None)
         self.env = make_env(cfg.run.env_id)
-        self.seed = cfg.actor_seed(-1)
-        self.evals = 0
+        self.seeds = SeedBlocks(cfg.actor_seed(-1), journal / "evaluator.count" if journal is not None else None)
         self.outcome = outcome_rule(cfg.run.env_id)
         self.threshold = solve_threshold(cfg.run.env_id, cfg.run.solve_threshold)
         self.started = self.clock.now()
@@ -106,30 +129,39 @@ class EvaluationActor:
         self.full_due: PolicyWeights | None = None
         self.best = BestWeights(journal / "evaluator.best" if journal is not None else None) \
             if cfg.eval.deliver == "best" else None
+        self.unconfirmed: tuple[tuple[int, int, bool], PolicyWeights, float] | None = None
         self.candidate_sent = False
         self.final_sent = False
         self.fetched = False
 
     def _evaluate(self, weights: PolicyWeights, episodes: int, final: bool) -> EvalResult | None:
         """Play one evaluation and send it (``final``: as the run's final evaluation); None if shut down
-        before it was complete. A full one that is not final is offered to the best weights."""
+        before it was complete. A full one that is not final is a candidate for the best weights, once the
+        learner has logged it (:meth:`_offer_logged`)."""
         policy = NumpyQNetwork.from_weights(weights)
         if (policy.obs_dim, policy.n_actions) != facts(self.env)[:2]:
             raise ValueError(f"weights for {policy.obs_dim}→{policy.n_actions} do not fit {self.cfg.run.env_id}")
         log.info("eval v%d @%d env steps: playing %d episodes", weights.version, weights.env_steps, episodes)
-        returns, counts = play_greedy(self.env, policy, episodes, self.seed + 10_000 * self.evals, self.outcome,
-                                      self._halted)
-        self.evals += 1
+        returns, counts = play_greedy(self.env, policy, episodes, self.seeds.take(), self.outcome, self._halted)
         if len(returns) < episodes:
             return None
         result = EvalResult(weight_version=weights.version, env_steps=weights.env_steps, returns=returns,
                             outcomes=counts, final=final)
         log.info("eval v%d @%d env steps: %d episodes, mean %.1f ± %.1f%s", weights.version, weights.env_steps,
                  episodes, returns.mean(), returns.std(), " (final)" if final else "")
-        if self.best is not None and not final and episodes >= self.cfg.eval.episodes:
-            self.best.offer(weights, float(returns.mean()))
         self.sender.send(result)
+        if self.best is not None and not final and episodes >= self.cfg.eval.episodes:
+            self.unconfirmed = result.identity, weights, float(returns.mean())
         return result
+
+    def _offer_logged(self) -> None:
+        """Offer the candidate just acknowledged to the best weights, unless the learner had logged it
+        already: then it is a restarted evaluator's replay of an evaluation whose first score counted."""
+        if self.unconfirmed is None or self.best is None:
+            return
+        (identity, weights, mean), self.unconfirmed = self.unconfirmed, None
+        if identity not in self.sender.duplicates:
+            self.best.offer(weights, mean)
 
     def _halted(self) -> bool:
         return self.stop.is_set() or self.node.inbound.shutdown.is_set()
@@ -145,6 +177,7 @@ class EvaluationActor:
             return self._fetch()
         if not self.sender.delivered():
             return min(self.sender.next_due() or WAIT_S, WAIT_S)
+        self._offer_logged()
         if self.final_sent:
             return None
         e = self.cfg.eval

@@ -123,7 +123,8 @@ def compare_command(args: argparse.Namespace) -> None:
     for key, get in (("env steps to solve", solved), ("flown", lambda r: r["flown"]),
                      ("handovers", lambda r: r["handovers"]), ("attended", lambda r: r["attended"]),
                      ("final greedy", lambda r: r["final"]["mean"]),
-                     ("last weights' greedy", lambda r: (r.get("last") or r["final"])["mean"])):
+                     ("last weights' greedy", lambda r: r["last"]["mean"] if (r.get("last") or {}).get("mean") is not None
+                      else r["final"]["mean"])):
         base, other = [get(a[s]) for s in seeds], [get(b[s]) for s in seeds]
         diff = [o - x for x, o in zip(base, other)]
         line = (f"{key}: median {statistics.median(base):,.0f} → {statistics.median(other):,.0f}; paired difference "

@@ -80,8 +80,12 @@ def flown_to_solve(run: Run) -> Value:
 
 def eval_curve(run: Run) -> tuple[np.ndarray, np.ndarray] | None:
     """Each of the run's evaluations (screens and full ones, in env-step order) as the expert steps flown
-    in the training episodes the learner had received by its env steps, and its mean greedy return."""
-    evals = sorted(read_json_lines(run.path / "evals.jsonl")[0], key=lambda e: (e["env_steps"], e.get("final", False)))
+    in the training episodes the learner had received by its env steps, and its mean greedy return. With
+    ``eval.deliver = "best"`` the final evaluation replays earlier weights and is no point of the curve
+    (the last weights' own evaluation ends it)."""
+    replayed = run.summary.get("config", {}).get("eval", {}).get("deliver") == "best"
+    evals = sorted((e for e in read_json_lines(run.path / "evals.jsonl")[0] if not (replayed and e.get("final"))),
+                   key=lambda e: (e["env_steps"], e.get("final", False)))
     if not evals:
         return None
     return flown_at(run, [e["env_steps"] for e in evals]), np.array([e["mean_return"] for e in evals], np.float64)

@@ -6,8 +6,9 @@ the learner had received by the evaluation's env steps and the evaluation's mean
 screen of a few episodes or a full evaluation); a seed's curve at ``x`` is the return of its last
 evaluation with at most ``x`` steps flown (``comparison.eval_curve`` and ``value_at``). A method's line
 runs from where every seed has an evaluation to the most any of its seeds flew, and a dot marks each
-seed's final evaluation. A method that asks no expert flies nothing: a dashed level at its final greedy
-IQM, in its band.
+seed's last evaluation on its curve (with ``eval.deliver = "best"``, its last weights'; the final one
+replays the best weights and is no point of the curve). A method that asks no expert flies nothing: a
+dashed level at its final greedy IQM, in its band.
 """
 
 from __future__ import annotations
@@ -90,7 +91,7 @@ def return_by_flown(groups: dict[str, list[Run]], path: Path) -> Path:
         top.set_xlabel(f"seconds of a person's flying at {pace:g} Hz")
     ax.set(xlabel="expert steps flown", ylabel="greedy return (evaluation mean)",
            title="Greedy return against expert steps flown\n"
-                 "line: IQM across seeds; band: its 95 % bootstrap CI; dot: a seed's final evaluation")
+                 "line: IQM across seeds; band: its 95 % bootstrap CI; dot: a seed's last evaluation")
     ax.set_xlim(left=0)
     ax.grid(alpha=0.3)
     ax.legend(loc="best")

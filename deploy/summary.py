@@ -218,7 +218,8 @@ def final_row(summary: dict) -> str:
         best = summary.get("best_eval") or {}
         last = summary.get("last_eval")
         row += (f", the best evaluated weights (v{final['weight_version']} at {final['env_steps']:,} env steps, "
-                f"{best.get('mean_return', float('nan')):.1f} when chosen; {summary.get('best_checkpoint')}); "
+                f"{best.get('mean_return', float('nan')):.1f} when chosen; "
+                f"{summary.get('best_checkpoint') or 'not kept: see the learner log'}); "
                 + (f"the last weights {last['mean_return']:.1f}" if last else "the last weights not evaluated"))
     return row
 

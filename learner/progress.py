@@ -21,10 +21,7 @@ class Progress:
     """Counts episodes and outcomes and judges evaluations against the solve threshold.
 
     Solved: a full evaluation (``eval_episodes`` greedy episodes) whose mean return reaches
-    ``threshold``; with no threshold (the env defines none and the config sets none) never. The best
-    evaluation is the full one, not final, of the highest mean return, the first of equal ones (the
-    evaluator's ``actors.best_weights.BestWeights`` chooses alike: with ``eval.deliver = "best"`` the final
-    evaluation plays its weights again).
+    ``threshold``; with no threshold (the env defines none and the config sets none) never.
     """
 
     def __init__(self, threshold: float | None, eval_episodes: int, max_episodes: int) -> None:
@@ -34,7 +31,6 @@ class Progress:
         self.recent_returns: deque[float] = deque(maxlen=20)
         self.evals: list[dict] = []
         self.final_eval: dict | None = None
-        self.best_eval: dict | None = None
         self.solved_at: int | None = None
 
     def on_episode(self, msg: EpisodeSummary | SimpleNamespace) -> bool:
@@ -51,13 +47,22 @@ class Progress:
             self.final_eval = record
         else:
             self.evals.append(record)
-            if full and (self.best_eval is None or record["mean_return"] > self.best_eval["mean_return"]):
-                self.best_eval = record
         solved = self.threshold is not None and full and record["mean_return"] >= self.threshold
         if solved and self.solved_at is None:
             self.solved_at = record["env_steps"]
             return True
         return False
+
+    @property
+    def best_eval(self) -> dict | None:
+        """With ``eval.deliver = "best"``: the full evaluation that chose the weights the final one played
+        again (the evaluator chooses, ``actors.best_weights``); None before the final evaluation, or if it
+        played weights no full evaluation judged (``eval.deliver = "final"``)."""
+        if self.final_eval is None:
+            return None
+        chose = [e for e in self.evals if e["weight_version"] == self.final_eval["weight_version"]
+                 and e["episodes"] >= self.eval_episodes]
+        return chose[-1] if chose else None
 
     @property
     def recent_return(self) -> float:

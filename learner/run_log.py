@@ -1,5 +1,6 @@
 """The run's books as the learner keeps them: every episode summary and every evaluation logged once,
-durably, and what they say (:class:`Progress`), and the weights that solved the task.
+durably, and what they say (:class:`Progress`), the weights that solved the task and, with
+``eval.deliver = "best"``, the weights the run delivers.
 
 Transport-free: the learner's shell hands in the messages and acknowledges them after :meth:`RunLog.sync`
 (episodes) or the return of :meth:`RunLog.evaluation` (evaluations, synced before it returns). A learner
@@ -10,6 +11,8 @@ drops the resends of those.
 from __future__ import annotations
 
 import logging
+import os
+import shutil
 import types
 from collections import OrderedDict
 from collections.abc import Iterable
@@ -30,12 +33,13 @@ from protocol.records import JsonLines
 log = logging.getLogger(__name__)
 
 RECENT_VERSIONS = 256
-"""Weight versions held, so the one an evaluation judged solving can still be saved when its result comes."""
+"""Weight versions held, so the ones an evaluation judged (solving, or a candidate for the delivered policy)
+can still be saved when its result comes."""
 
 
 class RunLog:
-    """``episodes.jsonl``, ``evals.jsonl``, the progress they make, and ``checkpoints/solved.ckpt``; each
-    new episode and evaluation also goes to ``board`` (TensorBoard), if given."""
+    """``episodes.jsonl``, ``evals.jsonl``, the progress they make, ``checkpoints/solved.ckpt`` and
+    ``checkpoints/best.ckpt``; each new episode and evaluation also goes to ``board`` (TensorBoard), if given."""
 
     def __init__(self, cfg: Config, run_dir: Path, actors: Iterable[int], clock: Clock,
                  board: RunBoard | None = None) -> None:
@@ -54,6 +58,7 @@ class RunLog:
         self.recent_params: OrderedDict[int, list[np.ndarray]] = OrderedDict()
         self.solved_path = run_dir / "checkpoints" / "solved.ckpt"
         self.best_path = run_dir / "checkpoints" / "best.ckpt"
+        self.candidates = run_dir / "checkpoints" / "candidates"
         self.deliver_best = cfg.eval.deliver == "best"
         for record in self.episodes.records:
             self.progress.on_episode(types.SimpleNamespace(**record))
@@ -93,14 +98,25 @@ class RunLog:
                      record["mean_return"], record["episodes"])
             if self._save(self.solved_path, msg.weight_version, record):
                 self.solved_checkpoint = self.solved_path
-        if self.deliver_best and self.progress.best_eval is record and self._save(self.best_path, msg.weight_version,
-                                                                                  record):
-            self.best_checkpoint = self.best_path
-        best = self.progress.best_eval
-        if self.deliver_best and msg.final and best is not None and msg.weight_version != best["weight_version"]:
-            log.warning("the final evaluation played v%d, the best evaluated is v%d", msg.weight_version,
-                        best["weight_version"])
+        if self.deliver_best:
+            self._keep_delivered(msg, record)
         return True, solved
+
+    def _keep_delivered(self, msg: EvalResult, record: dict) -> None:
+        """Keep each full evaluation's weights as ``checkpoints/candidates/v<version>.ckpt`` until the final
+        evaluation names the ones it played (the evaluator chose them); those become ``best.ckpt``, the rest go."""
+        candidate = self.candidates / f"v{msg.weight_version}.ckpt"
+        if not msg.final:
+            if record["episodes"] >= self.cfg.eval.episodes:
+                self._save(candidate, msg.weight_version, record)
+            return
+        if candidate.exists():
+            os.replace(candidate, self.best_path)
+            self.best_checkpoint = self.best_path
+        else:
+            log.warning("the final evaluation played v%d, whose weights no full evaluation kept: no best.ckpt",
+                        msg.weight_version)
+        shutil.rmtree(self.candidates, ignore_errors=True)
 
     def remember(self, version: int, params: list[np.ndarray]) -> None:
         """The parameters of a weight version just published."""
@@ -109,8 +125,8 @@ class RunLog:
             self.recent_params.popitem(last=False)
 
     def _save(self, path: Path, version: int, record: dict) -> bool:
-        """Keep the weights an evaluation judged (solving, or the best so far): training goes on and DQN's
-        greedy policy swings. False if they are no longer held."""
+        """Keep the weights an evaluation judged (solving, or a candidate for the delivered policy): training
+        goes on and DQN's greedy policy swings. False if they are no longer held."""
         params = self.recent_params.get(version)
         if params is None:
             log.warning("weights v%d of the evaluation %s are no longer held; not saved", version, path.name)

@@ -3,6 +3,10 @@ evaluation played, and the last weights' own evaluation beside it."""
 
 from __future__ import annotations
 
+import json
+
+from deploy.comparison import eval_curve
+from deploy.report import Run
 from deploy.summary import final_row, last_weights_eval
 from protocol.config import load_config
 
@@ -30,3 +34,13 @@ def test_the_table_row_names_the_delivered_weights_their_score_when_chosen_and_t
     final = {**summary, "config": load_config(None, ['eval.deliver="final"']).to_dict()}
     assert final_row(final) == "221.0 ± 10.0 over 100 episodes"
     assert final_row({**summary, "final_eval": None}) == "none"
+
+
+def test_the_curve_leaves_out_a_final_evaluation_that_replays_earlier_weights(tmp_path):
+    (tmp_path / "evals.jsonl").write_text("".join(json.dumps(r) + "\n" for r in
+                                                  [record(10, 230.0), record(40, 170.0), record(10, 221.0, final=True)]))
+    episodes = [{"learner_env_steps": 5000 * i, "expert_steps": 100} for i in range(1, 3)]
+    for deliver, returns, flown in (("best", [230.0, 170.0], [0, 200]), ("final", [230.0, 221.0, 170.0], [0, 0, 200])):
+        summary = {"config": load_config(None, [f'eval.deliver="{deliver}"']).to_dict()}
+        curve = eval_curve(Run(tmp_path, "udwer", 0, summary, episodes))
+        assert curve is not None and curve[1].tolist() == returns and curve[0].tolist() == flown

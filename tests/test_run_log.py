@@ -67,30 +67,35 @@ def test_an_evaluation_is_logged_once_and_the_solving_weights_are_kept(tmp_path)
     again.close()
 
 
-def test_the_best_full_evaluation_s_weights_are_kept_and_a_restart_knows_them(tmp_path, caplog):
+def test_the_weights_the_final_evaluation_played_again_become_best_ckpt_and_a_restart_knows_them(tmp_path, caplog):
     books = RunLog(CFG, tmp_path, [0], WallClock())
     for version in range(3, 8):
         books.remember(version, [np.full((8, 4), version, np.float32), np.zeros(4, np.float32)])
     books.evaluation(evaluation(3, 150.0, 100))
     books.evaluation(evaluation(4, 250.0, 100))
-    books.evaluation(evaluation(5, 250.0, 100))
     books.evaluation(evaluation(6, 300.0, 10))
     books.evaluation(evaluation(7, 120.0, 100))
-    assert books.stats()["best_eval"]["weight_version"] == 4, "the first of equal ones; a screen is no candidate"
-    saved = read_checkpoint(tmp_path / "checkpoints" / "best.ckpt")
-    assert saved["params"][0][0, 0] == 4.0 and saved["eval"]["mean_return"] == 250.0
+    candidates = tmp_path / "checkpoints" / "candidates"
+    assert sorted(p.name for p in candidates.iterdir()) == ["v3.ckpt", "v4.ckpt", "v7.ckpt"], "a screen is no candidate"
+    assert books.stats()["best_eval"] is None and books.stats()["best_checkpoint"] is None
     books.close()
 
     again = RunLog(CFG, tmp_path, [0], WallClock())
-    assert again.stats()["best_eval"]["weight_version"] == 4
-    assert again.stats()["best_checkpoint"].endswith("best.ckpt")
-    with caplog.at_level("WARNING"):
-        again.evaluation(evaluation(4, 231.0, 100, final=True))
-        assert "best evaluated" not in caplog.text
-        again.evaluation(evaluation(7, 119.0, 100, final=True))
-    assert "the final evaluation played v7, the best evaluated is v4" in caplog.text
-    assert again.stats()["final_eval"]["mean_return"] == 119.0 and again.stats()["best_eval"]["mean_return"] == 250.0
+    again.evaluation(evaluation(4, 231.0, 100, final=True))
+    saved = read_checkpoint(tmp_path / "checkpoints" / "best.ckpt")
+    assert saved["params"][0][0, 0] == 4.0 and saved["eval"]["mean_return"] == 250.0 and not candidates.exists()
+    stats = again.stats()
+    assert stats["best_eval"]["weight_version"] == 4 and stats["best_eval"]["mean_return"] == 250.0
+    assert stats["final_eval"]["mean_return"] == 231.0 and stats["best_checkpoint"].endswith("best.ckpt")
     again.close()
+    assert RunLog(CFG, tmp_path, [0], WallClock()).stats()["best_checkpoint"].endswith("best.ckpt")
+
+    (tmp_path / "other").mkdir()
+    elsewhere = RunLog(CFG, tmp_path / "other", [0], WallClock())
+    with caplog.at_level("WARNING"):
+        elsewhere.evaluation(evaluation(9, 100.0, 100, final=True))
+    assert "the final evaluation played v9, whose weights no full evaluation kept: no best.ckpt" in caplog.text
+    assert elsewhere.stats()["best_checkpoint"] is None and elsewhere.stats()["best_eval"] is None
 
 
 def test_with_deliver_final_no_best_weights_are_kept(tmp_path):

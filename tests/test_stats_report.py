@@ -29,11 +29,13 @@ def write_run(study, algo, seed, flown_per_episode, solved_at, final_return, fin
     """40 training episodes of 500 steps, each logged as the learner received it (``learner_env_steps``
     500, 1000, ...), with ``flown_per_episode`` expert steps in 5 handovers; a 10-episode screen every
     2,500 env steps returning 10 × its index (100 at 25,000); at ``solved_at`` a full 100-episode
-    evaluation of 210 (solving); the final evaluation at the budget. The run log is handed no weights, so
+    evaluation of 210 (solving); the final evaluation at the budget, of the last weights (``eval.deliver =
+    "final"``). The run log is handed no weights, so
     it keeps no ``solved.ckpt`` and the report plays no agent of these runs."""
     run_dir = study / f"{algo}-{env}-s{seed}"
     run_dir.mkdir(parents=True)
-    cfg = load_config(None, [f"run.steps={BUDGET}", f'run.algo="{algo}"', f"run.seed={seed}", f'run.env_id="{env}"'])
+    cfg = load_config(None, [f"run.steps={BUDGET}", f'run.algo="{algo}"', f"run.seed={seed}", f'run.env_id="{env}"',
+                             'eval.deliver="final"'])
     books = RunLog(cfg, run_dir, [0], WallClock())
     for i in range(BUDGET // EPISODE):
         books.episode(EpisodeSummary(actor_id=0, seq=i, episode=i, ret=0.0, length=EPISODE,

@@ -1,0 +1,124 @@
+"""The evaluation actor's part in the policy a run delivers (``eval.deliver = "best"``), driven on the
+in-memory bus against the learner's real ``RunLog``: the final weights' own evaluation is one candidate
+among the full ones, the final evaluation plays the best of them again on episodes no other evaluation
+played, and a restarted evaluator neither counts its replays of logged evaluations nor reuses seeds."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from actors.evaluator import EvaluationActor, play_greedy
+from actors.outcomes import outcome_rule
+from actors.policy import NumpyQNetwork
+from learner.durable import read_checkpoint
+from learner.run_log import RunLog
+from protocol.bus import WallClock
+from protocol.codec import decode, encode
+from protocol.config import load_config
+from protocol.envs import make_env
+from protocol.keys import Keys
+from protocol.memory_bus import MemoryBus, MemoryNetwork, VirtualClock
+from protocol.messages import EvalAck, EvalResult, PolicyWeights
+
+SMALL = ["network.hidden=[16]", "eval.every_steps=100", "eval.episodes=3", "eval.screen_episodes=0",
+         'run.env_id="CartPole-v1"', 'run.algo="ddqn"']
+CFG = load_config(None, SMALL)
+
+
+class Learner:
+    """The learner's side of evaluations: weights published and served, results logged by ``RunLog`` and
+    acknowledged as the learner acknowledges them."""
+
+    def __init__(self, network: MemoryNetwork, keys: Keys, run_dir, cfg=CFG) -> None:
+        self.bus, self.keys = MemoryBus(network, "learner"), keys
+        self.alive = self.bus.announce(keys.alive("learner", 0))
+        run_dir.mkdir()
+        self.books = RunLog(cfg, run_dir, [0], WallClock())
+        self.rng = np.random.default_rng(31)  # weights whose v5, replayed by a successor, would beat the logged best
+        self.latest: PolicyWeights | None = None
+        self.bus.serve(keys.weights_latest, lambda key, payload: encode(self.latest))
+        self.bus.subscribe(keys.eval_results, self.on_result)
+        self.replies: list[tuple[tuple[int, int, bool], bool]] = []
+
+    def on_result(self, key: str, payload: bytes) -> None:
+        result = decode(payload, EvalResult)
+        logged, _ = self.books.evaluation(result)
+        self.replies.append((result.identity, logged))
+        self.bus.put(self.keys.eval_acks, encode(EvalAck(*result.identity, duplicate=not logged)))
+
+    def publish(self, version: int, final: bool = False) -> PolicyWeights:
+        params = [self.rng.normal(size=(4, 16)).astype(np.float32), np.zeros(16, np.float32),
+                  self.rng.normal(size=(16, 2)).astype(np.float32), np.zeros(2, np.float32)]
+        self.latest = PolicyWeights(version=version, env_steps=100 * version, updates=version, dropout=0.1,
+                                    params=params, final=final)
+        self.books.remember(version, params)
+        self.bus.put(self.keys.weights, encode(self.latest))
+        return self.latest
+
+
+def drive(network: MemoryNetwork, evaluator: EvaluationActor, until=lambda: False, steps: int = 60) -> None:
+    for _ in range(steps):
+        network.deliver_due()
+        done = evaluator.step() is None
+        network.deliver_due()
+        if done or until():
+            break
+
+
+def replay(weights: PolicyWeights, seed: int) -> float:
+    returns, _ = play_greedy(make_env(CFG.run.env_id), NumpyQNetwork.from_weights(weights), CFG.eval.episodes, seed,
+                             outcome_rule(CFG.run.env_id))
+    return float(returns.mean())
+
+
+@pytest.mark.parametrize("restart", [False, True], ids=["one_evaluator", "restarted_after_the_candidate"])
+def test_the_final_evaluation_plays_the_best_candidate_again_on_episodes_of_its_own(tmp_path, restart: bool) -> None:
+    network, keys, stop = MemoryNetwork(VirtualClock(), 0), Keys("deliver"), threading.Event()
+    learner = Learner(network, keys, tmp_path / "run")
+    published = {1: learner.publish(1)}
+    evaluator = EvaluationActor(CFG, MemoryBus(network, "evaluator"), keys, stop, tmp_path / "journal")
+    drive(network, evaluator, steps=6)
+    for version in range(2, 5):
+        published[version] = learner.publish(version)
+        drive(network, evaluator, steps=6)
+    published[5] = learner.publish(5, final=True)
+    drive(network, evaluator, until=lambda: (5, 3, False) in evaluator.sender.acked)
+    candidates = {identity[0]: e["mean_return"] for (identity, _), e in zip(learner.replies,
+                                                                            learner.books.progress.evals)}
+    assert sorted(candidates) == [1, 2, 3, 4, 5] and all(logged for _, logged in learner.replies)
+    if restart:
+        evaluator.close()
+        evaluator = EvaluationActor(CFG, MemoryBus(network, "successor"), keys, stop, tmp_path / "journal")
+        assert evaluator.seeds.taken == 5
+    drive(network, evaluator)
+    assert evaluator.final_sent
+
+    if restart:
+        assert learner.replies[5] == ((5, 3, False), False), "the successor replayed the candidate: a duplicate"
+    final = learner.books.progress.final_eval
+    best = max(candidates, key=lambda v: (candidates[v], -v))
+    assert final["weight_version"] == best and final["env_steps"] == 100 * best
+    first_seed = CFG.actor_seed(-1) + 10_000 * (6 if restart else 5)
+    assert final["mean_return"] == pytest.approx(replay(published[best], first_seed), abs=1e-4)
+    assert evaluator.seeds.taken == (7 if restart else 6)
+    delivered = read_checkpoint(tmp_path / "run" / "checkpoints" / "best.ckpt")
+    np.testing.assert_array_equal(delivered["params"][0], published[best].params[0])
+    assert learner.books.stats()["best_eval"]["mean_return"] == candidates[best]
+    evaluator.close()
+
+
+def test_with_deliver_final_the_final_weights_own_evaluation_is_the_final_one(tmp_path) -> None:
+    cfg = load_config(None, [*SMALL, 'eval.deliver="final"'])
+    network, keys, stop = MemoryNetwork(VirtualClock(), 0), Keys("final"), threading.Event()
+    learner = Learner(network, keys, tmp_path / "run", cfg)
+    learner.publish(1)
+    evaluator = EvaluationActor(cfg, MemoryBus(network, "evaluator"), keys, stop, tmp_path / "journal")
+    drive(network, evaluator, steps=6)
+    learner.publish(2, final=True)
+    drive(network, evaluator)
+    assert [identity for identity, _ in learner.replies] == [(1, 3, False), (2, 3, True)]
+    assert not (tmp_path / "run" / "checkpoints").exists() and not (tmp_path / "journal" / "evaluator.best").exists()
+    evaluator.close()
