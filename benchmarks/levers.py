@@ -72,7 +72,8 @@ def one_seed(name: str, overrides: list[str], seed: int, steps: int, keep_going:
     final = summary["final_eval"] or {}
     return {"seed": seed, "overrides": overrides, "steps": cfg.step_budget, "solved_at": summary["solved_at_env_steps"],
             "flown": at["flown"], "handovers": at["handovers"], "attended": at["attended"],
-            "final": evaluation_figures(final), "delivered": {"version": final.get("weight_version"),
+            "final": evaluation_figures(final), "delivered": {"deliver": cfg.eval.deliver,
+                                                               "version": final.get("weight_version"),
                                                                "env_steps": final.get("env_steps")},
             "last": evaluation_figures(summary["last_eval"]),
             "evals": summary["evals"], "wall_seconds": round(time.monotonic() - started, 1),
