@@ -80,8 +80,12 @@ def flown_to_solve(run: Run) -> Value:
 
 def eval_curve(run: Run) -> tuple[np.ndarray, np.ndarray] | None:
     """Each of the run's evaluations (screens and full ones, in env-step order) as the expert steps flown
-    in the training episodes the learner had received by its env steps, and its mean greedy return."""
-    evals = sorted(read_json_lines(run.path / "evals.jsonl")[0], key=lambda e: (e["env_steps"], e.get("final", False)))
+    in the training episodes the learner had received by its env steps, and its mean greedy return. With
+    ``eval.deliver = "best"`` the final evaluation replays earlier weights and is no point of the curve
+    (the last weights' own evaluation ends it)."""
+    replayed = run.summary.get("config", {}).get("eval", {}).get("deliver") == "best"
+    evals = sorted((e for e in read_json_lines(run.path / "evals.jsonl")[0] if not (replayed and e.get("final"))),
+                   key=lambda e: (e["env_steps"], e.get("final", False)))
     if not evals:
         return None
     return flown_at(run, [e["env_steps"] for e in evals]), np.array([e["mean_return"] for e in evals], np.float64)
@@ -114,6 +118,11 @@ def final_return(run: Run) -> Value | None:
     return Value(final["mean_return"]) if final else None
 
 
+def last_return(run: Run) -> Value | None:
+    last = run.summary.get("last_eval")
+    return Value(last["mean_return"]) if last else None
+
+
 def final_successes(run: Run) -> Value | None:
     final = run.summary.get("final_eval")
     if not final or "outcomes" not in final:
@@ -137,7 +146,10 @@ METRICS = (
     Metric("flown_to_solve", "expert steps flown to solve", False, flown_to_solve, 0),
     *(Metric(f"return_within_{n}_flown", f"greedy return within {n:,} expert steps flown (the last evaluation by "
              f"then; a run not evaluated by then has none)", True, return_within(n), 1) for n in FLOWN_BUDGETS),
-    Metric("final_return", "final greedy return (mean over the final evaluation's episodes)", True, final_return, 1),
+    Metric("final_return", "final greedy return (mean over the final evaluation's episodes: the delivered weights, "
+           "eval.deliver)", True, final_return, 1),
+    Metric("last_return", "the last weights' greedy return (their full evaluation; with eval.deliver = 'final' "
+           "the final one)", True, last_return, 1),
     Metric("final_successes", "final greedy successes (% of the final evaluation's episodes; LunarLander: landed)",
            True, final_successes, 1),
 )

@@ -67,6 +67,16 @@ def human_cost(cfg: Config, stats: dict, expert: dict, episodes: list[dict], ren
             "expert_budget": {"given": cfg.control.expert_budget, "steps": budget, "seconds": round(budget / pace, 1)}}
 
 
+def last_weights_eval(cfg: Config, stats: dict) -> dict | None:
+    """The full evaluation of the run's last weights: the final one, or with ``eval.deliver = "best"`` the
+    candidate the evaluator played before it (None: there is none)."""
+    if cfg.eval.deliver != "best":
+        return stats.get("final_eval")
+    last = [e for e in stats.get("evals", []) if e["episodes"] >= cfg.eval.episodes
+            and e["weight_version"] == stats.get("weight_version")]
+    return last[-1] if last else None
+
+
 def ended_cleanly(process: dict) -> bool:
     """Exit 0, or 128 + SIGTERM after the launcher's own SIGTERM at the end (a straggler that stopped when told)."""
     return process["exit_code"] == 0 or (process.get("stopped_by") == "SIGTERM"
@@ -127,6 +137,9 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
         "evals": [{k: e[k] for k in ("env_steps", "mean_return", "std_return", "episodes", "weight_version")}
                   for e in stats.get("evals", [])],
         "final_eval": stats.get("final_eval"),
+        "best_eval": stats.get("best_eval"),
+        "last_eval": last_weights_eval(cfg, stats),
+        "best_checkpoint": stats.get("best_checkpoint"),
         "solved_at_env_steps": stats.get("solved_at_env_steps"),
         "solved_checkpoint": stats.get("solved_checkpoint"),
         "wall_seconds": round(sum(part["wall_seconds"] for part in parts[:-1]) + wall_seconds, 1),
@@ -194,8 +207,25 @@ def replay_rows(summary: dict) -> list[tuple[str, str]]:
                        f"{r['expert_rows_lost']:,} overwritten ({bound})")]
 
 
+def final_row(summary: dict) -> str:
+    """The final evaluation, and which weights it played: with ``eval.deliver = "best"`` those of the best
+    full evaluation, played again on fresh episodes."""
+    final = summary["final_eval"]
+    if not final:
+        return "none"
+    row = f"{final['mean_return']:.1f} ± {final['std_return']:.1f} over {final['episodes']} episodes"
+    if summary["config"]["eval"]["deliver"] == "best":
+        best = summary.get("best_eval") or {}
+        last = summary.get("last_eval")
+        row += (f", the best evaluated weights (v{final['weight_version']} at {final['env_steps']:,} env steps, "
+                f"{best.get('mean_return', float('nan')):.1f} when chosen; "
+                f"{summary.get('best_checkpoint') or 'not kept: see the learner log'}); "
+                + (f"the last weights {last['mean_return']:.1f}" if last else "the last weights not evaluated"))
+    return row
+
+
 def format_table(summary: dict) -> str:
-    t, o, final = summary["transitions"], summary["outcomes"], summary["final_eval"]
+    t, o = summary["transitions"], summary["outcomes"]
     rows = [
         ("status", summary["status"] + (f" ({summary['failure']})" if summary["failure"] else "")),
         ("algorithm", f"{summary['config']['run']['algo']} on {summary['config']['run']['env_id']}"),
@@ -215,8 +245,7 @@ def format_table(summary: dict) -> str:
         ("learner updates", f"{summary['learner_updates']:,}  (weight version {summary['weight_version']})"),
         *replay_rows(summary),
         ("protocol errors", str(summary["protocol_errors"])),
-        ("final greedy eval", f"{final['mean_return']:.1f} ± {final['std_return']:.1f} over {final['episodes']} episodes"
-         if final else "none"),
+        ("final greedy eval", final_row(summary)),
         ("solved at", f"{summary['solved_at_env_steps']:,} env steps (those weights: {summary['solved_checkpoint']})"
          if summary["solved_at_env_steps"] is not None else
          "not solved" + (f" (threshold {summary['solve_threshold']:g})" if summary["solve_threshold"] is not None

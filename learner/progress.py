@@ -42,16 +42,27 @@ class Progress:
 
     def on_eval(self, record: dict) -> bool:
         """Record one evaluation; True if it is the first that solves the task."""
+        full = record["episodes"] >= self.eval_episodes
         if record["final"]:
             self.final_eval = record
         else:
             self.evals.append(record)
-        solved = (self.threshold is not None and record["episodes"] >= self.eval_episodes
-                  and record["mean_return"] >= self.threshold)
+        solved = self.threshold is not None and full and record["mean_return"] >= self.threshold
         if solved and self.solved_at is None:
             self.solved_at = record["env_steps"]
             return True
         return False
+
+    @property
+    def best_eval(self) -> dict | None:
+        """With ``eval.deliver = "best"``: the full evaluation that chose the weights the final one played
+        again (the evaluator chooses, ``actors.best_weights``); None before the final evaluation, or if it
+        played weights no full evaluation judged (``eval.deliver = "final"``)."""
+        if self.final_eval is None:
+            return None
+        chose = [e for e in self.evals if e["weight_version"] == self.final_eval["weight_version"]
+                 and e["episodes"] >= self.eval_episodes]
+        return chose[-1] if chose else None
 
     @property
     def recent_return(self) -> float:

@@ -1,5 +1,6 @@
 """The run's books as the learner keeps them: every episode summary and every evaluation logged once,
-durably, and what they say (:class:`Progress`), and the weights that solved the task.
+durably, and what they say (:class:`Progress`), the weights that solved the task and, with
+``eval.deliver = "best"``, the weights the run delivers.
 
 Transport-free: the learner's shell hands in the messages and acknowledges them after :meth:`RunLog.sync`
 (episodes) or the return of :meth:`RunLog.evaluation` (evaluations, synced before it returns). A learner
@@ -10,6 +11,8 @@ drops the resends of those.
 from __future__ import annotations
 
 import logging
+import os
+import shutil
 import types
 from collections import OrderedDict
 from collections.abc import Iterable
@@ -30,12 +33,13 @@ from protocol.records import JsonLines
 log = logging.getLogger(__name__)
 
 RECENT_VERSIONS = 256
-"""Weight versions held, so the one an evaluation judged solving can still be saved when its result comes."""
+"""Weight versions held, so the ones an evaluation judged (solving, or a candidate for the delivered policy)
+can still be saved when its result comes."""
 
 
 class RunLog:
-    """``episodes.jsonl``, ``evals.jsonl``, the progress they make, and ``checkpoints/solved.ckpt``; each
-    new episode and evaluation also goes to ``board`` (TensorBoard), if given."""
+    """``episodes.jsonl``, ``evals.jsonl``, the progress they make, ``checkpoints/solved.ckpt`` and
+    ``checkpoints/best.ckpt``; each new episode and evaluation also goes to ``board`` (TensorBoard), if given."""
 
     def __init__(self, cfg: Config, run_dir: Path, actors: Iterable[int], clock: Clock,
                  board: RunBoard | None = None) -> None:
@@ -53,12 +57,16 @@ class RunLog:
         self.eval_resends_dropped = 0
         self.recent_params: OrderedDict[int, list[np.ndarray]] = OrderedDict()
         self.solved_path = run_dir / "checkpoints" / "solved.ckpt"
+        self.best_path = run_dir / "checkpoints" / "best.ckpt"
+        self.candidates = run_dir / "checkpoints" / "candidates"
+        self.deliver_best = cfg.eval.deliver == "best"
         for record in self.episodes.records:
             self.progress.on_episode(types.SimpleNamespace(**record))
         for record in self.evals.records:
             self.progress.on_eval(record)
         self.solved_checkpoint = self.solved_path if self.progress.solved_at is not None and self.solved_path.exists() \
             else None
+        self.best_checkpoint = self.best_path if self.deliver_best and self.best_path.exists() else None
 
     def episode(self, msg: EpisodeSummary, env_steps: int, expert_trust: float | None = None) -> bool:
         """Log a new summary (``env_steps``, ``expert_trust``: the learner's count and its trust in the
@@ -88,8 +96,27 @@ class RunLog:
         if solved:
             log.info("solved at %d env steps (mean %.1f over %d episodes)", self.progress.solved_at,
                      record["mean_return"], record["episodes"])
-            self._save_solved(msg.weight_version, record)
+            if self._save(self.solved_path, msg.weight_version, record):
+                self.solved_checkpoint = self.solved_path
+        if self.deliver_best:
+            self._keep_delivered(msg, record)
         return True, solved
+
+    def _keep_delivered(self, msg: EvalResult, record: dict) -> None:
+        """Keep each full evaluation's weights as ``checkpoints/candidates/v<version>.ckpt`` until the final
+        evaluation names the ones it played (the evaluator chose them); those become ``best.ckpt``, the rest go."""
+        candidate = self.candidates / f"v{msg.weight_version}.ckpt"
+        if not msg.final:
+            if record["episodes"] >= self.cfg.eval.episodes:
+                self._save(candidate, msg.weight_version, record)
+            return
+        if candidate.exists():
+            os.replace(candidate, self.best_path)
+            self.best_checkpoint = self.best_path
+        else:
+            log.warning("the final evaluation played v%d, whose weights no full evaluation kept: no best.ckpt",
+                        msg.weight_version)
+        shutil.rmtree(self.candidates, ignore_errors=True)
 
     def remember(self, version: int, params: list[np.ndarray]) -> None:
         """The parameters of a weight version just published."""
@@ -97,16 +124,17 @@ class RunLog:
         while len(self.recent_params) > RECENT_VERSIONS:
             self.recent_params.popitem(last=False)
 
-    def _save_solved(self, version: int, record: dict) -> None:
-        """Keep the weights that solved the task: training goes on and DQN's greedy policy swings."""
+    def _save(self, path: Path, version: int, record: dict) -> bool:
+        """Keep the weights an evaluation judged (solving, or a candidate for the delivered policy): training
+        goes on and DQN's greedy policy swings. False if they are no longer held."""
         params = self.recent_params.get(version)
         if params is None:
-            log.warning("weights v%d that solved the task are no longer held; not saved", version)
-            return
-        self.solved_path.parent.mkdir(parents=True, exist_ok=True)
-        write_checkpoint(self.solved_path, {"params": params, "dropout": self.cfg.network.dropout,
-                                            "layer_norm": self.cfg.network.layer_norm, "eval": record})
-        self.solved_checkpoint = self.solved_path
+            log.warning("weights v%d of the evaluation %s are no longer held; not saved", version, path.name)
+            return False
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_checkpoint(path, {"params": params, "dropout": self.cfg.network.dropout,
+                                "layer_norm": self.cfg.network.layer_norm, "eval": record})
+        return True
 
     def sync(self) -> None:
         """Make the logged episode summaries durable (before :meth:`acked` may be sent)."""
@@ -126,6 +154,8 @@ class RunLog:
             "evals": progress.evals, "final_eval": progress.final_eval, "solved_at_env_steps": progress.solved_at,
             "solve_threshold": progress.threshold,
             "solved_checkpoint": str(self.solved_checkpoint) if self.solved_checkpoint else None,
+            "best_eval": progress.best_eval,
+            "best_checkpoint": str(self.best_checkpoint) if self.best_checkpoint else None,
         }
 
     def close(self) -> None:
