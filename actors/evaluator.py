@@ -5,7 +5,7 @@ of ``screen_episodes``; only a screen at or above the solve threshold earns the 
 ``eval.episodes`` run that can declare the task solved (an independent sample, so the screen's
 selection does not bias it). On the final weights it always plays the full evaluation. With
 ``eval.deliver = "best"`` that one is a candidate like the others, and the final evaluation plays the
-best of them (:mod:`actors.best_weights`) again on fresh episodes; with ``"final"`` the final weights'
+best of them (:mod:`actors.eval_journal`) again on fresh episodes; with ``"final"`` the final weights'
 own is the final evaluation. Then it exits.
 Each result is resent until the learner acknowledges it (:mod:`actors.eval_delivery`), and the next
 evaluation waits for that. Its ``step`` plays one whole evaluation when one is due.
@@ -22,8 +22,8 @@ from typing import NamedTuple
 import gymnasium as gym
 import numpy as np
 
-from actors.best_weights import BestWeights
 from actors.eval_delivery import ResultSender
+from actors.eval_journal import EvaluatorJournal
 from actors.node import ActorNode
 from actors.outcomes import outcome_rule
 from actors.policy import NumpyQNetwork
@@ -32,7 +32,6 @@ from protocol.config import Config
 from protocol.envs import OUTCOMES, facts, make_env, solve_threshold
 from protocol.keys import Keys
 from protocol.messages import EvalResult, PolicyWeights
-from protocol.records import replace_atomically
 
 log = logging.getLogger(__name__)
 
@@ -87,81 +86,53 @@ def play_greedy(env: gym.Env, policy: NumpyQNetwork, episodes: int, seed: int, o
     return returns, counts
 
 
-class SeedBlocks:
-    """The reset seeds of each evaluation: the i-th starts at ``seed + 10,000·i``, i counting every evaluation
-    this evaluator and, with a ``path`` (kept there), its predecessors began, so no two evaluations of a run
-    play the same episodes (the final one's must be episodes no choice of the best weights saw)."""
-
-    def __init__(self, seed: int, path: Path | None) -> None:
-        self.seed, self.path, self.taken = seed, path, 0
-        if path is not None and path.exists():
-            text = path.read_text().strip()
-            if text.isdigit():
-                self.taken = int(text)
-            else:
-                log.error("%s holds %r, not a count of evaluations; counting from 0", path, text[:40])
-
-    def take(self) -> int:
-        """The first reset seed of the next evaluation."""
-        first = self.seed + 10_000 * self.taken
-        self.taken += 1
-        if self.path is not None:
-            replace_atomically(self.path, lambda out: out.write(str(self.taken).encode()))
-        return first
-
-
 class EvaluationActor:
     def __init__(self, cfg: Config, bus: Bus, keys: Keys, stop: threading.Event, journal: Path | None = None) -> None:
         """With ``journal`` (a directory) the result awaiting its acknowledgement is kept in
-        ``evaluator.pending`` there, and a restarted evaluator delivers it first; the best weights so far
-        are kept in ``evaluator.best``, the count of evaluations begun in ``evaluator.count``."""
+        ``evaluator.pending`` there, and a restarted evaluator delivers it first; what it must remember to
+        deliver the best policy is kept in ``evaluator.state`` (:class:`EvaluatorJournal`)."""
         self.cfg, self.bus, self.keys, self.stop = cfg, bus, keys, stop
         self.clock = bus.clock
         self.node = ActorNode(bus, keys, "evaluator")
         self.sender = ResultSender(bus, keys, cfg.transport.resend_after_s,
                                    journal / "evaluator.pending" if journal is not None else None)
         self.env = make_env(cfg.run.env_id)
-        self.seeds = SeedBlocks(cfg.actor_seed(-1), journal / "evaluator.count" if journal is not None else None)
+        self.seed = cfg.actor_seed(-1)
+        self.journal = EvaluatorJournal(journal / "evaluator.state" if journal is not None else None)
+        self.deliver_best = cfg.eval.deliver == "best"
         self.outcome = outcome_rule(cfg.run.env_id)
         self.threshold = solve_threshold(cfg.run.env_id, cfg.run.solve_threshold)
         self.started = self.clock.now()
         self.next_at = cfg.eval.every_steps
         self.full_due: PolicyWeights | None = None
-        self.best = BestWeights(journal / "evaluator.best" if journal is not None else None) \
-            if cfg.eval.deliver == "best" else None
-        self.unconfirmed: tuple[tuple[int, int, bool], PolicyWeights, float] | None = None
-        self.candidate_sent = False
         self.final_sent = False
         self.fetched = False
 
     def _evaluate(self, weights: PolicyWeights, episodes: int, final: bool) -> EvalResult | None:
         """Play one evaluation and send it (``final``: as the run's final evaluation); None if shut down
-        before it was complete. A full one that is not final is a candidate for the best weights, once the
-        learner has logged it (:meth:`_offer_logged`)."""
+        before it was complete. A full one that is not final is a candidate for the best weights, which it
+        joins once the learner acknowledges it."""
         policy = NumpyQNetwork.from_weights(weights)
         if (policy.obs_dim, policy.n_actions) != facts(self.env)[:2]:
             raise ValueError(f"weights for {policy.obs_dim}→{policy.n_actions} do not fit {self.cfg.run.env_id}")
         log.info("eval v%d @%d env steps: playing %d episodes", weights.version, weights.env_steps, episodes)
-        returns, counts = play_greedy(self.env, policy, episodes, self.seeds.take(), self.outcome, self._halted)
+        returns, counts = play_greedy(self.env, policy, episodes, self.seed + 10_000 * self.journal.begin(),
+                                      self.outcome, self._halted)
         if len(returns) < episodes:
             return None
         result = EvalResult(weight_version=weights.version, env_steps=weights.env_steps, returns=returns,
                             outcomes=counts, final=final)
         log.info("eval v%d @%d env steps: %d episodes, mean %.1f ± %.1f%s", weights.version, weights.env_steps,
                  episodes, returns.mean(), returns.std(), " (final)" if final else "")
+        candidate = self.deliver_best and not final and episodes >= self.cfg.eval.episodes
+        self.journal.played_one(result.identity, (float(returns.mean()), weights) if candidate else None)
         self.sender.send(result)
-        if self.best is not None and not final and episodes >= self.cfg.eval.episodes:
-            self.unconfirmed = result.identity, weights, float(returns.mean())
         return result
 
-    def _offer_logged(self) -> None:
-        """Offer the candidate just acknowledged to the best weights, unless the learner had logged it
-        already: then it is a restarted evaluator's replay of an evaluation whose first score counted."""
-        if self.unconfirmed is None or self.best is None:
-            return
-        (identity, weights, mean), self.unconfirmed = self.unconfirmed, None
-        if identity not in self.sender.duplicates:
-            self.best.offer(weights, mean)
+    def _fresh(self, weights: PolicyWeights, episodes: int) -> bool:
+        """Whether this evaluation (not final) is still to play: a successor does not play one an earlier
+        incarnation played, whose result the learner may have logged already."""
+        return (weights.version, episodes, False) not in self.journal.played
 
     def _halted(self) -> bool:
         return self.stop.is_set() or self.node.inbound.shutdown.is_set()
@@ -177,27 +148,35 @@ class EvaluationActor:
             return self._fetch()
         if not self.sender.delivered():
             return min(self.sender.next_due() or WAIT_S, WAIT_S)
-        self._offer_logged()
+        if self.journal.unconfirmed is not None:
+            identity = self.journal.unconfirmed[0]
+            if identity in self.sender.acked or identity in self.sender.duplicates:
+                self.journal.acknowledged(identity)
         if self.final_sent:
             return None
         e = self.cfg.eval
         if self.full_due is not None:
             weights, self.full_due = self.full_due, None
-            self._evaluate(weights, e.episodes, final=False)
+            if self._fresh(weights, e.episodes):
+                self._evaluate(weights, e.episodes, final=False)
             return 0.0
         latest = self.node.inbound.take_weights(-1)
         assert latest is not None, "fetched before the first step"
         if latest.final:
-            if self.best is not None and not self.candidate_sent:
-                self.candidate_sent = self._evaluate(latest, e.episodes, final=False) is not None
+            if self.deliver_best and self._fresh(latest, e.episodes):
+                self._evaluate(latest, e.episodes, final=False)
                 return 0.0
-            delivered = latest if self.best is None else self.best.weights
-            assert delivered is not None, "the final weights' evaluation was offered"
+            delivered = self.journal.best_weights if self.deliver_best else latest
+            if delivered is None:
+                log.warning("no full evaluation joined the best weights; the final evaluation plays the final ones")
+                delivered = latest
             self.final_sent = self._evaluate(delivered, e.episodes, final=True) is not None
             return 0.0
         if latest.env_steps < self.next_at:
             return WAIT_S
         self.next_at = (latest.env_steps // e.every_steps + 1) * e.every_steps
+        if not self._fresh(latest, e.screen_episodes if 0 < e.screen_episodes < e.episodes else e.episodes):
+            return 0.0
         if e.screen_episodes and e.screen_episodes < e.episodes:
             screen = self._evaluate(latest, e.screen_episodes, final=False)
             if screen is not None and self.threshold is not None and float(screen.returns.mean()) >= self.threshold:
@@ -213,7 +192,7 @@ class EvaluationActor:
                 raise RuntimeError("no weights from the learner")
             return RETRY_S
         self.fetched = True
-        self.sender.send_pending()
+        self.journal.not_in_flight(self.sender.identity if self.sender.send_pending() else None)
         return 0.0
 
     def run(self) -> None:

@@ -56,7 +56,7 @@ class Progress:
     @property
     def best_eval(self) -> dict | None:
         """With ``eval.deliver = "best"``: the full evaluation that chose the weights the final one played
-        again (the evaluator chooses, ``actors.best_weights``); None before the final evaluation, or if it
+        again (the evaluator chooses, ``actors.eval_journal``); None before the final evaluation, or if it
         played weights no full evaluation judged (``eval.deliver = "final"``)."""
         if self.final_eval is None:
             return None

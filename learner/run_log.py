@@ -66,7 +66,9 @@ class RunLog:
             self.progress.on_eval(record)
         self.solved_checkpoint = self.solved_path if self.progress.solved_at is not None and self.solved_path.exists() \
             else None
-        self.best_checkpoint = self.best_path if self.deliver_best and self.best_path.exists() else None
+        self.best_checkpoint: Path | None = None
+        if self.deliver_best and self.progress.final_eval is not None:
+            self._promote(self.progress.final_eval["weight_version"])
 
     def episode(self, msg: EpisodeSummary, env_steps: int, expert_trust: float | None = None) -> bool:
         """Log a new summary (``env_steps``, ``expert_trust``: the learner's count and its trust in the
@@ -87,6 +89,8 @@ class RunLog:
             self.eval_resends_dropped += 1
             return False, False
         record = eval_record(msg)
+        if self.deliver_best and not msg.final and record["episodes"] >= self.cfg.eval.episodes:
+            self._save(self.candidates / f"v{msg.weight_version}.ckpt", msg.weight_version, record)
         self.evals.write(record)
         self.evals.sync()
         self.evals_logged.add(msg.identity)
@@ -98,24 +102,27 @@ class RunLog:
                      record["mean_return"], record["episodes"])
             if self._save(self.solved_path, msg.weight_version, record):
                 self.solved_checkpoint = self.solved_path
-        if self.deliver_best:
-            self._keep_delivered(msg, record)
+        if self.deliver_best and msg.final:
+            self._promote(msg.weight_version)
         return True, solved
 
-    def _keep_delivered(self, msg: EvalResult, record: dict) -> None:
-        """Keep each full evaluation's weights as ``checkpoints/candidates/v<version>.ckpt`` until the final
-        evaluation names the ones it played (the evaluator chose them); those become ``best.ckpt``, the rest go."""
-        candidate = self.candidates / f"v{msg.weight_version}.ckpt"
-        if not msg.final:
-            if record["episodes"] >= self.cfg.eval.episodes:
-                self._save(candidate, msg.weight_version, record)
-            return
+    def _promote(self, version: int) -> None:
+        """The final evaluation played ``version`` again: its candidate becomes ``best.ckpt``, the others go.
+
+        Each full evaluation's weights are kept as ``checkpoints/candidates/v<version>.ckpt`` (written before
+        its record, so a logged candidate has its file) until the final evaluation names the ones the
+        evaluator chose. Also run by a learner restarted after the final evaluation was logged."""
+        candidate = self.candidates / f"v{version}.ckpt"
         if candidate.exists():
             os.replace(candidate, self.best_path)
+        if self.best_path.exists():
             self.best_checkpoint = self.best_path
         else:
-            log.warning("the final evaluation played v%d, whose weights no full evaluation kept: no best.ckpt",
-                        msg.weight_version)
+            log.warning("the final evaluation played v%d, whose weights no full evaluation kept: no best.ckpt", version)
+        self.discard_candidates()
+
+    def discard_candidates(self) -> None:
+        """Remove the candidates' weights (the final evaluation made its choice, or the run ends without one)."""
         shutil.rmtree(self.candidates, ignore_errors=True)
 
     def remember(self, version: int, params: list[np.ndarray]) -> None:

@@ -203,6 +203,7 @@ class Learner:
         learner is done."""
         if self.books.progress.final_eval is None:
             log.warning("finishing without a final evaluation: %s", reason)
+            self.books.discard_candidates()
         self.farewell = self.insist("shutdown", "finished", "role(s)")
         self._publish_metrics()
         self.files.final(self.core, self.roster.status.values())

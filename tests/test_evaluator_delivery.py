@@ -1,7 +1,7 @@
 """The evaluation actor's part in the policy a run delivers (``eval.deliver = "best"``), driven on the
 in-memory bus against the learner's real ``RunLog``: the final weights' own evaluation is one candidate
 among the full ones, the final evaluation plays the best of them again on episodes no other evaluation
-played, and a restarted evaluator neither counts its replays of logged evaluations nor reuses seeds."""
+played, and a restarted evaluator takes up the candidate in flight and reuses no seeds."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from protocol.codec import decode, encode
 from protocol.config import load_config
 from protocol.envs import make_env
 from protocol.keys import Keys
-from protocol.memory_bus import MemoryBus, MemoryNetwork, VirtualClock
+from protocol.memory_bus import MemoryBus, MemoryNetwork, NetworkFaults, VirtualClock
 from protocol.messages import EvalAck, EvalResult, PolicyWeights
 
 SMALL = ["network.hidden=[16]", "eval.every_steps=100", "eval.episodes=3", "eval.screen_episodes=0",
@@ -37,7 +37,7 @@ class Learner:
         self.alive = self.bus.announce(keys.alive("learner", 0))
         run_dir.mkdir()
         self.books = RunLog(cfg, run_dir, [0], WallClock())
-        self.rng = np.random.default_rng(31)  # weights whose v5, replayed by a successor, would beat the logged best
+        self.rng = np.random.default_rng(1)
         self.latest: PolicyWeights | None = None
         self.bus.serve(keys.weights_latest, lambda key, payload: encode(self.latest))
         self.bus.subscribe(keys.eval_results, self.on_result)
@@ -74,9 +74,12 @@ def replay(weights: PolicyWeights, seed: int) -> float:
     return float(returns.mean())
 
 
-@pytest.mark.parametrize("restart", [False, True], ids=["one_evaluator", "restarted_after_the_candidate"])
-def test_the_final_evaluation_plays_the_best_candidate_again_on_episodes_of_its_own(tmp_path, restart: bool) -> None:
-    network, keys, stop = MemoryNetwork(VirtualClock(), 0), Keys("deliver"), threading.Event()
+def evaluate_five_versions(tmp_path, network: MemoryNetwork, restart: bool) -> Learner:
+    """Versions 1-4, then the final 5, each evaluated in full; with ``restart`` the evaluator dies once the
+    final weights' own evaluation is acknowledged, before it took the acknowledgement in (so its result
+    is still pending in the journal), and a successor finishes. The final evaluation must play the best
+    of the five logged scores again, on the sixth block of seeds, and ``best.ckpt`` must be those weights."""
+    keys, stop = Keys("deliver"), threading.Event()
     learner = Learner(network, keys, tmp_path / "run")
     published = {1: learner.publish(1)}
     evaluator = EvaluationActor(CFG, MemoryBus(network, "evaluator"), keys, stop, tmp_path / "journal")
@@ -86,28 +89,36 @@ def test_the_final_evaluation_plays_the_best_candidate_again_on_episodes_of_its_
         drive(network, evaluator, steps=6)
     published[5] = learner.publish(5, final=True)
     drive(network, evaluator, until=lambda: (5, 3, False) in evaluator.sender.acked)
-    candidates = {identity[0]: e["mean_return"] for (identity, _), e in zip(learner.replies,
-                                                                            learner.books.progress.evals)}
-    assert sorted(candidates) == [1, 2, 3, 4, 5] and all(logged for _, logged in learner.replies)
+    logged = {e["weight_version"]: e["mean_return"] for e in learner.books.progress.evals}
+    assert sorted(logged) == [1, 2, 3, 4, 5]
+    assert max(logged, key=logged.get) == 5, "the weights' seed makes the candidate in flight the best"
     if restart:
         evaluator.close()
         evaluator = EvaluationActor(CFG, MemoryBus(network, "successor"), keys, stop, tmp_path / "journal")
-        assert evaluator.seeds.taken == 5
+        assert evaluator.journal.begun == 5 and evaluator.journal.unconfirmed is not None
     drive(network, evaluator)
     assert evaluator.final_sent
-
-    if restart:
-        assert learner.replies[5] == ((5, 3, False), False), "the successor replayed the candidate: a duplicate"
     final = learner.books.progress.final_eval
-    best = max(candidates, key=lambda v: (candidates[v], -v))
-    assert final["weight_version"] == best and final["env_steps"] == 100 * best
-    first_seed = CFG.actor_seed(-1) + 10_000 * (6 if restart else 5)
-    assert final["mean_return"] == pytest.approx(replay(published[best], first_seed), abs=1e-4)
-    assert evaluator.seeds.taken == (7 if restart else 6)
+    assert final["weight_version"] == 5 and final["env_steps"] == 500
+    assert final["mean_return"] == pytest.approx(replay(published[5], CFG.actor_seed(-1) + 10_000 * 5), abs=1e-4)
+    assert evaluator.journal.begun == 6 and evaluator.journal.played >= {(v, 3, False) for v in range(1, 6)}
     delivered = read_checkpoint(tmp_path / "run" / "checkpoints" / "best.ckpt")
-    np.testing.assert_array_equal(delivered["params"][0], published[best].params[0])
-    assert learner.books.stats()["best_eval"]["mean_return"] == candidates[best]
+    np.testing.assert_array_equal(delivered["params"][0], published[5].params[0])
+    assert learner.books.stats()["best_eval"]["mean_return"] == logged[5]
+    assert not (tmp_path / "run" / "checkpoints" / "candidates").exists()
     evaluator.close()
+    return learner
+
+
+@pytest.mark.parametrize("restart", [False, True], ids=["one_evaluator", "restarted_with_the_candidate_pending"])
+def test_the_final_evaluation_plays_the_best_candidate_again_on_episodes_of_its_own(tmp_path, restart: bool) -> None:
+    evaluate_five_versions(tmp_path, MemoryNetwork(VirtualClock(), 0), restart)
+
+
+def test_a_candidate_whose_result_or_acknowledgement_came_twice_still_counts(tmp_path) -> None:
+    learner = evaluate_five_versions(tmp_path, MemoryNetwork(VirtualClock(), 0, NetworkFaults(duplicate=0.9)),
+                                     restart=False)
+    assert sum(not logged for _, logged in learner.replies) >= 3, "results came twice, acknowledged as resends"
 
 
 def test_with_deliver_final_the_final_weights_own_evaluation_is_the_final_one(tmp_path) -> None:

@@ -179,10 +179,15 @@ def test_a_killed_or_stopped_expert_is_restarted_and_asked_again(tmp_path, endpo
     report(f"{'kill -9' if sig == signal.SIGKILL else 'SIGTERM'} expert", summary, run_dir, "expert")
 
 
+RESUMED_RUN_STEPS = 6000
+"""Long enough that the SIGINT sent once the learner reports 1,200 env steps lands before the actors finish,
+however fast the machine (at 3,000 an idle one had finished)."""
+
+
 @pytest.mark.parametrize("corrupt", [False, True], ids=["resume", "resume-past-a-corrupt-checkpoint"])
 def test_an_interrupted_run_resumes_and_the_summary_covers_both_parts(tmp_path, endpoint, run_id, corrupt):
     run_dir = tmp_path / "run"
-    proc = launch(run_dir, endpoint, run_id, 3000)
+    proc = launch(run_dir, endpoint, run_id, RESUMED_RUN_STEPS)
     try:
         wait_for_env_steps(run_dir, 1200)
         proc.send_signal(signal.SIGINT)
@@ -190,7 +195,7 @@ def test_an_interrupted_run_resumes_and_the_summary_covers_both_parts(tmp_path, 
     finally:
         reap_group(proc)
     assert code == 130, out
-    assert first["status"] == "interrupted" and 1200 < first["env_steps"] < 3000
+    assert first["status"] == "interrupted" and 1200 < first["env_steps"] < RESUMED_RUN_STEPS
     answers_before = len(load_dataset(run_dir / "expert"))
     if corrupt:
         newest = sorted((run_dir / "checkpoints").glob("state-*.ckpt"))[-1]
@@ -207,7 +212,7 @@ def test_an_interrupted_run_resumes_and_the_summary_covers_both_parts(tmp_path, 
     assert summary["status"] == "ok"
     assert [p["status"] for p in summary["parts"]] == ["interrupted", "ended"]
     t = summary["transitions"]
-    assert t["stored"] == t["sent"] == summary["env_steps"] == summary["actor_env_steps"] == 3000
+    assert t["stored"] == t["sent"] == summary["env_steps"] == summary["actor_env_steps"] == RESUMED_RUN_STEPS
     assert t["lost"] == 0 and t["duplicated"] == 0
     assert summary["episodes"] >= first["episodes"] and summary["aborted"] <= 1
     assert summary["evals"][: len(first["evals"])] == first["evals"]

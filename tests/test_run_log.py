@@ -104,3 +104,19 @@ def test_with_deliver_final_no_best_weights_are_kept(tmp_path):
     books.evaluation(evaluation(3, 150.0, 100))
     assert not (tmp_path / "checkpoints" / "best.ckpt").exists() and books.stats()["best_checkpoint"] is None
     books.close()
+
+
+def test_a_learner_restarted_between_the_final_evaluation_and_best_ckpt_makes_it(tmp_path):
+    books = RunLog(CFG, tmp_path, [0], WallClock())
+    books.remember(3, [np.full((8, 4), 3.0, np.float32), np.zeros(4, np.float32)])
+    books.evaluation(evaluation(3, 150.0, 100))
+    books._promote = lambda version: None
+    books.evaluation(evaluation(3, 140.0, 100, final=True))
+    books.close()
+    assert not (tmp_path / "checkpoints" / "best.ckpt").exists(), "the crash came before the promotion"
+    again = RunLog(CFG, tmp_path, [0], WallClock())
+    assert again.stats()["best_checkpoint"].endswith("best.ckpt")
+    assert read_checkpoint(tmp_path / "checkpoints" / "best.ckpt")["params"][0][0, 0] == 3.0
+    assert not (tmp_path / "checkpoints" / "candidates").exists()
+    again.discard_candidates()
+    again.close()
