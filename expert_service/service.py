@@ -35,6 +35,7 @@ class ExpertService:
         self.interventions = 0
         self.protocol_errors = 0
         self._lock = threading.Lock()
+        self.closed = False
         self.shutdown = threading.Event()
         self.control = Inbox(Control, self._on_control)
         self.handles = [bus.serve(keys.expert_act, self._answer), bus.subscribe(keys.control, self.control.on),
@@ -54,6 +55,8 @@ class ExpertService:
             log.warning("bad intervention request: %s", str(exc))
             raise Refused(f"protocol error: {exc}") from None
         with self._lock:
+            if self.closed:
+                raise Refused("the expert is shutting down")
             answer = self.backend.answer(request)
             if not answer.wait:
                 self.answers += 1
@@ -82,10 +85,14 @@ class ExpertService:
         run_steps(self, self.bus)
 
     def close(self) -> None:
+        """Undeclare, then close the recorder; a query whose callback was already running when the
+        queryable went (Zenoh does not wait for it) gets an error reply, not a write to the closed file."""
         for handle in reversed(self.handles):
             handle.close()
-        if self.recorder is not None:
-            self.recorder.close()
+        with self._lock:
+            self.closed = True
+            if self.recorder is not None:
+                self.recorder.close()
         if self.stats is not None:
             self.stats.write_text(json.dumps(self.values(), indent=2))
         log.info("expert %s answered %d requests", self.expert_id, self.answers)

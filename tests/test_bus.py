@@ -22,6 +22,7 @@ from expert_service.backends import HeuristicExpert
 from expert_service.dataset import AnswerRecorder, load_dataset
 from expert_service.service import ExpertService
 from learner.service import Learner
+from protocol.bus import Refused
 from protocol.codec import encode
 from protocol.config import load_config
 from protocol.guard import DEATHS, THREAD_DIED_EXIT, OnDeath, exit_role
@@ -85,6 +86,19 @@ def test_expert_answers_with_the_heuristic_and_records(bus, run_id, tmp_path):
     data = load_dataset(recorder_path)
     assert len(data) == 1 and data.actor_id[0] == 3 and data.step[0] == 11 and data.action[0] == expected
     np.testing.assert_array_equal(data.obs[0], OBS)
+
+
+def test_a_query_still_running_when_the_expert_closes_is_refused_not_written_to_the_closed_file(bus, run_id, tmp_path):
+    """SIGTERM closes the expert while Zenoh may still run a query's callback (undeclaring does not wait for
+    it); that query must get an error reply: a write to the closed answer file killed the role (exit 70)."""
+    keys = Keys(run_id)
+    service = ExpertService(bus(), keys, HeuristicExpert("LunarLander-v3"), "0", AnswerRecorder(tmp_path / "0.msgpack"))
+    service.close()
+    request = InterventionRequest(actor_id=0, episode=0, step=0, obs=OBS, agent_action=0, b=0.5, lam=0.25, held=False,
+                                  n_actions=4)
+    with pytest.raises(Refused, match="shutting down"):
+        service._answer(keys.expert_act, encode(request))
+    assert service.answers == 0 and len(load_dataset(tmp_path / "0.msgpack")) == 0
 
 
 def test_a_bad_request_gets_an_error_reply_not_a_crash(bus, run_id):
