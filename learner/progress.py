@@ -21,11 +21,16 @@ class Progress:
     """Counts episodes and outcomes and judges evaluations against the solve threshold.
 
     Solved: a full evaluation (``eval_episodes`` greedy episodes) whose mean return reaches
-    ``threshold``; with no threshold (the env defines none and the config sets none) never.
+    ``threshold``; with no threshold (the env defines none and the config sets none) never. With
+    ``replayed_final`` (``eval.deliver = "best"``) the final evaluation plays again weights a full
+    evaluation already judged, and does not judge them twice: a second draw of the same weights would
+    be a second chance to pass.
     """
 
-    def __init__(self, threshold: float | None, eval_episodes: int, max_episodes: int) -> None:
+    def __init__(self, threshold: float | None, eval_episodes: int, max_episodes: int,
+                 replayed_final: bool = False) -> None:
         self.threshold, self.eval_episodes, self.max_episodes = threshold, eval_episodes, max_episodes
+        self.replayed_final = replayed_final
         self.episodes = 0
         self.outcomes = dict.fromkeys(OUTCOMES, 0)
         self.recent_returns: deque[float] = deque(maxlen=20)
@@ -47,7 +52,8 @@ class Progress:
             self.final_eval = record
         else:
             self.evals.append(record)
-        solved = self.threshold is not None and full and record["mean_return"] >= self.threshold
+        solved = (self.threshold is not None and full and record["mean_return"] >= self.threshold
+                  and not (record["final"] and self.replayed_final))
         if solved and self.solved_at is None:
             self.solved_at = record["env_steps"]
             return True

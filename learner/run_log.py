@@ -49,7 +49,8 @@ class RunLog:
         if threshold is None:
             log.warning("%s defines no reward_threshold and run.solve_threshold is unset: never judged solved",
                         cfg.run.env_id)
-        self.progress = Progress(threshold, cfg.eval.episodes, cfg.run.max_episodes)
+        self.progress = Progress(threshold, cfg.eval.episodes, cfg.run.max_episodes,
+                                 replayed_final=cfg.eval.deliver == "best")
         self.episodes = JsonLines(run_dir / "episodes.jsonl", cfg.learner.log_sync)
         self.ledgers = EpisodeLedgers(actors, self.episodes.records)
         self.evals = JsonLines(run_dir / "evals.jsonl", cfg.learner.log_sync)

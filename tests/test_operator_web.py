@@ -177,9 +177,11 @@ def test_a_live_peer_that_stops_reading_does_not_hold_up_the_page_that_replaces_
             assert eventually(lambda: rig.backend.operator.beat is not None)
             with connect(rig) as ws:          # the stalled peer never answers the close: it holds 10 s
                 assert received(ws, "hello", timeout=5)
-                ws.send(json.dumps({"type": "keys", "keys": ["ArrowUp"]}))
+                up = json.dumps({"type": "keys", "keys": ["ArrowUp"]})
+                ws.send(up)
                 assert received(ws, "status", timeout=2)
-                assert eventually(lambda: rig.backend.operator.held == {"up"}, timeout=2)
+                # sent again while waiting, as a page's heartbeat does: one message's keys last only the lease
+                assert eventually(lambda: ws.send(up) or rig.backend.operator.held == {"up"}, timeout=5)
 
 
 def test_an_actor_that_reports_metrics_is_watched_and_space_claims_it(endpoint, run_id, tmp_path):

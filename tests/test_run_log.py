@@ -106,6 +106,18 @@ def test_with_deliver_final_no_best_weights_are_kept(tmp_path):
     books.close()
 
 
+def test_the_final_evaluation_replaying_judged_weights_does_not_judge_them_again(tmp_path):
+    books = RunLog(CFG, tmp_path, [0], WallClock())
+    assert books.evaluation(evaluation(3, 150.0, 100)) == (True, False)
+    assert books.evaluation(evaluation(3, 230.0, 100, final=True)) == (True, False), "a second draw of v3"
+    assert books.stats()["solved_at_env_steps"] is None
+    books.close()
+    (tmp_path / "final").mkdir()
+    final = RunLog(load_config(None, ["run.max_episodes=3", 'eval.deliver="final"']), tmp_path / "final", [0], WallClock())
+    assert final.evaluation(evaluation(4, 230.0, 100, final=True)) == (True, True), "the final weights' only evaluation"
+    final.close()
+
+
 def test_a_learner_restarted_between_the_final_evaluation_and_best_ckpt_makes_it(tmp_path):
     books = RunLog(CFG, tmp_path, [0], WallClock())
     books.remember(3, [np.full((8, 4), 3.0, np.float32), np.zeros(4, np.float32)])

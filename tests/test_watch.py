@@ -116,6 +116,11 @@ def test_play_replays_the_evaluations_of_the_final_and_the_delivered_weights(run
     steps = sum(int(m[5]) + 1 for m in lines)
     assert 0 < len(clip) <= (steps + len(lines)) // 2 and clip[0].shape == (200, 300, 3)
 
-    refused = subprocess.run([sys.executable, "-m", "deploy.cli", "play", str(run_dir)], capture_output=True, text=True,
-                             timeout=120)
-    assert refused.returncode == 2 and "solved.ckpt does not exist" in refused.stderr
+    # the default, --weights solved: refused unless the short run happened to solve (over Zenoh a seed does not
+    # repeat, and its final weights' 3 episodes can reach 200)
+    solved = subprocess.run([sys.executable, "-m", "deploy.cli", "play", str(run_dir), "--out", str(tmp_path / "s.gif")],
+                            capture_output=True, text=True, timeout=120)
+    if run[1]["solved_at_env_steps"] is None:
+        assert solved.returncode == 2 and "solved.ckpt does not exist" in solved.stderr
+    else:
+        assert solved.returncode == 0 and (run_dir / "checkpoints" / "solved.ckpt").exists(), solved.stderr
