@@ -175,14 +175,13 @@ class EvaluationActor:
         if latest.env_steps < self.next_at:
             return WAIT_S
         self.next_at = (latest.env_steps // e.every_steps + 1) * e.every_steps
-        if not self._fresh(latest, e.screen_episodes if 0 < e.screen_episodes < e.episodes else e.episodes):
+        episodes = e.screen_episodes if 0 < e.screen_episodes < e.episodes else e.episodes
+        if not self._fresh(latest, episodes):
             return 0.0
-        if e.screen_episodes and e.screen_episodes < e.episodes:
-            screen = self._evaluate(latest, e.screen_episodes, final=False)
-            if screen is not None and self.threshold is not None and float(screen.returns.mean()) >= self.threshold:
-                self.full_due = latest
-        else:
-            self._evaluate(latest, e.episodes, final=False)
+        result = self._evaluate(latest, episodes, final=False)
+        if (episodes < e.episodes and result is not None and self.threshold is not None
+                and float(result.returns.mean()) >= self.threshold):
+            self.full_due = latest
         return 0.0
 
     def _fetch(self) -> float:
