@@ -67,16 +67,6 @@ def human_cost(cfg: Config, stats: dict, expert: dict, episodes: list[dict], ren
             "expert_budget": {"given": cfg.control.expert_budget, "steps": budget, "seconds": round(budget / pace, 1)}}
 
 
-def last_weights_eval(cfg: Config, stats: dict) -> dict | None:
-    """The full evaluation of the run's last weights: the final one, or with ``eval.deliver = "best"`` the
-    candidate the evaluator played before it (None: there is none)."""
-    if cfg.eval.deliver != "best":
-        return stats.get("final_eval")
-    last = [e for e in stats.get("evals", []) if e["episodes"] >= cfg.eval.episodes
-            and e["weight_version"] == stats.get("weight_version")]
-    return last[-1] if last else None
-
-
 def ended_cleanly(process: dict) -> bool:
     """Exit 0, or 128 + SIGTERM after the launcher's own SIGTERM at the end (a straggler that stopped when told)."""
     return process["exit_code"] == 0 or (process.get("stopped_by") == "SIGTERM"
@@ -138,7 +128,7 @@ def build_summary(run_dir: Path, cfg: Config, children: list, metrics: dict, lau
                   for e in stats.get("evals", [])],
         "final_eval": stats.get("final_eval"),
         "best_eval": stats.get("best_eval"),
-        "last_eval": last_weights_eval(cfg, stats),
+        "last_eval": stats.get("last_eval"),
         "best_checkpoint": stats.get("best_checkpoint"),
         "solved_at_env_steps": stats.get("solved_at_env_steps"),
         "solved_checkpoint": stats.get("solved_checkpoint"),

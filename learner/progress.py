@@ -59,16 +59,22 @@ class Progress:
             return True
         return False
 
+    def full_eval_of(self, version: int) -> dict | None:
+        """The last full evaluation, not the final one, that played weight ``version`` (None: there is none)."""
+        played = [e for e in self.evals if e["weight_version"] == version and e["episodes"] >= self.eval_episodes]
+        return played[-1] if played else None
+
     @property
     def best_eval(self) -> dict | None:
         """With ``eval.deliver = "best"``: the full evaluation that chose the weights the final one played
         again (the evaluator chooses, ``actors.eval_journal``); None before the final evaluation, or if it
         played weights no full evaluation judged (``eval.deliver = "final"``)."""
-        if self.final_eval is None:
-            return None
-        chose = [e for e in self.evals if e["weight_version"] == self.final_eval["weight_version"]
-                 and e["episodes"] >= self.eval_episodes]
-        return chose[-1] if chose else None
+        return None if self.final_eval is None else self.full_eval_of(self.final_eval["weight_version"])
+
+    def last_weights_eval(self, last_version: int) -> dict | None:
+        """The full evaluation of the run's last weights (``last_version``): the final one, or with
+        ``replayed_final`` the candidate evaluation the evaluator played of them before it (None: none)."""
+        return self.full_eval_of(last_version) if self.replayed_final else self.final_eval
 
     @property
     def recent_return(self) -> float:

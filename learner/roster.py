@@ -218,5 +218,5 @@ def run_stats(core: LearnerCore, roster: Roster, books: dict, durable: DurableSt
         "weight_version": core.version, "learner_updates": core.ddqn.updates, "replay": core.replay.figures(),
         "expert_trust": {**core.trust.figures(), "q_filter": core.cfg.imitation.q_filter},
         **{k: books[k] for k in ("eval_results", "evals", "final_eval", "solved_at_env_steps", "solve_threshold",
-                                 "solved_checkpoint", "best_eval", "best_checkpoint")},
+                                 "solved_checkpoint", "best_eval", "last_eval", "best_checkpoint")},
     }

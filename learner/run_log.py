@@ -152,8 +152,9 @@ class RunLog:
         """Each actor's contiguous count of logged summaries: its ``Credits.acked_episodes``."""
         return self.ledgers.acked()
 
-    def stats(self) -> dict:
-        """The summary's figures of episodes, evaluations and the solve."""
+    def stats(self, last_version: int) -> dict:
+        """The summary's figures of episodes, evaluations and the solve; ``last_version``: the run's last
+        weights, whose own evaluation is ``last_eval``."""
         progress = self.progress
         return {
             "episodes": progress.episodes, "outcomes": progress.outcomes,
@@ -162,7 +163,7 @@ class RunLog:
             "evals": progress.evals, "final_eval": progress.final_eval, "solved_at_env_steps": progress.solved_at,
             "solve_threshold": progress.threshold,
             "solved_checkpoint": str(self.solved_checkpoint) if self.solved_checkpoint else None,
-            "best_eval": progress.best_eval,
+            "best_eval": progress.best_eval, "last_eval": progress.last_weights_eval(last_version),
             "best_checkpoint": str(self.best_checkpoint) if self.best_checkpoint else None,
         }
 

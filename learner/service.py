@@ -236,7 +236,7 @@ class Learner:
         """The run's figures (:func:`learner.roster.run_stats`); ``final``: counted at the run's end."""
         extra = {**self.files.figures(), "protocol_errors": self.protocol_errors,
                  "inbox_dropped_chunks": self.inbox.dropped_chunks}
-        return run_stats(self.core, self.roster, self.books.stats(), self.files.durable, extra, final)
+        return run_stats(self.core, self.roster, self.books.stats(self.core.version), self.files.durable, extra, final)
 
     def close(self) -> None:
         for handle in reversed(self.handles):

@@ -7,7 +7,8 @@ import json
 
 from deploy.comparison import eval_curve
 from deploy.report import Run
-from deploy.summary import final_row, last_weights_eval
+from deploy.summary import final_row
+from learner.progress import Progress
 from protocol.config import load_config
 
 
@@ -20,10 +21,24 @@ STATS = {"weight_version": 40, "evals": [record(10, 230.0), record(40, 5.0, epis
          "final_eval": record(10, 221.0, final=True), "best_eval": record(10, 230.0)}
 
 
+def progress(replayed_final: bool) -> Progress:
+    books = Progress(200.0, 100, 0, replayed_final=replayed_final)
+    for r in [*STATS["evals"], STATS["final_eval"]]:
+        books.on_eval(r)
+    return books
+
+
 def test_the_last_weights_are_their_full_candidate_evaluation_or_with_deliver_final_the_final_one():
-    assert last_weights_eval(load_config(), STATS) == record(40, 170.0)
-    assert last_weights_eval(load_config(), {**STATS, "evals": STATS["evals"][:2]}) is None
-    assert last_weights_eval(load_config(None, ['eval.deliver="final"']), STATS) == STATS["final_eval"]
+    assert progress(True).last_weights_eval(40) == record(40, 170.0)
+    assert progress(True).last_weights_eval(41) is None
+    assert progress(False).last_weights_eval(40) == STATS["final_eval"]
+
+
+def test_the_delivered_weights_are_chosen_by_their_last_full_evaluation_never_a_screen():
+    books = progress(True)
+    assert books.best_eval == record(10, 230.0)
+    books.on_eval(record(40, 240.0, final=True))
+    assert books.best_eval == record(40, 170.0)
 
 
 def test_the_table_row_names_the_delivered_weights_their_score_when_chosen_and_the_last_weights():

@@ -54,7 +54,7 @@ def test_udwer_learns_lunar_lander_in_one_process_on_the_memory_bus(tmp_path, la
     evals = [json.loads(line) for line in (tmp_path / "run" / "evals.jsonl").read_text().splitlines()]
     candidates = [e for e in evals if not e["final"]]
     assert [e["env_steps"] for e in candidates] == [2000, 4000, 6000, 6000]
-    assert candidates[-1]["weight_version"] == summary["weight_version"]
+    assert candidates[-1]["weight_version"] == summary["weight_version"] and summary["last_eval"] == candidates[-1]
     best = max(candidates, key=lambda e: e["mean_return"])
     final = summary["final_eval"]
     assert evals[-1] == final and final["weight_version"] == best["weight_version"] == summary["best_eval"]["weight_version"]

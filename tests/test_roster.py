@@ -133,8 +133,8 @@ def test_duplicated_is_counted_at_the_end_and_not_measured_before(tmp_path):
     extra = {"guidance": None, "redone_updates": 0, "recovery_problems": [], "protocol_errors": 0,
              "inbox_dropped_chunks": 0}
     try:
-        early = run_stats(core, roster, books.stats(), durable, extra, final=False)
-        final = run_stats(core, roster, books.stats(), durable, extra, final=True)
+        early = run_stats(core, roster, books.stats(core.version), durable, extra, final=False)
+        final = run_stats(core, roster, books.stats(core.version), durable, extra, final=True)
     finally:
         books.close()
         durable.close()

@@ -57,7 +57,7 @@ def write_run(study, algo, seed, flown_per_episode, solved_at, final_return, fin
                                 outcomes={"success": float(final_landed), "failure": float(100 - final_landed)},
                                 final=True))
     flown = flown_per_episode * BUDGET // EPISODE
-    learner = {**books.stats(), "env_steps": BUDGET, "expert_steps": flown, "handovers": 5 * BUDGET // EPISODE
+    learner = {**books.stats(version), "env_steps": BUDGET, "expert_steps": flown, "handovers": 5 * BUDGET // EPISODE
                if flown else 0}
     books.close()
     (run_dir / "learner_stats.json").write_text(json.dumps(learner))
