@@ -40,6 +40,7 @@ class ResultSender:
         self.resender = Resender(lambda payload: bus.put(keys.eval_results, payload), resend_after_s, bus.clock)
         self.acked: set[tuple[int, int, bool]] = set()
         self.duplicates: set[tuple[int, int, bool]] = set()
+        self.kept: set[tuple[int, int, bool]] = set()
         self.inbox = Inbox(EvalAck, self._on_ack)
         self.handle = bus.subscribe(keys.eval_acks, self.inbox.on)
         self.identity: tuple[int, int, bool] | None = None
@@ -47,6 +48,8 @@ class ResultSender:
 
     def _on_ack(self, ack: EvalAck) -> None:
         (self.duplicates if ack.duplicate else self.acked).add(ack.identity)
+        if ack.kept:
+            self.kept.add(ack.identity)
 
     @property
     def errors(self) -> int:

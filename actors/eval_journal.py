@@ -12,7 +12,8 @@ together in one file (``evaluator.state`` in the journal, replaced atomically at
   already: a second score of the same identity would be dropped by the learner as a resend;
 - the best weights so far and their mean return;
 - the candidate sent and not yet acknowledged, with its weights: it joins the best once the learner
-  acknowledges it, by this incarnation or by a successor that resends it from ``evaluator.pending``.
+  acknowledges it, by this incarnation or by a successor that resends it from ``evaluator.pending``, and
+  only if the learner kept its weights (``EvalAck.kept``).
 """
 
 from __future__ import annotations
@@ -90,14 +91,18 @@ class EvaluatorJournal:
             self.unconfirmed = identity, *candidate
         self._save()
 
-    def acknowledged(self, identity: Identity) -> None:
+    def acknowledged(self, identity: Identity, kept: bool) -> None:
         """The learner has logged ``identity``: if it is the candidate in flight, it joins the best when its
-        mean beats the best so far (the first of equal ones stays)."""
+        mean beats the best so far (the first of equal ones stays), and when the learner ``kept`` its
+        weights (a learner restarted since they were published holds none of them: they cannot be delivered)."""
         if self.unconfirmed is None or self.unconfirmed[0] != identity:
             return
         _, mean, weights = self.unconfirmed
         self.unconfirmed = None
-        if self.best is None or mean > self.best[0]:
+        if not kept:
+            log.warning("the learner did not keep the weights of candidate eval v%d (mean %.1f); it cannot be delivered",
+                        identity[0], mean)
+        elif self.best is None or mean > self.best[0]:
             self.best = mean, weights
         self._save()
 

@@ -151,7 +151,7 @@ class EvaluationActor:
         if self.journal.unconfirmed is not None:
             identity = self.journal.unconfirmed[0]
             if identity in self.sender.acked or identity in self.sender.duplicates:
-                self.journal.acknowledged(identity)
+                self.journal.acknowledged(identity, kept=identity in self.sender.kept)
         if self.final_sent:
             return None
         e = self.cfg.eval

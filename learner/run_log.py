@@ -27,7 +27,7 @@ from learner.progress import Progress, eval_record
 from protocol.bus import Clock
 from protocol.config import Config
 from protocol.envs import solve_threshold
-from protocol.messages import EpisodeSummary, EvalResult
+from protocol.messages import EpisodeSummary, EvalAck, EvalResult
 from protocol.records import JsonLines
 
 log = logging.getLogger(__name__)
@@ -106,6 +106,12 @@ class RunLog:
         if self.deliver_best and msg.final:
             self._promote(msg.weight_version)
         return True, solved
+
+    def ack(self, msg: EvalResult, logged: bool) -> EvalAck:
+        """The acknowledgement of ``msg`` once :meth:`evaluation` returned ``logged``: whether it was new,
+        and whether its weights are kept as a candidate for the delivered policy."""
+        kept = not msg.final and (self.candidates / f"v{msg.weight_version}.ckpt").exists()
+        return EvalAck(*msg.identity, duplicate=not logged, kept=kept)
 
     def _promote(self, version: int) -> None:
         """The final evaluation played ``version`` again: its candidate becomes ``best.ckpt``, the others go.

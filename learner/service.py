@@ -33,7 +33,7 @@ from protocol.bus import Bus, run_steps
 from protocol.codec import encode
 from protocol.config import Config
 from protocol.keys import Keys
-from protocol.messages import ActorStatus, Control, EpisodeSummary, EvalAck, EvalResult, Metrics
+from protocol.messages import ActorStatus, Control, EpisodeSummary, EvalResult, Metrics
 from protocol.resend import Resender
 
 log = logging.getLogger(__name__)
@@ -93,7 +93,7 @@ class Learner:
             logged, solved = self.books.evaluation(msg)
             if solved and self.cfg.run.stop_when_solved:
                 self.broadcast_stop("solved")
-            self.bus.put(self.keys.eval_acks, encode(EvalAck(*msg.identity, duplicate=not logged)))
+            self.bus.put(self.keys.eval_acks, encode(self.books.ack(msg, logged)))
         elif isinstance(msg, Presence):
             self.roster.on_presence(msg.actor_id, msg.alive, self.clock.now())
             if msg.actor_id is None and self.ending is not None:

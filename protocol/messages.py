@@ -479,14 +479,18 @@ class EvalResult(Message):
 @dataclasses.dataclass
 class EvalAck(Message):
     """The learner's reply to an :class:`EvalResult` query: the evaluation with this identity is in
-    ``evals.jsonl`` and durable (``duplicate``: it was there already, from an earlier delivery)."""
+    ``evals.jsonl`` and durable (``duplicate``: it was there already, from an earlier delivery).
+    ``kept``: the learner keeps the weights it played, as a candidate for the policy the run delivers
+    (``eval.deliver = "best"``); False for any other evaluation, and for a candidate whose weights the
+    learner no longer held (one restarted since they were published), which cannot be delivered."""
 
     TYPE = "eval_ack"
-    SCHEMA = {"weight_version": Int(0), "episodes": Int(1), "final": Bool(), "duplicate": Bool()}
+    SCHEMA = {"weight_version": Int(0), "episodes": Int(1), "final": Bool(), "duplicate": Bool(), "kept": Bool()}
     weight_version: int
     episodes: int
     final: bool
     duplicate: bool
+    kept: bool
 
     @property
     def identity(self) -> tuple[int, int, bool]:

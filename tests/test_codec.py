@@ -89,7 +89,7 @@ SAMPLES = {
     "EvalResult": lambda: m.EvalResult(weight_version=8, env_steps=50000,
                                        returns=np.array([210.5, -30.0, 250.25], np.float32),
                                        outcomes={"success": 2.0, "failure": 1.0, "timeout": 0.0}, final=True),
-    "EvalAck": lambda: m.EvalAck(weight_version=8, episodes=3, final=True, duplicate=False),
+    "EvalAck": lambda: m.EvalAck(weight_version=8, episodes=3, final=True, duplicate=False, kept=False),
     "Metrics": lambda: m.Metrics(role="learner", id="learner-0", values={"loss": 0.5, "q_mean": -3.25, "n": 7.0}),
 }
 

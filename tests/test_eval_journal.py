@@ -23,12 +23,12 @@ def test_a_candidate_joins_the_best_once_acknowledged_and_a_successor_reads_ever
     journal.played_one((1, 100, False), (180.0, weights(1)))
     journal.played_one((1, 10, False), None)
     assert journal.best_weights is None, "not before the learner acknowledges it"
-    journal.acknowledged((7, 100, False))
+    journal.acknowledged((7, 100, False), kept=True)
     assert journal.best_weights is None
-    journal.acknowledged((1, 100, False))
+    journal.acknowledged((1, 100, False), kept=True)
     assert journal.best_weights.version == 1 and journal.unconfirmed is None
     journal.played_one((2, 100, False), (180.0, weights(2)))
-    journal.acknowledged((2, 100, False))
+    journal.acknowledged((2, 100, False), kept=True)
     assert journal.best_weights.version == 1, "the first of equal ones stays"
     journal.played_one((3, 100, False), (190.0, weights(3)))
 
@@ -37,7 +37,7 @@ def test_a_candidate_joins_the_best_once_acknowledged_and_a_successor_reads_ever
     assert again.best is not None and again.best[0] == 180.0 and again.best_weights.version == 1
     np.testing.assert_array_equal(again.best_weights.params[0], weights(1).params[0])
     again.not_in_flight((3, 100, False))
-    again.acknowledged((3, 100, False))
+    again.acknowledged((3, 100, False), kept=True)
     assert again.best_weights.version == 3
     assert EvaluatorJournal(path).best_weights.version == 3
 
@@ -48,8 +48,18 @@ def test_a_candidate_that_never_left_does_not_count(tmp_path):
     journal.played_one((4, 100, False), (300.0, weights(4)))
     successor = EvaluatorJournal(path)
     successor.not_in_flight(None)
-    successor.acknowledged((4, 100, False))
+    successor.acknowledged((4, 100, False), kept=True)
     assert successor.best_weights is None and EvaluatorJournal(path).unconfirmed is None
+
+
+def test_a_candidate_whose_weights_the_learner_did_not_keep_never_joins_the_best(tmp_path):
+    journal = EvaluatorJournal(tmp_path / "evaluator.state")
+    journal.played_one((1, 100, False), (100.0, weights(1)))
+    journal.acknowledged((1, 100, False), kept=True)
+    journal.played_one((2, 100, False), (300.0, weights(2)))
+    journal.acknowledged((2, 100, False), kept=False)
+    assert journal.best_weights.version == 1 and journal.unconfirmed is None
+    assert EvaluatorJournal(tmp_path / "evaluator.state").best_weights.version == 1
 
 
 def test_a_file_that_is_not_the_state_is_removed_with_an_error(tmp_path, caplog):
@@ -67,5 +77,5 @@ def test_a_file_that_is_not_the_state_is_removed_with_an_error(tmp_path, caplog)
 def test_without_a_path_nothing_is_written(tmp_path):
     journal = EvaluatorJournal(None)
     journal.played_one((1, 100, False), (5.0, weights(1)))
-    journal.acknowledged((1, 100, False))
+    journal.acknowledged((1, 100, False), kept=True)
     assert journal.best_weights.version == 1 and list(tmp_path.iterdir()) == []

@@ -21,7 +21,7 @@ from protocol.config import load_config
 from protocol.envs import make_env
 from protocol.keys import Keys
 from protocol.memory_bus import MemoryBus, MemoryNetwork, NetworkFaults, VirtualClock
-from protocol.messages import EvalAck, EvalResult, PolicyWeights
+from protocol.messages import EvalResult, PolicyWeights
 
 SMALL = ["network.hidden=[16]", "eval.every_steps=100", "eval.episodes=3", "eval.screen_episodes=0",
          'run.env_id="CartPole-v1"', 'run.algo="ddqn"']
@@ -47,14 +47,17 @@ class Learner:
         result = decode(payload, EvalResult)
         logged, _ = self.books.evaluation(result)
         self.replies.append((result.identity, logged))
-        self.bus.put(self.keys.eval_acks, encode(EvalAck(*result.identity, duplicate=not logged)))
+        self.bus.put(self.keys.eval_acks, encode(self.books.ack(result, logged)))
 
-    def publish(self, version: int, final: bool = False) -> PolicyWeights:
+    def publish(self, version: int, final: bool = False, held: bool = True) -> PolicyWeights:
+        """Publish weights ``version``; not ``held``: the books never hold them, as after a restart of the
+        learner that published them."""
         params = [self.rng.normal(size=(4, 16)).astype(np.float32), np.zeros(16, np.float32),
                   self.rng.normal(size=(16, 2)).astype(np.float32), np.zeros(2, np.float32)]
         self.latest = PolicyWeights(version=version, env_steps=100 * version, updates=version, dropout=0.1,
                                     params=params, final=final)
-        self.books.remember(version, params)
+        if held:
+            self.books.remember(version, params)
         self.bus.put(self.keys.weights, encode(self.latest))
         return self.latest
 
@@ -104,7 +107,7 @@ def evaluate_five_versions(tmp_path, network: MemoryNetwork, restart: bool) -> L
     assert evaluator.journal.begun == 6 and evaluator.journal.played >= {(v, 3, False) for v in range(1, 6)}
     delivered = read_checkpoint(tmp_path / "run" / "checkpoints" / "best.ckpt")
     np.testing.assert_array_equal(delivered["params"][0], published[5].params[0])
-    assert learner.books.stats()["best_eval"]["mean_return"] == logged[5]
+    assert learner.books.stats(5)["best_eval"]["mean_return"] == logged[5]
     assert not (tmp_path / "run" / "checkpoints" / "candidates").exists()
     evaluator.close()
     return learner
@@ -119,6 +122,29 @@ def test_a_candidate_whose_result_or_acknowledgement_came_twice_still_counts(tmp
     learner = evaluate_five_versions(tmp_path, MemoryNetwork(VirtualClock(), 0, NetworkFaults(duplicate=0.9)),
                                      restart=False)
     assert sum(not logged for _, logged in learner.replies) >= 3, "results came twice, acknowledged as resends"
+
+
+def test_a_candidate_whose_weights_the_learner_no_longer_held_is_not_chosen(tmp_path) -> None:
+    """The best-scoring weights (v5, as above) were published by a learner that restarted before their
+    result came: the learner logs the evaluation but keeps no weights, says so, and the evaluator
+    delivers the best of the others, whose weights ``best.ckpt`` holds."""
+    network, keys, stop = MemoryNetwork(VirtualClock(), 0), Keys("unheld"), threading.Event()
+    learner = Learner(network, keys, tmp_path / "run")
+    evaluator = EvaluationActor(CFG, MemoryBus(network, "evaluator"), keys, stop, tmp_path / "journal")
+    published = {}
+    for version in range(1, 6):
+        published[version] = learner.publish(version, held=version != 5)
+        drive(network, evaluator, steps=6)
+    published[6] = learner.publish(6, final=True)
+    drive(network, evaluator)
+    logged = {e["weight_version"]: e["mean_return"] for e in learner.books.progress.evals}
+    assert sorted(logged) == [1, 2, 3, 4, 5, 6] and max(logged, key=logged.get) == 5
+    assert (5, 3, False) in evaluator.sender.acked and (5, 3, False) not in evaluator.sender.kept
+    chosen = max((v for v in logged if v != 5), key=logged.get)
+    assert learner.books.progress.final_eval["weight_version"] == chosen
+    delivered = read_checkpoint(tmp_path / "run" / "checkpoints" / "best.ckpt")
+    np.testing.assert_array_equal(delivered["params"][0], published[chosen].params[0])
+    evaluator.close()
 
 
 def test_with_deliver_final_the_final_weights_own_evaluation_is_the_final_one(tmp_path) -> None:
