@@ -2,14 +2,18 @@
 landings (IQM [95 % CI] across seeds) and how ``udwer`` compares with each, paired on the same seeds.
 
     .venv/bin/python benchmarks/budgets.py runs/budget500 runs/budget1000 runs/budget2500 [--against udwer] [--plot FILE]
+    .venv/bin/python benchmarks/budgets.py runs/levers/*.jsonl [--against udwer] [--plot FILE]
 
-Each argument is a study directory (``udwer study --out DIR``) whose runs all had one budget: the table
-reads ``control.expert_budget`` (``bc.steps`` for ``bc``) from the runs' summaries, and refuses a
-directory whose runs disagree. ``udwer report DIR`` (run by the study at its end) must have written
-``DIR/statistics.json``; the numbers are that file's, so this table and each study's report agree. Prints
-markdown; asserts nothing. ``--plot`` also draws the final greedy return against the budget, one line per
-method that ran at every budget (its IQM, the 95 % interval as a band): the picture of what each step a
-person flies buys.
+Each argument is a study directory (``udwer study --out DIR``) whose runs all had one budget, or a file
+of ``benchmarks/levers.py run`` (one method at one budget, each line a seed). The budget is
+``control.expert_budget`` (``bc.steps`` for ``bc``), read from the runs' summaries or the file's
+overrides; a directory whose runs disagree is refused, as are two studies of one budget, two files of
+one method and budget, and a budget given both ways. A study's numbers are its ``DIR/statistics.json``
+(``udwer report DIR``, run by the study at its end, must have written it), so this table and each
+study's report agree; a file's are computed here by the same code (``deploy.comparison.metric_stats``).
+Prints markdown; asserts nothing. ``--plot`` also draws the final greedy return (the delivered policy's,
+``eval.deliver``) against the budget, one line per method that ran at every budget (its IQM, the 95 %
+interval as a band): the picture of what each step a person flies buys.
 """
 
 from __future__ import annotations
@@ -21,29 +25,77 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from deploy.comparison import STATISTICS_JSON  # noqa: E402
+from deploy.comparison import METRICS, STATISTICS_JSON, metric_stats  # noqa: E402
+from deploy.report import Run  # noqa: E402
+from protocol.config import load_config  # noqa: E402
+
+FILE_METRICS = [m for m in METRICS if m.key in ("final_return", "final_successes")]
+
+
+def budget_in(algo: str, bc_steps: int, expert_budget: int | str) -> int:
+    budget = bc_steps if algo == "bc" else expert_budget
+    if not isinstance(budget, int):
+        raise SystemExit(f"a budget in seconds ({budget!r}) has no place on this table's axis of steps flown")
+    return budget
 
 
 def budget_of(study: Path) -> int:
     budgets = set()
     for summary in study.glob("*/summary.json"):
         cfg = json.loads(summary.read_text())["config"]
-        budgets.add(cfg["bc"]["steps"] if cfg["run"]["algo"] == "bc" else cfg["control"]["expert_budget"])
+        budgets.add(budget_in(cfg["run"]["algo"], cfg["bc"]["steps"], cfg["control"]["expert_budget"]))
     if len(budgets) != 1:
-        raise SystemExit(f"{study}: its runs have budgets {sorted(map(str, budgets))}, not one")
-    return int(budgets.pop())
+        raise SystemExit(f"{study}: its runs have budgets {sorted(budgets)}, not one")
+    return budgets.pop()
 
 
-def load(studies: list[Path]) -> dict[int, dict]:
-    """Each study's ``statistics.json`` by its budget, in budget order; two studies of one budget are refused."""
+def as_eval(figures: dict | None, episodes: int) -> dict | None:
+    """A levers file's figures of one evaluation (``benchmarks/levers.py``'s ``evaluation_figures``) as
+    the summary's record of it."""
+    if not figures or figures.get("mean") is None:
+        return None
+    return {"mean_return": figures["mean"], "episodes": episodes, "outcomes": {"success": figures["landed"]}}
+
+
+def levers_runs(path: Path) -> tuple[int, str, list[Run]]:
+    """A levers file's budget, method and seeds, each seed a run whose summary holds its final (delivered)
+    and last evaluations."""
+    runs, keys = [], set()
+    for line in path.read_text().splitlines():
+        record = json.loads(line)
+        cfg = load_config(None, record["overrides"])
+        keys.add((budget_in(cfg.run.algo, cfg.bc.steps, cfg.control.expert_budget), cfg.run.algo))
+        summary = {"final_eval": as_eval(record["final"], cfg.eval.episodes),
+                   "last_eval": as_eval(record.get("last"), cfg.eval.episodes)}
+        runs.append(Run(path, cfg.run.algo, record["seed"], summary, []))
+    if len(keys) != 1:
+        raise SystemExit(f"{path}: its seeds have budgets and methods {sorted(keys)}, not one")
+    budget, algo = keys.pop()
+    return budget, algo, runs
+
+
+def load(sources: list[Path]) -> dict[int, dict]:
+    """Each budget's statistics (a study's ``statistics.json``, or computed from the levers files of that
+    budget), in budget order."""
     by_budget: dict[int, dict] = {}
-    for study in studies:
-        if not (study / STATISTICS_JSON).exists():
-            raise SystemExit(f"{study}: no {STATISTICS_JSON}; run `udwer report {study}` first")
-        budget = budget_of(study)
+    files: dict[int, dict[str, list[Run]]] = {}
+    for source in sources:
+        if source.suffix == ".jsonl":
+            budget, algo, runs = levers_runs(source)
+            if algo in files.setdefault(budget, {}):
+                raise SystemExit(f"{source}: a second file of {algo} at budget {budget:,}")
+            files[budget][algo] = runs
+            continue
+        if not (source / STATISTICS_JSON).exists():
+            raise SystemExit(f"{source}: no {STATISTICS_JSON}; run `udwer report {source}` first")
+        budget = budget_of(source)
         if budget in by_budget:
-            raise SystemExit(f"{study}: a second study of budget {budget:,}")
-        by_budget[budget] = json.loads((study / STATISTICS_JSON).read_text())
+            raise SystemExit(f"{source}: a second study of budget {budget:,}")
+        by_budget[budget] = json.loads((source / STATISTICS_JSON).read_text())
+    for budget, groups in files.items():
+        if budget in by_budget:
+            raise SystemExit(f"budget {budget:,} is given both as a study and as levers files")
+        by_budget[budget] = {"envs": [{"metrics": [metric_stats(m, groups) for m in FILE_METRICS]}]}
     return dict(sorted(by_budget.items()))
 
 
@@ -118,11 +170,12 @@ def plot(by_budget: dict[int, dict], out: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("studies", nargs="+", type=Path, help="study directories, one budget each")
+    parser.add_argument("sources", nargs="+", type=Path,
+                        help="study directories, one budget each, or levers files, one method and budget each")
     parser.add_argument("--against", default="udwer", help="the method the others are paired against")
     parser.add_argument("--plot", type=Path, help="also draw the final greedy return against the budget (PNG)")
     args = parser.parse_args()
-    by_budget = load(args.studies)
+    by_budget = load(args.sources)
     print("\n".join(table(by_budget, args.against)))
     if args.plot:
         plot(by_budget, args.plot)
