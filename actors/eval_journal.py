@@ -11,6 +11,8 @@ together in one file (``evaluator.state`` in the journal, replaced atomically at
 - every evaluation played (its identity), so a successor does not play again one that may be logged
   already: a second score of the same identity would be dropped by the learner as a resend;
 - the best weights so far and their mean return;
+- what is due next: the env steps of the next evaluation, and the weights whose screen reached the
+  threshold and earned a full evaluation not yet played (a successor plays it);
 - the candidate sent and not yet acknowledged, with its weights: it joins the best once the learner
   acknowledges it, by this incarnation or by a successor that resends it from ``evaluator.pending``, and
   only if the learner kept its weights (``EvalAck.kept``).
@@ -36,9 +38,12 @@ Identity = tuple[int, int, bool]
 class EvaluatorJournal:
     """The state above, in memory only with ``path`` None (the in-memory bus, where no role restarts)."""
 
-    def __init__(self, path: Path | None) -> None:
+    def __init__(self, path: Path | None, first_at: int) -> None:
+        """``first_at``: the env steps of the first evaluation, where a run without a journal starts."""
         self.path = path
         self.begun = 0
+        self.next_at = first_at
+        self.full_due: PolicyWeights | None = None
         self.played: set[Identity] = set()
         self.best: tuple[float, PolicyWeights] | None = None
         self.unconfirmed: tuple[Identity, float, PolicyWeights] | None = None
@@ -53,11 +58,14 @@ class EvaluatorJournal:
             unconfirmed = None if state["unconfirmed"] is None else (
                 _identity(state["unconfirmed"][0]), float(state["unconfirmed"][1]),
                 decode(state["unconfirmed"][2], PolicyWeights))
+            next_at = int(state.get("next_at", self.next_at))
+            full_due = None if state.get("full_due") is None else decode(state["full_due"], PolicyWeights)
         except (ProtocolError, ValueError, TypeError, KeyError, IndexError, msgpack.UnpackException) as exc:
             log.error("%s is not the evaluator's state (%s); removed, starting afresh", path, exc)
             path.unlink()
             return
         self.begun, self.played, self.best, self.unconfirmed = begun, played, best, unconfirmed
+        self.next_at, self.full_due = next_at, full_due
         if best is not None:
             log.info("best weights so far: v%d (mean %.1f), from an earlier incarnation", best[1].version, best[0])
 
@@ -68,7 +76,8 @@ class EvaluatorJournal:
             "begun": self.begun, "played": sorted(self.played),
             "best": None if self.best is None else [self.best[0], encode(self.best[1])],
             "unconfirmed": None if self.unconfirmed is None else [list(self.unconfirmed[0]), self.unconfirmed[1],
-                                                                  encode(self.unconfirmed[2])]}
+                                                                  encode(self.unconfirmed[2])],
+            "next_at": self.next_at, "full_due": None if self.full_due is None else encode(self.full_due)}
         payload = msgpack.packb(state)
         replace_atomically(self.path, lambda out: out.write(payload))
 
@@ -82,6 +91,12 @@ class EvaluatorJournal:
         self.begun += 1
         self._save()
         return index
+
+    def due(self, next_at: int, full_due: PolicyWeights | None) -> None:
+        """What is due next: the env steps of the next evaluation, and the weights whose screen earned a
+        full evaluation (None: none)."""
+        self.next_at, self.full_due = next_at, full_due
+        self._save()
 
     def played_one(self, identity: Identity, candidate: tuple[float, PolicyWeights] | None) -> None:
         """An evaluation played, about to be sent; ``candidate`` (mean return, weights): a full one that

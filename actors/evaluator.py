@@ -98,13 +98,12 @@ class EvaluationActor:
                                    journal / "evaluator.pending" if journal is not None else None)
         self.env = make_env(cfg.run.env_id)
         self.seed = cfg.actor_seed(-1)
-        self.journal = EvaluatorJournal(journal / "evaluator.state" if journal is not None else None)
+        self.journal = EvaluatorJournal(journal / "evaluator.state" if journal is not None else None,
+                                        cfg.eval.every_steps)
         self.deliver_best = cfg.eval.deliver == "best"
         self.outcome = outcome_rule(cfg.run.env_id)
         self.threshold = solve_threshold(cfg.run.env_id, cfg.run.solve_threshold)
         self.started = self.clock.now()
-        self.next_at = cfg.eval.every_steps
-        self.full_due: PolicyWeights | None = None
         self.final_sent = False
         self.fetched = False
 
@@ -155,10 +154,11 @@ class EvaluationActor:
         if self.final_sent:
             return None
         e = self.cfg.eval
-        if self.full_due is not None:
-            weights, self.full_due = self.full_due, None
-            if self._fresh(weights, e.episodes):
-                self._evaluate(weights, e.episodes, final=False)
+        if self.journal.full_due is not None:
+            weights = self.journal.full_due
+            if self._fresh(weights, e.episodes) and self._evaluate(weights, e.episodes, final=False) is None:
+                return 0.0
+            self.journal.due(self.journal.next_at, None)
             return 0.0
         latest = self.node.inbound.take_weights(-1)
         assert latest is not None, "fetched before the first step"
@@ -172,16 +172,18 @@ class EvaluationActor:
                 delivered = latest
             self.final_sent = self._evaluate(delivered, e.episodes, final=True) is not None
             return 0.0
-        if latest.env_steps < self.next_at:
+        if latest.env_steps < self.journal.next_at:
             return WAIT_S
-        self.next_at = (latest.env_steps // e.every_steps + 1) * e.every_steps
+        next_at = (latest.env_steps // e.every_steps + 1) * e.every_steps
         episodes = e.screen_episodes if 0 < e.screen_episodes < e.episodes else e.episodes
         if not self._fresh(latest, episodes):
+            self.journal.due(next_at, None)
             return 0.0
         result = self._evaluate(latest, episodes, final=False)
-        if (episodes < e.episodes and result is not None and self.threshold is not None
-                and float(result.returns.mean()) >= self.threshold):
-            self.full_due = latest
+        if result is None:
+            return 0.0
+        passed = episodes < e.episodes and self.threshold is not None and float(result.returns.mean()) >= self.threshold
+        self.journal.due(next_at, latest if passed else None)
         return 0.0
 
     def _fetch(self) -> float:

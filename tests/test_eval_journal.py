@@ -18,7 +18,7 @@ def weights(version: int) -> PolicyWeights:
 
 def test_a_candidate_joins_the_best_once_acknowledged_and_a_successor_reads_everything_back(tmp_path):
     path = tmp_path / "evaluator.state"
-    journal = EvaluatorJournal(path)
+    journal = EvaluatorJournal(path, 100)
     assert [journal.begin(), journal.begin()] == [0, 1]
     journal.played_one((1, 100, False), (180.0, weights(1)))
     journal.played_one((1, 10, False), None)
@@ -32,34 +32,48 @@ def test_a_candidate_joins_the_best_once_acknowledged_and_a_successor_reads_ever
     assert journal.best_weights.version == 1, "the first of equal ones stays"
     journal.played_one((3, 100, False), (190.0, weights(3)))
 
-    again = EvaluatorJournal(path)
+    again = EvaluatorJournal(path, 100)
     assert again.begin() == 2 and again.played == {(1, 100, False), (1, 10, False), (2, 100, False), (3, 100, False)}
     assert again.best is not None and again.best[0] == 180.0 and again.best_weights.version == 1
     np.testing.assert_array_equal(again.best_weights.params[0], weights(1).params[0])
     again.not_in_flight((3, 100, False))
     again.acknowledged((3, 100, False), kept=True)
     assert again.best_weights.version == 3
-    assert EvaluatorJournal(path).best_weights.version == 3
+    assert EvaluatorJournal(path, 100).best_weights.version == 3
 
 
 def test_a_candidate_that_never_left_does_not_count(tmp_path):
     path = tmp_path / "evaluator.state"
-    journal = EvaluatorJournal(path)
+    journal = EvaluatorJournal(path, 100)
     journal.played_one((4, 100, False), (300.0, weights(4)))
-    successor = EvaluatorJournal(path)
+    successor = EvaluatorJournal(path, 100)
     successor.not_in_flight(None)
     successor.acknowledged((4, 100, False), kept=True)
-    assert successor.best_weights is None and EvaluatorJournal(path).unconfirmed is None
+    assert successor.best_weights is None and EvaluatorJournal(path, 100).unconfirmed is None
 
 
 def test_a_candidate_whose_weights_the_learner_did_not_keep_never_joins_the_best(tmp_path):
-    journal = EvaluatorJournal(tmp_path / "evaluator.state")
+    journal = EvaluatorJournal(tmp_path / "evaluator.state", 100)
     journal.played_one((1, 100, False), (100.0, weights(1)))
     journal.acknowledged((1, 100, False), kept=True)
     journal.played_one((2, 100, False), (300.0, weights(2)))
     journal.acknowledged((2, 100, False), kept=False)
     assert journal.best_weights.version == 1 and journal.unconfirmed is None
-    assert EvaluatorJournal(tmp_path / "evaluator.state").best_weights.version == 1
+    assert EvaluatorJournal(tmp_path / "evaluator.state", 100).best_weights.version == 1
+
+
+def test_what_is_due_next_is_read_back_and_a_state_written_before_it_was_kept_starts_at_the_first(tmp_path):
+    path = tmp_path / "evaluator.state"
+    journal = EvaluatorJournal(path, 100)
+    assert (journal.next_at, journal.full_due) == (100, None)
+    journal.due(700, weights(6))
+    successor = EvaluatorJournal(path, 100)
+    assert successor.next_at == 700 and successor.full_due.version == 6
+    np.testing.assert_array_equal(successor.full_due.params[0], weights(6).params[0])
+    state = msgpack.unpackb(path.read_bytes())
+    path.write_bytes(msgpack.packb({k: v for k, v in state.items() if k not in ("next_at", "full_due")}))
+    older = EvaluatorJournal(path, 100)
+    assert (older.next_at, older.full_due, older.begun) == (100, None, 0)
 
 
 def test_a_file_that_is_not_the_state_is_removed_with_an_error(tmp_path, caplog):
@@ -68,14 +82,14 @@ def test_a_file_that_is_not_the_state_is_removed_with_an_error(tmp_path, caplog)
         path = tmp_path / "evaluator.state"
         path.write_bytes(content)
         with caplog.at_level("ERROR"):
-            journal = EvaluatorJournal(path)
+            journal = EvaluatorJournal(path, 100)
         assert journal.begun == 0 and journal.best is None and not path.exists()
         assert "is not the evaluator's state" in caplog.text
         caplog.clear()
 
 
 def test_without_a_path_nothing_is_written(tmp_path):
-    journal = EvaluatorJournal(None)
+    journal = EvaluatorJournal(None, 100)
     journal.played_one((1, 100, False), (5.0, weights(1)))
     journal.acknowledged((1, 100, False), kept=True)
     assert journal.best_weights.version == 1 and list(tmp_path.iterdir()) == []

@@ -147,6 +147,27 @@ def test_a_candidate_whose_weights_the_learner_no_longer_held_is_not_chosen(tmp_
     evaluator.close()
 
 
+def test_a_successor_plays_the_full_evaluation_a_passing_screen_earned(tmp_path) -> None:
+    """Screens of 2 episodes, every one passing: the evaluator dies once v1's screen is acknowledged,
+    before it played the full evaluation the screen earned; its successor plays that one (not a new
+    screen of v1), and waits for the next evaluation step as the first would have."""
+    cfg = load_config(None, [*SMALL, "eval.screen_episodes=2", "run.solve_threshold=-1000.0",
+                             "run.stop_when_solved=false"])
+    network, keys, stop = MemoryNetwork(VirtualClock(), 0), Keys("due"), threading.Event()
+    learner = Learner(network, keys, tmp_path / "run", cfg)
+    learner.publish(1)
+    evaluator = EvaluationActor(cfg, MemoryBus(network, "evaluator"), keys, stop, tmp_path / "journal")
+    drive(network, evaluator, until=lambda: (1, 2, False) in evaluator.sender.acked)
+    assert [identity for identity, _ in learner.replies] == [(1, 2, False)]
+    evaluator.close()
+    successor = EvaluationActor(cfg, MemoryBus(network, "successor"), keys, stop, tmp_path / "journal")
+    assert successor.journal.full_due.version == 1 and successor.journal.next_at == 200
+    drive(network, successor, steps=10)
+    assert [identity for identity, logged in learner.replies if logged] == [(1, 2, False), (1, 3, False)]
+    assert successor.journal.full_due is None
+    successor.close()
+
+
 def test_with_deliver_final_the_final_weights_own_evaluation_is_the_final_one(tmp_path) -> None:
     cfg = load_config(None, [*SMALL, 'eval.deliver="final"'])
     network, keys, stop = MemoryNetwork(VirtualClock(), 0), Keys("final"), threading.Event()
