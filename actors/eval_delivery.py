@@ -47,9 +47,10 @@ class ResultSender:
         self.resent_before = 0
 
     def _on_ack(self, ack: EvalAck) -> None:
-        (self.duplicates if ack.duplicate else self.acked).add(ack.identity)
+        """On the bus's thread: ``kept`` is filled before the identity shows as acknowledged to ``step()``."""
         if ack.kept:
             self.kept.add(ack.identity)
+        (self.duplicates if ack.duplicate else self.acked).add(ack.identity)
 
     @property
     def errors(self) -> int:

@@ -98,12 +98,16 @@ class EvaluatorJournal:
         self.next_at, self.full_due = next_at, full_due
         self._save()
 
-    def played_one(self, identity: Identity, candidate: tuple[float, PolicyWeights] | None) -> None:
+    def played_one(self, identity: Identity, candidate: tuple[float, PolicyWeights] | None,
+                   due: tuple[int, PolicyWeights | None] | None) -> None:
         """An evaluation played, about to be sent; ``candidate`` (mean return, weights): a full one that
-        joins the best once acknowledged (:meth:`acknowledged`)."""
+        joins the best once acknowledged (:meth:`acknowledged`); ``due``: what is due after it, as
+        :meth:`due` takes it (None: unchanged), written in the same replacement of the file."""
         self.played.add(identity)
         if candidate is not None:
             self.unconfirmed = identity, *candidate
+        if due is not None:
+            self.next_at, self.full_due = due
         self._save()
 
     def acknowledged(self, identity: Identity, kept: bool) -> None:

@@ -107,10 +107,11 @@ class EvaluationActor:
         self.final_sent = False
         self.fetched = False
 
-    def _evaluate(self, weights: PolicyWeights, episodes: int, final: bool) -> EvalResult | None:
+    def _evaluate(self, weights: PolicyWeights, episodes: int, final: bool, next_at: int | None = None) -> EvalResult | None:
         """Play one evaluation and send it (``final``: as the run's final evaluation); None if shut down
         before it was complete. A full one that is not final is a candidate for the best weights, which it
-        joins once the learner acknowledges it."""
+        joins once the learner acknowledges it. ``next_at``: the env steps of the evaluation due after this
+        one, journaled with it, and with it the full evaluation a screen that reached the threshold earned."""
         policy = NumpyQNetwork.from_weights(weights)
         if (policy.obs_dim, policy.n_actions) != facts(self.env)[:2]:
             raise ValueError(f"weights for {policy.obs_dim}→{policy.n_actions} do not fit {self.cfg.run.env_id}")
@@ -123,8 +124,11 @@ class EvaluationActor:
                             outcomes=counts, final=final)
         log.info("eval v%d @%d env steps: %d episodes, mean %.1f ± %.1f%s", weights.version, weights.env_steps,
                  episodes, returns.mean(), returns.std(), " (final)" if final else "")
-        candidate = self.deliver_best and not final and episodes >= self.cfg.eval.episodes
-        self.journal.played_one(result.identity, (float(returns.mean()), weights) if candidate else None)
+        full, mean = episodes >= self.cfg.eval.episodes, float(returns.mean())
+        candidate = (mean, weights) if self.deliver_best and not final and full else None
+        passed = not full and self.threshold is not None and mean >= self.threshold
+        self.journal.played_one(result.identity, candidate,
+                                None if next_at is None else (next_at, weights if passed else None))
         self.sender.send(result)
         return result
 
@@ -156,9 +160,10 @@ class EvaluationActor:
         e = self.cfg.eval
         if self.journal.full_due is not None:
             weights = self.journal.full_due
-            if self._fresh(weights, e.episodes) and self._evaluate(weights, e.episodes, final=False) is None:
-                return 0.0
-            self.journal.due(self.journal.next_at, None)
+            if self._fresh(weights, e.episodes):
+                self._evaluate(weights, e.episodes, final=False, next_at=self.journal.next_at)
+            else:
+                self.journal.due(self.journal.next_at, None)
             return 0.0
         latest = self.node.inbound.take_weights(-1)
         assert latest is not None, "fetched before the first step"
@@ -179,11 +184,7 @@ class EvaluationActor:
         if not self._fresh(latest, episodes):
             self.journal.due(next_at, None)
             return 0.0
-        result = self._evaluate(latest, episodes, final=False)
-        if result is None:
-            return 0.0
-        passed = episodes < e.episodes and self.threshold is not None and float(result.returns.mean()) >= self.threshold
-        self.journal.due(next_at, latest if passed else None)
+        self._evaluate(latest, episodes, final=False, next_at=next_at)
         return 0.0
 
     def _fetch(self) -> float:

@@ -57,21 +57,20 @@ def as_eval(figures: dict | None, episodes: int) -> dict | None:
     return {"mean_return": figures["mean"], "episodes": episodes, "outcomes": {"success": figures["landed"]}}
 
 
-def levers_runs(path: Path) -> tuple[int, str, list[Run]]:
-    """A levers file's budget, method and seeds, each seed a run whose summary holds its final (delivered)
-    and last evaluations."""
+def levers_runs(path: Path) -> tuple[int, str, str, list[Run]]:
+    """A levers file's budget, method, env and seeds, each seed a run whose summary holds its final
+    (delivered) evaluation."""
     runs, keys = [], set()
     for line in path.read_text().splitlines():
         record = json.loads(line)
         cfg = load_config(None, record["overrides"])
-        keys.add((budget_in(cfg.run.algo, cfg.bc.steps, cfg.control.expert_budget), cfg.run.algo))
-        summary = {"final_eval": as_eval(record["final"], cfg.eval.episodes),
-                   "last_eval": as_eval(record.get("last"), cfg.eval.episodes)}
-        runs.append(Run(path, cfg.run.algo, record["seed"], summary, []))
+        keys.add((budget_in(cfg.run.algo, cfg.bc.steps, cfg.control.expert_budget), cfg.run.algo, cfg.run.env_id))
+        summary = {"final_eval": as_eval(record["final"], cfg.eval.episodes)}
+        runs.append(Run(path / f"s{record['seed']}", cfg.run.algo, record["seed"], summary, []))
     if len(keys) != 1:
-        raise SystemExit(f"{path}: its seeds have budgets and methods {sorted(keys)}, not one")
-    budget, algo = keys.pop()
-    return budget, algo, runs
+        raise SystemExit(f"{path}: its seeds have budgets, methods and envs {sorted(keys)}, not one")
+    budget, algo, env = keys.pop()
+    return budget, algo, env, runs
 
 
 def load(sources: list[Path]) -> dict[int, dict]:
@@ -79,9 +78,13 @@ def load(sources: list[Path]) -> dict[int, dict]:
     budget), in budget order."""
     by_budget: dict[int, dict] = {}
     files: dict[int, dict[str, list[Run]]] = {}
+    envs = set()
     for source in sources:
         if source.suffix == ".jsonl":
-            budget, algo, runs = levers_runs(source)
+            budget, algo, env, runs = levers_runs(source)
+            envs.add(env)
+            if len(envs) > 1:
+                raise SystemExit(f"{source}: the files are of envs {sorted(envs)}; one table is of one env")
             if algo in files.setdefault(budget, {}):
                 raise SystemExit(f"{source}: a second file of {algo} at budget {budget:,}")
             files[budget][algo] = runs

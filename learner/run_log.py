@@ -90,8 +90,8 @@ class RunLog:
             self.eval_resends_dropped += 1
             return False, False
         record = eval_record(msg)
-        if self.deliver_best and not msg.final and record["episodes"] >= self.cfg.eval.episodes:
-            self._save(self.candidates / f"v{msg.weight_version}.ckpt", msg.weight_version, record)
+        if self._is_candidate(msg):
+            self._save(self._candidate(msg.weight_version), msg.weight_version, record)
         self.evals.write(record)
         self.evals.sync()
         self.evals_logged.add(msg.identity)
@@ -110,8 +110,15 @@ class RunLog:
     def ack(self, msg: EvalResult, logged: bool) -> EvalAck:
         """The acknowledgement of ``msg`` once :meth:`evaluation` returned ``logged``: whether it was new,
         and whether its weights are kept as a candidate for the delivered policy."""
-        kept = not msg.final and (self.candidates / f"v{msg.weight_version}.ckpt").exists()
+        kept = self._is_candidate(msg) and self._candidate(msg.weight_version).exists()
         return EvalAck(*msg.identity, duplicate=not logged, kept=kept)
+
+    def _is_candidate(self, msg: EvalResult) -> bool:
+        """A full evaluation, not the final one, with ``eval.deliver = "best"``: its weights may be delivered."""
+        return self.deliver_best and not msg.final and int(msg.returns.shape[0]) >= self.cfg.eval.episodes
+
+    def _candidate(self, version: int) -> Path:
+        return self.candidates / f"v{version}.ckpt"
 
     def _promote(self, version: int) -> None:
         """The final evaluation played ``version`` again: its candidate becomes ``best.ckpt``, the others go.
@@ -119,7 +126,7 @@ class RunLog:
         Each full evaluation's weights are kept as ``checkpoints/candidates/v<version>.ckpt`` (written before
         its record, so a logged candidate has its file) until the final evaluation names the ones the
         evaluator chose. Also run by a learner restarted after the final evaluation was logged."""
-        candidate = self.candidates / f"v{version}.ckpt"
+        candidate = self._candidate(version)
         if candidate.exists():
             os.replace(candidate, self.best_path)
         if self.best_path.exists():

@@ -19,9 +19,9 @@ from typing import Any, ClassVar, TypeVar, overload
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 5
+PROTOCOL_VERSION = 6
 """Bumped whenever a message's schema changes (5: ``Credits.final_status``, ``EpisodeSummary.watched``
-and ``ActorStatus.watched``)."""
+and ``ActorStatus.watched``; 6: ``EvalAck.kept``)."""
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_ARRAY_ELEMENTS = 16 * 1024 * 1024
 

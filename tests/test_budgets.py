@@ -49,7 +49,7 @@ def test_levers_files_make_each_budgets_table_with_the_reports_statistics(tmp_pa
     assert (tmp_path / "plot.png").stat().st_size > 0
 
 
-def test_two_files_of_one_method_and_budget_or_a_file_of_mixed_seeds_are_refused(tmp_path):
+def test_two_files_of_one_method_and_budget_a_file_of_mixed_seeds_or_files_of_two_envs_are_refused(tmp_path):
     one = levers_file(tmp_path / "a.jsonl", [], [200.0])
     two = levers_file(tmp_path / "b.jsonl", ["control.expert_budget=1000"], [210.0])
     with pytest.raises(SystemExit, match="a second file of udwer at budget 1,000"):
@@ -59,3 +59,6 @@ def test_two_files_of_one_method_and_budget_or_a_file_of_mixed_seeds_are_refused
                                                    [1.0]).read_text())
     with pytest.raises(SystemExit, match="not one"):
         budgets.load([mixed])
+    cartpole = levers_file(tmp_path / "d.jsonl", ['run.env_id="CartPole-v1"', 'run.algo="ddqn"'], [100.0])
+    with pytest.raises(SystemExit, match="one table is of one env"):
+        budgets.load([one, cartpole])

@@ -20,17 +20,17 @@ def test_a_candidate_joins_the_best_once_acknowledged_and_a_successor_reads_ever
     path = tmp_path / "evaluator.state"
     journal = EvaluatorJournal(path, 100)
     assert [journal.begin(), journal.begin()] == [0, 1]
-    journal.played_one((1, 100, False), (180.0, weights(1)))
-    journal.played_one((1, 10, False), None)
+    journal.played_one((1, 100, False), (180.0, weights(1)), None)
+    journal.played_one((1, 10, False), None, None)
     assert journal.best_weights is None, "not before the learner acknowledges it"
     journal.acknowledged((7, 100, False), kept=True)
     assert journal.best_weights is None
     journal.acknowledged((1, 100, False), kept=True)
     assert journal.best_weights.version == 1 and journal.unconfirmed is None
-    journal.played_one((2, 100, False), (180.0, weights(2)))
+    journal.played_one((2, 100, False), (180.0, weights(2)), None)
     journal.acknowledged((2, 100, False), kept=True)
     assert journal.best_weights.version == 1, "the first of equal ones stays"
-    journal.played_one((3, 100, False), (190.0, weights(3)))
+    journal.played_one((3, 100, False), (190.0, weights(3)), None)
 
     again = EvaluatorJournal(path, 100)
     assert again.begin() == 2 and again.played == {(1, 100, False), (1, 10, False), (2, 100, False), (3, 100, False)}
@@ -45,7 +45,7 @@ def test_a_candidate_joins_the_best_once_acknowledged_and_a_successor_reads_ever
 def test_a_candidate_that_never_left_does_not_count(tmp_path):
     path = tmp_path / "evaluator.state"
     journal = EvaluatorJournal(path, 100)
-    journal.played_one((4, 100, False), (300.0, weights(4)))
+    journal.played_one((4, 100, False), (300.0, weights(4)), None)
     successor = EvaluatorJournal(path, 100)
     successor.not_in_flight(None)
     successor.acknowledged((4, 100, False), kept=True)
@@ -54,9 +54,9 @@ def test_a_candidate_that_never_left_does_not_count(tmp_path):
 
 def test_a_candidate_whose_weights_the_learner_did_not_keep_never_joins_the_best(tmp_path):
     journal = EvaluatorJournal(tmp_path / "evaluator.state", 100)
-    journal.played_one((1, 100, False), (100.0, weights(1)))
+    journal.played_one((1, 100, False), (100.0, weights(1)), None)
     journal.acknowledged((1, 100, False), kept=True)
-    journal.played_one((2, 100, False), (300.0, weights(2)))
+    journal.played_one((2, 100, False), (300.0, weights(2)), None)
     journal.acknowledged((2, 100, False), kept=False)
     assert journal.best_weights.version == 1 and journal.unconfirmed is None
     assert EvaluatorJournal(tmp_path / "evaluator.state", 100).best_weights.version == 1
@@ -66,9 +66,9 @@ def test_what_is_due_next_is_read_back_and_a_state_written_before_it_was_kept_st
     path = tmp_path / "evaluator.state"
     journal = EvaluatorJournal(path, 100)
     assert (journal.next_at, journal.full_due) == (100, None)
-    journal.due(700, weights(6))
+    journal.played_one((6, 10, False), None, (700, weights(6)))
     successor = EvaluatorJournal(path, 100)
-    assert successor.next_at == 700 and successor.full_due.version == 6
+    assert successor.next_at == 700 and successor.full_due.version == 6 and (6, 10, False) in successor.played
     np.testing.assert_array_equal(successor.full_due.params[0], weights(6).params[0])
     state = msgpack.unpackb(path.read_bytes())
     path.write_bytes(msgpack.packb({k: v for k, v in state.items() if k not in ("next_at", "full_due")}))
@@ -90,6 +90,6 @@ def test_a_file_that_is_not_the_state_is_removed_with_an_error(tmp_path, caplog)
 
 def test_without_a_path_nothing_is_written(tmp_path):
     journal = EvaluatorJournal(None, 100)
-    journal.played_one((1, 100, False), (5.0, weights(1)))
+    journal.played_one((1, 100, False), (5.0, weights(1)), None)
     journal.acknowledged((1, 100, False), kept=True)
     assert journal.best_weights.version == 1 and list(tmp_path.iterdir()) == []

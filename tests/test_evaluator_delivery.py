@@ -168,6 +168,28 @@ def test_a_successor_plays_the_full_evaluation_a_passing_screen_earned(tmp_path)
     successor.close()
 
 
+def test_an_evaluator_killed_as_it_sends_a_passing_screen_has_journaled_the_full_evaluation_it_earned(tmp_path):
+    """The screen is marked played and its full evaluation due in one write, before the result leaves."""
+    cfg = load_config(None, [*SMALL, "eval.screen_episodes=2", "run.solve_threshold=-1000.0"])
+    network, keys, stop = MemoryNetwork(VirtualClock(), 0), Keys("dying"), threading.Event()
+    learner = Learner(network, keys, tmp_path / "run", cfg)
+    learner.publish(1)
+    evaluator = EvaluationActor(cfg, MemoryBus(network, "evaluator"), keys, stop, tmp_path / "journal")
+
+    def killed(result: EvalResult) -> None:
+        raise KeyboardInterrupt("killed while sending")
+
+    evaluator.sender.send = killed
+    with pytest.raises(KeyboardInterrupt):
+        drive(network, evaluator)
+    evaluator.close()
+    successor = EvaluationActor(cfg, MemoryBus(network, "successor"), keys, stop, tmp_path / "journal")
+    assert (1, 2, False) in successor.journal.played and successor.journal.full_due.version == 1
+    drive(network, successor, steps=10)
+    assert [identity for identity, logged in learner.replies if logged] == [(1, 3, False)]
+    successor.close()
+
+
 def test_with_deliver_final_the_final_weights_own_evaluation_is_the_final_one(tmp_path) -> None:
     cfg = load_config(None, [*SMALL, 'eval.deliver="final"'])
     network, keys, stop = MemoryNetwork(VirtualClock(), 0), Keys("final"), threading.Event()
