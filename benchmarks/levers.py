@@ -20,7 +20,9 @@ file is skipped.
 flown to solve (an unsolved seed counts as the step budget), the handovers, the untouched episodes'
 landings and the trust, and the paired difference
 with its spread, and the exact two-sided p-value of a paired sign-flip permutation test of the mean
-difference (with 5 seeds the smallest possible is 2/32 = 0.0625). Prints; asserts nothing.
+difference (with 5 seeds the smallest possible is 2/32 = 0.0625); then the final greedy return's IQM in
+each file and the report's paired tests of it (``deploy.stats.paired_test``: Wilcoxon signed-rank and the
+paired t-test). Prints; asserts nothing.
 """
 
 from __future__ import annotations
@@ -34,9 +36,12 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from deploy.simulate import MemoryRun  # noqa: E402
+from deploy.stats import iqm, paired_test  # noqa: E402
 from deploy.study import parse_seeds  # noqa: E402
 from protocol.config import load_config  # noqa: E402
 from protocol.records import read_json_lines  # noqa: E402
@@ -132,6 +137,14 @@ def compare_command(args: argparse.Namespace) -> None:
                 f"median {statistics.median(diff):+,.0f} (min {min(diff):+,.0f}, max {max(diff):+,.0f}), "
                 f"{sum(d < 0 for d in diff)}/{len(diff)} seeds lower")
         print(f"{line}, sign-flip p = {sign_flip_p(diff):.3f}")
+    finals = [np.array([r[s]["final"]["mean"] for s in seeds]) for r in (a, b)]
+    paired = paired_test(finals[1], finals[0], higher_is_better=True)
+    print(f"final greedy IQM {iqm(finals[0]):.1f} → {iqm(finals[1]):.1f}; the second higher on {paired.a_better} of "
+          f"{paired.n} seeds, Wilcoxon p = {fmt_p(paired.wilcoxon_p)}, paired t-test p = {fmt_p(paired.ttest_p)}")
+
+
+def fmt_p(p: float | None) -> str:
+    return "-" if p is None else f"{p:.3g}"
 
 
 def main() -> None:
