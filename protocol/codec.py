@@ -21,7 +21,12 @@ import numpy as np
 
 PROTOCOL_VERSION = 6
 """Bumped whenever a message's schema changes (5: ``Credits.final_status``, ``EpisodeSummary.watched``
-and ``ActorStatus.watched``; 6: ``EvalAck.kept``)."""
+and ``ActorStatus.watched``; 6: ``EvalAck.kept``). The type whose schema changed sets its ``SINCE`` to
+the new version, so messages of the other types, and the files of them (a guidance dataset a person
+flew), stay readable."""
+OLDEST_PROTOCOL = 5
+"""The oldest protocol this code reads: a message of protocol v decodes when its type's ``SINCE`` <= v <=
+:data:`PROTOCOL_VERSION` (its schema is the same at both)."""
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_ARRAY_ELEMENTS = 16 * 1024 * 1024
 
@@ -191,6 +196,8 @@ class Message:
 
     TYPE: ClassVar[str]
     SCHEMA: ClassVar[dict[str, Any]]
+    SINCE: ClassVar[int] = OLDEST_PROTOCOL
+    """The protocol version at which ``SCHEMA`` took its present form."""
 
     def validate(self) -> None:
         """Cross-field checks; raise ProtocolError."""
@@ -252,11 +259,14 @@ def _decode(data: bytes, expected: type[Message] | None) -> Message:
         raise ProtocolError(f"not a msgpack message: {exc}") from exc
     if not isinstance(raw, dict) or set(raw) != {"v", "t", "f"}:
         raise ProtocolError("not a udwer message envelope {v, t, f}")
-    if type(raw["v"]) is not int or raw["v"] != PROTOCOL_VERSION:
-        raise ProtocolError(f"protocol version {raw['v']!r}, expected {PROTOCOL_VERSION}")
+    if type(raw["v"]) is not int or not OLDEST_PROTOCOL <= raw["v"] <= PROTOCOL_VERSION:
+        raise ProtocolError(f"protocol version {raw['v']!r}, expected {OLDEST_PROTOCOL}-{PROTOCOL_VERSION}")
     cls = REGISTRY.get(raw["t"]) if isinstance(raw["t"], str) else None
     if cls is None:
         raise ProtocolError(f"unknown message type {raw['t']!r}")
+    if raw["v"] < cls.SINCE:
+        raise ProtocolError(f"{cls.TYPE} of protocol version {raw['v']}: its schema changed in version {cls.SINCE}, "
+                            f"expected {cls.SINCE}-{PROTOCOL_VERSION}")
     if expected is not None and cls is not expected:
         raise ProtocolError(f"message type {raw['t']!r}, expected {expected.TYPE!r}")
     fields = raw["f"]

@@ -486,6 +486,7 @@ class EvalAck(Message):
 
     TYPE = "eval_ack"
     SCHEMA = {"weight_version": Int(0), "episodes": Int(1), "final": Bool(), "duplicate": Bool(), "kept": Bool()}
+    SINCE = 6
     weight_version: int
     episodes: int
     final: bool

@@ -8,10 +8,11 @@ tail off before appending (whatever it held was never acknowledged to anyone).
 
 Every record file begins with a ``FORMAT`` record (kind 0): its :class:`FileFormat`, the kind of file
 and the version of its records' layout, bumped whenever a record changes, and the wire protocol of the
-encoded messages its records hold (``protocol.codec.PROTOCOL_VERSION``). A file of another kind, version
-or protocol, or one written before files carried a format, is refused with :class:`FormatError` naming
-the file, the field, its value and the one expected: its records would be misread, or fail with a bare
-error deep in whoever reads them.
+encoded messages its records hold (``protocol.codec.PROTOCOL_VERSION``; a file of any protocol from
+``OLDEST_PROTOCOL`` on is read, each message checked against its own type's schema version). A file of
+another kind, version or protocol, or one written before files carried a format, is refused with
+:class:`FormatError` naming the file, the field, its value and the one expected: its records would be
+misread, or fail with a bare error deep in whoever reads them.
 
 Durability: ``sync="fsync"`` makes :meth:`RecordWriter.sync` call ``os.fsync`` (survives a power cut);
 ``"flush"`` only hands the bytes to the OS with ``os.write`` (survives any crash of the process, the
@@ -29,7 +30,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO, NamedTuple
 
-from protocol.codec import PROTOCOL_VERSION
+from protocol.codec import OLDEST_PROTOCOL, PROTOCOL_VERSION
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +79,9 @@ class FileFormat(NamedTuple):
             found = {}
         check_version(path, "format", found.get("format"), self.name)
         check_version(path, "version", found.get("version"), self.version)
-        check_version(path, "protocol", found.get("protocol"), PROTOCOL_VERSION)
+        protocol = found.get("protocol")
+        if not (type(protocol) is int and OLDEST_PROTOCOL <= protocol <= PROTOCOL_VERSION):
+            check_version(path, "protocol", protocol, f"{OLDEST_PROTOCOL}-{PROTOCOL_VERSION}")
 
 
 class Record(NamedTuple):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import msgpack
@@ -12,7 +13,8 @@ import pytest
 from protocol import codec
 from protocol import messages as m
 from protocol import operator as op
-from protocol.codec import PROTOCOL_VERSION, ProtocolError, decode, encode
+from protocol.codec import OLDEST_PROTOCOL, PROTOCOL_VERSION, ProtocolError, decode, encode
+from protocol.records import FileFormat, frame, read_records
 
 N_ROWS = 5
 OBS_DIM = 8
@@ -242,6 +244,27 @@ def test_wrong_protocol_version(version):
     raw["v"] = version
     with pytest.raises(ProtocolError, match="protocol version"):
         decode(pack(raw))
+
+
+def test_a_message_of_an_older_protocol_decodes_unless_its_own_schema_changed_since():
+    raw = raw_of(SAMPLES["Credits"]())
+    raw["v"] = OLDEST_PROTOCOL
+    assert decode(pack(raw)) == SAMPLES["Credits"]()
+    ack = raw_of(SAMPLES["EvalAck"]())
+    ack["v"] = m.EvalAck.SINCE - 1
+    with pytest.raises(ProtocolError, match="eval_ack of protocol version 5: its schema changed in version 6"):
+        decode(pack(ack))
+
+
+def test_a_record_file_of_an_older_protocol_is_read_and_its_messages_decoded(tmp_path):
+    chunk = SAMPLES["TransitionChunk"]()
+    raw = raw_of(chunk)
+    raw["v"] = OLDEST_PROTOCOL
+    path = tmp_path / "older"
+    path.write_bytes(frame(0, json.dumps({"format": "older data", "version": 1, "protocol": OLDEST_PROTOCOL}).encode())
+                     + frame(1, pack(raw)))
+    contents = read_records(path, FileFormat("older data", 1))
+    assert encode(decode(contents.records[0].payload, m.TransitionChunk)) == encode(chunk)
 
 
 @pytest.mark.parametrize("t", ["bogus", "", 7, None])

@@ -24,7 +24,7 @@ from learner.durable import (
     rebuild,
     write_checkpoint,
 )
-from protocol.codec import PROTOCOL_VERSION, encode
+from protocol.codec import OLDEST_PROTOCOL, PROTOCOL_VERSION, encode
 from protocol.config import load_config
 from protocol.records import FileFormat, FormatError, RecordWriter, frame, read_records
 
@@ -133,8 +133,8 @@ def test_a_corrupt_record_stops_the_log_there(tmp_path):
     (b"", r"field 'format' missing \(written by an older udwer.*expected format 'test log'"),
     (FileFormat("another log", 1).frame(), r"field 'format' is 'another log', expected 'test log'"),
     (FileFormat("test log", 2).frame(), r"field 'version' is 2, expected 1"),
-    (frame(0, json.dumps({"format": "test log", "version": 1, "protocol": PROTOCOL_VERSION - 1}).encode()),
-     f"field 'protocol' is {PROTOCOL_VERSION - 1}, expected {PROTOCOL_VERSION}"),
+    (frame(0, json.dumps({"format": "test log", "version": 1, "protocol": OLDEST_PROTOCOL - 1}).encode()),
+     f"field 'protocol' is {OLDEST_PROTOCOL - 1}, expected '{OLDEST_PROTOCOL}-{PROTOCOL_VERSION}'"),
 ], ids=["before-formats", "another-kind", "another-version", "another-wire-protocol"])
 def test_a_record_file_of_another_format_is_refused_by_name_and_left_as_it_is(tmp_path, first, message):
     path = tmp_path / "log"
