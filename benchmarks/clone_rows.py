@@ -4,12 +4,12 @@
         [--priors 0.001,0.01] [--weights final|best|solved]
 
 For each run directory (of ``udwer run`` or a study, a method with an expert): the learner's weights
-(``--weights``: ``checkpoints/final.ckpt`` by default, ``best`` for the delivered policy) and its
-guidance dataset (``guidance.msgpack``: every row the expert chose). The rows are put in a replay as the
-``bc`` baseline's learner holds them and cloned by the baselines' own imitation update (``learner.imitation.ImitationPolicy``, ``bc.updates`` steps of
-``learner.batch_size``, the run's network and seed): no env step and no expert step beyond those the run
-paid for. Then, on the evaluator's episodes (the reset seeds of ``Config.actor_seed(-1)``, greedy as the
-evaluator plays), it plays
+(``--weights``: ``checkpoints/final.ckpt`` by default, ``best`` for the delivered policy) and its guidance
+dataset (``guidance.msgpack``: every row the expert chose). The rows are put in a replay as the ``bc``
+baseline's learner holds them and cloned by the baselines' own imitation update
+(``learner.imitation.ImitationPolicy``, ``bc.updates`` steps of ``learner.batch_size``, the run's network and
+seed): no env step and no expert step beyond those the run paid for. Then, on the evaluator's episodes (the
+reset seeds of ``Config.actor_seed(-1)``, greedy as the evaluator plays), it plays
 
 - ``q``: the run's greedy agent, argmax of Q with dropout off;
 - ``clone``: argmax of the clone's logits;
