@@ -124,9 +124,9 @@ class EvaluationActor:
                             outcomes=counts, final=final)
         log.info("eval v%d @%d env steps: %d episodes, mean %.1f ± %.1f%s", weights.version, weights.env_steps,
                  episodes, returns.mean(), returns.std(), " (final)" if final else "")
-        full, mean = episodes >= self.cfg.eval.episodes, float(returns.mean())
-        candidate = (mean, weights) if self.deliver_best and not final and full else None
-        passed = not full and self.threshold is not None and mean >= self.threshold
+        mean = float(returns.mean())
+        candidate = (mean, weights) if self.cfg.eval.is_candidate(episodes, final) else None
+        passed = episodes < self.cfg.eval.episodes and self.threshold is not None and mean >= self.threshold
         self.journal.played_one(result.identity, candidate,
                                 None if next_at is None else (next_at, weights if passed else None))
         self.sender.send(result)

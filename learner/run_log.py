@@ -114,8 +114,7 @@ class RunLog:
         return EvalAck(*msg.identity, duplicate=not logged, kept=kept)
 
     def _is_candidate(self, msg: EvalResult) -> bool:
-        """A full evaluation, not the final one, with ``eval.deliver = "best"``: its weights may be delivered."""
-        return self.deliver_best and not msg.final and int(msg.returns.shape[0]) >= self.cfg.eval.episodes
+        return self.cfg.eval.is_candidate(int(msg.returns.shape[0]), msg.final)
 
     def _candidate(self, version: int) -> Path:
         return self.candidates / f"v{version}.ckpt"

@@ -230,6 +230,12 @@ def encode(msg: Message) -> bytes:
     return data
 
 
+def readable_protocol(version: object) -> bool:
+    """Whether this code reads messages, and files of messages, of protocol ``version`` (each message then
+    against its own type's ``SINCE``)."""
+    return type(version) is int and OLDEST_PROTOCOL <= version <= PROTOCOL_VERSION
+
+
 @overload
 def decode(data: bytes, expected: type[M]) -> M: ...
 
@@ -259,7 +265,7 @@ def _decode(data: bytes, expected: type[Message] | None) -> Message:
         raise ProtocolError(f"not a msgpack message: {exc}") from exc
     if not isinstance(raw, dict) or set(raw) != {"v", "t", "f"}:
         raise ProtocolError("not a udwer message envelope {v, t, f}")
-    if type(raw["v"]) is not int or not OLDEST_PROTOCOL <= raw["v"] <= PROTOCOL_VERSION:
+    if not readable_protocol(raw["v"]):
         raise ProtocolError(f"protocol version {raw['v']!r}, expected {OLDEST_PROTOCOL}-{PROTOCOL_VERSION}")
     cls = REGISTRY.get(raw["t"]) if isinstance(raw["t"], str) else None
     if cls is None:

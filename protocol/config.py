@@ -354,6 +354,12 @@ class EvalSection(Section):
                            "episodes and kept in checkpoints/best.ckpt; 'final', the final weights "
                            "(docs/DECISIONS.md)")
 
+    def is_candidate(self, episodes: int, final: bool) -> bool:
+        """Whether an evaluation of ``episodes`` episodes (``final``: the run's final one) is a candidate for
+        the policy the run delivers: a full one, not the final, with ``deliver = "best"``. The evaluator
+        chooses among them and the learner keeps their weights, so both ask this."""
+        return self.deliver == "best" and not final and episodes >= self.episodes
+
     def check(self) -> dict[str, str]:
         return {"every_steps": _at_least(1, self.every_steps), "episodes": _at_least(1, self.episodes),
                 "screen_episodes": _in(0, self.episodes, self.screen_episodes),

@@ -30,7 +30,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO, NamedTuple
 
-from protocol.codec import OLDEST_PROTOCOL, PROTOCOL_VERSION
+from protocol.codec import OLDEST_PROTOCOL, PROTOCOL_VERSION, readable_protocol
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +80,7 @@ class FileFormat(NamedTuple):
         check_version(path, "format", found.get("format"), self.name)
         check_version(path, "version", found.get("version"), self.version)
         protocol = found.get("protocol")
-        if not (type(protocol) is int and OLDEST_PROTOCOL <= protocol <= PROTOCOL_VERSION):
+        if not readable_protocol(protocol):
             check_version(path, "protocol", protocol, f"{OLDEST_PROTOCOL}-{PROTOCOL_VERSION}")
 
 
