@@ -27,6 +27,7 @@ from learner.trust import ExpertTrust
 from protocol.config import Config
 from protocol.envs import env_facts
 from protocol.messages import SOURCES, Credits, PolicyWeights, TransitionChunk
+from protocol.schedule import linear_schedule
 
 OBJECTIVES: dict[str, type[DDQN] | type[ImitationPolicy]] = {"td": DDQN, "imitation": ImitationPolicy}
 """The update of each ``protocol.methods.OBJECTIVES`` name; each has ``from_config``, ``update``, ``updates``,
@@ -141,6 +142,7 @@ class LearnerCore:
         per_draw = 1 if sampler.draws_after_each_update else max(ran, 1)
         for start in range(ran):
             if start % per_draw == 0:
+                self.replay.scale_expert_share(self.expert_scale())
                 batches = iter(self.replay.sample_many(L.batch_size, min(per_draw, ran - start), self.rng,
                                                        self.ddqn.updates, self.reference_rows))
             batch = next(batches)
@@ -153,14 +155,20 @@ class LearnerCore:
         return ran
 
     def _weigh_trust(self, batch: Batch, stats: dict[str, float]) -> None:
-        """The update's Q-filter verdicts into the trust; with ``imitation.q_filter`` the replay's expert
-        share follows it."""
+        """The update's Q-filter verdicts into the trust."""
         if "expert_pass" not in stats:
             return
         rows = int(np.count_nonzero(batch.expert))
         self.trust.observe(round(stats["expert_pass"] * rows), rows)
-        if self.cfg.imitation.q_filter:
-            self.replay.trust_expert(self.trust.value)
+
+    def expert_scale(self) -> float:
+        """What multiplies ``udwer``'s expert share h at the next draw: the trust in the expert with
+        ``imitation.q_filter`` (else 1), times the share's linear decay from 1 to ``udwer.share_end_ratio``
+        over ``udwer.share_decay_updates`` updates (0: none)."""
+        U = self.cfg.udwer
+        decay = linear_schedule(1.0, U.share_end_ratio, U.share_decay_updates, self.ddqn.updates) \
+            if U.share_decay_updates else 1.0
+        return decay * (self.trust.value if self.cfg.imitation.q_filter else 1.0)
 
     # --- out ----------------------------------------------------------------------------------
 

@@ -49,7 +49,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2
 """The version of what a checkpoint holds (the core's state, the networks', the solved weights), in its field
 :data:`FORMAT_FIELD`: bump it whenever a field of any of them is added, removed or changes meaning."""
 FORMAT_FIELD = "format_version"

@@ -156,10 +156,10 @@ class ReplayBuffer:
         return cls(L.buffer_size, obs_dim, make_weighting(method.weighting, cfg), make_sampler(method.sampler, cfg),
                    int(L.protected_expert_share * L.buffer_size))
 
-    def trust_expert(self, trust: float) -> None:
-        """The learner's trust in the expert (``learner.trust.ExpertTrust``) now scales the expert share that
-        the weighting and the sampler give the expert's rows."""
-        self.weighting.expert_trust = self.sampler.expert_trust = trust
+    def scale_expert_share(self, scale: float) -> None:
+        """``scale`` (the learner's trust in the expert times the share's decay, ``LearnerCore.expert_scale``)
+        now multiplies the expert share that the weighting and the sampler give the expert's rows."""
+        self.weighting.expert_scale = self.sampler.expert_scale = scale
 
     @property
     def expert_fraction(self) -> float:

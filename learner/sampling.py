@@ -24,9 +24,10 @@ if TYPE_CHECKING:
 
 
 class Sampler(Protocol):
-    expert_trust: float
-    """The learner's trust in the expert, 0-1 (``ReplayBuffer.trust_expert``); a sampler with an expert
-    share draws that share times the trust from the expert's rows."""
+    expert_scale: float
+    """What scales the expert share now, 0-1 (``ReplayBuffer.scale_expert_share``: the learner's trust in the
+    expert times the share's decay); a sampler with an expert share draws that share times it from the
+    expert's rows."""
     draws_after_each_update: ClassVar[bool]
     """True: each update changes the draws (priorities), so the learner draws a pass's batches one at a
     time, each after the last update; False: a pass's batches are drawn in one call."""
@@ -57,7 +58,7 @@ class _Base:
     draws_after_each_update: ClassVar[bool] = False
 
     def __init__(self) -> None:
-        self.expert_trust = 1.0
+        self.expert_scale = 1.0
 
     def sample(self: Sampler, size: int, batch: int, rng: np.random.Generator, step: int) -> tuple[np.ndarray, np.ndarray]:
         idx, importance = self.sample_many(size, batch, 1, rng, step)
@@ -78,7 +79,7 @@ class UniformSampler(_Base):
 
 class ExpertShareSampler(_Base):
     """Uniform within D_h and within D_m, with a share s = max(h·T, n_h/N) of each batch drawn from D_h, T
-    the trust in the expert (``expert_trust``).
+    the scale of the share (``expert_scale``: the trust in the expert times the share's decay).
 
     UDWER's weighting gives the expert rows at least a share h of the loss (``UdwerWeighting``).
     Under uniform sampling that share rides on the few expert rows a batch happens to draw, each
@@ -116,7 +117,7 @@ class ExpertShareSampler(_Base):
     def sample_many(self, size: int, batch: int, count: int, rng: np.random.Generator,
                     step: int) -> tuple[np.ndarray, np.ndarray]:
         """Batch j holds k_j = ⌊s·B + u_j⌋ rows from D_h first, then B − k_j rows from D_m."""
-        n_h, share = self.n_h, self.expert_share * self.expert_trust
+        n_h, share = self.n_h, self.expert_share * self.expert_scale
         if n_h == 0 or n_h >= share * size:
             return uniform_draw(size, batch, count, rng)
         k = (share * batch + rng.random(count)).astype(np.int64)

@@ -22,9 +22,9 @@ B_FLOOR = 1e-8
 
 
 class Weighting(Protocol):
-    expert_trust: float
-    """The learner's trust in the expert, 0-1 (``ReplayBuffer.trust_expert``); a weighting with an expert
-    share gives the expert that share times the trust."""
+    expert_scale: float
+    """What scales the expert share now, 0-1 (``ReplayBuffer.scale_expert_share``: the learner's trust in the
+    expert times the share's decay); a weighting with an expert share gives the expert that share times it."""
 
     def insert(self, b: np.ndarray, expert: np.ndarray) -> None:
         """Entries (b, expert) were written to the buffer."""
@@ -53,7 +53,7 @@ class _Sums:
         self.n_m = 0
         self.n_h = 0
         self.machine_sum = 0.0
-        self.expert_trust = 1.0
+        self.expert_scale = 1.0
 
     def insert(self, b: np.ndarray, expert: np.ndarray) -> None:
         self._count(b, expert, +1)
@@ -104,8 +104,9 @@ class UdwerWeighting(_Sums):
       D_m (kept incrementally as Σ log b): lower weight for higher uncertainty, as eq. 5 asks, but
       bounded to a factor c either way of the typical entry;
     - the expert set D_h gets at least a share ``h``·T of the total weight (eq. 5 gives it exactly
-      n_h/N, which is tiny when the expert acts rarely), T the trust in the expert (1 unless
-      ``imitation.q_filter``): each expert entry weighs H = max(h·T, n_h/N) · N / n_h; machine entries
+      n_h/N, which is tiny when the expert acts rarely), T the scale of the share: the trust in the
+      expert (1 unless ``imitation.q_filter``) times the share's decay (1 unless
+      ``udwer.share_decay_updates``): each expert entry weighs H = max(h·T, n_h/N) · N / n_h; machine entries
       share the rest in proportion to r_i.
 
     Σ r over D_m has no O(1) update once r is clipped, so the r_i of a batch are normalised by
@@ -123,7 +124,7 @@ class UdwerWeighting(_Sums):
 
     def weights(self, b: np.ndarray, expert: np.ndarray) -> np.ndarray:
         n = self.n_m + self.n_h
-        share = max(self.expert_share * self.expert_trust, self.n_h / n) if self.n_h else 0.0
+        share = max(self.expert_share * self.expert_scale, self.n_h / n) if self.n_h else 0.0
         mean_log = self.machine_sum / self.n_m if self.n_m else 0.0
         log_ratio = -self.alpha * (self.term(floored(b)) - mean_log)
         bound = math.log(self.clip)

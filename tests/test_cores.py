@@ -159,11 +159,30 @@ def test_the_learner_measures_its_trust_and_steers_by_it_only_with_the_q_filter(
     assert core.trust.value < 1.0
     assert core.last_stats["expert_trust"] == core.trust.value and "expert_pass" in core.last_stats
     steered = core.trust.value if q_filter else 1.0
-    assert core.replay.sampler.expert_trust == core.replay.weighting.expert_trust == steered
+    assert core.expert_scale() == steered
     restored = learner("udwer", f"imitation.q_filter={str(q_filter).lower()}")
     restored.load_state_dict(copy.deepcopy(core.state_dict()))
     assert object_state(restored.trust) == object_state(core.trust)
-    assert restored.replay.sampler.expert_trust == steered
+    assert restored.expert_scale() == steered
+    assert core.ingest(chunk(6)) and core.train(1) == 1
+    assert core.replay.sampler.expert_scale == core.replay.weighting.expert_scale == steered
+
+
+def test_the_expert_share_decays_over_updates_and_the_batches_follow_it():
+    """``udwer.share_decay_updates``: the expert share falls linearly from h to h·share_end_ratio, and
+    each pass's batches are drawn with the share of its first update."""
+    core = learner("udwer", "udwer.share_decay_updates=40", "udwer.share_end_ratio=0.2")
+    assert core.expert_scale() == 1.0
+    for seq in range(6):
+        assert core.ingest(chunk(seq))
+    assert core.train(20) == 20
+    assert core.expert_scale() == pytest.approx(0.6)
+    assert core.train(20) == 20
+    assert core.replay.sampler.expert_scale == pytest.approx(0.6)
+    assert core.expert_scale() == pytest.approx(0.2)
+    assert core.ingest(chunk(6)) and core.train(1) == 1
+    assert core.replay.sampler.expert_scale == core.replay.weighting.expert_scale == pytest.approx(0.2)
+    assert learner("udwer").expert_scale() == 1.0
 
 
 @pytest.mark.parametrize("algo", ["udwer", "phil"])

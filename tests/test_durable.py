@@ -166,7 +166,8 @@ def test_a_checkpoint_from_before_format_versions_is_refused_naming_the_field_no
     path = tmp_path / "checkpoints" / "state-000001.ckpt"
     path.parent.mkdir()
     unversioned_checkpoint(path, state)
-    with pytest.raises(FormatError, match=r"field 'format_version' missing .* expected format_version 1") as err:
+    expected = rf"field 'format_version' missing .* expected format_version {durable.CHECKPOINT_FORMAT}"
+    with pytest.raises(FormatError, match=expected) as err:
         read_checkpoint(path)
     assert str(err.value).startswith(f"{path}: ")
     with pytest.raises(FormatError, match="format_version"):
@@ -181,7 +182,7 @@ def test_a_checkpoint_of_another_format_version_is_refused(tmp_path, monkeypatch
     write_checkpoint(path, learner_state(learner(), 0))
     monkeypatch.undo()
     for unversioned in (False, True):
-        with pytest.raises(FormatError, match=f"{path}: field 'format_version' is 7, expected 1"):
+        with pytest.raises(FormatError, match=f"{path}: field 'format_version' is 7, expected {durable.CHECKPOINT_FORMAT}"):
             read_checkpoint(path, unversioned)
 
 

@@ -15,11 +15,12 @@ from test_guidance_data import chunk
 from deploy import launcher, simulate
 from deploy.formats import check, main
 from deploy.supervise import BAD_INPUT_EXIT
+from learner.durable import CHECKPOINT_FORMAT
 from learner.guidance_data import GuidanceWriter
 from protocol.config import load_config
 from protocol.records import FormatError
 
-FIELD = {"checkpoint": r"field 'format_version' missing .*expected format_version 1",
+FIELD = {"checkpoint": rf"field 'format_version' missing .*expected format_version {CHECKPOINT_FORMAT}",
          "chunk log": r"field 'format' missing .*expected format 'udwer chunk log'",
          "journal": r"field 'format' missing .*expected format 'udwer actor journal'",
          "guidance dataset": r"field 'format' missing .*expected format 'udwer guidance dataset'"}

@@ -356,8 +356,8 @@ def test_trust_scales_the_expert_share_of_every_batch_and_its_weight():
     share, trust = 0.5, 0.4
     buf, _, _ = feed(UdwerWeighting(0.5, 2.0, share), capacity=400, n_chunks=200, seed=2, expert_p=0.03,
                      sampler=ExpertShareSampler(400, share))
-    buf.trust_expert(trust)
-    assert buf.weighting.expert_trust == buf.sampler.expert_trust == trust
+    buf.scale_expert_share(trust)
+    assert buf.weighting.expert_scale == buf.sampler.expert_scale == trust
     h = buf.expert[: buf.size]
     b = buf.columns["b"][: buf.size].astype(np.float64)
     exact = np.mean(brute_udwer(b.astype(np.float32), h, 0.5, 2.0, share * trust) * b)
