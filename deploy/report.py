@@ -32,6 +32,8 @@ from protocol.methods import METHODS  # noqa: E402
 from protocol.records import read_json_lines  # noqa: E402
 
 TABLE1_EPISODES = 4000
+WINDOW_EPISODES = 250
+"""Training episodes per window of the table of successes over a run (where a long run declines)."""
 SMOOTH = 20
 RATE_WINDOW = 50
 LEGACY_OUTCOMES = {"win": "success", "lose": "failure", "overtime": "timeout"}
@@ -120,6 +122,23 @@ def outcome_counts(run: Run, limit: int = TABLE1_EPISODES) -> dict[str, int]:
     for episode in run.episodes[:limit]:
         counts[episode["outcome"]] += 1
     return counts
+
+
+def window_successes(run: Run, window: int = WINDOW_EPISODES, limit: int = TABLE1_EPISODES) -> list[float]:
+    """Success % of each ``window`` consecutive training episodes among the first ``limit`` (the last
+    window shorter)."""
+    won = [episode["outcome"] == "success" for episode in run.episodes[:limit]]
+    return [100 * statistics.mean(won[i:i + window]) for i in range(0, len(won), window)]
+
+
+def window_lines(groups: dict[str, list[Run]]) -> list[str]:
+    """A row per run of more than one window: its success % in each."""
+    rows = [(algo, run, window_successes(run)) for algo, runs in groups.items() for run in runs
+            if len(run.episodes) > WINDOW_EPISODES]
+    if not rows:
+        return []
+    return ["", f"Success % per {WINDOW_EPISODES} training episodes:", "", "| method | seed | per window |", "|---|---|---|",
+            *(f"| {algo} | {run.seed} | {', '.join(f'{w:.0f}' for w in wins)} |" for algo, run, wins in rows)]
 
 
 def expert_steps_until(run: Run, env_steps: int | None) -> int | None:
@@ -290,6 +309,7 @@ def report_markdown(groups: dict[str, list[Run]], figures: list[Path], watched: 
         lines.append(f"| {algo} | {len(runs)} | {total} | " + " | ".join(str(counts[k]) for k in TABLE1) + " | "
                      + " | ".join(f"{pct[k]:.2f}" for k in TABLE1) + " | "
                      f"{', '.join(f'{w:.1f}' for w in per_seed)} | {statistics.median(per_seed):.1f} |")
+    lines += window_lines(groups)
     lines += ["", "## Solving: greedy agent alone, full evaluation mean ≥ the env's solve threshold", "",
               "| method | env steps to solve, per seed | median | expert steps to solve, per seed | median | "
               "expert share of training | final greedy eval (mean ± std) | wall time (s, mean) |",

@@ -14,7 +14,7 @@ from deploy import stats
 from deploy.cli import main
 from deploy.comparison import STATISTICS_JSON, STATISTICS_MD, Value, eval_curve, order_known, value_at, write_statistics
 from deploy.headline import FIGURE, plot_method
-from deploy.report import by_algo, find_runs, write_report
+from deploy.report import Run, by_algo, find_runs, window_lines, window_successes, write_report
 from deploy.summary import build_summary
 from learner.run_log import RunLog
 from protocol.bus import WallClock
@@ -248,3 +248,16 @@ def test_udwer_report_prints_the_statistics_and_the_reports_path(study, tmp_path
     printed = capsys.readouterr().out
     assert printed.startswith("## Statistics across seeds") and printed.rstrip().endswith(str(tmp_path / "report.md"))
     assert (tmp_path / FIGURE).exists() and (tmp_path / STATISTICS_JSON).exists()
+
+
+def test_the_report_shows_each_long_runs_successes_per_250_training_episodes(tmp_path):
+    """Where a long run declines: success % per window of 250 episodes, the last window shorter; a run of
+    one window has no row."""
+    long_run = Run(tmp_path, "udwer", 3, {}, [{"outcome": o} for o in
+                                              ["success"] * 250 + ["success", "failure"] * 125 + ["timeout"] * 100])
+    short_run = Run(tmp_path, "udwer", 4, {}, [{"outcome": "success"}] * 250)
+    assert window_successes(long_run) == [100, 50, 0]
+    lines = window_lines({"udwer": [long_run, short_run]})
+    assert "| udwer | 3 | 100, 50, 0 |" in lines
+    assert not any(line.startswith("| udwer | 4 |") for line in lines)
+    assert window_lines({"udwer": [short_run]}) == []
