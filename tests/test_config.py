@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import pytest
 
@@ -361,3 +362,13 @@ def test_json_null_in_a_required_field_is_refused(tmp_path, body, field):
     with pytest.raises(ConfigError) as err:
         load_config(path)
     assert str(path) in str(err.value) and field in str(err.value)
+
+
+PRESETS = sorted((Path(__file__).parents[1] / "deploy" / "configs").glob("*.toml"))
+
+
+@pytest.mark.parametrize("preset", PRESETS, ids=lambda p: p.name)
+def test_every_shipped_preset_loads(preset):
+    """A preset in deploy/configs names only fields that exist, with values that pass their checks, and
+    changes some default."""
+    assert load_config(preset) != Config()
