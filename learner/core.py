@@ -27,7 +27,7 @@ from learner.trust import ExpertTrust
 from protocol.config import Config
 from protocol.envs import env_facts
 from protocol.messages import SOURCES, Credits, PolicyWeights, TransitionChunk
-from protocol.schedule import linear_schedule
+from protocol.schedule import optional_decay
 
 OBJECTIVES: dict[str, type[DDQN] | type[ImitationPolicy]] = {"td": DDQN, "imitation": ImitationPolicy}
 """The update of each ``protocol.methods.OBJECTIVES`` name; each has ``from_config``, ``update``, ``updates``,
@@ -166,8 +166,7 @@ class LearnerCore:
         ``imitation.q_filter`` (else 1), times the share's linear decay from 1 to ``udwer.share_end_ratio``
         over ``udwer.share_decay_updates`` updates (0: none)."""
         U = self.cfg.udwer
-        decay = linear_schedule(1.0, U.share_end_ratio, U.share_decay_updates, self.ddqn.updates) \
-            if U.share_decay_updates else 1.0
+        decay = optional_decay(1.0, U.share_end_ratio, U.share_decay_updates, self.ddqn.updates)
         return decay * (self.trust.value if self.cfg.imitation.q_filter else 1.0)
 
     # --- out ----------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ from learner.fastnet import BlockLayout, DropoutMasks, FastQ, FlatTraining
 from learner.network import QNetwork
 from learner.replay import Batch
 from protocol.config import Config
-from protocol.schedule import linear_schedule
+from protocol.schedule import optional_decay
 
 
 def double_q_target(online: nn.Module, target: nn.Module, reward: torch.Tensor, next_obs: torch.Tensor,
@@ -102,7 +102,7 @@ class _DDQNBase:
 
     def learning_rate(self) -> float:
         """``lr`` falling linearly to ``lr_end`` over the first ``lr_decay_updates`` updates, then flat."""
-        return linear_schedule(self.lr, self.lr_end, self.lr_decay_updates, self.updates) if self.lr_decay_updates else self.lr
+        return optional_decay(self.lr, self.lr_end, self.lr_decay_updates, self.updates)
 
     def _count_update(self) -> None:
         """One more update; the target network moves τ of the way to the online one, or with τ = 0 takes

@@ -23,7 +23,7 @@ from learner.fastnet import DropoutMasks, FlatTraining
 from learner.network import QNetwork
 from learner.replay import Batch
 from protocol.config import Config
-from protocol.schedule import linear_schedule
+from protocol.schedule import optional_decay
 
 
 class _ImitationBase:
@@ -47,9 +47,7 @@ class _ImitationBase:
                    L.lr * L.lr_end_ratio, L.lr_decay_updates, cfg.network.layer_norm)
 
     def learning_rate(self) -> float:
-        if not self.lr_decay_updates:
-            return self.lr
-        return linear_schedule(self.lr, self.lr_end, self.lr_decay_updates, self.updates)
+        return optional_decay(self.lr, self.lr_end, self.lr_decay_updates, self.updates)
 
     def update(self, batch: Batch) -> UpdateResult:
         """One gradient step on the batch's expert rows (none: no step, counted all the same, so the
