@@ -164,9 +164,10 @@ class LearnerCore:
     def expert_scale(self) -> float:
         """What multiplies ``udwer``'s expert share h at the next draw: the trust in the expert with
         ``imitation.q_filter`` (else 1), times the share's linear decay from 1 to ``udwer.share_end_ratio``
-        over ``udwer.share_decay_updates`` updates (0: none)."""
+        over ``udwer.share_decay_updates`` updates (0: none) that begins after ``udwer.share_decay_start``."""
         U = self.cfg.udwer
-        decay = optional_decay(1.0, U.share_end_ratio, U.share_decay_updates, self.ddqn.updates)
+        held = max(0, self.ddqn.updates - U.share_decay_start)
+        decay = optional_decay(1.0, U.share_end_ratio, U.share_decay_updates, held)
         return decay * (self.trust.value if self.cfg.imitation.q_filter else 1.0)
 
     # --- out ----------------------------------------------------------------------------------

@@ -311,13 +311,15 @@ class UdwerSection(Section):
     expert_share: float = setting(0.5, "at least this share of every batch (and its weight) is expert rows (RLPD's "
                                   "half-expert batches; 0.3 before issue 20's paired-seed measurement) ...")
     share_end_ratio: float = setting(1.0, "... falling linearly to expert_share * share_end_ratio ...")
-    share_decay_updates: int = setting(0, "... over this many updates (0: constant; docs/DECISIONS.md)")
+    share_decay_updates: int = setting(0, "... over this many updates (0: constant; docs/DECISIONS.md) ...")
+    share_decay_start: int = setting(0, "... once this many updates have run at the full share")
 
     def check(self) -> dict[str, str]:
         return {"alpha": _in(0, 2, self.alpha), "clip": _at_least(1, self.clip),
                 "expert_share": _in(0, 1, self.expert_share, open_hi=True),
                 "share_end_ratio": _in(0, 1, self.share_end_ratio),
-                "share_decay_updates": _at_least(0, self.share_decay_updates)}
+                "share_decay_updates": _at_least(0, self.share_decay_updates),
+                "share_decay_start": _at_least(0, self.share_decay_start)}
 
 
 @dataclasses.dataclass

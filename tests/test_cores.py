@@ -185,6 +185,18 @@ def test_the_expert_share_decays_over_updates_and_the_batches_follow_it():
     assert learner("udwer").expert_scale() == 1.0
 
 
+def test_the_expert_share_is_held_for_share_decay_start_updates_before_it_decays():
+    core = learner("udwer", "udwer.share_decay_start=20", "udwer.share_decay_updates=40", "udwer.share_end_ratio=0.2")
+    for seq in range(6):
+        assert core.ingest(chunk(seq))
+    assert core.train(20) == 20
+    assert core.expert_scale() == 1.0
+    assert core.train(20) == 20
+    assert core.expert_scale() == pytest.approx(0.6)
+    assert core.train(20) == 20
+    assert core.expert_scale() == pytest.approx(0.2)
+
+
 @pytest.mark.parametrize("algo", ["udwer", "phil"])
 def test_the_churn_term_draws_reference_rows_from_the_replay_and_reports_its_loss(algo):
     """With ``learner.churn_weight`` every batch brings as many reference rows as it has, and the learner's
