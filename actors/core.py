@@ -32,7 +32,6 @@ from protocol.messages import (
     Transition,
     wire_lambda,
 )
-from protocol.schedule import linear_schedule
 
 PERSON = "human"
 """The source of a step a person chose at the operator page; its steps and handovers are counted apart
@@ -132,8 +131,7 @@ class ActorCore:
             if reply is not None:
                 self.control.record_agreement(reply.action == agent_action)
                 return Decision(reply.action, b, reply.source, agent_action, True)
-        e = self.cfg.exploration
-        if self.rng.random() < linear_schedule(e.eps_start, e.eps_end, e.eps_decay_steps, t):
+        if self.rng.random() < self.cfg.exploration.epsilon(t):
             return Decision(int(self.rng.integers(self.n_actions)), b, "agent", agent_action, asking)
         return Decision(agent_action, b, "agent", agent_action, asking)
 

@@ -20,6 +20,7 @@ from protocol import cost, envs
 from protocol.envs import is_lunar_lander
 from protocol.methods import DEFAULT, METHODS, PART_SECTIONS, Method, method, without_expert
 from protocol.records import SYNC_MODES
+from protocol.schedule import linear_schedule, optional_decay
 
 ALGOS = tuple(METHODS)
 PROGRAMS = ("heuristic", "noisy")
@@ -164,10 +165,20 @@ class ExplorationSection(Section):
     eps_start: float = setting(0.3, "epsilon of epsilon-greedy on the agent's steps at the start")
     eps_end: float = setting(0.02, "epsilon after eps_decay_steps")
     eps_decay_steps: int = setting(20_000, "env steps over which epsilon falls linearly")
+    eps_final: float = setting(0.0, "a second fall after eps_decay_steps: from eps_end to this ...")
+    eps_final_steps: int = setting(0, "... over this many more env steps (0: epsilon stays eps_end; docs/DECISIONS.md)")
 
     def check(self) -> dict[str, str]:
         return {"eps_start": _in(0, 1, self.eps_start), "eps_end": _in(0, 1, self.eps_end),
-                "eps_decay_steps": _at_least(0, self.eps_decay_steps)}
+                "eps_decay_steps": _at_least(0, self.eps_decay_steps), "eps_final": _in(0, 1, self.eps_final),
+                "eps_final_steps": _at_least(0, self.eps_final_steps)}
+
+    def epsilon(self, t: int) -> float:
+        """ε at global env step ``t``: eps_start to eps_end over eps_decay_steps, then to eps_final over
+        eps_final_steps (if any)."""
+        if t < self.eps_decay_steps:
+            return linear_schedule(self.eps_start, self.eps_end, self.eps_decay_steps, t)
+        return optional_decay(self.eps_end, self.eps_final, self.eps_final_steps, t - self.eps_decay_steps)
 
 
 @dataclasses.dataclass
