@@ -166,7 +166,8 @@ class ExplorationSection(Section):
     eps_end: float = setting(0.02, "epsilon after eps_decay_steps")
     eps_decay_steps: int = setting(20_000, "env steps over which epsilon falls linearly")
     eps_final: float = setting(0.0, "a second fall after eps_decay_steps: from eps_end to this ...")
-    eps_final_steps: int = setting(0, "... over this many more env steps (0: epsilon stays eps_end; docs/DECISIONS.md)")
+    eps_final_steps: int = setting(80_000, "... over this many more env steps (0: epsilon stays eps_end; "
+                                   "docs/DECISIONS.md)")
 
     def check(self) -> dict[str, str]:
         return {"eps_start": _in(0, 1, self.eps_start), "eps_end": _in(0, 1, self.eps_end),

@@ -111,12 +111,14 @@ def test_actor_seeds_differ_and_depend_on_run_seed():
     assert cfg.actor_seed(0) != load_config(overrides=["run.seed=2"]).actor_seed(0)
 
 
-def test_epsilon_falls_to_eps_end_then_optionally_on_to_eps_final():
+def test_epsilon_falls_to_eps_end_then_on_to_eps_final_unless_switched_off():
     default = load_config().exploration
-    assert [default.epsilon(t) for t in (0, 10_000, 20_000, 500_000)] == pytest.approx([0.3, 0.16, 0.02, 0.02])
-    two = load_config(overrides=["exploration.eps_final=0.0", "exploration.eps_final_steps=80000"]).exploration
-    assert [two.epsilon(t) for t in (10_000, 20_000, 60_000, 100_000, 500_000)] == pytest.approx(
-        [0.16, 0.02, 0.01, 0.0, 0.0])
+    assert [default.epsilon(t) for t in (0, 10_000, 20_000, 60_000, 100_000, 500_000)] == pytest.approx(
+        [0.3, 0.16, 0.02, 0.01, 0.0, 0.0])
+    one = load_config(overrides=["exploration.eps_final_steps=0"]).exploration
+    assert [one.epsilon(t) for t in (0, 10_000, 20_000, 500_000)] == pytest.approx([0.3, 0.16, 0.02, 0.02])
+    floor = load_config(overrides=["exploration.eps_final=0.01"]).exploration
+    assert [floor.epsilon(t) for t in (60_000, 100_000, 500_000)] == pytest.approx([0.015, 0.01, 0.01])
 
 
 # ---------------------------------------------------------------- errors from a file
