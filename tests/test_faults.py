@@ -351,34 +351,47 @@ def assert_each_evaluation_sent_logged_once(run_dir, summary: dict) -> None:
     assert set(logged) == sent and any(final for _, _, final in sent)
 
 
-def freeze_with_an_evaluation_pending(run_dir, learner_pid: int, timeout: float = 120.0) -> tuple:
-    """SIGSTOP the learner while the evaluator plays, so the result it then sends cannot be acknowledged;
-    returns that result's identity once the evaluator has sent it (the learner still stopped)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if evaluator_events(run_dir)[-1:] != [("playing", None)]:
-            time.sleep(0.02)
-            continue
+def freeze_with_an_evaluation_pending(run_dir, learner_pid: int, attempts: int = 40) -> tuple:
+    """SIGSTOP the learner, so the result the evaluator sends next cannot be acknowledged; returns that
+    result's identity once the evaluator has sent it and no acknowledgement followed (the learner still
+    stopped). Stopped while the evaluator waited for weights, nothing comes: the learner is continued and
+    stopped again a little later."""
+    for _ in range(attempts):
         os.kill(learner_pid, signal.SIGSTOP)
-        if evaluator_events(run_dir)[-1][0] != "acknowledged":
-            while time.monotonic() < deadline:
-                what, identity = evaluator_events(run_dir)[-1]
-                if what == "sending":
-                    return identity
-                time.sleep(0.05)
+        if (identity := unacknowledged_send(run_dir)) is not None:
+            return identity
         os.kill(learner_pid, signal.SIGCONT)
-    raise AssertionError("the evaluator never sent a result while the learner was stopped")
+        if any(what == "acknowledged" and identity[2] for what, identity in evaluator_events(run_dir)):
+            break
+        time.sleep(0.3)
+    raise AssertionError("the evaluator never sent a result while the learner was stopped; its log ends:\n"
+                         + "\n".join((run_dir / "logs" / "evaluator-eval.log").read_text().splitlines()[-15:]))
+
+
+def unacknowledged_send(run_dir, playing_s: float = 30.0, quiet_s: float = 1.0) -> tuple | None:
+    """With the learner stopped: the identity of the result the evaluator sent (now or before the stop) once
+    no acknowledgement has followed it for ``quiet_s``; None if the evaluator stays idle for ``quiet_s``."""
+    deadline = time.monotonic() + playing_s
+    last, since = None, time.monotonic()
+    while time.monotonic() < deadline:
+        events = evaluator_events(run_dir)
+        if events[-1:] != last:
+            last, since = events[-1:], time.monotonic()
+        elif time.monotonic() - since >= quiet_s and last != [("playing", None)]:
+            return last[0][1] if last and last[0][0] == "sending" else None
+        time.sleep(0.05)
+    return None
 
 
 @pytest.mark.parametrize("victim", ["learner", "evaluator"])
 def test_an_evaluation_pending_when_a_process_dies_is_logged_exactly_once(tmp_path, endpoint, run_id, victim):
-    """An evaluation every 100 env steps keeps the evaluator playing all along; the learner is stopped
-    (SIGSTOP) while it plays, so its result is sent and stays unacknowledged. Then ``victim`` is killed
-    with SIGKILL: a dead learner's successor gets the result from the evaluator's resends, a dead
-    evaluator's successor sends it again from its pending file (the learner, continued, may have logged
-    it meanwhile and then drops the resend)."""
+    """An evaluation of 10 episodes every 100 env steps keeps the evaluator playing most of the time; the
+    learner is stopped (SIGSTOP) while it plays, so its result is sent and stays unacknowledged. Then
+    ``victim`` is killed with SIGKILL: a dead learner's successor gets the result from the evaluator's
+    resends, a dead evaluator's successor sends it again from its pending file (the learner, continued, may
+    have logged it meanwhile and then drops the resend)."""
     run_dir = tmp_path / "run"
-    proc = launch(run_dir, endpoint, run_id, 3000, 1, "--set", "eval.every_steps=100")
+    proc = launch(run_dir, endpoint, run_id, 3000, 1, "--set", "eval.every_steps=100", "--set", "eval.episodes=10")
     learner_pid = None
     try:
         wait_for_env_steps(run_dir, 1200)
