@@ -61,7 +61,8 @@ class LearnerCore:
         self.content_errors = 0
         self.policy_lag = 0.0
         self.last_stats: dict[str, float] = {}
-        self.trust = ExpertTrust(cfg.imitation.trust_horizon)
+        imitation = cfg.imitation
+        self.trust = ExpertTrust(imitation.trust_horizon, imitation.q_filter, imitation.filter_below)
 
     # --- in -----------------------------------------------------------------------------------
 
@@ -155,20 +156,27 @@ class LearnerCore:
         return ran
 
     def _weigh_trust(self, batch: Batch, stats: dict[str, float]) -> None:
-        """The update's Q-filter verdicts into the trust."""
+        """The update's Q-filter verdicts into the trust; the filter comes on from the next update if the
+        trust fell below ``imitation.filter_below`` with them."""
         if "expert_pass" not in stats:
             return
         rows = int(np.count_nonzero(batch.expert))
-        self.trust.observe(round(stats["expert_pass"] * rows), rows)
+        engaged = self.trust.observe(round(stats["expert_pass"] * rows), rows, self.ddqn.updates)
+        if engaged and isinstance(self.ddqn, DDQN):
+            self.ddqn.q_filter = True
+            log.info("the trust in the expert fell to %.3f (below imitation.filter_below = %s) at update %d: "
+                     "the Q-filter is on for the rest of the run", self.trust.value, self.trust.engage_below,
+                     self.ddqn.updates)
 
     def expert_scale(self) -> float:
-        """What multiplies ``udwer``'s expert share h at the next draw: the trust in the expert with
-        ``imitation.q_filter`` (else 1), times the share's linear decay from 1 to ``udwer.share_end_ratio``
+        """What multiplies ``udwer``'s expert share h at the next draw: the trust in the expert while the
+        Q-filter is on (``imitation.q_filter``, or since the trust fell below ``imitation.filter_below``;
+        else 1), times the share's linear decay from 1 to ``udwer.share_end_ratio``
         over ``udwer.share_decay_updates`` updates (0: none) that begins after ``udwer.share_decay_start``."""
         U = self.cfg.udwer
         held = max(0, self.ddqn.updates - U.share_decay_start)
         decay = optional_decay(1.0, U.share_end_ratio, U.share_decay_updates, held)
-        return decay * (self.trust.value if self.cfg.imitation.q_filter else 1.0)
+        return decay * (self.trust.value if self.trust.filtering else 1.0)
 
     # --- out ----------------------------------------------------------------------------------
 
@@ -234,3 +242,5 @@ class LearnerCore:
         self.preloaded_expert_rows = state["preloaded_expert_rows"]
         self.pretrained = state["pretrained"]
         load_object_state(self.trust, state["trust"])
+        if isinstance(self.ddqn, DDQN):
+            self.ddqn.q_filter = self.trust.filtering

@@ -191,8 +191,8 @@ def run_stats(core: LearnerCore, roster: Roster, books: dict, durable: DurableSt
     actors finished (not aborted), those logged, and resent summaries dropped as already logged;
     ``eval_results`` likewise for the evaluations in ``evals.jsonl``. ``extra``: the shell's own figures
     (guidance, redone updates, recovery problems, protocol errors, inbox drops). ``expert_trust``: the
-    trust in the expert now, the Q-filter's verdicts of the run and whether the trust steered the updates
-    (``learner.trust.ExpertTrust``)."""
+    trust in the expert now, the Q-filter's verdicts of the run, whether the filter (and with it the trust)
+    steered the updates and since which update (``learner.trust.ExpertTrust.figures``)."""
     ledgers = core.ledgers
     actors = roster.figures({i: ledger.stored for i, ledger in ledgers.items()})
     return {
@@ -216,7 +216,7 @@ def run_stats(core: LearnerCore, roster: Roster, books: dict, durable: DurableSt
         "actors": actors["actors"],
         "learner_protocol_errors": extra["protocol_errors"],
         "weight_version": core.version, "learner_updates": core.ddqn.updates, "replay": core.replay.figures(),
-        "expert_trust": {**core.trust.figures(), "q_filter": core.cfg.imitation.q_filter},
+        "expert_trust": core.trust.figures(),
         **{k: books[k] for k in ("eval_results", "evals", "final_eval", "solved_at_env_steps", "solve_threshold",
                                  "solved_checkpoint", "best_eval", "last_eval", "best_checkpoint")},
     }

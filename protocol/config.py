@@ -303,6 +303,8 @@ class ImitationSection(Section):
                              "trust, the running share of expert rows that pass (measured and logged either way)")
     filter_tolerance: float = setting(0.8, "how far below the critic's best action the expert's may be rated and "
                                       "still pass the Q-filter")
+    filter_below: float = setting(0.0, "with q_filter off, the Q-filter comes on for the rest of the run once the "
+                                  "trust falls below this (0: never; docs/DECISIONS.md)")
     trust_horizon: int = setting(1_000, "updates over which the trust (share of expert rows passing) is averaged")
 
     def applies(self, cfg: Config) -> bool:
@@ -311,6 +313,7 @@ class ImitationSection(Section):
     def check(self) -> dict[str, str]:
         return {"margin": _at_least(0, self.margin), "weight": _at_least(0, self.weight),
                 "filter_tolerance": _at_least(0, self.filter_tolerance),
+                "filter_below": _in(0, 1, self.filter_below),
                 "trust_horizon": _at_least(1, self.trust_horizon)}
 
 

@@ -253,6 +253,7 @@ def test_a_tolerance_that_would_deadlock_actor_and_learner_is_rejected():
 
 @pytest.mark.parametrize("bad, field", [("imitation.filter_tolerance=-0.1", r"imitation\.filter_tolerance = -0\.1"),
                                         ("imitation.trust_horizon=0", r"imitation\.trust_horizon = 0"),
+                                        ("imitation.filter_below=1.5", r"imitation\.filter_below = 1\.5"),
                                         ("imitation.q_filter=1", r"imitation\.q_filter")])
 def test_the_q_filter_settings_are_checked(bad, field):
     with pytest.raises(ConfigError, match=field):

@@ -148,22 +148,28 @@ def test_a_restored_learner_continues_exactly(algo, options):
     np.testing.assert_array_equal(batch_a.weight, batch_b.weight)
 
 
-@pytest.mark.parametrize("q_filter", [False, True])
-def test_the_learner_measures_its_trust_and_steers_by_it_only_with_the_q_filter(q_filter):
-    core = learner("udwer", f"imitation.q_filter={str(q_filter).lower()}", "imitation.filter_tolerance=0",
-                   "imitation.trust_horizon=5")
+@pytest.mark.parametrize("q_filter, filter_below", [(False, 0.0), (True, 0.0), (False, 0.999)])
+def test_the_learner_measures_its_trust_and_steers_by_it_only_with_the_q_filter(q_filter, filter_below):
+    """With the filter off and a floor of 0.999 the filter comes on at the first update whose verdicts
+    take the trust below the floor, and steers from then on, a restored learner included."""
+    settings = (f"imitation.q_filter={str(q_filter).lower()}", f"imitation.filter_below={filter_below}")
+    core = learner("udwer", *settings, "imitation.filter_tolerance=0", "imitation.trust_horizon=5")
+    assert core.ddqn.q_filter == q_filter
     for seq in range(6):
         assert core.ingest(chunk(seq))
     assert core.train(30) == 30
     assert 0 < core.trust.passed < core.trust.rows
     assert core.trust.value < 1.0
     assert core.last_stats["expert_trust"] == core.trust.value and "expert_pass" in core.last_stats
-    steered = core.trust.value if q_filter else 1.0
+    filtering = q_filter or filter_below > 0
+    assert core.trust.filtering == core.ddqn.q_filter == filtering
+    assert core.trust.figures()["filter_since_update"] == (None if not filtering else 0 if q_filter else 1)
+    steered = core.trust.value if filtering else 1.0
     assert core.expert_scale() == steered
-    restored = learner("udwer", f"imitation.q_filter={str(q_filter).lower()}")
+    restored = learner("udwer", *settings)
     restored.load_state_dict(copy.deepcopy(core.state_dict()))
     assert object_state(restored.trust) == object_state(core.trust)
-    assert restored.expert_scale() == steered
+    assert restored.ddqn.q_filter == filtering and restored.expert_scale() == steered
     assert core.ingest(chunk(6)) and core.train(1) == 1
     assert core.replay.sampler.expert_scale == core.replay.weighting.expert_scale == steered
 
