@@ -371,14 +371,25 @@ def test_trust_scales_the_expert_share_of_every_batch_and_its_weight():
 def test_trust_is_a_running_share_of_the_expert_rows_that_pass():
     trust = ExpertTrust(horizon=10)
     assert trust.value == 1.0 and trust.figures()["pass_share"] is None
-    trust.observe(0, 0)
+    assert not trust.observe(0, 0, 1)
     assert trust.value == 1.0 and trust.rows == 0
-    trust.observe(3, 4)
+    trust.observe(3, 4, 2)
     assert trust.value == pytest.approx(1.0 + (0.75 - 1.0) / 10)
-    for _ in range(200):
-        trust.observe(1, 5)
+    for update in range(200):
+        assert not trust.observe(1, 5, update + 3)
     assert trust.value == pytest.approx(0.2, abs=1e-6)
-    assert trust.figures() == {"value": trust.value, "passed": 203, "rows": 1004, "pass_share": 203 / 1004}
+    assert trust.figures() == {"value": trust.value, "passed": 203, "rows": 1004, "pass_share": 203 / 1004,
+                               "q_filter": False, "filter_since_update": None}
+
+
+def test_the_filter_comes_on_once_at_the_update_whose_verdicts_take_the_trust_below_its_floor():
+    """T after n updates of which none pass: 0.9^n; it is below 0.6 first at n = 5 (0.59)."""
+    trust = ExpertTrust(horizon=10, engage_below=0.6)
+    engaged = [trust.observe(0, 4, update) for update in range(1, 9)]
+    assert engaged == [False] * 4 + [True] + [False] * 3
+    assert trust.filtering and trust.figures()["filter_since_update"] == 5
+    always = ExpertTrust(horizon=10, filtering=True)
+    assert not always.observe(0, 4, 1) and always.figures()["filter_since_update"] == 0
 
 
 def test_expert_share_sampler_is_uniform_once_the_expert_share_is_large():
