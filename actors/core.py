@@ -19,6 +19,7 @@ import numpy as np
 
 from actors.control import ControlTransfer
 from actors.guidance import Ask, Guidance
+from actors.handovers import Handovers
 from actors.nstep import NStepReturns
 from actors.outcomes import outcome_rule
 from actors.policy import NumpyQNetwork
@@ -87,8 +88,9 @@ class ActorCore:
         self.weight_versions, self._stepped_version = 0, -1
         self.steps = self.episodes = self.finished = self.expert_steps = self.handovers = self.watched = 0
         self.person_steps = self.person_handovers = 0
-        self.ep_return, self.ep_len, self.ep_expert, self.ep_handovers, self.ep_watched = 0.0, 0, 0, 0, 0
-        self.last_by_expert = self.last_by_person = self.expert_holds = False
+        self.ep_return, self.ep_len, self.ep_expert, self.ep_watched = 0.0, 0, 0, 0
+        self.ep_handovers, self.ep_person_handovers = Handovers(), Handovers()
+        self.expert_holds = False
 
     def _seeded(self, steps: int) -> np.random.Generator:
         """The actor's generator from its seed and the env steps it has taken: a restarted incarnation
@@ -159,26 +161,25 @@ class ActorCore:
         self.ep_len += 1
         self.ep_expert += decision.by_expert
         self.expert_steps += decision.by_expert
-        handover = decision.by_expert and not self.last_by_expert
-        self.ep_handovers += handover
-        self.handovers += handover
-        self.last_by_expert = decision.by_expert
+        self.handovers += self.ep_handovers.step(decision.by_expert)
         self.ep_watched += decision.watched
         self.watched += decision.watched
         by_person = decision.source == PERSON
         self.person_steps += by_person
-        self.person_handovers += by_person and not self.last_by_person
-        self.last_by_person = by_person
+        self.person_handovers += self.ep_person_handovers.step(by_person)
         if not (terminated or truncated):
             return rows, None
         summary = EpisodeSummary(actor_id=self.actor_id, seq=self.finished, episode=self.episodes, ret=self.ep_return,
-                                 length=self.ep_len, expert_steps=self.ep_expert, handovers=self.ep_handovers,
-                                 watched=self.ep_watched, outcome=self.outcome(terminated, truncated, reward),
+                                 length=self.ep_len, expert_steps=self.ep_expert, handovers=self.ep_handovers.count,
+                                 watched=self.ep_watched, gaps=self.ep_handovers.gap_array(),
+                                 person_gaps=self.ep_person_handovers.gap_array(),
+                                 outcome=self.outcome(terminated, truncated, reward),
                                  env_steps=self.steps, policy_version=self.version)
         self.episodes += 1
         self.finished += 1
-        self.ep_return, self.ep_len, self.ep_expert, self.ep_handovers, self.ep_watched = 0.0, 0, 0, 0, 0
-        self.last_by_expert = self.last_by_person = self.expert_holds = False
+        self.ep_return, self.ep_len, self.ep_expert, self.ep_watched = 0.0, 0, 0, 0
+        self.ep_handovers, self.ep_person_handovers = Handovers(), Handovers()
+        self.expert_holds = False
         return rows, summary
 
     def resume(self, steps: int, episodes: int, finished: int, expert_steps: int, handovers: int, watched: int,

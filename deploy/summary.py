@@ -38,10 +38,17 @@ def expert_summary(run_dir: Path) -> dict:
             "key_to_env_ms": latency["key_to_env"]}
 
 
+def _gaps(episodes: list[dict]) -> list[int]:
+    """The gaps between handovers (``EpisodeSummary.gaps``) of the logged episodes; an episode logged by
+    a version before them has none known (its handovers cost the whole allowance)."""
+    return [g for e in episodes for g in e.get("gaps", [])]
+
+
 def human_cost(cfg: Config, stats: dict, expert: dict, episodes: list[dict], render_fps: float) -> dict:
     """What the run cost a person (``protocol.cost``), over the whole run and up to the solve, at the pace
     a person flies it. Over the run: the learner's stored expert steps and the actors' handovers and steps
-    an expert watched (an episode the run's end cut short included). To the solve: the training episodes
+    an expert watched (an episode the run's end cut short included), with the gaps between handovers of
+    the logged episodes (no more of them than the actors' handovers: a failed run may have no totals). To the solve: the training episodes
     the learner had received by the solving evaluation's env steps (as the report counts expert steps to
     solve).
 
@@ -52,14 +59,15 @@ def human_cost(cfg: Config, stats: dict, expert: dict, episodes: list[dict], ren
     measured = cfg.expert.backend == "human" and expert["human_answers"] > 0 and "p50" in latency
     reaction_s, reaction_from = cost.reaction_seconds(latency["p50"] if measured else None)
     reaction_steps = reaction_s * pace
-    run = cost.cost(gate, stats.get("env_steps", 0), stats.get("expert_steps", 0), stats.get("handovers", 0),
-                    reaction_steps, watched=stats.get("watched", 0))
+    handovers = stats.get("handovers", 0)
+    run = cost.cost(gate, stats.get("env_steps", 0), stats.get("expert_steps", 0), handovers,
+                    reaction_steps, watched=stats.get("watched", 0), gaps=_gaps(episodes)[:handovers])
     solved_at = stats.get("solved_at_env_steps")
     to_solve = None
     if solved_at is not None:
         seen = [e for e in episodes if e["learner_env_steps"] <= solved_at]
         to_solve = cost.cost(gate, solved_at, sum(e["expert_steps"] for e in seen), sum(e["handovers"] for e in seen),
-                             reaction_steps, watched=sum(e["watched"] for e in seen)).as_dict(pace)
+                             reaction_steps, watched=sum(e["watched"] for e in seen), gaps=_gaps(seen)).as_dict(pace)
     budget = cost.budget_steps(cfg.control.expert_budget, pace)
     return {"gate": gate, "pace_hz": pace, "reaction_s": round(reaction_s, 3),
             "reaction_from": reaction_from,
@@ -154,7 +162,9 @@ def cost_rows(summary: dict) -> list[tuple[str, str]]:
     h = summary.get("human_cost")
     if h is None or h["gate"] == "none":
         return []
-    rule = (f"flown + {h['reaction_s']:g} s reaction per handover, {h['reaction_from']}" if h["gate"] in ("robot", "demo")
+    reaction = f"{h['reaction_s']:g} s reaction per handover, {h['reaction_from']}"
+    rule = (f"flown + {reaction}, less where a handover came sooner after the last" if h["gate"] == "robot"
+            else f"flown + {reaction}" if h["gate"] == "demo"
             else "the steps the expert watched (it watches and decides at every step while an actor's budget share "
                  "lasts, at none after)")
     budget = h["expert_budget"]

@@ -72,7 +72,7 @@ class HumanBackend:
         self.state_publisher = session.declare_publisher(keys.operator_state)
         self.inboxes: list[Inbox[Any]]
         self.inboxes = [Inbox(ActorView, self._on_view, key_of=lambda v: keys.view(v.actor_id)),
-                        Inbox(EpisodeSummary, self.live.on_episode, key_of=lambda e: keys.episodes(e.actor_id)),
+                        Inbox(EpisodeSummary, self._on_episode, key_of=lambda e: keys.episodes(e.actor_id)),
                         Inbox(Metrics, self._on_metrics)]
         self.subscribers = [guarded_subscriber(session, key, inbox.on, on_death) for key, inbox in
                             zip((keys.views_all, keys.episodes_all, keys.metrics_all), self.inboxes)]
@@ -92,6 +92,10 @@ class HumanBackend:
         self._show(request.actor_id, request.episode, request.step,
                    {"obs": request.obs.tolist(), "b": request.b, "lam": request.lam})
         return answer
+
+    def _on_episode(self, summary: EpisodeSummary) -> None:
+        self.live.on_episode(summary)
+        self.cost.on_episode(summary)
 
     def _on_metrics(self, metrics: Metrics) -> None:
         self.live.on_metrics(metrics)

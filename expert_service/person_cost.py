@@ -6,8 +6,10 @@ steps a person chose and their handovers (runs of consecutive person's steps wit
 ``actors/core.py``), the steps an expert watched (was asked about), its share of
 ``control.expert_budget`` and the expert steps it has counted against that share (a person's and a
 fallback program's alike: both spend the budget). Attended steps follow :mod:`protocol.cost`, the rule
-of ``summary.json``. Each actor's counters are checked as they arrive: a report that is not one an actor
-of this run could send is counted and dropped.
+of ``summary.json``, with the gaps between the person's handovers from the episode summaries
+(``EpisodeSummary.person_gaps``, each counted once): a handover of an episode not yet summarised costs
+the whole reaction allowance until its summary comes. Each actor's counters are checked as they arrive:
+a report that is not one an actor of this run could send is counted and dropped.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import threading
 
 from protocol import cost
 from protocol.config import Config
+from protocol.messages import EpisodeSummary
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +37,8 @@ class PersonCost:
         self.gate, self.pace = cfg.method.gate, cfg.flying_pace(render_fps)
         self.shares = [cfg.expert_budget_share(i) for i in range(cfg.logical_actors)]
         self.counts: dict[int, dict[str, int]] = {}
+        self.gaps: dict[int, list[int]] = {}
+        self.summarised: set[tuple[int, int]] = set()
         self.refused = 0
         self._lock = threading.Lock()
 
@@ -69,6 +74,15 @@ class PersonCost:
             if kept is None or counts["env_steps"] >= kept["env_steps"]:
                 self.counts[int(actor)] = counts
 
+    def on_episode(self, summary: EpisodeSummary) -> None:
+        """An episode summary (a decoded, checked message): the gaps between the person's handovers in it,
+        once per summary however often it is resent."""
+        with self._lock:
+            if (summary.actor_id, summary.seq) in self.summarised:
+                return
+            self.summarised.add((summary.actor_id, summary.seq))
+            self.gaps.setdefault(summary.actor_id, []).extend(summary.person_gaps.tolist())
+
     def snapshot(self, person_p50_ms: float | None) -> dict:
         """The person's cost over the run so far (``protocol.cost``'s fields, with the rule's inputs) and the
         budget: its steps, what is left of it (each actor's share it has not used; an actor not heard from
@@ -77,9 +91,10 @@ class PersonCost:
         reaction_s, reaction_from = cost.reaction_seconds(person_p50_ms)
         with self._lock:
             counts = [self.counts.get(i) for i in range(len(self.shares))]
+            gaps = [g for i, c in enumerate(counts) if c for g in self.gaps.get(i, [])[:c["person_handovers"]]]
         total = {k: sum(c[k] for c in counts if c) for k in COUNTERS}
         spent = cost.cost(self.gate, total["env_steps"], total["person_steps"], total["person_handovers"],
-                          reaction_s * self.pace, watched=total["watched"])
+                          reaction_s * self.pace, watched=total["watched"], gaps=gaps)
         left = sum(max(share - (c["expert_budget_used"] if c else 0), 0) for share, c in zip(self.shares, counts))
         return {**spent.as_dict(self.pace), "gate": self.gate, "pace_hz": self.pace, "reaction_s": round(reaction_s, 3),
                 "reaction_from": reaction_from, "reaction_measured": person_p50_ms is not None,

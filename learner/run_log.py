@@ -77,8 +77,9 @@ class RunLog:
         dropped. True once the episode budget is used up. ValueError for an actor not in the run."""
         if not self.ledgers.accept(msg.actor_id, msg.seq):
             return False
-        self.episodes.write({**{k: getattr(msg, k) for k in msg.SCHEMA}, "learner_env_steps": env_steps,
-                             "expert_trust": expert_trust, "wall_time": self.clock.wall()})
+        fields = {k: getattr(msg, k) for k in msg.SCHEMA}
+        self.episodes.write({**fields, "gaps": msg.gaps.tolist(), "person_gaps": msg.person_gaps.tolist(),
+                             "learner_env_steps": env_steps, "expert_trust": expert_trust, "wall_time": self.clock.wall()})
         if self.board is not None:
             self.board.episode(msg, env_steps)
         return self.progress.on_episode(msg)

@@ -19,9 +19,9 @@ from typing import Any, ClassVar, TypeVar, overload
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 6
+PROTOCOL_VERSION = 7
 """Bumped whenever a message's schema changes (5: ``Credits.final_status``, ``EpisodeSummary.watched``
-and ``ActorStatus.watched``; 6: ``EvalAck.kept``). The type whose schema changed sets its ``SINCE`` to
+and ``ActorStatus.watched``; 6: ``EvalAck.kept``; 7: ``EpisodeSummary.gaps``). The type whose schema changed sets its ``SINCE`` to
 the new version, so messages of the other types, and the files of them (a guidance dataset a person
 flew), stay readable."""
 OLDEST_PROTOCOL = 5

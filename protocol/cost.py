@@ -7,21 +7,25 @@ that every one of them counts a person's time the same way.
 - **handovers**: separate interventions (a run of consecutive expert steps within one episode); each
   is a context switch for the person.
 - **attended**: env steps a person must be watching. A robot-gated method (the agent asks at b ≥ λ)
-  costs the steps flown plus a reaction allowance per handover: ``reaction_s`` × the pace, where
+  costs the steps flown plus a reaction allowance R per handover: ``reaction_s`` × the pace, where
   ``reaction_s`` is the page's measured response latency when a person flew the run, and
-  :data:`DEFAULT_REACTION_S` otherwise; never more than the env steps there were (handovers closer
-  together than the allowance overlap: the person watched throughout). A human-gated method (the expert
-  watches every step and decides) costs the steps the expert watched, as the actors counted them
-  (``EpisodeSummary.watched``): every env step while an actor's share of the expert budget lasts, none
-  after (nobody watches any more), never more than the env steps there were. A demonstration costs the
-  steps flown and a reaction at each of its episodes' start (each is a handover; the env waits for the
-  person, so nothing overlaps). A method without an expert costs nothing.
+  :data:`DEFAULT_REACTION_S` otherwise. A person called back after g agent steps away pays only
+  min(g, R) (the windows of R steps before each handover are counted once where they overlap: called
+  back sooner than R, the person had not looked away); the gaps are the episodes' own
+  (``EpisodeSummary.gaps``), and a handover whose gap is not known (an episode's first, one of an
+  episode cut short) costs the whole R. Never more than the env steps there were. A human-gated method
+  (the expert watches every step and decides) costs the steps the expert watched, as the actors counted
+  them (``EpisodeSummary.watched``): every env step while an actor's share of the expert budget lasts,
+  none after (nobody watches any more), never more than the env steps there were. A demonstration costs
+  the steps flown and a reaction at each of its episodes' start (each is a handover; the env waits for
+  the person, so nothing overlaps). A method without an expert costs nothing.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import re
+from collections.abc import Sequence
 
 GATES = ("robot", "human", "demo", "none")
 """Who decides that the expert acts: the agent (``robot``), the watching expert (``human``), the run's
@@ -89,13 +93,18 @@ class Cost:
                 "attended_s": round(self.attended / pace_hz, 1)}
 
 
-def cost(gate: str, env_steps: int, flown: int, handovers: int, reaction_steps: float, *, watched: int) -> Cost:
+def cost(gate: str, env_steps: int, flown: int, handovers: int, reaction_steps: float, *, watched: int,
+         gaps: Sequence[int] = ()) -> Cost:
     """The cost of ``env_steps`` steps of which the expert watched ``watched`` and flew ``flown`` in
-    ``handovers`` handovers, a person reacting in ``reaction_steps`` steps per handover (rounded to whole
-    steps in the total, and robot-gated, at most ``env_steps``); human-gated, the steps watched, at most
+    ``handovers`` handovers, a person reacting in R = ``reaction_steps`` steps: robot-gated, ``flown`` +
+    Σ_gaps min(g, R) + R per handover without a known gap (``gaps``: those known, at most one per
+    handover), rounded to whole steps and at most ``env_steps``; human-gated, the steps watched, at most
     ``env_steps``."""
     if gate not in GATES:
         raise ValueError(f"unknown gate {gate!r} (known: {', '.join(GATES)})")
-    asked = flown + round(handovers * reaction_steps)
+    if len(gaps) > handovers:
+        raise ValueError(f"{len(gaps)} gaps for {handovers} handovers")
+    allowance = (handovers - len(gaps)) * reaction_steps + sum(min(g, reaction_steps) for g in gaps)
+    asked = flown + round(allowance)
     attended = {"robot": min(asked, env_steps), "demo": asked, "human": min(watched, env_steps), "none": 0}[gate]
     return Cost(env_steps, flown, handovers, attended)

@@ -164,9 +164,14 @@ class EpisodeSummary(Message):
     ``watched``: the episode's steps an expert was shown, asked about by the actor (every step of a watching
     method while the actor's share of the expert budget lasts; else the steps the agent handed over, a
     demonstration's, or those a person held): what a human-gated method costs a person. Every expert step
-    is one of them, so ``expert_steps <= watched <= length``."""
+    is one of them, so ``expert_steps <= watched <= length``. ``gaps``: for each handover after the
+    episode's first, the agent's steps since the one before it ended (at least 1; ``handovers - 1`` of
+    them): how long a person called back was away, which sets what a robot-gated method's handovers cost
+    (``protocol.cost``). ``person_gaps``: the same for the runs of steps a person chose at the page (what
+    the page shows the person they paid)."""
 
     TYPE = "episode"
+    SINCE = 7
     SCHEMA = {
         "actor_id": Int(0),
         "seq": Int(0),
@@ -176,6 +181,8 @@ class EpisodeSummary(Message):
         "expert_steps": Int(0),
         "handovers": Int(0),
         "watched": Int(0),
+        "gaps": Array("int32", 1),
+        "person_gaps": Array("int32", 1),
         "outcome": Str(16, OUTCOMES),
         "env_steps": Int(0),
         "policy_version": Int(0),
@@ -188,6 +195,8 @@ class EpisodeSummary(Message):
     expert_steps: int
     handovers: int
     watched: int
+    gaps: np.ndarray
+    person_gaps: np.ndarray
     outcome: str
     env_steps: int
     policy_version: int
@@ -201,6 +210,16 @@ class EpisodeSummary(Message):
         if self.handovers > self.expert_steps or (self.handovers == 0) != (self.expert_steps == 0):
             raise ProtocolError("episode: handovers must be at least 1 and at most expert_steps when the expert "
                                 "acted, 0 otherwise")
+        if len(self.gaps) != max(self.handovers - 1, 0):
+            raise ProtocolError(f"episode: {len(self.gaps)} gaps for {self.handovers} handovers (one per handover after "
+                                "the first)")
+        if len(self.gaps) and (int(self.gaps.min()) < 1 or int(self.gaps.sum()) > self.length - self.expert_steps):
+            raise ProtocolError("episode: every gap between handovers is at least 1 agent step, and together they "
+                                "are at most the agent's steps (length - expert_steps)")
+        if len(self.person_gaps) and (int(self.person_gaps.min()) < 1
+                                      or int(self.person_gaps.sum()) + len(self.person_gaps) >= self.length):
+            raise ProtocolError("episode: every gap between a person's handovers is at least 1 step, and with a step "
+                                "of each handover they are fewer than the episode's steps")
 
 
 @message

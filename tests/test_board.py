@@ -23,7 +23,8 @@ def chunk(actor: int, b: list[float], source: list[int]) -> TransitionChunk:
 
 def episode(actor: int, seq: int, ret: float, outcome: str) -> EpisodeSummary:
     return EpisodeSummary(actor_id=actor, seq=seq, episode=seq, ret=ret, length=200, expert_steps=50, handovers=2, watched=50,
-                          outcome=outcome, env_steps=200 * (seq + 1), policy_version=1)
+                          gaps=np.array([20], np.int32),
+                          person_gaps=np.zeros(0, np.int32), outcome=outcome, env_steps=200 * (seq + 1), policy_version=1)
 
 
 def test_each_part_is_a_tensorboard_run_with_its_scalars(tmp_path, caplog):

@@ -71,7 +71,9 @@ def make_weights() -> m.PolicyWeights:
 SAMPLES = {
     "TransitionChunk": make_chunk,
     "EpisodeSummary": lambda: m.EpisodeSummary(actor_id=1, seq=3, episode=4, ret=-123.25, length=250, expert_steps=17,
-                                               handovers=4, watched=180, outcome="failure", env_steps=9000, policy_version=33),
+                                               handovers=4, watched=180, gaps=np.array([3, 40, 1], np.int32),
+                                               person_gaps=np.zeros(0, np.int32),
+                                               outcome="failure", env_steps=9000, policy_version=33),
     "ActorStatus": lambda: m.ActorStatus(actor_id=3, env_steps=100, episodes=2, chunks_sent=5, transitions_sent=320,
                                          resent_chunks=1, expert_steps=9, handovers=3, watched=40, expert_timeouts=2,
                                          weight_versions=4, aborted=1, done=True),
@@ -217,6 +219,34 @@ def test_an_episode_summary_with_impossible_watched_steps_is_refused(expert_step
     raw["f"].update(expert_steps=expert_steps, handovers=handovers, watched=watched)
     with pytest.raises(ProtocolError, match="watched"):
         decode(pack(raw))
+
+
+@pytest.mark.parametrize("gaps, problem", [([3, 40], "2 gaps for 4 handovers"), ([3, 0, 1], "at least 1"),
+                                           ([3, 200, 31], "at most the agent's steps")])
+def test_an_episode_summary_with_impossible_gaps_between_handovers_is_refused(gaps, problem):
+    """One gap per handover after the first, each at least one agent step, together no more than the
+    episode's 233 agent steps."""
+    with pytest.raises(ProtocolError, match=problem):
+        encode(dataclasses.replace(SAMPLES["EpisodeSummary"](), gaps=np.array(gaps, np.int32)))
+    raw = raw_of(SAMPLES["EpisodeSummary"]())
+    raw["f"]["gaps"] = m.EpisodeSummary.SCHEMA["gaps"].pack(gaps)
+    with pytest.raises(ProtocolError, match=problem):
+        decode(pack(raw))
+    raw["f"]["gaps"] = {"dtype": "<i8", "shape": [3], "data": np.array([3, 40, 1], np.int64).tobytes()}
+    with pytest.raises(ProtocolError, match="'gaps': dtype"):
+        decode(pack(raw))
+
+
+@pytest.mark.parametrize("person_gaps", [[0], [100, 148]])
+def test_an_episode_summary_with_impossible_gaps_between_a_persons_handovers_is_refused(person_gaps):
+    """Each gap at least a step, and the gaps with a step of each of the handovers they separate fit in
+    the episode's 250 steps (100 + 147 would)."""
+    raw = raw_of(SAMPLES["EpisodeSummary"]())
+    raw["f"]["person_gaps"] = m.EpisodeSummary.SCHEMA["person_gaps"].pack(person_gaps)
+    with pytest.raises(ProtocolError, match="a person's handovers"):
+        decode(pack(raw))
+    raw["f"]["person_gaps"] = m.EpisodeSummary.SCHEMA["person_gaps"].pack([100, 147])
+    assert decode(pack(raw)).person_gaps.tolist() == [100, 147]
 
 
 @pytest.mark.parametrize("expert_steps, watched", [(9, 8), (9, 101)])

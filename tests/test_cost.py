@@ -67,17 +67,21 @@ def test_the_actor_counts_each_run_of_expert_steps_in_an_episode_as_one_handover
     first, second = play(core, 2)
     assert (first.handovers, first.expert_steps) == (4, 21 + first.length - 60)
     assert (second.handovers, second.expert_steps) == (1, 5)
+    assert first.gaps.tolist() == [10, 20, 9] and second.gaps.tolist() == []
     assert core.handovers == 5 and core.expert_steps == first.expert_steps + second.expert_steps
 
 
 def test_the_actor_counts_a_persons_steps_and_handovers_apart_from_a_programs():
     """The person flies steps 5-9 and 20-24 of episode 0 and step 0 of episode 1, the heuristic the other
     expert steps: the person's runs are 3 handovers (5-9, 20-24, and a new episode's step 0), though the
-    heuristic flew on before and after each of them."""
+    heuristic flew on before and after each of them. Between the first two the person was away 10 steps
+    (10-19)."""
     person = frozenset({*((0, t) for t in (*range(5, 10), *range(20, 25))), (1, 0)})
     core = scripted_actor(person=person)
-    play(core, 2)
+    first, second = play(core, 2)
     assert (core.person_steps, core.person_handovers) == (11, 3) and core.handovers == 5
+    assert first.person_gaps.tolist() == [10] and second.person_gaps.tolist() == []
+    assert first.gaps.tolist() == [10, 20, 9]
 
 
 @pytest.mark.parametrize("budget, watched", [(15, 25), (100_000, None)])
@@ -152,11 +156,15 @@ def test_a_watching_method_costs_the_steps_its_expert_watched_over_the_bus(tmp_p
 
 
 def episode_records(summaries, env_steps_when_logged):
-    return [{"expert_steps": s.expert_steps, "handovers": s.handovers, "watched": s.watched, "learner_env_steps": at}
+    return [{"expert_steps": s.expert_steps, "handovers": s.handovers, "watched": s.watched, "gaps": s.gaps.tolist(),
+             "learner_env_steps": at}
             for s, at in zip(summaries, env_steps_when_logged)]
 
 
 def test_the_summary_counts_flown_handovers_and_attended_over_the_run_and_to_the_solve():
+    """Episode 0's handovers after its first came 10, 20 and 9 agent steps after the one before: each of
+    them costs that much of the 50-step reaction allowance; the first handovers of the two episodes the
+    whole allowance."""
     core = scripted_actor()
     first, second = play(core, 2)
     episodes = episode_records([first, second], [first.length, first.length + second.length + 600])
@@ -168,22 +176,23 @@ def test_the_summary_counts_flown_handovers_and_attended_over_the_run_and_to_the
     h = human_cost(core.cfg, stats, no_person, episodes, render_fps=50.0)
     assert (h["gate"], h["pace_hz"], h["reaction_s"]) == ("robot", 50.0, 1.0)
     assert h["run"] == {"env_steps": env_steps, "flown": flown, "handovers": 5, "mean_handover_steps": round(flown / 5, 2),
-                        "attended": flown + 5 * 50, "flown_s": round(flown / 50, 1),
-                        "attended_s": round((flown + 250) / 50, 1)}
+                        "attended": flown + 2 * 50 + 39, "flown_s": round(flown / 50, 1),
+                        "attended_s": round((flown + 139) / 50, 1)}
     solve = h["to_solve"]                       # only the first episode had arrived by the solving env steps
     assert (solve["env_steps"], solve["flown"], solve["handovers"], solve["attended"]) == (
-        first.length + 500, first.expert_steps, 4, first.expert_steps + 4 * 50)
+        first.length + 500, first.expert_steps, 4, first.expert_steps + 50 + 39)
     assert h["expert_budget"] == {"given": 100000, "steps": 100000, "seconds": 2000.0}
     rows = dict(cost_rows({"human_cost": h}))
     assert rows["person's cost"] == (f"flown {flown:,} steps ({flown / 50:.0f} s) in 5 handovers (mean {flown / 5:.1f} "
-                                     f"steps); attended {flown + 250:,} steps ({(flown + 250) / 50:.0f} s)")
-    assert "robot-gated: flown + 1 s reaction per handover, default (no person answered)" in rows["  attended is"]
+                                     f"steps); attended {flown + 139:,} steps ({(flown + 139) / 50:.0f} s)")
+    assert ("robot-gated: flown + 1 s reaction per handover, default (no person answered), less where a handover came "
+            "sooner after the last") in rows["  attended is"]
 
     person = {"human_answers": 12, "response_latency_ms": {"p50": 400.0, "p99": 900.0}}
     human_cfg = load_config(overrides=["expert.backend=human", "operator.pace_hz=20"])
     h = human_cost(human_cfg, {**stats, "solved_at_env_steps": None}, person, episodes, render_fps=50.0)
     assert (h["pace_hz"], h["reaction_s"], h["reaction_from"]) == (20.0, 0.4, "the page's response latency p50")
-    assert h["run"]["attended"] == flown + round(5 * 0.4 * 20) and h["to_solve"] is None
+    assert h["run"]["attended"] == flown + 2 * 8 + 8 + 8 + 8 and h["to_solve"] is None    # R = 0.4 s at 20 Hz
     assert dict(cost_rows({"human_cost": h}))["  to solve"] == "not solved"
 
 
@@ -191,8 +200,8 @@ def test_a_human_gated_method_costs_the_steps_watched_and_one_without_an_expert_
     """phil's actors watched 2,400 of the run's 3,000 env steps (then their budget shares were spent), 1,500
     of them in the episodes received by the solve at 2,000."""
     stats = {"env_steps": 3000, "expert_steps": 120, "handovers": 9, "watched": 2400, "solved_at_env_steps": 2000}
-    episodes = [{"expert_steps": 100, "handovers": 7, "watched": 1500, "learner_env_steps": 1900},
-                {"expert_steps": 20, "handovers": 2, "watched": 900, "learner_env_steps": 2900}]
+    episodes = [{"expert_steps": 100, "handovers": 7, "watched": 1500, "gaps": [5] * 6, "learner_env_steps": 1900},
+                {"expert_steps": 20, "handovers": 2, "watched": 900, "gaps": [30], "learner_env_steps": 2900}]
     none = {"human_answers": 0, "response_latency_ms": {}}
     h = human_cost(load_config(overrides=["run.algo=phil"]), stats, none, episodes, 50.0)
     assert h["gate"] == "human" and (h["run"]["attended"], h["run"]["attended_s"]) == (2400, 48.0)
@@ -231,7 +240,11 @@ def test_a_bad_expert_budget_is_refused_naming_field_value_and_source(tmp_path, 
 
 def test_cost_rounds_the_reaction_allowance_to_whole_steps_and_knows_its_gates():
     assert cost.cost("robot", 1000, 100, 3, 12.4, watched=103).attended == 137
-    assert cost.cost("robot", 1000, 200, 150, 50.0, watched=200).attended == 1000     # the allowances overlap
+    assert cost.cost("robot", 1000, 200, 150, 50.0, watched=200).attended == 1000     # at most the steps there were
+    assert cost.cost("robot", 1000, 100, 3, 12.4, watched=103, gaps=[5, 30]).attended == 130     # 100 + 5 + 12.4 + 12.4
+    assert cost.cost("robot", 1000, 100, 3, 50.0, watched=103, gaps=[1, 1, 1]).attended == 103
+    with pytest.raises(ValueError, match="3 gaps for 2 handovers"):
+        cost.cost("robot", 1000, 100, 2, 50.0, watched=103, gaps=[1, 1, 1])
     assert cost.cost("robot", 1000, 0, 0, 50.0, watched=0).mean_handover is None
     assert cost.cost("human", 1000, 40, 6, 50.0, watched=300).attended == 300     # the budget spent at step 300
     assert cost.cost("human", 1000, 40, 6, 50.0, watched=1200).attended == 1000   # transitions lost: the steps there were

@@ -11,7 +11,7 @@ from test_cores import OBS_DIM, rows
 from actors import journal as journal_module
 from actors.journal import JOURNAL_FORMAT, ActorProgress, Journal
 from actors.outbox import Outbox
-from protocol.codec import decode
+from protocol.codec import decode, encode
 from protocol.messages import TRANSITION_COLUMNS, EpisodeSummary, TransitionChunk
 from protocol.records import FormatError
 
@@ -93,7 +93,8 @@ def test_a_journal_from_before_format_versions_is_refused_by_name_and_kept(tmp_p
 
 def summary(seq: int) -> EpisodeSummary:
     return EpisodeSummary(actor_id=0, seq=seq, episode=seq + 1, ret=-1.5 * seq, length=10, expert_steps=2, handovers=1, watched=2,
-                          outcome="timeout", env_steps=10 * (seq + 1), policy_version=3)
+                          gaps=np.zeros(0, np.int32),
+                          person_gaps=np.zeros(0, np.int32), outcome="timeout", env_steps=10 * (seq + 1), policy_version=3)
 
 
 @pytest.mark.parametrize("compact_bytes", [16 << 20, 600])
@@ -106,7 +107,7 @@ def test_episode_summaries_are_kept_until_acknowledged_and_resent_by_a_restarted
     run_steps(first, rows(20, seed=4), 0)
     for seq in range(4):
         first.add_summary(summary(seq))
-    assert [decode(p, EpisodeSummary) for p in summaries] == [summary(s) for s in range(4)]
+    assert [encode(decode(p, EpisodeSummary)) for p in summaries] == [encode(summary(s)) for s in range(4)]
     first.ack(1, 2)
     assert sorted(first.summaries.pending) == [2, 3] and sorted(first.unacked) == [1]
     first.resend_due()

@@ -272,7 +272,8 @@ def test_actor_core_asks_a_person_through_guidance_and_their_no_ops_are_theirs()
 def test_the_panel_counts_a_resent_episode_summary_once():
     panel = Panel()
     first = EpisodeSummary(actor_id=0, seq=0, episode=0, ret=120.0, length=200, expert_steps=50, handovers=6, watched=50,
-                           outcome="success", env_steps=200, policy_version=1)
+                           gaps=np.full(5, 10, np.int32),
+                           person_gaps=np.zeros(0, np.int32), outcome="success", env_steps=200, policy_version=1)
     for summary in (first, first, dataclasses.replace(first, actor_id=1), dataclasses.replace(first, seq=1, episode=2)):
         panel.on_episode(summary)
     assert panel.snapshot()["episodes"] == 3 and panel.snapshot()["wins"] == 3

@@ -3,11 +3,13 @@ the expert budget left from each actor's own share, and a report no actor of the
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from deploy.summary import human_cost
 from expert_service.person_cost import PersonCost
 from protocol.config import load_config
+from protocol.messages import EpisodeSummary
 
 
 def report(env_steps: int, person_steps: int, person_handovers: int, share: int, used: int,
@@ -54,6 +56,34 @@ def test_the_default_reaction_until_the_person_answered_and_the_steps_watched_fo
                          {"env_steps": 590, "expert_steps": 14, "handovers": 3, "watched": 230},
                          {"human_answers": 14, "response_latency_ms": {"p50": 300.0}}, [], render_fps=50.0)
     assert shown["attended"] == summary["run"]["attended"] == 230 and shown["env_steps"] == 590
+
+
+def summary_of(actor: int, seq: int, person_gaps: list[int]) -> EpisodeSummary:
+    """A finished episode whose every expert step the person flew: handovers one more than the gaps."""
+    flown = 2 * (len(person_gaps) + 1)
+    return EpisodeSummary(actor_id=actor, seq=seq, episode=seq, ret=1.0, length=300, expert_steps=flown,
+                          handovers=len(person_gaps) + 1, watched=flown, gaps=np.array(person_gaps, np.int32),
+                          person_gaps=np.array(person_gaps, np.int32), outcome="success", env_steps=300 * (seq + 1),
+                          policy_version=1)
+
+
+def test_a_person_called_back_sooner_than_the_reaction_allowance_pays_only_the_steps_away():
+    """Actor 0's summarised episode had 3 handovers, 4 and 60 steps apart; its fourth handover is in an
+    episode not summarised yet and costs the whole allowance (21 steps: 420 ms at 50 Hz), as the
+    summary counts a handover of an episode the run cut short. A resent summary counts once."""
+    cost = three_actors()
+    first = summary_of(0, 0, [4, 60])
+    for summary in (first, first):
+        cost.on_episode(summary)
+    cost.on_actor_metrics("0", report(400, 8, 4, 34, 8))
+    shown = cost.snapshot(person_p50_ms=420.0)
+    assert shown["attended"] == 8 + 21 + 4 + 21 + 21
+    summary = human_cost(load_config(overrides=["expert.backend=human", "run.actors=3"]),
+                         {"env_steps": 400, "expert_steps": 8, "handovers": 4, "watched": 8},
+                         {"human_answers": 8, "response_latency_ms": {"p50": 420.0}},
+                         [{**{k: getattr(first, k) for k in ("expert_steps", "handovers", "watched")},
+                           "gaps": first.gaps.tolist(), "learner_env_steps": 300}], render_fps=50.0)
+    assert shown["attended"] == summary["run"]["attended"]
 
 
 def test_an_older_report_of_an_actor_does_not_replace_a_newer_one():

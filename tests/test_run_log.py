@@ -17,7 +17,8 @@ CFG = load_config(None, ["run.max_episodes=3"])
 
 def summary(actor: int, seq: int, ret: float = 10.0) -> EpisodeSummary:
     return EpisodeSummary(actor_id=actor, seq=seq, episode=seq, ret=ret, length=100, expert_steps=5, handovers=2, watched=5,
-                          outcome="success", env_steps=100 * (seq + 1), policy_version=seq)
+                          gaps=np.array([7], np.int32),
+                          person_gaps=np.zeros(0, np.int32), outcome="success", env_steps=100 * (seq + 1), policy_version=seq)
 
 
 def evaluation(version: int, mean: float, episodes: int, final: bool = False) -> EvalResult:

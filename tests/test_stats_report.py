@@ -40,7 +40,8 @@ def write_run(study, algo, seed, flown_per_episode, solved_at, final_return, fin
     for i in range(BUDGET // EPISODE):
         books.episode(EpisodeSummary(actor_id=0, seq=i, episode=i, ret=0.0, length=EPISODE,
                                      expert_steps=flown_per_episode, handovers=5 if flown_per_episode else 0,
-                                     watched=flown_per_episode,
+                                     watched=flown_per_episode, gaps=np.full(4 if flown_per_episode else 0, 3, np.int32),
+                                     person_gaps=np.zeros(0, np.int32),
                                      outcome="success", env_steps=EPISODE * (i + 1), policy_version=i),
                       EPISODE * (i + 1))
     books.sync()

@@ -190,8 +190,9 @@ function showSpent(c) {
     ? `You watch every step of this method while the expert budget lasts and decide when to take over: ` +
       `${count(c.attended)} of the ${count(c.env_steps)} steps so far. Once an actor's share of the budget is ` +
       "spent, nobody watches it; the run's summary counts it the same way."
-    : `Steps you had to watch = the steps you flew + ${fmt(c.reaction_s, 2)} s to react at each handover (${reaction}), at ` +
-      `${c.pace_hz} steps a second; the run's summary counts it the same way.`;
+    : `Steps you had to watch = the steps you flew + ${fmt(c.reaction_s, 2)} s to react at each handover (${reaction}), ` +
+      `or only the steps you were away if you were called back sooner, at ${c.pace_hz} steps a second; the run's ` +
+      "summary counts it the same way.";
 }
 
 function showBudget(c) {
