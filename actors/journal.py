@@ -44,9 +44,10 @@ CHUNK_HEAD = struct.Struct("<QI")
 SUMMARY_HEAD = struct.Struct("<Q")
 ACK_RECORD = struct.Struct("<QQ")
 COMPACT_BYTES = 16 << 20
-JOURNAL_FORMAT = FileFormat("udwer actor journal", 1)
+JOURNAL_FORMAT = FileFormat("udwer actor journal", 2)
 """The journal's format (``protocol.records``): bump ``version`` whenever a record changes (a ``STATE``
-record's fields, a row's columns)."""
+record's fields, a row's columns, a journaled message's schema; 2: ``EpisodeSummary.gaps``, which a
+learner of protocol 7 needs in every summary an actor resends)."""
 
 
 class ActorProgress(NamedTuple):

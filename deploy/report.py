@@ -260,8 +260,10 @@ def person_cost_lines(groups: dict[str, list[Run]]) -> list[str]:
     median, and over the run; runs from before the cost was counted show "-"."""
     lines = ["", "## A person's cost: steps flown, handovers (mean length), steps attended (seconds at the run's pace)", "",
              "Attended: robot-gated, flown + a reaction allowance per handover (the page's measured response "
-             "latency when a person flew, else 1 s); human-gated, the steps the expert watched (every env step "
-             "while an actor's share of the expert budget lasted; a summary written before udwer counted them: every env step).",
+             "latency when a person flew, else 1 s), or only the steps away where a handover came sooner after "
+             "the one before (a summary written before udwer counted the gaps: the whole allowance); human-gated, "
+             "the steps the expert watched (every env step while an actor's share of the expert budget lasted; a "
+             "summary written before udwer counted them: every env step).",
              "",
              "| method | gate | flown to solve, per seed | median | handovers to solve (mean length) | "
              "attended to solve (s), per seed | median (s) | over the run: flown / handovers / attended (s), mean |",

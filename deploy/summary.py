@@ -48,9 +48,9 @@ def human_cost(cfg: Config, stats: dict, expert: dict, episodes: list[dict], ren
     """What the run cost a person (``protocol.cost``), over the whole run and up to the solve, at the pace
     a person flies it. Over the run: the learner's stored expert steps and the actors' handovers and steps
     an expert watched (an episode the run's end cut short included), with the gaps between handovers of
-    the logged episodes (no more of them than the actors' handovers: a failed run may have no totals). To the solve: the training episodes
-    the learner had received by the solving evaluation's env steps (as the report counts expert steps to
-    solve).
+    the logged episodes (no more of them than the actors' handovers: a failed run may have no totals). To
+    the solve: the training episodes the learner had received by the solving evaluation's env steps (as
+    the report counts expert steps to solve).
 
     The reaction allowance per handover of a robot-gated method is the page's measured response latency
     (request → a person's answer, p50) when a person answered, else ``cost.DEFAULT_REACTION_S``."""

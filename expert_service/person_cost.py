@@ -8,7 +8,10 @@ steps a person chose and their handovers (runs of consecutive person's steps wit
 fallback program's alike: both spend the budget). Attended steps follow :mod:`protocol.cost`, the rule
 of ``summary.json``, with the gaps between the person's handovers from the episode summaries
 (``EpisodeSummary.person_gaps``, each counted once): a handover of an episode not yet summarised costs
-the whole reaction allowance until its summary comes. Each actor's counters are checked as they arrive:
+the whole reaction allowance until its summary comes. The gaps are this process's memory: after a restart
+of the expert service (or a ``--resume``) the handovers of the episodes summarised before it cost the
+whole allowance on the page, which then counts more than ``summary.json`` (exact, from the episodes'
+log). Each actor's counters are checked as they arrive:
 a report that is not one an actor of this run could send is counted and dropped.
 """
 

@@ -105,7 +105,7 @@ class UdwerWeighting(_Sums):
       bounded to a factor c either way of the typical entry;
     - the expert set D_h gets at least a share ``h``·T of the total weight (eq. 5 gives it exactly
       n_h/N, which is tiny when the expert acts rarely), T the scale of the share: the trust in the
-      expert (1 unless ``imitation.q_filter``) times the share's decay (1 unless
+      expert (1 unless the Q-filter is on: ``imitation.q_filter``, ``imitation.filter_below``) times the share's decay (1 unless
       ``udwer.share_decay_updates``): each expert entry weighs H = max(h·T, n_h/N) · N / n_h; machine entries
       share the rest in proportion to r_i.
 

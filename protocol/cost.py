@@ -98,13 +98,13 @@ def cost(gate: str, env_steps: int, flown: int, handovers: int, reaction_steps: 
     """The cost of ``env_steps`` steps of which the expert watched ``watched`` and flew ``flown`` in
     ``handovers`` handovers, a person reacting in R = ``reaction_steps`` steps: robot-gated, ``flown`` +
     Σ_gaps min(g, R) + R per handover without a known gap (``gaps``: those known, at most one per
-    handover), rounded to whole steps and at most ``env_steps``; human-gated, the steps watched, at most
-    ``env_steps``."""
+    handover), rounded to whole steps and at most ``env_steps``; a demonstration, ``flown`` + R per
+    handover (each an episode's start); human-gated, the steps watched, at most ``env_steps``."""
     if gate not in GATES:
         raise ValueError(f"unknown gate {gate!r} (known: {', '.join(GATES)})")
     if len(gaps) > handovers:
         raise ValueError(f"{len(gaps)} gaps for {handovers} handovers")
-    allowance = (handovers - len(gaps)) * reaction_steps + sum(min(g, reaction_steps) for g in gaps)
-    asked = flown + round(allowance)
-    attended = {"robot": min(asked, env_steps), "demo": asked, "human": min(watched, env_steps), "none": 0}[gate]
+    overlapping = (handovers - len(gaps)) * reaction_steps + sum(min(g, reaction_steps) for g in gaps)
+    asked, demonstrated = flown + round(overlapping), flown + round(handovers * reaction_steps)
+    attended = {"robot": min(asked, env_steps), "demo": demonstrated, "human": min(watched, env_steps), "none": 0}[gate]
     return Cost(env_steps, flown, handovers, attended)

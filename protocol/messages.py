@@ -167,8 +167,9 @@ class EpisodeSummary(Message):
     is one of them, so ``expert_steps <= watched <= length``. ``gaps``: for each handover after the
     episode's first, the agent's steps since the one before it ended (at least 1; ``handovers - 1`` of
     them): how long a person called back was away, which sets what a robot-gated method's handovers cost
-    (``protocol.cost``). ``person_gaps``: the same for the runs of steps a person chose at the page (what
-    the page shows the person they paid)."""
+    (``protocol.cost``). ``person_gaps``: for each run of steps a person chose at the page after the
+    episode's first, the steps since the one before it ended that were not the person's (the agent's and a
+    fallback program's alike): what the page shows the person they paid."""
 
     TYPE = "episode"
     SINCE = 7

@@ -48,7 +48,8 @@ class Method:
     :param imitation: the large-margin imitation term applies to the expert's rows (``td`` only).
     :param objective: what the learner trains, one of :data:`OBJECTIVES`.
     :param gate: who decides that the expert acts, which sets what a person pays (``protocol.cost``):
-        ``robot`` (the agent asks: the steps flown and a reaction per handover), ``human`` (the expert
+        ``robot`` (the agent asks: the steps flown and a reaction per handover, less where handovers
+        come sooner after each other), ``human`` (the expert
         watches every step while the budget lasts: the steps it watched), ``demo`` (a person flies a
         demonstration: the steps flown and a reaction at each episode's start) or ``none`` (no expert).
     :param summary: one line for the command line's help and the report.

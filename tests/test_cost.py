@@ -243,6 +243,7 @@ def test_cost_rounds_the_reaction_allowance_to_whole_steps_and_knows_its_gates()
     assert cost.cost("robot", 1000, 200, 150, 50.0, watched=200).attended == 1000     # at most the steps there were
     assert cost.cost("robot", 1000, 100, 3, 12.4, watched=103, gaps=[5, 30]).attended == 130     # 100 + 5 + 12.4 + 12.4
     assert cost.cost("robot", 1000, 100, 3, 50.0, watched=103, gaps=[1, 1, 1]).attended == 103
+    assert cost.cost("demo", 1000, 100, 3, 50.0, watched=100, gaps=[1, 1]).attended == 250     # the env waits at each
     with pytest.raises(ValueError, match="3 gaps for 2 handovers"):
         cost.cost("robot", 1000, 100, 2, 50.0, watched=103, gaps=[1, 1, 1])
     assert cost.cost("robot", 1000, 0, 0, 50.0, watched=0).mean_handover is None
