@@ -207,6 +207,20 @@ def replay_rows(summary: dict) -> list[tuple[str, str]]:
                        f"{r['expert_rows_lost']:,} overwritten ({bound})")]
 
 
+def trust_rows(summary: dict) -> list[tuple[str, str]]:
+    """The table's row about the learner's trust in its expert (``learner/trust.py``): now, its lowest of
+    the run (a summary of before udwer kept it: not shown), the verdicts, and whether the Q-filter was on."""
+    t = summary.get("expert_trust")
+    if not t or not t["rows"]:
+        return []
+    since = t["filter_since_update"]
+    steered = ("Q-filter off" if since is None else "Q-filter on from the start" if since == 0
+               else f"Q-filter on since update {since:,}")
+    lowest = f" (lowest {t['lowest']:.3f})" if "lowest" in t else ""
+    return [("expert trust", f"{t['value']:.3f}{lowest}; {100 * t['pass_share']:.1f} % of {t['rows']:,} "
+                             f"verdicts passed; {steered}")]
+
+
 def final_row(summary: dict) -> str:
     """The final evaluation, and which weights it played: with ``eval.deliver = "best"`` those of the best
     full evaluation, played again on fresh episodes."""
@@ -244,6 +258,7 @@ def format_table(summary: dict) -> str:
                    f"redone updates {summary['redone_updates']:,}  parts {len(summary['parts'])}"),
         ("learner updates", f"{summary['learner_updates']:,}  (weight version {summary['weight_version']})"),
         *replay_rows(summary),
+        *trust_rows(summary),
         ("protocol errors", str(summary["protocol_errors"])),
         ("final greedy eval", final_row(summary)),
         ("solved at", f"{summary['solved_at_env_steps']:,} env steps (those weights: {summary['solved_checkpoint']})"

@@ -14,6 +14,7 @@ from actors.control import ControlTransfer
 from actors.outbox import Outbox
 from actors.policy import NumpyQNetwork
 from actors.uncertainty import decision_uncertainty
+from deploy.summary import trust_rows
 from expert_service.backends import Answer, HeuristicExpert, NoisyExpert
 from expert_service.dataset import AnswerRecorder, load_dataset
 from learner.accounting import ActorLedger
@@ -374,12 +375,15 @@ def test_trust_is_a_running_share_of_the_expert_rows_that_pass():
     assert not trust.observe(0, 0, 1)
     assert trust.value == 1.0 and trust.rows == 0
     trust.observe(3, 4, 2)
-    assert trust.value == pytest.approx(1.0 + (0.75 - 1.0) / 10)
+    assert trust.value == trust.lowest == pytest.approx(1.0 + (0.75 - 1.0) / 10)
     for update in range(200):
         assert not trust.observe(1, 5, update + 3)
     assert trust.value == pytest.approx(0.2, abs=1e-6)
-    assert trust.figures() == {"value": trust.value, "passed": 203, "rows": 1004, "pass_share": 203 / 1004,
-                               "q_filter": False, "filter_since_update": None}
+    assert trust.figures() == {"value": trust.value, "lowest": trust.value, "passed": 203, "rows": 1004,
+                               "pass_share": 203 / 1004, "q_filter": False, "filter_since_update": None}
+    for update in range(50):
+        trust.observe(4, 4, update + 203)
+    assert trust.value > 0.9 and trust.figures()["lowest"] == pytest.approx(0.2, abs=1e-6)
 
 
 def test_the_filter_comes_on_once_at_the_update_whose_verdicts_take_the_trust_below_its_floor():
@@ -390,6 +394,19 @@ def test_the_filter_comes_on_once_at_the_update_whose_verdicts_take_the_trust_be
     assert trust.filtering and trust.figures()["filter_since_update"] == 5
     always = ExpertTrust(horizon=10, filtering=True)
     assert not always.observe(0, 4, 1) and always.figures()["filter_since_update"] == 0
+
+
+def test_the_end_of_run_table_shows_the_trust_its_lowest_and_when_the_filter_came_on():
+    trust = ExpertTrust(horizon=10, engage_below=0.6)
+    for update in range(1, 9):
+        trust.observe(0, 4, update)
+    trust.observe(4, 4, 9)
+    assert dict(trust_rows({"expert_trust": trust.figures()}))["expert trust"] == (
+        f"{trust.value:.3f} (lowest {0.9 ** 8:.3f}); 11.1 % of 36 verdicts passed; Q-filter on since update 5")
+    old = {k: v for k, v in ExpertTrust(10).figures().items() if k != "lowest"}
+    assert trust_rows({"expert_trust": old}) == [] and trust_rows({"expert_trust": None}) == []
+    old.update(rows=10, passed=10, pass_share=1.0)
+    assert trust_rows({"expert_trust": old}) == [("expert trust", "1.000; 100.0 % of 10 verdicts passed; Q-filter off")]
 
 
 def test_expert_share_sampler_is_uniform_once_the_expert_share_is_large():
