@@ -88,6 +88,9 @@ class ActorCore:
         self.weight_versions, self._stepped_version = 0, -1
         self.steps = self.episodes = self.finished = self.expert_steps = self.handovers = self.watched = 0
         self.person_steps = self.person_handovers = 0
+        self._start_episode()
+
+    def _start_episode(self) -> None:
         self.ep_return, self.ep_len, self.ep_expert, self.ep_watched = 0.0, 0, 0, 0
         self.ep_handovers, self.ep_person_handovers = Handovers(), Handovers()
         self.expert_holds = False
@@ -177,9 +180,7 @@ class ActorCore:
                                  env_steps=self.steps, policy_version=self.version)
         self.episodes += 1
         self.finished += 1
-        self.ep_return, self.ep_len, self.ep_expert, self.ep_watched = 0.0, 0, 0, 0
-        self.ep_handovers, self.ep_person_handovers = Handovers(), Handovers()
-        self.expert_holds = False
+        self._start_episode()
         return rows, summary
 
     def resume(self, steps: int, episodes: int, finished: int, expert_steps: int, handovers: int, watched: int,
